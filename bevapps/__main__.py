@@ -1,0 +1,5 @@
+import sys
+
+from bevapps.cli import main
+
+sys.exit(main())

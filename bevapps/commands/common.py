@@ -1,0 +1,48 @@
+"""Arguments shared by several sub-commands, and the data bundled with the package."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from bevapps.kitti import SOURCES, KittiTracking, normalise_sequence
+from layout.errors import BevappsError
+
+
+def bundled_kitti_root() -> Path:
+    """The small vendored KITTI sample shipped with the package (sequences 0000, 0006)."""
+    return Path(__file__).resolve().parent.parent / "data" / "kitti_sample"
+
+
+def add_kitti_args(p: argparse.ArgumentParser, source: bool = True) -> None:
+    p.add_argument(
+        "--kitti-root",
+        type=Path,
+        default=None,
+        help="KITTI tracking root (label_02/, calib/ … or training/…); default: the bundled sample",
+    )
+    p.add_argument(
+        "--seq",
+        action="append",
+        default=None,
+        metavar="NNNN",
+        help="sequence to process; repeat for several; default: every sequence of the root",
+    )
+    if source:
+        p.add_argument("--source", choices=SOURCES, default="labels", help="objects to use (default: labels)")
+
+
+def open_dataset(args: argparse.Namespace) -> tuple[KittiTracking, list[str]]:
+    root = args.kitti_root if args.kitti_root is not None else bundled_kitti_root()
+    dataset = KittiTracking(root)
+    available = dataset.sequences()
+    if args.seq:
+        seqs = [normalise_sequence(s) for s in args.seq]
+        missing = [s for s in seqs if s not in available]
+        if missing:
+            raise BevappsError(
+                f"--seq {', '.join(missing)} not in {dataset.base}; available: {', '.join(available) or 'none'}"
+            )
+    else:
+        seqs = available
+    return dataset, seqs

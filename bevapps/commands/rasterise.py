@@ -1,0 +1,60 @@
+"""``bevapps rasterise``: KITTI boxes → BEV vehicle occupancy ``.npz`` files."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.io import save_sequence_raster
+from bevapps.sources import RasterConfig, rasterise_sequence
+from layout.grid import BevGrid
+from layout.raster import RASTER_MODES
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "rasterise",
+        help="rasterise KITTI labels or detections into BEV vehicle occupancy (.npz)",
+        description="Rasterise ground-truth boxes or 3D detections into the BEV grid. Writes "
+        "OUT/NNNN.npz per sequence (vehicle (T,N,N) float32, label_image (T,N,N) int32, "
+        "object_* arrays), or OUT/NNNN/FFFFFF.npz per frame with --per-frame.",
+    )
+    add_kitti_args(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--grid-size", type=int, default=128, help="cells per side (default 128)")
+    p.add_argument("--range-m", type=float, default=40.0, help="side of the grid in metres (default 40)")
+    p.add_argument("--classes", default="Car,Van,Truck", help="comma-separated object types (default Car,Van,Truck)")
+    p.add_argument("--min-score", type=float, default=float("-inf"), help="drop detections scoring below this")
+    p.add_argument("--mode", choices=RASTER_MODES, default="subcell", help="rasterisation mode (default subcell)")
+    p.add_argument("--per-frame", action="store_true", help="write one .npz per frame instead of per sequence")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    dataset, seqs = open_dataset(args)
+    grid = BevGrid(args.grid_size, args.range_m)
+    config = RasterConfig(
+        classes=tuple(c.strip() for c in args.classes.split(",") if c.strip()),
+        min_score=args.min_score,
+        mode=args.mode,
+    )
+    total_frames, t0 = 0, time.perf_counter()
+    for seq in seqs:
+        raster = rasterise_sequence(dataset, seq, args.source, grid, config, progress=True)
+        if args.per_frame:
+            for t in range(raster.num_frames):
+                save_sequence_raster(args.out / seq / f"{t:06d}.npz", raster, frames=slice(t, t + 1))
+        else:
+            save_sequence_raster(args.out / f"{seq}.npz", raster)
+        occupied = (raster.vehicle > 0.5).sum(axis=(1, 2)).mean() * grid.cell_area_m2
+        print(
+            f"{seq}: {raster.num_frames} frames, {len(raster.objects)} {args.source} boxes, "
+            f"mean occupied area {occupied:.1f} m² per frame"
+        )
+        total_frames += raster.num_frames
+    elapsed = time.perf_counter() - t0
+    print(f"rasterised {total_frames} frames of {len(seqs)} sequence(s) in {elapsed:.2f} s "
+          f"({total_frames / max(elapsed, 1e-9):.0f} frames/s, writing included) → {args.out}")
+    return 0

@@ -1,0 +1,80 @@
+"""Grids on disk: ``.npz`` files written atomically."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from bevapps.sources import SequenceRaster
+from layout.errors import InputFormatError
+from layout.grid import BevGrid
+
+__all__ = ["load_sequence_raster", "save_npz_atomic", "save_sequence_raster"]
+
+RASTER_FORMAT_VERSION = 1
+
+
+def save_npz_atomic(path: str | os.PathLike, compress: bool = True, **arrays: np.ndarray) -> Path:
+    """``np.savez(_compressed)`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            (np.savez_compressed if compress else np.savez)(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_sequence_raster(path: str | os.PathLike, raster: SequenceRaster, frames: slice | None = None) -> Path:
+    """One ``.npz`` with ``vehicle (T, N, N)``, ``label_image (T, N, N)`` and the objects.
+
+    ``label_image`` value k+1 refers to row k of the ``object_*`` arrays.
+    """
+    sl = frames or slice(None)
+    o = raster.objects
+    return save_npz_atomic(
+        path,
+        format_version=np.int64(RASTER_FORMAT_VERSION),
+        sequence=np.str_(raster.sequence),
+        source=np.str_(raster.source),
+        grid_size=np.int64(raster.grid.size),
+        grid_range_m=np.float64(raster.grid.range_m),
+        frame=np.arange(raster.num_frames)[sl],
+        vehicle=raster.vehicle[sl],
+        label_image=raster.label_image[sl],
+        object_frame=o.frame,
+        object_track_id=o.track_id,
+        object_type=o.type,
+        object_centre_xz_m=o.centre_xz_m,
+        object_size_lw_m=o.size_lw_m,
+        object_yaw_rad=o.rotation_y_rad,
+        object_score=o.score,
+    )
+
+
+def load_sequence_raster(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a file written by :func:`save_sequence_raster` (arrays by name, plus ``grid``)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+    except FileNotFoundError:
+        raise InputFormatError("file not found", path) from None
+    except (OSError, ValueError) as exc:
+        raise InputFormatError(f"not a readable .npz file ({exc})", path) from None
+    for key in ("format_version", "grid_size", "grid_range_m", "vehicle", "label_image"):
+        if key not in data:
+            raise InputFormatError(f"missing array {key!r}; found {', '.join(sorted(data))}", path)
+    if int(data["format_version"]) != RASTER_FORMAT_VERSION:
+        raise InputFormatError(f"unsupported format_version {int(data['format_version'])}", path)
+    data["grid"] = BevGrid(int(data["grid_size"]), float(data["grid_range_m"]))
+    return data
+
+

@@ -1,0 +1,129 @@
+"""Vehicle occupancy from KITTI objects: ground-truth boxes or 3D detections on the BEV grid."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+from layout.raster import RASTER_MODES, rasterise_boxes
+
+__all__ = ["RasterConfig", "SequenceRaster", "rasterise_frame", "rasterise_sequence", "score_to_occupancy"]
+
+
+@dataclass(frozen=True)
+class RasterConfig:
+    """How objects become occupancy.
+
+    classes: object types rasterised (the official MonoLayout ground truth uses Car, Van,
+    Truck). min_score: detections below it are dropped (ground truth has no score).
+    mode: ``"subcell"`` or ``"monolayout_compat"`` (see :mod:`layout.raster`).
+    score_centre, score_scale: a detection's raw score s becomes the occupancy
+    ``0.5 + 0.5 · sigmoid((s − score_centre) / score_scale)`` — monotone, always above the
+    0.5 occupied threshold, so the tracker can recover a confidence from the occupancy.
+    The default centre is AB3DMOT's score threshold for PointRCNN cars, 3.24.
+    """
+
+    classes: tuple[str, ...] = ("Car", "Van", "Truck")
+    min_score: float = -math.inf
+    mode: str = "subcell"
+    score_centre: float = 3.24
+    score_scale: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in RASTER_MODES:
+            raise BevappsError(f"unknown rasterisation mode {self.mode!r}; valid modes: {', '.join(RASTER_MODES)}")
+        if not self.classes:
+            raise BevappsError("classes must name at least one object type")
+        if not (self.score_scale > 0):
+            raise BevappsError(f"score_scale must be positive, got {self.score_scale}")
+
+
+def score_to_occupancy(score: np.ndarray, config: RasterConfig) -> np.ndarray:
+    """Raw detector score → occupancy in (0.5, 1]; NaN (no score, ground truth) → 1."""
+    s = np.asarray(score, dtype=np.float64)
+    z = np.clip((s - config.score_centre) / config.score_scale, -50, 50)
+    value = 0.5 + 0.5 / (1.0 + np.exp(-z))
+    return np.where(np.isnan(s), 1.0, np.maximum(value, np.nextafter(0.5, 1.0)))
+
+
+def select_objects(objects: KittiObjects, config: RasterConfig) -> KittiObjects:
+    """Objects of the configured classes whose score (if any) reaches ``min_score``."""
+    keep = np.isin(objects.type, list(config.classes))
+    keep &= np.isnan(objects.score) | (objects.score >= config.min_score)
+    return objects[keep]
+
+
+def rasterise_frame(objects: KittiObjects, grid: BevGrid, config: RasterConfig):
+    """Occupancy of one frame's (already selected) objects; label k+1 = ``objects[k]``."""
+    return rasterise_boxes(
+        objects.centre_xz_m,
+        objects.size_lw_m,
+        objects.rotation_y_rad,
+        grid,
+        values=score_to_occupancy(objects.score, config),
+        mode=config.mode,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class SequenceRaster:
+    """Rasterised sequence.
+
+    vehicle: (T, N, N) float32 occupancy; label_image: (T, N, N) int32, 0 = none and
+    k+1 = ``objects[k]`` (indices into the whole sequence's selected objects).
+    """
+
+    sequence: str
+    source: str
+    grid: BevGrid
+    vehicle: np.ndarray
+    label_image: np.ndarray
+    objects: KittiObjects
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.vehicle)
+
+
+def rasterise_sequence(
+    dataset: KittiTracking,
+    seq: str,
+    source: str,
+    grid: BevGrid | None = None,
+    config: RasterConfig | None = None,
+    progress: bool = False,
+) -> SequenceRaster:
+    """Rasterise every frame ``0 … T−1`` of a sequence (frames without objects are empty)."""
+    grid = grid or BevGrid()
+    config = config or RasterConfig()
+    seq = normalise_sequence(seq)
+    num_frames = dataset.num_frames(seq)
+    objects = select_objects(dataset.objects(seq, source), config)
+    late = objects.frame >= num_frames
+    if late.any():
+        raise BevappsError(
+            f"sequence {seq}: {int(late.sum())} {source} lie beyond the last frame {num_frames - 1} "
+            f"(first at frame {int(objects.frame[late].min())})"
+        )
+    order = np.argsort(objects.frame, kind="stable")
+    objects = objects[order]
+    bounds = np.searchsorted(objects.frame, np.arange(num_frames + 1))
+    vehicle = np.zeros((num_frames, *grid.shape), np.float32)
+    labels = np.zeros((num_frames, *grid.shape), np.int32)
+    frames = range(num_frames)
+    if progress:
+        frames = tqdm(frames, desc=f"rasterise {seq} ({source})", unit="frame", leave=False)
+    for t in frames:
+        lo, hi = bounds[t], bounds[t + 1]
+        if lo == hi:
+            continue
+        r = rasterise_frame(objects[lo:hi], grid, config)
+        vehicle[t] = r.occupancy
+        labels[t] = np.where(r.label_image > 0, r.label_image + lo, 0)
+    return SequenceRaster(seq, source, grid, vehicle, labels, objects)

@@ -1,0 +1,125 @@
+"""The bird's-eye-view grid: one definition used by every module.
+
+Convention (the official MonoLayout code's, see DESIGN.md §2):
+
+* KITTI camera frame: x right, y down, z forward, metres; a box's ``(x, z)`` is its
+  ground contact point.
+* ``N × N`` cells covering lateral ``x ∈ [−R/2, R/2)`` and forward ``z ∈ (0, R]``
+  (``R = 40 m`` by default), cell size ``R / N`` m.
+* column ``c = floor((x + R/2) / res)``, row ``r = floor((R − z) / res)``: row 0 is
+  ``R`` metres ahead, forward is image-up, and the ego camera sits just below the
+  bottom-centre of the grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from layout.errors import BevappsError
+
+__all__ = ["BevGrid"]
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    """A square BEV grid in front of the camera.
+
+    Args:
+        size: cells per side, ``N`` (128 for MonoLayout's 512² models, 256 for 1024²).
+        range_m: side length of the covered square, metres.
+    """
+
+    size: int = 128
+    range_m: float = 40.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.size, (int, np.integer)) or isinstance(self.size, bool) or self.size <= 0:
+            raise BevappsError(f"BevGrid.size must be a positive integer, got {self.size!r}")
+        if not np.isfinite(self.range_m) or self.range_m <= 0:
+            raise BevappsError(f"BevGrid.range_m must be a positive finite number, got {self.range_m!r}")
+
+    @property
+    def res_m(self) -> float:
+        """Cell side, metres."""
+        return self.range_m / self.size
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.size, self.size)
+
+    @property
+    def x_min_m(self) -> float:
+        return -self.range_m / 2
+
+    @property
+    def x_max_m(self) -> float:
+        return self.range_m / 2
+
+    @property
+    def z_min_m(self) -> float:
+        return 0.0
+
+    @property
+    def z_max_m(self) -> float:
+        return self.range_m
+
+    @property
+    def cell_area_m2(self) -> float:
+        return self.res_m**2
+
+    # -- conversions -------------------------------------------------------------------
+
+    def metres_to_continuous(self, xz_m: np.ndarray) -> np.ndarray:
+        """Continuous cell coordinates of points.
+
+        xz_m: (..., 2) lateral x and forward z, metres → (..., 2) float64 ``(row, col)``
+        where cell ``(r, c)`` spans ``[r, r+1) × [c, c+1)``.
+        """
+        xz = np.asarray(xz_m, dtype=np.float64)
+        if xz.shape[-1:] != (2,):
+            raise BevappsError(f"xz_m must have shape (..., 2), got {xz.shape}")
+        rc = np.empty_like(xz)
+        rc[..., 0] = (self.range_m - xz[..., 1]) / self.res_m
+        rc[..., 1] = (xz[..., 0] + self.range_m / 2) / self.res_m
+        return rc
+
+    def metres_to_cells(self, xz_m: np.ndarray) -> np.ndarray:
+        """Integer cell indices of points: xz_m (..., 2) → (..., 2) int64 ``(row, col)``.
+
+        Points outside the grid give indices outside ``[0, N)``; see :meth:`contains`.
+        """
+        return np.floor(self.metres_to_continuous(xz_m)).astype(np.int64)
+
+    def continuous_to_metres(self, rc: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`metres_to_continuous`: (..., 2) ``(row, col)`` → (..., 2) ``(x, z)`` m."""
+        rc = np.asarray(rc, dtype=np.float64)
+        if rc.shape[-1:] != (2,):
+            raise BevappsError(f"rc must have shape (..., 2), got {rc.shape}")
+        xz = np.empty_like(rc)
+        xz[..., 0] = rc[..., 1] * self.res_m - self.range_m / 2
+        xz[..., 1] = self.range_m - rc[..., 0] * self.res_m
+        return xz
+
+    def cells_to_metres(self, rc: np.ndarray) -> np.ndarray:
+        """Centres of cells: rc (..., 2) integer ``(row, col)`` → (..., 2) ``(x, z)`` metres."""
+        return self.continuous_to_metres(np.asarray(rc, dtype=np.float64) + 0.5)
+
+    def contains(self, xz_m: np.ndarray) -> np.ndarray:
+        """Which points fall on the grid: xz_m (..., 2) → (...,) bool.
+
+        With the row convention this is ``x ∈ [−R/2, R/2)`` and ``z ∈ (0, R]``: a point at
+        z = 0 (the camera's depth) lies just below the last row.
+        """
+        return self.cells_in_bounds(self.metres_to_cells(xz_m))
+
+    def cells_in_bounds(self, rc: np.ndarray) -> np.ndarray:
+        """Which integer ``(row, col)`` indices lie on the grid: (..., 2) → (...,) bool."""
+        rc = np.asarray(rc)
+        return np.all((rc >= 0) & (rc < self.size), axis=-1)
+
+    def cell_centres_m(self) -> np.ndarray:
+        """(N, N, 2) ``(x, z)`` of every cell centre, metres."""
+        r, c = np.meshgrid(np.arange(self.size), np.arange(self.size), indexing="ij")
+        return self.cells_to_metres(np.stack([r, c], axis=-1))

@@ -1,0 +1,61 @@
+"""The layout stage's output container."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+
+__all__ = ["Layout", "check_occupancy"]
+
+
+def check_occupancy(name: str, grid_values: np.ndarray, grid: BevGrid) -> np.ndarray:
+    """Validate one occupancy grid: (N, N) float32, finite, in [0, 1]. Returns it."""
+    a = grid_values
+    if not isinstance(a, np.ndarray):
+        raise BevappsError(f"{name} must be a numpy array, got {type(a).__name__}")
+    if a.shape != grid.shape:
+        raise BevappsError(f"{name} must have shape {grid.shape} for {grid}, got {a.shape}")
+    if a.dtype != np.float32:
+        raise BevappsError(f"{name} must be float32, got {a.dtype}")
+    if not np.isfinite(a).all():
+        raise BevappsError(f"{name} contains {int((~np.isfinite(a)).sum())} non-finite values")
+    lo, hi = float(a.min()), float(a.max())
+    if lo < 0.0 or hi > 1.0:
+        raise BevappsError(f"{name} values must lie in [0, 1], got range [{lo:.4g}, {hi:.4g}]")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Layout:
+    """BEV layout of one frame.
+
+    road: (N, N) float32 probabilities of road; vehicle: (N, N) float32 probabilities of
+    vehicle occupancy; a cell counts as occupied at > 0.5. ``frame`` is the frame index
+    in its sequence and ``time_s`` its timestamp, seconds.
+    """
+
+    road: np.ndarray
+    vehicle: np.ndarray
+    grid: BevGrid = field(default_factory=BevGrid)
+    frame: int = 0
+    time_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.grid, BevGrid):
+            raise BevappsError(f"Layout.grid must be a BevGrid, got {type(self.grid).__name__}")
+        check_occupancy("Layout.road", self.road, self.grid)
+        check_occupancy("Layout.vehicle", self.vehicle, self.grid)
+        if int(self.frame) != self.frame or self.frame < 0:
+            raise BevappsError(f"Layout.frame must be a non-negative integer, got {self.frame!r}")
+        if not np.isfinite(self.time_s):
+            raise BevappsError(f"Layout.time_s must be finite, got {self.time_s!r}")
+
+    @classmethod
+    def empty(cls, grid: BevGrid | None = None, frame: int = 0, time_s: float = 0.0) -> "Layout":
+        grid = grid or BevGrid()
+        z = np.zeros(grid.shape, np.float32)
+        return cls(road=z, vehicle=z.copy(), grid=grid, frame=frame, time_s=time_s)
