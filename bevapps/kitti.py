@@ -120,21 +120,21 @@ def _numeric(
                     float(s)
                 except ValueError:
                     raise InputFormatError(
-                        f"field {cols[j] + 1} ({names[j]}) is not a number: {s!r}", path, int(lines[k])
+                        f"field {cols[j] + 1} ({names[j]}) is not a number: {str(s)!r}", path, int(lines[k])
                     ) from None
         raise  # pragma: no cover - astype failed but every field parsed
     bad = ~np.isfinite(values)
     if bad.any():
         k, j = np.argwhere(bad)[0]
         raise InputFormatError(
-            f"field {cols[j] + 1} ({names[j]}) must be finite, got {strings[k, j]!r}", path, int(lines[k])
+            f"field {cols[j] + 1} ({names[j]}) must be finite, got {str(strings[k, j])!r}", path, int(lines[k])
         )
     if integer:
         frac = values != np.round(values)
         if frac.any():
             k, j = np.argwhere(frac)[0]
             raise InputFormatError(
-                f"field {cols[j] + 1} ({names[j]}) must be an integer, got {strings[k, j]!r}", path, int(lines[k])
+                f"field {cols[j] + 1} ({names[j]}) must be an integer, got {str(strings[k, j])!r}", path, int(lines[k])
             )
     return values
 
@@ -289,7 +289,7 @@ def read_labels(path: str | os.PathLike) -> KittiObjects:
     if unknown.any():
         k = int(np.argmax(unknown))
         raise InputFormatError(
-            f"unknown object type {types[k]!r}; expected one of {', '.join(KITTI_TYPES)}", path, int(lines[k])
+            f"unknown object type {str(types[k])!r}; expected one of {', '.join(KITTI_TYPES)}", path, int(lines[k])
         )
     size_hwl = nums[:, 5:8]
     _check_sizes(path, lines, types, size_hwl)
