@@ -1,0 +1,129 @@
+"""Pipeline glue for tracking: KITTI sequence → occupancy → blobs → tracks → KITTI results."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
+from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+from tracking.blobs import extract_blobs
+from tracking.tracker import BlobTracker, TrackerConfig
+
+__all__ = ["TrackRunConfig", "TrackRunResult", "ego_motion", "track_raster", "track_sequence", "tracks_to_kitti"]
+
+
+@dataclass(frozen=True)
+class TrackRunConfig:
+    """How a sequence is tracked and written.
+
+    backfill: report a confirmed track from its first observation (offline results), not
+    only from the frame it was confirmed in. box_height_m / camera_height_m: the ``h`` and
+    ``y`` written for every box (occupancy has no height).
+    """
+
+    tracker: TrackerConfig = TrackerConfig()
+    raster: RasterConfig = RasterConfig()
+    backfill: bool = True
+    box_height_m: float = 1.5
+    camera_height_m: float = 1.65
+
+
+@dataclass(frozen=True, eq=False)
+class TrackRunResult:
+    results: KittiObjects
+    num_frames: int
+    track_seconds: float  # blobs + association, excluding I/O and rasterisation
+    skipped_frames: list[int]
+
+
+def ego_motion(poses: np.ndarray | None, t: int) -> np.ndarray | None:
+    """(4, 4) ``cur_T_prev`` from (T, 4, 4) ``frame0_T_cam`` poses, or None."""
+    if poses is None or t == 0 or t >= len(poses):
+        return None
+    return np.linalg.inv(poses[t]) @ poses[t - 1]
+
+
+def track_raster(
+    raster_vehicle: np.ndarray,
+    grid: BevGrid,
+    config: TrackRunConfig,
+    poses: np.ndarray | None = None,
+    progress: str | None = None,
+) -> tuple[BlobTracker, float, list[int]]:
+    """Run the tracker over (T, N, N) occupancy. One odd frame never stops the sequence:
+    a frame that fails validation is skipped with a warning (the tracks coast over it)."""
+    tracker = BlobTracker(config.tracker, grid)
+    frames = range(len(raster_vehicle))
+    if progress:
+        frames = tqdm(frames, desc=progress, unit="frame", leave=False)
+    elapsed, skipped = 0.0, []
+    blob_cfg = config.tracker.blobs
+    for t in frames:
+        t0 = time.perf_counter()
+        try:
+            dets = extract_blobs(raster_vehicle[t], grid, blob_cfg, frame=t)
+        except BevappsError as exc:
+            warnings.warn(f"frame {t}: skipped ({exc})", stacklevel=2)
+            skipped.append(t)
+            from tracking.types import Detections
+
+            dets = Detections.empty(grid, t)
+        tracker.update(dets, ego_motion(poses, t))
+        elapsed += time.perf_counter() - t0
+    return tracker, elapsed, skipped
+
+
+def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:
+    """Confirmed tracks → KITTI tracking results (type Car, image fields −1, alpha −10)."""
+    parts = []
+    for track in tracker.confirmed_tracks():
+        frames = np.asarray(track.frames, np.int64)
+        keep = np.ones(len(frames), bool) if config.backfill else frames >= track.confirmed_at
+        k = int(keep.sum())
+        xz = np.asarray(track.centres_xz_m)[keep]
+        lw = np.asarray(track.sizes_lw_m)[keep]
+        parts.append(
+            KittiObjects(
+                frame=frames[keep],
+                track_id=np.full(k, track.track_id, np.int64),
+                type=np.full(k, "Car"),
+                truncated=np.zeros(k),
+                occluded=np.zeros(k, np.int64),
+                alpha_rad=np.full(k, -10.0),
+                bbox_xyxy_px=np.full((k, 4), -1.0),
+                size_hwl_m=np.stack([np.full(k, config.box_height_m), lw[:, 1], lw[:, 0]], axis=1),
+                location_xyz_m=np.stack([xz[:, 0], np.full(k, config.camera_height_m), xz[:, 1]], axis=1),
+                rotation_y_rad=np.asarray(track.yaws_rad)[keep],
+                score=np.full(k, track.mean_score),
+            )
+        )
+    return KittiObjects.concatenate(parts)
+
+
+def track_sequence(
+    dataset: KittiTracking,
+    seq: str,
+    source: str,
+    config: TrackRunConfig | None = None,
+    grid: BevGrid | None = None,
+    progress: bool = False,
+    raster: SequenceRaster | None = None,
+) -> TrackRunResult:
+    """Rasterise ``source`` of sequence ``seq`` and track it; returns KITTI results."""
+    config = config or TrackRunConfig()
+    grid = grid or BevGrid()
+    seq = normalise_sequence(seq)
+    if raster is None:
+        raster = rasterise_sequence(dataset, seq, source, grid, config.raster)
+    poses = dataset.poses(seq) if config.tracker.ego_motion else None
+    tracker, elapsed, skipped = track_raster(
+        raster.vehicle, grid, config, poses, progress=f"track {seq} ({source})" if progress else None
+    )
+    return TrackRunResult(tracks_to_kitti(tracker, config), raster.num_frames, elapsed, skipped)

@@ -1,0 +1,80 @@
+"""Association strategies: match tracks to detections from an IoU matrix.
+
+Every strategy has the signature ``(iou (T, D), sigma_iou) -> (track_idx (M,), det_idx (M,))``
+and is looked up by name in :data:`ASSOCIATIONS`; an unknown name raises an error listing
+the valid ones.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from layout.errors import BevappsError
+
+__all__ = ["ASSOCIATIONS", "get_association", "greedy_iou", "hungarian_iou", "mask_iou"]
+
+Association = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
+
+
+def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, label_image: np.ndarray,
+             num_dets: int) -> np.ndarray:
+    """IoU of track masks with the detections of a label image, by counting.
+
+    track_cells: (P, 2) ``(row, col)`` cells of all tracks' (predicted) masks, possibly off
+    the grid; track_index: (P,) which track each cell belongs to; label_image: (N, N) int32
+    with detection k at value k+1. Returns (num_tracks, num_dets) float64.
+    One ``np.bincount`` over (track, label) pairs; no per-pair mask loops.
+    """
+    n = label_image.shape[0]
+    det_area = np.bincount(label_image.reshape(-1), minlength=num_dets + 1)[1 : num_dets + 1]
+    track_area = np.bincount(track_index, minlength=num_tracks)
+    if num_tracks == 0 or num_dets == 0:
+        return np.zeros((num_tracks, num_dets))
+    r, c = track_cells[:, 0], track_cells[:, 1]
+    on = (r >= 0) & (r < n) & (c >= 0) & (c < n)
+    det = np.zeros(len(r), np.int64)
+    det[on] = label_image[r[on], c[on]]
+    joint = np.bincount(track_index * (num_dets + 1) + det, minlength=num_tracks * (num_dets + 1))
+    inter = joint.reshape(num_tracks, num_dets + 1)[:, 1:].astype(np.float64)
+    union = track_area[:, None] + det_area[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def greedy_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:
+    """The IoU tracker's association: repeatedly take the highest remaining IoU ≥ sigma_iou."""
+    t_idx, d_idx = np.nonzero(iou >= max(sigma_iou, np.finfo(float).tiny))
+    if len(t_idx) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.argsort(-iou[t_idx, d_idx], kind="stable")
+    used_t, used_d = set(), set()
+    out_t, out_d = [], []
+    for t, d in zip(t_idx[order].tolist(), d_idx[order].tolist()):
+        if t in used_t or d in used_d:
+            continue
+        used_t.add(t)
+        used_d.add(d)
+        out_t.append(t)
+        out_d.append(d)
+    return np.asarray(out_t, np.int64), np.asarray(out_d, np.int64)
+
+
+def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:
+    """The assignment maximising total IoU (scipy's ``linear_sum_assignment``), gated at sigma_iou."""
+    if iou.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    t, d = linear_sum_assignment(-iou)
+    ok = iou[t, d] >= max(sigma_iou, np.finfo(float).tiny)
+    return t[ok].astype(np.int64), d[ok].astype(np.int64)
+
+
+ASSOCIATIONS: dict[str, Association] = {"greedy-iou": greedy_iou, "hungarian-iou": hungarian_iou}
+
+
+def get_association(name: str) -> Association:
+    try:
+        return ASSOCIATIONS[name]
+    except KeyError:
+        raise BevappsError(f"unknown association {name!r}; valid: {', '.join(ASSOCIATIONS)}") from None

@@ -1,0 +1,197 @@
+"""Vehicle occupancy → vehicle instances: OpenCV connected components ("blobs").
+
+The "traditional OpenCV blob detector" of MonoLayout's tracking application, plus an
+optional split of blobs that merge several touching vehicles (the paper's failure case).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+from layout.types import check_occupancy
+from tracking.types import Detections
+
+__all__ = ["SPLIT_METHODS", "BlobConfig", "extract_blobs"]
+
+SPLIT_METHODS = ("none", "size-prior")
+
+
+@dataclass(frozen=True)
+class BlobConfig:
+    """Blob extraction settings.
+
+    threshold: a cell is occupied when its value is above it (MonoLayout's argmax = 0.5).
+    min_area_m2 / max_area_m2: blobs outside this area range are dropped.
+    connectivity: 4 or 8 neighbours.
+    split: ``"none"`` or ``"size-prior"``: a blob much longer or wider than one vehicle
+    (``vehicle_length_m`` × ``vehicle_width_m``) is cut along its axes into
+    ``round(length / vehicle_length_m)`` × ``round(width / vehicle_width_m)`` pieces;
+    considered only for blobs above ``split_min_area_m2``.
+    edge_completion: a blob touching the grid's border is a vehicle cut by it; its extent
+    across that border is grown to the prior vehicle size (length when the blob is narrow
+    in the other direction, else width) and its centre moved outward accordingly.
+    """
+
+    threshold: float = 0.5
+    min_area_m2: float = 0.5
+    max_area_m2: float = 200.0
+    connectivity: int = 4
+    split: str = "none"
+    vehicle_length_m: float = 4.2
+    vehicle_width_m: float = 1.8
+    split_min_area_m2: float = 11.0
+    edge_completion: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.threshold < 1.0:
+            raise BevappsError(f"threshold must be in [0, 1), got {self.threshold}")
+        if self.connectivity not in (4, 8):
+            raise BevappsError(f"connectivity must be 4 or 8, got {self.connectivity}")
+        if self.split not in SPLIT_METHODS:
+            raise BevappsError(f"unknown split method {self.split!r}; valid: {', '.join(SPLIT_METHODS)}")
+        if not 0 <= self.min_area_m2 <= self.max_area_m2:
+            raise BevappsError(f"need 0 <= min_area_m2 <= max_area_m2, got {self.min_area_m2}, {self.max_area_m2}")
+        if self.vehicle_length_m <= 0 or self.vehicle_width_m <= 0:
+            raise BevappsError("vehicle_length_m and vehicle_width_m must be positive")
+
+
+def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | None = None, frame: int = 0) -> Detections:
+    """occupancy: (N, N) float32 in [0, 1] → :class:`Detections` (no track ids).
+
+    Centre = centroid of the blob's cells; length, width and yaw from the minimum-area
+    rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell; score =
+    mean occupancy over the blob.
+    """
+    config = config or BlobConfig()
+    check_occupancy("occupancy", occupancy, grid)
+    mask = (occupancy > config.threshold).astype(np.uint8)
+    count, labels = cv2.connectedComponents(mask, connectivity=config.connectivity, ltype=cv2.CV_32S)
+    if count <= 1:
+        return Detections.empty(grid, frame)
+    rows, cols = np.nonzero(labels)
+    lab = labels[rows, cols]
+    order = np.argsort(lab, kind="stable")
+    rows, cols, lab = rows[order], cols[order], lab[order]
+    bounds = np.searchsorted(lab, np.arange(1, count + 1))
+    if config.split != "none":
+        labels, rows, cols, lab, bounds = _split_merged(labels, rows, cols, lab, bounds, grid, config)
+    count = len(bounds)  # number of blobs + 1
+    cells = np.diff(bounds)
+    area = cells * grid.cell_area_m2
+    keep = (area >= config.min_area_m2) & (area <= config.max_area_m2)
+
+    occ_sum = np.bincount(lab, weights=occupancy[rows, cols], minlength=count)[1:]
+    mean_r = np.bincount(lab, weights=rows, minlength=count)[1:] / cells
+    mean_c = np.bincount(lab, weights=cols, minlength=count)[1:] / cells
+    centre = grid.cells_to_metres(np.stack([mean_r, mean_c], axis=1))
+    size, yaw = _footprints(rows, cols, bounds, grid)
+    if config.edge_completion:
+        centre = _complete_at_edges(centre, rows, cols, lab, count, grid, config)
+
+    # renumber the kept blobs 1..K in the label image
+    lut = np.zeros(count, np.int32)
+    kept = np.flatnonzero(keep)
+    lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
+    return Detections(
+        centre_xz_m=centre[kept],
+        size_lw_m=size[kept],
+        yaw_rad=yaw[kept],
+        score=(occ_sum / cells)[kept],
+        area_m2=area[kept].astype(np.float64),
+        label_image=lut[labels],
+        grid=grid,
+        frame=frame,
+    )
+
+
+def _footprints(rows, cols, bounds, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Length, width (m) and yaw (KITTI rotation_y, in [−π/2, π/2)) of each blob's rectangle."""
+    k = len(bounds) - 1
+    size = np.zeros((k, 2))
+    yaw = np.zeros(k)
+    pts = np.stack([cols, rows], axis=1).astype(np.float32)  # OpenCV points are (x=col, y=row)
+    for i in range(k):
+        p = pts[bounds[i] : bounds[i + 1]]
+        corners = cv2.boxPoints(cv2.minAreaRect(p))
+        e1, e2 = corners[1] - corners[0], corners[2] - corners[1]
+        n1, n2 = float(np.hypot(*e1)), float(np.hypot(*e2))
+        along = e1 if n1 >= n2 else e2
+        size[i] = (max(n1, n2) + 1.0, min(n1, n2) + 1.0)
+        # along = (d col, d row); x grows with columns, z shrinks with rows; rotation_y = atan2(−dz, dx)
+        yaw[i] = np.arctan2(float(along[1]), float(along[0]))
+    yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
+    return size * grid.res_m, yaw
+
+
+def _complete_at_edges(centre, rows, cols, lab, count, grid: BevGrid, config: BlobConfig) -> np.ndarray:
+    """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be."""
+    n, res = grid.size, grid.res_m
+    big = np.iinfo(np.int64).max
+    r_min = np.full(count, big)
+    np.minimum.at(r_min, lab, rows)
+    r_max = np.full(count, -1)
+    np.maximum.at(r_max, lab, rows)
+    c_min = np.full(count, big)
+    np.minimum.at(c_min, lab, cols)
+    c_max = np.full(count, -1)
+    np.maximum.at(c_max, lab, cols)
+    r_min, r_max, c_min, c_max = r_min[1:], r_max[1:], c_min[1:], c_max[1:]
+    ez = (r_max - r_min + 1) * res  # extent along z (rows)
+    ex = (c_max - c_min + 1) * res  # extent along x (columns)
+    L, W = config.vehicle_length_m, config.vehicle_width_m
+    centre = centre.copy()
+    # extent a whole vehicle would have across a horizontal (top/bottom) or vertical (left/right) border
+    need_z = np.where(ex <= 1.3 * W, L, W)
+    need_x = np.where(ez <= 1.3 * W, L, W)
+    z_far, z_near = grid.range_m - r_min * res, grid.range_m - (r_max + 1) * res
+    x_left, x_right = c_min * res - grid.range_m / 2, (c_max + 1) * res - grid.range_m / 2
+    top, bottom = (r_min == 0) & (ez < need_z), (r_max == n - 1) & (ez < need_z)
+    left, right = (c_min == 0) & (ex < need_x), (c_max == n - 1) & (ex < need_x)
+    centre[top & ~bottom, 1] = z_near[top & ~bottom] + need_z[top & ~bottom] / 2
+    centre[bottom & ~top, 1] = z_far[bottom & ~top] - need_z[bottom & ~top] / 2
+    centre[left & ~right, 0] = x_right[left & ~right] - need_x[left & ~right] / 2
+    centre[right & ~left, 0] = x_left[right & ~left] + need_x[right & ~left] / 2
+    return centre
+
+
+def _split_merged(labels, rows, cols, lab, bounds, grid: BevGrid, config: BlobConfig):
+    """Cut over-sized blobs into a grid of vehicle-sized pieces along their principal axes."""
+    res = grid.res_m
+    cells = np.diff(bounds)
+    big = np.flatnonzero(cells * grid.cell_area_m2 > config.split_min_area_m2)
+    if len(big) == 0:
+        return labels, rows, cols, lab, bounds
+    labels = labels.copy()
+    next_label = len(bounds)  # labels 1..count-1 are in use
+    for b in big:
+        sl = slice(bounds[b], bounds[b + 1])
+        r, c = rows[sl].astype(np.float64), cols[sl].astype(np.float64)
+        pr, pc = r - r.mean(), c - c.mean()
+        cov = np.cov(np.stack([pc, pr]))
+        _, vecs = np.linalg.eigh(cov)
+        major = vecs[:, 1]
+        u = pc * major[0] + pr * major[1]
+        v = -pc * major[1] + pr * major[0]
+        length = (u.max() - u.min() + 1) * res
+        width = (v.max() - v.min() + 1) * res
+        n_l = max(1, int(round(length / config.vehicle_length_m)))
+        n_w = max(1, int(round(width / config.vehicle_width_m)))
+        if n_l * n_w == 1:
+            continue
+        iu = np.minimum(((u - u.min()) / (u.max() - u.min() + 1) * n_l).astype(int), n_l - 1)
+        iv = np.minimum(((v - v.min()) / (v.max() - v.min() + 1) * n_w).astype(int), n_w - 1)
+        piece = iu * n_w + iv
+        new = np.where(piece == 0, b + 1, next_label + piece - 1)
+        labels[rows[sl], cols[sl]] = new
+        next_label += n_l * n_w - 1
+    rows, cols = np.nonzero(labels)
+    lab = labels[rows, cols]
+    order = np.argsort(lab, kind="stable")
+    rows, cols, lab = rows[order], cols[order], lab[order]
+    bounds = np.searchsorted(lab, np.arange(1, next_label + 1))
+    return labels, rows, cols, lab, bounds

@@ -1,0 +1,92 @@
+"""The tracking stage's container: blobs of one frame, with track ids once tracked."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+
+__all__ = ["Detections"]
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    """Vehicle instances of one frame, one array per field (length K).
+
+    centre_xz_m: (K, 2) ground-plane centre; size_lw_m: (K, 2) footprint length and width;
+    yaw_rad: (K,) heading as KITTI's ``rotation_y`` (0 = length along +x), defined modulo π
+    for blobs; score: (K,) mean occupancy of the blob in [0, 1]; area_m2: (K,);
+    label_image: (N, N) int32, 0 = none and k+1 = instance k; track_id: (K,) int64, −1
+    until a tracker fills it in. Index with a boolean mask or an index array.
+    """
+
+    centre_xz_m: np.ndarray
+    size_lw_m: np.ndarray
+    yaw_rad: np.ndarray
+    score: np.ndarray
+    area_m2: np.ndarray
+    label_image: np.ndarray
+    grid: BevGrid = field(default_factory=BevGrid)
+    frame: int = 0
+    track_id: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        k = len(self.centre_xz_m)
+        if self.track_id is None:
+            object.__setattr__(self, "track_id", np.full(k, -1, np.int64))
+        for name, shape in (
+            ("centre_xz_m", (k, 2)),
+            ("size_lw_m", (k, 2)),
+            ("yaw_rad", (k,)),
+            ("score", (k,)),
+            ("area_m2", (k,)),
+            ("track_id", (k,)),
+        ):
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.shape != shape:
+                raise BevappsError(f"Detections.{name} must have shape {shape}, got {getattr(a, 'shape', type(a))}")
+        if not isinstance(self.label_image, np.ndarray) or self.label_image.shape != self.grid.shape:
+            raise BevappsError(
+                f"Detections.label_image must have shape {self.grid.shape}, got {getattr(self.label_image, 'shape', None)}"
+            )
+        if self.label_image.dtype != np.int32:
+            raise BevappsError(f"Detections.label_image must be int32, got {self.label_image.dtype}")
+
+    def __len__(self) -> int:
+        return len(self.centre_xz_m)
+
+    @classmethod
+    def empty(cls, grid: BevGrid | None = None, frame: int = 0) -> "Detections":
+        grid = grid or BevGrid()
+        return cls(
+            centre_xz_m=np.zeros((0, 2)),
+            size_lw_m=np.zeros((0, 2)),
+            yaw_rad=np.zeros(0),
+            score=np.zeros(0),
+            area_m2=np.zeros(0),
+            label_image=np.zeros(grid.shape, np.int32),
+            grid=grid,
+            frame=frame,
+        )
+
+    def __getitem__(self, index: np.ndarray | list[int] | slice) -> "Detections":
+        """Subset by boolean mask or indices; the label image is renumbered to match."""
+        keep = np.arange(len(self))[index]
+        lut = np.zeros(len(self) + 1, np.int32)
+        lut[keep + 1] = np.arange(1, len(keep) + 1, dtype=np.int32)
+        return replace(
+            self,
+            centre_xz_m=self.centre_xz_m[keep],
+            size_lw_m=self.size_lw_m[keep],
+            yaw_rad=self.yaw_rad[keep],
+            score=self.score[keep],
+            area_m2=self.area_m2[keep],
+            track_id=self.track_id[keep],
+            label_image=lut[self.label_image],
+        )
+
+    def with_track_ids(self, track_id: np.ndarray) -> "Detections":
+        return replace(self, track_id=np.asarray(track_id, dtype=np.int64))
