@@ -10,12 +10,23 @@ region are dropped. Matches are gated at 2 m.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-from bevapps.kitti import Calibration, KittiObjects
-from tracking.metrics import FrameTruth, MotAccumulator
+from bevapps.kitti import Calibration, KittiObjects, KittiTracking, read_labels
+from layout.errors import InputFormatError
+from tracking.metrics import FrameTruth, MotAccumulator, summarise
 
-__all__ = ["ROI_X_M", "ROI_Z_M", "accumulate_sequence", "in_roi"]
+__all__ = [
+    "ROI_X_M",
+    "ROI_Z_M",
+    "accumulate_sequence",
+    "evaluate_sequences",
+    "format_table",
+    "in_roi",
+    "read_results_dir",
+]
 
 ROI_X_M = (-20.0, 20.0)
 ROI_Z_M = (0.0, 40.0)
@@ -58,3 +69,72 @@ def accumulate_sequence(
         dontcare = gt[gt.type == "DontCare"]
         acc.update(t, truth, pred.track_id, pred.centre_xz_m, ignore_pred=_in_dontcare(pred, dontcare, calib))
     return acc
+
+
+def evaluate_sequences(
+    dataset: KittiTracking,
+    results: dict[str, KittiObjects],
+    gate_m: float = 2.0,
+) -> dict[str, dict[str, float]]:
+    """Score results per sequence (``{seq: objects}``) against the dataset's labels; per
+    sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`."""
+    accumulators = {
+        seq: accumulate_sequence(
+            dataset.labels(seq), objs, dataset.num_frames(seq), _calibration_or_none(dataset, seq), gate_m
+        )
+        for seq, objs in results.items()
+    }
+    return summarise(accumulators)
+
+
+def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None) -> dict[str, KittiObjects]:
+    """``DIR/NNNN.txt`` KITTI tracking results → ``{seq: objects}``; every requested
+    sequence must have a file (an empty file means no predictions)."""
+    results_dir = Path(results_dir)
+    if not results_dir.is_dir():
+        raise InputFormatError("results folder not found", results_dir)
+    found = sorted(p.stem for p in results_dir.glob("[0-9][0-9][0-9][0-9].txt"))
+    if seqs is None:
+        seqs = found
+        if not seqs:
+            raise InputFormatError("no NNNN.txt results files", results_dir)
+    missing = [s for s in seqs if s not in found]
+    if missing:
+        raise InputFormatError(
+            f"no results for sequence(s) {', '.join(missing)}; found: {', '.join(found) or 'none'}", results_dir
+        )
+    return {s: read_labels(results_dir / f"{s}.txt") for s in seqs}
+
+
+def _calibration_or_none(dataset: KittiTracking, seq: str) -> Calibration | None:
+    try:
+        return dataset.calibration(seq)
+    except (FileNotFoundError, InputFormatError):
+        return None
+
+
+TABLE_COLUMNS = (
+    ("MOTA", "MOTA", "{:.4f}"),
+    ("MOTP_m", "MOTP[m]", "{:.3f}"),
+    ("IDF1", "IDF1", "{:.4f}"),
+    ("IDSW", "IDSW", "{:d}"),
+    ("FP", "FP", "{:d}"),
+    ("FN", "FN", "{:d}"),
+    ("GT", "GT", "{:d}"),
+    ("mean_err_z_m", "err_z[m]", "{:.3f}"),
+    ("mean_err_x_m", "err_x[m]", "{:.3f}"),
+    ("mean_l2_m", "L2[m]", "{:.3f}"),
+)
+
+
+def format_table(metrics: dict[str, dict[str, float]]) -> str:
+    """A fixed-width text table of :func:`evaluate_sequences`' rows (sequences, then overall)."""
+    header = f"{'seq':>8s} " + " ".join(f"{title:>9s}" for _, title, _ in TABLE_COLUMNS)
+    lines = [header]
+    for name, row in metrics.items():
+        cells = []
+        for key, _, fmt in TABLE_COLUMNS:
+            v = row[key]
+            cells.append(f"{'nan' if isinstance(v, float) and v != v else fmt.format(v):>9s}")
+        lines.append(f"{name:>8s} " + " ".join(cells))
+    return "\n".join(lines)

@@ -2,37 +2,103 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from bevapps.config import dataclass_from_dict, load_toml
 from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
-from layout.errors import BevappsError
+from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from tracking.blobs import extract_blobs
-from tracking.tracker import BlobTracker, TrackerConfig
+from tracking.tracker import PRESETS, BlobTracker, TrackerConfig
+from tracking.types import Detections
 
-__all__ = ["TrackRunConfig", "TrackRunResult", "ego_motion", "track_raster", "track_sequence", "tracks_to_kitti"]
+__all__ = [
+    "RUN_PRESETS",
+    "TrackRunConfig",
+    "TrackRunResult",
+    "ego_motion",
+    "load_track_config",
+    "track_raster",
+    "track_sequence",
+    "tracks_to_kitti",
+]
 
 
 @dataclass(frozen=True)
 class TrackRunConfig:
-    """How a sequence is tracked and written.
+    """How a sequence is rasterised, tracked and written.
 
-    backfill: report a confirmed track from its first observation (offline results), not
-    only from the frame it was confirmed in. box_height_m / camera_height_m: the ``h`` and
-    ``y`` written for every box (occupancy has no height).
+    tracker: the :class:`TrackerConfig` (its ``camera_height_m`` is also the ``y`` written
+    for every box). raster: how labels/detections become occupancy (``min_score`` only
+    affects detections). backfill: report a confirmed track from its first observation
+    (offline results), not only from the frame it was confirmed in. box_height_m: the ``h``
+    written for every box (occupancy has no height).
     """
 
-    tracker: TrackerConfig = TrackerConfig()
-    raster: RasterConfig = RasterConfig()
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    raster: RasterConfig = field(default_factory=RasterConfig)
     backfill: bool = True
     box_height_m: float = 1.5
-    camera_height_m: float = 1.65
+
+    def __post_init__(self) -> None:
+        if not self.box_height_m > 0:
+            raise BevappsError(f"box_height_m must be positive, got {self.box_height_m}")
+
+
+#: Named run configurations: the tracker preset of the same name, and the detection score
+#: below which detections are not rasterised. ``paper`` keeps AB3DMOT's PointRCNN threshold
+#: (3.24; the best single threshold for it, see the README); ``default`` rasterises every
+#: detection with a non-negative score and lets the tracker's track-level confidence
+#: (``sigma_h``) decide.
+RUN_PRESETS: dict[str, TrackRunConfig] = {
+    "paper": TrackRunConfig(tracker=PRESETS["paper"], raster=RasterConfig(min_score=3.24)),
+    "default": TrackRunConfig(tracker=PRESETS["default"], raster=RasterConfig(min_score=0.0)),
+}
+
+
+def _plain(value):
+    """A dataclass as nested dicts with lists for tuples (what a TOML file would hold)."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _merge(base: dict, override: dict) -> dict:
+    out = dict(base)
+    for key, value in override.items():
+        out[key] = _merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
+
+
+def load_track_config(path: str | Path | None = None, preset: str | None = None) -> TrackRunConfig:
+    """The run configuration: a preset (``preset`` argument, else the file's top-level
+    ``preset`` key, else ``"default"``) with the file's tables laid over it.
+
+    Unknown presets, sections and keys are errors naming the file and the valid names.
+    """
+    data = load_toml(path) if path is not None else {}
+    data = dict(data)
+    file_preset = data.pop("preset", None)
+    name = preset or file_preset or "default"
+    if name not in RUN_PRESETS:
+        raise InputFormatError(f"unknown preset {name!r}; valid: {', '.join(RUN_PRESETS)}",
+                               Path(path) if path is not None and preset is None else None)
+    merged = _merge(_plain(RUN_PRESETS[name]), data)
+    # TOML has no way to write "no threshold" except -inf; keep it allowed
+    if merged["raster"].get("min_score") is None:
+        merged["raster"]["min_score"] = -math.inf
+    return dataclass_from_dict(TrackRunConfig, merged, Path(path) if path is not None else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,7 +113,10 @@ def ego_motion(poses: np.ndarray | None, t: int) -> np.ndarray | None:
     """(4, 4) ``cur_T_prev`` from (T, 4, 4) ``frame0_T_cam`` poses, or None."""
     if poses is None or t == 0 or t >= len(poses):
         return None
-    return np.linalg.inv(poses[t]) @ poses[t - 1]
+    R, p = poses[t][:3, :3], poses[t][:3, 3]
+    cur_T_0 = np.eye(4)
+    cur_T_0[:3, :3], cur_T_0[:3, 3] = R.T, -R.T @ p  # rigid inverse
+    return cur_T_0 @ poses[t - 1]
 
 
 def track_raster(
@@ -72,10 +141,8 @@ def track_raster(
         except BevappsError as exc:
             warnings.warn(f"frame {t}: skipped ({exc})", stacklevel=2)
             skipped.append(t)
-            from tracking.types import Detections
-
             dets = Detections.empty(grid, t)
-        tracker.update(dets, ego_motion(poses, t))
+        tracker.update(dets, ego_motion(poses, t) if config.tracker.ego_motion else None)
         elapsed += time.perf_counter() - t0
     return tracker, elapsed, skipped
 
@@ -99,7 +166,7 @@ def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObject
                 alpha_rad=np.full(k, -10.0),
                 bbox_xyxy_px=np.full((k, 4), -1.0),
                 size_hwl_m=np.stack([np.full(k, config.box_height_m), lw[:, 1], lw[:, 0]], axis=1),
-                location_xyz_m=np.stack([xz[:, 0], np.full(k, config.camera_height_m), xz[:, 1]], axis=1),
+                location_xyz_m=np.stack([xz[:, 0], np.full(k, config.tracker.camera_height_m), xz[:, 1]], axis=1),
                 rotation_y_rad=np.asarray(track.yaws_rad)[keep],
                 score=np.full(k, track.mean_score),
             )

@@ -21,10 +21,11 @@ def check_occupancy(name: str, grid_values: np.ndarray, grid: BevGrid) -> np.nda
         raise BevappsError(f"{name} must have shape {grid.shape} for {grid}, got {a.shape}")
     if a.dtype != np.float32:
         raise BevappsError(f"{name} must be float32, got {a.dtype}")
-    if not np.isfinite(a).all():
-        raise BevappsError(f"{name} contains {int((~np.isfinite(a)).sum())} non-finite values")
-    lo, hi = float(a.min()), float(a.max())
-    if lo < 0.0 or hi > 1.0:
+    lo, hi = float(a.min()), float(a.max())  # NaN propagates into both
+    if not (lo >= 0.0 and hi <= 1.0):
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise BevappsError(f"{name} contains {int(bad.sum())} non-finite values")
         raise BevappsError(f"{name} values must lie in [0, 1], got range [{lo:.4g}, {hi:.4g}]")
     return a
 

@@ -20,23 +20,28 @@ Association = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
 
 
 def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, label_image: np.ndarray,
-             num_dets: int) -> np.ndarray:
+             num_dets: int, det_area: np.ndarray | None = None) -> np.ndarray:
     """IoU of track masks with the detections of a label image, by counting.
 
     track_cells: (P, 2) ``(row, col)`` cells of all tracks' (predicted) masks, possibly off
     the grid; track_index: (P,) which track each cell belongs to; label_image: (N, N) int32
     with detection k at value k+1. Returns (num_tracks, num_dets) float64.
+    det_area: (num_dets,) cells of each detection, when the caller has it.
     One ``np.bincount`` over (track, label) pairs; no per-pair mask loops.
     """
-    n = label_image.shape[0]
-    det_area = np.bincount(label_image.reshape(-1), minlength=num_dets + 1)[1 : num_dets + 1]
-    track_area = np.bincount(track_index, minlength=num_tracks)
     if num_tracks == 0 or num_dets == 0:
         return np.zeros((num_tracks, num_dets))
+    n = label_image.shape[0]
+    if det_area is None:
+        det_area = np.bincount(label_image.reshape(-1), minlength=num_dets + 1)[1 : num_dets + 1]
+    track_area = np.bincount(track_index, minlength=num_tracks)
     r, c = track_cells[:, 0], track_cells[:, 1]
     on = (r >= 0) & (r < n) & (c >= 0) & (c < n)
-    det = np.zeros(len(r), np.int64)
-    det[on] = label_image[r[on], c[on]]
+    if on.all():
+        det = label_image[r, c]
+    else:  # cells shifted off the grid overlap nothing
+        det = np.zeros(len(r), np.int32)
+        det[on] = label_image[r[on], c[on]]
     joint = np.bincount(track_index * (num_dets + 1) + det, minlength=num_tracks * (num_dets + 1))
     inter = joint.reshape(num_tracks, num_dets + 1)[:, 1:].astype(np.float64)
     union = track_area[:, None] + det_area[None, :] - inter

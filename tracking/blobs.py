@@ -65,82 +65,90 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
 
     Centre = centroid of the blob's cells; length, width and yaw from the minimum-area
     rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell; score =
-    mean occupancy over the blob.
+    mean occupancy over the blob. Per-blob statistics are segment reductions over the
+    occupied cells sorted by blob (``np.add.reduceat``), not per-blob mask loops.
     """
     config = config or BlobConfig()
     check_occupancy("occupancy", occupancy, grid)
-    mask = (occupancy > config.threshold).astype(np.uint8)
+    mask = np.greater(occupancy, config.threshold).view(np.uint8)
     count, labels = cv2.connectedComponents(mask, connectivity=config.connectivity, ltype=cv2.CV_32S)
     if count <= 1:
         return Detections.empty(grid, frame)
-    rows, cols = np.nonzero(labels)
-    lab = labels[rows, cols]
-    order = np.argsort(lab, kind="stable")
-    rows, cols, lab = rows[order], cols[order], lab[order]
-    bounds = np.searchsorted(lab, np.arange(1, count + 1))
+    rows, cols, lab, starts, cells = _cells_by_blob(mask, labels, count)
     if config.split != "none":
-        labels, rows, cols, lab, bounds = _split_merged(labels, rows, cols, lab, bounds, grid, config)
-    count = len(bounds)  # number of blobs + 1
-    cells = np.diff(bounds)
+        labels, rows, cols, lab, starts, cells = _split_merged(labels, rows, cols, lab, starts, cells, grid, config)
     area = cells * grid.cell_area_m2
     keep = (area >= config.min_area_m2) & (area <= config.max_area_m2)
+    if not keep.any():
+        return Detections.empty(grid, frame)
 
-    occ_sum = np.bincount(lab, weights=occupancy[rows, cols], minlength=count)[1:]
-    mean_r = np.bincount(lab, weights=rows, minlength=count)[1:] / cells
-    mean_c = np.bincount(lab, weights=cols, minlength=count)[1:] / cells
-    centre = grid.cells_to_metres(np.stack([mean_r, mean_c], axis=1))
-    size, yaw = _footprints(rows, cols, bounds, grid)
-    if config.edge_completion:
-        centre = _complete_at_edges(centre, rows, cols, lab, count, grid, config)
+    # one segment reduction for the three per-blob sums: occupancy, row, column
+    sums = np.add.reduceat(np.stack([occupancy[rows, cols], rows, cols], axis=1).astype(np.float64), starts)
+    occ_sum = sums[:, 0]
+    centre = grid.cells_to_metres(sums[:, 1:] / cells[:, None])
+    size, yaw = _footprints(rows, cols, starts, grid)
+    if config.edge_completion and (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()):
+        centre = _complete_at_edges(centre, rows, cols, starts, grid, config)
 
-    # renumber the kept blobs 1..K in the label image
-    lut = np.zeros(count, np.int32)
     kept = np.flatnonzero(keep)
-    lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
-    return Detections(
+    if len(kept) == len(keep):
+        label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts)
+    else:  # renumber the kept blobs 1..K in the label image
+        lut = np.zeros(len(keep) + 1, np.int32)
+        lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
+        label_image, cell_order = lut[labels], None
+    dets = Detections(
         centre_xz_m=centre[kept],
         size_lw_m=size[kept],
         yaw_rad=yaw[kept],
         score=(occ_sum / cells)[kept],
         area_m2=area[kept].astype(np.float64),
-        label_image=lut[labels],
+        label_image=label_image,
         grid=grid,
         frame=frame,
     )
+    if cell_order is not None:
+        dets.prime_instance_cells(*cell_order)
+    return dets
 
 
-def _footprints(rows, cols, bounds, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+def _cells_by_blob(mask: np.ndarray, labels: np.ndarray, count: int):
+    """The occupied cells sorted by blob: rows, cols, labels (1…count−1) and each blob's start."""
+    pts = cv2.findNonZero(mask).reshape(-1, 2)  # (x = col, y = row), raster order
+    cols, rows = pts[:, 0].astype(np.int64), pts[:, 1].astype(np.int64)
+    lab = labels[rows, cols]
+    order = np.argsort(lab, kind="stable")
+    rows, cols, lab = rows[order], cols[order], lab[order]
+    cells = np.bincount(lab, minlength=count)[1:]
+    starts = np.zeros(len(cells), np.int64)
+    np.cumsum(cells[:-1], out=starts[1:])
+    return rows, cols, lab, starts, cells
+
+
+def _footprints(rows, cols, starts, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
     """Length, width (m) and yaw (KITTI rotation_y, in [−π/2, π/2)) of each blob's rectangle."""
-    k = len(bounds) - 1
-    size = np.zeros((k, 2))
-    yaw = np.zeros(k)
     pts = np.stack([cols, rows], axis=1).astype(np.float32)  # OpenCV points are (x=col, y=row)
-    for i in range(k):
-        p = pts[bounds[i] : bounds[i + 1]]
-        corners = cv2.boxPoints(cv2.minAreaRect(p))
-        e1, e2 = corners[1] - corners[0], corners[2] - corners[1]
-        n1, n2 = float(np.hypot(*e1)), float(np.hypot(*e2))
-        along = e1 if n1 >= n2 else e2
-        size[i] = (max(n1, n2) + 1.0, min(n1, n2) + 1.0)
-        # along = (d col, d row); x grows with columns, z shrinks with rows; rotation_y = atan2(−dz, dx)
-        yaw[i] = np.arctan2(float(along[1]), float(along[0]))
+    bounds = starts.tolist() + [len(pts)]
+    # ((cx, cy), (w, h), angle°): the side of length w runs along (cos angle, sin angle)
+    rects = np.array([(r[1][0], r[1][1], r[2]) for r in map(cv2.minAreaRect, (pts[a:b] for a, b in
+                                                                             zip(bounds[:-1], bounds[1:])))])
+    w, h, angle = rects[:, 0], rects[:, 1], np.radians(rects[:, 2])
+    size = np.stack([np.maximum(w, h), np.minimum(w, h)], axis=1) + 1.0  # cell centres → cell edges
+    # the long side's direction (d col, d row); x grows with columns, z shrinks with rows,
+    # so rotation_y = atan2(−dz, dx) = atan2(d row, d col) = that angle
+    yaw = np.where(w >= h, angle, angle + np.pi / 2)
     yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
     return size * grid.res_m, yaw
 
 
-def _complete_at_edges(centre, rows, cols, lab, count, grid: BevGrid, config: BlobConfig) -> np.ndarray:
+def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
     """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be."""
     n, res = grid.size, grid.res_m
-    big = np.iinfo(np.int64).max
-    r_min = np.full(count, big)
-    np.minimum.at(r_min, lab, rows)
-    r_max = np.full(count, -1)
-    np.maximum.at(r_max, lab, rows)
-    c_min = np.full(count, big)
-    np.minimum.at(c_min, lab, cols)
-    c_max = np.full(count, -1)
-    np.maximum.at(c_max, lab, cols)
-    r_min, r_max, c_min, c_max = r_min[1:], r_max[1:], c_min[1:], c_max[1:]
+    r_min, r_max = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
+    c_min, c_max = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
+    touches = (r_min == 0) | (r_max == n - 1) | (c_min == 0) | (c_max == n - 1)
+    if not touches.any():
+        return centre
     ez = (r_max - r_min + 1) * res  # extent along z (rows)
     ex = (c_max - c_min + 1) * res  # extent along x (columns)
     L, W = config.vehicle_length_m, config.vehicle_width_m
@@ -159,13 +167,13 @@ def _complete_at_edges(centre, rows, cols, lab, count, grid: BevGrid, config: Bl
     return centre
 
 
-def _split_merged(labels, rows, cols, lab, bounds, grid: BevGrid, config: BlobConfig):
+def _split_merged(labels, rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig):
     """Cut over-sized blobs into a grid of vehicle-sized pieces along their principal axes."""
     res = grid.res_m
-    cells = np.diff(bounds)
+    bounds = np.append(starts, len(rows))
     big = np.flatnonzero(cells * grid.cell_area_m2 > config.split_min_area_m2)
     if len(big) == 0:
-        return labels, rows, cols, lab, bounds
+        return labels, rows, cols, lab, starts, cells
     labels = labels.copy()
     next_label = len(bounds)  # labels 1..count-1 are in use
     for b in big:
@@ -189,9 +197,8 @@ def _split_merged(labels, rows, cols, lab, bounds, grid: BevGrid, config: BlobCo
         new = np.where(piece == 0, b + 1, next_label + piece - 1)
         labels[rows[sl], cols[sl]] = new
         next_label += n_l * n_w - 1
-    rows, cols = np.nonzero(labels)
-    lab = labels[rows, cols]
-    order = np.argsort(lab, kind="stable")
-    rows, cols, lab = rows[order], cols[order], lab[order]
-    bounds = np.searchsorted(lab, np.arange(1, next_label + 1))
-    return labels, rows, cols, lab, bounds
+    used, labels = np.unique(labels, return_inverse=True)  # drop pieces that got no cell
+    labels = labels.reshape(grid.shape).astype(np.int32)
+    if used[0] != 0:  # every cell occupied: no background label
+        labels += 1
+    return (labels, *_cells_by_blob((labels > 0).view(np.uint8), labels, int(labels.max()) + 1))

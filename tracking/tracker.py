@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import predict as kalman_predict
+from filterpy.kalman import update as kalman_update
 
 from layout.errors import BevappsError
 from layout.grid import BevGrid
@@ -81,11 +82,12 @@ PRESETS: dict[str, TrackerConfig] = {
     "default": TrackerConfig(
         association="hungarian-iou",
         sigma_iou=0.05,
+        sigma_h=0.797,  # the occupancy of a raw PointRCNN score of 4 (bevapps.sources.score_to_occupancy)
         min_hits=2,
         max_age=3,
         motion="kalman",
         ego_motion=True,
-        blobs=BlobConfig(split="size-prior"),
+        blobs=BlobConfig(edge_completion=True),
     ),
 }
 
@@ -110,14 +112,16 @@ class Track:
     ``frames`` and the per-frame lists hold every matched observation (tentative ones
     included, so that offline writers can report a track from its first frame);
     ``cells`` is the (P, 2) ``(row, col)`` mask of the last observation, in the frame of
-    the latest update.
+    the latest update. ``x`` (4,) = ``(x, z, vx, vz)`` and ``P`` (4, 4) are the Kalman
+    state and covariance (``None`` without motion model).
     """
 
     track_id: int  # 0 until confirmed
     state: TrackState
     cells: np.ndarray
-    centre_xz_m: np.ndarray  # (2,) last observed centre, current ego frame
-    kf: KalmanFilter | None
+    centre_xz_m: np.ndarray  # (2,) last observed (or coasted) centre, current ego frame
+    x: np.ndarray | None = None
+    P: np.ndarray | None = None
     frames: list[int] = field(default_factory=list)
     centres_xz_m: list[np.ndarray] = field(default_factory=list)
     sizes_lw_m: list[np.ndarray] = field(default_factory=list)
@@ -125,6 +129,7 @@ class Track:
     scores: list[float] = field(default_factory=list)
     misses: int = 0
     confirmed_at: int | None = None
+    score_sum: float = 0.0
 
     @property
     def hits(self) -> int:
@@ -132,7 +137,7 @@ class Track:
 
     @property
     def mean_score(self) -> float:
-        return float(np.mean(self.scores)) if self.scores else 0.0
+        return self.score_sum / len(self.scores) if self.scores else 0.0
 
 
 class BlobTracker:
@@ -142,6 +147,7 @@ class BlobTracker:
         self.config = config or TrackerConfig()
         self.grid = grid or BevGrid()
         self._associate = get_association(self.config.association)
+        self._kalman = self._kalman_matrices() if self.config.motion == "kalman" else None
         self.reset()
 
     def reset(self) -> None:
@@ -163,41 +169,44 @@ class BlobTracker:
         if detections.grid != self.grid:
             raise BevappsError(f"detections are on {detections.grid}, the tracker on {self.grid}")
         cfg = self.config
-        dets = detections[detections.score >= cfg.sigma_l] if cfg.sigma_l > 0 else detections
+        dets = detections
+        if cfg.sigma_l > 0 and (detections.score < cfg.sigma_l).any():
+            dets = detections[detections.score >= cfg.sigma_l]
         frame = dets.frame
 
         if cfg.ego_motion and cur_T_prev is not None:
             self._apply_ego_motion(np.asarray(cur_T_prev, dtype=np.float64))
-        predicted = [self._predicted_cells(t) for t in self.tracks]
-        iou = self._iou(predicted, dets)
+        predicted = [self._predicted(t) for t in self.tracks]
+        cells, starts = dets.instance_cells()
+        ends = np.append(starts[1:], len(cells))
+        iou = self._iou([p[0] for p in predicted], dets, ends - starts)
         t_idx, d_idx = self._associate(iou, cfg.sigma_iou)
 
-        det_cells = self._cells_by_label(dets)
         owner: list[Track | None] = [None] * len(dets)
         for t, d in zip(t_idx.tolist(), d_idx.tolist()):
             owner[d] = self.tracks[t]
-            self._observe(self.tracks[t], dets, d, det_cells[d], frame)
-        matched_tracks = set(t_idx.tolist())
-        for i, track in enumerate(self.tracks):
-            if i in matched_tracks:
-                continue
+            self._observe(self.tracks[t], dets, d, cells[starts[d] : ends[d]], frame, predicted[t])
+        matched = np.zeros(len(self.tracks), bool)
+        matched[t_idx] = True
+        for i in np.flatnonzero(~matched).tolist():
+            track = self.tracks[i]
             track.misses += 1
             if track.state is TrackState.CONFIRMED:
                 track.state = TrackState.LOST
-            if track.kf is not None:  # coast: move the mask with the prediction
-                track.kf.predict()
-                track.cells = predicted[i]
-                track.centre_xz_m = track.kf.x[:2, 0].copy()
+            if track.x is not None:  # coast: move the mask with the prediction
+                track.cells, track.x, track.P = predicted[i]
+                track.centre_xz_m = track.x[:2].copy()
         for d in range(len(dets)):
             if owner[d] is None:
-                owner[d] = self._new_track(dets, d, det_cells[d])
-                self._observe(owner[d], dets, d, det_cells[d], frame, first=True)
+                owner[d] = self._new_track(dets, d, cells[starts[d] : ends[d]], frame)
                 self.tracks.append(owner[d])
         self._prune()
 
-        out = [d for d in range(len(dets)) if owner[d].state is TrackState.CONFIRMED]
-        tracked = dets[np.asarray(out, np.int64)]
-        return tracked.with_track_ids(np.asarray([owner[d].track_id for d in out], np.int64))
+        confirmed = np.array([o.state is TrackState.CONFIRMED for o in owner], bool)
+        ids = np.array([o.track_id for o in owner], np.int64)
+        if confirmed.all():
+            return dets.with_track_ids(ids)
+        return dets[confirmed].with_track_ids(ids[confirmed])
 
     def confirmed_tracks(self) -> list[Track]:
         """Every track confirmed so far (finished and live), in order of their ids."""
@@ -206,72 +215,66 @@ class BlobTracker:
 
     # -- internals --------------------------------------------------------------------
 
-    def _iou(self, predicted: list[np.ndarray], dets: Detections) -> np.ndarray:
+    def _iou(self, predicted: list[np.ndarray], dets: Detections, det_area: np.ndarray) -> np.ndarray:
         if not self.tracks or len(dets) == 0:
             return np.zeros((len(self.tracks), len(dets)))
         cells = np.concatenate(predicted)
         index = np.repeat(np.arange(len(predicted)), [len(p) for p in predicted])
-        return mask_iou(cells, index, len(predicted), dets.label_image, len(dets))
+        return mask_iou(cells, index, len(predicted), dets.label_image, len(dets), det_area)
 
-    @staticmethod
-    def _cells_by_label(dets: Detections) -> list[np.ndarray]:
-        if len(dets) == 0:
-            return []
-        rows, cols = np.nonzero(dets.label_image)
-        lab = dets.label_image[rows, cols]
-        order = np.argsort(lab, kind="stable")
-        rc = np.stack([rows[order], cols[order]], axis=1)
-        bounds = np.searchsorted(lab[order], np.arange(1, len(dets) + 2))
-        return [rc[bounds[k] : bounds[k + 1]] for k in range(len(dets))]
-
-    def _predicted_cells(self, track: Track) -> np.ndarray:
-        """The track's mask where it is expected now (shifted by the Kalman prediction)."""
-        if track.kf is None:
-            return track.cells
-        x = track.kf.x
-        F = track.kf.F
-        predicted_xz = (F @ x)[:2, 0]
-        shift_m = predicted_xz - track.centre_xz_m
+    def _predicted(self, track: Track):
+        """The track's mask where it is expected now, with the predicted Kalman state."""
+        if track.x is None:
+            return track.cells, None, None
+        F, Q = self._kalman[0], self._kalman[1]
+        x, P = kalman_predict(track.x, track.P, F, Q)
+        shift_m = x[:2] - track.centre_xz_m
         # +x → more columns, +z → fewer rows
         shift_rc = np.round(np.array([-shift_m[1], shift_m[0]]) / self.grid.res_m).astype(np.int64)
-        return track.cells + shift_rc
+        return track.cells + shift_rc, x, P
 
-    def _new_track(self, dets: Detections, d: int, cells: np.ndarray) -> Track:
-        kf = None
-        if self.config.motion == "kalman":
-            kf = self._make_kalman(dets.centre_xz_m[d])
-        return Track(track_id=0, state=TrackState.TENTATIVE, cells=cells, centre_xz_m=dets.centre_xz_m[d].copy(), kf=kf)
-
-    def _make_kalman(self, xz: np.ndarray) -> KalmanFilter:
+    def _kalman_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """F, Q, H, R of the constant-velocity model on ``(x, z, vx, vz)``."""
         cfg = self.config
         dt = 1.0 / cfg.frame_rate_hz
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
-        kf.H = np.array([[1, 0, 0, 0], [0, 1, 0, 0]], dtype=float)
-        q = cfg.process_noise
+        F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+        H = np.array([[1, 0, 0, 0], [0, 1, 0, 0]], dtype=float)
         # white-noise acceleration model, per axis
-        block = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        kf.Q = np.zeros((4, 4))
-        kf.Q[np.ix_([0, 2], [0, 2])] = block
-        kf.Q[np.ix_([1, 3], [1, 3])] = block
-        kf.R = np.eye(2) * cfg.measurement_noise_m**2
-        kf.x = np.array([[xz[0]], [xz[1]], [0.0], [0.0]])
-        kf.P = np.diag([cfg.measurement_noise_m**2] * 2 + [10.0**2] * 2)
-        return kf
+        block = cfg.process_noise * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        Q = np.zeros((4, 4))
+        Q[np.ix_([0, 2], [0, 2])] = block
+        Q[np.ix_([1, 3], [1, 3])] = block
+        R = np.eye(2) * cfg.measurement_noise_m**2
+        return F, Q, H, R
 
-    def _observe(self, track: Track, dets: Detections, d: int, cells: np.ndarray, frame: int, first: bool = False):
+    def _new_track(self, dets: Detections, d: int, cells: np.ndarray, frame: int) -> Track:
+        track = Track(track_id=0, state=TrackState.TENTATIVE, cells=cells, centre_xz_m=dets.centre_xz_m[d].copy())
+        if self._kalman is not None:
+            sd = self.config.measurement_noise_m
+            track.x = np.array([dets.centre_xz_m[d, 0], dets.centre_xz_m[d, 1], 0.0, 0.0])
+            track.P = np.diag([sd**2, sd**2, 10.0**2, 10.0**2])
+        self._record(track, dets, d, cells, frame)
+        return track
+
+    def _observe(self, track: Track, dets: Detections, d: int, cells: np.ndarray, frame: int, predicted) -> None:
+        if track.x is not None:
+            _, x, P = predicted
+            _, _, H, R = self._kalman
+            track.x, track.P = kalman_update(x, P, dets.centre_xz_m[d], R, H)
+        self._record(track, dets, d, cells, frame)
+
+    def _record(self, track: Track, dets: Detections, d: int, cells: np.ndarray, frame: int) -> None:
         cfg = self.config
-        if track.kf is not None and not first:
-            track.kf.predict()
-            track.kf.update(dets.centre_xz_m[d].reshape(2, 1))
         track.cells = cells
         track.centre_xz_m = dets.centre_xz_m[d].copy()
         track.misses = 0
         track.frames.append(frame)
-        track.centres_xz_m.append(dets.centre_xz_m[d].copy())
+        track.centres_xz_m.append(track.centre_xz_m)
         track.sizes_lw_m.append(dets.size_lw_m[d].copy())
         track.yaws_rad.append(float(dets.yaw_rad[d]))
-        track.scores.append(float(dets.score[d]))
+        score = float(dets.score[d])
+        track.scores.append(score)
+        track.score_sum += score
         if track.track_id == 0 and track.hits >= cfg.min_hits and track.mean_score >= cfg.sigma_h:
             track.track_id = self._next_id
             self._next_id += 1
@@ -296,25 +299,20 @@ class BlobTracker:
         if not self.tracks:
             return
         R, t = cur_T_prev[:3, :3], cur_T_prev[:3, 3]
+        # a ground point (x, h, z) maps to R (x, h, z) + t; keep the x and z rows
         R_xz = R[np.ix_([0, 2], [0, 2])]
-
-        def warp(xz: np.ndarray) -> np.ndarray:
-            p = np.stack([xz[:, 0], np.full(len(xz), self.config.camera_height_m), xz[:, 1]], axis=1)
-            q = p @ R.T + t
-            return q[:, [0, 2]]
-
-        for track in self.tracks:
-            centre = warp(track.centre_xz_m[None])[0]
-            # move the mask rigidly with its centre; its own rotation over one frame is negligible
-            shift = self.grid.metres_to_continuous(centre) - self.grid.metres_to_continuous(track.centre_xz_m)
-            track.cells = track.cells + np.round(shift).astype(np.int64)
-            track.centre_xz_m = centre
-            if track.kf is not None:
-                x = track.kf.x[:, 0]
-                pos = warp(x[None, :2])[0]
-                vel = R_xz @ x[2:4]
-                track.kf.x = np.array([[pos[0]], [pos[1]], [vel[0]], [vel[1]]])
-                J = np.zeros((4, 4))
-                J[:2, :2] = R_xz
-                J[2:, 2:] = R_xz
-                track.kf.P = J @ track.kf.P @ J.T
+        offset = R[[0, 2], 1] * self.config.camera_height_m + t[[0, 2]]
+        centres = np.stack([tr.centre_xz_m for tr in self.tracks])
+        warped = centres @ R_xz.T + offset
+        # move each mask rigidly with its centre; its own rotation over one frame is negligible
+        shift = np.round(np.stack([-(warped[:, 1] - centres[:, 1]), warped[:, 0] - centres[:, 0]], axis=1)
+                         / self.grid.res_m).astype(np.int64)
+        J = np.zeros((4, 4))
+        J[:2, :2] = R_xz
+        J[2:, 2:] = R_xz
+        for i, track in enumerate(self.tracks):
+            track.cells = track.cells + shift[i]
+            track.centre_xz_m = warped[i]
+            if track.x is not None:
+                track.x = np.concatenate([track.x[:2] @ R_xz.T + offset, R_xz @ track.x[2:]])
+                track.P = J @ track.P @ J.T

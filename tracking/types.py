@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from layout.errors import BevappsError
@@ -32,6 +33,7 @@ class Detections:
     grid: BevGrid = field(default_factory=BevGrid)
     frame: int = 0
     track_id: np.ndarray | None = None
+    _cells: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         k = len(self.centre_xz_m)
@@ -87,6 +89,26 @@ class Detections:
             track_id=self.track_id[keep],
             label_image=lut[self.label_image],
         )
+
+    def instance_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """The label image's cells grouped by instance: ``cells (P, 2)`` ``(row, col)`` sorted
+        by instance and ``starts (K,)``, where instance k owns ``cells[starts[k]:starts[k+1]]``.
+        Computed once per object (``extract_blobs`` hands over what it already has)."""
+        if self._cells is None:
+            pts = cv2.findNonZero((self.label_image > 0).view(np.uint8))
+            pts = np.zeros((0, 2), np.int64) if pts is None else pts.reshape(-1, 2).astype(np.int64)
+            lab = self.label_image[pts[:, 1], pts[:, 0]]
+            order = np.argsort(lab, kind="stable")
+            counts = np.bincount(lab, minlength=len(self) + 1)[1:]
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+            object.__setattr__(self, "_cells", (pts[order][:, ::-1].copy(), starts))
+        return self._cells
+
+    def prime_instance_cells(self, cells: np.ndarray, starts: np.ndarray) -> None:
+        """Hand over :meth:`instance_cells` when the producer already has them."""
+        if len(starts) != len(self) or cells.ndim != 2 or cells.shape[1] != 2:
+            raise BevappsError("prime_instance_cells: cells do not match the label image")
+        object.__setattr__(self, "_cells", (cells, starts))
 
     def with_track_ids(self, track_id: np.ndarray) -> "Detections":
         return replace(self, track_id=np.asarray(track_id, dtype=np.int64))

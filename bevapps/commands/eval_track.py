@@ -1,0 +1,45 @@
+"""``bevapps eval-track``: score KITTI tracking results on the BEV ground plane."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.evaluation import evaluate_sequences, format_table, read_results_dir
+from bevapps.kitti import atomic_write_text
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval-track",
+        help="MOTA, MOTP, IDF1, ID switches and BEV errors of KITTI tracking results",
+        description="Protocol: ground truth = Car objects with x in [-20, 20] m and z in [0, 40] m; "
+        "Van, Truck and DontCare are ignored (a prediction on one is neither TP nor FP); "
+        "predictions outside the region are dropped; matches by BEV centre distance, 2 m gate.",
+    )
+    add_kitti_args(p, source=False)
+    p.add_argument("--results", type=Path, required=True, help="folder of NNNN.txt results (e.g. from bevapps track)")
+    p.add_argument("--gate-m", type=float, default=2.0, help="match gate in metres (default 2)")
+    p.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    dataset, seqs = open_dataset(args)
+    if not args.seq:  # every sequence that has results
+        results = read_results_dir(args.results)
+        unknown = [s for s in results if s not in seqs]
+        for s in unknown:
+            del results[s]
+        if unknown:
+            print(f"note: no ground truth for {', '.join(unknown)}; not scored")
+    else:
+        results = read_results_dir(args.results, seqs)
+    metrics = evaluate_sequences(dataset, results, args.gate_m)
+    print(format_table(metrics))
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps(metrics, indent=2) + "\n")
+        print(f"metrics → {args.json}")
+    return 0

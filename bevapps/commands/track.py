@@ -1,0 +1,50 @@
+"""``bevapps track``: KITTI labels or detections → BEV occupancy → blob tracks → KITTI results."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.kitti import write_results
+from bevapps.tracking_run import RUN_PRESETS, load_track_config, track_sequence
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "track",
+        help="track vehicles on rasterised BEV occupancy; writes KITTI tracking results",
+        description="Rasterise the chosen source of each sequence into the BEV grid, extract "
+        "vehicle blobs, track them and write OUT/NNNN.txt in KITTI tracking results format "
+        "(type Car, x/z = blob centre, y = camera height, l/w/rotation_y from the footprint, "
+        "h = box height, image fields -1, alpha -10, score = track confidence).",
+    )
+    add_kitti_args(p)
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML file laid over the preset (see configs/tracking.toml); unknown keys are errors")
+    p.add_argument("--preset", choices=list(RUN_PRESETS), default=None,
+                   help="starting configuration (default: the file's `preset` key, else 'default')")
+    p.add_argument("--out", type=Path, required=True, help="output folder for NNNN.txt")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_track_config(args.config, args.preset)
+    dataset, seqs = open_dataset(args)
+    total_frames, track_s, t0 = 0, 0.0, time.perf_counter()
+    for seq in seqs:
+        result = track_sequence(dataset, seq, args.source, config, progress=not args.quiet)
+        path = write_results(args.out / f"{seq}.txt", result.results)
+        ids = len(set(result.results.track_id.tolist()))
+        skipped = f", {len(result.skipped_frames)} frame(s) skipped" if result.skipped_frames else ""
+        print(f"{seq}: {result.num_frames} frames, {ids} tracks, {len(result.results)} boxes "
+              f"({result.num_frames / max(result.track_seconds, 1e-9):.0f} frames/s tracking{skipped}) → {path}")
+        total_frames += result.num_frames
+        track_s += result.track_seconds
+    elapsed = time.perf_counter() - t0
+    print(f"tracked {total_frames} frames of {len(seqs)} sequence(s): blobs + association "
+          f"{total_frames / max(track_s, 1e-9):.0f} frames/s, whole run {total_frames / max(elapsed, 1e-9):.0f} "
+          f"frames/s (rasterisation and writing included) → {args.out}")
+    return 0
