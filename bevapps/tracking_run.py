@@ -17,6 +17,7 @@ from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
+from layout.noise import NoiseConfig, degrade_occupancy
 from tracking.blobs import extract_blobs
 from tracking.tracker import PRESETS, BlobTracker, TrackerConfig
 from tracking.types import Detections
@@ -182,15 +183,25 @@ def track_sequence(
     grid: BevGrid | None = None,
     progress: bool = False,
     raster: SequenceRaster | None = None,
+    noise: NoiseConfig | None = None,
+    noise_seed: int = 0,
 ) -> TrackRunResult:
-    """Rasterise ``source`` of sequence ``seq`` and track it; returns KITTI results."""
+    """Rasterise ``source`` of sequence ``seq`` and track it; returns KITTI results.
+
+    noise: degrade the occupancy first with the layout-noise model (:mod:`layout.noise`),
+    drawn from ``numpy.random.default_rng([noise_seed, int(seq)])``.
+    """
     config = config or TrackRunConfig()
     grid = grid or BevGrid()
     seq = normalise_sequence(seq)
     if raster is None:
         raster = rasterise_sequence(dataset, seq, source, grid, config.raster)
+    vehicle = raster.vehicle
+    if noise is not None:
+        rng = np.random.default_rng([noise_seed, int(seq)])
+        vehicle = degrade_occupancy(vehicle, raster.label_image, grid, noise, rng)
     poses = dataset.poses(seq) if config.tracker.ego_motion else None
     tracker, elapsed, skipped = track_raster(
-        raster.vehicle, grid, config, poses, progress=f"track {seq} ({source})" if progress else None
+        vehicle, grid, config, poses, progress=f"track {seq} ({source})" if progress else None
     )
     return TrackRunResult(tracks_to_kitti(tracker, config), raster.num_frames, elapsed, skipped)

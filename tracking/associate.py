@@ -14,7 +14,7 @@ from scipy.optimize import linear_sum_assignment
 
 from layout.errors import BevappsError
 
-__all__ = ["ASSOCIATIONS", "get_association", "greedy_iou", "hungarian_iou", "mask_iou"]
+__all__ = ["ASSOCIATIONS", "get_association", "greedy_iou", "hungarian_iou", "mask_iou", "no_association"]
 
 Association = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
 
@@ -75,7 +75,16 @@ def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.nda
     return t[ok].astype(np.int64), d[ok].astype(np.int64)
 
 
-ASSOCIATIONS: dict[str, Association] = {"greedy-iou": greedy_iou, "hungarian-iou": hungarian_iou}
+def no_association(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:
+    """The "no association" baseline: nothing matches, every detection starts a new track."""
+    return np.zeros(0, np.int64), np.zeros(0, np.int64)
+
+
+ASSOCIATIONS: dict[str, Association] = {
+    "greedy-iou": greedy_iou,
+    "hungarian-iou": hungarian_iou,
+    "none": no_association,
+}
 
 
 def get_association(name: str) -> Association:

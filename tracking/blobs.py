@@ -19,6 +19,7 @@ from tracking.types import Detections
 __all__ = ["SPLIT_METHODS", "BlobConfig", "extract_blobs"]
 
 SPLIT_METHODS = ("none", "size-prior")
+SCORE_METHODS = ("mean", "peak")
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,9 @@ class BlobConfig:
     (``vehicle_length_m`` × ``vehicle_width_m``) is cut along its axes into
     ``round(length / vehicle_length_m)`` × ``round(width / vehicle_width_m)`` pieces;
     considered only for blobs above ``split_min_area_m2``.
+    score: ``"mean"`` (the paper: mean occupancy over the blob) or ``"peak"`` (its highest
+    occupancy; the same for rasterised detections, but robust to the soft edges of a
+    network's or a blurred layout's blobs).
     edge_completion: a blob touching the grid's border is a vehicle cut by it; its extent
     across that border is grown to the prior vehicle size (length when the blob is narrow
     in the other direction, else width) and its centre moved outward accordingly.
@@ -46,8 +50,11 @@ class BlobConfig:
     vehicle_width_m: float = 1.8
     split_min_area_m2: float = 11.0
     edge_completion: bool = False
+    score: str = "mean"
 
     def __post_init__(self) -> None:
+        if self.score not in SCORE_METHODS:
+            raise BevappsError(f"unknown blob score {self.score!r}; valid: {', '.join(SCORE_METHODS)}")
         if not 0.0 <= self.threshold < 1.0:
             raise BevappsError(f"threshold must be in [0, 1), got {self.threshold}")
         if self.connectivity not in (4, 8):
@@ -84,7 +91,7 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
 
     # one segment reduction for the three per-blob sums: occupancy, row, column
     sums = np.add.reduceat(np.stack([occupancy[rows, cols], rows, cols], axis=1).astype(np.float64), starts)
-    occ_sum = sums[:, 0]
+    score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occupancy[rows, cols], starts)
     centre = grid.cells_to_metres(sums[:, 1:] / cells[:, None])
     size, yaw = _footprints(rows, cols, starts, grid)
     if config.edge_completion and (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()):
@@ -101,7 +108,7 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         centre_xz_m=centre[kept],
         size_lw_m=size[kept],
         yaw_rad=yaw[kept],
-        score=(occ_sum / cells)[kept],
+        score=score[kept].astype(np.float64),
         area_m2=area[kept].astype(np.float64),
         label_image=label_image,
         grid=grid,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -111,4 +112,10 @@ class Detections:
         object.__setattr__(self, "_cells", (cells, starts))
 
     def with_track_ids(self, track_id: np.ndarray) -> "Detections":
-        return replace(self, track_id=np.asarray(track_id, dtype=np.int64))
+        """The same detections with ``track_id`` (K,) filled in (the label image is shared)."""
+        track_id = np.asarray(track_id, dtype=np.int64)
+        if track_id.shape != (len(self),):
+            raise BevappsError(f"track_id must have shape ({len(self)},), got {track_id.shape}")
+        out = copy.copy(self)  # fields are already validated; keeps the instance-cell cache
+        object.__setattr__(out, "track_id", track_id)
+        return out

@@ -9,6 +9,7 @@ from pathlib import Path
 from bevapps.commands.common import add_kitti_args, open_dataset
 from bevapps.kitti import write_results
 from bevapps.tracking_run import RUN_PRESETS, load_track_config, track_sequence
+from layout.noise import NOISE_LEVELS, noise_level
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +26,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="TOML file laid over the preset (see configs/tracking.toml); unknown keys are errors")
     p.add_argument("--preset", choices=list(RUN_PRESETS), default=None,
                    help="starting configuration (default: the file's `preset` key, else 'default')")
+    p.add_argument("--noise", choices=list(NOISE_LEVELS), default="none",
+                   help="degrade the occupancy with the seeded layout-noise model first (robustness "
+                   "studies: iou50 / iou30 = vehicle IoU about 0.5 / 0.3); default none")
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of the noise model (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder for NNNN.txt")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(handler=run)
@@ -35,7 +40,9 @@ def run(args: argparse.Namespace) -> int:
     dataset, seqs = open_dataset(args)
     total_frames, track_s, t0 = 0, 0.0, time.perf_counter()
     for seq in seqs:
-        result = track_sequence(dataset, seq, args.source, config, progress=not args.quiet)
+        noise = None if args.noise == "none" else noise_level(args.noise)
+        result = track_sequence(dataset, seq, args.source, config, progress=not args.quiet,
+                                noise=noise, noise_seed=args.noise_seed)
         path = write_results(args.out / f"{seq}.txt", result.results)
         ids = len(set(result.results.track_id.tolist()))
         skipped = f", {len(result.skipped_frames)} frame(s) skipped" if result.skipped_frames else ""

@@ -1,0 +1,108 @@
+"""Throughput benchmarks (not tests): frames per second of each stage on this machine.
+
+:func:`bench_tracking` times the tracking stage on the rasterised occupancy of real KITTI
+sequences, on one CPU core (the process is pinned to one core where the OS allows it):
+blob extraction alone, blobs + association (the paper's greedy IoU and the Hungarian
+variant), and blobs + association + constant-velocity Kalman filter + ego-motion warping
+(the ``default`` preset). Wall-clock and CPU-time rates are both reported: on a busy
+machine the CPU-time rate is the one to compare.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from bevapps.kitti import KittiTracking
+from bevapps.sources import RasterConfig, rasterise_sequence
+from bevapps.tracking_run import RUN_PRESETS, ego_motion
+from layout.grid import BevGrid
+from tracking.blobs import extract_blobs
+from tracking.tracker import BlobTracker, TrackerConfig
+
+__all__ = ["BenchRow", "bench_tracking", "format_rows", "pin_to_one_core"]
+
+
+@dataclass(frozen=True)
+class BenchRow:
+    stage: str
+    what: str
+    frames: int
+    frames_per_s: float  # wall clock
+    frames_per_cpu_s: float  # process CPU time
+    notes: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@contextlib.contextmanager
+def pin_to_one_core():
+    """Pin this process to one CPU core (Linux) for the ``with`` block; yields a note."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield "not pinned (no sched_setaffinity)"
+        return
+    before = os.sched_getaffinity(0)
+    core = max(before)
+    os.sched_setaffinity(0, {core})
+    try:
+        yield f"pinned to core {core}"
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def _timed(fn) -> tuple[float, float]:
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def bench_tracking(
+    dataset: KittiTracking,
+    seqs: list[str],
+    source: str = "labels",
+    repeat: int = 3,
+    grid: BevGrid | None = None,
+) -> list[BenchRow]:
+    """Frames/s of the tracking stage on ``seqs``' rasterised ``source`` (best of ``repeat``)."""
+    grid = grid or BevGrid()
+    raster_cfg = RasterConfig(min_score=0.0)
+    rasters = [rasterise_sequence(dataset, s, source, grid, raster_cfg).vehicle for s in seqs]
+    poses = [dataset.poses(s) for s in seqs]
+    frames = sum(len(v) for v in rasters)
+    default = RUN_PRESETS["default"].tracker
+    paper = RUN_PRESETS["paper"].tracker
+    variants: list[tuple[str, TrackerConfig | None, bool]] = [
+        ("blobs only (connected components + footprints)", None, False),
+        ("blobs + greedy IoU (paper preset)", paper, False),
+        ("blobs + Hungarian IoU", replace(paper, association="hungarian-iou"), False),
+        ("blobs + Hungarian IoU + Kalman + ego motion (default preset)", default, True),
+    ]
+    rows = []
+    for what, cfg, use_poses in variants:
+        blob_cfg = (cfg or paper).blobs
+
+        def run() -> None:
+            for vehicle, pose in zip(rasters, poses):
+                tracker = BlobTracker(cfg, grid) if cfg is not None else None
+                for t in range(len(vehicle)):
+                    dets = extract_blobs(vehicle[t], grid, blob_cfg, frame=t)
+                    if tracker is not None:
+                        tracker.update(dets, ego_motion(pose, t) if use_poses else None)
+
+        best_wall, best_cpu = min(_timed(run) for _ in range(repeat))
+        rows.append(BenchRow("tracking", what, frames, frames / best_wall, frames / max(best_cpu, 1e-9),
+                             f"{len(seqs)} sequences, {source}, {grid.size}² grid"))
+    return rows
+
+
+def format_rows(rows: list[BenchRow]) -> str:
+    width = max(len(r.what) for r in rows)
+    lines = [f"{'stage':10s} {'what':{width}s} {'frames':>7s} {'frames/s':>9s} {'frames/CPU-s':>12s}"]
+    for r in rows:
+        lines.append(f"{r.stage:10s} {r.what:{width}s} {r.frames:7d} {r.frames_per_s:9.0f} {r.frames_per_cpu_s:12.0f}")
+    return "\n".join(lines)

@@ -1,0 +1,44 @@
+"""``bevapps bench TARGET``: throughput benchmarks (figures, not tests)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.kitti import atomic_write_text
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="throughput benchmarks of each stage (frames/s on this machine)",
+                       description="Throughput benchmarks. They print figures; tests never assert times.")
+    targets = p.add_subparsers(dest="bench_target", metavar="TARGET", required=True)
+
+    t = targets.add_parser("tracking", help="frames/s of blobs + association (+ Kalman) on one core",
+                           description="Time the tracking stage on rasterised KITTI occupancy, pinned to one "
+                           "CPU core: blobs alone, + greedy IoU (paper), + Hungarian, + Kalman and ego motion "
+                           "(default). Best of --repeat runs; wall-clock and CPU-time rates.")
+    add_kitti_args(t)
+    t.add_argument("--repeat", type=int, default=3, help="runs per variant; the best counts (default 3)")
+    t.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
+    t.set_defaults(handler=run_tracking)
+
+    try:  # the layout network's benchmark, when that module is installed
+        from bevapps.commands.layout_cmds import register_bench_target
+    except ImportError:
+        return
+    register_bench_target(targets)
+
+
+def run_tracking(args: argparse.Namespace) -> int:
+    from bevapps.bench import bench_tracking, format_rows, pin_to_one_core
+
+    dataset, seqs = open_dataset(args)
+    with pin_to_one_core() as note:
+        rows = bench_tracking(dataset, seqs, args.source, max(1, args.repeat))
+    print(f"tracking benchmark on {dataset.root} ({note})")
+    print(format_rows(rows))
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
+    return 0

@@ -1,0 +1,150 @@
+"""A seeded layout-noise model: oracle vehicle occupancy degraded the way a network's is.
+
+MonoLayout's published vehicle mIoU on KITTI is 26–32 %; the tracker is meant to work on
+such layouts, not only on rasterised ground truth. :func:`degrade_occupancy` applies, per
+frame and in this order:
+
+1. missed frames: with probability ``missed_frame_rate`` the frame is empty;
+2. missed vehicles: each instance vanishes with probability ``missed_vehicle_rate``;
+3. position jitter: each instance moves by a Gaussian offset of ``shift_sigma_m`` per axis;
+4. false blobs: Poisson(``false_blobs_per_frame``) vehicle-sized rectangles at random
+   places and headings;
+5. shape jitter and blur: a smooth random field (Gaussian-filtered white noise of standard
+   deviation ``shape_noise``, correlation length ``shape_corr_m``) is added and the result
+   is blurred with a Gaussian of ``blur_sigma_m``, then clipped to [0, 1].
+
+Everything is drawn from one ``numpy.random.Generator`` seeded by the caller, so a level
+and a seed give the same layouts on every machine. :data:`NOISE_LEVELS` holds the levels
+calibrated on the shared KITTI sequences (0000–0010) to vehicle IoU ≈ 0.5 and ≈ 0.3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+from layout.raster import rasterise_boxes
+
+__all__ = ["NOISE_LEVELS", "NoiseConfig", "degrade_occupancy", "noise_level", "vehicle_iou"]
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    missed_frame_rate: float = 0.0
+    missed_vehicle_rate: float = 0.0
+    shift_sigma_m: float = 0.0
+    false_blobs_per_frame: float = 0.0
+    shape_noise: float = 0.0
+    shape_corr_m: float = 1.0
+    blur_sigma_m: float = 0.0
+    vehicle_length_m: float = 4.2
+    vehicle_width_m: float = 1.8
+
+    def __post_init__(self) -> None:
+        for name in ("missed_frame_rate", "missed_vehicle_rate"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise BevappsError(f"NoiseConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("shift_sigma_m", "false_blobs_per_frame", "shape_noise", "blur_sigma_m"):
+            if not getattr(self, name) >= 0.0:
+                raise BevappsError(f"NoiseConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("shape_corr_m", "vehicle_length_m", "vehicle_width_m"):
+            if not getattr(self, name) > 0.0:
+                raise BevappsError(f"NoiseConfig.{name} must be positive, got {getattr(self, name)}")
+
+
+#: Calibrated levels (see the module docstring); ``"none"`` leaves layouts untouched.
+NOISE_LEVELS: dict[str, NoiseConfig] = {
+    "none": NoiseConfig(),
+    "iou50": NoiseConfig(  # vehicle IoU 0.511 on shared 0000–0010, seed 0
+        missed_frame_rate=0.05,
+        missed_vehicle_rate=0.08,
+        shift_sigma_m=0.4,
+        false_blobs_per_frame=0.3,
+        shape_noise=0.2,
+        shape_corr_m=0.8,
+        blur_sigma_m=0.4,
+    ),
+    "iou30": NoiseConfig(  # vehicle IoU 0.311 on shared 0000–0010, seed 0
+        missed_frame_rate=0.08,
+        missed_vehicle_rate=0.15,
+        shift_sigma_m=0.7,
+        false_blobs_per_frame=0.5,
+        shape_noise=0.3,
+        shape_corr_m=0.8,
+        blur_sigma_m=0.5,
+    ),
+}
+
+
+def noise_level(name: str) -> NoiseConfig:
+    try:
+        return NOISE_LEVELS[name]
+    except KeyError:
+        raise BevappsError(f"unknown noise level {name!r}; valid: {', '.join(NOISE_LEVELS)}") from None
+
+
+def degrade_occupancy(
+    vehicle: np.ndarray,
+    label_image: np.ndarray,
+    grid: BevGrid,
+    config: NoiseConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Degraded copy of (T, N, N) float32 occupancy given its (T, N, N) int32 instance labels."""
+    vehicle = np.asarray(vehicle)
+    if vehicle.ndim != 3 or vehicle.shape[1:] != grid.shape or vehicle.dtype != np.float32:
+        raise BevappsError(f"vehicle must be (T, {grid.size}, {grid.size}) float32, got {vehicle.shape} {vehicle.dtype}")
+    if label_image.shape != vehicle.shape:
+        raise BevappsError(f"label_image must have the shape of vehicle {vehicle.shape}, got {label_image.shape}")
+    n, res = grid.size, grid.res_m
+    out = np.zeros_like(vehicle)
+    corr_px = config.shape_corr_m / res
+    blur_px = config.blur_sigma_m / res
+    for t in range(len(vehicle)):
+        if rng.random() < config.missed_frame_rate:
+            continue
+        occ, lab = vehicle[t], label_image[t]
+        rows, cols = np.nonzero(lab)
+        frame = np.zeros(grid.shape, np.float32)
+        if len(rows):
+            num = int(lab.max())
+            keep = rng.random(num + 1) >= config.missed_vehicle_rate
+            shift = np.rint(rng.normal(0.0, config.shift_sigma_m / res, (num + 1, 2))).astype(np.int64)
+            k = lab[rows, cols]
+            r2, c2 = rows + shift[k, 0], cols + shift[k, 1]
+            ok = keep[k] & (r2 >= 0) & (r2 < n) & (c2 >= 0) & (c2 < n)
+            np.maximum.at(frame, (r2[ok], c2[ok]), occ[rows[ok], cols[ok]])
+        num_false = rng.poisson(config.false_blobs_per_frame)
+        if num_false:
+            half = grid.range_m / 2
+            centre = np.stack([rng.uniform(-half, half, num_false), rng.uniform(0.0, grid.range_m, num_false)], axis=1)
+            size = np.tile([config.vehicle_length_m, config.vehicle_width_m], (num_false, 1))
+            size *= rng.uniform(0.6, 1.1, (num_false, 1))
+            fake = rasterise_boxes(centre, size, rng.uniform(-np.pi, np.pi, num_false), grid,
+                                   values=rng.uniform(0.55, 1.0, num_false))
+            frame = np.maximum(frame, fake.occupancy)
+        if config.shape_noise > 0:
+            field = rng.normal(0.0, 1.0, grid.shape).astype(np.float32)
+            field = cv2.GaussianBlur(field, (0, 0), corr_px)
+            field *= config.shape_noise / max(float(field.std()), 1e-6)
+            frame = frame + field * (frame > 0.05)  # noise on and around vehicles, not everywhere
+        if blur_px > 0:
+            frame = cv2.GaussianBlur(frame, (0, 0), blur_px)
+        out[t] = np.clip(frame, 0.0, 1.0)
+    return out
+
+
+def vehicle_iou(pred: np.ndarray, truth: np.ndarray, threshold: float = 0.5) -> tuple[float, float]:
+    """Vehicle IoU of (T, N, N) occupancies at ``threshold``: (dataset-level Σ∩ / Σ∪,
+    mean of per-frame IoUs over frames where either is non-empty)."""
+    p, g = pred > threshold, truth > threshold
+    inter = np.logical_and(p, g).sum(axis=(1, 2)).astype(np.float64)
+    union = np.logical_or(p, g).sum(axis=(1, 2)).astype(np.float64)
+    total = float(inter.sum() / union.sum()) if union.sum() else 1.0
+    used = union > 0
+    per_frame = float((inter[used] / union[used]).mean()) if used.any() else 1.0
+    return total, per_frame

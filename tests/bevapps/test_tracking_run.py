@@ -1,0 +1,131 @@
+"""Tracking on real KITTI: golden metric tables (bundled sample, and all shared sequences),
+the noise model's levels, the configuration file and the track / eval-track commands."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bevapps.cli import main
+from bevapps.evaluation import evaluate_sequences
+from bevapps.kitti import KittiTracking, read_labels
+from bevapps.sources import RasterConfig, rasterise_sequence
+from bevapps.tracking_run import RUN_PRESETS, load_track_config, track_sequence
+from layout.errors import InputFormatError
+from layout.grid import BevGrid
+from layout.noise import NOISE_LEVELS, degrade_occupancy, noise_level, vehicle_iou
+from tests.conftest import REPO
+
+# (source, noise level, preset) → overall MOTA, IDF1, mean L2 (m) on the bundled sample
+# (sequences 0000 and 0006, all frames); `bevapps eval-track` protocol.
+GOLDEN_SAMPLE = [
+    ("labels", "none", "paper", 0.9044, 0.9544, 0.0624),
+    ("labels", "none", "default", 0.9947, 0.9973, 0.0585),
+    ("labels", "iou50", "paper", 0.4673, 0.3543, 0.5174),
+    ("labels", "iou50", "default", 0.7416, 0.7301, 0.5175),
+    ("labels", "iou30", "paper", 0.1363, 0.2086, 0.8744),
+    ("labels", "iou30", "default", 0.4106, 0.3814, 0.8378),
+    ("detections", "none", "paper", 0.7788, 0.8405, 0.1197),
+    ("detections", "none", "default", 0.9027, 0.9521, 0.1205),
+]
+
+
+@pytest.fixture(scope="module")
+def sample(sample_root):
+    return KittiTracking(sample_root)
+
+
+def _overall(dataset, source, preset, noise="none", seqs=None):
+    config = RUN_PRESETS[preset]
+    level = None if noise == "none" else noise_level(noise)
+    results = {s: track_sequence(dataset, s, source, config, noise=level).results for s in seqs or dataset.sequences()}
+    return evaluate_sequences(dataset, results)["overall"]
+
+
+@pytest.mark.parametrize("source, noise, preset, mota, idf1, l2", GOLDEN_SAMPLE)
+def test_golden_sample_table(sample, source, noise, preset, mota, idf1, l2):
+    m = _overall(sample, source, preset, noise)
+    # noise-free rows are deterministic; noisy ones may move with numpy's random streams
+    tol = 0.002 if noise == "none" else 0.03
+    assert m["MOTA"] == pytest.approx(mota, abs=tol)
+    assert m["IDF1"] == pytest.approx(idf1, abs=tol)
+    assert m["mean_l2_m"] == pytest.approx(l2, abs=tol if noise == "none" else 0.05)
+
+
+def test_noise_levels_reach_their_iou(sample):
+    grid = BevGrid()
+    r = [rasterise_sequence(sample, s, "labels", grid, RasterConfig()) for s in sample.sequences()]
+    truth = np.concatenate([x.vehicle for x in r])
+    for name, target in (("iou50", 0.5), ("iou30", 0.3)):
+        rng = np.random.default_rng(0)
+        noisy = np.concatenate([degrade_occupancy(x.vehicle, x.label_image, grid, NOISE_LEVELS[name], rng) for x in r])
+        assert noisy.dtype == np.float32 and 0 <= noisy.min() and noisy.max() <= 1
+        assert vehicle_iou(noisy, truth)[0] == pytest.approx(target, abs=0.06)
+        again = degrade_occupancy(r[0].vehicle, r[0].label_image, grid, NOISE_LEVELS[name], np.random.default_rng(0))
+        np.testing.assert_array_equal(again, noisy[: r[0].num_frames])  # seeded: reproducible
+
+
+@pytest.mark.slow
+def test_targets_on_all_shared_sequences(shared_root):
+    """The issue's targets with the default preset; the paper preset stays well below."""
+    dataset = KittiTracking(shared_root)
+    oracle = _overall(dataset, "labels", "default")
+    assert oracle["MOTA"] >= 0.96 and oracle["IDF1"] >= 0.95 and oracle["mean_l2_m"] <= 0.08
+    assert oracle["MOTA"] == pytest.approx(0.9898, abs=0.002)
+    real = _overall(dataset, "detections", "default")
+    assert real["MOTA"] >= 0.87 and real["IDF1"] >= 0.92
+    assert real["MOTA"] == pytest.approx(0.8876, abs=0.002) and real["IDF1"] == pytest.approx(0.9297, abs=0.002)
+    paper = _overall(dataset, "detections", "paper")
+    assert real["MOTA"] - paper["MOTA"] >= 0.03 and real["IDF1"] - paper["IDF1"] >= 0.03
+
+
+def test_config_file_and_presets(tmp_path):
+    shipped = load_track_config(REPO / "configs" / "tracking.toml")
+    assert shipped == RUN_PRESETS["default"]  # the file documents the default preset's values
+    assert load_track_config(preset="paper") == RUN_PRESETS["paper"]
+    f = tmp_path / "t.toml"
+    f.write_text('preset = "paper"\n[tracker]\nmax_age = 4\n[tracker.blobs]\nsplit = "size-prior"\n')
+    cfg = load_track_config(f)
+    assert cfg.tracker.max_age == 4 and cfg.tracker.blobs.split == "size-prior"
+    assert cfg.tracker.association == "greedy-iou"
+    for text, message in (
+        ("[tracker]\nsigma_iuo = 0.3\n", "unknown key.*tracker.sigma_iuo"),
+        ("[tracker.blobs]\nthreshold = 'high'\n", "must be a number"),
+        ('preset = "fast"\n', "unknown preset"),
+        ("[tracker]\nassociation = 'sort'\n", "unknown association"),
+    ):
+        f.write_text(text)
+        with pytest.raises(InputFormatError, match=message) as err:
+            load_track_config(f)
+        assert str(f) in str(err.value)
+
+
+def test_track_and_eval_track_commands(tmp_path, sample_root, capsys):
+    out = tmp_path / "tracks"
+    assert main(["track", "--kitti-root", str(sample_root), "--seq", "0", "--source", "labels", "--out", str(out),
+                 "--quiet"]) == 0
+    assert "frames/s" in capsys.readouterr().out
+    results = read_labels(out / "0000.txt")
+    assert len(results) > 0 and (results.type == "Car").all()
+    np.testing.assert_allclose(results.location_xyz_m[:, 1], 1.65)
+    np.testing.assert_allclose(results.size_hwl_m[:, 0], 1.5)
+    assert (results.alpha_rad == -10).all() and (results.bbox_xyxy_px == -1).all()
+    metrics_file = tmp_path / "m.json"
+    assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--json", str(metrics_file)]) == 0
+    text = capsys.readouterr().out
+    assert "MOTA" in text and "0000" in text
+    metrics = json.loads(metrics_file.read_text())
+    assert metrics["0000"]["MOTA"] > 0.95
+    # a sequence without results is a clear error naming the folder
+    assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--seq", "6"]) == 2
+    assert "no results for sequence(s) 0006" in capsys.readouterr().err
+
+
+def test_bench_tracking_runs(sample_root, capsys, tmp_path):
+    assert main(["bench", "tracking", "--kitti-root", str(sample_root), "--seq", "0", "--repeat", "1",
+                 "--json", str(tmp_path / "b.json")]) == 0
+    rows = json.loads((tmp_path / "b.json").read_text())
+    assert [r["frames"] for r in rows] == [154] * 4
+    assert all(r["frames_per_s"] > 0 for r in rows)

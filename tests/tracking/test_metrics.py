@@ -1,0 +1,54 @@
+"""MOT metrics on the ground plane, on a hand-worked two-car sequence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from layout.errors import BevappsError
+from tracking.metrics import FrameTruth, MotAccumulator, summarise
+
+
+def _truth(ids, xz, ignore=np.zeros((0, 2))):
+    return FrameTruth(np.asarray(ids), np.asarray(xz, float).reshape(-1, 2), np.asarray(ignore, float).reshape(-1, 2))
+
+
+def test_hand_worked_sequence():
+    acc = MotAccumulator(gate_m=2.0)
+    # frame 0: both cars found, errors (0.1, 0) and (0, -0.2)
+    acc.update(0, _truth([1, 2], [[0, 10], [5, 20]]), [7, 8], [[0.1, 10], [5, 19.8]])
+    # frame 1: car 2 missed (FN); a false positive 3 m from anything (FP)
+    acc.update(1, _truth([1, 2], [[0, 11], [5, 21]]), [7, 9], [[0, 11.3], [-5, 30]])
+    # frame 2: car 1 now predicted with id 8: an identity switch; car 2 found by id 8? no: by 10
+    acc.update(2, _truth([1, 2], [[0, 12], [5, 22]]), [8, 10], [[0, 12], [5, 22.4]])
+    m = summarise({"s": acc})["s"]
+    # GT 6, FN 1, FP 1, switches: car 1 7→8 and car 2 8→10 = 2; MOTA = 1 - (1 + 1 + 2) / 6
+    assert (m["GT"], m["FN"], m["FP"], m["IDSW"]) == (6, 1, 1, 2)
+    assert m["MOTA"] == pytest.approx(1 - 4 / 6)
+    # matched errors: |dx| = 0.1, 0, 0, 0, 0 ; |dz| = 0, 0.2, 0.3, 0, 0.4 over 5 matches
+    assert m["mean_err_x_m"] == pytest.approx(0.1 / 5)
+    assert m["mean_err_z_m"] == pytest.approx(0.9 / 5)
+    l2 = np.mean([0.1, 0.2, 0.3, 0.0, 0.4])
+    assert m["mean_l2_m"] == pytest.approx(l2)
+    assert m["MOTP_m"] == pytest.approx(l2)
+
+
+def test_predictions_on_ignored_objects_are_neither_tp_nor_fp():
+    acc = MotAccumulator()
+    # a van at (10, 15) is ignored: a prediction on it vanishes; one 5 m away is an FP
+    acc.update(0, _truth([1], [[0, 10]], ignore=[[10, 15]]), [1, 2, 3], [[0, 10], [10.5, 15], [15, 15]])
+    m = summarise({"s": acc})["s"]
+    assert (m["FP"], m["FN"], m["matches"]) == (1, 0, 1)
+    assert acc.num_ignored == 1
+
+
+def test_footprint_ignore_and_errors():
+    acc = MotAccumulator()
+    truth = FrameTruth(np.zeros(0, int), np.zeros((0, 2)), np.array([[0.0, 20.0]]), np.array([[12.0, 2.5]]),
+                       np.array([-np.pi / 2]))  # a 12 m truck along z
+    acc.update(0, truth, [1, 2], [[0.0, 25.5], [0.0, 27.0]])  # 5.5 m from its centre but on it; 7 m: off
+    assert acc.num_ignored == 1
+    with pytest.raises(BevappsError, match="duplicate"):
+        acc.update(1, _truth([], []), [1, 1], [[0, 1], [0, 2]])
+    with pytest.raises(BevappsError):
+        MotAccumulator(gate_m=0.0)
