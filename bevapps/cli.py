@@ -17,6 +17,9 @@ from layout.errors import BevappsError
 COMMAND_MODULES = [
     "bevapps.commands.demo",
     "bevapps.commands.rasterise",
+    "bevapps.commands.track",
+    "bevapps.commands.eval_track",
+    "bevapps.commands.bench",
 ]
 
 

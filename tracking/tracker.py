@@ -87,7 +87,7 @@ PRESETS: dict[str, TrackerConfig] = {
         max_age=3,
         motion="kalman",
         ego_motion=True,
-        blobs=BlobConfig(edge_completion=True, score="peak"),
+        blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak"),
     ),
 }
 

@@ -7,14 +7,19 @@ import time
 from pathlib import Path
 
 from bevapps.commands.common import bundled_kitti_root
+from bevapps.evaluation import evaluate_sequences, format_table
 from bevapps.io import save_sequence_raster
-from bevapps.kitti import KittiTracking
-from bevapps.sources import RasterConfig, rasterise_sequence
+from bevapps.kitti import KittiTracking, write_results
+from bevapps.sources import rasterise_sequence
+from bevapps.tracking_run import RUN_PRESETS, track_sequence
 from layout.grid import BevGrid
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the pipeline on the bundled KITTI sample and print a summary")
+    p = sub.add_parser("demo", help="run the pipeline on the bundled KITTI sample and print the results",
+                       description="Rasterise the bundled KITTI sample's ground truth and PointRCNN detections "
+                       "into BEV occupancy, track vehicles on both with the default preset, and print the "
+                       "tracking metrics. Everything is written under --out.")
     p.add_argument("--kitti-root", type=Path, default=None, help="KITTI root (default: the bundled sample)")
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     p.set_defaults(handler=run)
@@ -23,17 +28,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     dataset = KittiTracking(args.kitti_root or bundled_kitti_root())
     grid = BevGrid()
+    config = RUN_PRESETS["default"]
     t0 = time.perf_counter()
     print(f"KITTI root: {dataset.root}  grid: {grid.size}×{grid.size} cells, {grid.res_m} m/cell")
-    for seq in dataset.sequences():
-        for source, config in (("labels", RasterConfig()), ("detections", RasterConfig(min_score=0.0))):
-            raster = rasterise_sequence(dataset, seq, source, grid, config, progress=True)
-            path = save_sequence_raster(args.out / source / f"{seq}.npz", raster)
-            occupied = raster.vehicle > 0.5
-            on_grid = grid.contains(raster.objects.centre_xz_m).sum()
-            print(
-                f"  {seq} {source:10s}: {raster.num_frames:4d} frames, {len(raster.objects):5d} boxes "
-                f"({on_grid} centred on the grid), mean occupancy {occupied.mean() * 100:.2f} % of cells → {path}"
-            )
+    for source in ("labels", "detections"):
+        results = {}
+        for seq in dataset.sequences():
+            raster = rasterise_sequence(dataset, seq, source, grid, config.raster, progress=True)
+            save_sequence_raster(args.out / "raster" / source / f"{seq}.npz", raster)
+            run_ = track_sequence(dataset, seq, source, config, grid, progress=True, raster=raster)
+            write_results(args.out / "tracks" / source / f"{seq}.txt", run_.results)
+            results[seq] = run_.results
+            print(f"  {seq} {source:10s}: {raster.num_frames:4d} frames, {len(raster.objects):5d} boxes rasterised, "
+                  f"{len(set(run_.results.track_id.tolist())):3d} tracks "
+                  f"({raster.num_frames / max(run_.track_seconds, 1e-9):.0f} frames/s tracking)")
+        print(f"\ntracking {source} (default preset) → {args.out / 'tracks' / source}")
+        print(format_table(evaluate_sequences(dataset, results)))
+        print()
     print(f"demo finished in {time.perf_counter() - t0:.1f} s")
     return 0

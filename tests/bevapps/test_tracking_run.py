@@ -24,11 +24,11 @@ GOLDEN_SAMPLE = [
     ("labels", "none", "paper", 0.9044, 0.9544, 0.0624),
     ("labels", "none", "default", 0.9947, 0.9973, 0.0585),
     ("labels", "iou50", "paper", 0.4673, 0.3543, 0.5174),
-    ("labels", "iou50", "default", 0.7416, 0.7301, 0.5175),
+    ("labels", "iou50", "default", 0.7717, 0.7846, 0.5248),
     ("labels", "iou30", "paper", 0.1363, 0.2086, 0.8744),
-    ("labels", "iou30", "default", 0.4106, 0.3814, 0.8378),
+    ("labels", "iou30", "default", 0.4212, 0.3902, 0.8381),
     ("detections", "none", "paper", 0.7788, 0.8405, 0.1197),
-    ("detections", "none", "default", 0.9027, 0.9521, 0.1205),
+    ("detections", "none", "default", 0.9027, 0.9521, 0.1195),
 ]
 
 
@@ -76,7 +76,7 @@ def test_targets_on_all_shared_sequences(shared_root):
     assert oracle["MOTA"] == pytest.approx(0.9898, abs=0.002)
     real = _overall(dataset, "detections", "default")
     assert real["MOTA"] >= 0.87 and real["IDF1"] >= 0.92
-    assert real["MOTA"] == pytest.approx(0.8876, abs=0.002) and real["IDF1"] == pytest.approx(0.9297, abs=0.002)
+    assert real["MOTA"] == pytest.approx(0.8855, abs=0.002) and real["IDF1"] == pytest.approx(0.9276, abs=0.002)
     paper = _overall(dataset, "detections", "paper")
     assert real["MOTA"] - paper["MOTA"] >= 0.03 and real["IDF1"] - paper["IDF1"] >= 0.03
 
