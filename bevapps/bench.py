@@ -15,6 +15,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, replace
 
+import cv2
 import numpy as np
 
 from bevapps.kitti import KittiTracking
@@ -42,17 +43,24 @@ class BenchRow:
 
 @contextlib.contextmanager
 def pin_to_one_core():
-    """Pin this process to one CPU core (Linux) for the ``with`` block; yields a note."""
+    """Pin this process to one CPU core (Linux) and OpenCV to one thread for the ``with``
+    block; yields a note saying what was done."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
     if not hasattr(os, "sched_setaffinity"):
-        yield "not pinned (no sched_setaffinity)"
+        try:
+            yield "OpenCV on 1 thread; not pinned (no sched_setaffinity)"
+        finally:
+            cv2.setNumThreads(threads)
         return
     before = os.sched_getaffinity(0)
     core = max(before)
     os.sched_setaffinity(0, {core})
     try:
-        yield f"pinned to core {core}"
+        yield f"pinned to core {core}, OpenCV on 1 thread"
     finally:
         os.sched_setaffinity(0, before)
+        cv2.setNumThreads(threads)
 
 
 def _timed(fn) -> tuple[float, float]:

@@ -136,16 +136,16 @@ def _footprints(rows, cols, starts, grid: BevGrid) -> tuple[np.ndarray, np.ndarr
     """Length, width (m) and yaw (KITTI rotation_y, in [−π/2, π/2)) of each blob's rectangle."""
     pts = np.stack([cols, rows], axis=1).astype(np.float32)  # OpenCV points are (x=col, y=row)
     bounds = starts.tolist() + [len(pts)]
-    # ((cx, cy), (w, h), angle°): the side of length w runs along (cos angle, sin angle)
-    rects = np.array([(r[1][0], r[1][1], r[2]) for r in map(cv2.minAreaRect, (pts[a:b] for a, b in
-                                                                             zip(bounds[:-1], bounds[1:])))])
-    w, h, angle = rects[:, 0], rects[:, 1], np.radians(rects[:, 2])
-    size = np.stack([np.maximum(w, h), np.minimum(w, h)], axis=1) + 1.0  # cell centres → cell edges
-    # the long side's direction (d col, d row); x grows with columns, z shrinks with rows,
-    # so rotation_y = atan2(−dz, dx) = atan2(d row, d col) = that angle
-    yaw = np.where(w >= h, angle, angle + np.pi / 2)
-    yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
-    return size * grid.res_m, yaw
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        # ((cx, cy), (w, h), angle°): the side of length w runs along (cos angle, sin angle)
+        _, (w, h), angle = cv2.minAreaRect(pts[a:b])
+        # the long side's direction (d col, d row); x grows with columns, z shrinks with rows,
+        # so rotation_y = atan2(−dz, dx) = atan2(d row, d col) = that side's angle
+        out.append((w, h, angle) if w >= h else (h, w, angle + 90.0))
+    lwa = np.array(out, np.float64)
+    yaw = (np.radians(lwa[:, 2]) + np.pi / 2) % np.pi - np.pi / 2
+    return (lwa[:, :2] + 1.0) * grid.res_m, yaw  # + 1: cell centres → cell edges
 
 
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
