@@ -17,6 +17,7 @@ from enum import Enum
 import numpy as np
 from filterpy.kalman import predict as kalman_predict
 from filterpy.kalman import update as kalman_update
+from scipy.optimize import linear_sum_assignment
 
 from layout.errors import BevappsError
 from layout.grid import BevGrid
@@ -59,6 +60,7 @@ class TrackerConfig:
     process_noise: float = 4.0
     measurement_noise_m: float = 0.15
     camera_height_m: float = 1.65
+    distance_gate_m: float = 0.0
     blobs: BlobConfig = field(default_factory=BlobConfig)
 
     def __post_init__(self) -> None:
@@ -70,6 +72,8 @@ class TrackerConfig:
             raise BevappsError(f"sigma_iou must be in [0, 1], got {self.sigma_iou}")
         if self.min_hits < 1 or self.max_age < 0:
             raise BevappsError(f"need min_hits >= 1 and max_age >= 0, got {self.min_hits}, {self.max_age}")
+        if self.distance_gate_m < 0:
+            raise BevappsError(f"distance_gate_m must be >= 0, got {self.distance_gate_m}")
         if self.frame_rate_hz <= 0 or self.process_noise <= 0 or self.measurement_noise_m <= 0:
             raise BevappsError("frame_rate_hz, process_noise and measurement_noise_m must be positive")
 
@@ -87,6 +91,7 @@ PRESETS: dict[str, TrackerConfig] = {
         max_age=3,
         motion="kalman",
         ego_motion=True,
+        distance_gate_m=2.5,
         blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak"),
     ),
 }
@@ -181,6 +186,8 @@ class BlobTracker:
         ends = np.append(starts[1:], len(cells))
         iou = self._iou([p[0] for p in predicted], dets, ends - starts)
         t_idx, d_idx = self._associate(iou, cfg.sigma_iou)
+        if cfg.distance_gate_m > 0 and len(t_idx) < min(len(self.tracks), len(dets)):
+            t_idx, d_idx = self._second_stage(t_idx, d_idx, predicted, dets)
 
         owner: list[Track | None] = [None] * len(dets)
         for t, d in zip(t_idx.tolist(), d_idx.tolist()):
@@ -214,6 +221,16 @@ class BlobTracker:
         return sorted(self.finished + live, key=lambda t: t.track_id)
 
     # -- internals --------------------------------------------------------------------
+
+    def _second_stage(self, t_idx, d_idx, predicted, dets: Detections):
+        free_t = np.setdiff1d(np.arange(len(self.tracks)), t_idx)
+        free_d = np.setdiff1d(np.arange(len(dets)), d_idx)
+        centres = np.stack([self.tracks[i].centre_xz_m if predicted[i][1] is None else predicted[i][1][:2]
+                            for i in free_t.tolist()])
+        dist = np.linalg.norm(centres[:, None, :] - dets.centre_xz_m[free_d][None, :, :], axis=-1)
+        rows, cols = linear_sum_assignment(np.where(dist <= self.config.distance_gate_m, dist, 1e9))
+        ok = dist[rows, cols] <= self.config.distance_gate_m
+        return np.concatenate([t_idx, free_t[rows[ok]]]), np.concatenate([d_idx, free_d[cols[ok]]])
 
     def _iou(self, predicted: list[np.ndarray], dets: Detections, det_area: np.ndarray) -> np.ndarray:
         if not self.tracks or len(dets) == 0:

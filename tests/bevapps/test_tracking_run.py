@@ -24,9 +24,9 @@ GOLDEN_SAMPLE = [
     ("labels", "none", "paper", 0.9044, 0.9544, 0.0624),
     ("labels", "none", "default", 0.9947, 0.9973, 0.0585),
     ("labels", "iou50", "paper", 0.4673, 0.3543, 0.5174),
-    ("labels", "iou50", "default", 0.7717, 0.7846, 0.5248),
+    ("labels", "iou50", "default", 0.8212, 0.8995, 0.5268),
     ("labels", "iou30", "paper", 0.1363, 0.2086, 0.8744),
-    ("labels", "iou30", "default", 0.4212, 0.3902, 0.8381),
+    ("labels", "iou30", "default", 0.5381, 0.5210, 0.8729),
     ("detections", "none", "paper", 0.7788, 0.8405, 0.1197),
     ("detections", "none", "default", 0.9027, 0.9521, 0.1195),
 ]
@@ -73,10 +73,10 @@ def test_targets_on_all_shared_sequences(shared_root):
     dataset = KittiTracking(shared_root)
     oracle = _overall(dataset, "labels", "default")
     assert oracle["MOTA"] >= 0.96 and oracle["IDF1"] >= 0.95 and oracle["mean_l2_m"] <= 0.08
-    assert oracle["MOTA"] == pytest.approx(0.9898, abs=0.002)
+    assert oracle["MOTA"] == pytest.approx(0.9903, abs=0.002)
     real = _overall(dataset, "detections", "default")
     assert real["MOTA"] >= 0.87 and real["IDF1"] >= 0.92
-    assert real["MOTA"] == pytest.approx(0.8855, abs=0.002) and real["IDF1"] == pytest.approx(0.9276, abs=0.002)
+    assert real["MOTA"] == pytest.approx(0.8847, abs=0.002) and real["IDF1"] == pytest.approx(0.9270, abs=0.002)
     paper = _overall(dataset, "detections", "paper")
     assert real["MOTA"] - paper["MOTA"] >= 0.03 and real["IDF1"] - paper["IDF1"] >= 0.03
 

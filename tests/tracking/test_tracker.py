@@ -154,3 +154,14 @@ def test_property_random_frames_never_crash_ids_unique_tracks_bounded(name):
         assert (out.track_id > 0).all()
         assert len(tracker.tracks) <= max_blobs * (config.max_age + 1) + len(dets)
     assert len(tracker.tracks) <= 16 * (config.max_age + 1) * 50
+
+
+def test_second_stage_distance_matching_bridges_non_overlapping_jumps():
+    # a 1.8 m x 1.8 m blob that jumps 2 m sideways every frame: its masks never overlap
+    boxes = [[(-6.0 + 2.0 * t, 20.0, 1.8, 1.8, 0.0)] for t in range(6)]
+    for gate, expected in ((0.0, [1, 2, 3, 4, 5, 6]), (2.5, [1, 1, 1, 1, 1, 1])):
+        tracker = BlobTracker(TrackerConfig(distance_gate_m=gate))
+        ids = [int(tracker.update(frame_of(b, t)).track_id[0]) for t, b in enumerate(boxes)]
+        assert ids == expected
+    with pytest.raises(BevappsError, match="distance_gate_m"):
+        TrackerConfig(distance_gate_m=-1.0)
