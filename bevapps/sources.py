@@ -118,7 +118,7 @@ def rasterise_sequence(
     labels = np.zeros((num_frames, *grid.shape), np.int32)
     frames = range(num_frames)
     if progress:
-        frames = tqdm(frames, desc=f"rasterise {seq} ({source})", unit="frame", leave=False)
+        frames = tqdm(frames, desc=f"rasterise {seq} ({source})", unit="frame", leave=False, disable=None)
     for t in frames:
         lo, hi = bounds[t], bounds[t + 1]
         if lo == hi:

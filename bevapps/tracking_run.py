@@ -132,7 +132,7 @@ def track_raster(
     tracker = BlobTracker(config.tracker, grid)
     frames = range(len(raster_vehicle))
     if progress:
-        frames = tqdm(frames, desc=progress, unit="frame", leave=False)
+        frames = tqdm(frames, desc=progress, unit="frame", leave=False, disable=None)
     elapsed, skipped = 0.0, []
     blob_cfg = config.tracker.blobs
     for t in frames:
