@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bevapps.fsutil import publish
 from bevapps.sources import SequenceRaster
 from layout.errors import InputFormatError
 from layout.grid import BevGrid
@@ -25,7 +26,7 @@ def save_npz_atomic(path: str | os.PathLike, compress: bool = True, **arrays: np
     try:
         with os.fdopen(fd, "wb") as f:
             (np.savez_compressed if compress else np.savez)(f, **arrays)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bevapps.fsutil import publish
 from layout.errors import BevappsError, InputFormatError
 
 __all__ = [
@@ -65,7 +66,7 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     try:
         with os.fdopen(fd, "w", encoding="ascii", newline="\n") as f:
             f.write(text)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

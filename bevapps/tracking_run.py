@@ -15,6 +15,7 @@ from tqdm import tqdm
 from bevapps.config import dataclass_from_dict, load_toml
 from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
+from bevapps.viz import NullRecorder
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
@@ -126,10 +127,21 @@ def track_raster(
     config: TrackRunConfig,
     poses: np.ndarray | None = None,
     progress: str | None = None,
+    recorder: NullRecorder | None = None,
+    frame_offset: int = 0,
+    road: np.ndarray | None = None,
 ) -> tuple[BlobTracker, float, list[int]]:
     """Run the tracker over (T, N, N) occupancy. One odd frame never stops the sequence:
-    a frame that fails validation is skipped with a warning (the tracks coast over it)."""
+    a frame that fails validation is skipped with a warning (the tracks coast over it).
+
+    recorder: a :class:`bevapps.viz.Recorder` to log each frame's layout, blobs and tracks
+    (with trails in the current camera frame) to, at timeline frame ``frame_offset + t``;
+    logging is outside the timed section. road: optional (T, N, N) road occupancy to log.
+    """
+    recorder = recorder or NullRecorder()
     tracker = BlobTracker(config.tracker, grid)
+    rate_hz = config.tracker.frame_rate_hz
+    empty_road = np.zeros(grid.shape, np.float32)
     frames = range(len(raster_vehicle))
     if progress:
         frames = tqdm(frames, desc=progress, unit="frame", leave=False, disable=None)
@@ -143,9 +155,37 @@ def track_raster(
             warnings.warn(f"frame {t}: skipped ({exc})", stacklevel=2)
             skipped.append(t)
             dets = Detections.empty(grid, t)
-        tracker.update(dets, ego_motion(poses, t) if config.tracker.ego_motion else None)
+        tracked = tracker.update(dets, ego_motion(poses, t) if config.tracker.ego_motion else None)
         elapsed += time.perf_counter() - t0
+        if recorder.enabled:
+            f, ts = frame_offset + t, (frame_offset + t) / rate_hz
+            vehicle = raster_vehicle[t] if t not in skipped else np.zeros(grid.shape, np.float32)
+            recorder.log_layout(f, ts, road[t] if road is not None else empty_road, vehicle, grid)
+            recorder.log_detections(f, ts, dets)
+            recorder.log_tracks(f, ts, tracked, _trails(tracker, tracked.track_id, poses, t))
+            recorder.log_scalar("tracking/live_tracks", f, ts, len(tracked))
+            recorder.log_scalar("tracking/blobs", f, ts, len(dets))
     return tracker, elapsed, skipped
+
+
+def _trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: int,
+            length: int = 20) -> dict[int, np.ndarray]:
+    """The last ``length`` observed centres of each reported track, in frame t's camera
+    frame (observations are stored in their own frame's; the poses move them)."""
+    wanted = set(ids.tolist())
+    trails = {}
+    for track in tracker.tracks:
+        if track.track_id not in wanted:
+            continue
+        frames = np.asarray(track.frames[-length:], np.int64)
+        xz = np.asarray(track.centres_xz_m[-length:], np.float64)
+        if poses is not None and len(poses) > t and frames.max() < len(poses):
+            h = tracker.config.camera_height_m
+            p = np.stack([xz[:, 0], np.full(len(xz), h), xz[:, 1], np.ones(len(xz))], axis=1)
+            cur_T_k = np.linalg.inv(poses[t])[None] @ poses[frames]  # (n, 4, 4)
+            xz = np.einsum("nij,nj->ni", cur_T_k, p)[:, [0, 2]]
+        trails[track.track_id] = xz
+    return trails
 
 
 def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:
@@ -185,6 +225,8 @@ def track_sequence(
     raster: SequenceRaster | None = None,
     noise: NoiseConfig | None = None,
     noise_seed: int = 0,
+    recorder: NullRecorder | None = None,
+    frame_offset: int = 0,
 ) -> TrackRunResult:
     """Rasterise ``source`` of sequence ``seq`` and track it; returns KITTI results.
 
@@ -201,7 +243,11 @@ def track_sequence(
         rng = np.random.default_rng([noise_seed, int(seq)])
         vehicle = degrade_occupancy(vehicle, raster.label_image, grid, noise, rng)
     poses = dataset.poses(seq) if config.tracker.ego_motion else None
+    if recorder is not None and recorder.enabled:
+        recorder.log_text(f"sequence {seq} ({source}): frames {frame_offset}…{frame_offset + raster.num_frames - 1}",
+                          frame=frame_offset, time_s=frame_offset / config.tracker.frame_rate_hz)
     tracker, elapsed, skipped = track_raster(
-        vehicle, grid, config, poses, progress=f"track {seq} ({source})" if progress else None
+        vehicle, grid, config, poses, progress=f"track {seq} ({source})" if progress else None,
+        recorder=recorder, frame_offset=frame_offset,
     )
     return TrackRunResult(tracks_to_kitti(tracker, config), raster.num_frames, elapsed, skipped)

@@ -24,6 +24,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
     t.set_defaults(handler=run_tracking)
 
+    lg = targets.add_parser("logging", help="frames/s of Rerun logging of a typical frame to an .rrd",
+                            description="Log a typical frame (layout, 5 detections and tracks with trails, "
+                            "a 30-step forecast, scalars) to a temporary .rrd; wall-clock and CPU-time rates "
+                            "and bytes per frame.")
+    lg.add_argument("--frames", type=int, default=300, help="frames to log (default 300)")
+    lg.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    lg.set_defaults(handler=run_logging)
+
     try:  # the layout network's benchmark, when that module is installed
         from bevapps.commands.layout_cmds import register_bench_target
     except ImportError:
@@ -41,4 +49,16 @@ def run_tracking(args: argparse.Namespace) -> int:
     print(format_rows(rows))
     if args.json is not None:
         atomic_write_text(args.json, json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
+    return 0
+
+
+def run_logging(args: argparse.Namespace) -> int:
+    from bevapps.viz import bench_logging
+
+    figures = bench_logging(frames=args.frames)
+    print(f"logging: {int(figures['frames'])} frames, {figures['frames_per_s']:.0f} frames/s "
+          f"({figures['ms_per_frame']:.2f} ms/frame), {figures['frames_per_cpu_s']:.0f} frames/CPU-s, "
+          f"{figures['bytes_per_frame'] / 1024:.1f} KB/frame in the .rrd")
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps(figures, indent=2) + "\n")
     return 0

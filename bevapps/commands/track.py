@@ -9,6 +9,7 @@ from pathlib import Path
 from bevapps.commands.common import add_kitti_args, open_dataset
 from bevapps.kitti import write_results
 from bevapps.tracking_run import RUN_PRESETS, load_track_config, track_sequence
+from bevapps.viz import Recorder, add_viz_args
 from layout.noise import NOISE_LEVELS, noise_level
 
 
@@ -32,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the noise model (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder for NNNN.txt")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_viz_args(p)
     p.set_defaults(handler=run)
 
 
@@ -39,19 +41,29 @@ def run(args: argparse.Namespace) -> int:
     config = load_track_config(args.config, args.preset)
     dataset, seqs = open_dataset(args)
     total_frames, track_s, t0 = 0, 0.0, time.perf_counter()
-    for seq in seqs:
-        noise = None if args.noise == "none" else noise_level(args.noise)
-        result = track_sequence(dataset, seq, args.source, config, progress=not args.quiet,
-                                noise=noise, noise_seed=args.noise_seed)
-        path = write_results(args.out / f"{seq}.txt", result.results)
-        ids = len(set(result.results.track_id.tolist()))
-        skipped = f", {len(result.skipped_frames)} frame(s) skipped" if result.skipped_frames else ""
-        print(f"{seq}: {result.num_frames} frames, {ids} tracks, {len(result.results)} boxes "
-              f"({result.num_frames / max(result.track_seconds, 1e-9):.0f} frames/s tracking{skipped}) → {path}")
-        total_frames += result.num_frames
-        track_s += result.track_seconds
+    with Recorder.from_args(args, "bevapps_track") as recorder:
+        for seq in seqs:
+            # sequences follow each other on the replay's timelines
+            result = _track_one(args, dataset, seq, config, recorder, total_frames)
+            total_frames += result.num_frames
+            track_s += result.track_seconds
     elapsed = time.perf_counter() - t0
     print(f"tracked {total_frames} frames of {len(seqs)} sequence(s): blobs + association "
           f"{total_frames / max(track_s, 1e-9):.0f} frames/s, whole run {total_frames / max(elapsed, 1e-9):.0f} "
           f"frames/s (rasterisation and writing included) → {args.out}")
+    if args.rrd:
+        print(f"replay → {args.rrd} (bevapps replay {args.rrd})")
     return 0
+
+
+def _track_one(args, dataset, seq, config, recorder, frame_offset):
+    """Track and write one sequence; print its line."""
+    noise = None if args.noise == "none" else noise_level(args.noise)
+    result = track_sequence(dataset, seq, args.source, config, progress=not args.quiet, noise=noise,
+                            noise_seed=args.noise_seed, recorder=recorder, frame_offset=frame_offset)
+    path = write_results(args.out / f"{seq}.txt", result.results)
+    ids = len(set(result.results.track_id.tolist()))
+    skipped = f", {len(result.skipped_frames)} frame(s) skipped" if result.skipped_frames else ""
+    print(f"{seq}: {result.num_frames} frames, {ids} tracks, {len(result.results)} boxes "
+          f"({result.num_frames / max(result.track_seconds, 1e-9):.0f} frames/s tracking{skipped}) → {path}")
+    return result

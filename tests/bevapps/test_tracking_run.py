@@ -129,3 +129,26 @@ def test_bench_tracking_runs(sample_root, capsys, tmp_path):
     rows = json.loads((tmp_path / "b.json").read_text())
     assert [r["frames"] for r in rows] == [154] * 4
     assert all(r["frames_per_s"] > 0 for r in rows)
+
+
+def test_track_rrd_replay_matches_the_results(tmp_path, sample_root, capsys):
+    """The replay's track centres are the tracker's: every box logged at a frame is a line
+    of the results file at that frame (the file also holds back-filled tentative frames)."""
+    from bevapps.viz import read_component
+
+    out, rrd = tmp_path / "t", tmp_path / "t.rrd"
+    assert main(["track", "--kitti-root", str(sample_root), "--seq", "0", "--out", str(out), "--quiet",
+                 "--rrd", str(rrd)]) == 0
+    results = read_labels(out / "0000.txt")
+    logged = read_component(rrd, "world/tracks", "Points2D:positions")
+    assert len(logged) == 154
+    grid = BevGrid()
+    checked = 0
+    for frame, points in logged.items():
+        if points is None or len(points) == 0:
+            continue
+        expected = grid.metres_to_continuous(results[results.frame == frame].centre_xz_m)[:, ::-1]  # (col, row)
+        d = np.abs(np.asarray(points)[:, None, :] - expected[None, :, :]).max(axis=2).min(axis=1)
+        assert (d < 1e-3).all()
+        checked += len(points)
+    assert checked > 300
