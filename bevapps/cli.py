@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "bevapps.commands.track",
     "bevapps.commands.eval_track",
     "bevapps.commands.bench",
+    "bevapps.commands.layout_cmds",
     "bevapps.commands.replay",
 ]
 

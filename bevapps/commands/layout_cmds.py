@@ -1,0 +1,272 @@
+"""``bevapps layout``, ``bevapps train-layout``, ``bevapps eval-layout``, and the ``bench layout`` target.
+
+Handlers turn the parsed namespace into plain arguments for :mod:`layout`; torch is only
+imported when a handler runs, so ``bevapps --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from layout.errors import BevappsError, InputFormatError
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm")
+DEFAULT_CONFIG = Path("configs/layout.toml")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "layout", help="predict road / vehicle BEV layouts from images with MonoLayout",
+        description="Run MonoLayout on image files; write one .npz layout (arrays road, vehicle, "
+                    "float32 probabilities, plus frame, time_s, grid_size, range_m) and one PNG preview each.")
+    p.add_argument("--images", required=True, type=Path, help="an image file or a folder of images")
+    p.add_argument("--weights", required=True, type=Path,
+                   help="official MonoLayout weights folder, or a bevapps checkpoint file (.pt)")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (needed for a decoder.pth folder)")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 …")
+    p.add_argument("--half", action="store_true", help="float16 inference (CUDA only)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the network")
+    p.add_argument("--frame-rate-hz", type=float, default=10.0, help="time_s = frame / rate (KITTI: 10)")
+    p.set_defaults(handler=run_layout)
+
+    t = subparsers.add_parser(
+        "train-layout", help="train MonoLayout on (image, road, vehicle) pairs",
+        description="Train MonoLayout as configured in a TOML file (see configs/layout.toml); "
+                    "flags override it. Under torchrun it trains with DistributedDataParallel.")
+    t.add_argument("--config", type=Path, default=None, help=f"TOML config (default {DEFAULT_CONFIG} if present)")
+    t.add_argument("--data", default=None, help="dataset root ([data] root)")
+    t.add_argument("--out", default=None, help="checkpoint folder ([train] out_dir)")
+    t.add_argument("--kinds", default=None, help="road, vehicle or road+vehicle ([model] kinds)")
+    t.add_argument("--input-size", type=int, default=None, help="square input side, px (multiple of 128)")
+    t.add_argument("--epochs", type=int, default=None)
+    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--lr", type=float, default=None)
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--device", default=None, help="auto, cpu, cuda …")
+    t.add_argument("--num-workers", type=int, default=None)
+    t.add_argument("--pretrained-trunk", default=None, help="torchvision resnet18 state dict (.pth) for the trunk")
+    t.add_argument("--init-weights", default=None, help="official folder or bevapps checkpoint to start from")
+    t.add_argument("--resume", type=Path, default=None, help="continue from a last.pt checkpoint")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.set_defaults(handler=run_train_layout)
+
+    e = subparsers.add_parser(
+        "eval-layout", help="IoU / precision of layouts against ground truth",
+        description="Score MonoLayout (or saved .npz predictions) on a dataset in the train-layout format. "
+                    "Prints clean scores and those under the official evaluation's empty-frame rules.")
+    e.add_argument("--data", required=True, help="dataset root")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--weights", type=Path, help="official weights folder or bevapps checkpoint")
+    src.add_argument("--predictions", type=Path, help="folder of ID.npz layouts (as `bevapps layout` writes)")
+    e.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (default: the model's kinds)")
+    e.add_argument("--split", default="val", choices=["train", "val", "all"])
+    e.add_argument("--config", type=Path, default=None, help="TOML config whose [data] names the sub-folders")
+    e.add_argument("--batch-size", type=int, default=8)
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--json", type=Path, default=None, help="also write the scores as JSON")
+    e.set_defaults(handler=run_eval_layout)
+
+
+def register_bench_target(targets: argparse._SubParsersAction) -> None:
+    """Add ``layout`` to the sub-commands of ``bevapps bench`` (called by :mod:`bevapps.commands.bench`)."""
+    p = targets.add_parser(
+        "layout", help="images/s of MonoLayout and of its bare ResNet-18 trunk",
+        description="Time MonoLayout (random weights; speed does not depend on them) and its ResNet-18 trunk "
+                    "at each size: CPU fp32, and on CUDA (when available) fp32, fp16, bf16 and fp16 compiled. "
+                    "The paper reports 32 fps at 512² on a GTX 1080 Ti.")
+    add_bench_layout_arguments(p)
+    p.set_defaults(handler=run_bench_layout)
+
+
+# -- bevapps layout -------------------------------------------------------------------------------
+
+
+def _image_paths(source: Path) -> list[Path]:
+    if source.is_file():
+        return [source]
+    if source.is_dir():
+        paths = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+        if not paths:
+            raise InputFormatError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) in the folder", source)
+        return paths
+    raise InputFormatError("no such image file or folder", source)
+
+
+def preview_rgb(road: np.ndarray, vehicle: np.ndarray) -> np.ndarray:
+    """(N, N) probabilities → (N, N, 3) uint8: road grey by probability, occupied vehicle cells red."""
+    rgb = np.repeat((np.clip(road, 0, 1) * 140)[..., None], 3, axis=2)
+    rgb[vehicle > 0.5] = (230, 40, 30)
+    return rgb.astype(np.uint8)
+
+
+def run_layout(args: argparse.Namespace) -> int:
+    import torch
+    from PIL import Image
+
+    from bevapps.io import save_npz_atomic
+    from layout.monolayout import MonoLayout
+
+    if args.batch_size < 1:
+        raise BevappsError(f"--batch-size must be >= 1, got {args.batch_size}")
+    paths = _image_paths(args.images)
+    model = MonoLayout.from_weights(args.weights, args.kind, device=args.device)
+    model.optimise_for_inference(dtype=torch.float16 if args.half else None, compile=args.compile)
+    args.out.mkdir(parents=True, exist_ok=True)
+    n = 0
+    for start in range(0, len(paths), args.batch_size):
+        chunk = paths[start:start + args.batch_size]
+        layouts = model.predict(chunk, batch_size=args.batch_size, frames=range(start, start + len(chunk)),
+                                frame_rate_hz=args.frame_rate_hz)
+        for path, lay in zip(chunk, layouts):
+            save_npz_atomic(args.out / f"{path.stem}.npz", road=lay.road, vehicle=lay.vehicle,
+                                frame=np.int64(lay.frame), time_s=np.float64(lay.time_s),
+                                grid_size=np.int64(lay.grid.size), range_m=np.float64(lay.grid.range_m),
+                                kinds=np.array(model.kinds))
+            Image.fromarray(preview_rgb(lay.road, lay.vehicle)).save(args.out / f"{path.stem}.png")
+            n += 1
+    print(f"wrote {n} layout(s) ({'+'.join(model.kinds)}, {model.grid.size}² cells) to {args.out}")
+    return 0
+
+
+# -- bevapps train-layout ------------------------------------------------------------------------------
+
+
+def run_train_layout(args: argparse.Namespace) -> int:
+    from layout.train import load_train_config, train_layout
+
+    config_path = args.config if args.config is not None else (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+    model: dict[str, Any] = {"kinds": args.kinds}
+    if args.input_size is not None:
+        model.update(input_height_px=args.input_size, input_width_px=args.input_size)
+    overrides = {
+        "model": model,
+        "data": {"root": args.data},
+        "train": {"out_dir": args.out, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
+                  "seed": args.seed, "device": args.device, "num_workers": args.num_workers,
+                  "pretrained_trunk": args.pretrained_trunk, "init_weights": args.init_weights,
+                  "progress": False if args.no_progress else None},
+    }
+    config = load_train_config(config_path, overrides)
+    history = train_layout(config, resume=args.resume)
+    if history and os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
+        last = history[-1]
+        summary = ", ".join(f"{k} mIoU {_num(v['iou'])}" for k, v in last.val.items())
+        print(f"done: epoch {last.epoch}, loss {last.loss:.4f}, {summary}; checkpoints in {config.train.out_dir}")
+    return 0
+
+
+# -- bevapps eval-layout ---------------------------------------------------------------------------------
+
+
+def _num(v: float | None) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+
+
+def run_eval_layout(args: argparse.Namespace) -> int:
+    from layout.metrics import LayoutScorer
+    from layout.monolayout import MonoLayout, parse_kinds
+    from layout.train import DataSection, LayoutDataset, dataset_split_ids, evaluate_on_dataset, load_train_config
+
+    data = load_train_config(args.config).data if args.config is not None else DataSection()
+    data = dataclasses.replace(data, root=args.data)
+    ids = dataset_split_ids(data, args.split)
+    if args.weights is not None:
+        model = MonoLayout.from_weights(args.weights, args.kind, device=args.device)
+        kinds = parse_kinds(args.kind) or model.kinds
+        dataset = LayoutDataset(data, ids, dataclasses.replace(model.config, kinds=kinds), with_visibility=True)
+        scores = evaluate_on_dataset(model, dataset, kinds=kinds, batch_size=args.batch_size, progress=True)
+    else:
+        kinds = parse_kinds(args.kind) or ("road", "vehicle")
+        scores = _score_predictions(args.predictions, data, ids, kinds, LayoutScorer)
+    rows = {}
+    print(f"{'kind':<8} {'frames':>6} {'mIoU':>7} {'IoU pooled':>10} {'precision':>9} "
+          f"{'mIoU (official)':>15} {'prec (official)':>15} {'occluded IoU':>12}")
+    for k, v in scores.items():
+        c, o = v["clean"], v["official"]
+        print(f"{k:<8} {c.frames:>6} {_num(c.iou):>7} {_num(c.iou_pooled):>10} {_num(c.precision):>9} "
+              f"{_num(o.iou):>15} {_num(o.precision):>15} {_num(c.iou_occluded):>12}")
+        rows[k] = {"clean": c.to_dict(), "official": o.to_dict()}
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"split": args.split, "frames": len(ids), "scores": rows}, indent=2) + "\n")
+    return 0
+
+
+def _score_predictions(folder: Path, data: Any, ids: list[str], kinds: tuple[str, ...], scorer_cls: Any) -> dict:
+    from layout.train import LAYOUT_EXTENSIONS, _find_file, read_layout_file
+
+    if not folder.is_dir():
+        raise InputFormatError("predictions folder not found", folder)
+    root = Path(data.root)
+    scorers = {k: {"clean": scorer_cls(), "official": scorer_cls(empty_frames_score_one=True)} for k in kinds}
+    for id_ in ids:
+        pred_path = folder / f"{id_}.npz"
+        if not pred_path.is_file():
+            raise InputFormatError(f"no prediction for ID {id_!r}", pred_path)
+        _check_predicted_kinds(pred_path, kinds)
+        vis_path = _find_file(root / data.visible_dir, id_, LAYOUT_EXTENSIONS)
+        for k in kinds:
+            pred = read_layout_file(pred_path, key=k)
+            true_path = _find_file(root / getattr(data, f"{k}_dir"), id_, LAYOUT_EXTENSIONS)
+            if true_path is None:
+                raise InputFormatError(f"no {k} ground truth for ID {id_!r}", root / getattr(data, f"{k}_dir"))
+            true = read_layout_file(true_path, pred.shape[0], key=k)
+            vis = read_layout_file(vis_path, pred.shape[0], key="visible") if vis_path is not None else None
+            for s in scorers[k].values():
+                s.update(pred, true, vis)
+    return {k: {n: s.result() for n, s in v.items()} for k, v in scorers.items()}
+
+
+def _check_predicted_kinds(path: Path, kinds: tuple[str, ...]) -> None:
+    """`bevapps layout` writes all-zero grids for kinds its model does not predict, and says which it
+    predicted in a ``kinds`` entry: refuse to score those zeros."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            predicted = [str(k) for k in z["kinds"]] if "kinds" in z.files else None
+    except (OSError, ValueError) as exc:
+        raise InputFormatError(f"cannot read predictions: {exc}", path) from None
+    if predicted is not None:
+        absent = [k for k in kinds if k not in predicted]
+        if absent:
+            raise InputFormatError(f"predictions hold {'+'.join(predicted)} only, not {'+'.join(absent)} "
+                                   "(pass --kind)", path)
+
+
+# -- bevapps bench layout (called by the lead's bench command) -----------------------------------------------
+
+
+def add_bench_layout_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``bevapps bench layout`` options to ``parser``."""
+    parser.add_argument("--sizes", type=int, nargs="+", default=[512], help="square input sides, px (512 1024)")
+    parser.add_argument("--batch-size", type=int, nargs="+", default=[1], help="batch size(s), e.g. 1 8")
+    parser.add_argument("--kind", default="vehicle", help="road, vehicle or road+vehicle")
+    parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
+    parser.add_argument("--no-gpu", action="store_true", help="CPU only even when CUDA is available")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile GPU run")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+
+
+def run_bench_layout(args: argparse.Namespace) -> int:
+    """Handler for ``bevapps bench layout`` (options from :func:`add_bench_layout_arguments`)."""
+    from layout.bench import bench_layout, format_bench
+
+    results = bench_layout(args.sizes, batch_size=args.batch_size, kinds=args.kind, warmup=args.warmup,
+                           iterations=args.iterations, gpu=False if args.no_gpu else None,
+                           gpu_compile=not args.no_compile, threads=args.threads)
+    print(format_bench(results))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps([r.to_dict() for r in results], indent=2) + "\n")
+    return 0
