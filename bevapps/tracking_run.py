@@ -215,6 +215,41 @@ def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObject
     return KittiObjects.concatenate(parts)
 
 
+TRACK_SOURCES = ("labels", "detections", "monolayout")
+
+
+def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int = 8,
+                        progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Run a :class:`layout.MonoLayout` over ``image_02`` of ``seq``: (T, N, N) road and
+    vehicle occupancy on the model's grid (a kind the model lacks is all zeros). A frame
+    whose image cannot be read is empty, with a warning, so one bad file never stops a run."""
+    paths = dataset.image_paths(seq)
+    if not paths:
+        raise InputFormatError(f"sequence {seq}: no image_02 frames for --source monolayout", dataset.image_dir(seq))
+    grid = model.grid
+    road = np.zeros((len(paths), *grid.shape), np.float32)
+    vehicle = np.zeros_like(road)
+    starts = range(0, len(paths), batch_size)
+    if progress:
+        starts = tqdm(starts, desc=f"layout {seq}", unit="batch", leave=False, disable=None)
+    for a in starts:
+        chunk = list(range(a, min(a + batch_size, len(paths))))
+        try:
+            layouts = model.predict([paths[i] for i in chunk], batch_size=batch_size, frames=chunk)
+        except BevappsError:  # find the bad file(s), keep the rest
+            layouts = []
+            for i in chunk:
+                try:
+                    layouts.append(model.predict(paths[i], frames=None))
+                except BevappsError as exc:
+                    warnings.warn(f"{paths[i]}: skipped ({exc})", stacklevel=2)
+                    layouts.append(None)
+        for i, lay in zip(chunk, layouts):
+            if lay is not None:
+                road[i], vehicle[i] = lay.road, lay.vehicle
+    return road, vehicle
+
+
 def track_sequence(
     dataset: KittiTracking,
     seq: str,
@@ -227,27 +262,42 @@ def track_sequence(
     noise_seed: int = 0,
     recorder: NullRecorder | None = None,
     frame_offset: int = 0,
+    model=None,
 ) -> TrackRunResult:
     """Rasterise ``source`` of sequence ``seq`` and track it; returns KITTI results.
 
     noise: degrade the occupancy first with the layout-noise model (:mod:`layout.noise`),
     drawn from ``numpy.random.default_rng([noise_seed, int(seq)])``.
+    ``source="monolayout"`` runs ``model`` (a :class:`layout.MonoLayout`) on the sequence's
+    images instead of rasterising boxes; the grid is then the model's.
     """
     config = config or TrackRunConfig()
-    grid = grid or BevGrid()
     seq = normalise_sequence(seq)
-    if raster is None:
-        raster = rasterise_sequence(dataset, seq, source, grid, config.raster)
-    vehicle = raster.vehicle
-    if noise is not None:
-        rng = np.random.default_rng([noise_seed, int(seq)])
-        vehicle = degrade_occupancy(vehicle, raster.label_image, grid, noise, rng)
+    road = None
+    if source == "monolayout":
+        if model is None:
+            raise BevappsError("--source monolayout needs a model (--weights FOLDER|CHECKPOINT)")
+        if noise is not None:
+            raise BevappsError("the layout-noise model degrades rasterised boxes; it does not apply to monolayout")
+        grid = model.grid
+        road, vehicle = layouts_from_images(dataset, seq, model, progress=progress)
+        num_frames = len(vehicle)
+    else:
+        if source not in TRACK_SOURCES:
+            raise BevappsError(f"unknown source {source!r}; valid sources: {', '.join(TRACK_SOURCES)}")
+        grid = grid or BevGrid()
+        if raster is None:
+            raster = rasterise_sequence(dataset, seq, source, grid, config.raster)
+        vehicle, num_frames = raster.vehicle, raster.num_frames
+        if noise is not None:
+            rng = np.random.default_rng([noise_seed, int(seq)])
+            vehicle = degrade_occupancy(vehicle, raster.label_image, grid, noise, rng)
     poses = dataset.poses(seq) if config.tracker.ego_motion else None
     if recorder is not None and recorder.enabled:
-        recorder.log_text(f"sequence {seq} ({source}): frames {frame_offset}…{frame_offset + raster.num_frames - 1}",
+        recorder.log_text(f"sequence {seq} ({source}): frames {frame_offset}…{frame_offset + num_frames - 1}",
                           frame=frame_offset, time_s=frame_offset / config.tracker.frame_rate_hz)
     tracker, elapsed, skipped = track_raster(
         vehicle, grid, config, poses, progress=f"track {seq} ({source})" if progress else None,
-        recorder=recorder, frame_offset=frame_offset,
+        recorder=recorder, frame_offset=frame_offset, road=road,
     )
-    return TrackRunResult(tracks_to_kitti(tracker, config), raster.num_frames, elapsed, skipped)
+    return TrackRunResult(tracks_to_kitti(tracker, config), num_frames, elapsed, skipped)

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from bevapps.commands.common import add_kitti_args, open_dataset
 from bevapps.kitti import write_results
-from bevapps.tracking_run import RUN_PRESETS, load_track_config, track_sequence
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, load_track_config, track_sequence
+from layout.errors import BevappsError
 from bevapps.viz import Recorder, add_viz_args
 from layout.noise import NOISE_LEVELS, noise_level
 
@@ -22,7 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(type Car, x/z = blob centre, y = camera height, l/w/rotation_y from the footprint, "
         "h = box height, image fields -1, alpha -10, score = track confidence).",
     )
-    add_kitti_args(p)
+    add_kitti_args(p, source=False)
+    p.add_argument("--source", choices=TRACK_SOURCES, default="labels",
+                   help="labels (rasterised ground truth, the oracle layout), detections (rasterised PointRCNN "
+                   "detections) or monolayout (the layout network on image_02 frames; needs --weights)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="for --source monolayout: an official MonoLayout weights folder or a bevapps checkpoint")
+    p.add_argument("--device", default="cpu", help="for --source monolayout: torch device (default cpu)")
     p.add_argument("--config", type=Path, default=None,
                    help="TOML file laid over the preset (see configs/tracking.toml); unknown keys are errors")
     p.add_argument("--preset", choices=list(RUN_PRESETS), default=None,
@@ -40,6 +47,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     config = load_track_config(args.config, args.preset)
     dataset, seqs = open_dataset(args)
+    args.model = None
+    if args.source == "monolayout":
+        if args.weights is None:
+            raise BevappsError("--source monolayout needs --weights FOLDER|CHECKPOINT")
+        from layout import MonoLayout
+
+        args.model = MonoLayout.from_weights(args.weights, "vehicle", device=args.device)
+    elif args.weights is not None:
+        raise BevappsError("--weights is only used with --source monolayout")
     total_frames, track_s, t0 = 0, 0.0, time.perf_counter()
     with Recorder.from_args(args, "bevapps_track") as recorder:
         for seq in seqs:
@@ -60,7 +76,8 @@ def _track_one(args, dataset, seq, config, recorder, frame_offset):
     """Track and write one sequence; print its line."""
     noise = None if args.noise == "none" else noise_level(args.noise)
     result = track_sequence(dataset, seq, args.source, config, progress=not args.quiet, noise=noise,
-                            noise_seed=args.noise_seed, recorder=recorder, frame_offset=frame_offset)
+                            noise_seed=args.noise_seed, recorder=recorder, frame_offset=frame_offset,
+                            model=args.model)
     path = write_results(args.out / f"{seq}.txt", result.results)
     ids = len(set(result.results.track_id.tolist()))
     skipped = f", {len(result.skipped_frames)} frame(s) skipped" if result.skipped_frames else ""

@@ -152,3 +152,38 @@ def test_track_rrd_replay_matches_the_results(tmp_path, sample_root, capsys):
         assert (d < 1e-3).all()
         checked += len(points)
     assert checked > 300
+
+
+def test_track_source_monolayout_runs_the_network_on_image_02(tmp_path, sample_root, capsys):
+    import shutil
+
+    import torch
+    from PIL import Image
+
+    from layout.monolayout import monolayout_vehicle
+
+    root = tmp_path / "kitti"
+    for sub in ("calib", "label_02", "ego_pose_orbslam3"):
+        (root / sub).mkdir(parents=True)
+        for f in (sample_root / sub).glob("0000.txt"):
+            shutil.copy(f, root / sub / f.name)
+    images = root / "image_02" / "0000"
+    images.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(6):
+        Image.fromarray(rng.integers(0, 255, (64, 200, 3), dtype=np.uint8)).save(images / f"{i:06d}.png")
+    (images / "000006.png").write_bytes(b"not a png")  # one unreadable frame: skipped, not fatal
+    torch.manual_seed(0)
+    model = monolayout_vehicle(128)
+    with torch.no_grad():  # bias the vehicle decoder to "occupied" so that blobs exist
+        last = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+        last.bias[:] = torch.tensor([-5.0, 5.0])
+    weights = model.save(tmp_path / "m.pt")
+    out = tmp_path / "out"
+    with pytest.warns(UserWarning, match="000006.png"):
+        assert main(["track", "--kitti-root", str(root), "--source", "monolayout", "--weights", str(weights),
+                     "--out", str(out), "--quiet", "--preset", "paper"]) == 0
+    assert "0000: 7 frames" in capsys.readouterr().out
+    assert (out / "0000.txt").is_file()
+    assert main(["track", "--kitti-root", str(root), "--source", "monolayout", "--out", str(out)]) == 2
+    assert "needs --weights" in capsys.readouterr().err
