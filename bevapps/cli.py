@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "bevapps.commands.eval_track",
     "bevapps.commands.bench",
     "bevapps.commands.layout_cmds",
+    "bevapps.commands.export_infer",
     "bevapps.commands.replay",
 ]
 

@@ -1,0 +1,236 @@
+"""The forecaster's output grids and resampling between grids (with optional ego motion).
+
+Two grids are in use:
+
+* **native**: our :class:`~layout.grid.BevGrid` (128², 0.3125 m by default), unchanged;
+* **INFER**: :class:`InferGrid`, INFER's 256² grid at 0.5 m per cell (128 m × 128 m).
+  MonoLayout's 40 m × 40 m square is *placed* into it, not stretched: it covers 80 × 80
+  INFER cells. By default the ego camera sits at the **bottom centre** of the INFER grid,
+  as it does in ours (continuous cell coordinates ``row = 256``, ``col = 128`` for
+  ``x = z = 0``), so our grid occupies INFER rows 176–255 and columns 88–167; the rest of
+  the INFER grid lies outside what a MonoLayout layout observes and is zero.
+
+Both grids share the camera-frame convention of DESIGN.md §2 (x right, z forward, row 0
+farthest ahead) and expose the same methods (``metres_to_continuous``,
+``continuous_to_metres``, ``metres_to_cells``, ``cells_to_metres``, ``contains``,
+``cell_centres_m``, ``shape``, ``size``, ``res_m``), so code written for one takes either.
+
+Continuous cell coordinates: cell ``(r, c)`` spans ``[r, r+1) × [c, c+1)``; its centre is
+``(r + 0.5, c + 0.5)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+
+__all__ = [
+    "GRID_MODES",
+    "InferGrid",
+    "ground_affine",
+    "ground_transforms",
+    "output_grid",
+    "resample",
+    "transform_points_xz",
+]
+
+GRID_MODES = ("native", "infer")
+
+
+@dataclass(frozen=True)
+class InferGrid:
+    """A square BEV grid with the ego at an arbitrary (continuous) cell position.
+
+    size: cells per side; res_m: cell side, metres; ego_row / ego_col: continuous cell
+    coordinates of the camera's ground point ``x = z = 0``. Row ``r`` of a point is
+    ``ego_row − z / res_m``, its column ``ego_col + x / res_m``.
+    """
+
+    size: int = 256
+    res_m: float = 0.5
+    ego_row: float = 256.0
+    ego_col: float = 128.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.size, (int, np.integer)) or isinstance(self.size, bool) or self.size <= 0:
+            raise BevappsError(f"InferGrid.size must be a positive integer, got {self.size!r}")
+        if not (np.isfinite(self.res_m) and self.res_m > 0):
+            raise BevappsError(f"InferGrid.res_m must be a positive finite number, got {self.res_m!r}")
+        if not (np.isfinite(self.ego_row) and np.isfinite(self.ego_col)):
+            raise BevappsError(
+                f"InferGrid.ego_row/ego_col must be finite, got {self.ego_row!r}, {self.ego_col!r}"
+            )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.size, self.size)
+
+    @property
+    def range_m(self) -> float:
+        return self.size * self.res_m
+
+    def metres_to_continuous(self, xz_m: np.ndarray) -> np.ndarray:
+        """xz_m (..., 2) ``(x, z)`` metres → (..., 2) float64 continuous ``(row, col)``."""
+        xz = np.asarray(xz_m, dtype=np.float64)
+        if xz.shape[-1:] != (2,):
+            raise BevappsError(f"xz_m must have shape (..., 2), got {xz.shape}")
+        return np.stack(
+            [self.ego_row - xz[..., 1] / self.res_m, self.ego_col + xz[..., 0] / self.res_m], axis=-1
+        )
+
+    def continuous_to_metres(self, rc: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`metres_to_continuous`: (..., 2) ``(row, col)`` → (..., 2) ``(x, z)`` m."""
+        rc = np.asarray(rc, dtype=np.float64)
+        if rc.shape[-1:] != (2,):
+            raise BevappsError(f"rc must have shape (..., 2), got {rc.shape}")
+        return np.stack(
+            [(rc[..., 1] - self.ego_col) * self.res_m, (self.ego_row - rc[..., 0]) * self.res_m], axis=-1
+        )
+
+    def metres_to_cells(self, xz_m: np.ndarray) -> np.ndarray:
+        """(..., 2) metres → (..., 2) int64 ``(row, col)`` (may lie off the grid; see :meth:`contains`)."""
+        return np.floor(self.metres_to_continuous(xz_m)).astype(np.int64)
+
+    def cells_to_metres(self, rc: np.ndarray) -> np.ndarray:
+        """Centres of integer cells (..., 2) ``(row, col)`` → (..., 2) ``(x, z)`` metres."""
+        return self.continuous_to_metres(np.asarray(rc, dtype=np.float64) + 0.5)
+
+    def cells_in_bounds(self, rc: np.ndarray) -> np.ndarray:
+        rc = np.asarray(rc)
+        return np.all((rc >= 0) & (rc < self.size), axis=-1)
+
+    def contains(self, xz_m: np.ndarray) -> np.ndarray:
+        """(..., 2) metres → (...,) bool: the point falls on a cell of this grid."""
+        return self.cells_in_bounds(self.metres_to_cells(xz_m))
+
+    def cell_centres_m(self) -> np.ndarray:
+        """(N, N, 2) ``(x, z)`` of every cell centre, metres."""
+        r, c = np.meshgrid(np.arange(self.size), np.arange(self.size), indexing="ij")
+        return self.cells_to_metres(np.stack([r, c], axis=-1))
+
+    @classmethod
+    def like(cls, grid: BevGrid) -> "InferGrid":
+        """The :class:`InferGrid` equal to a :class:`BevGrid` (same cells, same metres)."""
+        return cls(size=grid.size, res_m=grid.res_m, ego_row=float(grid.size), ego_col=grid.size / 2)
+
+
+def output_grid(mode: str, grid: BevGrid, infer_grid: InferGrid | None = None) -> BevGrid | InferGrid:
+    """The grid channels are rendered on: ``"native"`` → ``grid``; ``"infer"`` → INFER's grid."""
+    if mode == "native":
+        return grid
+    if mode == "infer":
+        return infer_grid or InferGrid()
+    raise BevappsError(f"unknown grid mode {mode!r}; valid: {', '.join(GRID_MODES)}")
+
+
+def transform_points_xz(T: np.ndarray, xz_m: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
+    """Ground points through rigid camera transforms.
+
+    T: (..., 4, 4) ``dst_T_src``; xz_m: (..., P, 2) ground points ``(x, z)`` in the source
+    camera frame (taken at ``y = camera_height_m``, the road) → (..., P, 2) in the
+    destination frame (the height change is dropped: points stay on the ground plane).
+    """
+    A = ground_affine(T, camera_height_m)
+    xz = np.asarray(xz_m, dtype=np.float64)
+    return np.einsum("...ij,...pj->...pi", A[..., :2, :2], xz) + A[..., None, :2, 2]
+
+
+def ground_transforms(frame0_T_cam: np.ndarray, frames: np.ndarray, ref_frame: int) -> np.ndarray:
+    """(len(frames), 4, 4) ``ref_T_k``: camera frame ``k`` → camera frame ``ref_frame``.
+
+    frame0_T_cam: (T, 4, 4) poses (``p_frame0 = P_k · p_k``), as :meth:`KittiTracking.poses` gives.
+    """
+    poses = np.asarray(frame0_T_cam, dtype=np.float64)
+    frames = np.asarray(frames, dtype=np.int64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise BevappsError(f"frame0_T_cam must have shape (T, 4, 4), got {poses.shape}")
+    hi = int(max(frames.max(initial=0), ref_frame))
+    if hi >= len(poses) or frames.min(initial=0) < 0 or ref_frame < 0:
+        raise BevappsError(f"frames up to {hi} requested but only {len(poses)} poses are available")
+    return np.linalg.inv(poses[ref_frame])[None] @ poses[frames]
+
+
+def ground_affine(T: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
+    """(..., 4, 4) rigid ``dst_T_src`` → (..., 3, 3) affine map of ground points ``(x, z, 1)``
+    (taken at ``y = camera_height_m``; the height change is dropped)."""
+    T = np.asarray(T, dtype=np.float64)
+    A = np.zeros(T.shape[:-2] + (3, 3))
+    A[..., :2, :2] = T[..., [0, 2], :][..., :, [0, 2]]
+    A[..., :2, 2] = T[..., [0, 2], 1] * camera_height_m + T[..., [0, 2], 3]
+    A[..., 2, 2] = 1.0
+    return A
+
+
+def _metres_to_cont(grid: BevGrid | InferGrid) -> np.ndarray:
+    """(3, 3) affine map ``(x, z, 1)`` metres → ``(col, row, 1)`` continuous cell coordinates."""
+    o, ex, ez = grid.metres_to_continuous(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+    ex, ez = ex - o, ez - o
+    return np.array([[ex[1], ez[1], o[1]], [ex[0], ez[0], o[0]], [0.0, 0.0, 1.0]])
+
+
+def resample(
+    images: np.ndarray,
+    src: BevGrid | InferGrid,
+    dst: BevGrid | InferGrid,
+    dst_T_src: np.ndarray | None = None,
+    mode: str = "bilinear",
+    camera_height_m: float = 1.65,
+) -> np.ndarray:
+    """Resample images from grid ``src`` onto grid ``dst``, optionally moving them rigidly.
+
+    images: (B, C, N, N) (or (B, N, N)) on ``src``; dst_T_src: optional (B, 4, 4) rigid
+    transforms from each image's camera frame to the destination camera frame (ego
+    motion), None = same frame → (B, C, M, M) (or (B, M, M)) float32 on ``dst``. Each
+    destination cell centre is mapped into the source image and sampled (``"bilinear"``
+    between source cell centres, or ``"nearest"``); what falls outside the source grid is 0
+    (the semantics of ``torch.nn.functional.grid_sample`` with ``align_corners=False`` and
+    zero padding; it is what runs). Vectorised over the batch.
+    """
+    x = np.ascontiguousarray(images, dtype=np.float32)
+    squeeze = x.ndim == 3
+    if squeeze:
+        x = x[:, None]
+    if x.ndim != 4 or tuple(x.shape[-2:]) != src.shape:
+        raise BevappsError(f"images must have shape (B, C, {src.size}, {src.size}) for {src}, got {x.shape}")
+    if mode not in ("bilinear", "nearest"):
+        raise BevappsError(f"resample mode must be 'bilinear' or 'nearest', got {mode!r}")
+    b = x.shape[0]
+    if dst_T_src is None and dst == src:
+        return x[:, 0] if squeeze else x
+    # Every step is affine in the ground plane, so one (3, 3) map per image takes the
+    # destination's cell indices to the source's: dst cells → dst metres → (ego motion)
+    # source-frame metres → source cells.
+    if dst_T_src is None:
+        G = np.broadcast_to(np.eye(3), (b, 3, 3))
+    else:
+        T = np.asarray(dst_T_src, dtype=np.float64)
+        if T.shape != (b, 4, 4) or not np.isfinite(T).all():
+            raise BevappsError(f"dst_T_src must be finite with shape ({b}, 4, 4), got {T.shape}")
+        G = ground_affine(np.linalg.inv(T), camera_height_m)
+    # grid_sample's normalised coordinates (align_corners=False): −1 and 1 are the outer
+    # edges of the grid, so u = 2·col / N − 1 and v = 2·row / N − 1
+    to_norm = lambda k: np.array([[2.0 / k, 0.0, -1.0], [0.0, 2.0 / k, -1.0], [0.0, 0.0, 1.0]])  # noqa: E731
+    A = (
+        (to_norm(src.size) @ _metres_to_cont(src))[None]
+        @ G
+        @ np.linalg.inv(to_norm(dst.size) @ _metres_to_cont(dst))[None]
+    )
+    th = torch.as_tensor(np.ascontiguousarray(A[:, :2]), dtype=torch.float32)[:, :, :, None, None]
+    m = dst.size
+    centres = (torch.arange(m, dtype=torch.float32) + 0.5) * (2.0 / m) - 1.0  # normalised cell centres
+    u, v = centres[None, :], centres[:, None]  # u along columns, v along rows
+    sample_at = torch.stack(
+        [th[:, 0, 0] * u + th[:, 0, 1] * v + th[:, 0, 2], th[:, 1, 0] * u + th[:, 1, 1] * v + th[:, 1, 2]],
+        dim=-1,
+    )  # (B, M, M, 2)
+    out = F.grid_sample(
+        torch.from_numpy(x), sample_at, mode=mode, padding_mode="zeros", align_corners=False
+    ).numpy()
+    out = np.ascontiguousarray(out, dtype=np.float32)
+    return out[:, 0] if squeeze else out

@@ -1,0 +1,376 @@
+"""INFER-style forecaster inputs from layouts and tracks.
+
+INFER (Srikanth et al., IROS 2019) feeds its network five channels per frame, in this
+order (:data:`CHANNELS`):
+
+====  ============  ==========================================================================
+ 0    ``target``     the target vehicle: a Gaussian heatmap around its blob centre (σ =
+                     ``sigma_m``), or its blob mask (``target = "mask"``)
+ 1    ``lane``       zeros unless a source provides lane markings (KITTI here has none)
+ 2    ``obstacles``  zeros unless a source provides static obstacles (KITTI here has none)
+ 3    ``road``       the road layout (``Layout.road``); zeros where no source provides one
+                     (real KITTI here has no images, hence no road: only synthetic scenes do)
+ 4    ``vehicles``   vehicle occupancy with the target's own blob removed ("other vehicles")
+====  ============  ==========================================================================
+
+MonoLayout's forecasting application replaces INFER's target, road and vehicle channels
+(which INFER computed from instance segmentation, semantics and depth) with MonoLayout's
+layouts; this module is that substitution.
+
+Roll-out (:func:`rollout_input`): pre-conditioning frames use observed channels; during the
+roll-out the previous output heatmap, min–max normalised, replaces the target channel and
+the context channels (1–4) are either frozen at the last observed frame
+(``context = "frozen"``, the default and the only honest choice in real time) or taken per
+frame (``"per-frame"``, INFER's evaluation setting).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from forecast.grids import GRID_MODES, InferGrid, output_grid, resample, transform_points_xz
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+from layout.raster import rasterise_boxes
+from layout.types import Layout
+from tracking.types import Detections
+
+__all__ = [
+    "CHANNELS",
+    "CONTEXT_MODES",
+    "TARGET_MODES",
+    "AdapterConfig",
+    "FrameChannels",
+    "InferAdapter",
+    "gaussian_heatmaps",
+    "minmax_normalise",
+    "render_channels",
+    "rollout_input",
+]
+
+CHANNELS = ("target", "lane", "obstacles", "road", "vehicles")
+TARGET_MODES = ("heatmap", "mask")
+CONTEXT_MODES = ("frozen", "per-frame")
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """How channels are made (``[adapter]`` of ``configs/forecast.toml``).
+
+    grid: ``"native"`` (our grid, 128² at 0.3125 m by default) or ``"infer"`` (INFER's 256²
+    at 0.5 m, see :mod:`forecast.grids` for where our square is placed). target:
+    ``"heatmap"`` (Gaussian, peak 1 at the blob centre, σ = ``sigma_m`` metres) or
+    ``"mask"`` (the target's blob). context: ``"frozen"`` or ``"per-frame"`` during the
+    roll-out. ego_compensation: express every frame of a window in the camera frame of
+    the last observed frame (needs poses; parked cars then stay still). minmax_feedback:
+    min–max normalise the fed-back output (INFER's evaluation). infer_ego_row /
+    infer_ego_col: where the ego sits in the INFER grid (continuous cell coordinates).
+    camera_height_m: for moving ground points between camera frames.
+    """
+
+    grid: str = "native"
+    target: str = "heatmap"
+    sigma_m: float = 1.0
+    context: str = "frozen"
+    ego_compensation: bool = True
+    minmax_feedback: bool = True
+    infer_ego_row: float = 256.0
+    infer_ego_col: float = 128.0
+    camera_height_m: float = 1.65
+
+    def __post_init__(self) -> None:
+        if self.grid not in GRID_MODES:
+            raise BevappsError(f"unknown adapter grid {self.grid!r}; valid: {', '.join(GRID_MODES)}")
+        if self.target not in TARGET_MODES:
+            raise BevappsError(f"unknown adapter target {self.target!r}; valid: {', '.join(TARGET_MODES)}")
+        if self.context not in CONTEXT_MODES:
+            raise BevappsError(f"unknown adapter context {self.context!r}; valid: {', '.join(CONTEXT_MODES)}")
+        if not (np.isfinite(self.sigma_m) and self.sigma_m > 0):
+            raise BevappsError(f"adapter sigma_m must be a positive number of metres, got {self.sigma_m!r}")
+        if not np.isfinite(self.camera_height_m):
+            raise BevappsError(f"adapter camera_height_m must be finite, got {self.camera_height_m!r}")
+
+    def output_grid(self, grid: BevGrid) -> BevGrid | InferGrid:
+        """The grid channels are rendered on, for layouts on ``grid``."""
+        return output_grid(self.grid, grid, InferGrid(256, 0.5, self.infer_ego_row, self.infer_ego_col))
+
+
+def gaussian_heatmaps(centre_xz_m: np.ndarray, grid: BevGrid | InferGrid, sigma_m: float) -> np.ndarray:
+    """Gaussian heatmaps, peak 1 at each centre.
+
+    centre_xz_m: (..., 2) metres → (..., M, M) float32 with
+    ``exp(−d² / 2σ²)``, d = distance from each cell centre to the centre, metres. A
+    centre off the grid gives the tail of its Gaussian (zeros far away). Non-finite
+    centres are an error.
+    """
+    c = np.asarray(centre_xz_m, dtype=np.float64)
+    if c.shape[-1:] != (2,):
+        raise BevappsError(f"centre_xz_m must have shape (..., 2), got {c.shape}")
+    if not np.isfinite(c).all():
+        raise BevappsError("heatmap centres contain non-finite values")
+    cells = grid.cell_centres_m()  # (M, M, 2)
+    # separable: exp(-(dx² + dz²)/2σ²) = exp(-dx²/2σ²) · exp(-dz²/2σ²)
+    xs = cells[0, :, 0]  # x of each column
+    zs = cells[:, 0, 1]  # z of each row
+    gx = np.exp(-((xs - c[..., 0:1]) ** 2) / (2 * sigma_m**2))  # (..., M) over columns
+    gz = np.exp(-((zs - c[..., 1:2]) ** 2) / (2 * sigma_m**2))  # (..., M) over rows
+    return (gz[..., :, None] * gx[..., None, :]).astype(np.float32)
+
+
+def render_channels(
+    road: np.ndarray,
+    vehicle: np.ndarray,
+    label_image: np.ndarray,
+    target_label: np.ndarray,
+    target_xz_m: np.ndarray,
+    grid: BevGrid,
+    config: AdapterConfig,
+    ref_T_frame: np.ndarray | None = None,
+    lane: np.ndarray | None = None,
+    obstacles: np.ndarray | None = None,
+    target_box: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """INFER's five channels for B targets over T frames, vectorised.
+
+    road, vehicle: (T, N, N) float32 in [0, 1] on ``grid``; label_image: (T, N, N) int32
+    instance labels (0 = none); target_label: (B, T) int, the label of each target's blob
+    in each frame (0 = its blob is missing, e.g. occluded: the target channel is then drawn
+    at ``target_xz_m`` and nothing is removed from the vehicles channel); target_xz_m:
+    (B, T, 2) target centres in each frame's own camera frame, metres; ref_T_frame:
+    optional (T, 4, 4) transforms from each frame's camera frame to the reference frame
+    (ego compensation); lane, obstacles: optional (T, N, N); target_box: optional
+    ``(size_lw_m (B, T, 2), yaw_rad (B, T))`` used by ``target = "mask"`` when a blob is
+    missing → (B, T, 5, M, M) float32 on ``config.output_grid(grid)``.
+    """
+    t, n = road.shape[0], grid.size
+    for name, a in (("road", road), ("vehicle", vehicle), ("label_image", label_image)):
+        if a.shape != (t, n, n):
+            raise BevappsError(f"{name} must have shape ({t}, {n}, {n}) for {grid}, got {a.shape}")
+    target_label = np.asarray(target_label)
+    target_xz_m = np.asarray(target_xz_m, dtype=np.float64)
+    b = target_label.shape[0]
+    if target_label.shape != (b, t) or target_xz_m.shape != (b, t, 2):
+        raise BevappsError(
+            f"target_label must be (B, T) = (B, {t}) and target_xz_m (B, T, 2); got {target_label.shape}, "
+            f"{target_xz_m.shape}"
+        )
+    out_grid = config.output_grid(grid)
+    m = out_grid.size
+    # other vehicles: occupancy without the target's own blob, on the source grid
+    own = (label_image[None] == target_label[:, :, None, None]) & (target_label[:, :, None, None] > 0)
+    others = np.where(own, np.float32(0), vehicle[None]).astype(np.float32)  # (B, T, N, N)
+    zeros = np.zeros((t, n, n), np.float32)
+    # (T, 3, N, N): lane, obstacles, road
+    shared = np.stack(
+        [lane if lane is not None else zeros, obstacles if obstacles is not None else zeros, road], 1
+    )
+    if config.target == "mask":
+        mask = own.astype(np.float32)
+        missing = target_label <= 0
+        if missing.any():
+            if target_box is None:
+                raise BevappsError("target = 'mask' needs target_box for frames whose blob is missing")
+            size, yaw = (np.asarray(a, dtype=np.float64) for a in target_box)
+            for bi, ti in zip(*np.nonzero(missing)):  # rare: occluded frames only
+                mask[bi, ti] = rasterise_boxes(
+                    target_xz_m[bi, ti][None], size[bi, ti][None], yaw[bi, ti][None], grid
+                ).occupancy
+    T = None if ref_T_frame is None else np.asarray(ref_T_frame, dtype=np.float64)
+    if T is not None and T.shape != (t, 4, 4):
+        raise BevappsError(f"ref_T_frame must have shape ({t}, 4, 4), got {T.shape}")
+    ctx = resample(shared, grid, out_grid, T, camera_height_m=config.camera_height_m)  # (T, 3, M, M)
+    per_target = others[:, :, None] if config.target == "heatmap" else np.stack([others, mask], 2)
+    flat = per_target.reshape(b * t, per_target.shape[2], n, n)
+    Tb = None if T is None else np.broadcast_to(T, (b, t, 4, 4)).reshape(b * t, 4, 4)
+    moved = resample(flat, grid, out_grid, Tb, camera_height_m=config.camera_height_m)
+    moved = moved.reshape(b, t, -1, m, m)
+    out = np.empty((b, t, 5, m, m), np.float32)
+    out[:, :, 1:4] = ctx[None]
+    out[:, :, 4] = moved[:, :, 0]
+    if config.target == "heatmap":
+        xz = (
+            target_xz_m
+            if T is None
+            else transform_points_xz(T, target_xz_m.transpose(1, 0, 2), config.camera_height_m).transpose(
+                1, 0, 2
+            )
+        )
+        out[:, :, 0] = gaussian_heatmaps(xz, out_grid, config.sigma_m)
+    else:
+        out[:, :, 0] = moved[:, :, 1]
+    np.clip(out, 0.0, 1.0, out=out)
+    return out
+
+
+def minmax_normalise(x: torch.Tensor, where: str = "") -> torch.Tensor:
+    """Per-sample min–max normalisation of (B, 1, M, M) (or (B, M, M)) score maps to [0, 1].
+
+    A constant map becomes all zeros (INFER's code would divide by zero); a map with NaN
+    or infinite values is an error naming ``where`` (e.g. the sequence, frame and id).
+    """
+    if not torch.isfinite(x).all():
+        raise BevappsError(f"non-finite values in the fed-back heatmap{' (' + where + ')' if where else ''}")
+    flat = x.reshape(x.shape[0], -1)
+    lo = flat.min(dim=1).values
+    hi = flat.max(dim=1).values
+    span = (hi - lo).clamp_min(torch.finfo(x.dtype).tiny)
+    shape = (-1,) + (1,) * (x.ndim - 1)
+    out = (x - lo.reshape(shape)) / span.reshape(shape)
+    return torch.where((hi > lo).reshape(shape), out, torch.zeros_like(out))
+
+
+def rollout_input(
+    prev_out: torch.Tensor,
+    last_observed: torch.Tensor,
+    config: AdapterConfig,
+    context_now: torch.Tensor | None = None,
+    where: str = "",
+) -> torch.Tensor:
+    """The network input of one roll-out step.
+
+    prev_out: (B, 1, M, M) the previous output score map (raw); last_observed: (B, 5, M, M)
+    the channels of the last observed frame; context_now: (B, 4, M, M) the context
+    channels (lane, obstacles, road, vehicles) of the frame being predicted, required for
+    ``context = "per-frame"`` and ignored for ``"frozen"`` → (B, 5, M, M): channel 0 =
+    the fed-back output (min–max normalised when ``config.minmax_feedback``), channels
+    1–4 = context.
+    """
+    if prev_out.ndim != 4 or prev_out.shape[1] != 1 or last_observed.shape[1:2] != (5,):
+        raise BevappsError(
+            f"prev_out must be (B, 1, M, M) and last_observed (B, 5, M, M); got {tuple(prev_out.shape)}, "
+            f"{tuple(last_observed.shape)}"
+        )
+    target = minmax_normalise(prev_out, where) if config.minmax_feedback else prev_out
+    if not torch.isfinite(target).all():
+        raise BevappsError(f"non-finite values in the fed-back heatmap{' (' + where + ')' if where else ''}")
+    if config.context == "frozen":
+        context = last_observed[:, 1:]
+    else:
+        if context_now is None:
+            raise BevappsError("context = 'per-frame' needs the context channels of the predicted frame")
+        context = context_now
+    return torch.cat([target.to(context.dtype), context], dim=1)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameChannels:
+    """Channels of one frame for B targets.
+
+    channels: (B, 5, M, M) float32 in INFER's order; track_id: (B,) int64; centre_xz_m:
+    (B, 2) target centres (in the reference frame when ego-compensated); predicted: (B,)
+    bool, True where the target's blob is missing this frame and its predicted position
+    was used; grid: the grid of ``channels``; frame: frame index.
+    """
+
+    channels: np.ndarray
+    track_id: np.ndarray
+    centre_xz_m: np.ndarray
+    predicted: np.ndarray
+    grid: BevGrid | InferGrid
+    frame: int = 0
+
+    def __post_init__(self) -> None:
+        b, m = len(self.track_id), self.grid.size
+        if self.channels.shape != (b, 5, m, m) or self.channels.dtype != np.float32:
+            raise BevappsError(
+                f"FrameChannels.channels must be float32 ({b}, 5, {m}, {m}), got "
+                f"{self.channels.dtype} {self.channels.shape}"
+            )
+        if self.centre_xz_m.shape != (b, 2) or self.predicted.shape != (b,):
+            raise BevappsError("FrameChannels.centre_xz_m must be (B, 2) and predicted (B,)")
+        if not np.isfinite(self.channels).all():
+            raise BevappsError(f"frame {self.frame}: channels contain non-finite values")
+
+
+@dataclass(frozen=True)
+class InferAdapter:
+    """Channels from a :class:`~layout.types.Layout` and the tracker's :class:`Detections`.
+
+    The per-frame entry point for online use (``bevapps forecast``): ``frame_channels``
+    renders one frame for a batch of track ids. Windows for training and evaluation are
+    made by :mod:`forecast.dataset` with the same :func:`render_channels`.
+    """
+
+    config: AdapterConfig = field(default_factory=AdapterConfig)
+    grid: BevGrid = field(default_factory=BevGrid)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.config, AdapterConfig):
+            raise BevappsError(f"InferAdapter.config must be an AdapterConfig, got {type(self.config).__name__}")
+        if not isinstance(self.grid, BevGrid):
+            raise BevappsError(f"InferAdapter.grid must be a BevGrid, got {type(self.grid).__name__}")
+
+    @property
+    def output_grid(self) -> BevGrid | InferGrid:
+        return self.config.output_grid(self.grid)
+
+    def frame_channels(
+        self,
+        layout: Layout,
+        detections: Detections,
+        track_ids: np.ndarray | list[int],
+        predicted_xz_m: dict[int, np.ndarray] | None = None,
+        ref_T_frame: np.ndarray | None = None,
+        lane: np.ndarray | None = None,
+        obstacles: np.ndarray | None = None,
+        sequence: str = "",
+    ) -> FrameChannels:
+        """Channels of one frame for the given track ids.
+
+        layout: the frame's layout (road, vehicle); detections: the tracker's output for the
+        same frame (``track_id`` filled in, ``label_image`` on the same grid); track_ids: (B,)
+        targets; predicted_xz_m: ``{track_id: (2,) centre}`` for targets whose blob vanished
+        this frame (occlusion: the tracker's predicted position); a target neither detected
+        nor predicted is an error naming the sequence, frame and id. ref_T_frame: optional
+        (4, 4) transform of this frame into a reference camera frame.
+        """
+        if layout.grid != self.grid or detections.grid != self.grid:
+            raise BevappsError(
+                f"sequence {sequence or '?'} frame {layout.frame}: grid mismatch: adapter {self.grid}, "
+                f"layout {layout.grid}, detections {detections.grid}"
+            )
+        if layout.frame != detections.frame:
+            raise BevappsError(
+                f"sequence {sequence or '?'}: layout of frame {layout.frame} given with detections of "
+                f"frame {detections.frame}"
+            )
+        ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+        predicted_xz_m = predicted_xz_m or {}
+        labels = np.zeros(len(ids), np.int64)
+        xz = np.zeros((len(ids), 2))
+        size = np.tile([[4.2, 1.8]], (len(ids), 1))
+        yaw = np.zeros(len(ids))
+        predicted = np.zeros(len(ids), bool)
+        for i, tid in enumerate(ids.tolist()):
+            hit = np.flatnonzero(detections.track_id == tid)
+            if len(hit):
+                k = int(hit[0])
+                labels[i], xz[i] = k + 1, detections.centre_xz_m[k]
+                size[i], yaw[i] = detections.size_lw_m[k], detections.yaw_rad[k]
+            elif tid in predicted_xz_m:
+                xz[i], predicted[i] = np.asarray(predicted_xz_m[tid], dtype=np.float64), True
+            else:
+                raise BevappsError(
+                    f"sequence {sequence or '?'} frame {detections.frame}: target id {tid} is not among "
+                    f"the frame's tracks ({', '.join(map(str, detections.track_id.tolist())) or 'none'}) "
+                    "and has no predicted position"
+                )
+        T = None if ref_T_frame is None else np.asarray(ref_T_frame, dtype=np.float64)[None]
+        ch = render_channels(
+            layout.road[None],
+            layout.vehicle[None],
+            detections.label_image[None],
+            labels[:, None],
+            xz[:, None],
+            self.grid,
+            self.config,
+            T,
+            None if lane is None else lane[None],
+            None if obstacles is None else obstacles[None],
+            (size[:, None], yaw[:, None]),
+        )[:, 0]
+        centre = xz if T is None else transform_points_xz(T[0], xz, self.config.camera_height_m)
+        return FrameChannels(ch, ids, centre, predicted, self.output_grid, int(layout.frame))

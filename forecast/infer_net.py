@@ -1,0 +1,246 @@
+"""INFER's ``SkipLSTMEnDe`` network (Srikanth et al., IROS 2019), checkpoint-compatible.
+
+The architecture of the official ``talsperre/INFER`` ``Model.py`` with the settings of its
+KITTI main model (``activation = relu``, ``batchnorm = False``, ``softmax = False``, five
+input channels, 256² input):
+
+* encoder: three ``conv3×3 (bias) → ReLU → max-pool 2`` stages with 16, 32, 64 channels;
+* ConvLSTM cells (3×3, gates ``i, f, o, g`` from one convolution of ``[x, h]``) at the
+  bottleneck (``convlstm``, 64 → 64 at 32²) and on both skip connections (``skip1``,
+  16 → 16 at 128²; ``skip2``, 32 → 32 at 64²);
+* decoder: ``relu(deconv3(h)) + relu(h2)``, ``relu(deconv2(·)) + relu(h1)``,
+  ``relu(deconv1(·))`` (transposed 3×3 convolutions, stride 2), then a 1×1 ``classifier``
+  to one raw score map.
+
+State-dict keys are the official ones: ``conv1.*``, ``conv2.*``, ``conv3.*``,
+``deconv3.*``, ``deconv2.*``, ``deconv1.*``, ``convlstm.conv.*``, ``skip1.conv.*``,
+``skip2.conv.*``, ``classifier.*`` (weights and biases).
+
+State behaviour. The official decoder applies its ``ReLU(inplace=True)`` to the skip
+hidden states ``h2`` and ``h1`` themselves, so the ``h1``, ``h2`` it carries to the next
+frame are rectified (``h``, ``c``, ``c1``, ``c2`` are not). :class:`InferNet` reproduces this
+by default (``rectify_skip_state=True``, needed to give the official outputs with the
+official weights); switch it off for models trained here if wanted.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from layout.errors import BevappsError, InputFormatError
+
+__all__ = ["InferNet", "InferState", "load_official_checkpoint", "save_official_checkpoint"]
+
+#: (h, c, h1, c1, h2, c2), the official order of ``SkipLSTMEnDe``'s state tuple.
+InferState = tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]
+
+# numpy globals an official checkpoint's pickle references (numpy float64 losses), in the
+# spellings numpy 1.x (which wrote them) and numpy 2 use. Nothing broader is allowed.
+_NUMPY_SAFE_GLOBALS: list = [
+    np.dtype,
+    (np._core.multiarray.scalar, "numpy.core.multiarray.scalar"),
+    np._core.multiarray.scalar,
+    np.dtypes.Float64DType,
+    np.dtypes.Float32DType,
+]
+
+
+class _ConvLSTMCell(nn.Module):
+    """INFER's ConvLSTM cell: one ``conv`` (``in + hidden → 4·hidden``, 3×3, bias); gate order i, f, o, g."""
+
+    def __init__(self, in_channels: int, hidden: int):
+        super().__init__()
+        self.hidden = hidden
+        self.conv = nn.Conv2d(in_channels + hidden, 4 * hidden, 3, padding=1, bias=True)
+
+    def forward(self, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+        i, f, o, g = torch.split(self.conv(torch.cat([x, h], dim=1)), self.hidden, dim=1)
+        c_next = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        return torch.sigmoid(o) * torch.tanh(c_next), c_next
+
+
+class InferNet(nn.Module):
+    """INFER's ``SkipLSTMEnDe`` (KITTI main-model settings).
+
+    ``out, state = net.step(x, state)``: x (B, 5, S, S) float32 in [0, 1] (S divisible by
+    8; 256 for official weights), ``state = None`` at a sequence start → out (B, 1, S, S)
+    the raw score map and the new state ``(h, c, h1, c1, h2, c2)``.
+    """
+
+    in_channels = 5
+
+    def __init__(self, rectify_skip_state: bool = True, in_channels: int = 5):
+        super().__init__()
+        self.rectify_skip_state = rectify_skip_state
+        self.in_channels = in_channels
+        self.conv1 = nn.Conv2d(in_channels, 16, 3, 1, 1)
+        self.conv2 = nn.Conv2d(16, 32, 3, 1, 1)
+        self.conv3 = nn.Conv2d(32, 64, 3, 1, 1)
+        self.deconv3 = nn.ConvTranspose2d(64, 32, 3, 2, 1, 1)
+        self.deconv2 = nn.ConvTranspose2d(32, 16, 3, 2, 1, 1)
+        self.deconv1 = nn.ConvTranspose2d(16, 8, 3, 2, 1, 1)
+        self.convlstm = _ConvLSTMCell(64, 64)
+        self.skip1 = _ConvLSTMCell(16, 16)
+        self.skip2 = _ConvLSTMCell(32, 32)
+        self.classifier = nn.Conv2d(8, 1, 1)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        """The official ``initType = "default"``: N(0, √(2 / (k² · out))) weights, zero biases."""
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                n = m.kernel_size[0] * m.kernel_size[1] * m.out_channels
+                nn.init.normal_(m.weight, 0.0, float(np.sqrt(2.0 / n)))
+                nn.init.zeros_(m.bias)
+
+    def zero_state(self, x: Tensor) -> InferState:
+        b, _, s, _ = x.shape
+        z = lambda ch, k: x.new_zeros((b, ch, s // k, s // k))  # noqa: E731
+        return (z(64, 8), z(64, 8), z(16, 2), z(16, 2), z(32, 4), z(32, 4))
+
+    def step(self, x: Tensor, state: InferState | None = None) -> tuple[Tensor, InferState]:
+        """One frame: x (B, 5, S, S), state or None → (out (B, 1, S, S), new state)."""
+        if x.ndim != 4 or x.shape[1] != self.in_channels or x.shape[2] != x.shape[3] or x.shape[2] % 8:
+            raise BevappsError(
+                f"InferNet.step expects x of shape (B, {self.in_channels}, S, S) with S divisible "
+                f"by 8 (256 for official weights), got {tuple(x.shape)}"
+            )
+        if state is None:
+            state = self.zero_state(x)
+        if len(state) != 6:
+            raise BevappsError(f"InferNet state must be (h, c, h1, c1, h2, c2), got {len(state)} tensors")
+        h, c, h1, c1, h2, c2 = state
+        if h.shape[0] != x.shape[0] or h.shape[-1] * 8 != x.shape[-1]:
+            raise BevappsError(
+                f"InferNet state of shape {tuple(h.shape)} does not fit input {tuple(x.shape)}"
+            )
+        conv1 = F.max_pool2d(F.relu(self.conv1(x)), 2)
+        conv2 = F.max_pool2d(F.relu(self.conv2(conv1)), 2)
+        conv3 = F.max_pool2d(F.relu(self.conv3(conv2)), 2)
+        h, c = self.convlstm(conv3, h, c)
+        h2, c2 = self.skip2(conv2, h2, c2)
+        h1, c1 = self.skip1(conv1, h1, c1)
+        r2, r1 = F.relu(h2), F.relu(h1)
+        d3 = F.relu(self.deconv3(h)) + r2
+        d2 = F.relu(self.deconv2(d3)) + r1
+        d1 = F.relu(self.deconv1(d2))
+        out = self.classifier(d1)
+        if self.rectify_skip_state:  # the official in-place ReLU rectifies the carried h1, h2
+            h1, h2 = r1, r2
+        return out, (h, c, h1, c1, h2, c2)
+
+    def forward(self, x: Tensor, state: InferState | None = None) -> tuple[Tensor, InferState]:
+        return self.step(x, state)
+
+    @classmethod
+    def from_official(cls, path: str | os.PathLike, rectify_skip_state: bool = True) -> "InferNet":
+        """An official INFER checkpoint (``checkpoint.tar`` / ``checkpoint_future.tar``) → eval-mode
+        CPU model; missing, unknown or mis-shaped keys are an error listing them."""
+        net = cls(rectify_skip_state=rectify_skip_state)
+        ckpt = load_official_checkpoint(path)
+        net.load_state_dict(_checked_state(net, ckpt["model_state_dict"], path))
+        return net.eval()
+
+
+def load_official_checkpoint(path: str | os.PathLike) -> dict:
+    """Read an official INFER checkpoint safely.
+
+    The files were written by PyTorch 0.4 on GPUs (pre-zip container, ``cuda:0``
+    storages, numpy float64 losses): loaded with ``map_location="cpu"`` and
+    ``weights_only=True`` plus an allowlist of exactly the numpy scalar/dtype globals.
+    Returns the dict (``epoch``, ``model_state_dict``, ``optimizer_state_dict``,
+    ``train_loss``, ``valid_loss``).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputFormatError("INFER checkpoint not found", path)
+    try:
+        with torch.serialization.safe_globals(_NUMPY_SAFE_GLOBALS):
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        text = str(exc)
+        glob = next((ln.strip() for ln in text.splitlines() if "Unsupported global" in ln), None)
+        if glob is None:  # not a pickle we understand at all
+            raise InputFormatError(
+                f"cannot read the INFER checkpoint: {text.splitlines()[-1] if text else exc!r}", path
+            ) from None
+        raise InputFormatError(
+            f"refused: the checkpoint holds objects outside the weights-only allowlist ({glob})", path
+        ) from None
+    except Exception as exc:  # truncated, corrupt, not a torch file
+        raise InputFormatError(
+            f"cannot read the INFER checkpoint: {type(exc).__name__}: {exc}", path
+        ) from None
+    if not isinstance(obj, Mapping) or "model_state_dict" not in obj:
+        got = sorted(obj) if isinstance(obj, Mapping) else type(obj).__name__
+        raise InputFormatError(
+            f"expected a dict with 'model_state_dict' (INFER's checkpoint format), got {got}", path
+        )
+    return dict(obj)
+
+
+def _checked_state(net: nn.Module, state: Mapping, path) -> dict[str, Tensor]:
+    expected = net.state_dict()
+    state = dict(state)
+    if any(k.startswith("module.") for k in state):  # saved from nn.DataParallel
+        state = {k.removeprefix("module."): v for k, v in state.items()}
+    missing = sorted(set(expected) - set(state))
+    unknown = sorted(set(state) - set(expected))
+    shapes = [
+        f"{k} {tuple(state[k].shape)} (expected {tuple(v.shape)})"
+        for k, v in expected.items()
+        if k in state and (not isinstance(state[k], Tensor) or tuple(state[k].shape) != tuple(v.shape))
+    ]
+    problems = []
+    if missing:
+        problems.append(f"missing keys: {', '.join(missing)}")
+    if unknown:
+        problems.append(f"unknown keys: {', '.join(unknown)}")
+    if shapes:
+        problems.append(f"wrong shapes: {', '.join(shapes)}")
+    if problems:
+        raise InputFormatError(
+            "not an INFER SkipLSTMEnDe state dict (5 channels, no batch-norm): " + "; ".join(problems), path
+        )
+    return {k: state[k].to(torch.float32) for k in expected}
+
+
+def save_official_checkpoint(
+    path: str | os.PathLike,
+    net: InferNet,
+    epoch: int = 0,
+    train_loss: float = 0.0,
+    valid_loss: float = 0.0,
+    optimizer: torch.optim.Optimizer | None = None,
+    legacy_format: bool = False,
+) -> Path:
+    """Write ``net`` in INFER's checkpoint format (the dict its ``train.py`` saves).
+
+    legacy_format: the pre-zip container of PyTorch < 1.6, as the official files are.
+    Losses are stored as numpy float64, as the official files have them.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ckpt = {
+        "epoch": int(epoch),
+        "model_state_dict": net.state_dict(),
+        "optimizer_state_dict": optimizer.state_dict() if optimizer is not None else {},
+        "train_loss": np.float64(train_loss),
+        "valid_loss": np.float64(valid_loss),
+    }
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        torch.save(ckpt, tmp, _use_new_zipfile_serialization=not legacy_format)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
