@@ -36,10 +36,10 @@ def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, 
         det_area = np.bincount(label_image.reshape(-1), minlength=num_dets + 1)[1 : num_dets + 1]
     track_area = np.bincount(track_index, minlength=num_tracks)
     r, c = track_cells[:, 0], track_cells[:, 1]
-    on = (r >= 0) & (r < n) & (c >= 0) & (c < n)
-    if on.all():
+    if track_cells.min() >= 0 and track_cells.max() < n:
         det = label_image[r, c]
     else:  # cells shifted off the grid overlap nothing
+        on = (r >= 0) & (r < n) & (c >= 0) & (c < n)
         det = np.zeros(len(r), np.int32)
         det[on] = label_image[r[on], c[on]]
     joint = np.bincount(track_index * (num_dets + 1) + det, minlength=num_tracks * (num_dets + 1))
@@ -53,6 +53,8 @@ def greedy_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarra
     t_idx, d_idx = np.nonzero(iou >= max(sigma_iou, np.finfo(float).tiny))
     if len(t_idx) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if len(np.unique(t_idx)) == len(t_idx) and len(np.unique(d_idx)) == len(d_idx):
+        return t_idx.astype(np.int64), d_idx.astype(np.int64)  # no conflicts: every candidate is taken
     order = np.argsort(-iou[t_idx, d_idx], kind="stable")
     used_t, used_d = set(), set()
     out_t, out_d = [], []
