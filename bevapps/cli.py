@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "bevapps.commands.bench",
     "bevapps.commands.layout_cmds",
     "bevapps.commands.export_infer",
+    "bevapps.commands.train_forecast",
     "bevapps.commands.replay",
 ]
 

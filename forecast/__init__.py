@@ -20,6 +20,12 @@ _LAZY = {
     "collate_samples": "forecast.dataset",
     "find_windows": "forecast.dataset",
     "InferNet": "forecast.infer_net",
+    # ConvLSTM-ENet forecaster and baselines (issue 4)
+    "ConvLSTMENet": "forecast.model",
+    "ForecastModelConfig": "forecast.model",
+    "Forecast": "forecast.model",
+    "constant_velocity": "forecast.baselines",
+    "kalman_constant_velocity": "forecast.baselines",
 }
 
 __all__ = sorted(_LAZY)

@@ -1,0 +1,246 @@
+"""``bevapps train-forecast`` and ``bevapps eval-forecast``: the ConvLSTM-ENet forecaster on KITTI.
+
+The handlers read ``configs/forecast.toml`` (``[adapter]``, ``[windows]``, ``[model]``,
+``[train]``; unknown keys are errors), build the adapter's windows from KITTI sequences
+and call :mod:`forecast.train`; torch is only imported when a handler runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from layout.errors import BevappsError
+
+DEFAULT_CONFIG = Path("configs/forecast.toml")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    t = subparsers.add_parser(
+        "train-forecast", help="train the ConvLSTM-ENet forecaster on KITTI windows",
+        description="Train the forecaster (1 s pre-conditioning, 3 s roll-out) on windows of the INFER-style "
+                    "adapter, validating by sequence after each epoch and keeping the best checkpoint at --out "
+                    "(plus NAME.last.pt to resume, NAME.log and NAME.toml, the config used). Options override "
+                    "the config's [train] table.")
+    t.add_argument("--kitti-root", type=Path, default=None, help="KITTI tracking root (default: the bundled sample)")
+    t.add_argument("--seq", action="append", default=None, metavar="NNNN",
+                   help="training sequence; repeat for several ([train] train_sequences)")
+    t.add_argument("--val-seq", action="append", default=None, metavar="NNNN",
+                   help="validation sequence; repeat for several ([train] val_sequences)")
+    t.add_argument("--config", type=Path, default=None, help=f"TOML config (default {DEFAULT_CONFIG} if present)")
+    t.add_argument("--out", type=Path, required=True, help="checkpoint file for the best model (.pt)")
+    t.add_argument("--resume", type=Path, default=None, help="continue from a NAME.last.pt file")
+    t.add_argument("--epochs", type=int, default=None)
+    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--lr", type=float, default=None)
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--threads", type=int, default=None, help="torch CPU threads ([train] threads, default 2)")
+    t.add_argument("--time-limit-min", type=float, default=None, help="stop cleanly after this many minutes")
+    t.add_argument("--max-train-windows", type=int, default=None, help="train on a seeded subset per epoch")
+    t.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t.set_defaults(handler=run_train_forecast)
+
+    e = subparsers.add_parser(
+        "eval-forecast", help="ADE / FDE / miss rate / INFER top-5 of the forecaster vs baselines",
+        description="Roll the forecaster out on the windows of the given sequences (autoregressive, context as "
+                    "the adapter config says) and print one table per horizon: the model, the constant-velocity "
+                    "baseline (last observed displacement) and a constant-velocity Kalman filter, on all windows "
+                    "and on the windows whose whole future stays on the grid.")
+    e.add_argument("--kitti-root", type=Path, default=None, help="KITTI tracking root (default: the bundled sample)")
+    e.add_argument("--seq", action="append", default=None, metavar="NNNN",
+                   help="sequence to evaluate; repeat (default: the checkpoint's validation sequences)")
+    e.add_argument("--checkpoint", type=Path, default=None,
+                   help="forecaster checkpoint (default: the packaged forecast/weights/convlstm_enet_default.pt)")
+    e.add_argument("--config", type=Path, default=None,
+                   help="TOML whose [adapter] and [windows] are used (default: those the checkpoint was trained with)")
+    e.add_argument("--batch-size", type=int, default=16)
+    e.add_argument("--top-k", type=int, default=5, help="heatmap peaks for INFER's metric")
+    e.add_argument("--miss-threshold-m", type=float, default=2.0)
+    e.add_argument("--threads", type=int, default=2)
+    e.add_argument("--json", type=Path, default=None, help="also write the tables as JSON")
+    e.add_argument("--no-progress", action="store_true")
+    e.set_defaults(handler=run_eval_forecast)
+
+
+# -- configuration ---------------------------------------------------------------------------------
+
+
+def load_forecast_configs(path: Path | None) -> tuple[Any, Any, Any, Any]:
+    """``[adapter]``, ``[windows]``, ``[model]``, ``[train]`` of a forecast TOML (defaults without one)."""
+    from bevapps.config import dataclass_from_dict, load_toml
+    from bevapps.forecast_data import load_forecast_data_config
+    from forecast.model import ForecastModelConfig
+    from forecast.train import ForecastTrainConfig
+
+    adapter, windows = load_forecast_data_config(path)
+    data = load_toml(path) if path is not None else {}
+    model = dataclass_from_dict(ForecastModelConfig, data.get("model", {}), path, prefix="model.")
+    train = dataclass_from_dict(ForecastTrainConfig, data.get("train", {}), path, prefix="train.")
+    return adapter, windows, model, train
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise BevappsError(f"cannot write {v!r} to TOML")
+
+
+def config_toml(sections: dict[str, dict[str, Any]]) -> str:
+    """Flat tables → TOML text (what ``tomllib`` reads back to the same values)."""
+    out = []
+    for name, values in sections.items():
+        out.append(f"[{name}]")
+        out.extend(f"{k} = {_toml_value(v)}" for k, v in values.items() if v is not None)
+        out.append("")
+    return "\n".join(out)
+
+
+def _sequences(dataset: Any, seqs: list[str] | tuple[str, ...], what: str) -> list[str]:
+    from bevapps.kitti import normalise_sequence
+
+    out = [normalise_sequence(s) for s in seqs]
+    available = dataset.sequences()
+    missing = [s for s in out if s not in available]
+    if missing:
+        raise BevappsError(f"{what} {', '.join(missing)} not in {dataset.base}; available: {', '.join(available)}")
+    return out
+
+
+def _windows(dataset: Any, seqs: list[str], adapter: Any, windows: Any, model_config: Any) -> Any:
+    from bevapps.forecast_data import make_windows
+
+    if adapter.grid != "native":
+        raise BevappsError(f"the forecaster runs on the adapter's native grid; [adapter] grid = {adapter.grid!r}")
+    return make_windows(dataset, seqs, adapter, windows, grid=model_config.grid)
+
+
+# -- bevapps train-forecast ------------------------------------------------------------------------
+
+
+def run_train_forecast(args: argparse.Namespace) -> int:
+    from bevapps.commands.common import bundled_kitti_root
+    from bevapps.kitti import KittiTracking
+    from forecast.train import last_path, train_forecaster
+
+    config_path = args.config if args.config is not None else (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
+    adapter, windows, model_config, train = load_forecast_configs(config_path)
+    overrides = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+                 "threads": args.threads, "time_limit_min": args.time_limit_min,
+                 "max_train_windows": args.max_train_windows,
+                 "train_sequences": tuple(args.seq) if args.seq else None,
+                 "val_sequences": tuple(args.val_seq) if args.val_seq else None,
+                 "progress": False if args.no_progress else None}
+    try:
+        train = dataclasses.replace(train, **{k: v for k, v in overrides.items() if v is not None})
+    except (TypeError, ValueError) as exc:
+        raise BevappsError(str(exc)) from None
+    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+    train_seqs = _sequences(dataset, train.train_sequences, "training sequence(s)")
+    val_seqs = _sequences(dataset, train.val_sequences, "validation sequence(s)")
+    train = dataclasses.replace(train, train_sequences=tuple(train_seqs), val_sequences=tuple(val_seqs))
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = out.with_suffix(".log")
+    sections = {"adapter": dataclasses.asdict(adapter), "windows": dataclasses.asdict(windows),
+                "model": model_config.to_dict(), "train": train.to_dict()}
+    out.with_suffix(".toml").write_text(
+        f"# config of the run that wrote {out.name} (bevapps train-forecast)\n" + config_toml(sections))
+    with open(log_path, "a", encoding="utf-8") as log_file:
+
+        def log(msg: str) -> None:
+            line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}"
+            print(line, flush=True)
+            log_file.write(line + "\n")
+            log_file.flush()
+
+        log(f"bevapps train-forecast: train {', '.join(train_seqs)}; validate {', '.join(val_seqs)}; "
+            f"root {dataset.base}; config {config_path or 'defaults'}")
+        t0 = time.monotonic()
+        train_set = _windows(dataset, train_seqs, adapter,
+                             dataclasses.replace(windows, stride_frames=train.train_stride_frames), model_config)
+        val_set = _windows(dataset, val_seqs, adapter, windows, model_config)
+        log(f"windows: {len(train_set)} training (stride {train.train_stride_frames}), {len(val_set)} validation "
+            f"(stride {windows.stride_frames}), built in {time.monotonic() - t0:.1f} s")
+        history = train_forecaster(model_config, train, adapter, train_set, val_set, out, resume=args.resume,
+                                   extra={"windows": dataclasses.asdict(windows)}, log=log)
+        best = [r for r in history if r.best]
+        if best:
+            b = best[-1]
+            log(f"done: best epoch {b.epoch}, val ADE {b.val_ade_m:.3f} m, FDE {b.val_fde_m:.3f} m at the last "
+                f"horizon → {out}; "
+                f"resume state {last_path(out)}")
+    return 0
+
+
+# -- bevapps eval-forecast -------------------------------------------------------------------------
+
+
+def run_eval_forecast(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from bevapps.commands.common import bundled_kitti_root
+    from bevapps.config import dataclass_from_dict
+    from bevapps.forecast_data import load_forecast_data_config
+    from bevapps.kitti import KittiTracking
+    from forecast.dataset import WindowConfig
+    from forecast.infer_adapter import AdapterConfig
+    from forecast.metrics import format_metric_table, metrics_json
+    from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from forecast.train import evaluate_methods, predict_windows
+    from layout.monolayout import load_weights_file
+
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    ckpt = args.checkpoint if args.checkpoint is not None else DEFAULT_WEIGHTS
+    payload = load_weights_file(ckpt)
+    model = ConvLSTMENet.from_checkpoint(payload, ckpt).eval()
+    if args.config is not None:
+        adapter, windows = load_forecast_data_config(args.config)
+    else:
+        def table(name: str) -> dict[str, Any]:
+            return {k: list(v) if isinstance(v, tuple) else v for k, v in dict(payload.get(name, {})).items()}
+
+        adapter = dataclass_from_dict(AdapterConfig, table("adapter"), ckpt, prefix="adapter.")
+        windows = dataclass_from_dict(WindowConfig, table("windows"), ckpt, prefix="windows.")
+    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+    seqs = args.seq or list(payload.get("train_config", {}).get("val_sequences", [])) or dataset.sequences()
+    seqs = _sequences(dataset, seqs, "sequence(s)")
+    data = _windows(dataset, seqs, adapter, windows, model.config)
+    if len(data) == 0:
+        raise BevappsError(f"no forecasting windows in sequence(s) {', '.join(seqs)}")
+    t0 = time.monotonic()
+    pred = predict_windows(model, data, adapter, batch_size=args.batch_size, top_k=args.top_k,
+                           progress=not args.no_progress)
+    seconds = time.monotonic() - t0
+    kw = {"frame_rate_hz": model.config.frame_rate_hz, "miss_threshold_m": args.miss_threshold_m}
+    in_grid = pred.future_in_grid.all(axis=1)
+    tables = {"all": evaluate_methods(pred, **kw)}
+    if in_grid.any():
+        tables["future-in-grid"] = evaluate_methods(pred, windows=np.flatnonzero(in_grid), **kw)
+    print(f"checkpoint {ckpt}; sequences {', '.join(seqs)}; {len(data)} windows "
+          f"({windows.history_frames} observed + {windows.future_frames} future frames, stride "
+          f"{windows.stride_frames}); context {adapter.context}; ego compensation {adapter.ego_compensation}; "
+          f"positions {model.config.position}; rolled out in {seconds:.1f} s")
+    for name, table in tables.items():
+        n = len(data) if name == "all" else int(in_grid.sum())
+        print(f"\n[{name}: {n} windows]")
+        print(format_metric_table(table, args.miss_threshold_m, args.top_k))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"checkpoint": str(ckpt), "sequences": seqs, "windows": len(data), "context": adapter.context,
+                "top_k": args.top_k, "miss_threshold_m": args.miss_threshold_m}
+        args.json.write_text(json.dumps({name: json.loads(metrics_json(t, **meta)) for name, t in tables.items()},
+                                        indent=2) + "\n")
+    return 0

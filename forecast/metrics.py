@@ -1,0 +1,177 @@
+"""Forecasting metrics per horizon (1 / 2 / 3 s at 10 Hz), vectorised over windows.
+
+For predicted and true future centres ``(W, T, 2)`` metres (W windows, T future frames;
+NaN in the truth = frame not scored):
+
+* **ADE@h** — mean over windows of the mean L2 error over future frames ``1 … h·rate``;
+* **FDE@h** — mean over windows of the L2 error at frame ``h·rate``;
+* **miss rate@h** — fraction of windows whose FDE@h exceeds ``miss_threshold_m`` (2 m);
+* **INFER top-k@h** — INFER's reported metric: at every future frame, the distance from
+  the truth to the nearest of the heatmap's ``k`` highest peaks (local maxima in a
+  ``3 × 3`` neighbourhood, cell centres via the grid), averaged over frames ``1 … h·rate``
+  and windows. It needs heatmaps, so baselines report none.
+
+Heatmaps are large, so per-window errors are computed batch by batch
+(:func:`displacement_errors`, :func:`topk_peak_errors`) and summarised once
+(:func:`summarise_errors`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import maximum_filter
+
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+
+__all__ = [
+    "HorizonMetrics",
+    "displacement_errors",
+    "format_metric_table",
+    "heatmap_peaks",
+    "horizon_steps",
+    "metrics_json",
+    "summarise_errors",
+    "topk_peak_errors",
+]
+
+
+def horizon_steps(horizons_s: tuple[float, ...], frame_rate_hz: float, max_steps: int) -> list[int]:
+    """Horizons in seconds → numbers of future frames; each must fit in ``max_steps``."""
+    steps = []
+    for h in horizons_s:
+        k = int(round(h * frame_rate_hz))
+        if k < 1 or k > max_steps or abs(k - h * frame_rate_hz) > 1e-6:
+            raise BevappsError(f"horizon {h} s is not a whole number of frames in 1 … {max_steps} "
+                               f"at {frame_rate_hz} Hz")
+        steps.append(k)
+    return steps
+
+
+def displacement_errors(pred_xz_m: np.ndarray, true_xz_m: np.ndarray) -> np.ndarray:
+    """L2 errors: (W, T, 2), (W, T, 2) → (W, T) metres (NaN where either is NaN)."""
+    p, t = np.asarray(pred_xz_m, np.float64), np.asarray(true_xz_m, np.float64)
+    if p.shape != t.shape or p.shape[-1:] != (2,) or p.ndim != 3:
+        raise BevappsError(f"predicted and true trajectories must both be (W, T, 2); got {p.shape}, {t.shape}")
+    return np.linalg.norm(p - t, axis=-1)
+
+
+def heatmap_peaks(heatmaps: np.ndarray, grid: BevGrid, k: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` highest local maxima of each map.
+
+    heatmaps: (..., N, N) → ``(peaks_xz_m (..., k, 2), valid (..., k))``: cell centres of
+    the peaks in decreasing order of value. A peak is a cell with a positive value not
+    exceeded in its 3 × 3 neighbourhood (cells of a plateau all count); a map with fewer
+    than ``k`` peaks has its extra slots marked invalid.
+    """
+    h = np.asarray(heatmaps, dtype=np.float32)
+    n = grid.size
+    if h.shape[-2:] != (n, n):
+        raise BevappsError(f"heatmaps must end in {grid.shape} for {grid}, got {h.shape}")
+    if k < 1:
+        raise BevappsError(f"k must be >= 1, got {k}")
+    lead = h.shape[:-2]
+    flat_maps = h.reshape(-1, n, n)
+    local_max = (maximum_filter(flat_maps, size=(1, 3, 3), mode="constant", cval=-np.inf) == flat_maps) & (flat_maps > 0)
+    scores = np.where(local_max, flat_maps, -np.inf).reshape(len(flat_maps), -1)
+    kk = min(k, scores.shape[1])
+    top = np.argpartition(-scores, kk - 1, axis=1)[:, :kk]
+    order = np.argsort(-np.take_along_axis(scores, top, 1), axis=1, kind="stable")
+    top = np.take_along_axis(top, order, 1)
+    valid = np.isfinite(np.take_along_axis(scores, top, 1))
+    rc = np.stack([top // n, top % n], -1)
+    xz = grid.cells_to_metres(rc)
+    if kk < k:  # tiny grids
+        xz = np.concatenate([xz, np.zeros((len(xz), k - kk, 2))], 1)
+        valid = np.concatenate([valid, np.zeros((len(valid), k - kk), bool)], 1)
+    return xz.reshape(*lead, k, 2), valid.reshape(*lead, k)
+
+
+def topk_peak_errors(heatmaps: np.ndarray, true_xz_m: np.ndarray, grid: BevGrid, k: int = 5) -> np.ndarray:
+    """Best-of-top-``k`` peak errors: heatmaps (W, T, N, N), truth (W, T, 2) → (W, T) metres."""
+    peaks, valid = heatmap_peaks(heatmaps, grid, k)
+    t = np.asarray(true_xz_m, np.float64)
+    if t.shape != peaks.shape[:-2] + (2,):
+        raise BevappsError(f"true_xz_m must be {peaks.shape[:-2] + (2,)} for these heatmaps, got {t.shape}")
+    d = np.linalg.norm(peaks - t[..., None, :], axis=-1)
+    d = np.where(valid, d, np.inf).min(-1)
+    return np.where(np.isfinite(d) | np.isnan(t).any(-1), d, np.nan)
+
+
+@dataclass(frozen=True)
+class HorizonMetrics:
+    """Metrics of one method at one horizon; ``infer_topk_m`` is None without heatmaps."""
+
+    horizon_s: float
+    windows: int
+    ade_m: float
+    fde_m: float
+    miss_rate: float
+    infer_topk_m: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _mean_windows(per_window: np.ndarray) -> float:
+    ok = np.isfinite(per_window)
+    return float(per_window[ok].mean()) if ok.any() else float("nan")
+
+
+def summarise_errors(
+    errors_m: np.ndarray,
+    horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0),
+    frame_rate_hz: float = 10.0,
+    miss_threshold_m: float = 2.0,
+    topk_errors_m: np.ndarray | None = None,
+) -> list[HorizonMetrics]:
+    """Per-window errors (W, T) (and optional best-of-top-k errors (W, T)) → one row per horizon.
+
+    Frames with NaN error are skipped in ADE; a window whose frame ``h·rate`` is NaN is not
+    counted in FDE / miss rate at ``h``.
+    """
+    e = np.asarray(errors_m, np.float64)
+    if e.ndim != 2:
+        raise BevappsError(f"errors_m must be (W, T), got {e.shape}")
+    if topk_errors_m is not None and np.shape(topk_errors_m) != e.shape:
+        raise BevappsError(f"topk_errors_m must have the shape of errors_m {e.shape}, got {np.shape(topk_errors_m)}")
+    rows = []
+    for h, k in zip(horizons_s, horizon_steps(tuple(horizons_s), frame_rate_hz, e.shape[1])):
+        with np.errstate(invalid="ignore"):
+            ade_w = np.nanmean(e[:, :k], axis=1) if e.size else np.zeros(0)
+        fde_w = e[:, k - 1]
+        counted = np.isfinite(fde_w)
+        miss = float((fde_w[counted] > miss_threshold_m).mean()) if counted.any() else float("nan")
+        top = None
+        if topk_errors_m is not None:
+            with np.errstate(invalid="ignore"):
+                top = _mean_windows(np.nanmean(np.asarray(topk_errors_m, np.float64)[:, :k], axis=1))
+        rows.append(HorizonMetrics(float(h), int(counted.sum()), _mean_windows(ade_w), _mean_windows(fde_w),
+                                   miss, top))
+    return rows
+
+
+def format_metric_table(results: dict[str, list[HorizonMetrics]], miss_threshold_m: float = 2.0, top_k: int = 5) -> str:
+    """One table: a row per method and horizon."""
+
+    def num(v: float | None) -> str:
+        return "n/a" if v is None or not np.isfinite(v) else f"{v:.3f}"
+
+    head = (f"{'method':<20} {'horizon':>7} {'windows':>7} {'ADE m':>7} {'FDE m':>7} "
+            f"{f'miss@{miss_threshold_m:g}m':>8} {f'INFER top-{top_k} m':>14}")
+    lines = [head, "-" * len(head)]
+    for name, rows in results.items():
+        for r in rows:
+            lines.append(f"{name:<20} {r.horizon_s:>6g}s {r.windows:>7d} {num(r.ade_m):>7} {num(r.fde_m):>7} "
+                         f"{num(r.miss_rate):>8} {num(r.infer_topk_m):>14}")
+    return "\n".join(lines)
+
+
+def metrics_json(results: dict[str, list[HorizonMetrics]], **meta: Any) -> str:
+    """The table as JSON: ``{"meta": {...}, "methods": {name: [row, …]}}``."""
+    return json.dumps({"meta": meta, "methods": {k: [r.to_dict() for r in v] for k, v in results.items()}},
+                      indent=2) + "\n"

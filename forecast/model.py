@@ -1,0 +1,475 @@
+"""ConvLSTM-ENet forecaster: pre-condition on 1 s of adapter frames, roll out 3 s.
+
+The network (MonoLayout's forecasting appendix, after INFER): an ENet encoder
+(:mod:`forecast.enet`), a ConvLSTM on the bottleneck features and one ConvLSTM on each
+skip connection (``N/2`` and ``N/4``), and ENet's max-unpooling decoder, which adds the
+recurrent skip states. One step maps the adapter's channels of frame ``t``
+(``x (B, C, N, N)``, INFER's order: target heatmap, lane, obstacles, road, other vehicles)
+to scores of the target's position at frame ``t + 1`` (``(B, N, N)``).
+
+Heatmaps are the spatial softmax of those scores (each map sums to 1 over the grid).
+The roll-out input of every step is made by the adapter's
+:func:`forecast.infer_adapter.rollout_input`: the previous heatmap, min–max normalised
+to [0, 1], replaces the target channel, and the context channels are frozen at the last
+observed frame (``context = "frozen"``, the default: the only choice available online) or
+taken from given future frames (``"per-frame"``, INFER's evaluation setting), as the
+:class:`~forecast.infer_adapter.AdapterConfig` says. No ground truth of a future frame is
+ever read during a roll-out (only in training, under an explicit teacher-forcing mask).
+
+Usage::
+
+    model = ConvLSTMENet.pretrained()   # forecast/weights/convlstm_enet_default.pt
+    model.precondition(frames)          # frames: (10, C, N, N) or (B, 10, C, N, N)
+    out = model.rollout(steps=30)       # out.heatmaps (T, N, N) / (B, T, N, N)
+    out.trajectory_xz_m                 # (T, 2) / (B, T, 2), metres, camera frame
+
+Positions come from the heatmaps by ``"argmax"`` (cell centre of the peak),
+``"soft-argmax"`` (expectation over the whole grid) or ``"local-soft-argmax"``
+(expectation within ``soft_argmax_radius_cells`` of the peak; default), always through
+:class:`layout.grid.BevGrid`.
+
+Checkpoints: one file (``torch.save`` of a dict: format tag, version, model config, CPU
+state dict, optional extras), written atomically, read with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from forecast.convlstm import ConvLSTMCell, LSTMState
+from forecast.enet import ENetConfig, ENetDecoder, ENetEncoder, parse_block
+from forecast.infer_adapter import CHANNELS, CONTEXT_MODES, AdapterConfig, rollout_input
+from layout.errors import BevappsError, InputFormatError
+from layout.grid import BevGrid
+from layout.monolayout import load_weights_file
+from layout.resnet import check_state_dict
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CONTEXT_MODES",
+    "DEFAULT_WEIGHTS",
+    "POSITION_ESTIMATORS",
+    "ConvLSTMENet",
+    "Forecast",
+    "ForecastModelConfig",
+    "RolloutState",
+    "convlstm_enet",
+    "heatmap_positions",
+]
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "convlstm_enet_default.pt"
+CHECKPOINT_FORMAT = "bevapps-forecast-convlstm-enet"
+CHECKPOINT_VERSION = 1
+POSITION_ESTIMATORS = ("argmax", "soft-argmax", "local-soft-argmax")
+_TINY = 1e-30  # below float32's smallest normal number (1.2e-38) only after a few products
+
+
+@dataclass(frozen=True)
+class ForecastModelConfig:
+    """The ``[model]`` section of ``configs/forecast.toml``.
+
+    grid_size / grid_range_m: the BEV grid the model runs on (:class:`BevGrid`; side a
+    multiple of 8; the adapter's native grid). The input is the adapter's five channels
+    (:data:`forecast.infer_adapter.CHANNELS`, target first). widths … dropout: the ENet
+    (:class:`ENetConfig`).
+    lstm_kernel: ConvLSTM gate kernel. input_pool: the network runs on the inputs
+    average-pooled by this factor and its scores are bilinearly upsampled back to the grid
+    (1 = full resolution; 2 quarters the cost, the heatmaps stay on the grid). position: how positions are read from heatmaps.
+    frame_rate_hz: time step of the roll-out (KITTI: 10 Hz).
+    """
+
+    grid_size: int = 128
+    grid_range_m: float = 40.0
+    widths: tuple[int, ...] = (8, 16, 32)
+    stage1_blocks: tuple[str, ...] = ("regular",)
+    stage2_blocks: tuple[str, ...] = ("regular", "dilated2", "asymmetric5", "dilated4")
+    decoder_blocks: tuple[int, ...] = (1, 1)
+    projection_ratio: int = 4
+    dropout: float = 0.0
+    lstm_kernel: int = 3
+    input_pool: int = 2
+    position: str = "local-soft-argmax"
+    soft_argmax_radius_cells: int = 3
+    frame_rate_hz: float = 10.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "widths", tuple(self.widths))
+        object.__setattr__(self, "decoder_blocks", tuple(self.decoder_blocks))
+        object.__setattr__(self, "stage1_blocks", tuple(self.stage1_blocks))
+        object.__setattr__(self, "stage2_blocks", tuple(self.stage2_blocks))
+        grid = self.grid  # validates size / range
+        if not isinstance(self.input_pool, int) or self.input_pool < 1:
+            raise BevappsError(f"model.input_pool must be a positive integer, got {self.input_pool!r}")
+        if grid.size % (8 * self.input_pool):
+            raise BevappsError(f"model.grid_size must be a multiple of 8 × input_pool = {8 * self.input_pool} "
+                               f"(three 2× poolings after the input pooling), got {grid.size}")
+        if self.position not in POSITION_ESTIMATORS:
+            raise BevappsError(f"unknown model.position {self.position!r}; valid: {', '.join(POSITION_ESTIMATORS)}")
+        if not isinstance(self.lstm_kernel, int) or self.lstm_kernel < 1 or self.lstm_kernel % 2 == 0:
+            raise BevappsError(f"model.lstm_kernel must be a positive odd integer, got {self.lstm_kernel!r}")
+        if self.soft_argmax_radius_cells < 0:
+            raise BevappsError(f"model.soft_argmax_radius_cells must be >= 0, got {self.soft_argmax_radius_cells}")
+        if not self.frame_rate_hz > 0:
+            raise BevappsError(f"model.frame_rate_hz must be > 0, got {self.frame_rate_hz}")
+        for b in (*self.stage1_blocks, *self.stage2_blocks):
+            parse_block(b)
+        self.enet_config()  # validates widths etc.
+
+    @property
+    def grid(self) -> BevGrid:
+        return BevGrid(self.grid_size, self.grid_range_m)
+
+    @property
+    def in_channels(self) -> int:
+        return len(CHANNELS)
+
+    @property
+    def time_step_s(self) -> float:
+        return 1.0 / self.frame_rate_hz
+
+    def enet_config(self) -> ENetConfig:
+        return ENetConfig(in_channels=self.in_channels, out_channels=1, widths=self.widths,  # type: ignore[arg-type]
+                          stage1_blocks=self.stage1_blocks, stage2_blocks=self.stage2_blocks,
+                          decoder_blocks=self.decoder_blocks,  # type: ignore[arg-type]
+                          projection_ratio=self.projection_ratio, dropout=self.dropout)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], path: str | PathLike | None = None) -> "ForecastModelConfig":
+        """Checkpoint config → config; unknown keys and bad values name the file."""
+        valid = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(valid))
+        if unknown:
+            raise InputFormatError(f"model config has unknown key(s) {', '.join(unknown)} (another architecture "
+                                   f"or a newer version?); valid keys: {', '.join(valid)}", path)
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        except (BevappsError, TypeError) as exc:
+            raise InputFormatError(f"bad model config: {exc}", path) from None
+
+
+@dataclass(frozen=True, eq=False)
+class Forecast:
+    """A roll-out. heatmaps: (T, N, N) or (B, T, N, N) spatial-softmax probabilities of the
+    target's position at each future frame; trajectory_xz_m: (T, 2) or (B, T, 2) lateral x
+    and forward z, metres, in the camera frame the inputs were expressed in."""
+
+    heatmaps: Tensor
+    trajectory_xz_m: Tensor
+    time_step_s: float
+
+    @property
+    def steps(self) -> int:
+        return int(self.heatmaps.shape[-3])
+
+    @property
+    def horizon_s(self) -> float:
+        return self.steps * self.time_step_s
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutState:
+    """What a roll-out continues from: the three ConvLSTM states, the scores the last step
+    produced (``(B, N, N)``, the prediction of the next frame), the last *observed* frame
+    (``(B, 5, N, N)``, whose context channels a frozen roll-out reuses) and whether the
+    caller passed a batch."""
+
+    lstm: tuple[LSTMState, LSTMState, LSTMState]
+    logits: Tensor
+    last_observed: Tensor
+    batched: bool
+
+
+def heatmap_positions(
+    probabilities: Tensor, grid: BevGrid, method: str = "local-soft-argmax", radius_cells: int = 3
+) -> Tensor:
+    """Positions from heatmaps: (..., N, N) probabilities → (..., 2) ``(x, z)`` metres.
+
+    ``"argmax"``: centre of the most probable cell. ``"soft-argmax"``: expectation of the
+    cell centres under the (renormalised) map. ``"local-soft-argmax"``: the expectation
+    over the cells within ``radius_cells`` (Chebyshev) of the argmax, robust to a second
+    mode far away.
+    """
+    if method not in POSITION_ESTIMATORS:
+        raise BevappsError(f"unknown position method {method!r}; valid: {', '.join(POSITION_ESTIMATORS)}")
+    n = grid.size
+    if probabilities.shape[-2:] != (n, n):
+        raise BevappsError(f"heatmaps must end in {grid.shape} for {grid}, got {tuple(probabilities.shape)}")
+    centres = torch.as_tensor(grid.cell_centres_m(), dtype=probabilities.dtype, device=probabilities.device)
+    flat = probabilities.flatten(-2)  # (..., N²)
+    idx = flat.argmax(dim=-1)
+    if method == "argmax":
+        return centres.view(-1, 2)[idx]
+    if method == "local-soft-argmax":
+        r = torch.arange(n, device=flat.device)
+        pr, pc = (idx // n)[..., None, None], (idx % n)[..., None, None]
+        near = ((r.view(n, 1) - pr).abs() <= radius_cells) & ((r.view(1, n) - pc).abs() <= radius_cells)
+        flat = flat * near.flatten(-2).to(flat.dtype)
+    w = flat / flat.sum(dim=-1, keepdim=True).clamp_min(1e-30)
+    return w @ centres.view(-1, 2)
+
+
+class ConvLSTMENet(nn.Module):
+    """ENet encoder → ConvLSTM (bottleneck and both skips) → ENet decoder; see the module doc."""
+
+    def __init__(self, config: ForecastModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ForecastModelConfig()
+        c = self.config
+        w0, w1, w2 = c.widths
+        ecfg = c.enet_config()
+        self.encoder = ENetEncoder(ecfg)
+        self.lstm_skip0 = ConvLSTMCell(w0, w0, c.lstm_kernel)
+        self.lstm_skip1 = ConvLSTMCell(w1, w1, c.lstm_kernel)
+        self.lstm_bottleneck = ConvLSTMCell(w2, w2, c.lstm_kernel)
+        self.decoder = ENetDecoder(ecfg)
+        self._state: RolloutState | None = None
+
+    @property
+    def grid(self) -> BevGrid:
+        return self.config.grid
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    # -- one step ---------------------------------------------------------------------------------
+
+    def step(
+        self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None
+    ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
+        """x: (B, C, N, N) frame t → scores (B, N, N) of the target at t + 1, new LSTM states."""
+        s_skip0, s_skip1, s_bott = lstm if lstm is not None else (None, None, None)
+        # Gaussian tails and fed-back softmax maps hold float32 subnormals, which make CPU
+        # convolutions many times slower; they carry no information, so they become zeros.
+        x = x.masked_fill(x.abs() < _TINY, 0.0)
+        pool = self.config.input_pool
+        if pool > 1:
+            x = F.avg_pool2d(x, pool)
+        e = self.encoder(x)
+        h0, s_skip0 = self.lstm_skip0(e.skips[0], s_skip0)
+        h1, s_skip1 = self.lstm_skip1(e.skips[1], s_skip1)
+        hb, s_bott = self.lstm_bottleneck(e.features, s_bott)
+        logits = self.decoder(hb, (h0, h1), e.indices)
+        if pool > 1:
+            logits = F.interpolate(logits, scale_factor=pool, mode="bilinear", align_corners=False)
+        logits = logits[:, 0]
+        return logits, (s_skip0, s_skip1, s_bott)
+
+    def heatmap(self, logits: Tensor) -> Tensor:
+        """Scores (..., N, N) → spatial-softmax probabilities (..., N, N)."""
+        return torch.softmax(logits.flatten(-2), dim=-1).view_as(logits)
+
+    def positions(self, heatmaps: Tensor) -> Tensor:
+        """(..., N, N) probabilities → (..., 2) metres, by ``config.position``."""
+        return heatmap_positions(heatmaps, self.grid, self.config.position, self.config.soft_argmax_radius_cells)
+
+    # -- checked inputs ------------------------------------------------------------------------------
+
+    def _frames(self, frames: Tensor, what: str, min_frames: int = 1) -> tuple[Tensor, bool]:
+        frames = torch.as_tensor(frames)
+        batched = frames.ndim == 5
+        if frames.ndim == 4:
+            frames = frames[None]
+        n, ch = self.config.grid_size, self.config.in_channels
+        if frames.ndim != 5 or frames.shape[2:] != (ch, n, n) or frames.shape[1] < min_frames:
+            raise BevappsError(f"{what} must have shape (T, {ch}, {n}, {n}) or (B, T, {ch}, {n}, {n}) with "
+                               f"T >= {min_frames}, got {tuple(frames.shape)}")
+        if not frames.is_floating_point():
+            raise BevappsError(f"{what} must be floating point, got {frames.dtype}")
+        frames = frames.to(device=self.device, dtype=torch.float32)
+        if not torch.isfinite(frames).all():
+            raise BevappsError(f"{what} contains non-finite values")
+        return frames, batched
+
+    # -- sequences ------------------------------------------------------------------------------------
+
+    def observe(self, frames: Tensor, lstm: tuple | None = None) -> tuple[Tensor, tuple]:
+        """Teacher-forced run: frames (B, T, C, N, N) → scores (B, T, N, N) (step t predicts t + 1)."""
+        out = []
+        for t in range(frames.shape[1]):
+            logits, lstm = self.step(frames[:, t], lstm)
+            out.append(logits)
+        return torch.stack(out, dim=1), lstm  # type: ignore[return-value]
+
+    def continue_rollout(
+        self,
+        state: RolloutState,
+        steps: int,
+        *,
+        adapter: AdapterConfig | None = None,
+        future_context: Tensor | None = None,
+        teacher_heatmaps: Tensor | None = None,
+        teacher_mask: Tensor | None = None,
+        detach_feedback: bool = False,
+    ) -> tuple[Tensor, RolloutState]:
+        """Scores of the next ``steps`` frames (B, steps, N, N), the first being the prediction
+        ``state`` already holds; then the state after the last step.
+
+        Each step's input is :func:`~forecast.infer_adapter.rollout_input` of the previous
+        heatmap under ``adapter`` (default :class:`AdapterConfig`: frozen context, min–max
+        feedback). future_context: (B, S, 4, N, N) context channels of the future frames
+        (S >= steps − 1; frame 0 = the first predicted frame), needed for
+        ``adapter.context = "per-frame"``. Training only: where ``teacher_mask (B, S)`` is
+        True the target channel is ``teacher_heatmaps (B, S, N, N)`` (the true future
+        heatmaps) instead of the fed-back prediction (scheduled teacher forcing).
+        """
+        adapter = adapter or AdapterConfig()
+        if steps < 1:
+            raise BevappsError(f"roll-out steps must be >= 1, got {steps}")
+        b = state.logits.shape[0]
+        need = steps - 1
+        for name, a, tail in (("future_context", future_context, 3), ("teacher_heatmaps", teacher_heatmaps, 2)):
+            if a is not None and (a.ndim != 2 + tail or a.shape[0] != b or a.shape[1] < need):
+                raise BevappsError(f"{name} must have {2 + tail} dimensions (B={b}, S>={need}, …), "
+                                   f"got {tuple(a.shape)}")
+        if adapter.context == "per-frame" and future_context is None and need > 0:
+            raise BevappsError("adapter.context = 'per-frame' needs future_context (the future frames' context "
+                               "channels)")
+        if (teacher_mask is None) != (teacher_heatmaps is None):
+            raise BevappsError("teacher forcing needs both teacher_heatmaps and teacher_mask")
+        lstm, logits = state.lstm, state.logits
+        out = [logits]
+        for k in range(1, steps):
+            heat = self.heatmap(logits)
+            if detach_feedback:
+                heat = heat.detach()
+            ctx = None if future_context is None else future_context[:, k - 1]
+            x = rollout_input(heat[:, None], state.last_observed, adapter, ctx, where=f"roll-out step {k}")
+            if teacher_mask is not None:
+                m = teacher_mask[:, k - 1].view(-1, 1, 1).to(x.dtype)
+                x = torch.cat([(m * teacher_heatmaps[:, k - 1] + (1 - m) * x[:, 0])[:, None], x[:, 1:]], 1)  # type: ignore[index]
+            logits, lstm = self.step(x, lstm)
+            out.append(logits)
+        return torch.stack(out, dim=1), RolloutState(lstm, logits, state.last_observed, state.batched)
+
+    # -- the public API -------------------------------------------------------------------------------
+
+    def precondition(self, frames: Tensor) -> RolloutState:
+        """Run the observed frames (10 for 1 s at 10 Hz): (T, 5, N, N) or (B, T, 5, N, N).
+
+        Returns (and keeps, for :meth:`rollout`) the state after the last observed frame.
+        """
+        x, batched = self._frames(frames, "frames")
+        logits, lstm = self.observe(x)
+        self._state = RolloutState(lstm, logits[:, -1], x[:, -1], batched)
+        return self._state
+
+    def rollout(
+        self,
+        steps: int = 30,
+        *,
+        state: RolloutState | None = None,
+        adapter: AdapterConfig | None = None,
+        future_context: Tensor | None = None,
+    ) -> Forecast:
+        """Roll out ``steps`` frames from :meth:`precondition`'s state (or ``state``), feeding
+        back each prediction as the next target channel (see :meth:`continue_rollout`).
+
+        future_context: for ``adapter.context = "per-frame"``, the future frames' context
+        channels, (S, 4, N, N) or (B, S, 4, N, N) with S >= steps − 1.
+        """
+        state = state if state is not None else self._state
+        if state is None:
+            raise BevappsError("rollout() needs a state: call precondition(frames) first")
+        ctx = None
+        if future_context is not None:
+            ctx = torch.as_tensor(future_context, dtype=torch.float32, device=self.device)
+            if ctx.ndim == 4:
+                ctx = ctx[None]
+            n = self.config.grid_size
+            if ctx.ndim != 5 or ctx.shape[2:] != (len(CHANNELS) - 1, n, n):
+                raise BevappsError(f"future_context must be (S, 4, {n}, {n}) or (B, S, 4, {n}, {n}), "
+                                   f"got {tuple(future_context.shape)}")
+        logits, new_state = self.continue_rollout(state, steps, adapter=adapter, future_context=ctx)
+        self._state = new_state
+        heat = self.heatmap(logits)
+        traj = self.positions(heat)
+        if not state.batched:
+            heat, traj = heat[0], traj[0]
+        return Forecast(heat, traj, self.config.time_step_s)
+
+    @torch.no_grad()
+    def forecast(self, frames: Tensor, steps: int = 30, *, adapter: AdapterConfig | None = None,
+                 future_context: Tensor | None = None) -> Forecast:
+        """:meth:`precondition` then :meth:`rollout`, without gradients."""
+        state = self.precondition(frames)
+        return self.rollout(steps, state=state, adapter=adapter, future_context=future_context)
+
+    # -- checkpoints ----------------------------------------------------------------------------------
+
+    def checkpoint(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "config": self.config.to_dict(),
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+        }
+
+    def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
+        """Write config + state dict (+ ``extra`` plain data) to one file, atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = self.checkpoint()
+        if extra:
+            payload.update(extra)
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            torch.save(payload, tmp)
+            tmp.replace(path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def from_checkpoint(
+        cls, payload: Mapping[str, Any], path: str | PathLike | None = None, *, grid: BevGrid | None = None
+    ) -> "ConvLSTMENet":
+        if payload.get("format") != CHECKPOINT_FORMAT:
+            raise InputFormatError(f"not a ConvLSTM-ENet forecaster checkpoint (format tag {payload.get('format')!r}, "
+                                   f"expected {CHECKPOINT_FORMAT!r})", path)
+        if payload.get("format_version") != CHECKPOINT_VERSION:
+            raise InputFormatError(f"unsupported checkpoint format_version {payload.get('format_version')!r} "
+                                   f"(this code reads {CHECKPOINT_VERSION})", path)
+        if not isinstance(payload.get("config"), Mapping) or not isinstance(payload.get("state_dict"), Mapping):
+            raise InputFormatError("checkpoint lacks its 'config' or 'state_dict' entry", path)
+        config = ForecastModelConfig.from_dict(payload["config"], path)
+        if grid is not None and config.grid != grid:
+            raise InputFormatError(f"checkpoint model runs on {config.grid}, the data on {grid}", path)
+        model = cls(config)
+        filtered, unused = check_state_dict(model, payload["state_dict"], path, what="forecaster checkpoint")
+        if unused:
+            raise InputFormatError(f"checkpoint has {len(unused)} key(s) this architecture lacks: "
+                                   f"{', '.join(unused[:10])}{' …' if len(unused) > 10 else ''}", path)
+        model.load_state_dict(filtered, strict=True)
+        return model
+
+    @classmethod
+    def load(cls, path: str | PathLike, *, device: str | torch.device = "cpu",
+             grid: BevGrid | None = None) -> "ConvLSTMENet":
+        """Load a checkpoint written by :meth:`save`; eval mode. ``grid``: the data's grid, checked."""
+        return cls.from_checkpoint(load_weights_file(path), path, grid=grid).to(device).eval()
+
+    @classmethod
+    def pretrained(cls, *, device: str | torch.device = "cpu", grid: BevGrid | None = None) -> "ConvLSTMENet":
+        """The packaged default model (:data:`DEFAULT_WEIGHTS`, trained on KITTI 0000–0007)."""
+        return cls.load(DEFAULT_WEIGHTS, device=device, grid=grid)
+
+
+def convlstm_enet(**overrides: Any) -> ConvLSTMENet:
+    """The default (small) forecaster; keyword arguments override :class:`ForecastModelConfig`."""
+    return ConvLSTMENet(ForecastModelConfig(**overrides))

@@ -1,0 +1,283 @@
+"""ConvLSTM, ENet blocks, the ConvLSTM-ENet forecaster and its checkpoints (tiny widths, 32² grids)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from forecast.convlstm import ConvLSTMCell
+from forecast.enet import ENet, ENetConfig, parse_block
+from forecast.infer_adapter import AdapterConfig, minmax_normalise
+from forecast.model import ConvLSTMENet, ForecastModelConfig, RolloutState, heatmap_positions
+from layout.errors import BevappsError, InputFormatError
+from layout.grid import BevGrid
+
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny tensors: one thread avoids OpenMP wake-up costs on a busy machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+TINY = {"grid_size": 32, "widths": (6, 8, 12), "input_pool": 1}
+
+
+def tiny_model(seed: int = 0, **kw) -> ConvLSTMENet:
+    torch.manual_seed(seed)
+    return ConvLSTMENet(ForecastModelConfig(**{**TINY, **kw})).eval()
+
+
+def frames(b: int = 2, t: int = 4, n: int = 32, seed: int = 1) -> torch.Tensor:
+    return torch.rand(b, t, 5, n, n, generator=torch.Generator().manual_seed(seed))
+
+
+# -- ConvLSTM ------------------------------------------------------------------------------------------
+
+
+def test_convlstm_step_by_step_equals_sequence_run():
+    torch.manual_seed(0)
+    cell = ConvLSTMCell(3, 4)
+    xs = torch.randn(2, 6, 3, 8, 8)
+    hs, (h_seq, c_seq) = cell.unroll(xs)
+    state = None
+    for t in range(6):
+        h, state = cell(xs[:, t], state)
+        torch.testing.assert_close(h, hs[:, t])
+    torch.testing.assert_close(state[0], h_seq)
+    torch.testing.assert_close(state[1], c_seq)
+    # the state is carried: a second half from the first half's state equals the whole run
+    _, mid = cell.unroll(xs[:, :3])
+    hs2, _ = cell.unroll(xs[:, 3:], mid)
+    torch.testing.assert_close(hs2, hs[:, 3:])
+    # … and it matters: restarting from zeros gives something else
+    hs_reset, _ = cell.unroll(xs[:, 3:])
+    assert not torch.allclose(hs_reset, hs[:, 3:])
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"in_channels": 0, "hidden_channels": 4}, "in_channels"),
+    ({"in_channels": 3, "hidden_channels": 4, "kernel_size": 2}, "odd"),
+], ids=["no-input", "even-kernel"])
+def test_convlstm_bad_construction(kwargs, message):
+    with pytest.raises(BevappsError, match=message):
+        ConvLSTMCell(**kwargs)
+
+
+# -- ENet ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("name", "expected"), [
+    ("regular", ("regular", 1)), ("dilated4", ("dilated", 4)), ("asymmetric5", ("asymmetric", 5)),
+    ("dilated0", BevappsError), ("asymmetric4", BevappsError), ("upsampling", BevappsError),
+], ids=["regular", "dilated", "asymmetric", "dilation-0", "even-asym", "unknown"])
+def test_parse_block(name, expected):
+    if expected is BevappsError:
+        with pytest.raises(BevappsError, match="ENet block"):
+            parse_block(name)
+    else:
+        assert parse_block(name) == expected
+
+
+def test_enet_shapes_and_width_checks():
+    net = ENet(ENetConfig(in_channels=5, out_channels=2, widths=(8, 8, 16))).eval()
+    assert net(torch.rand(1, 5, 32, 32)).shape == (1, 2, 32, 32)
+    with pytest.raises(BevappsError, match="multiples of 8"):
+        net(torch.rand(1, 5, 36, 36))
+    with pytest.raises(BevappsError, match="must exceed in_channels"):
+        ENetConfig(widths=(4, 8, 16))
+    with pytest.raises(BevappsError, match="non-decreasing"):
+        ENetConfig(widths=(8, 16, 12))
+
+
+# -- config ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"grid_size": 36}, "multiple of 8"),
+    ({"grid_size": 40, "input_pool": 2}, "multiple of 8 × input_pool = 16"),
+    ({"position": "mean"}, "valid: argmax, soft-argmax, local-soft-argmax"),
+    ({"lstm_kernel": 4}, "odd"),
+    ({"stage2_blocks": ("dilated2", "wide")}, "unknown ENet block 'wide'"),
+], ids=["grid", "grid-pool", "position", "kernel", "block"])
+def test_model_config_errors(kwargs, message):
+    with pytest.raises(BevappsError, match=message):
+        ForecastModelConfig(**{**TINY, **kwargs})
+
+
+def test_config_dict_round_trip_and_unknown_key():
+    c = ForecastModelConfig(**TINY)
+    assert ForecastModelConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(InputFormatError, match="unknown key.*num_layers"):
+        ForecastModelConfig.from_dict({**c.to_dict(), "num_layers": 3})
+
+
+# -- forecasts ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("pool", [1, 2], ids=["full-res", "pooled"])
+def test_output_shapes_unbatched_and_batched(pool):
+    m = tiny_model(input_pool=pool)
+    with torch.no_grad():
+        m.precondition(frames(1, 4)[0])
+        out = m.rollout(steps=6)
+        assert out.heatmaps.shape == (6, 32, 32) and out.trajectory_xz_m.shape == (6, 2)
+        assert out.steps == 6 and out.horizon_s == pytest.approx(0.6)
+        torch.testing.assert_close(out.heatmaps.sum((-1, -2)), torch.ones(6))
+        out = m.forecast(frames(3, 4), steps=5)
+    assert out.heatmaps.shape == (3, 5, 32, 32) and out.trajectory_xz_m.shape == (3, 5, 2)
+    xz = out.trajectory_xz_m.numpy()
+    assert (xz[..., 0] >= -20).all() and (xz[..., 0] <= 20).all() and (xz[..., 1] >= 0).all()
+
+
+def test_batched_equals_one_by_one():
+    m = tiny_model()
+    x = frames(3, 4)
+    with torch.no_grad():
+        batched = m.forecast(x, steps=4)
+        single = m.forecast(x[1], steps=4)
+    torch.testing.assert_close(batched.heatmaps[1], single.heatmaps, atol=1e-6, rtol=1e-4)
+
+
+def test_rollout_feeds_back_its_own_prediction():
+    """A reference loop that builds every roll-out input from the model's own previous
+    heatmap (min–max normalised), context frozen at the last observed frame, must give the
+    same scores; ground truth that is offered but masked out must change nothing."""
+    m = tiny_model()
+    x = frames(2, 4)
+    steps = 5
+    with torch.no_grad():
+        state = m.precondition(x)
+        got, _ = m.continue_rollout(state, steps)
+        logits, lstm = state.logits, state.lstm
+        ref = [logits]
+        for _ in range(steps - 1):
+            fb = minmax_normalise(m.heatmap(logits)[:, None])
+            inp = torch.cat([fb, x[:, -1, 1:]], dim=1)
+            logits, lstm = m.step(inp, lstm)
+            ref.append(logits)
+        torch.testing.assert_close(got, torch.stack(ref, 1))
+        # offered ground truth, never used: identical
+        truth = torch.rand(2, steps - 1, 32, 32)
+        never = torch.zeros(2, steps - 1, dtype=torch.bool)
+        masked, _ = m.continue_rollout(state, steps, teacher_heatmaps=truth, teacher_mask=never)
+        torch.testing.assert_close(masked, got)
+        # … and the forcing path is live: always forcing changes the roll-out
+        forced, _ = m.continue_rollout(state, steps, teacher_heatmaps=truth, teacher_mask=~never)
+    assert not torch.allclose(forced[:, 1:], got[:, 1:])
+    torch.testing.assert_close(forced[:, 0], got[:, 0])  # the first prediction precedes any feedback
+
+
+def test_frozen_context_equals_per_frame_with_repeated_last_frame():
+    m = tiny_model()
+    x = frames(2, 3)
+    with torch.no_grad():
+        frozen = m.forecast(x, steps=4)
+        repeated = x[:, -1:, 1:].repeat(1, 3, 1, 1, 1)
+        per_frame = m.forecast(x, steps=4, adapter=AdapterConfig(context="per-frame"), future_context=repeated)
+        other = m.forecast(x, steps=4, adapter=AdapterConfig(context="per-frame"),
+                           future_context=torch.rand(2, 3, 4, 32, 32))
+    torch.testing.assert_close(per_frame.heatmaps, frozen.heatmaps)
+    assert not torch.allclose(other.heatmaps[:, 1:], frozen.heatmaps[:, 1:])
+    with pytest.raises(BevappsError, match="per-frame"):
+        m.forecast(x, steps=4, adapter=AdapterConfig(context="per-frame"))
+
+
+@pytest.mark.parametrize(("shape", "message"), [
+    ((4, 5, 16, 16), r"\(T, 5, 32, 32\)"),
+    ((4, 3, 32, 32), r"\(T, 5, 32, 32\)"),
+    ((0, 5, 32, 32), "T >= 1"),
+], ids=["grid", "channels", "empty"])
+def test_precondition_rejects_bad_frames(shape, message):
+    with pytest.raises(BevappsError, match=message):
+        tiny_model().precondition(torch.rand(shape))
+
+
+def test_rollout_needs_precondition_and_nan_is_an_error():
+    m = tiny_model()
+    with pytest.raises(BevappsError, match="precondition"):
+        m.rollout(3)
+    bad = frames(1, 2)
+    bad[0, 1, 0, 3, 3] = float("nan")
+    with pytest.raises(BevappsError, match="non-finite"):
+        m.precondition(bad)
+
+
+# -- positions -----------------------------------------------------------------------------------------------
+
+
+def test_heatmap_positions_hand_worked():
+    grid = BevGrid(32)  # 1.25 m cells
+    h = torch.zeros(3, 32, 32)
+    h[0, 8, 16] = 1.0  # cell centre x = 16.5 * 1.25 - 20 = 0.625, z = 40 - 8.5 * 1.25 = 29.375
+    h[1, 8, 16] = h[1, 8, 18] = 0.5  # two cells 2.5 m apart: expectation in between
+    h[2, 8, 16], h[2, 30, 2] = 0.6, 0.4  # a far second mode
+    am = heatmap_positions(h, grid, "argmax").numpy()
+    np.testing.assert_allclose(am[0], [0.625, 29.375])
+    sa = heatmap_positions(h, grid, "soft-argmax").numpy()
+    np.testing.assert_allclose(sa[1], [1.875, 29.375], atol=1e-5)
+    far = grid.cells_to_metres(np.array([30, 2]))
+    np.testing.assert_allclose(sa[2], 0.6 * np.array([0.625, 29.375]) + 0.4 * far, atol=1e-4)
+    loc = heatmap_positions(h, grid, "local-soft-argmax", radius_cells=3).numpy()
+    np.testing.assert_allclose(loc[2], [0.625, 29.375], atol=1e-5)  # the far mode is ignored
+    np.testing.assert_allclose(loc[1], [1.875, 29.375], atol=1e-5)
+    with pytest.raises(BevappsError, match="valid: argmax"):
+        heatmap_positions(h, grid, "median")
+
+
+# -- checkpoints ---------------------------------------------------------------------------------------------
+
+
+def test_checkpoint_round_trip(tmp_path):
+    m = tiny_model(seed=3)
+    path = m.save(tmp_path / "f.pt", extra={"note": "hello"})
+    assert not list(tmp_path.glob(".*tmp"))  # atomic write leaves no temporary
+    loaded = ConvLSTMENet.load(path)
+    assert loaded.config == m.config
+    x = frames(1, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.forecast(x, 4).heatmaps, m.forecast(x, 4).heatmaps)
+    assert torch.load(path, weights_only=True)["note"] == "hello"
+
+
+def test_checkpoint_errors_name_what_differs(tmp_path):
+    m = tiny_model()
+    payload = m.checkpoint()
+    # another architecture (wider): the mis-shaped keys are listed
+    wider = ConvLSTMENet(ForecastModelConfig(**{**TINY, "widths": (6, 8, 16)})).checkpoint()
+    wider["config"] = payload["config"]
+    with pytest.raises(InputFormatError, match=r"mis-shaped.*encoder.down2.expand.0.weight: file \(16, 2, 1, 1\), "
+                                               r"expected \(12, 2, 1, 1\)"):
+        ConvLSTMENet.from_checkpoint(wider, "x.pt")
+    # missing keys
+    short = dict(payload, state_dict={k: v for k, v in payload["state_dict"].items() if not k.startswith("decoder.head")})
+    with pytest.raises(InputFormatError, match="2 missing key.*decoder.head.weight, decoder.head.bias"):
+        ConvLSTMENet.from_checkpoint(short, "x.pt")
+    # extra keys of another architecture
+    extra = dict(payload, state_dict={**payload["state_dict"], "refiner.weight": torch.zeros(1)})
+    with pytest.raises(InputFormatError, match="refiner.weight"):
+        ConvLSTMENet.from_checkpoint(extra, "x.pt")
+    # another grid size than the data's
+    with pytest.raises(InputFormatError, match="runs on BevGrid\\(size=32"):
+        ConvLSTMENet.from_checkpoint(payload, "x.pt", grid=BevGrid(128))
+    # not ours at all
+    with pytest.raises(InputFormatError, match="format tag 'bevapps-monolayout"):
+        ConvLSTMENet.from_checkpoint({"format": "bevapps-monolayout", "state_dict": {}}, "x.pt")
+    # corrupted file
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(m.save(tmp_path / "ok.pt").read_bytes()[:200])
+    with pytest.raises(InputFormatError, match="bad.pt"):
+        ConvLSTMENet.load(bad)
+
+
+def test_rollout_state_is_reusable():
+    m = tiny_model()
+    with torch.no_grad():
+        state = m.precondition(frames(2, 3))
+        assert isinstance(state, RolloutState) and state.batched
+        a = m.rollout(4, state=state).heatmaps
+        b = m.rollout(4, state=state).heatmaps
+    torch.testing.assert_close(a, b)
