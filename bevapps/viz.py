@@ -446,6 +446,7 @@ class Recorder(NullRecorder):
         self._closed = False
         self._interrupted = False
         self._time: tuple[int, float] | None = None
+        self._last_class_image: dict[str, np.ndarray] = {}  # entity → last logged class image
 
         if rrd is not None:  # fail before any work starts
             self.rrd_path, self._tmp = _prepare_rrd(Path(rrd))
@@ -616,10 +617,13 @@ class Recorder(NullRecorder):
                 img = np.clip(np.rint(np.asarray(occ, np.float32) * 255), 0, 255).astype(np.uint8)
                 self._rec.log(path, rr.Image(img, color_model="L", opacity=0.6, draw_order=order))
             return
-        self._rec.log(ROAD, rr.SegmentationImage((road > 0.5).view(np.uint8) * np.uint8(ROAD_CLASS),
-                                                 opacity=1.0, draw_order=0.0))
-        self._rec.log(VEHICLES, rr.SegmentationImage((vehicle > 0.5).view(np.uint8) * np.uint8(VEHICLE_CLASS),
-                                                     opacity=1.0, draw_order=1.0))
+        for path, occ, cls, order in ((ROAD, road, ROAD_CLASS, 0.0), (VEHICLES, vehicle, VEHICLE_CLASS, 1.0)):
+            img = (occ > 0.5).view(np.uint8) * np.uint8(cls)
+            last = self._last_class_image.get(path)
+            if last is not None and np.array_equal(last, img):
+                continue  # unchanged (e.g. a source without road): the viewer keeps showing the last one
+            self._last_class_image[path] = img
+            self._rec.log(path, rr.SegmentationImage(img, opacity=1.0, draw_order=order))
 
     def log_image(self, frame: int, time_s: float, image: np.ndarray, *,
                   jpeg_quality: int | None = 80) -> None:

@@ -108,7 +108,9 @@ def test_rrd_holds_entities_timelines_and_frames(run_rrd):
     assert s.timelines["time"] == pytest.approx((0.0, 0.1 * (FRAMES - 1)))
     assert s.blueprint and s.application_id == "bevapps_test"
     assert s.entities["/world/bev"].static
-    for ent in EXPECTED_ENTITIES - {"/world/bev"}:
+    # the road is the same on every frame: logged once, the viewer keeps showing it
+    assert s.entities["/world/bev/road"].frames == {0}
+    for ent in EXPECTED_ENTITIES - {"/world/bev", "/world/bev/road"}:
         assert s.entities[ent].frames == set(range(FRAMES)), ent
     tracks = s.entities["/world/tracks"].components
     assert {"LineStrips2D:strips", "LineStrips2D:labels", "Points2D:positions"} <= tracks
