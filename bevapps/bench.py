@@ -114,3 +114,34 @@ def format_rows(rows: list[BenchRow]) -> str:
     for r in rows:
         lines.append(f"{r.stage:10s} {r.what:{width}s} {r.frames:7d} {r.frames_per_s:9.0f} {r.frames_per_cpu_s:12.0f}")
     return "\n".join(lines)
+
+
+def bench_logging_overhead(dataset: KittiTracking, seqs: list[str], source: str = "detections",
+                           repeat: int = 2) -> dict[str, float]:
+    """Wall time of the tracking pipeline (rasterise + blobs + tracking + writing results in
+    memory) on ``seqs`` with and without logging to an ``.rrd``, and the replay's size."""
+    import tempfile
+    from pathlib import Path
+
+    from bevapps.tracking_run import track_sequence
+    from bevapps.viz import Recorder
+
+    config = RUN_PRESETS["default"]
+    frames = sum(dataset.num_frames(s) for s in seqs)
+
+    def run(rrd: Path | None) -> float:
+        t0 = time.perf_counter()
+        with Recorder.open(rrd=rrd, app_id="bevapps_bench") as rec:
+            offset = 0
+            for s in seqs:
+                result = track_sequence(dataset, s, source, config, recorder=rec, frame_offset=offset)
+                offset += result.num_frames
+        return time.perf_counter() - t0
+
+    with tempfile.TemporaryDirectory(prefix="bevapps_bench_") as tmp:
+        path = Path(tmp) / "bench.rrd"
+        plain = min(run(None) for _ in range(repeat))
+        logged = min(run(path) for _ in range(repeat))
+        size = path.stat().st_size
+    return {"frames": frames, "pipeline_s": plain, "pipeline_with_rrd_s": logged,
+            "overhead_fraction": (logged - plain) / plain, "rrd_bytes_per_frame": size / frames}

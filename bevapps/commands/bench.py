@@ -32,6 +32,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     lg.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     lg.set_defaults(handler=run_logging)
 
+    a = targets.add_parser("all", help="every stage in one table (tracking, logging, layout, forecast)",
+                           description="One table of each stage's throughput on this machine: tracking (one "
+                           "pinned core), Rerun logging and its overhead on the tracking pipeline, the layout "
+                           "network at 512² (CPU, and GPU when present) and, when installed, the forecaster.")
+    add_kitti_args(a)
+    a.add_argument("--repeat", type=int, default=2, help="runs per measurement; the best counts (default 2)")
+    a.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
+    a.set_defaults(handler=run_all)
+
     try:  # the layout network's benchmark, when that module is installed
         from bevapps.commands.layout_cmds import register_bench_target
     except ImportError:
@@ -61,4 +70,45 @@ def run_logging(args: argparse.Namespace) -> int:
           f"{figures['bytes_per_frame'] / 1024:.1f} KB/frame in the .rrd")
     if args.json is not None:
         atomic_write_text(args.json, json.dumps(figures, indent=2) + "\n")
+    return 0
+
+
+def run_all(args: argparse.Namespace) -> int:
+    """``bench all``: one table, one row per measured figure."""
+    from bevapps import bench
+    from bevapps.viz import bench_logging
+
+    dataset, seqs = open_dataset(args)
+    repeat = max(1, args.repeat)
+    rows: list[dict] = []
+    with bench.pin_to_one_core() as note:
+        for r in bench.bench_tracking(dataset, seqs, "labels", repeat):
+            rows.append({"stage": "tracking", "what": r.what, "rate": r.frames_per_cpu_s, "unit": "frames/CPU-s",
+                         "notes": f"{r.frames_per_s:.0f} frames/s wall; {note}"})
+    figures = bench_logging(frames=300)
+    rows.append({"stage": "logging", "what": "typical frame to .rrd", "rate": figures["frames_per_s"],
+                 "unit": "frames/s", "notes": f"{figures['bytes_per_frame'] / 1024:.1f} KB/frame"})
+    overhead = bench.bench_logging_overhead(dataset, seqs, repeat=repeat)
+    rows.append({"stage": "logging", "what": "overhead on the tracking pipeline (--rrd)",
+                 "rate": 100 * overhead["overhead_fraction"], "unit": "% wall time",
+                 "notes": f"{overhead['pipeline_s']:.2f} s → {overhead['pipeline_with_rrd_s']:.2f} s for "
+                          f"{overhead['frames']} frames; {overhead['rrd_bytes_per_frame'] / 1024:.1f} KB/frame"})
+    try:
+        from layout.bench import bench_layout
+    except ImportError:
+        bench_layout = None
+    if bench_layout is not None:
+        for r in bench_layout([512], batch_size=[1], iterations=3, warmup=1, gpu_compile=False):
+            rows.append({"stage": "layout", "what": f"{r.network} {r.size_px}² batch {r.batch_size} {r.dtype}",
+                         "rate": r.images_per_s, "unit": f"images/s ({r.device})", "notes": ""})
+    bench_forecast = getattr(bench, "bench_forecast", None)
+    if bench_forecast is not None:
+        for r in bench_forecast():
+            rows.append(r)
+    width = max(len(r["what"]) for r in rows)
+    print(f"{'stage':9s} {'what':{width}s} {'rate':>10s}  unit")
+    for r in rows:
+        print(f"{r['stage']:9s} {r['what']:{width}s} {r['rate']:10.1f}  {r['unit']}  {r['notes']}")
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps(rows, indent=2) + "\n")
     return 0
