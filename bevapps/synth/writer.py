@@ -1,0 +1,284 @@
+"""Write synthetic scenes as a KITTI tracking dataset plus BEV layout-training ground truth.
+
+Layout of ``OUT`` (sequence ``NNNN`` = scene index, frame ``FFFFFF``)::
+
+    OUT/
+      calib/NNNN.txt               KITTI calibration (sequence 0000's, P0–P3 scaled to the image)
+      label_02/NNNN.txt            ground-truth boxes, KITTI label_02 format (17 fields, Car/Van/Truck)
+      ego_pose_orbslam3/NNNN.txt   exact ego poses, frame0_T_cam, KITTI odometry format
+                                   (the folder name the readers look in; here they are not estimates)
+      image_02/NNNN/FFFFFF.png     camera renders (unless images are off)
+      bev/images/NNNN_FFFFFF.png   the same renders (hard links where the file system allows)
+      bev/road/NNNN_FFFFFF.png     road layout, BEV grid, 255 = road
+      bev/vehicle/NNNN_FFFFFF.png  vehicle layout (the labels' Car/Van/Truck boxes rasterised)
+      bev/visible/NNNN_FFFFFF.png  255 where the ground at the cell centre is seen by the camera
+      bev/train.txt, bev/val.txt   IDs by scene: the last ``val_scenes`` scenes are held out
+      synth.json                   configuration, seed and per-scene summary
+
+An existing ``OUT`` must be empty or an earlier synthetic dataset, which is replaced.
+
+``OUT`` works as ``--kitti-root`` for the KITTI readers and ``OUT/bev`` as the dataset root of
+:mod:`layout.train` (``bevapps train-layout --data OUT/bev``). Every file is written through a
+temporary file and a rename; the same seed and configuration give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from bevapps.kitti import KittiObjects, atomic_write_text
+from bevapps.sources import RasterConfig, rasterise_frame
+from bevapps.synth.config import SynthConfig
+from bevapps.synth.render import FrameRender, SceneRenderer, calibration_text
+from bevapps.synth.world import TYPE_NAMES, SceneTrajectory, simulate_scene
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+
+__all__ = ["SYNTH_FORMAT_VERSION", "SynthSummary", "format_labels", "frame_labels", "generate_scene",
+           "write_dataset"]
+
+SYNTH_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SynthSummary:
+    """What :func:`write_dataset` wrote, and how fast."""
+
+    out: Path
+    scenes: int
+    frames: int
+    label_lines: int
+    images: int
+    seconds: float
+    simulate_seconds: float
+    render_seconds: float
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / max(self.seconds, 1e-9)
+
+
+def _scene_rngs(seed: int, scene: int) -> tuple[np.random.Generator, np.random.Generator]:
+    return np.random.default_rng([seed, scene, 0]), np.random.default_rng([seed, scene, 1])
+
+
+def generate_scene(seed: int, scene: int, num_frames: int, config: SynthConfig) -> tuple[SceneTrajectory, SceneRenderer]:
+    """Simulate scene ``scene`` of ``seed`` and set up its renderer (deterministic)."""
+    world_rng, render_rng = _scene_rngs(seed, scene)
+    traj = simulate_scene(world_rng, config.world, num_frames)
+    return traj, SceneRenderer(traj, config.render, render_rng)
+
+
+def frame_labels(renderer: SceneRenderer, render: FrameRender, frame: int) -> KittiObjects:
+    """The labelled vehicles of ``frame``: visible enough, near enough; KITTI fields filled in."""
+    sc, cfg = renderer.scene, renderer.cfg
+    loc, ry = renderer.frame_objects_cam(frame)
+    dist = np.hypot(loc[:, 0], loc[:, 2])
+    min_px = max(1.0, cfg.min_visible_px * cfg.image_scale**2)
+    keep = (render.depth_ok & np.isfinite(render.bbox_xyxy_px).all(axis=1) & (render.visible_px >= min_px)
+            & (dist <= cfg.max_label_distance_m))
+    idx = np.flatnonzero(keep)
+    frac = render.visible_px[idx] / np.maximum(render.projected_px[idx], 1.0)
+    occluded = np.where(frac >= 0.8, 0, np.where(frac >= 0.4, 1, 2)).astype(np.int64)
+    tr = render.truncation[idx]
+    truncated = np.where(tr < 0.15, 0.0, np.where(tr < 0.5, 1.0, 2.0))
+    alpha = (ry[idx] - np.arctan2(loc[idx, 0], loc[idx, 2]) + np.pi) % (2 * np.pi) - np.pi
+    k = len(idx)
+    return KittiObjects(
+        frame=np.full(k, frame, np.int64),
+        track_id=sc.track_id[frame][idx].astype(np.int64),
+        type=np.array([TYPE_NAMES[t] for t in sc.type_index[frame][idx]], dtype="<U14"),
+        truncated=truncated,
+        occluded=occluded,
+        alpha_rad=alpha,
+        bbox_xyxy_px=render.bbox_xyxy_px[idx],
+        size_hwl_m=sc.size_hwl_m[frame][idx],
+        location_xyz_m=loc[idx],
+        rotation_y_rad=ry[idx],
+        score=np.full(k, np.nan),
+    )
+
+
+def format_labels(objects: KittiObjects) -> str:
+    """KITTI ``label_02`` lines (17 fields, no score), sorted by frame then track id."""
+    o = objects[np.lexsort((objects.track_id, objects.frame))]
+    return "".join(
+        "%d %d %s %d %d %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f\n"
+        % (o.frame[i], o.track_id[i], o.type[i], round(o.truncated[i]), o.occluded[i], o.alpha_rad[i],
+           *o.bbox_xyxy_px[i], *o.size_hwl_m[i], *o.location_xyz_m[i], o.rotation_y_rad[i])
+        for i in range(len(o))
+    )
+
+
+def format_poses(frame0_T_cam: np.ndarray) -> str:
+    return "".join(" ".join(f"{v:.9f}" for v in T[:3, :].reshape(-1)) + "\n" for T in frame0_T_cam)
+
+
+def bev_layouts(renderer: SceneRenderer, render: FrameRender, objects: KittiObjects, grid: BevGrid):
+    """(road, vehicle, visible) (N, N) bool layouts of one frame on ``grid``."""
+    cfg = renderer.cfg
+    xz = grid.cell_centres_m()
+    col = np.floor((xz[..., 0] + cfg.ground_half_width_m) / cfg.ground_res_m).astype(np.int64)
+    row = np.floor((cfg.ground_far_m - xz[..., 1]) / cfg.ground_res_m).astype(np.int64)
+    g = render.ground_class
+    inside = (row >= 0) & (row < g.shape[0]) & (col >= 0) & (col < g.shape[1])
+    cls = np.where(inside, g[np.clip(row, 0, g.shape[0] - 1), np.clip(col, 0, g.shape[1] - 1)], 0)
+    road = cls >= 2
+    vehicle = rasterise_frame(objects[np.isin(objects.type, TYPE_NAMES)], grid, RasterConfig()).occupancy > 0.5
+    cam = renderer.camera
+    pts = np.stack([xz[..., 0], np.full(xz.shape[:2], renderer.scene.camera_height_m), xz[..., 1]], -1)
+    uv = np.floor(cam.project(pts)).astype(np.int64)
+    on = (uv[..., 0] >= 0) & (uv[..., 0] < cam.width_px) & (uv[..., 1] >= 0) & (uv[..., 1] < cam.height_px)
+    ids = render.ids[np.clip(uv[..., 1], 0, cam.height_px - 1), np.clip(uv[..., 0], 0, cam.width_px - 1)]
+    visible = on & (ids == 0) & ~vehicle  # the ground under a vehicle is never seen (exact at the edges)
+    return road, vehicle, visible
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _png(a: np.ndarray, level: int) -> bytes:
+    ok, buf = cv2.imencode(".png", a, [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if not ok:  # pragma: no cover - OpenCV failure
+        raise BevappsError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+_OUTPUTS = ("calib", "label_02", "ego_pose_orbslam3", "image_02", "bev", "synth.json")
+
+
+def _prepare_out(out: Path) -> None:
+    """An empty or new folder is used as is; an earlier synthetic dataset is replaced (so that no
+    sequence of a larger earlier run is left behind); any other non-empty folder is an error."""
+    if out.exists() and not out.is_dir():
+        raise BevappsError(f"out {out} exists and is not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not (out / "synth.json").is_file():
+        raise BevappsError(f"out {out} is not empty and holds no synth.json: expected a new or empty folder, "
+                           "or an earlier bevapps synth dataset to replace")
+    for name in _OUTPUTS:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def write_dataset(
+    out: str | os.PathLike,
+    num_scenes: int,
+    num_frames: int,
+    seed: int = 0,
+    config: SynthConfig | None = None,
+    progress: bool = True,
+    on_scene: Callable[[int, SceneTrajectory, KittiObjects], None] | None = None,
+) -> SynthSummary:
+    """Generate ``num_scenes`` scenes of ``num_frames`` frames each into ``out`` (see the module docstring)."""
+    config = config or SynthConfig()
+    for name, value, lo in (("num_scenes", num_scenes, 1), ("num_frames", num_frames, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+            raise BevappsError(f"{name} must be an integer >= {lo}, got {value!r}")
+    if num_scenes > 10000:
+        raise BevappsError(f"num_scenes must be at most 10000 (sequence names are 4 digits), got {num_scenes}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise BevappsError(f"seed must be a non-negative integer, got {seed!r}")
+    out = Path(out)
+    _prepare_out(out)
+    oc = config.output
+    grid = BevGrid(oc.grid_size, oc.range_m)
+    level = config.render.png_compression
+    t_start = time.perf_counter()
+    t_sim = t_render = 0.0
+    n_lines = n_images = 0
+    scene_info = []
+    ids_by_scene: list[list[str]] = []
+    bar = tqdm(total=num_scenes * num_frames, desc="synth", unit="frame", disable=not progress)
+    for scene in range(num_scenes):
+        seq = f"{scene:04d}"
+        t0 = time.perf_counter()
+        traj, renderer = generate_scene(seed, scene, num_frames, config)
+        t_sim += time.perf_counter() - t0
+        labels = []
+        ids = []
+        for f in range(num_frames):
+            t0 = time.perf_counter()
+            r = renderer.render(f, colour=oc.images)
+            t_render += time.perf_counter() - t0
+            objs = frame_labels(renderer, r, f)
+            labels.append(objs)
+            id_ = f"{seq}_{f:06d}"
+            ids.append(id_)
+            if oc.images:
+                img_path = out / "image_02" / seq / f"{f:06d}.png"
+                _atomic_write_bytes(img_path, _png(r.rgb[..., ::-1], level))
+                n_images += 1
+                if oc.bev:
+                    _link_or_copy(img_path, out / "bev" / "images" / f"{id_}.png")
+            if oc.bev:
+                road, vehicle, visible = bev_layouts(renderer, r, objs, grid)
+                for kind, a in (("road", road), ("vehicle", vehicle), ("visible", visible)):
+                    _atomic_write_bytes(out / "bev" / kind / f"{id_}.png", _png(a.astype(np.uint8) * 255, 9))
+            bar.update(1)
+        objects = KittiObjects.concatenate(labels)
+        atomic_write_text(out / "label_02" / f"{seq}.txt", format_labels(objects))
+        atomic_write_text(out / "calib" / f"{seq}.txt", calibration_text(config.render.image_scale))
+        frame0_T_cam = np.linalg.inv(traj.world_T_cam[0]) @ traj.world_T_cam
+        atomic_write_text(out / "ego_pose_orbslam3" / f"{seq}.txt", format_poses(frame0_T_cam))
+        n_lines += len(objects)
+        ids_by_scene.append(ids)
+        net = traj.network
+        scene_info.append({
+            "sequence": seq, "frames": num_frames, "label_lines": len(objects),
+            "tracks": int(len(np.unique(objects.track_id))), "lane_width_m": round(net.lane_width_m, 3),
+            "forward_lanes": net.forward_lanes, "backward_lanes": net.backward_lanes,
+            "parking": list(net.parking), "junctions": ["X" if len(j.arms) == 2 else "T" for j in net.junctions],
+            "speed_limit_mps": round(net.speed_limit_mps, 3), "parked_cars": int(len(net.parked_xz_m)),
+            "ego_distance_m": round(float(np.hypot(*np.diff(frame0_T_cam[:, [0, 2], 3], axis=0).T).sum()), 3),
+        })
+        if on_scene is not None:
+            on_scene(scene, traj, objects)
+    bar.close()
+    if oc.bev:
+        n_val = min(oc.val_scenes, num_scenes - 1) if num_scenes > 1 else 0
+        train = [i for ids in ids_by_scene[: num_scenes - n_val] for i in ids]
+        val = [i for ids in ids_by_scene[num_scenes - n_val:] for i in ids]
+        atomic_write_text(out / "bev" / "train.txt", "".join(i + "\n" for i in train))
+        atomic_write_text(out / "bev" / "val.txt", "".join(i + "\n" for i in val))
+    meta = {"format_version": SYNTH_FORMAT_VERSION, "generator": "bevapps.synth", "seed": int(seed),
+            "scenes": num_scenes, "frames_per_scene": num_frames, "grid_size": grid.size, "range_m": grid.range_m,
+            "config": config.to_dict(), "scene_summary": scene_info}
+    atomic_write_text(out / "synth.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    total = time.perf_counter() - t_start
+    return SynthSummary(out, num_scenes, num_scenes * num_frames, n_lines, n_images, total, t_sim, t_render)
