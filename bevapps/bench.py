@@ -145,3 +145,99 @@ def bench_logging_overhead(dataset: KittiTracking, seqs: list[str], source: str 
         size = path.stat().st_size
     return {"frames": frames, "pipeline_s": plain, "pipeline_with_rrd_s": logged,
             "overhead_fraction": (logged - plain) / plain, "rrd_bytes_per_frame": size / frames}
+
+
+@dataclass(frozen=True)
+class ForecastBenchRow:
+    """One forecaster timing: ``targets`` pre-conditioned on ``history_frames`` frames and
+    rolled out ``steps`` steps in one batched call (best of ``repeat``)."""
+
+    device: str
+    targets: int
+    threads: int
+    ms_per_call: float  # wall clock, best of repeat
+    targets_per_s: float
+    ms_per_call_median: float
+    notes: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _forecast_inputs(targets: int, history_frames: int, grid: BevGrid, seed: int = 0) -> np.ndarray:
+    """(B, H, 5, N, N) adapter channels of a plausible scene: each target's Gaussian heatmap
+    moving forward, four other cars in the vehicles channel, the rest empty."""
+    from forecast.infer_adapter import gaussian_heatmaps
+    from layout.raster import rasterise_boxes
+
+    rng = np.random.default_rng(seed)
+    n = grid.size
+    x = np.zeros((targets, history_frames, 5, n, n), np.float32)
+    start = np.stack([rng.uniform(-8, 8, targets), rng.uniform(8, 25, targets)], axis=1)
+    step = np.stack([rng.uniform(-0.05, 0.05, targets), rng.uniform(0.2, 0.8, targets)], axis=1)
+    centres = start[:, None] + np.arange(history_frames)[None, :, None] * step[:, None]
+    x[:, :, 0] = gaussian_heatmaps(centres, grid, 1.0)
+    others = np.stack([rng.uniform(-15, 15, 4), rng.uniform(5, 35, 4)], axis=1)
+    occ = rasterise_boxes(others, np.tile([[4.2, 1.8]], (4, 1)), np.full(4, -np.pi / 2), grid).occupancy
+    x[:, :, 4] = occ.astype(np.float32)
+    return x
+
+
+def bench_forecast(
+    targets: tuple[int, ...] = (1, 8),
+    repeat: int = 10,
+    threads: int = 2,
+    devices: tuple[str, ...] | None = None,
+    history_frames: int = 10,
+    steps: int = 30,
+    model=None,
+) -> list[ForecastBenchRow]:
+    """ms per call of the forecaster's pre-conditioning (``history_frames``, 1 s) + roll-out
+    (``steps``, 3 s) for each batch size in ``targets``, on CPU with ``threads`` torch
+    threads and on CUDA when available (``devices`` default: cpu, plus cuda if present).
+    The packaged model unless ``model`` is given; one warm-up call per row first."""
+    import torch
+
+    from forecast.model import ConvLSTMENet
+
+    if repeat < 1:
+        raise ValueError(f"repeat must be >= 1, got {repeat}")
+    if devices is None:
+        devices = ("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)
+    base = model if model is not None else ConvLSTMENet.pretrained()
+    old_threads = torch.get_num_threads()
+    torch.set_flush_denormal(True)  # as the commands run it (subnormals carry nothing here)
+    rows = []
+    try:
+        torch.set_num_threads(threads)
+        for device in devices:
+            m = base.to(device).eval()
+            sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+            for b in targets:
+                x = torch.from_numpy(_forecast_inputs(b, history_frames, m.grid)).to(device)
+                with torch.inference_mode():
+                    m.forecast(x, steps)
+                    sync()
+                    times = []
+                    for _ in range(repeat):
+                        t0 = time.perf_counter()
+                        m.forecast(x, steps)
+                        sync()
+                        times.append(time.perf_counter() - t0)
+                best = min(times)
+                name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
+                rows.append(ForecastBenchRow(device, b, threads if device == "cpu" else 0, 1e3 * best, b / best,
+                                             1e3 * float(np.median(times)),
+                                             f"{name}; {history_frames} + {steps} steps, best of {repeat}"))
+    finally:
+        torch.set_num_threads(old_threads)
+        base.to("cpu")
+    return rows
+
+
+def format_forecast_rows(rows: list[ForecastBenchRow]) -> str:
+    lines = [f"{'device':8s} {'targets':>7s} {'threads':>7s} {'ms/call':>9s} {'median':>9s} {'targets/s':>10s}  notes"]
+    for r in rows:
+        lines.append(f"{r.device:8s} {r.targets:7d} {r.threads or '-':>7} {r.ms_per_call:9.1f} "
+                     f"{r.ms_per_call_median:9.1f} {r.targets_per_s:10.1f}  {r.notes}")
+    return "\n".join(lines)

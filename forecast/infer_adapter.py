@@ -211,11 +211,13 @@ def minmax_normalise(x: torch.Tensor, where: str = "") -> torch.Tensor:
     A constant map becomes all zeros (INFER's code would divide by zero); a map with NaN
     or infinite values is an error naming ``where`` (e.g. the sequence, frame and id).
     """
-    if not torch.isfinite(x).all():
-        raise BevappsError(f"non-finite values in the fed-back heatmap{' (' + where + ')' if where else ''}")
     flat = x.reshape(x.shape[0], -1)
     lo = flat.min(dim=1).values
     hi = flat.max(dim=1).values
+    # min and max propagate NaN and reach ±inf when present: finite extremes ⇔ all finite
+    # (one pass over the map fewer than an isfinite check of every value)
+    if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+        raise BevappsError(f"non-finite values in the fed-back heatmap{' (' + where + ')' if where else ''}")
     span = (hi - lo).clamp_min(torch.finfo(x.dtype).tiny)
     shape = (-1,) + (1,) * (x.ndim - 1)
     out = (x - lo.reshape(shape)) / span.reshape(shape)

@@ -41,13 +41,14 @@ from os import PathLike
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from forecast.convlstm import ConvLSTMCell, LSTMState
 from forecast.enet import ENetConfig, ENetDecoder, ENetEncoder, parse_block
-from forecast.infer_adapter import CHANNELS, CONTEXT_MODES, AdapterConfig, rollout_input
+from forecast.infer_adapter import CHANNELS, CONTEXT_MODES, AdapterConfig, minmax_normalise, rollout_input
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.monolayout import load_weights_file
@@ -72,6 +73,8 @@ CHECKPOINT_FORMAT = "bevapps-forecast-convlstm-enet"
 CHECKPOINT_VERSION = 1
 POSITION_ESTIMATORS = ("argmax", "soft-argmax", "local-soft-argmax")
 _TINY = 1e-30  # below float32's smallest normal number (1.2e-38) only after a few products
+# the largest float32 below float32(_TINY): for float32 x, ``x > _TINY_BELOW`` ⇔ ``x >= _TINY``
+_TINY_BELOW = float(np.nextafter(np.float32(_TINY), np.float32(0)))
 
 
 @dataclass(frozen=True)
@@ -252,22 +255,44 @@ class ConvLSTMENet(nn.Module):
         self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None
     ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
         """x: (B, C, N, N) frame t → scores (B, N, N) of the target at t + 1, new LSTM states."""
-        s_skip0, s_skip1, s_bott = lstm if lstm is not None else (None, None, None)
+        return self._core(self._prepare(x), lstm)
+
+    def _prepare(self, x: Tensor, nonnegative: bool = False) -> Tensor:
+        """(B, C, N, N) inputs → what the encoder reads: subnormals zeroed, ``input_pool``-pooled.
+
+        Element- and plane-wise, so channels (or frames) may be prepared separately or together
+        with the same result; the roll-out prepares the frozen context channels only once.
+        nonnegative: the caller knows ``x >= 0`` (the fed-back heatmap), so ``|x| = x``."""
         # Gaussian tails and fed-back softmax maps hold float32 subnormals, which make CPU
         # convolutions many times slower; they carry no information, so they become zeros.
-        x = x.masked_fill(x.abs() < _TINY, 0.0)
+        if nonnegative:  # x >= 0 and finite: keep x >= TINY, zero below, in one fused pass
+            x = torch.threshold(x, _TINY_BELOW, 0.0)
+        else:
+            x = x.masked_fill(x.abs() < _TINY, 0.0)
         pool = self.config.input_pool
-        if pool > 1:
-            x = F.avg_pool2d(x, pool)
+        if pool == 2:
+            # F.avg_pool2d(x, 2), summed in its order ((x00 + x01) + x10) + x11, then / 4:
+            # the same numbers, about 3x faster on CPU for these small maps
+            return (x[..., ::2, ::2] + x[..., ::2, 1::2] + x[..., 1::2, ::2] + x[..., 1::2, 1::2]) / 4
+        return F.avg_pool2d(x, pool) if pool > 1 else x
+
+    def _core(
+        self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None
+    ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
+        """Prepared inputs (B, C, N/p, N/p) → scores (B, N, N), new LSTM states."""
+        s_skip0, s_skip1, s_bott = lstm if lstm is not None else (None, None, None)
         e = self.encoder(x)
         h0, s_skip0 = self.lstm_skip0(e.skips[0], s_skip0)
         h1, s_skip1 = self.lstm_skip1(e.skips[1], s_skip1)
         hb, s_bott = self.lstm_bottleneck(e.features, s_bott)
-        logits = self.decoder(hb, (h0, h1), e.indices)
+        return self._decode(hb, (h0, h1), e.indices), (s_skip0, s_skip1, s_bott)
+
+    def _decode(self, hb: Tensor, skips: tuple[Tensor, Tensor], indices: tuple[Tensor, Tensor]) -> Tensor:
+        logits = self.decoder(hb, skips, indices)
+        pool = self.config.input_pool
         if pool > 1:
             logits = F.interpolate(logits, scale_factor=pool, mode="bilinear", align_corners=False)
-        logits = logits[:, 0]
-        return logits, (s_skip0, s_skip1, s_bott)
+        return logits[:, 0]
 
     def heatmap(self, logits: Tensor) -> Tensor:
         """Scores (..., N, N) → spatial-softmax probabilities (..., N, N)."""
@@ -291,7 +316,9 @@ class ConvLSTMENet(nn.Module):
         if not frames.is_floating_point():
             raise BevappsError(f"{what} must be floating point, got {frames.dtype}")
         frames = frames.to(device=self.device, dtype=torch.float32)
-        if not torch.isfinite(frames).all():
+        # min and max propagate NaN and reach ±inf when present: finite extremes ⇔ all finite
+        # (one pass over the frames instead of isfinite's several)
+        if frames.numel() and not torch.isfinite(torch.stack(torch.aminmax(frames))).all():
             raise BevappsError(f"{what} contains non-finite values")
         return frames, batched
 
@@ -343,6 +370,9 @@ class ConvLSTMENet(nn.Module):
             raise BevappsError("teacher forcing needs both teacher_heatmaps and teacher_mask")
         lstm, logits = state.lstm, state.logits
         out = [logits]
+        if adapter.context == "frozen" and teacher_mask is None:
+            logits_all, _, new_state = self._frozen_rollout(state, steps, adapter, detach_feedback)
+            return logits_all, new_state
         for k in range(1, steps):
             heat = self.heatmap(logits)
             if detach_feedback:
@@ -356,6 +386,37 @@ class ConvLSTMENet(nn.Module):
             out.append(logits)
         return torch.stack(out, dim=1), RolloutState(lstm, logits, state.last_observed, state.batched)
 
+    def _frozen_rollout(
+        self, state: RolloutState, steps: int, adapter: AdapterConfig, detach_feedback: bool = False
+    ) -> tuple[Tensor, Tensor, RolloutState]:
+        """The roll-out with frozen context and no teacher forcing (every test-time roll-out):
+        scores (B, steps, N, N), their heatmaps (B, steps, N, N) and the state after it.
+
+        The same computation as the general loop of :meth:`continue_rollout`, whose input
+        each step is ``rollout_input`` (fed-back target channel + the last observed frame's
+        context), without recomputing what does not change: the frozen context channels are
+        prepared (subnormals zeroed, pooled) once, and each step prepares only the fed-back
+        target channel; the heatmaps the feedback needed are kept, not recomputed."""
+        ctx = self._prepare(state.last_observed[:, 1:])
+        lstm, logits = state.lstm, state.logits
+        out, heats = [logits], []
+        for k in range(1, steps):
+            heat = self.heatmap(logits)
+            heats.append(heat)
+            if detach_feedback:
+                heat = heat.detach()
+            target = heat[:, None]
+            if adapter.minmax_feedback:
+                target = minmax_normalise(target, where=f"roll-out step {k}")
+            elif not torch.isfinite(target).all():
+                raise BevappsError(f"non-finite values in the fed-back heatmap (roll-out step {k})")
+            x = torch.cat([self._prepare(target.to(ctx.dtype), nonnegative=True), ctx], dim=1)
+            logits, lstm = self._core(x, lstm)
+            out.append(logits)
+        heats.append(self.heatmap(logits))
+        return (torch.stack(out, dim=1), torch.stack(heats, dim=1),
+                RolloutState(lstm, logits, state.last_observed, state.batched))
+
     # -- the public API -------------------------------------------------------------------------------
 
     def precondition(self, frames: Tensor) -> RolloutState:
@@ -364,8 +425,22 @@ class ConvLSTMENet(nn.Module):
         Returns (and keeps, for :meth:`rollout`) the state after the last observed frame.
         """
         x, batched = self._frames(frames, "frames")
-        logits, lstm = self.observe(x)
-        self._state = RolloutState(lstm, logits[:, -1], x[:, -1], batched)
+        b, t = x.shape[:2]
+        # The encoder does not depend on the recurrent state: all frames go through it in one
+        # batch; the ConvLSTMs then run frame by frame, and only the last frame is decoded
+        # (the earlier frames' predictions are not part of the state).
+        e = self.encoder(self._prepare(x.flatten(0, 1)))
+
+        def frame(a: Tensor, k: int) -> Tensor:
+            return a.unflatten(0, (b, t))[:, k]
+
+        s_skip0 = s_skip1 = s_bott = None
+        for k in range(t):
+            h0, s_skip0 = self.lstm_skip0(frame(e.skips[0], k), s_skip0)
+            h1, s_skip1 = self.lstm_skip1(frame(e.skips[1], k), s_skip1)
+            hb, s_bott = self.lstm_bottleneck(frame(e.features, k), s_bott)
+        logits = self._decode(hb, (h0, h1), (frame(e.indices[0], t - 1), frame(e.indices[1], t - 1)))
+        self._state = RolloutState((s_skip0, s_skip1, s_bott), logits, x[:, -1], batched)
         return self._state
 
     def rollout(
@@ -394,15 +469,21 @@ class ConvLSTMENet(nn.Module):
             if ctx.ndim != 5 or ctx.shape[2:] != (len(CHANNELS) - 1, n, n):
                 raise BevappsError(f"future_context must be (S, 4, {n}, {n}) or (B, S, 4, {n}, {n}), "
                                    f"got {tuple(future_context.shape)}")
-        logits, new_state = self.continue_rollout(state, steps, adapter=adapter, future_context=ctx)
+        adapter = adapter or AdapterConfig()
+        if adapter.context == "frozen":
+            if steps < 1:
+                raise BevappsError(f"roll-out steps must be >= 1, got {steps}")
+            _, heat, new_state = self._frozen_rollout(state, steps, adapter)
+        else:
+            logits, new_state = self.continue_rollout(state, steps, adapter=adapter, future_context=ctx)
+            heat = self.heatmap(logits)
         self._state = new_state
-        heat = self.heatmap(logits)
         traj = self.positions(heat)
         if not state.batched:
             heat, traj = heat[0], traj[0]
         return Forecast(heat, traj, self.config.time_step_s)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def forecast(self, frames: Tensor, steps: int = 30, *, adapter: AdapterConfig | None = None,
                  future_context: Tensor | None = None) -> Forecast:
         """:meth:`precondition` then :meth:`rollout`, without gradients."""

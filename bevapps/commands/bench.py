@@ -41,6 +41,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
     a.set_defaults(handler=run_all)
 
+    fc = targets.add_parser("forecast", help="ms per call of the forecaster: 1 s pre-conditioning + 3 s roll-out",
+                            description="Time the packaged ConvLSTM-ENet forecaster: 10 pre-conditioning frames "
+                            "(1 s) and a 30-step roll-out (3 s) in one batched call, for each --targets batch size, "
+                            "on CPU with --threads torch threads and on CUDA when available. Best of --repeat "
+                            "calls; the issue's target is <= 100 ms for 1 target and <= 400 ms for 8 on 2 cores.")
+    fc.add_argument("--targets", type=int, action="append", default=None, metavar="B",
+                    help="batch size (targets per call); repeat for several (default 1 and 8)")
+    fc.add_argument("--repeat", type=int, default=10, help="calls per row; the best counts (default 10)")
+    fc.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    fc.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
+    fc.set_defaults(handler=run_forecast)
+
     try:  # the layout network's benchmark, when that module is installed
         from bevapps.commands.layout_cmds import register_bench_target
     except ImportError:
@@ -111,4 +123,21 @@ def run_all(args: argparse.Namespace) -> int:
         print(f"{r['stage']:9s} {r['what']:{width}s} {r['rate']:10.1f}  {r['unit']}  {r['notes']}")
     if args.json is not None:
         atomic_write_text(args.json, json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+def run_forecast(args: argparse.Namespace) -> int:
+    from layout.errors import BevappsError
+
+    targets = tuple(args.targets or (1, 8))
+    if min(targets) < 1 or args.repeat < 1 or args.threads < 1:
+        raise BevappsError(f"--targets, --repeat and --threads must be >= 1, got {targets}, {args.repeat}, "
+                           f"{args.threads}")
+    from bevapps.bench import bench_forecast, format_forecast_rows
+
+    rows = bench_forecast(targets, args.repeat, args.threads)
+    print("forecast benchmark: ConvLSTM-ENet (packaged weights), 1 s pre-conditioning + 3 s roll-out per call")
+    print(format_forecast_rows(rows))
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
     return 0

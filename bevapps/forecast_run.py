@@ -1,0 +1,524 @@
+"""Online forecasting: KITTI sequence → occupancy → tracks → adapter → forecaster → JSONL.
+
+:func:`forecast_sequence` (what ``bevapps forecast`` runs) rasterises one sequence, tracks
+it frame by frame with the tracking preset, and at every ``every``-th frame forecasts 3 s
+(30 steps at 10 Hz) for every confirmed track reported in that frame that has at least
+1 s (``history_frames`` = 10 frames) of history. Everything is causal: the forecast made
+at frame ``t`` uses frames ``t − 9 … t`` only.
+
+* **History rule.** A target qualifies at frame ``t`` when the tracker reports it
+  (confirmed and matched at ``t``) and its first observation is at ``t − 9`` or earlier.
+  Frames inside the window where the tracker coasted the track (no blob matched, at most
+  ``max_age`` frames) are bridged by linear interpolation between the neighbouring
+  observations, as :mod:`forecast.dataset` bridges gaps. Targets with less history are
+  skipped and counted (:attr:`ForecastRunResult.skipped_short`), never an error.
+* **Frames.** Every position written is in the camera frame of ``t``, the last observed
+  frame (x right, z forward, metres, on the ground). With ego poses in the root (ORB-SLAM3
+  or OXTS), the 10 observed frames are ego-compensated into frame ``t`` before they reach
+  the forecaster (the adapter's ``ego_compensation``), so the forecast is the target's
+  own motion as seen from where the ego is at ``t``. **Without poses** no compensation is
+  possible: each history frame stays in its own camera frame (as if the ego stood
+  still), so the forecast extrapolates the motion *relative to the ego* — correct only
+  while the ego keeps its own velocity — and the tracker runs without ego-motion warping.
+  A note says so when that happens (:attr:`ForecastRunResult.ego_compensated`).
+* **Methods** (:data:`FORECAST_METHODS`): ``"model"`` (the ConvLSTM-ENet on the adapter's
+  channels, all targets of a frame in one batched call), ``"constant-velocity"`` and
+  ``"kalman-cv"`` (the baselines of :mod:`forecast.baselines` on the same compensated
+  10 past centres).
+
+Output: ``OUT/NNNN.jsonl``, one object per forecast, in frame then track-id order::
+
+    {"frame": 123, "track_id": 7, "centre_xz_m": [x, z], "future_xz_m": [[x, z], ... 30 pairs]}
+
+written through a temporary file in the same folder and a rename.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from bevapps.fsutil import publish
+from bevapps.kitti import KittiTracking, normalise_sequence
+from bevapps.sources import rasterise_sequence
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, _trails, ego_motion
+from bevapps.viz import NullRecorder
+from layout.errors import BevappsError, InputFormatError
+from layout.grid import BevGrid
+from tracking.blobs import extract_blobs
+from tracking.tracker import BlobTracker, Track
+from tracking.types import Detections
+
+__all__ = [
+    "FORECAST_METHODS",
+    "FORECAST_SOURCES",
+    "BaselineForecaster",
+    "ForecastBatch",
+    "ForecastRunConfig",
+    "ForecastRunResult",
+    "ModelForecaster",
+    "OnlineForecaster",
+    "forecast_raster",
+    "forecast_sequence",
+    "make_forecaster",
+]
+
+FORECAST_METHODS = ("model", "constant-velocity", "kalman-cv")
+FORECAST_SOURCES = tuple(s for s in TRACK_SOURCES if s != "monolayout")
+
+
+@dataclass(frozen=True)
+class ForecastRunConfig:
+    """history_frames: observed frames a target needs (1 s at 10 Hz) and the forecaster
+    pre-conditions on; steps: roll-out length (30 = 3 s); every: forecast at frames
+    0, K, 2K, …; decimals: rounding of the metres written (4 = 0.1 mm)."""
+
+    history_frames: int = 10
+    steps: int = 30
+    every: int = 1
+    decimals: int = 4
+
+    def __post_init__(self) -> None:
+        for name in ("history_frames", "steps", "every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise BevappsError(f"{name} must be a positive integer, got {v!r}")
+        if self.history_frames < 2:
+            raise BevappsError(f"history_frames must be >= 2, got {self.history_frames}")
+
+
+@dataclass(frozen=True, eq=False)
+class ForecastBatch:
+    """trajectory_xz_m: (B, steps, 2) metres in the reference camera frame; heatmap:
+    optional (B, N, N) summary of the roll-out (per-cell maximum over the steps)."""
+
+    trajectory_xz_m: np.ndarray
+    heatmap: np.ndarray | None = None
+
+
+# -- forecasters (strategies) ------------------------------------------------------------------------
+
+
+class BaselineForecaster:
+    """A trajectory baseline of :mod:`forecast.baselines` by name; needs no channels."""
+
+    needs_channels = False
+
+    def __init__(self, name: str) -> None:
+        from forecast.baselines import BASELINES
+
+        if name not in BASELINES:
+            raise BevappsError(f"unknown baseline {name!r}; valid: {', '.join(BASELINES)}")
+        self.name = name
+        self._fn = BASELINES[name]
+        from forecast.infer_adapter import AdapterConfig
+
+        self.adapter = AdapterConfig()
+        self.history_frames = 10
+
+    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
+                want_heatmap: bool = False) -> ForecastBatch:
+        """past_xz_m: (B, H, 2) → (B, steps, 2)."""
+        return ForecastBatch(np.asarray(self._fn(past_xz_m, steps), np.float64))
+
+
+class ModelForecaster:
+    """The ConvLSTM-ENet on the adapter's channels: (B, H, 5, N, N) → (B, steps, 2), one call."""
+
+    needs_channels = True
+    name = "model"
+
+    def __init__(self, model: Any, adapter: Any, history_frames: int = 10) -> None:
+        self.model = model.eval()
+        self.adapter = adapter
+        self.history_frames = history_frames
+        if adapter.grid != "native":
+            raise BevappsError(f"the forecaster runs on the adapter's native grid; adapter grid = {adapter.grid!r}")
+
+    @property
+    def grid(self) -> BevGrid:
+        return self.model.grid
+
+    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
+                want_heatmap: bool = False) -> ForecastBatch:
+        import torch
+
+        if channels is None:
+            raise BevappsError("the model forecaster needs the adapter's channels")
+        with torch.inference_mode():
+            out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter)
+            traj = out.trajectory_xz_m.cpu().numpy().astype(np.float64)
+            heat = out.heatmaps.amax(dim=1).cpu().numpy() if want_heatmap else None
+        return ForecastBatch(traj, heat)
+
+
+def _checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:
+    """The adapter config and history length a checkpoint was trained with."""
+    from bevapps.config import dataclass_from_dict
+    from forecast.infer_adapter import AdapterConfig
+
+    def table(name: str) -> dict[str, Any]:
+        raw = payload.get(name, {})
+        if not isinstance(raw, dict):
+            raise InputFormatError(f"checkpoint entry {name!r} is not a table", path)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in raw.items()}
+
+    adapter = dataclass_from_dict(AdapterConfig, table("adapter"), path, prefix="adapter.")
+    history = int(table("windows").get("history_frames", 10))
+    return adapter, history
+
+
+def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None = None,
+                    device: str = "cpu") -> ModelForecaster | BaselineForecaster:
+    """A forecaster by name (:data:`FORECAST_METHODS`). ``"model"`` loads ``checkpoint``
+    (default: the packaged weights) with the adapter config it was trained with."""
+    if method not in FORECAST_METHODS:
+        raise BevappsError(f"unknown forecast method {method!r}; valid: {', '.join(FORECAST_METHODS)}")
+    if method != "model":
+        if checkpoint is not None:
+            raise BevappsError(f"--checkpoint is only used with --method model, not {method!r}")
+        return BaselineForecaster(method)
+    from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from layout.monolayout import load_weights_file
+
+    path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
+    payload = load_weights_file(path)
+    model = ConvLSTMENet.from_checkpoint(payload, path).to(device).eval()
+    adapter, history = _checkpoint_tables(payload, path)
+    return ModelForecaster(model, adapter, history)
+
+
+# -- the online loop --------------------------------------------------------------------------------
+
+
+@dataclass
+class ForecastRunResult:
+    """What one sequence gave. forecasts: the JSON records (dicts) in file order;
+    skipped_short: (frame, track) pairs skipped for too little history, and
+    skipped_targets the distinct ids among them; model_calls / forecast_seconds: batched
+    forecaster calls and their total time; seconds: the whole loop (rasterisation and
+    writing excluded)."""
+
+    sequence: str
+    num_frames: int
+    forecasts: list[dict] = field(default_factory=list)
+    skipped_short: int = 0
+    skipped_targets: set[int] = field(default_factory=set)
+    model_calls: int = 0
+    forecast_seconds: float = 0.0
+    seconds: float = 0.0
+    ego_compensated: bool = False
+    skipped_frames: list[int] = field(default_factory=list)
+    path: Path | None = None
+
+    @property
+    def targets(self) -> int:
+        return len({r["track_id"] for r in self.forecasts})
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.num_frames / max(self.seconds, 1e-9)
+
+
+class OnlineForecaster:
+    """Frame-by-frame tracking and forecasting of one sequence (see the module doc).
+
+    ``update(t, vehicle, road)`` runs the tracker on frame ``t``'s occupancy and returns
+    the forecasts made at ``t`` (JSON-ready dicts) together with the tracker's output.
+    poses: optional (T, 4, 4) ``frame0_T_cam``; only poses up to ``t`` are read at ``t``.
+    """
+
+    def __init__(self, forecaster: ModelForecaster | BaselineForecaster, grid: BevGrid,
+                 track_config: TrackRunConfig | None = None, run: ForecastRunConfig | None = None,
+                 poses: np.ndarray | None = None, sequence: str = "") -> None:
+        self.forecaster = forecaster
+        self.grid = grid
+        self.track_config = track_config or RUN_PRESETS["default"]
+        self.run = run or ForecastRunConfig(history_frames=getattr(forecaster, "history_frames", 10))
+        self.poses = None if poses is None else np.asarray(poses, np.float64)
+        self.sequence = sequence
+        self.adapter = forecaster.adapter if self.poses is not None else replace(forecaster.adapter,
+                                                                                 ego_compensation=False)
+        if getattr(forecaster, "needs_channels", False) and forecaster.grid != grid:
+            raise BevappsError(f"the forecaster runs on {forecaster.grid}, the tracking on {grid}")
+        tcfg = self.track_config.tracker
+        self.tracker = BlobTracker(tcfg if self.poses is not None else replace(tcfg, ego_motion=False), grid)
+        self._vehicle: dict[int, np.ndarray] = {}
+        self._road: dict[int, np.ndarray] = {}
+        self._labels: dict[int, np.ndarray] = {}  # frame → the blobs' label image
+        self._blob: dict[Track, dict[int, int]] = {}  # track → frame → blob label
+        self.skipped_short = 0
+        self.skipped_targets: set[int] = set()
+        self.skipped_frames: list[int] = []
+        self.model_calls = 0
+        self.forecast_seconds = 0.0
+        self.last_heatmaps: dict[int, np.ndarray] = {}
+        self.last_trajectories: dict[int, np.ndarray] = {}
+        self.want_heatmaps = False
+
+    @property
+    def ego_compensated(self) -> bool:
+        return bool(self.adapter.ego_compensation and self.poses is not None)
+
+    def update(self, t: int, vehicle: np.ndarray, road: np.ndarray | None = None) -> tuple[list[dict], Detections]:
+        h = self.run.history_frames
+        try:
+            dets = extract_blobs(vehicle, self.grid, self.track_config.tracker.blobs, frame=t)
+        except BevappsError as exc:
+            warnings.warn(f"sequence {self.sequence} frame {t}: skipped ({exc})", stacklevel=2)
+            self.skipped_frames.append(t)
+            dets = Detections.empty(self.grid, t)
+            vehicle = np.zeros(self.grid.shape, np.float32)
+        use_pose = self.poses is not None and self.tracker.config.ego_motion
+        tracked = self.tracker.update(dets, ego_motion(self.poses, t) if use_pose else None)
+        self.last_detections = dets
+        self._vehicle[t] = vehicle
+        self._road[t] = road if road is not None else np.zeros(self.grid.shape, np.float32)
+        self._labels[t] = dets.label_image
+        for tr in self.tracker.tracks:  # the blob each track was matched with at t
+            if tr.frames and tr.frames[-1] == t:
+                hit = np.flatnonzero((dets.centre_xz_m == tr.centres_xz_m[-1]).all(axis=1))
+                if len(hit):
+                    self._blob.setdefault(tr, {})[t] = int(hit[0]) + 1
+        self._forget(t - h - 1)
+        if t % self.run.every:
+            return [], tracked
+        return self._forecast(t, tracked), tracked
+
+    def _forget(self, before: int) -> None:
+        for d in (self._vehicle, self._road, self._labels):
+            for f in [f for f in d if f < before]:
+                del d[f]
+        live = set(self.tracker.tracks)
+        for tr in list(self._blob):
+            if tr not in live:
+                del self._blob[tr]
+            else:
+                for f in [f for f in self._blob[tr] if f < before]:
+                    del self._blob[tr][f]
+
+    def _history(self, track: Track, frames: np.ndarray) -> dict[str, np.ndarray]:
+        """The track's centres (own camera frames), sizes, yaws and blob labels over ``frames``,
+        gaps interpolated."""
+        obs = np.asarray(track.frames[-(len(frames) + self.tracker.config.max_age + 2):], np.int64)
+        k0 = len(track.frames) - len(obs)
+        xz = np.asarray(track.centres_xz_m[k0:], np.float64)
+        x = np.interp(frames, obs, xz[:, 0])
+        z = np.interp(frames, obs, xz[:, 1])
+        near = np.clip(np.searchsorted(obs, frames, side="right") - 1, 0, len(obs) - 1)
+        blobs = self._blob.get(track, {})
+        label = np.array([blobs.get(int(f), 0) for f in frames], np.int64)
+        return {"xz": np.stack([x, z], axis=1), "size": np.asarray(track.sizes_lw_m[k0:], np.float64)[near],
+                "yaw": np.asarray(track.yaws_rad[k0:], np.float64)[near], "label": label}
+
+    def _forecast(self, t: int, tracked: Detections) -> list[dict]:
+        from forecast.grids import ground_transforms, transform_points_xz
+        from forecast.infer_adapter import render_channels
+
+        h, run = self.run.history_frames, self.run
+        by_id = {tr.track_id: tr for tr in self.tracker.tracks if tr.track_id > 0}
+        ids, hist = [], []
+        frames = np.arange(t - h + 1, t + 1)
+        for tid in sorted(int(i) for i in tracked.track_id.tolist()):
+            track = by_id.get(tid)
+            if track is None or track.frames[0] > t - h + 1:
+                self.skipped_short += 1
+                self.skipped_targets.add(tid)
+                continue
+            ids.append(tid)
+            hist.append(self._history(track, frames))
+        self.last_heatmaps, self.last_trajectories = {}, {}
+        if not ids:
+            return []
+        xz = np.stack([d["xz"] for d in hist])  # (B, H, 2) own camera frames
+        T = ground_transforms(self.poses, frames, t) if self.ego_compensated else None
+        cam_h = self.adapter.camera_height_m
+        past = xz if T is None else transform_points_xz(T, xz.transpose(1, 0, 2), cam_h).transpose(1, 0, 2)
+        channels = None
+        if self.forecaster.needs_channels:
+            channels = render_channels(
+                np.stack([self._road[f] for f in frames.tolist()]),
+                np.stack([self._vehicle[f] for f in frames.tolist()]),
+                np.stack([self._labels[f] for f in frames.tolist()]),
+                np.stack([d["label"] for d in hist]), xz, self.grid, self.adapter, T,
+                target_box=(np.stack([d["size"] for d in hist]), np.stack([d["yaw"] for d in hist])),
+            )
+        t0 = time.perf_counter()
+        out = self.forecaster.predict(channels, past, run.steps, want_heatmap=self.want_heatmaps)
+        self.forecast_seconds += time.perf_counter() - t0
+        self.model_calls += 1
+        traj = out.trajectory_xz_m
+        if traj.shape != (len(ids), run.steps, 2) or not np.isfinite(traj).all():
+            raise BevappsError(f"sequence {self.sequence} frame {t}: the forecaster returned "
+                               f"{traj.shape} (finite: {bool(np.isfinite(traj).all())}), expected "
+                               f"({len(ids)}, {run.steps}, 2) finite")
+        d = run.decimals
+        records = []
+        for i, tid in enumerate(ids):
+            self.last_trajectories[tid] = traj[i]
+            if out.heatmap is not None:
+                self.last_heatmaps[tid] = out.heatmap[i]
+            records.append({
+                "frame": int(t),
+                "track_id": int(tid),
+                "centre_xz_m": [round(float(v), d) for v in past[i, -1]],
+                "future_xz_m": [[round(float(a), d), round(float(b), d)] for a, b in traj[i]],
+            })
+        return records
+
+
+class _JsonlWriter:
+    """Lines to ``path`` through a temporary file in the same folder, renamed on :meth:`commit`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        except OSError as exc:
+            raise InputFormatError(f"cannot write the forecasts ({exc.strerror or exc})", self.path) from None
+        self.tmp = Path(tmp)
+        self._f = os.fdopen(fd, "w", encoding="ascii", newline="\n")
+
+    def write(self, record: dict) -> None:
+        self._f.write(json.dumps(record, separators=(", ", ": ")) + "\n")
+
+    def commit(self) -> Path:
+        self._f.close()
+        publish(self.tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        self._f.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+def forecast_raster(
+    vehicle: np.ndarray,
+    grid: BevGrid,
+    forecaster: ModelForecaster | BaselineForecaster,
+    *,
+    sequence: str = "0000",
+    poses: np.ndarray | None = None,
+    road: np.ndarray | None = None,
+    track_config: TrackRunConfig | None = None,
+    run: ForecastRunConfig | None = None,
+    out_path: str | os.PathLike | None = None,
+    recorder: NullRecorder | None = None,
+    frame_offset: int = 0,
+    progress: str | None = None,
+    on_frame: Callable[[int, list[dict]], None] | None = None,
+) -> ForecastRunResult:
+    """Track and forecast (T, N, N) occupancy online; write ``out_path`` (JSONL) if given.
+
+    recorder: log layouts, blobs, tracks (with trails) and each forecast (``clear_forecast``
+    for targets that lost theirs) at timeline frame ``frame_offset + t``.
+    """
+    vehicle = np.asarray(vehicle)
+    if vehicle.ndim != 3 or vehicle.shape[1:] != grid.shape:
+        raise BevappsError(f"vehicle occupancy must be (T, {grid.size}, {grid.size}), got {vehicle.shape}")
+    recorder = recorder or NullRecorder()
+    online = OnlineForecaster(forecaster, grid, track_config, run, poses, sequence)
+    online.want_heatmaps = recorder.enabled and forecaster.needs_channels
+    result = ForecastRunResult(sequence, len(vehicle), ego_compensated=online.ego_compensated)
+    writer = _JsonlWriter(Path(out_path)) if out_path is not None else None
+    rate_hz = online.track_config.tracker.frame_rate_hz
+    shown: set[int] = set()
+    frames = range(len(vehicle))
+    if progress:
+        frames = tqdm(frames, desc=progress, unit="frame", leave=False, disable=None)
+    t_start = time.perf_counter()
+    try:
+        for t in frames:
+            records, tracked = online.update(t, vehicle[t], None if road is None else road[t])
+            result.forecasts.extend(records)
+            if writer is not None:
+                for r in records:
+                    writer.write(r)
+            if on_frame is not None:
+                on_frame(t, records)
+            if recorder.enabled:
+                f, ts = frame_offset + t, (frame_offset + t) / rate_hz
+                empty = np.zeros(grid.shape, np.float32)
+                recorder.log_layout(f, ts, empty if road is None else road[t], online._vehicle[t], grid)
+                recorder.log_detections(f, ts, online.last_detections)
+                recorder.log_tracks(f, ts, tracked, _trails(online.tracker, tracked.track_id, poses, t))
+                forecast_now = t % online.run.every == 0
+                alive = set(int(i) for i in tracked.track_id.tolist())
+                for r in records:
+                    tid = r["track_id"]
+                    recorder.log_forecast(f, ts, tid, online.last_trajectories[tid],
+                                          heatmap=online.last_heatmaps.get(tid), grid=grid)
+                    shown.add(tid)
+                gone = {tid for tid in shown if tid not in alive
+                        or (forecast_now and tid not in online.last_trajectories)}
+                for tid in sorted(gone):
+                    recorder.clear_forecast(f, ts, tid)
+                shown -= gone
+                recorder.log_scalar("forecast/targets", f, ts, len(records))
+        result.seconds = time.perf_counter() - t_start
+        if recorder.enabled and shown:  # the next sequence starts at frame_offset + T
+            f = frame_offset + len(vehicle)
+            for tid in sorted(shown):
+                recorder.clear_forecast(f, f / rate_hz, tid)
+        if writer is not None:
+            result.path = writer.commit()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    result.skipped_short = online.skipped_short
+    result.skipped_targets = online.skipped_targets
+    result.model_calls = online.model_calls
+    result.forecast_seconds = online.forecast_seconds
+    result.skipped_frames = online.skipped_frames
+    return result
+
+
+def forecast_sequence(
+    dataset: KittiTracking,
+    seq: str,
+    source: str,
+    forecaster: ModelForecaster | BaselineForecaster,
+    *,
+    out_dir: str | os.PathLike | None = None,
+    track_config: TrackRunConfig | None = None,
+    run: ForecastRunConfig | None = None,
+    grid: BevGrid | None = None,
+    recorder: NullRecorder | None = None,
+    frame_offset: int = 0,
+    progress: bool = False,
+) -> ForecastRunResult:
+    """Rasterise ``source`` (``"labels"`` or ``"detections"``) of ``seq``, track and forecast
+    it online (see the module doc); writes ``out_dir/NNNN.jsonl`` when ``out_dir`` is given."""
+    from bevapps.forecast_data import read_bev_road
+
+    if source not in FORECAST_SOURCES:
+        raise BevappsError(f"unknown source {source!r}; valid sources: {', '.join(FORECAST_SOURCES)}")
+    seq = normalise_sequence(seq)
+    track_config = track_config or RUN_PRESETS["default"]
+    grid = grid or getattr(forecaster, "grid", None) or BevGrid()
+    raster = rasterise_sequence(dataset, seq, source, grid, track_config.raster)
+    road = read_bev_road(dataset.root, seq, raster.num_frames, grid)
+    poses = dataset.poses(seq)
+    if poses is not None and len(poses) < raster.num_frames:
+        raise InputFormatError(f"sequence {seq}: {len(poses)} poses for {raster.num_frames} frames",
+                               dataset.pose_path(seq))
+    if recorder is not None and recorder.enabled:
+        recorder.log_text(f"sequence {seq} ({source}, forecast {getattr(forecaster, 'name', '?')}): frames "
+                          f"{frame_offset}…{frame_offset + raster.num_frames - 1}",
+                          frame=frame_offset, time_s=frame_offset / track_config.tracker.frame_rate_hz)
+    out_path = None if out_dir is None else Path(out_dir) / f"{seq}.jsonl"
+    return forecast_raster(raster.vehicle, grid, forecaster, sequence=seq, poses=poses, road=road,
+                           track_config=track_config, run=run, out_path=out_path, recorder=recorder,
+                           frame_offset=frame_offset,
+                           progress=f"forecast {seq} ({source})" if progress else None)
