@@ -7,28 +7,31 @@ import time
 from pathlib import Path
 
 from bevapps.commands.common import bundled_kitti_root
-from bevapps.evaluation import evaluate_sequences, format_table
-from bevapps.io import save_sequence_raster
-from bevapps.kitti import KittiTracking, write_results
-from bevapps.sources import rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, track_sequence
 from bevapps.viz import Recorder, add_viz_args
-from layout.grid import BevGrid
+
+FORECAST_EVERY = 10  # one forecast per target per second keeps the demo under a minute on 2 cores
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the pipeline on the bundled KITTI sample and print the results",
-                       description="Rasterise the bundled KITTI sample's ground truth and PointRCNN detections "
-                       "into BEV occupancy, track vehicles on both with the default preset, and print the "
-                       "tracking metrics. Everything is written under --out.")
+    p = sub.add_parser("demo", help="run the whole chain on the bundled KITTI sample and print the results",
+                       description="On the bundled KITTI sample: rasterise the ground truth and the PointRCNN "
+                       "detections into BEV occupancy, track vehicles on both (default preset), forecast every "
+                       f"tracked vehicle 3 s ahead once a second (ConvLSTM-ENet through the INFER-style "
+                       "adapter, on the detections), and print the tracking and forecasting tables. Writes "
+                       "everything under --out, with a Rerun replay OUT/demo.rrd.")
     p.add_argument("--kitti-root", type=Path, default=None, help="KITTI root (default: the bundled sample)")
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     add_viz_args(p)
     p.add_argument("--no-rrd", action="store_true", help="do not write OUT/demo.rrd")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads for the forecaster (default 2)")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from bevapps.kitti import KittiTracking
+    from bevapps.tracking_run import RUN_PRESETS
+    from layout.grid import BevGrid
+
     dataset = KittiTracking(args.kitti_root or bundled_kitti_root())
     grid = BevGrid()
     config = RUN_PRESETS["default"]
@@ -37,25 +40,27 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd is None and not args.no_rrd:
         args.rrd = args.out / "demo.rrd"
     with Recorder.from_args(args, "bevapps_demo", grid=grid) as recorder:
-        _run(args, dataset, grid, config, recorder)
+        _tracking(args, dataset, grid, config)
+        _forecasting(args, dataset, grid, config, recorder)
     if args.rrd:
         print(f"replay → {args.rrd}  (bevapps replay {args.rrd})")
     print(f"demo finished in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
-def _run(args, dataset, grid, config, recorder) -> None:
-    offset = 0
+def _tracking(args, dataset, grid, config) -> None:
+    from bevapps.evaluation import evaluate_sequences, format_table
+    from bevapps.io import save_sequence_raster
+    from bevapps.kitti import write_results
+    from bevapps.sources import rasterise_sequence
+    from bevapps.tracking_run import track_sequence
+
     for source in ("labels", "detections"):
         results = {}
         for seq in dataset.sequences():
             raster = rasterise_sequence(dataset, seq, source, grid, config.raster, progress=True)
             save_sequence_raster(args.out / "raster" / source / f"{seq}.npz", raster)
-            # the replay shows the detections run (real inputs); sequences follow each other
-            rec = recorder if source == "detections" else None
-            run_ = track_sequence(dataset, seq, source, config, grid, progress=True, raster=raster,
-                                  recorder=rec, frame_offset=offset)
-            offset += raster.num_frames if rec is not None else 0
+            run_ = track_sequence(dataset, seq, source, config, grid, progress=True, raster=raster)
             write_results(args.out / "tracks" / source / f"{seq}.txt", run_.results)
             results[seq] = run_.results
             print(f"  {seq} {source:10s}: {raster.num_frames:4d} frames, {len(raster.objects):5d} boxes rasterised, "
@@ -64,3 +69,30 @@ def _run(args, dataset, grid, config, recorder) -> None:
         print(f"\ntracking {source} (default preset) → {args.out / 'tracks' / source}")
         print(format_table(evaluate_sequences(dataset, results)))
         print()
+
+
+def _forecasting(args, dataset, grid, config, recorder) -> None:
+    import torch
+
+    from bevapps.commands.train_forecast import run_eval_forecast
+    from bevapps.forecast_run import ForecastRunConfig, forecast_sequence, make_forecaster
+
+    torch.set_num_threads(max(1, args.threads))
+    torch.set_flush_denormal(True)  # as `bevapps forecast` runs it: subnormal activations slow CPU convolutions
+    forecaster = make_forecaster("model")
+    offset = 0
+    print(f"forecasting 3 s ahead every {FORECAST_EVERY} frames on the tracked detections "
+          f"(ConvLSTM-ENet, packaged weights) → {args.out / 'forecasts'}")
+    for seq in dataset.sequences():
+        result = forecast_sequence(dataset, seq, "detections", forecaster, out_dir=args.out / "forecasts",
+                                   track_config=config, run=ForecastRunConfig(every=FORECAST_EVERY), grid=grid,
+                                   recorder=recorder, frame_offset=offset, progress=True)
+        offset += result.num_frames
+        print(f"  {seq}: {len(result.forecasts)} forecasts of {result.targets} vehicles, "
+              f"{1000 * result.forecast_seconds / max(result.model_calls, 1):.0f} ms per batched model call")
+    print("\nforecasting windows of the ground-truth tracks (1 s observed + 3 s future): model vs baselines")
+    run_eval_forecast(argparse.Namespace(
+        kitti_root=dataset.root, seq=dataset.sequences(), checkpoint=None, config=None, batch_size=16, top_k=5,
+        miss_threshold_m=2.0, threads=max(1, args.threads), json=args.out / "forecast_metrics.json",
+        no_progress=False))
+    print()
