@@ -49,6 +49,7 @@ from torch import Tensor, nn
 from forecast.convlstm import ConvLSTMCell, LSTMState
 from forecast.enet import ENetConfig, ENetDecoder, ENetEncoder, parse_block
 from forecast.infer_adapter import CHANNELS, CONTEXT_MODES, AdapterConfig, minmax_normalise, rollout_input
+from layout.checkpoint import checkpoint_payload, save_torch_atomic
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.monolayout import load_weights_file
@@ -493,28 +494,15 @@ class ConvLSTMENet(nn.Module):
     # -- checkpoints ----------------------------------------------------------------------------------
 
     def checkpoint(self) -> dict[str, Any]:
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_VERSION,
-            "config": self.config.to_dict(),
-            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
-        }
+        """The one-file checkpoint payload: format tag, config and CPU state dict."""
+        return checkpoint_payload(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.config.to_dict(), self)
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
-        """Write config + state dict (+ ``extra`` plain data) to one file, atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Write config + state dict (+ ``extra`` plain data or tensors) to one file, atomically."""
         payload = self.checkpoint()
         if extra:
             payload.update(extra)
-        tmp = path.with_name(f".{path.name}.tmp")
-        try:
-            torch.save(payload, tmp)
-            tmp.replace(path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return path
+        return save_torch_atomic(payload, path)
 
     @classmethod
     def from_checkpoint(

@@ -45,6 +45,7 @@ import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor, nn
 
+from layout.checkpoint import checkpoint_payload, save_torch_atomic
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.resnet import ResNet, check_state_dict, load_resnet_state_dict, resnet18
@@ -623,24 +624,14 @@ class MonoLayout(nn.Module):
 
     def checkpoint(self) -> dict[str, Any]:
         """The one-file checkpoint payload: format tag, config and CPU state dict."""
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_VERSION,
-            "config": self.config.to_dict(),
-            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
-        }
+        return checkpoint_payload(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.config.to_dict(), self)
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
-        """Save model + config to one file; ``extra`` entries (plain data/tensors) are stored too."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Write config + state dict (+ ``extra`` plain data or tensors) to one file, atomically."""
         payload = self.checkpoint()
         if extra:
             payload.update(extra)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(payload, tmp)
-        tmp.replace(path)
-        return path
+        return save_torch_atomic(payload, path)
 
     @classmethod
     def from_checkpoint(cls, payload: Mapping[str, Any], path: str | PathLike) -> "MonoLayout":

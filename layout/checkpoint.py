@@ -1,0 +1,38 @@
+"""One-file checkpoints shared by the project's networks: payload and atomic write."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["checkpoint_payload", "save_torch_atomic"]
+
+
+def checkpoint_payload(fmt: str, version: int, config: Mapping[str, Any], module: nn.Module) -> dict[str, Any]:
+    """Format tag and version, the config (plain data) and the CPU state dict."""
+    return {
+        "format": fmt,
+        "format_version": version,
+        "config": dict(config),
+        "state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+    }
+
+
+def save_torch_atomic(payload: Mapping[str, Any], path: str | PathLike) -> Path:
+    """``torch.save`` through a temporary file in the same folder and a rename, so an
+    interrupted write never leaves a truncated checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        torch.save(dict(payload), tmp)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
