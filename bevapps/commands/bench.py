@@ -113,10 +113,10 @@ def run_all(args: argparse.Namespace) -> int:
         for r in bench_layout([512], batch_size=[1], iterations=3, warmup=1, gpu_compile=False):
             rows.append({"stage": "layout", "what": f"{r.network} {r.size_px}² batch {r.batch_size} {r.dtype}",
                          "rate": r.images_per_s, "unit": f"images/s ({r.device})", "notes": ""})
-    bench_forecast = getattr(bench, "bench_forecast", None)
-    if bench_forecast is not None:
-        for r in bench_forecast():
-            rows.append(r)
+    for r in bench.bench_forecast((1, 8), repeat=5 * repeat):
+        rows.append({"stage": "forecast", "what": f"1 s + 3 s roll-out, {r.targets} target(s), {r.threads} threads",
+                     "rate": r.ms_per_call, "unit": f"ms/call ({r.device})",
+                     "notes": f"{r.targets_per_s:.1f} targets/s; median {r.ms_per_call_median:.1f} ms"})
     width = max(len(r["what"]) for r in rows)
     print(f"{'stage':9s} {'what':{width}s} {'rate':>10s}  unit")
     for r in rows:
