@@ -18,14 +18,6 @@ from layout.raster import rasterise_boxes
 from tracking.types import Detections
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Small tensors: one thread avoids OpenMP barrier stalls on a busy 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 GRID = BevGrid(128, 40.0)
 # the target's centre is the centre of native cell (96, 64): x = 64.5·0.3125 − 20, z = 40 − 96.5·0.3125

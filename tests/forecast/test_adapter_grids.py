@@ -2,19 +2,10 @@
 
 import numpy as np
 import pytest
-import torch
 
 from forecast.grids import InferGrid, ground_transforms, output_grid, resample, transform_points_xz
 from layout import BevappsError, BevGrid
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Small tensors: one thread avoids OpenMP barrier stalls on a busy 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 BEV = BevGrid(128, 40.0)

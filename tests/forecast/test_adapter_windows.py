@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from bevapps.forecast_data import load_forecast_data_config, make_windows, scene_from_kitti
 from bevapps.kitti import KittiTracking
@@ -25,14 +24,6 @@ from layout import BevappsError, BevGrid, Layout
 from layout.raster import rasterise_boxes
 from tracking.types import Detections
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Small tensors: one thread avoids OpenMP barrier stalls on a busy 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 REPO = Path(__file__).resolve().parents[2]

@@ -3,8 +3,6 @@
 from dataclasses import replace
 
 import numpy as np
-import pytest
-import torch
 from PIL import Image
 
 from bevapps.cli import main
@@ -13,13 +11,6 @@ from bevapps.kitti import KittiTracking
 from forecast.dataset import WindowConfig, find_windows
 from forecast.infer_adapter import AdapterConfig, render_channels
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _read(path):

@@ -12,14 +12,6 @@ from forecast.infer_net import load_official_checkpoint, save_official_checkpoin
 from layout import BevappsError
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Small tensors: one thread avoids OpenMP barrier stalls on a busy 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 # Keys and shapes of talsperre/INFER Model.py SkipLSTMEnDe(relu, numChannels=5, 256, 256,
 # batchnorm=False): convolutions with bias, ConvTranspose2d(in, out, 3, 2, 1, 1) weights
