@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.layout_cmds import register_bench_target as register_layout_target
 from bevapps.kitti import atomic_write_text
 
 
@@ -53,11 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fc.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
     fc.set_defaults(handler=run_forecast)
 
-    try:  # the layout network's benchmark, when that module is installed
-        from bevapps.commands.layout_cmds import register_bench_target
-    except ImportError:
-        return
-    register_bench_target(targets)
+    register_layout_target(targets)  # `bench layout` lives beside the layout commands
 
 
 def run_tracking(args: argparse.Namespace) -> int:
@@ -105,14 +102,11 @@ def run_all(args: argparse.Namespace) -> int:
                  "rate": 100 * overhead["overhead_fraction"], "unit": "% wall time",
                  "notes": f"{overhead['pipeline_s']:.2f} s → {overhead['pipeline_with_rrd_s']:.2f} s for "
                           f"{overhead['frames']} frames; {overhead['rrd_bytes_per_frame'] / 1024:.1f} KB/frame"})
-    try:
-        from layout.bench import bench_layout
-    except ImportError:
-        bench_layout = None
-    if bench_layout is not None:
-        for r in bench_layout([512], batch_size=[1], iterations=3, warmup=1, gpu_compile=False):
-            rows.append({"stage": "layout", "what": f"{r.network} {r.size_px}² batch {r.batch_size} {r.dtype}",
-                         "rate": r.images_per_s, "unit": f"images/s ({r.device})", "notes": ""})
+    from layout.bench import bench_layout
+
+    for r in bench_layout([512], batch_size=[1], iterations=3, warmup=1, gpu_compile=False):
+        rows.append({"stage": "layout", "what": f"{r.network} {r.size_px}² batch {r.batch_size} {r.dtype}",
+                     "rate": r.images_per_s, "unit": f"images/s ({r.device})", "notes": ""})
     for r in bench.bench_forecast((1, 8), repeat=5 * repeat):
         rows.append({"stage": "forecast", "what": f"1 s + 3 s roll-out, {r.targets} target(s), {r.threads} threads",
                      "rate": r.ms_per_call, "unit": f"ms/call ({r.device})",

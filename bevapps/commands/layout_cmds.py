@@ -242,7 +242,7 @@ def _check_predicted_kinds(path: Path, kinds: tuple[str, ...]) -> None:
                                    "(pass --kind)", path)
 
 
-# -- bevapps bench layout (called by the lead's bench command) -----------------------------------------------
+# -- bevapps bench layout (a target of bevapps.commands.bench) ------------------------------------------------
 
 
 def add_bench_layout_arguments(parser: argparse.ArgumentParser) -> None:
