@@ -75,16 +75,20 @@ def evaluate_sequences(
     dataset: KittiTracking,
     results: dict[str, KittiObjects],
     gate_m: float = 2.0,
+    accumulators: dict[str, MotAccumulator] | None = None,
 ) -> dict[str, dict[str, float]]:
     """Score results per sequence (``{seq: objects}``) against the dataset's labels; per
-    sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`."""
-    accumulators = {
+    sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`. Pass a dict as
+    ``accumulators`` to get each sequence's :class:`MotAccumulator` back (per-frame events)."""
+    accs = {
         seq: accumulate_sequence(
             dataset.labels(seq), objs, dataset.num_frames(seq), _calibration_or_none(dataset, seq), gate_m
         )
         for seq, objs in results.items()
     }
-    return summarise(accumulators)
+    if accumulators is not None:
+        accumulators.update(accs)
+    return summarise(accs)
 
 
 def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None) -> dict[str, KittiObjects]:

@@ -91,6 +91,18 @@ class MotAccumulator:
             near_ignored |= ((np.abs(along) <= half[:, 0]) & (np.abs(across) <= half[:, 1])).any(axis=1)
         return near_ignored & ~to_gt
 
+    def frame_counts(self, num_frames: int) -> dict[str, np.ndarray]:
+        """Per-frame event counts, (num_frames,) int each: ``matches`` (switches included),
+        ``false_positives``, ``misses``, ``switches``."""
+        ev = self.acc.mot_events
+        frames = np.asarray(ev.index.get_level_values(0), np.int64)
+        out = {}
+        for name, types in (("matches", ["MATCH", "SWITCH"]), ("false_positives", ["FP"]), ("misses", ["MISS"]),
+                            ("switches", ["SWITCH"])):
+            sel = ev.Type.isin(types).to_numpy()
+            out[name] = np.bincount(frames[sel], minlength=num_frames)[:num_frames]
+        return out
+
     def errors(self) -> np.ndarray:
         """(M, 2) signed ``(x, z)`` errors prediction − truth of every matched pair, metres."""
         ev = self.acc.mot_events

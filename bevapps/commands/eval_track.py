@@ -9,6 +9,7 @@ from pathlib import Path
 from bevapps.commands.common import add_kitti_args, open_dataset
 from bevapps.evaluation import evaluate_sequences, format_table, read_results_dir
 from bevapps.kitti import atomic_write_text
+from bevapps.viz import Recorder, add_viz_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--results", type=Path, required=True, help="folder of NNNN.txt results (e.g. from bevapps track)")
     p.add_argument("--gate-m", type=float, default=2.0, help="match gate in metres (default 2)")
     p.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
+    add_viz_args(p)
     p.set_defaults(handler=run)
 
 
@@ -37,8 +39,20 @@ def run(args: argparse.Namespace) -> int:
             print(f"note: no ground truth for {', '.join(unknown)}; not scored")
     else:
         results = read_results_dir(args.results, seqs)
-    metrics = evaluate_sequences(dataset, results, args.gate_m)
+    accumulators: dict = {}
+    metrics = evaluate_sequences(dataset, results, args.gate_m, accumulators)
     print(format_table(metrics))
+    with Recorder.from_args(args, "bevapps_eval_track") as recorder:
+        if recorder.enabled:  # per-frame events as scalars, sequences one after the other
+            offset = 0
+            for seq, acc in accumulators.items():
+                n = dataset.num_frames(seq)
+                recorder.log_text(f"sequence {seq}: frames {offset}…{offset + n - 1}", frame=offset, time_s=offset / 10)
+                counts = acc.frame_counts(n)
+                for t in range(n):
+                    for name, values in counts.items():
+                        recorder.log_scalar(f"eval/{name}", offset + t, (offset + t) / 10, float(values[t]))
+                offset += n
     if args.json is not None:
         atomic_write_text(args.json, json.dumps(metrics, indent=2) + "\n")
         print(f"metrics → {args.json}")

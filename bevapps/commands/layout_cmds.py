@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError, InputFormatError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm")
@@ -37,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--half", action="store_true", help="float16 inference (CUDA only)")
     p.add_argument("--compile", action="store_true", help="torch.compile the network")
     p.add_argument("--frame-rate-hz", type=float, default=10.0, help="time_s = frame / rate (KITTI: 10)")
+    add_viz_args(p)
     p.set_defaults(handler=run_layout)
 
     t = subparsers.add_parser(
@@ -123,18 +125,25 @@ def run_layout(args: argparse.Namespace) -> int:
     model.optimise_for_inference(dtype=torch.float16 if args.half else None, compile=args.compile)
     args.out.mkdir(parents=True, exist_ok=True)
     n = 0
-    for start in range(0, len(paths), args.batch_size):
-        chunk = paths[start:start + args.batch_size]
-        layouts = model.predict(chunk, batch_size=args.batch_size, frames=range(start, start + len(chunk)),
-                                frame_rate_hz=args.frame_rate_hz)
-        for path, lay in zip(chunk, layouts):
-            save_npz_atomic(args.out / f"{path.stem}.npz", road=lay.road, vehicle=lay.vehicle,
+    with Recorder.from_args(args, "bevapps_layout", grid=model.grid) as recorder:
+        for start in range(0, len(paths), args.batch_size):
+            chunk = paths[start:start + args.batch_size]
+            layouts = model.predict(chunk, batch_size=args.batch_size, frames=range(start, start + len(chunk)),
+                                    frame_rate_hz=args.frame_rate_hz)
+            for path, lay in zip(chunk, layouts):
+                save_npz_atomic(args.out / f"{path.stem}.npz", road=lay.road, vehicle=lay.vehicle,
                                 frame=np.int64(lay.frame), time_s=np.float64(lay.time_s),
                                 grid_size=np.int64(lay.grid.size), range_m=np.float64(lay.grid.range_m),
                                 kinds=np.array(model.kinds))
-            Image.fromarray(preview_rgb(lay.road, lay.vehicle)).save(args.out / f"{path.stem}.png")
-            n += 1
+                Image.fromarray(preview_rgb(lay.road, lay.vehicle)).save(args.out / f"{path.stem}.png")
+                if recorder.enabled:
+                    with Image.open(path) as im:
+                        recorder.log_image(lay.frame, lay.time_s, np.asarray(im.convert("RGB")))
+                    recorder.log_layout(lay.frame, lay.time_s, lay.road, lay.vehicle, lay.grid)
+                n += 1
     print(f"wrote {n} layout(s) ({'+'.join(model.kinds)}, {model.grid.size}² cells) to {args.out}")
+    if args.rrd:
+        print(f"replay → {args.rrd}")
     return 0
 
 

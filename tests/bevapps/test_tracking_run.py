@@ -187,3 +187,19 @@ def test_track_source_monolayout_runs_the_network_on_image_02(tmp_path, sample_r
     assert (out / "0000.txt").is_file()
     assert main(["track", "--kitti-root", str(root), "--source", "monolayout", "--out", str(out)]) == 2
     assert "needs --weights" in capsys.readouterr().err
+
+
+def test_eval_track_rrd_holds_per_frame_events(tmp_path, sample_root, capsys):
+    from bevapps.viz import read_component
+
+    out, rrd = tmp_path / "t", tmp_path / "e.rrd"
+    assert main(["track", "--kitti-root", str(sample_root), "--source", "detections", "--out", str(out),
+                 "--quiet"]) == 0
+    assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--rrd", str(rrd),
+                 "--json", str(tmp_path / "m.json")]) == 0
+    metrics = json.loads((tmp_path / "m.json").read_text())["overall"]
+    fp = read_component(rrd, "metrics/eval/false_positives", "Scalars:scalars")
+    misses = read_component(rrd, "metrics/eval/misses", "Scalars:scalars")
+    assert len(fp) == 154 + 270
+    assert sum(float(np.sum(v)) for v in fp.values()) == metrics["FP"]
+    assert sum(float(np.sum(v)) for v in misses.values()) == metrics["FN"]

@@ -116,3 +116,21 @@ def test_bench_layout_command(tmp_path, capsys):
     assert all(r["device"] == "cpu" and r["dtype"] == "fp32" and r["images_per_s"] > 0 for r in rows)
     assert "images/s" in capsys.readouterr().out
     assert main(["bench", "layout", "--sizes", "100", "--no-gpu"]) == 2
+
+
+def test_layout_command_logs_a_replay(workdir, tmp_path, capsys):
+    from bevapps.viz import read_component, summarise_rrd
+
+    out, rrd = tmp_path / "pred", tmp_path / "layout.rrd"
+    images = workdir["data"] / "images"
+    assert main(["layout", "--images", str(images), "--weights", str(workdir["official"]), "--out", str(out),
+                 "--rrd", str(rrd)]) == 0
+    summary = summarise_rrd(rrd)
+    assert {"/world/camera/image", "/world/bev/vehicles"} <= set(summary.entities)
+    assert summary.frames == 6
+    # the logged vehicle classes are the saved layout thresholded at 0.5
+    logged = read_component(rrd, "world/bev/vehicles", "SegmentationImage:buffer")
+    with np.load(out / "000003.npz") as z:
+        expected = (z["vehicle"] > 0.5).astype(np.uint8) * 2
+    frame = max(f for f in logged if f <= 3)  # unchanged images are not logged again
+    np.testing.assert_array_equal(np.asarray(logged[frame], np.uint8).reshape(32, 32), expected)

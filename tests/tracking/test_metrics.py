@@ -31,6 +31,11 @@ def test_hand_worked_sequence():
     l2 = np.mean([0.1, 0.2, 0.3, 0.0, 0.4])
     assert m["mean_l2_m"] == pytest.approx(l2)
     assert m["MOTP_m"] == pytest.approx(l2)
+    counts = acc.frame_counts(4)
+    assert counts["matches"].tolist() == [2, 1, 2, 0]
+    assert counts["false_positives"].tolist() == [0, 1, 0, 0]
+    assert counts["misses"].tolist() == [0, 1, 0, 0]
+    assert counts["switches"].tolist() == [0, 0, 2, 0]
 
 
 def test_predictions_on_ignored_objects_are_neither_tp_nor_fp():
