@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from bevapps.kitti import KittiTracking
+from bevapps.viz import add_viz_args
 from layout.errors import BevappsError
 
 DEFAULT_CONFIG = Path("configs/synth.toml")
@@ -31,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-scenes", type=int, default=None, help="scenes held out in bev/val.txt (default 1)")
     p.add_argument("--no-images", action="store_true", help="labels, poses and BEV layouts only (faster)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_viz_args(p)
     p.set_defaults(handler=run)
 
 
@@ -73,4 +75,38 @@ def run(args: argparse.Namespace) -> int:
     print(f"  cars: {stats.format()}")
     print(f"  {summary.seconds:.1f} s in all, {summary.frames_per_s:.1f} frames/s (simulation "
           f"{summary.simulate_seconds:.1f} s, rendering {summary.render_seconds:.1f} s, the rest writing)")
+    if getattr(args, "rrd", None) or getattr(args, "spawn", False) or getattr(args, "serve", False):
+        _replay_written(args, config)
     return 0
+
+
+def _replay_written(args: argparse.Namespace, config) -> None:
+    """Log what was written (camera renders, BEV road and vehicle layouts, vehicles per frame),
+    scenes one after the other on the timelines, read back from disk."""
+    import numpy as np
+    from PIL import Image
+
+    from bevapps.viz import Recorder
+    from layout.grid import BevGrid
+
+    grid = BevGrid(config.output.grid_size, config.output.range_m)
+    dataset = KittiTracking(args.out)
+    offset = 0
+    with Recorder.from_args(args, "bevapps_synth", grid=grid) as recorder:
+        for seq in dataset.sequences():
+            n = dataset.num_frames(seq)
+            counts = np.bincount(dataset.labels(seq).frame, minlength=n)[:n]
+            recorder.log_text(f"scene {seq}: frames {offset}…{offset + n - 1}", frame=offset, time_s=offset / 10)
+            images = dataset.image_paths(seq)
+            for t in range(n):
+                f, ts = offset + t, (offset + t) / 10
+                if t < len(images):
+                    with Image.open(images[t]) as im:
+                        recorder.log_image(f, ts, np.asarray(im.convert("RGB")))
+                bev = [args.out / "bev" / kind / f"{seq}_{t:06d}.png" for kind in ("road", "vehicle")]
+                if all(p.is_file() for p in bev):
+                    road, vehicle = ((np.asarray(Image.open(p).convert("L")) >= 128).astype(np.float32) for p in bev)
+                    recorder.log_layout(f, ts, road, vehicle, grid)
+                recorder.log_scalar("synth/vehicles", f, ts, float(counts[t]))
+            offset += n
+    print(f"replay → {args.rrd}" if args.rrd else "replay streamed")

@@ -345,3 +345,17 @@ def test_traffic_statistics_match_real_kitti(shared_root, tmp_path):
     for name, tol in SHARE_BANDS.items():
         diff = getattr(synth, name) - getattr(real, name)
         assert abs(diff) <= tol, f"{name}: synthetic − real = {diff:+.2f}, band ±{tol}\n{report}"
+
+
+def test_cli_synth_logs_a_replay(tmp_path, capsys):
+    from bevapps.viz import read_component, summarise_rrd
+
+    out, rrd = tmp_path / "syn", tmp_path / "syn.rrd"
+    assert main(["synth", "--scenes", "1", "--frames", "8", "--seed", "2", "--out", str(out), "--image-scale", "0.25",
+                 "--no-progress", "--rrd", str(rrd)]) == 0
+    summary = summarise_rrd(rrd)
+    assert summary.frames == 8
+    assert {"/world/camera/image", "/world/bev/vehicles", "/metrics/synth/vehicles"} <= set(summary.entities)
+    counts = read_component(rrd, "metrics/synth/vehicles", "Scalars:scalars")
+    labels = KittiTracking(out).labels("0000")
+    assert [float(np.sum(counts[t])) for t in range(8)] == [float((labels.frame == t).sum()) for t in range(8)]
