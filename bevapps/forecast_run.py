@@ -155,9 +155,10 @@ class ModelForecaster:
         if channels is None:
             raise BevappsError("the model forecaster needs the adapter's channels")
         with torch.inference_mode():
-            out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter)
+            out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter,
+                                      history_xz_m=torch.from_numpy(np.ascontiguousarray(past_xz_m)))
             traj = out.trajectory_xz_m.cpu().numpy().astype(np.float64)
-            heat = out.heatmaps.amax(dim=1).cpu().numpy() if want_heatmap else None
+            heat = out.grid_heatmaps().amax(dim=1).cpu().numpy() if want_heatmap else None
         return ForecastBatch(traj, heat)
 
 

@@ -23,10 +23,18 @@ Usage::
     out = model.rollout(steps=30)       # out.heatmaps (T, N, N) / (B, T, N, N)
     out.trajectory_xz_m                 # (T, 2) / (B, T, 2), metres, camera frame
 
+With ``frame = "cv"`` (the default) every step runs on a copy of the grid translated so
+that its centre follows the target's constant-velocity extrapolation: observed frames and
+the frozen context are resampled onto it, the fed-back heatmap already lies on it, and the
+network predicts the deviation from constant velocity (a Gaussian log-prior at the centre
+and a zero-initialised output layer make the untrained model exactly constant velocity).
+``out.heatmaps`` are then on those frames (``out.offsets_xz_m``; ``out.grid_heatmaps()``
+resamples them onto the input grid); trajectories are always on the input grid's frame.
+
 Positions come from the heatmaps by ``"argmax"`` (cell centre of the peak),
-``"soft-argmax"`` (expectation over the whole grid) or ``"local-soft-argmax"``
-(expectation within ``soft_argmax_radius_cells`` of the peak; default), always through
-:class:`layout.grid.BevGrid`.
+``"soft-argmax"`` (expectation over the whole grid; default, the quantity the position
+loss trains) or ``"local-soft-argmax"`` (expectation within ``soft_argmax_radius_cells``
+of the peak), always through :class:`layout.grid.BevGrid`.
 
 Checkpoints: one file (``torch.save`` of a dict: format tag, version, model config, CPU
 state dict, optional extras), written atomically, read with ``weights_only=True``.
@@ -60,6 +68,7 @@ __all__ = [
     "CHECKPOINT_VERSION",
     "CONTEXT_MODES",
     "DEFAULT_WEIGHTS",
+    "FRAMES",
     "POSITION_ESTIMATORS",
     "ConvLSTMENet",
     "Forecast",
@@ -73,6 +82,7 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "convlstm_enet_d
 CHECKPOINT_FORMAT = "bevapps-forecast-convlstm-enet"
 CHECKPOINT_VERSION = 1
 POSITION_ESTIMATORS = ("argmax", "soft-argmax", "local-soft-argmax")
+FRAMES = ("grid", "cv")
 _TINY = 1e-30  # below float32's smallest normal number (1.2e-38) only after a few products
 # the largest float32 below float32(_TINY): for float32 x, ``x > _TINY_BELOW`` ⇔ ``x >= _TINY``
 _TINY_BELOW = float(np.nextafter(np.float32(_TINY), np.float32(0)))
@@ -90,6 +100,15 @@ class ForecastModelConfig:
     average-pooled by this factor and its scores are bilinearly upsampled back to the grid
     (1 = full resolution; 2 quarters the cost, the heatmaps stay on the grid). position: how positions are read from heatmaps.
     frame_rate_hz: time step of the roll-out (KITTI: 10 Hz).
+    frame: where the network looks. ``"grid"``: every step on the input grid itself.
+    ``"cv"`` (default): every step on a copy of the grid translated so that its centre
+    follows the target's constant-velocity extrapolation (velocity = mean displacement of
+    the target channel's centre over the last ``frame_velocity_frames`` observed frames);
+    the network then predicts where the target deviates from constant velocity, and a
+    target never leaves the network's view because the input grid ends.
+    prior_sigma_m: ``"cv"`` only: a Gaussian log-prior of this sigma at the frame centre is
+    added to the scores, and the output layer starts at zero, so an untrained network *is*
+    the constant-velocity forecast and training learns the correction (0 = no prior).
     """
 
     grid_size: int = 128
@@ -102,9 +121,12 @@ class ForecastModelConfig:
     dropout: float = 0.0
     lstm_kernel: int = 3
     input_pool: int = 2
-    position: str = "local-soft-argmax"
+    position: str = "soft-argmax"
     soft_argmax_radius_cells: int = 3
     frame_rate_hz: float = 10.0
+    frame: str = "cv"
+    frame_velocity_frames: int = 3
+    prior_sigma_m: float = 2.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(self.widths))
@@ -125,6 +147,13 @@ class ForecastModelConfig:
             raise BevappsError(f"model.soft_argmax_radius_cells must be >= 0, got {self.soft_argmax_radius_cells}")
         if not self.frame_rate_hz > 0:
             raise BevappsError(f"model.frame_rate_hz must be > 0, got {self.frame_rate_hz}")
+        if self.frame not in FRAMES:
+            raise BevappsError(f"unknown model.frame {self.frame!r}; valid: {', '.join(FRAMES)}")
+        if not isinstance(self.frame_velocity_frames, int) or self.frame_velocity_frames < 1:
+            raise BevappsError(f"model.frame_velocity_frames must be a positive integer, "
+                               f"got {self.frame_velocity_frames!r}")
+        if not self.prior_sigma_m >= 0:
+            raise BevappsError(f"model.prior_sigma_m must be >= 0, got {self.prior_sigma_m}")
         for b in (*self.stage1_blocks, *self.stage2_blocks):
             parse_block(b)
         self.enet_config()  # validates widths etc.
@@ -168,12 +197,17 @@ class ForecastModelConfig:
 @dataclass(frozen=True, eq=False)
 class Forecast:
     """A roll-out. heatmaps: (T, N, N) or (B, T, N, N) spatial-softmax probabilities of the
-    target's position at each future frame; trajectory_xz_m: (T, 2) or (B, T, 2) lateral x
-    and forward z, metres, in the camera frame the inputs were expressed in."""
+    target's position at each future frame, each on its *forecast frame*: the model's grid
+    translated by ``offsets_xz_m`` (T, 2) / (B, T, 2) metres, i.e. cell centre ``q`` of map
+    ``t`` is the point ``q + offsets_xz_m[t]`` of the input grid (zero offsets for
+    ``frame = "grid"``; see :meth:`grid_heatmaps`). trajectory_xz_m: (T, 2) or (B, T, 2)
+    lateral x and forward z, metres, in the camera frame the inputs were expressed in."""
 
     heatmaps: Tensor
     trajectory_xz_m: Tensor
     time_step_s: float
+    offsets_xz_m: Tensor | None = None
+    grid: BevGrid | None = None
 
     @property
     def steps(self) -> int:
@@ -183,18 +217,49 @@ class Forecast:
     def horizon_s(self) -> float:
         return self.steps * self.time_step_s
 
+    def grid_heatmaps(self) -> Tensor:
+        """The heatmaps resampled onto the input grid (the part of each that falls on it)."""
+        if self.offsets_xz_m is None or self.grid is None or not bool(self.offsets_xz_m.any()):
+            return self.heatmaps
+        lead = self.heatmaps.shape[:-2]
+        maps = self.heatmaps.reshape(-1, 1, *self.heatmaps.shape[-2:])
+        back = shift_maps(maps, -self.offsets_xz_m.reshape(-1, 2), self.grid.range_m)
+        return back.reshape(*lead, *self.heatmaps.shape[-2:])
+
+
+def shift_maps(maps: Tensor, offsets_xz_m: Tensor, range_m: float) -> Tensor:
+    """Translated copies of maps: maps (B, C, n, n) on a square grid of side ``range_m``
+    metres (any resolution), offsets (B, 2) metres → (B, C, n, n) whose cell at point ``q``
+    holds the bilinear sample of the input at ``q + offset`` (zeros beyond the grid).
+
+    Rows run from far (large z) to near, columns from left to right, as :class:`BevGrid`."""
+    b = maps.shape[0]
+    theta = torch.zeros(b, 2, 3, dtype=maps.dtype, device=maps.device)
+    theta[:, 0, 0] = 1.0
+    theta[:, 1, 1] = 1.0
+    theta[:, 0, 2] = offsets_xz_m[:, 0].to(maps.dtype) * (2.0 / range_m)   # x → columns
+    theta[:, 1, 2] = -offsets_xz_m[:, 1].to(maps.dtype) * (2.0 / range_m)  # z → rows, upwards
+    coords = F.affine_grid(theta, list(maps.shape), align_corners=False)
+    return F.grid_sample(maps, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
+
 
 @dataclass(frozen=True, eq=False)
 class RolloutState:
     """What a roll-out continues from: the three ConvLSTM states, the scores the last step
     produced (``(B, N, N)``, the prediction of the next frame), the last *observed* frame
     (``(B, 5, N, N)``, whose context channels a frozen roll-out reuses) and whether the
-    caller passed a batch."""
+    caller passed a batch. For ``frame = "cv"`` also the frame's motion: ``anchor_xz_m``
+    (B, 2) the target's last observed centre, ``velocity_xz_m`` (B, 2) metres per frame,
+    and ``frame_index``: frames after the last observed one of the frame ``logits`` is on
+    (1 after :meth:`ConvLSTMENet.precondition`)."""
 
     lstm: tuple[LSTMState, LSTMState, LSTMState]
     logits: Tensor
     last_observed: Tensor
     batched: bool
+    anchor_xz_m: Tensor | None = None
+    velocity_xz_m: Tensor | None = None
+    frame_index: int = 1
 
 
 def heatmap_positions(
@@ -241,6 +306,20 @@ class ConvLSTMENet(nn.Module):
         self.lstm_bottleneck = ConvLSTMCell(w2, w2, c.lstm_kernel)
         self.decoder = ENetDecoder(ecfg)
         self._state: RolloutState | None = None
+        grid = c.grid
+        centres = torch.as_tensor(grid.cell_centres_m(), dtype=torch.float32)  # (N, N, 2)
+        self.register_buffer("_centres", centres.reshape(-1, 2), persistent=False)
+        # where a "cv" frame puts the extrapolation: the centre of cell (N/2, N/2), so that a
+        # map peaked there reads back exactly that point by every position estimator
+        mid = grid.cells_to_metres(np.array([grid.size // 2, grid.size // 2]))
+        self.register_buffer("_grid_centre", torch.tensor(mid, dtype=torch.float32), persistent=False)
+        prior = None
+        if c.frame == "cv" and c.prior_sigma_m > 0:
+            prior = -((centres - self._grid_centre) ** 2).sum(-1) / (2 * c.prior_sigma_m**2)
+            # the network's correction starts at zero: the untrained model is constant velocity
+            nn.init.zeros_(self.decoder.head.weight)
+            nn.init.zeros_(self.decoder.head.bias)
+        self.register_buffer("_prior", prior, persistent=False)
 
     @property
     def grid(self) -> BevGrid:
@@ -252,11 +331,93 @@ class ConvLSTMENet(nn.Module):
 
     # -- one step ---------------------------------------------------------------------------------
 
+    @property
+    def moving_frame(self) -> bool:
+        """Whether the network runs on the constant-velocity frame (``config.frame = "cv"``)."""
+        return self.config.frame == "cv"
+
     def step(
-        self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None
+        self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None,
+        offset_xz_m: Tensor | None = None,
     ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
-        """x: (B, C, N, N) frame t → scores (B, N, N) of the target at t + 1, new LSTM states."""
-        return self._core(self._prepare(x), lstm)
+        """x: (B, C, N, N) frame t → scores (B, N, N) of the target at t + 1, new LSTM states.
+
+        ``frame = "cv"``: ``offset_xz_m`` (B, 2) is frame t's offset (see :meth:`frame_offsets`);
+        x is on the input grid and is translated onto that frame, the scores are on frame t + 1's."""
+        if not self.moving_frame:
+            return self._core(self._prepare(x), lstm)
+        if offset_xz_m is None:
+            raise BevappsError("a model with frame = 'cv' needs each step's frame offset (offset_xz_m)")
+        return self._core(self._shift(self._prepare(x), offset_xz_m), lstm)
+
+    def step_on_frame(
+        self, target: Tensor, context: Tensor, offset_xz_m: Tensor,
+        lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None,
+    ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
+        """One roll-out step of a ``frame = "cv"`` model: target (B, 1, N, N) already on frame t
+        (the fed-back heatmap), context (B, 4, N, N) on the input grid, offset (B, 2) of frame
+        t → scores (B, N, N) on frame t + 1, new LSTM states."""
+        x = torch.cat([self._prepare(target), self._shift(self._prepare(context), offset_xz_m)], dim=1)
+        return self._core(x, lstm)
+
+    # -- the constant-velocity frame ----------------------------------------------------------------
+
+    def _shift(self, prepared: Tensor, offset_xz_m: Tensor) -> Tensor:
+        return shift_maps(prepared, offset_xz_m, self.config.grid_range_m)
+
+    def channel_centres(self, maps: Tensor) -> Tensor:
+        """Centroids of non-negative maps (the target channel): (..., N, N) → (..., 2) metres."""
+        w = maps.clamp_min(0).flatten(-2)
+        w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+        return w @ self._centres.to(w.dtype)
+
+    def frame_motion(self, frames: Tensor, history_xz_m: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Observed frames (B, T, C, N, N) → the target's last centre (B, 2) and its velocity
+        (B, 2), metres per frame: the mean displacement over the last ``frame_velocity_frames``
+        frames of the target's observed centres ``history_xz_m`` (B, T, 2) when given (the
+        tracker's, in the frames' camera frame), else of the target channel's centroids
+        (biased where a heatmap is cut by the grid's edge). Zero velocity with one frame."""
+        if history_xz_m is not None:
+            pos = torch.as_tensor(history_xz_m, device=frames.device).to(frames.dtype)
+            if pos.shape != (*frames.shape[:2], 2) or not bool(torch.isfinite(pos).all()):
+                raise BevappsError(f"history_xz_m must be finite with shape {(*frames.shape[:2], 2)} for these "
+                                   f"frames, got {tuple(pos.shape)}")
+        else:
+            pos = self.channel_centres(frames[:, :, 0])
+        k = min(self.config.frame_velocity_frames, frames.shape[1] - 1)
+        vel = (pos[:, -1] - pos[:, -1 - k]) / k if k > 0 else torch.zeros_like(pos[:, -1])
+        return pos[:, -1], vel
+
+    def frame_offsets(self, anchor_xz_m: Tensor, velocity_xz_m: Tensor, index: Tensor | list[int]) -> Tensor:
+        """Offsets (B, K, 2) metres of the frames ``index`` (K,) frames after the last observed
+        one (negative: observed frames): the constant-velocity point ``anchor + index · velocity``
+        minus the frame centre (the centre of cell (N/2, N/2)), so that a point ``q`` of the frame
+        is ``q + offset`` on the grid."""
+        idx = torch.as_tensor(index, dtype=anchor_xz_m.dtype, device=anchor_xz_m.device)
+        return anchor_xz_m[:, None] + velocity_xz_m[:, None] * idx.view(1, -1, 1) - self._grid_centre.to(idx.dtype)
+
+    def output_offsets(self, state: RolloutState, steps: int) -> Tensor:
+        """Offsets (B, steps, 2) of the maps :meth:`continue_rollout` returns from ``state``
+        (zeros for ``frame = "grid"``)."""
+        b = state.logits.shape[0]
+        if not self.moving_frame or state.anchor_xz_m is None or state.velocity_xz_m is None:
+            return state.logits.new_zeros(b, steps, 2)
+        return self.frame_offsets(state.anchor_xz_m, state.velocity_xz_m,
+                                  list(range(state.frame_index, state.frame_index + steps)))
+
+    def target_heatmaps(self, xz_m: Tensor, offsets_xz_m: Tensor, sigma_m: float) -> tuple[Tensor, Tensor]:
+        """Gaussian maps (peak 1, sigma ``sigma_m``) of points (..., 2) on their frames
+        (offsets (..., 2)) → (maps (..., N, N), on-frame (...,) bool): training targets and
+        teacher-forcing inputs on the frames the network predicts on."""
+        q = (xz_m - offsets_xz_m).to(self._centres.dtype)
+        n = self.config.grid_size
+        xs = self._centres.view(n, n, 2)[0, :, 0]
+        zs = self._centres.view(n, n, 2)[:, 0, 1]
+        gx = torch.exp(-((xs - q[..., 0:1]) ** 2) / (2 * sigma_m**2))
+        gz = torch.exp(-((zs - q[..., 1:2]) ** 2) / (2 * sigma_m**2))
+        half = self.config.grid_range_m / 2
+        inside = (q[..., 0] >= -half) & (q[..., 0] < half) & (q[..., 1] > 0) & (q[..., 1] <= 2 * half)
+        return gz[..., :, None] * gx[..., None, :], inside
 
     def _prepare(self, x: Tensor, nonnegative: bool = False) -> Tensor:
         """(B, C, N, N) inputs → what the encoder reads: subnormals zeroed, ``input_pool``-pooled.
@@ -293,6 +454,8 @@ class ConvLSTMENet(nn.Module):
         pool = self.config.input_pool
         if pool > 1:
             logits = F.interpolate(logits, scale_factor=pool, mode="bilinear", align_corners=False)
+        if self._prior is not None:
+            return logits[:, 0] + self._prior
         return logits[:, 0]
 
     def heatmap(self, logits: Tensor) -> Tensor:
@@ -325,11 +488,18 @@ class ConvLSTMENet(nn.Module):
 
     # -- sequences ------------------------------------------------------------------------------------
 
-    def observe(self, frames: Tensor, lstm: tuple | None = None) -> tuple[Tensor, tuple]:
-        """Teacher-forced run: frames (B, T, C, N, N) → scores (B, T, N, N) (step t predicts t + 1)."""
+    def observe(self, frames: Tensor, lstm: tuple | None = None,
+                history_xz_m: Tensor | None = None) -> tuple[Tensor, tuple]:
+        """Teacher-forced run: frames (B, T, C, N, N) → scores (B, T, N, N) (step t predicts t + 1;
+        ``frame = "cv"``: on frame t + 1 of the frames :meth:`frame_motion` of ``frames`` defines,
+        the last observed frame being index 0)."""
         out = []
-        for t in range(frames.shape[1]):
-            logits, lstm = self.step(frames[:, t], lstm)
+        t_all = frames.shape[1]
+        offs = None
+        if self.moving_frame:
+            offs = self.frame_offsets(*self.frame_motion(frames, history_xz_m), list(range(1 - t_all, 1)))
+        for t in range(t_all):
+            logits, lstm = self.step(frames[:, t], lstm, None if offs is None else offs[:, t])
             out.append(logits)
         return torch.stack(out, dim=1), lstm  # type: ignore[return-value]
 
@@ -383,9 +553,16 @@ class ConvLSTMENet(nn.Module):
             if teacher_mask is not None:
                 m = teacher_mask[:, k - 1].view(-1, 1, 1).to(x.dtype)
                 x = torch.cat([(m * teacher_heatmaps[:, k - 1] + (1 - m) * x[:, 0])[:, None], x[:, 1:]], 1)  # type: ignore[index]
-            logits, lstm = self.step(x, lstm)
+            if self.moving_frame:
+                # the fed-back (or teacher) target map is on its frame already; the context is
+                # on the input grid and is moved onto that frame
+                off = self.output_offsets(state, k)[:, k - 1]
+                logits, lstm = self.step_on_frame(x[:, :1], x[:, 1:], off, lstm)
+            else:
+                logits, lstm = self.step(x, lstm)
             out.append(logits)
-        return torch.stack(out, dim=1), RolloutState(lstm, logits, state.last_observed, state.batched)
+        return torch.stack(out, dim=1), dataclasses.replace(state, lstm=lstm, logits=logits,
+                                                            frame_index=state.frame_index + steps - 1)
 
     def _frozen_rollout(
         self, state: RolloutState, steps: int, adapter: AdapterConfig, detach_feedback: bool = False
@@ -399,6 +576,12 @@ class ConvLSTMENet(nn.Module):
         prepared (subnormals zeroed, pooled) once, and each step prepares only the fed-back
         target channel; the heatmaps the feedback needed are kept, not recomputed."""
         ctx = self._prepare(state.last_observed[:, 1:])
+        ctx_steps = None
+        if self.moving_frame and steps > 1:  # the context on every step's frame, in one resampling
+            b = ctx.shape[0]
+            offs = self.output_offsets(state, steps - 1)  # frames of the inputs of steps 1 … steps − 1
+            ctx_steps = self._shift(ctx.repeat_interleave(steps - 1, dim=0), offs.flatten(0, 1))
+            ctx_steps = ctx_steps.unflatten(0, (b, steps - 1))
         lstm, logits = state.lstm, state.logits
         out, heats = [logits], []
         for k in range(1, steps):
@@ -411,17 +594,22 @@ class ConvLSTMENet(nn.Module):
                 target = minmax_normalise(target, where=f"roll-out step {k}")
             elif not torch.isfinite(target).all():
                 raise BevappsError(f"non-finite values in the fed-back heatmap (roll-out step {k})")
-            x = torch.cat([self._prepare(target.to(ctx.dtype), nonnegative=True), ctx], dim=1)
+            ctx_k = ctx if ctx_steps is None else ctx_steps[:, k - 1]
+            x = torch.cat([self._prepare(target.to(ctx.dtype), nonnegative=True), ctx_k], dim=1)
             logits, lstm = self._core(x, lstm)
             out.append(logits)
         heats.append(self.heatmap(logits))
         return (torch.stack(out, dim=1), torch.stack(heats, dim=1),
-                RolloutState(lstm, logits, state.last_observed, state.batched))
+                dataclasses.replace(state, lstm=lstm, logits=logits, frame_index=state.frame_index + steps - 1))
 
     # -- the public API -------------------------------------------------------------------------------
 
-    def precondition(self, frames: Tensor) -> RolloutState:
+    def precondition(self, frames: Tensor, history_xz_m: Tensor | None = None) -> RolloutState:
         """Run the observed frames (10 for 1 s at 10 Hz): (T, 5, N, N) or (B, T, 5, N, N).
+
+        history_xz_m: (T, 2) or (B, T, 2) the target's observed centres in the frames' camera
+        frame (``frame = "cv"``: the constant-velocity frame is taken from them; default: from
+        the target channel, see :meth:`frame_motion`).
 
         Returns (and keeps, for :meth:`rollout`) the state after the last observed frame.
         """
@@ -430,7 +618,17 @@ class ConvLSTMENet(nn.Module):
         # The encoder does not depend on the recurrent state: all frames go through it in one
         # batch; the ConvLSTMs then run frame by frame, and only the last frame is decoded
         # (the earlier frames' predictions are not part of the state).
-        e = self.encoder(self._prepare(x.flatten(0, 1)))
+        prepared = self._prepare(x.flatten(0, 1))
+        anchor = velocity = None
+        if self.moving_frame:  # frame k of the observed frames sits at index k − (t − 1)
+            hist = None
+            if history_xz_m is not None:
+                hist = torch.as_tensor(history_xz_m, device=x.device)
+                hist = hist[None] if hist.ndim == 2 else hist
+            anchor, velocity = self.frame_motion(x, hist)
+            offs = self.frame_offsets(anchor, velocity, list(range(1 - t, 1)))
+            prepared = self._shift(prepared, offs.flatten(0, 1))
+        e = self.encoder(prepared)
 
         def frame(a: Tensor, k: int) -> Tensor:
             return a.unflatten(0, (b, t))[:, k]
@@ -441,7 +639,7 @@ class ConvLSTMENet(nn.Module):
             h1, s_skip1 = self.lstm_skip1(frame(e.skips[1], k), s_skip1)
             hb, s_bott = self.lstm_bottleneck(frame(e.features, k), s_bott)
         logits = self._decode(hb, (h0, h1), (frame(e.indices[0], t - 1), frame(e.indices[1], t - 1)))
-        self._state = RolloutState((s_skip0, s_skip1, s_bott), logits, x[:, -1], batched)
+        self._state = RolloutState((s_skip0, s_skip1, s_bott), logits, x[:, -1], batched, anchor, velocity, 1)
         return self._state
 
     def rollout(
@@ -479,16 +677,17 @@ class ConvLSTMENet(nn.Module):
             logits, new_state = self.continue_rollout(state, steps, adapter=adapter, future_context=ctx)
             heat = self.heatmap(logits)
         self._state = new_state
-        traj = self.positions(heat)
+        offsets = self.output_offsets(state, steps)
+        traj = self.positions(heat) + offsets
         if not state.batched:
-            heat, traj = heat[0], traj[0]
-        return Forecast(heat, traj, self.config.time_step_s)
+            heat, traj, offsets = heat[0], traj[0], offsets[0]
+        return Forecast(heat, traj, self.config.time_step_s, offsets, self.grid)
 
     @torch.inference_mode()
     def forecast(self, frames: Tensor, steps: int = 30, *, adapter: AdapterConfig | None = None,
-                 future_context: Tensor | None = None) -> Forecast:
+                 future_context: Tensor | None = None, history_xz_m: Tensor | None = None) -> Forecast:
         """:meth:`precondition` then :meth:`rollout`, without gradients."""
-        state = self.precondition(frames)
+        state = self.precondition(frames, history_xz_m)
         return self.rollout(steps, state=state, adapter=adapter, future_context=future_context)
 
     # -- checkpoints ----------------------------------------------------------------------------------

@@ -52,7 +52,7 @@ from forecast.baselines import constant_velocity, kalman_constant_velocity
 from forecast.dataset import collate_samples
 from forecast.infer_adapter import AdapterConfig
 from forecast.metrics import HorizonMetrics, displacement_errors, summarise_errors, topk_peak_errors
-from forecast.model import CHECKPOINT_FORMAT, ConvLSTMENet, ForecastModelConfig, RolloutState
+from forecast.model import CHECKPOINT_FORMAT, ConvLSTMENet, ForecastModelConfig, RolloutState, heatmap_positions
 from layout.errors import BevappsError, InputFormatError
 from layout.monolayout import load_weights_file
 
@@ -79,14 +79,16 @@ class ForecastTrainConfig:
     stride for training (overrides ``[windows] stride_frames``, which validation and
     evaluation keep). time_limit_min: stop (validate, save) once this much wall time has
     passed (0 = no limit). threads: ``torch.set_num_threads``. max_train_windows: use a
-    seeded random subset (0 = all).
+    seeded random subset (0 = all). position_loss_weight: weight of the mean distance,
+    metres, between the soft-argmax of each predicted future heatmap and the true centre
+    (added to the heatmap KL; 0 = KL only).
     """
 
     train_sequences: tuple[str, ...] = ("0000", "0001", "0002", "0003", "0004", "0005", "0006", "0007")
     val_sequences: tuple[str, ...] = ("0008", "0009", "0010")
     epochs: int = 20
     batch_size: int = 8
-    lr: float = 2e-3
+    lr: float = 1e-4
     weight_decay: float = 0.0
     grad_clip_norm: float = 1.0
     seed: int = 0
@@ -96,9 +98,10 @@ class ForecastTrainConfig:
     teacher_forcing_end: float = 0.0
     teacher_forcing_decay_epochs: float = 1.0
     history_loss_weight: float = 0.5
+    position_loss_weight: float = 1.0
     detach_feedback: bool = True
     mirror_probability: float = 0.5
-    time_limit_min: float = 38.0
+    time_limit_min: float = 65.0
     threads: int = 2
     val_batch_size: int = 16
     progress: bool = True
@@ -116,7 +119,8 @@ class ForecastTrainConfig:
         for name in ("teacher_forcing_start", "teacher_forcing_end", "mirror_probability"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise BevappsError(f"train.{name} must lie in [0, 1], got {getattr(self, name)!r}")
-        for name in ("weight_decay", "teacher_forcing_decay_epochs", "history_loss_weight", "time_limit_min"):
+        for name in ("weight_decay", "teacher_forcing_decay_epochs", "history_loss_weight", "position_loss_weight",
+                     "time_limit_min"):
             if getattr(self, name) < 0:
                 raise BevappsError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")
         if self.max_train_windows < 0:
@@ -161,6 +165,19 @@ def heatmap_kl_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     return kl.mean()
 
 
+def soft_position_loss(model: ConvLSTMENet, logits: Tensor, offsets_xz_m: Tensor, true_xz_m: Tensor,
+                       valid: Tensor) -> Tensor:
+    """Mean distance, metres, between the soft-argmax (expectation) of each predicted map
+    (logits (B, S, N, N) on frames with offsets (B, S, 2)) and the true centre (B, S, 2),
+    over the ``valid`` (B, S) maps: ADE itself, differentiable (integral regression), so the
+    heatmaps' expectation is trained to be where the target goes, not only their shape."""
+    if not bool(valid.any()):
+        return logits.sum() * 0.0
+    pos = heatmap_positions(model.heatmap(logits), model.grid, "soft-argmax") + offsets_xz_m
+    err = torch.linalg.vector_norm(pos - torch.nan_to_num(true_xz_m.to(pos.dtype)), dim=-1)
+    return err[valid].mean()
+
+
 def mirror_batch(batch: Mapping[str, Any], flip: Tensor) -> dict[str, Any]:
     """Lateral mirror (x → −x) of the windows where ``flip (B,)`` is True: columns of every
     map reversed, x of every centre negated. Returns a new dict; the input is untouched."""
@@ -179,6 +196,19 @@ def mirror_batch(batch: Mapping[str, Any], flip: Tensor) -> dict[str, Any]:
         b[..., 0] = a[..., 0] * sign
         out[key] = b
     return out
+
+
+def future_targets(model: ConvLSTMENet, adapter: AdapterConfig, batch: Mapping[str, Any],
+                   offsets: Tensor) -> tuple[Tensor, Tensor]:
+    """The true future heatmaps on the frames the model predicts on, and which are valid:
+    the adapter's maps on the grid for ``frame = "grid"``; for ``"cv"`` Gaussians (the
+    adapter's sigma) of the true centres on each step's constant-velocity frame."""
+    if not model.moving_frame:
+        return batch["future_heatmaps"], batch["future_in_grid"]
+    xz = batch["future_xz_m"].to(offsets.dtype)
+    finite = torch.isfinite(xz).all(-1)
+    maps, inside = model.target_heatmaps(torch.nan_to_num(xz), offsets, adapter.sigma_m)
+    return maps, inside & finite
 
 
 def _in_grid(model: ConvLSTMENet, xz_m: Tensor) -> Tensor:
@@ -237,16 +267,20 @@ def predict_windows(
     for batch in _progress(_loader(dataset, batch_size, False), "eval", progress):
         _check_batch_grid(model, batch)
         steps = batch["future_xz_m"].shape[1]
-        state = model.precondition(batch["inputs"])
+        state = model.precondition(batch["inputs"], batch["history_xz_m"])
         logits, _ = model.continue_rollout(state, steps, adapter=adapter, future_context=batch.get("future_context"))
         heat = model.heatmap(logits)
         b = heat.shape[0]
-        losses += float(heatmap_kl_loss(logits, batch["future_heatmaps"], batch["future_in_grid"])) * b
+        offsets = model.output_offsets(state, steps)
+        target, valid = future_targets(model, adapter, batch, offsets)
+        losses += float(heatmap_kl_loss(logits, target, valid)) * b
         n += b
         true = batch["future_xz_m"].numpy()
         hist = batch["history_xz_m"].numpy()
-        parts["model"].append(model.positions(heat).cpu().numpy().astype(np.float64))
-        parts["topk"].append(topk_peak_errors(heat.cpu().numpy(), true, model.grid, top_k))
+        off = offsets.cpu().numpy().astype(np.float64)
+        parts["model"].append((model.positions(heat) + offsets).cpu().numpy().astype(np.float64))
+        # a peak q of a map on its frame is the point q + offset: compare q with truth − offset
+        parts["topk"].append(topk_peak_errors(heat.cpu().numpy(), true - off, model.grid, top_k))
         parts["cv"].append(constant_velocity(hist, steps))
         parts["kalman"].append(kalman_constant_velocity(hist, steps))
         parts["true"].append(true)
@@ -411,16 +445,27 @@ class ForecastTrainer:
         batch = mirror_batch(batch, flip)
         inputs, fut = batch["inputs"], batch["future_heatmaps"]
         steps = fut.shape[1]
-        logits_h, lstm = model.observe(inputs)
-        state = RolloutState(lstm, logits_h[:, -1], inputs[:, -1], True)
+        logits_h, lstm = model.observe(inputs, history_xz_m=batch["history_xz_m"])
+        anchor, velocity = model.frame_motion(inputs, batch["history_xz_m"]) if model.moving_frame else (None, None)
+        state = RolloutState(lstm, logits_h[:, -1], inputs[:, -1], True, anchor, velocity, 1)
+        fut, valid_f = future_targets(model, self.adapter, batch, model.output_offsets(state, steps))
         mask = torch.rand(b, max(steps - 1, 0), generator=self.gen) < p_teacher
         logits_f, _ = model.continue_rollout(state, steps, adapter=self.adapter,
                                              future_context=batch.get("future_context"), teacher_heatmaps=fut,
                                              teacher_mask=mask, detach_feedback=c.detach_feedback)
-        loss = heatmap_kl_loss(logits_f, fut, batch["future_in_grid"])
+        loss = heatmap_kl_loss(logits_f, fut, valid_f)
+        if c.position_loss_weight > 0:
+            loss = loss + c.position_loss_weight * soft_position_loss(
+                model, logits_f, model.output_offsets(state, steps), batch["future_xz_m"], valid_f)
         if c.history_loss_weight > 0 and inputs.shape[1] > 1:
-            valid_h = _in_grid(model, batch["history_xz_m"][:, 1:])
-            loss = loss + c.history_loss_weight * heatmap_kl_loss(logits_h[:, :-1], inputs[:, 1:, 0], valid_h)
+            hist_xz = batch["history_xz_m"][:, 1:]
+            if model.moving_frame:  # step j predicts observed frame j + 1, index j + 2 − T
+                t_all = inputs.shape[1]
+                offs_h = model.frame_offsets(anchor, velocity, list(range(2 - t_all, 1)))
+                target_h, valid_h = model.target_heatmaps(hist_xz.to(offs_h.dtype), offs_h, self.adapter.sigma_m)
+            else:
+                target_h, valid_h = inputs[:, 1:, 0], _in_grid(model, hist_xz)
+            loss = loss + c.history_loss_weight * heatmap_kl_loss(logits_h[:, :-1], target_h, valid_h)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip_norm)
@@ -443,6 +488,11 @@ class ForecastTrainer:
                  f"{len(self.train_set)} windows ({per_epoch} iterations/epoch), validating on "
                  f"{len(self.val_set)}; {c.epochs} epochs, time limit "
                  f"{'none' if limit_s == math.inf else f'{c.time_limit_min:g} min'}")
+        if self.start_epoch == 0:  # where training starts from ("cv" frame: constant velocity)
+            pred = predict_windows(self.model, self.val_set, self.adapter, batch_size=c.val_batch_size)
+            last = evaluate_methods(pred, frame_rate_hz=self.model_config.frame_rate_hz)["convlstm-enet"][-1]
+            self.log(f"before training: val loss {pred.loss:.4f}, val ADE@{last.horizon_s:g}s {last.ade_m:.3f} m, "
+                     f"FDE {last.fde_m:.3f} m")
         stop = False
         for epoch in range(self.start_epoch, c.epochs):
             if stop:

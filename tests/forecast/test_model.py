@@ -26,9 +26,15 @@ def _one_thread():
 TINY = {"grid_size": 32, "widths": (6, 8, 12), "input_pool": 1}
 
 
-def tiny_model(seed: int = 0, **kw) -> ConvLSTMENet:
+def tiny_model(seed: int = 0, live_head: bool = True, **kw) -> ConvLSTMENet:
+    """A random tiny model. The "cv" frame starts its output layer at zero (the untrained
+    model ignores its inputs); live_head gives that layer random weights, so that the tests
+    of the machinery see the inputs reach the output."""
     torch.manual_seed(seed)
-    return ConvLSTMENet(ForecastModelConfig(**{**TINY, **kw})).eval()
+    m = ConvLSTMENet(ForecastModelConfig(**{**TINY, **kw})).eval()
+    if live_head:
+        torch.nn.init.normal_(m.decoder.head.weight, std=0.3)
+    return m
 
 
 def frames(b: int = 2, t: int = 4, n: int = 32, seed: int = 1) -> torch.Tensor:
@@ -142,22 +148,26 @@ def test_batched_equals_one_by_one():
     torch.testing.assert_close(batched.heatmaps[1], single.heatmaps, atol=1e-6, rtol=1e-4)
 
 
-def test_rollout_feeds_back_its_own_prediction():
+@pytest.mark.parametrize("frame", ["grid", "cv"])
+def test_rollout_feeds_back_its_own_prediction(frame):
     """A reference loop that builds every roll-out input from the model's own previous
     heatmap (min–max normalised), context frozen at the last observed frame, must give the
     same scores; ground truth that is offered but masked out must change nothing."""
-    m = tiny_model()
+    m = tiny_model(frame=frame)
     x = frames(2, 4)
     steps = 5
     with torch.no_grad():
         state = m.precondition(x)
         got, _ = m.continue_rollout(state, steps)
         logits, lstm = state.logits, state.lstm
+        offsets = m.output_offsets(state, steps)
         ref = [logits]
-        for _ in range(steps - 1):
+        for k in range(1, steps):
             fb = minmax_normalise(m.heatmap(logits)[:, None])
-            inp = torch.cat([fb, x[:, -1, 1:]], dim=1)
-            logits, lstm = m.step(inp, lstm)
+            if frame == "grid":
+                logits, lstm = m.step(torch.cat([fb, x[:, -1, 1:]], dim=1), lstm)
+            else:  # the fed-back map is on its frame; the frozen context is moved onto it
+                logits, lstm = m.step_on_frame(fb, x[:, -1, 1:], offsets[:, k - 1], lstm)
             ref.append(logits)
         torch.testing.assert_close(got, torch.stack(ref, 1))
         # offered ground truth, never used: identical
@@ -171,8 +181,9 @@ def test_rollout_feeds_back_its_own_prediction():
     torch.testing.assert_close(forced[:, 0], got[:, 0])  # the first prediction precedes any feedback
 
 
-def test_frozen_context_equals_per_frame_with_repeated_last_frame():
-    m = tiny_model()
+@pytest.mark.parametrize("frame", ["grid", "cv"])
+def test_frozen_context_equals_per_frame_with_repeated_last_frame(frame):
+    m = tiny_model(frame=frame)
     x = frames(2, 3)
     with torch.no_grad():
         frozen = m.forecast(x, steps=4)
@@ -281,3 +292,83 @@ def test_rollout_state_is_reusable():
         a = m.rollout(4, state=state).heatmaps
         b = m.rollout(4, state=state).heatmaps
     torch.testing.assert_close(a, b)
+
+
+# -- the constant-velocity frame --------------------------------------------------------------------------
+
+
+def line_frames(n: int = 32, t: int = 4, start=(-3.0, 10.0), step=(0.5, 1.5), sigma_m: float = 1.5):
+    """Observed frames of a target on a straight line (Gaussian target channel, empty context)
+    and its positions over the next 30 frames."""
+    from forecast.infer_adapter import gaussian_heatmaps
+
+    grid = BevGrid(n)
+    xz = np.asarray(start) + np.arange(t + 30)[:, None] * np.asarray(step)
+    x = torch.zeros(t, 5, n, n)
+    x[:, 0] = torch.from_numpy(gaussian_heatmaps(xz[:t], grid, sigma_m))
+    return x, xz[t:]
+
+
+def test_shift_maps_hand_worked():
+    from forecast.model import shift_maps
+
+    grid = BevGrid(32)  # 1.25 m cells
+    m = torch.zeros(1, 1, 32, 32)
+    m[0, 0, 10, 20] = 1.0
+    # offset (+1.25 m lateral, +2.5 m forward): the frame's cell q holds the map at q + offset,
+    # so the one-hot cell appears one column to the left and two rows lower (nearer)
+    out = shift_maps(m, torch.tensor([[1.25, 2.5]]), grid.range_m)
+    assert out[0, 0, 12, 19] == pytest.approx(1.0) and float(out.sum()) == pytest.approx(1.0)
+    # half a cell: bilinear, split between two cells
+    half = shift_maps(m, torch.tensor([[0.625, 0.0]]), grid.range_m)
+    assert half[0, 0, 10, 19] == pytest.approx(0.5) and half[0, 0, 10, 20] == pytest.approx(0.5)
+    # off the grid: zeros
+    assert float(shift_maps(m, torch.tensor([[50.0, 0.0]]), grid.range_m).abs().sum()) == 0.0
+
+
+def test_untrained_cv_model_is_constant_velocity_even_off_the_grid():
+    """Zero-initialised output + the prior: the untrained model forecasts exactly the
+    constant-velocity extrapolation (velocity over the last frame_velocity_frames frames),
+    and keeps doing so after the target leaves the input grid (z > 40 m here)."""
+    m = tiny_model(live_head=False, frame="cv", frame_velocity_frames=2, position="local-soft-argmax")
+    x, future = line_frames()
+    with torch.no_grad():
+        out = m.forecast(x, 30)
+    assert not BevGrid(32).contains(future[-1])  # z = 10 + 33 · 1.5 = 59.5 m: off the 40 m grid
+    # the Gaussians' centroid is slightly biased by the grid's truncation; within 2 cm
+    np.testing.assert_allclose(out.trajectory_xz_m.numpy(), future, atol=0.02)
+    # the heatmaps are on the moving frames; on the input grid they peak at the trajectory
+    on_grid = out.grid_heatmaps()
+    inside = BevGrid(32).contains(future)
+    peaks = heatmap_positions(on_grid[torch.from_numpy(inside)], BevGrid(32), "argmax").numpy()
+    assert np.abs(peaks - future[inside]).max() <= 1.25  # within a cell
+    assert float(on_grid[torch.from_numpy(~inside)].sum(dim=(-1, -2)).max()) < 0.5  # mostly off the grid
+
+
+def test_cv_step_needs_its_frame_offset():
+    m = tiny_model(frame="cv")
+    with pytest.raises(BevappsError, match="offset"):
+        m.step(frames(1, 1)[:, 0])
+
+
+def test_cv_frame_motion_uses_the_last_frames():
+    m = tiny_model(frame="cv", frame_velocity_frames=2)
+    x, _ = line_frames(step=(0.5, 1.5))
+    anchor, velocity = m.frame_motion(x[None])
+    np.testing.assert_allclose(anchor.numpy()[0], [-3.0 + 3 * 0.5, 10.0 + 3 * 1.5], atol=0.02)
+    np.testing.assert_allclose(velocity.numpy()[0], [0.5, 1.5], atol=0.02)
+
+
+def test_cv_frame_from_given_centres():
+    """The tracker's centres, when given, define the frame (not the heatmaps' centroids)."""
+    m = tiny_model(live_head=False, frame="cv", frame_velocity_frames=1)
+    x, future = line_frames(start=(-3.0, 10.0), step=(0.5, 1.5))
+    # claimed centres of a target standing still at (2, 20): the forecast stays there
+    still = torch.tensor([[2.0, 20.0]]).repeat(4, 1)
+    with torch.no_grad():
+        out = m.forecast(x, 5, history_xz_m=still)
+        moving = m.forecast(x, 5, history_xz_m=torch.tensor([[-3.0 + 0.5 * k, 10.0 + 1.5 * k] for k in range(4)]))
+    np.testing.assert_allclose(out.trajectory_xz_m.numpy(), np.tile([2.0, 20.0], (5, 1)), atol=1e-4)
+    np.testing.assert_allclose(moving.trajectory_xz_m.numpy(), future[:5], atol=1e-4)
+    with pytest.raises(BevappsError, match="history_xz_m"):
+        m.precondition(x, torch.zeros(3, 2))

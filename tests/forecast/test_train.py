@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 
 import numpy as np
@@ -19,6 +21,7 @@ from forecast.train import (
     last_path,
     mirror_batch,
     predict_windows,
+    soft_position_loss,
     teacher_forcing_probability,
 )
 from layout.errors import BevappsError
@@ -39,10 +42,12 @@ MODEL = ForecastModelConfig(grid_size=32, widths=(6, 8, 12), input_pool=1, posit
 ADAPTER = AdapterConfig(sigma_m=1.5, ego_compensation=False)
 
 
-def straight_sample(history: int = 10, future: int = 10, start=(-4.0, 12.0), step=(0.3, 0.5)) -> ForecastSample:
-    """A car driving a straight line; channels: its Gaussian heatmap, empty context."""
+def straight_sample(history: int = 10, future: int = 10, start=(-4.0, 12.0), step=(0.3, 0.5),
+                    accel=(0.0, 0.0)) -> ForecastSample:
+    """A car driving a straight line (or, with ``accel`` metres per frame², a parabola);
+    channels: its Gaussian heatmap, empty context."""
     k = np.arange(history + future)[:, None]
-    xz = np.asarray(start) + k * np.asarray(step)
+    xz = np.asarray(start) + k * np.asarray(step) + 0.5 * k**2 * np.asarray(accel)
     heat = gaussian_heatmaps(xz, GRID, ADAPTER.sigma_m)
     inputs = np.zeros((history, 5, 32, 32), np.float32)
     inputs[:, 0] = heat[:history]
@@ -86,6 +91,20 @@ def test_kl_loss_is_zero_for_the_target_itself_and_masks():
     assert float(heatmap_kl_loss(logits, q, torch.zeros_like(valid))) == 0.0
 
 
+def test_soft_position_loss_is_the_distance_of_the_expectation():
+    m = ConvLSTMENet(MODEL)
+    logits = torch.full((1, 2, 32, 32), -1e4)
+    logits[0, 0, 8, 16] = 0.0  # all mass on cell (8, 16): x = 0.625, z = 29.375 (1.25 m cells)
+    logits[0, 1, 8, 16] = logits[0, 1, 8, 18] = 0.0  # half on (8, 18): expectation x = 1.875
+    offsets = torch.tensor([[[10.0, 0.0], [0.0, 0.0]]])  # map 0's frame is 10 m to the right
+    true = torch.tensor([[[10.625, 32.375], [1.875, 29.375]]])  # 3 m off, then exact
+    both = torch.tensor([[True, True]])
+    assert float(soft_position_loss(m, logits, offsets, true, both)) == pytest.approx(1.5, abs=1e-4)
+    first = torch.tensor([[True, False]])
+    assert float(soft_position_loss(m, logits, offsets, true, first)) == pytest.approx(3.0, abs=1e-4)
+    assert float(soft_position_loss(m, logits, offsets, true, ~both)) == 0.0
+
+
 def test_mirror_flips_maps_and_negates_x_only_where_asked():
     batch = collate_samples([straight_sample(), straight_sample(start=(3.0, 20.0))])
     flip = torch.tensor([True, False])
@@ -117,9 +136,11 @@ def test_train_config_errors(kwargs, message):
 
 
 def test_tiny_overfit_on_one_straight_line():
+    """On the fixed grid the network has to learn the motion itself."""
     sample = straight_sample(history=5, future=5)
-    trainer = ForecastTrainer(MODEL, train_config(lr=1e-2), ADAPTER, [sample], [sample], "unused.pt",
-                              log=lambda _: None)
+    model = dataclasses.replace(MODEL, frame="grid")
+    config = train_config(lr=1e-2, position_loss_weight=0.0)  # the heatmap KL alone
+    trainer = ForecastTrainer(model, config, ADAPTER, [sample], [sample], "unused.pt", log=lambda _: None)
     batch = collate_samples([sample, sample])
     before = predict_windows(trainer.model, [sample], ADAPTER)
     for _ in range(12):
@@ -135,6 +156,29 @@ def test_tiny_overfit_on_one_straight_line():
     rows = evaluate_methods(after)
     assert list(rows) == ["convlstm-enet", "constant-velocity", "kalman-cv"]
     assert [r.horizon_s for r in rows["convlstm-enet"]] == [0.5]  # 5 future frames: no 1 s horizon, the whole 0.5 s
+
+
+def test_cv_frame_starts_at_constant_velocity_and_learns_a_turn():
+    """On the constant-velocity frame the untrained model is constant velocity (exact on a
+    straight line); on a curving window it learns the deviation in a few seconds."""
+    model = dataclasses.replace(MODEL, frame="cv", frame_velocity_frames=1)
+    line = straight_sample(history=5, future=5)
+    untrained = predict_windows(ConvLSTMENet(model), [line], ADAPTER)
+    np.testing.assert_allclose(untrained.model_xz_m, untrained.cv_xz_m, atol=0.02)
+    curve = straight_sample(history=5, future=5, accel=(0.12, 0.0))
+    torch.manual_seed(0)
+    trainer = ForecastTrainer(model, train_config(lr=1e-2), ADAPTER, [curve], [curve], "unused.pt",
+                              log=lambda _: None)
+    batch = collate_samples([curve, curve])
+    before = predict_windows(trainer.model, [curve], ADAPTER)
+    for _ in range(15):
+        trainer.train_step(batch, p_teacher=0.0)
+    after = predict_windows(trainer.model, [curve], ADAPTER)
+    err = {name: np.linalg.norm(p.model_xz_m - p.true_xz_m, axis=-1).mean() for name, p in
+           (("before", before), ("after", after))}
+    cv_err = np.linalg.norm(after.cv_xz_m - after.true_xz_m, axis=-1).mean()
+    assert err["before"] == pytest.approx(cv_err, abs=0.05)  # it starts as constant velocity ...
+    assert err["after"] < 0.7 * cv_err, (err, cv_err)  # ... and learns the turn (0.84 → 0.48 m)
 
 
 def test_resume_continues_exactly(tmp_path):
