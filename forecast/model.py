@@ -56,7 +56,14 @@ from torch import Tensor, nn
 
 from forecast.convlstm import ConvLSTMCell, LSTMState
 from forecast.enet import ENetConfig, ENetDecoder, ENetEncoder, parse_block
-from forecast.infer_adapter import CHANNELS, CONTEXT_MODES, AdapterConfig, minmax_normalise, rollout_input
+from forecast.infer_adapter import (
+    CHANNELS,
+    CONTEXT_MODES,
+    AdapterConfig,
+    gaussian_heatmaps,
+    minmax_normalise,
+    rollout_input,
+)
 from layout.checkpoint import checkpoint_payload, save_torch_atomic
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
@@ -307,14 +314,13 @@ class ConvLSTMENet(nn.Module):
         self.decoder = ENetDecoder(ecfg)
         self._state: RolloutState | None = None
         grid = c.grid
-        centres = torch.as_tensor(grid.cell_centres_m(), dtype=torch.float32)  # (N, N, 2)
-        self.register_buffer("_centres", centres.reshape(-1, 2), persistent=False)
         # where a "cv" frame puts the extrapolation: the centre of cell (N/2, N/2), so that a
         # map peaked there reads back exactly that point by every position estimator
         mid = grid.cells_to_metres(np.array([grid.size // 2, grid.size // 2]))
         self.register_buffer("_grid_centre", torch.tensor(mid, dtype=torch.float32), persistent=False)
         prior = None
         if c.frame == "cv" and c.prior_sigma_m > 0:
+            centres = torch.as_tensor(grid.cell_centres_m(), dtype=torch.float32)  # (N, N, 2)
             prior = -((centres - self._grid_centre) ** 2).sum(-1) / (2 * c.prior_sigma_m**2)
             # the network's correction starts at zero: the untrained model is constant velocity
             nn.init.zeros_(self.decoder.head.weight)
@@ -367,9 +373,7 @@ class ConvLSTMENet(nn.Module):
 
     def channel_centres(self, maps: Tensor) -> Tensor:
         """Centroids of non-negative maps (the target channel): (..., N, N) → (..., 2) metres."""
-        w = maps.clamp_min(0).flatten(-2)
-        w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
-        return w @ self._centres.to(w.dtype)
+        return heatmap_positions(maps.clamp_min(0), self.grid, "soft-argmax")
 
     def frame_motion(self, frames: Tensor, history_xz_m: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Observed frames (B, T, C, N, N) → the target's last centre (B, 2) and its velocity
@@ -406,18 +410,13 @@ class ConvLSTMENet(nn.Module):
                                   list(range(state.frame_index, state.frame_index + steps)))
 
     def target_heatmaps(self, xz_m: Tensor, offsets_xz_m: Tensor, sigma_m: float) -> tuple[Tensor, Tensor]:
-        """Gaussian maps (peak 1, sigma ``sigma_m``) of points (..., 2) on their frames
-        (offsets (..., 2)) → (maps (..., N, N), on-frame (...,) bool): training targets and
-        teacher-forcing inputs on the frames the network predicts on."""
-        q = (xz_m - offsets_xz_m).to(self._centres.dtype)
-        n = self.config.grid_size
-        xs = self._centres.view(n, n, 2)[0, :, 0]
-        zs = self._centres.view(n, n, 2)[:, 0, 1]
-        gx = torch.exp(-((xs - q[..., 0:1]) ** 2) / (2 * sigma_m**2))
-        gz = torch.exp(-((zs - q[..., 1:2]) ** 2) / (2 * sigma_m**2))
-        half = self.config.grid_range_m / 2
-        inside = (q[..., 0] >= -half) & (q[..., 0] < half) & (q[..., 1] > 0) & (q[..., 1] <= 2 * half)
-        return gz[..., :, None] * gx[..., None, :], inside
+        """The adapter's Gaussian maps (:func:`~forecast.infer_adapter.gaussian_heatmaps`, peak 1)
+        of points (..., 2) on their frames (offsets (..., 2)) → (maps (..., N, N), on-frame
+        (...,) bool): training targets and teacher-forcing inputs on the frames the network
+        predicts on."""
+        q = (xz_m - offsets_xz_m).detach().cpu().numpy()
+        maps = torch.from_numpy(gaussian_heatmaps(q, self.grid, sigma_m)).to(offsets_xz_m.device)
+        return maps, torch.from_numpy(self.grid.contains(q)).to(offsets_xz_m.device)
 
     def _prepare(self, x: Tensor, nonnegative: bool = False) -> Tensor:
         """(B, C, N, N) inputs → what the encoder reads: subnormals zeroed, ``input_pool``-pooled.
@@ -541,6 +540,7 @@ class ConvLSTMENet(nn.Module):
             raise BevappsError("teacher forcing needs both teacher_heatmaps and teacher_mask")
         lstm, logits = state.lstm, state.logits
         out = [logits]
+        offs = self.output_offsets(state, steps)  # frame of the input of step k: offs[:, k − 1]
         if adapter.context == "frozen" and teacher_mask is None:
             logits_all, _, new_state = self._frozen_rollout(state, steps, adapter, detach_feedback)
             return logits_all, new_state
@@ -556,8 +556,7 @@ class ConvLSTMENet(nn.Module):
             if self.moving_frame:
                 # the fed-back (or teacher) target map is on its frame already; the context is
                 # on the input grid and is moved onto that frame
-                off = self.output_offsets(state, k)[:, k - 1]
-                logits, lstm = self.step_on_frame(x[:, :1], x[:, 1:], off, lstm)
+                logits, lstm = self.step_on_frame(x[:, :1], x[:, 1:], offs[:, k - 1], lstm)
             else:
                 logits, lstm = self.step(x, lstm)
             out.append(logits)
@@ -698,10 +697,7 @@ class ConvLSTMENet(nn.Module):
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
         """Write config + state dict (+ ``extra`` plain data or tensors) to one file, atomically."""
-        payload = self.checkpoint()
-        if extra:
-            payload.update(extra)
-        return save_torch_atomic(payload, path)
+        return save_torch_atomic(self.checkpoint(), path, extra)
 
     @classmethod
     def from_checkpoint(

@@ -448,7 +448,8 @@ class ForecastTrainer:
         logits_h, lstm = model.observe(inputs, history_xz_m=batch["history_xz_m"])
         anchor, velocity = model.frame_motion(inputs, batch["history_xz_m"]) if model.moving_frame else (None, None)
         state = RolloutState(lstm, logits_h[:, -1], inputs[:, -1], True, anchor, velocity, 1)
-        fut, valid_f = future_targets(model, self.adapter, batch, model.output_offsets(state, steps))
+        offsets = model.output_offsets(state, steps)
+        fut, valid_f = future_targets(model, self.adapter, batch, offsets)
         mask = torch.rand(b, max(steps - 1, 0), generator=self.gen) < p_teacher
         logits_f, _ = model.continue_rollout(state, steps, adapter=self.adapter,
                                              future_context=batch.get("future_context"), teacher_heatmaps=fut,
@@ -456,7 +457,7 @@ class ForecastTrainer:
         loss = heatmap_kl_loss(logits_f, fut, valid_f)
         if c.position_loss_weight > 0:
             loss = loss + c.position_loss_weight * soft_position_loss(
-                model, logits_f, model.output_offsets(state, steps), batch["future_xz_m"], valid_f)
+                model, logits_f, offsets, batch["future_xz_m"], valid_f)
         if c.history_loss_weight > 0 and inputs.shape[1] > 1:
             hist_xz = batch["history_xz_m"][:, 1:]
             if model.moving_frame:  # step j predicts observed frame j + 1, index j + 2 − T

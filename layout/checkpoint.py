@@ -23,9 +23,13 @@ def checkpoint_payload(fmt: str, version: int, config: Mapping[str, Any], module
     }
 
 
-def save_torch_atomic(payload: Mapping[str, Any], path: str | PathLike) -> Path:
-    """``torch.save`` through a temporary file in the same folder and a rename, so an
-    interrupted write never leaves a truncated checkpoint."""
+def save_torch_atomic(payload: Mapping[str, Any], path: str | PathLike,
+                      extra: Mapping[str, Any] | None = None) -> Path:
+    """``torch.save`` of ``payload`` (plus the entries of ``extra``, plain data or tensors)
+    through a temporary file in the same folder and a rename, so an interrupted write never
+    leaves a truncated checkpoint."""
+    if extra:
+        payload = {**payload, **extra}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")

@@ -628,10 +628,7 @@ class MonoLayout(nn.Module):
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
         """Write config + state dict (+ ``extra`` plain data or tensors) to one file, atomically."""
-        payload = self.checkpoint()
-        if extra:
-            payload.update(extra)
-        return save_torch_atomic(payload, path)
+        return save_torch_atomic(self.checkpoint(), path, extra)
 
     @classmethod
     def from_checkpoint(cls, payload: Mapping[str, Any], path: str | PathLike) -> "MonoLayout":

@@ -14,15 +14,6 @@ from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one thread avoids OpenMP wake-up costs on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 TINY = {"grid_size": 32, "widths": (6, 8, 12), "input_pool": 1}
 
 

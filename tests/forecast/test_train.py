@@ -28,15 +28,6 @@ from layout.errors import BevappsError
 from layout.grid import BevGrid
 
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one thread avoids OpenMP wake-up costs (the trainer sets train.threads)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 GRID = BevGrid(32)  # 1.25 m cells
 MODEL = ForecastModelConfig(grid_size=32, widths=(6, 8, 12), input_pool=1, position="local-soft-argmax")
 ADAPTER = AdapterConfig(sigma_m=1.5, ego_compensation=False)
