@@ -6,7 +6,8 @@
   **Road, lane and obstacles are zeros** for the real KITTI data here: it has no images,
   so there is no road layout. Road layouts are read from ``ROOT/bev/road/NNNN_FFFFFF.png``
   when the root has them (``bevapps synth`` writes them), or passed as ``road=`` (e.g.
-  MonoLayout's road layouts).
+  MonoLayout's road layouts); lane markings and obstacles from ``ROOT/bev/lane/`` and
+  ``ROOT/bev/obstacles/`` likewise (``bevapps synth``: markings, kerbed sidewalks).
 * :func:`make_windows`: the windows of several sequences as a ``torch`` dataset.
 * :func:`export_infer`: INFER's folder tree (per-frame PNG channels and the
   ``sequence vehicleId startFrame endFrame numFrames`` CSV) for INFER's own training code.
@@ -38,6 +39,7 @@ __all__ = [
     "export_infer",
     "load_forecast_data_config",
     "make_windows",
+    "read_bev_layer",
     "read_bev_road",
     "scene_from_kitti",
 ]
@@ -124,7 +126,12 @@ def scene_from_kitti(
         road = read_bev_road(dataset.root, seq, t, grid)
     if road is None:
         road = np.zeros((t, *grid.shape), np.float32)
+    # lane markings and static obstacles where the root has them (bevapps synth), else zeros
+    lane = read_bev_layer(dataset.root, seq, t, grid, "lane")
+    obstacles = read_bev_layer(dataset.root, seq, t, grid, "obstacles")
     return SceneSequence(
+        lane=lane,
+        obstacles=obstacles,
         name=seq,
         grid=grid,
         road=road,
@@ -141,11 +148,23 @@ def scene_from_kitti(
     )
 
 
+BEV_LAYERS = ("road", "lane", "obstacles")
+
+
 def read_bev_road(root: str | os.PathLike, seq: str, num_frames: int, grid: BevGrid) -> np.ndarray | None:
-    """Road layouts ``ROOT/bev/road/NNNN_FFFFFF.png`` of frames 0 … T−1 as (T, N, N) float32
-    (grey value / 255), or None when the root has none for ``seq``. Some frames missing, or
-    images of another size than ``grid``, are errors naming the file."""
-    folder = Path(root) / "bev" / "road"
+    """Road layouts ``ROOT/bev/road/NNNN_FFFFFF.png`` (see :func:`read_bev_layer`)."""
+    return read_bev_layer(root, seq, num_frames, grid, "road")
+
+
+def read_bev_layer(root: str | os.PathLike, seq: str, num_frames: int, grid: BevGrid,
+                   kind: str = "road") -> np.ndarray | None:
+    """Layouts ``ROOT/bev/KIND/NNNN_FFFFFF.png`` (kind: ``road``, ``lane`` or ``obstacles``,
+    as ``bevapps synth`` writes them) of frames 0 … T−1 as (T, N, N) float32 (grey value /
+    255), or None when the root has none for ``seq``. Some frames missing, or images of
+    another size than ``grid``, are errors naming the file."""
+    if kind not in BEV_LAYERS:
+        raise BevappsError(f"unknown BEV layer {kind!r}; valid: {', '.join(BEV_LAYERS)}")
+    folder = Path(root) / "bev" / kind
     paths = [folder / f"{seq}_{f:06d}.png" for f in range(num_frames)]
     if not folder.is_dir() or not any(p.is_file() for p in paths[:1] + paths[-1:]):
         return None
@@ -153,13 +172,13 @@ def read_bev_road(root: str | os.PathLike, seq: str, num_frames: int, grid: BevG
     for f, path in enumerate(paths):
         if not path.is_file():
             raise InputFormatError(
-                f"road layout of frame {f} missing (the folder has other frames of {seq})", path
+                f"{kind} layout of frame {f} missing (the folder has other frames of {seq})", path
             )
         with Image.open(path) as im:
             a = np.asarray(im.convert("L"))
         if a.shape != grid.shape:
             raise InputFormatError(
-                f"road layout is {a.shape[0]}x{a.shape[1]}, the grid {grid.size}x{grid.size}", path
+                f"{kind} layout is {a.shape[0]}x{a.shape[1]}, the grid {grid.size}x{grid.size}", path
             )
         out[f] = a / np.float32(255)
     return out

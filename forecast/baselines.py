@@ -6,10 +6,20 @@ frame rate, in the same camera frame as the inputs:
 
 * :func:`constant_velocity` — the last observed displacement per frame, repeated
   (between the last two finite observations, divided by their frame gap).
+* :func:`least_squares_velocity` — constant velocity with the velocity (and the position
+  at the last observed frame) fitted by least squares to a straight line through all
+  observed centres (the whole observed second): the strongest of the constant-velocity
+  baselines, and the prior of the forecaster's ``"cv"`` frame.
 * :func:`kalman_constant_velocity` — a constant-velocity Kalman filter (filterpy), state
   ``[x, vx, z, vz]``, white-noise acceleration of spectral density ``accel_noise`` and
   isotropic measurement noise ``measurement_noise_m``; filtered over the observations
   (NaN frames: predict only), then predicted forward.
+* :func:`constant_turn_rate` — CTRV: constant speed and constant yaw rate, both fitted over
+  the observed frames (speed and the position at the last frame from the least-squares
+  line, heading and yaw rate from a least-squares line through the unwrapped headings of
+  the frame-to-frame displacements, weighted by their length); slow targets (fitted speed
+  below ``min_speed_mps``) or too few moving frames fall back to the least-squares
+  constant velocity (yaw rate 0).
 
 A target with fewer than two finite observations is predicted to stand still at its last
 observation; one with none gives NaN rows.
@@ -25,7 +35,18 @@ from filterpy.kalman import KalmanFilter
 
 from layout.errors import BevappsError
 
-__all__ = ["BASELINES", "KalmanBaselineConfig", "constant_velocity", "kalman_constant_velocity", "run_baseline"]
+__all__ = [
+    "BASELINES",
+    "KalmanBaselineConfig",
+    "constant_turn_rate",
+    "constant_velocity",
+    "fit_constant_turn_rate",
+    "kalman_constant_velocity",
+    "least_squares_line",
+    "least_squares_velocity",
+    "run_baseline",
+    "turn_rate_path",
+]
 
 
 def _check_past(past_xz_m: np.ndarray, steps: int) -> np.ndarray:
@@ -62,6 +83,140 @@ def constant_velocity(past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray:
     ahead = (t - 1 - last)[:, None] + np.arange(1, steps + 1)[None]  # frames from the last observation
     out = p_last[:, None] + ahead[..., None] * v[:, None]
     out[last < 0] = np.nan
+    return out[0] if single else out
+
+
+def least_squares_line(past_xz_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Straight-line fit ``p(k) = p_end + (k − (T − 1)) · v`` to the finite observations.
+
+    past_xz_m: (B, T, 2) → (p_end (B, 2) the fitted position at the last frame, v (B, 2)
+    metres per frame, n (B,) finite observations). One observation: v = 0, p_end = it;
+    none: NaN."""
+    p = _check_past(past_xz_m, 1)
+    b, t, _ = p.shape
+    w = np.isfinite(p).all(-1).astype(np.float64)  # (B, T)
+    k = np.arange(t, dtype=np.float64) - (t - 1)
+    q = np.nan_to_num(p)
+    n = w.sum(1)
+    nn = np.maximum(n, 1)[:, None]
+    k_mean = (w * k).sum(1, keepdims=True) / nn  # (B, 1)
+    p_mean = (w[..., None] * q).sum(1) / nn  # (B, 2)
+    dk = (k[None] - k_mean) * w  # (B, T)
+    sxx = (dk * dk).sum(1)
+    sxy = (dk[..., None] * (q - p_mean[:, None])).sum(1)
+    v = np.where((sxx > 0)[:, None], sxy / np.where(sxx > 0, sxx, 1.0)[:, None], 0.0)
+    p_end = p_mean - k_mean * v  # the line at k = 0 (the last frame)
+    p_end[n == 0] = np.nan
+    return p_end, v, n
+
+
+def least_squares_velocity(past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray:
+    """Constant velocity fitted over all observed frames: (B, T_obs, 2) → (B, steps, 2) metres.
+
+    The least-squares line through the observed centres (:func:`least_squares_line`),
+    continued from its position at the last observed frame. (T_obs, 2) in → (steps, 2) out.
+    """
+    single = np.ndim(past_xz_m) == 2
+    p = _check_past(past_xz_m, steps)
+    p_end, v, _ = least_squares_line(p)
+    out = p_end[:, None] + np.arange(1, steps + 1)[None, :, None] * v[:, None]
+    return out[0] if single else out
+
+
+def turn_rate_path(anchor_xz_m: np.ndarray, velocity_xz_m: np.ndarray, yaw_rate: np.ndarray,
+                   index: np.ndarray) -> np.ndarray:
+    """Points of constant-speed, constant-yaw-rate paths: anchors (B, 2) at frame 0, velocities
+    (B, 2) metres per frame at frame 0, yaw rates (B,) rad per frame, frame indices (K,) (negative:
+    before frame 0) → (B, K, 2). The exact arc: p(k) = a + (s/ω)(sin(θ+ωk) − sin θ, cos θ − cos(θ+ωk))
+    with heading θ and speed s of the velocity in the (x, z) plane; a straight line for ω = 0."""
+    a, v = np.asarray(anchor_xz_m, np.float64), np.asarray(velocity_xz_m, np.float64)
+    w = np.asarray(yaw_rate, np.float64)[:, None]
+    k = np.asarray(index, np.float64)[None]
+    speed = np.linalg.norm(v, axis=-1)[:, None]
+    theta = np.arctan2(v[:, 1], v[:, 0])[:, None]
+    small = np.abs(w) < 1e-9
+    ws = np.where(small, 1.0, w)
+    dx = np.where(small, speed * k * np.cos(theta), speed / ws * (np.sin(theta + w * k) - np.sin(theta)))
+    dz = np.where(small, speed * k * np.sin(theta), speed / ws * (np.cos(theta) - np.cos(theta + w * k)))
+    return a[:, None] + np.stack([dx, dz], -1)
+
+
+def fit_constant_turn_rate(
+    past_xz_m: np.ndarray,
+    *,
+    min_speed_mps: float = 1.0,
+    min_step_m: float = 0.05,
+    max_yaw_rate_rad_s: float = 1.0,
+    frame_rate_hz: float = 10.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The CTRV fit of :func:`constant_turn_rate`: (B, T, 2) → anchors (B, 2) at the last frame,
+    velocities (B, 2) metres per frame there, yaw rates (B,) rad per frame."""
+    p = _check_past(past_xz_m, 1)
+    b, t, _ = p.shape
+    dt = 1.0 / frame_rate_hz
+    anchor, vel, _ = least_squares_line(p)
+    omega_all = np.zeros(b)
+    for i in range(b):
+        fin = np.flatnonzero(np.isfinite(p[i]).all(-1))
+        if len(fin) < 4:
+            continue
+        d = np.diff(p[i, fin], axis=0) / np.diff(fin)[:, None]  # per-frame displacement
+        mid = (fin[1:] + fin[:-1]) / 2.0 - (t - 1)  # frame of each displacement, last frame = 0
+        length = np.linalg.norm(d, axis=1)
+        moving = length > min_step_m
+        if moving.sum() < 3 or not np.linalg.norm(vel[i]) / dt >= min_speed_mps:
+            continue
+        theta = np.unwrap(np.arctan2(d[moving, 1], d[moving, 0]))
+        wts, km, lm = length[moving], mid[moving], length[moving]
+        k_mean = (wts * km).sum() / wts.sum()
+        th_mean = (wts * theta).sum() / wts.sum()
+        sxx = (wts * (km - k_mean) ** 2).sum()
+        omega = (wts * (km - k_mean) * (theta - th_mean)).sum() / sxx if sxx > 0 else 0.0
+        omega = float(np.clip(omega, -max_yaw_rate_rad_s * dt, max_yaw_rate_rad_s * dt))
+        heading = th_mean - k_mean * omega  # at the last frame
+        # the speed at the last frame: a least-squares line through the step lengths (chords → arcs)
+        kc = km - km.mean()
+        slope = (kc * (lm - lm.mean())).sum() / max((kc * kc).sum(), 1e-12)
+        step = float(lm.mean() - km.mean() * slope) / (np.sinc(omega / (2 * np.pi)) if omega else 1.0)
+        v_i = step * np.array([np.cos(heading), np.sin(heading)])
+        # the anchor: the offset of the model's own path that fits the observed frames best
+        # (a straight line's end point would cut the corner of a turn)
+        rel = turn_rate_path(np.zeros((1, 2)), v_i[None], np.array([omega]), fin - (t - 1))[0]
+        anchor[i] = (p[i, fin] - rel).mean(0)
+        vel[i], omega_all[i] = v_i, omega
+    return anchor, vel, omega_all
+
+
+def constant_turn_rate(
+    past_xz_m: np.ndarray,
+    steps: int = 30,
+    *,
+    min_speed_mps: float = 1.0,
+    min_step_m: float = 0.05,
+    max_yaw_rate_rad_s: float = 1.0,
+    frame_rate_hz: float = 10.0,
+) -> np.ndarray:
+    """CTRV: constant speed and yaw rate fitted over the observed frames: (B, T_obs, 2) →
+    (B, steps, 2) metres ((T_obs, 2) → (steps, 2)).
+
+    Heading and yaw rate: a weighted least-squares line through the unwrapped headings of
+    the frame-to-frame displacements longer than ``min_step_m`` (weights = their lengths),
+    the heading taken at the last frame. Speed: a least-squares line through those
+    displacements' lengths, taken at the last frame (so an accelerating target is not
+    behind). Start point: the offset of that path which fits the observed centres best.
+    Targets slower than ``min_speed_mps`` or with fewer than three such displacements keep
+    the least-squares constant velocity (:func:`least_squares_velocity`); the yaw rate is
+    clipped to ``± max_yaw_rate_rad_s``. A circle sampled exactly is continued exactly.
+    (Speed and start point chosen on the training and validation windows only: with the
+    least-squares chord speed, ADE@3s was 1.121 / 0.984 / 1.425 m on real training, real
+    validation and synthetic validation windows, with the end speed 0.912 / 1.020 / 1.068 m.)
+    """
+    single = np.ndim(past_xz_m) == 2
+    p = _check_past(past_xz_m, steps)
+    anchor, vel, omega = fit_constant_turn_rate(p, min_speed_mps=min_speed_mps, min_step_m=min_step_m,
+                                                max_yaw_rate_rad_s=max_yaw_rate_rad_s, frame_rate_hz=frame_rate_hz)
+    out = turn_rate_path(anchor, vel, omega, np.arange(1, steps + 1))
+    out[~np.isfinite(anchor).all(-1)] = np.nan
     return out[0] if single else out
 
 
@@ -127,9 +282,13 @@ def kalman_constant_velocity(
 
 
 BASELINES = {
+    "cv-least-squares": least_squares_velocity,
     "constant-velocity": constant_velocity,
     "kalman-cv": kalman_constant_velocity,
+    "ctrv": constant_turn_rate,
 }
+"""Every baseline by its ``--method`` name; ``cv-least-squares`` (the velocity fitted over the
+whole observed second) is the strongest constant-velocity yardstick and the forecaster's prior."""
 
 
 def run_baseline(name: str, past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray:

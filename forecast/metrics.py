@@ -6,6 +6,12 @@ NaN in the truth = frame not scored):
 * **ADE@h** — mean over windows of the mean L2 error over future frames ``1 … h·rate``;
 * **FDE@h** — mean over windows of the L2 error at frame ``h·rate``;
 * **miss rate@h** — fraction of windows whose FDE@h exceeds ``miss_threshold_m`` (2 m);
+* **best-of-k ADE/FDE@h** (minADE / minFDE) — the smallest ADE (and, separately, FDE) over
+  ``k`` candidate trajectories per window (:func:`best_of_k_trajectories`: the top-1
+  trajectory and one per further peak of the last heatmap);
+* **turning windows** (:func:`turning_windows`) — the target's heading at the end of the
+  future differs from its heading at the last observed frame by at least 15°, both taken
+  over 3 frames of motion faster than 1.7 m/s;
 * **INFER top-k@h** — INFER's reported metric: at every future frame, the distance from
   the truth to the nearest of the heatmap's ``k`` highest peaks (local maxima in a
   ``3 × 3`` neighbourhood, cell centres via the grid), averaged over frames ``1 … h·rate``
@@ -30,13 +36,17 @@ from layout.grid import BevGrid
 
 __all__ = [
     "HorizonMetrics",
+    "best_of_k_trajectories",
     "displacement_errors",
     "format_metric_table",
+    "format_ratio_line",
     "heatmap_peaks",
     "horizon_steps",
     "metrics_json",
+    "summarise_best_of_k",
     "summarise_errors",
     "topk_peak_errors",
+    "turning_windows",
 ]
 
 
@@ -171,7 +181,96 @@ def format_metric_table(results: dict[str, list[HorizonMetrics]], miss_threshold
     return "\n".join(lines)
 
 
+def format_ratio_line(results: dict[str, list[HorizonMetrics]], model: str = "convlstm-enet") -> str:
+    """The model's ADE and FDE per horizon divided by the strongest baseline's (the lowest
+    ADE at the last horizon among the rows without heatmaps, i.e. not the model's)."""
+    base = {k: v for k, v in results.items() if not k.startswith(model)}
+    if model not in results or not base:
+        return ""
+    best = min(base, key=lambda k: base[k][-1].ade_m if np.isfinite(base[k][-1].ade_m) else np.inf)
+    parts = [f"{m.horizon_s:g}s ADE {m.ade_m / b.ade_m:.3f}x FDE {m.fde_m / b.fde_m:.3f}x"
+             for m, b in zip(results[model], base[best])]
+    return f"{model} / strongest baseline ({best}): " + ", ".join(parts)
+
+
 def metrics_json(results: dict[str, list[HorizonMetrics]], **meta: Any) -> str:
     """The table as JSON: ``{"meta": {...}, "methods": {name: [row, …]}}``."""
     return json.dumps({"meta": meta, "methods": {k: [r.to_dict() for r in v] for k, v in results.items()}},
                       indent=2) + "\n"
+
+
+def best_of_k_trajectories(
+    trajectory_xz_m: np.ndarray, last_heatmaps: np.ndarray, last_offsets_xz_m: np.ndarray, grid: BevGrid,
+    k: int = 5,
+) -> np.ndarray:
+    """k candidate trajectories per window from a multi-modal last heatmap.
+
+    trajectory_xz_m (W, F, 2): the top-1 roll-out; last_heatmaps (W, N, N): its last map,
+    on the frame offset by last_offsets_xz_m (W, 2). Candidate 0 is the top-1 trajectory;
+    candidate j ≥ 1 ends at the j-th highest peak of the last map (:func:`heatmap_peaks`,
+    the top-1's own end excluded when that peak is within one cell of it) and deviates from
+    the top-1 trajectory linearly in time (0 at the last observed frame). Windows with fewer
+    peaks repeat the top-1 trajectory. Returns (W, k, F, 2) metres."""
+    traj = np.asarray(trajectory_xz_m, np.float64)
+    w, f, _ = traj.shape
+    out = np.repeat(traj[:, None], k, axis=1)
+    if k == 1 or w == 0:
+        return out
+    peaks, valid = heatmap_peaks(last_heatmaps, grid, k)  # (W, k, 2) on the frames
+    peaks = peaks + np.asarray(last_offsets_xz_m, np.float64)[:, None]
+    dev = peaks - traj[:, -1][:, None]  # (W, k, 2)
+    near = np.linalg.norm(dev, axis=-1) <= 1.5 * grid.res_m
+    ramp = (np.arange(1, f + 1) / f)[None, :, None]
+    for i in range(w):
+        cands = [j for j in range(k) if valid[i, j] and not near[i, j]][: k - 1]
+        for slot, j in enumerate(cands, start=1):
+            out[i, slot] = traj[i] + ramp[0] * dev[i, j]
+    return out
+
+
+def summarise_best_of_k(
+    errors_m: np.ndarray,
+    horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0),
+    frame_rate_hz: float = 10.0,
+    miss_threshold_m: float = 2.0,
+) -> list[HorizonMetrics]:
+    """Errors (W, k, F) of k candidates → one row per horizon: minADE, minFDE (each the
+    minimum over the candidates, taken separately) and the miss rate of minFDE."""
+    e = np.asarray(errors_m, np.float64)
+    if e.ndim != 3:
+        raise BevappsError(f"errors_m must be (W, k, F), got {e.shape}")
+    rows = []
+    for h, k in zip(horizons_s, horizon_steps(tuple(horizons_s), frame_rate_hz, e.shape[2])):
+        with np.errstate(invalid="ignore"), __import__("warnings").catch_warnings():
+            __import__("warnings").simplefilter("ignore", RuntimeWarning)
+            ade_w = np.nanmin(np.nanmean(e[:, :, :k], axis=2), axis=1) if e.size else np.zeros(0)
+            fde_w = np.nanmin(e[:, :, k - 1], axis=1) if e.size else np.zeros(0)
+        counted = np.isfinite(fde_w)
+        miss = float((fde_w[counted] > miss_threshold_m).mean()) if counted.any() else float("nan")
+        rows.append(HorizonMetrics(float(h), int(counted.sum()), _mean_windows(ade_w), _mean_windows(fde_w), miss))
+    return rows
+
+
+def turning_windows(
+    history_xz_m: np.ndarray, future_xz_m: np.ndarray, *, min_angle_deg: float = 15.0,
+    min_speed_mps: float = 1.7, frames: int = 3, frame_rate_hz: float = 10.0,
+) -> np.ndarray:
+    """Which windows turn: (W, T, 2) observed and (W, F, 2) true future centres (one camera
+    frame) → (W,) bool.
+
+    The heading at the last observed frame is the direction of its displacement over the
+    last ``frames`` observed frames, the heading at the end of the future that over the
+    last ``frames`` future frames; both need a speed above ``min_speed_mps`` over those
+    frames, and a window turns where they differ by at least ``min_angle_deg``."""
+    h = np.asarray(history_xz_m, np.float64)
+    f = np.asarray(future_xz_m, np.float64)
+    if h.ndim != 3 or f.ndim != 3 or h.shape[0] != f.shape[0] or min(h.shape[1], f.shape[1]) <= frames:
+        raise BevappsError(f"history and future must be (W, T, 2), (W, F, 2) with T, F > {frames}; "
+                           f"got {h.shape}, {f.shape}")
+    d0 = h[:, -1] - h[:, -1 - frames]
+    d1 = f[:, -1] - f[:, -1 - frames]
+    min_len = min_speed_mps * frames / frame_rate_hz
+    with np.errstate(invalid="ignore"):
+        fast = (np.linalg.norm(d0, axis=-1) > min_len) & (np.linalg.norm(d1, axis=-1) > min_len)
+        ang = np.abs(np.angle(np.exp(1j * (np.arctan2(d1[:, 1], d1[:, 0]) - np.arctan2(d0[:, 1], d0[:, 0])))))
+    return fast & (np.degrees(ang) >= min_angle_deg)

@@ -54,6 +54,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from forecast.baselines import fit_constant_turn_rate
 from forecast.convlstm import ConvLSTMCell, LSTMState
 from forecast.enet import ENetConfig, ENetDecoder, ENetEncoder, parse_block
 from forecast.infer_adapter import (
@@ -90,6 +91,8 @@ CHECKPOINT_FORMAT = "bevapps-forecast-convlstm-enet"
 CHECKPOINT_VERSION = 1
 POSITION_ESTIMATORS = ("argmax", "soft-argmax", "local-soft-argmax")
 FRAMES = ("grid", "cv")
+FRAME_VELOCITIES = ("last-frames", "least-squares", "ctrv")
+HEADS = ("grid", "pooled")
 _TINY = 1e-30  # below float32's smallest normal number (1.2e-38) only after a few products
 # the largest float32 below float32(_TINY): for float32 x, ``x > _TINY_BELOW`` ⇔ ``x >= _TINY``
 _TINY_BELOW = float(np.nextafter(np.float32(_TINY), np.float32(0)))
@@ -113,6 +116,22 @@ class ForecastModelConfig:
     the target channel's centre over the last ``frame_velocity_frames`` observed frames);
     the network then predicts where the target deviates from constant velocity, and a
     target never leaves the network's view because the input grid ends.
+    frame_velocity: how the ``"cv"`` frame's motion is fitted. ``"last-frames"`` (the
+    checkpoints before it had the option): anchored at the last observed centre, velocity
+    = mean displacement over the last ``frame_velocity_frames`` frames.
+    ``"least-squares"``: a least-squares straight line through *all* observed centres,
+    anchored at its point at the last frame (:func:`forecast.baselines.least_squares_velocity`,
+    the strongest constant-velocity baseline), so the untrained model is that baseline.
+    ``"ctrv"``: the frame follows the constant-turn-rate fit of the observed centres
+    (:func:`forecast.baselines.constant_turn_rate`: speed and heading at the last frame, yaw
+    rate), an arc instead of a line, so the untrained model is the CTRV baseline.
+    head: where the scores live. ``"grid"`` (the checkpoints before the option): upsampled
+    back to the input grid, every step's softmax, feedback and read-out on N × N cells.
+    ``"pooled"``: on the pooled grid the network runs on (N/p cells a side,
+    :attr:`ConvLSTMENet.head_grid`): the softmax, the fed-back heatmap and the soft-argmax
+    read-out (sub-cell: the expectation of the cell centres) stay there, so no step touches
+    N × N maps; :meth:`Forecast.grid_heatmaps` still gives N × N maps on the input grid.
+    Needs ``frame = "cv"``.
     prior_sigma_m: ``"cv"`` only: a Gaussian log-prior of this sigma at the frame centre is
     added to the scores, and the output layer starts at zero, so an untrained network *is*
     the constant-velocity forecast and training learns the correction (0 = no prior).
@@ -134,6 +153,8 @@ class ForecastModelConfig:
     frame: str = "cv"
     frame_velocity_frames: int = 3
     prior_sigma_m: float = 2.0
+    frame_velocity: str = "last-frames"
+    head: str = "grid"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(self.widths))
@@ -159,6 +180,13 @@ class ForecastModelConfig:
         if not isinstance(self.frame_velocity_frames, int) or self.frame_velocity_frames < 1:
             raise BevappsError(f"model.frame_velocity_frames must be a positive integer, "
                                f"got {self.frame_velocity_frames!r}")
+        if self.frame_velocity not in FRAME_VELOCITIES:
+            raise BevappsError(f"unknown model.frame_velocity {self.frame_velocity!r}; "
+                               f"valid: {', '.join(FRAME_VELOCITIES)}")
+        if self.head not in HEADS:
+            raise BevappsError(f"unknown model.head {self.head!r}; valid: {', '.join(HEADS)}")
+        if self.head == "pooled" and self.frame != "cv":
+            raise BevappsError("model.head = 'pooled' needs model.frame = 'cv'")
         if not self.prior_sigma_m >= 0:
             raise BevappsError(f"model.prior_sigma_m must be >= 0, got {self.prior_sigma_m}")
         for b in (*self.stage1_blocks, *self.stage2_blocks):
@@ -168,6 +196,13 @@ class ForecastModelConfig:
     @property
     def grid(self) -> BevGrid:
         return BevGrid(self.grid_size, self.grid_range_m)
+
+    @property
+    def head_grid(self) -> BevGrid:
+        """The grid of the scores and heatmaps: the input grid, or the pooled one (``head = "pooled"``)."""
+        if self.head == "pooled":
+            return BevGrid(self.grid_size // self.input_pool, self.grid_range_m)
+        return self.grid
 
     @property
     def in_channels(self) -> int:
@@ -215,6 +250,7 @@ class Forecast:
     time_step_s: float
     offsets_xz_m: Tensor | None = None
     grid: BevGrid | None = None
+    input_grid: BevGrid | None = None
 
     @property
     def steps(self) -> int:
@@ -225,13 +261,24 @@ class Forecast:
         return self.steps * self.time_step_s
 
     def grid_heatmaps(self) -> Tensor:
-        """The heatmaps resampled onto the input grid (the part of each that falls on it)."""
+        """The heatmaps resampled onto the input grid (the part of each that falls on it),
+        (T, N, N) / (B, T, N, N): a pooled head's maps are upsampled bilinearly (each cell then
+        holds the probability of a cell of the input grid)."""
+        maps = self.heatmaps
         if self.offsets_xz_m is None or self.grid is None or not bool(self.offsets_xz_m.any()):
-            return self.heatmaps
-        lead = self.heatmaps.shape[:-2]
-        maps = self.heatmaps.reshape(-1, 1, *self.heatmaps.shape[-2:])
-        back = shift_maps(maps, -self.offsets_xz_m.reshape(-1, 2), self.grid.range_m)
-        return back.reshape(*lead, *self.heatmaps.shape[-2:])
+            back = maps
+        else:
+            lead = maps.shape[:-2]
+            flat = maps.reshape(-1, 1, *maps.shape[-2:])
+            back = shift_maps(flat, -self.offsets_xz_m.reshape(-1, 2), self.grid.range_m).reshape(*lead, *maps.shape[-2:])
+        if self.input_grid is not None and self.input_grid.size != back.shape[-1]:
+            lead = back.shape[:-2]
+            n = self.input_grid.size
+            scale = (back.shape[-1] / n) ** 2
+            up = F.interpolate(back.reshape(-1, 1, *back.shape[-2:]), size=(n, n), mode="bilinear",
+                               align_corners=False)
+            back = (up * scale).reshape(*lead, n, n)
+        return back
 
 
 def shift_maps(maps: Tensor, offsets_xz_m: Tensor, range_m: float) -> Tensor:
@@ -250,13 +297,28 @@ def shift_maps(maps: Tensor, offsets_xz_m: Tensor, range_m: float) -> Tensor:
     return F.grid_sample(maps, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+def least_squares_line_torch(pos_xz_m: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, T, 2) finite centres → the least-squares line's point at the last frame (B, 2) and
+    its velocity (B, 2) metres per frame (:func:`forecast.baselines.least_squares_line`)."""
+    t = pos_xz_m.shape[1]
+    if t < 2:
+        return pos_xz_m[:, -1], torch.zeros_like(pos_xz_m[:, -1])
+    k = torch.arange(t, dtype=pos_xz_m.dtype, device=pos_xz_m.device) - (t - 1)
+    dk = k - k.mean()
+    mean = pos_xz_m.mean(1)
+    vel = (dk.view(1, -1, 1) * (pos_xz_m - mean[:, None])).sum(1) / (dk * dk).sum()
+    return mean - k.mean() * vel, vel
+
+
 @dataclass(frozen=True, eq=False)
 class RolloutState:
     """What a roll-out continues from: the three ConvLSTM states, the scores the last step
     produced (``(B, N, N)``, the prediction of the next frame), the last *observed* frame
     (``(B, 5, N, N)``, whose context channels a frozen roll-out reuses) and whether the
     caller passed a batch. For ``frame = "cv"`` also the frame's motion: ``anchor_xz_m``
-    (B, 2) the target's last observed centre, ``velocity_xz_m`` (B, 2) metres per frame,
+    (B, 2) the target's last observed centre, ``velocity_xz_m`` (B, 2) metres per frame
+    (``frame_velocity = "ctrv"``: (B, 3), the velocity at the last frame and the yaw rate,
+    rad per frame),
     and ``frame_index``: frames after the last observed one of the frame ``logits`` is on
     (1 after :meth:`ConvLSTMENet.precondition`)."""
 
@@ -286,10 +348,10 @@ def heatmap_positions(
         raise BevappsError(f"heatmaps must end in {grid.shape} for {grid}, got {tuple(probabilities.shape)}")
     centres = torch.as_tensor(grid.cell_centres_m(), dtype=probabilities.dtype, device=probabilities.device)
     flat = probabilities.flatten(-2)  # (..., N²)
-    idx = flat.argmax(dim=-1)
     if method == "argmax":
-        return centres.view(-1, 2)[idx]
+        return centres.view(-1, 2)[flat.argmax(dim=-1)]
     if method == "local-soft-argmax":
+        idx = flat.argmax(dim=-1)
         r = torch.arange(n, device=flat.device)
         pr, pc = (idx // n)[..., None, None], (idx % n)[..., None, None]
         near = ((r.view(n, 1) - pr).abs() <= radius_cells) & ((r.view(1, n) - pc).abs() <= radius_cells)
@@ -313,9 +375,9 @@ class ConvLSTMENet(nn.Module):
         self.lstm_bottleneck = ConvLSTMCell(w2, w2, c.lstm_kernel)
         self.decoder = ENetDecoder(ecfg)
         self._state: RolloutState | None = None
-        grid = c.grid
-        # where a "cv" frame puts the extrapolation: the centre of cell (N/2, N/2), so that a
-        # map peaked there reads back exactly that point by every position estimator
+        grid = c.head_grid
+        # where a "cv" frame puts the extrapolation: the centre of cell (N/2, N/2) of the head
+        # grid, so that a map peaked there reads back exactly that point by every position estimator
         mid = grid.cells_to_metres(np.array([grid.size // 2, grid.size // 2]))
         self.register_buffer("_grid_centre", torch.tensor(mid, dtype=torch.float32), persistent=False)
         prior = None
@@ -329,7 +391,17 @@ class ConvLSTMENet(nn.Module):
 
     @property
     def grid(self) -> BevGrid:
+        """The input grid (the adapter's; what ``frames`` are on)."""
         return self.config.grid
+
+    @property
+    def head_grid(self) -> BevGrid:
+        """The grid of the scores and heatmaps (:attr:`ForecastModelConfig.head_grid`)."""
+        return self.config.head_grid
+
+    @property
+    def pooled_head(self) -> bool:
+        return self.config.head == "pooled"
 
     @property
     def device(self) -> torch.device:
@@ -363,7 +435,12 @@ class ConvLSTMENet(nn.Module):
         """One roll-out step of a ``frame = "cv"`` model: target (B, 1, N, N) already on frame t
         (the fed-back heatmap), context (B, 4, N, N) on the input grid, offset (B, 2) of frame
         t → scores (B, N, N) on frame t + 1, new LSTM states."""
-        x = torch.cat([self._prepare(target), self._shift(self._prepare(context), offset_xz_m)], dim=1)
+        if self.pooled_head:  # the fed-back map is on the pooled grid already
+            tgt = torch.threshold(target, _TINY_BELOW, 0.0) if target.shape[-1] != self.config.grid_size \
+                else self._prepare(target)
+        else:
+            tgt = self._prepare(target)
+        x = torch.cat([tgt, self._shift(self._prepare(context), offset_xz_m)], dim=1)
         return self._core(x, lstm)
 
     # -- the constant-velocity frame ----------------------------------------------------------------
@@ -388,6 +465,14 @@ class ConvLSTMENet(nn.Module):
                                    f"frames, got {tuple(pos.shape)}")
         else:
             pos = self.channel_centres(frames[:, :, 0])
+        if self.config.frame_velocity == "least-squares":
+            return least_squares_line_torch(pos)
+        if self.config.frame_velocity == "ctrv":  # (B, 3) "velocity": metres per frame and the yaw rate
+            a, v, w = fit_constant_turn_rate(pos.detach().cpu().numpy().astype(np.float64),
+                                             frame_rate_hz=self.config.frame_rate_hz)
+            motion = np.concatenate([v, w[:, None]], 1)
+            return (torch.as_tensor(a, dtype=pos.dtype, device=pos.device),
+                    torch.as_tensor(motion, dtype=pos.dtype, device=pos.device))
         k = min(self.config.frame_velocity_frames, frames.shape[1] - 1)
         vel = (pos[:, -1] - pos[:, -1 - k]) / k if k > 0 else torch.zeros_like(pos[:, -1])
         return pos[:, -1], vel
@@ -398,7 +483,19 @@ class ConvLSTMENet(nn.Module):
         minus the frame centre (the centre of cell (N/2, N/2)), so that a point ``q`` of the frame
         is ``q + offset`` on the grid."""
         idx = torch.as_tensor(index, dtype=anchor_xz_m.dtype, device=anchor_xz_m.device)
-        return anchor_xz_m[:, None] + velocity_xz_m[:, None] * idx.view(1, -1, 1) - self._grid_centre.to(idx.dtype)
+        centre = self._grid_centre.to(idx.dtype)
+        if velocity_xz_m.shape[-1] == 3:  # "ctrv": (vx, vz, yaw rate) → points on the arc
+            v, w = velocity_xz_m[:, :2].double(), velocity_xz_m[:, 2:].double()  # (B, 2), (B, 1)
+            k = idx.double().view(1, -1)
+            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+            th = torch.atan2(v[:, 1:], v[:, :1])
+            small = w.abs() < 1e-9
+            ws = torch.where(small, torch.ones_like(w), w)
+            dx = torch.where(small, speed * k * torch.cos(th), speed / ws * (torch.sin(th + w * k) - torch.sin(th)))
+            dz = torch.where(small, speed * k * torch.sin(th), speed / ws * (torch.cos(th) - torch.cos(th + w * k)))
+            path = torch.stack([dx, dz], -1).to(anchor_xz_m.dtype)
+            return anchor_xz_m[:, None] + path - centre
+        return anchor_xz_m[:, None] + velocity_xz_m[:, None] * idx.view(1, -1, 1) - centre
 
     def output_offsets(self, state: RolloutState, steps: int) -> Tensor:
         """Offsets (B, steps, 2) of the maps :meth:`continue_rollout` returns from ``state``
@@ -415,8 +512,9 @@ class ConvLSTMENet(nn.Module):
         (...,) bool): training targets and teacher-forcing inputs on the frames the network
         predicts on."""
         q = (xz_m - offsets_xz_m).detach().cpu().numpy()
-        maps = torch.from_numpy(gaussian_heatmaps(q, self.grid, sigma_m)).to(offsets_xz_m.device)
-        return maps, torch.from_numpy(self.grid.contains(q)).to(offsets_xz_m.device)
+        grid = self.head_grid
+        maps = torch.from_numpy(gaussian_heatmaps(q, grid, sigma_m)).to(offsets_xz_m.device)
+        return maps, torch.from_numpy(grid.contains(q)).to(offsets_xz_m.device)
 
     def _prepare(self, x: Tensor, nonnegative: bool = False) -> Tensor:
         """(B, C, N, N) inputs → what the encoder reads: subnormals zeroed, ``input_pool``-pooled.
@@ -435,7 +533,10 @@ class ConvLSTMENet(nn.Module):
             # F.avg_pool2d(x, 2), summed in its order ((x00 + x01) + x10) + x11, then / 4:
             # the same numbers, about 3x faster on CPU for these small maps
             return (x[..., ::2, ::2] + x[..., ::2, 1::2] + x[..., 1::2, ::2] + x[..., 1::2, 1::2]) / 4
-        return F.avg_pool2d(x, pool) if pool > 1 else x
+        if pool > 1:  # the mean of each pool × pool block (as F.avg_pool2d, faster on CPU)
+            n = x.shape[-1] // pool
+            return x.unflatten(-1, (n, pool)).unflatten(-3, (n, pool)).mean(dim=(-1, -3))
+        return x
 
     def _core(
         self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None
@@ -451,7 +552,7 @@ class ConvLSTMENet(nn.Module):
     def _decode(self, hb: Tensor, skips: tuple[Tensor, Tensor], indices: tuple[Tensor, Tensor]) -> Tensor:
         logits = self.decoder(hb, skips, indices)
         pool = self.config.input_pool
-        if pool > 1:
+        if pool > 1 and not self.pooled_head:
             logits = F.interpolate(logits, scale_factor=pool, mode="bilinear", align_corners=False)
         if self._prior is not None:
             return logits[:, 0] + self._prior
@@ -463,7 +564,7 @@ class ConvLSTMENet(nn.Module):
 
     def positions(self, heatmaps: Tensor) -> Tensor:
         """(..., N, N) probabilities → (..., 2) metres, by ``config.position``."""
-        return heatmap_positions(heatmaps, self.grid, self.config.position, self.config.soft_argmax_radius_cells)
+        return heatmap_positions(heatmaps, self.head_grid, self.config.position, self.config.soft_argmax_radius_cells)
 
     # -- checked inputs ------------------------------------------------------------------------------
 
@@ -549,6 +650,16 @@ class ConvLSTMENet(nn.Module):
             if detach_feedback:
                 heat = heat.detach()
             ctx = None if future_context is None else future_context[:, k - 1]
+            if self.pooled_head:  # target map on the pooled grid, context on the input grid
+                tgt = minmax_normalise(heat[:, None], where=f"roll-out step {k}") if adapter.minmax_feedback \
+                    else heat[:, None]
+                if teacher_mask is not None:
+                    m = teacher_mask[:, k - 1].view(-1, 1, 1, 1).to(tgt.dtype)
+                    tgt = m * teacher_heatmaps[:, k - 1, None] + (1 - m) * tgt  # type: ignore[index]
+                context = state.last_observed[:, 1:] if ctx is None or adapter.context == "frozen" else ctx
+                logits, lstm = self.step_on_frame(tgt, context, offs[:, k - 1], lstm)
+                out.append(logits)
+                continue
             x = rollout_input(heat[:, None], state.last_observed, adapter, ctx, where=f"roll-out step {k}")
             if teacher_mask is not None:
                 m = teacher_mask[:, k - 1].view(-1, 1, 1).to(x.dtype)
@@ -594,7 +705,9 @@ class ConvLSTMENet(nn.Module):
             elif not torch.isfinite(target).all():
                 raise BevappsError(f"non-finite values in the fed-back heatmap (roll-out step {k})")
             ctx_k = ctx if ctx_steps is None else ctx_steps[:, k - 1]
-            x = torch.cat([self._prepare(target.to(ctx.dtype), nonnegative=True), ctx_k], dim=1)
+            tgt = target.to(ctx.dtype)
+            tgt = torch.threshold(tgt, _TINY_BELOW, 0.0) if self.pooled_head else self._prepare(tgt, nonnegative=True)
+            x = torch.cat([tgt, ctx_k], dim=1)
             logits, lstm = self._core(x, lstm)
             out.append(logits)
         heats.append(self.heatmap(logits))
@@ -680,7 +793,8 @@ class ConvLSTMENet(nn.Module):
         traj = self.positions(heat) + offsets
         if not state.batched:
             heat, traj, offsets = heat[0], traj[0], offsets[0]
-        return Forecast(heat, traj, self.config.time_step_s, offsets, self.grid)
+        return Forecast(heat, traj, self.config.time_step_s, offsets, self.head_grid,
+                        self.grid if self.pooled_head else None)
 
     @torch.inference_mode()
     def forecast(self, frames: Tensor, steps: int = 30, *, adapter: AdapterConfig | None = None,

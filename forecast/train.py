@@ -48,10 +48,17 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
-from forecast.baselines import constant_velocity, kalman_constant_velocity
+from forecast.baselines import BASELINES
 from forecast.dataset import collate_samples
 from forecast.infer_adapter import AdapterConfig
-from forecast.metrics import HorizonMetrics, displacement_errors, summarise_errors, topk_peak_errors
+from forecast.metrics import (
+    HorizonMetrics,
+    best_of_k_trajectories,
+    displacement_errors,
+    summarise_best_of_k,
+    summarise_errors,
+    topk_peak_errors,
+)
 from forecast.model import CHECKPOINT_FORMAT, ConvLSTMENet, ForecastModelConfig, RolloutState, heatmap_positions
 from layout.errors import BevappsError, InputFormatError
 from layout.monolayout import load_weights_file
@@ -82,6 +89,15 @@ class ForecastTrainConfig:
     seeded random subset (0 = all). position_loss_weight: weight of the mean distance,
     metres, between the soft-argmax of each predicted future heatmap and the true centre
     (added to the heatmap KL; 0 = KL only).
+    synth_train_root / synth_val_root: ``bevapps synth`` roots whose every sequence is added
+    to the training / validation windows ("" = none; training windows at
+    ``synth_train_stride_frames``, validation at ``[windows] stride_frames``). real_repeat:
+    the real training windows are served this many times per epoch (mixing weight).
+    val_every_iterations: also validate (and keep the best) every this many iterations
+    (0 = after each epoch only). init_checkpoint: start from these weights (fine-tuning;
+    fresh optimizer) instead of the initialisation. Selection: the checkpoint with the
+    lowest mean, over the validation sets, of the model's ADE at the last horizon divided by
+    the ``cv-least-squares`` baseline's on the same windows.
     """
 
     train_sequences: tuple[str, ...] = ("0000", "0001", "0002", "0003", "0004", "0005", "0006", "0007")
@@ -105,11 +121,18 @@ class ForecastTrainConfig:
     threads: int = 2
     val_batch_size: int = 16
     progress: bool = True
+    synth_train_root: str = ""
+    synth_val_root: str = ""
+    synth_train_stride_frames: int = 2
+    real_repeat: int = 1
+    val_every_iterations: int = 0
+    init_checkpoint: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "train_sequences", tuple(self.train_sequences))
         object.__setattr__(self, "val_sequences", tuple(self.val_sequences))
-        for name in ("epochs", "batch_size", "train_stride_frames", "threads", "val_batch_size"):
+        for name in ("epochs", "batch_size", "train_stride_frames", "threads", "val_batch_size",
+                     "synth_train_stride_frames", "real_repeat"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise BevappsError(f"train.{name} must be a positive integer, got {v!r}")
@@ -123,6 +146,8 @@ class ForecastTrainConfig:
                      "time_limit_min"):
             if getattr(self, name) < 0:
                 raise BevappsError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.val_every_iterations < 0:
+            raise BevappsError(f"train.val_every_iterations must be >= 0, got {self.val_every_iterations}")
         if self.max_train_windows < 0:
             raise BevappsError(f"train.max_train_windows must be >= 0, got {self.max_train_windows}")
         overlap = sorted(set(self.train_sequences) & set(self.val_sequences))
@@ -173,7 +198,7 @@ def soft_position_loss(model: ConvLSTMENet, logits: Tensor, offsets_xz_m: Tensor
     heatmaps' expectation is trained to be where the target goes, not only their shape."""
     if not bool(valid.any()):
         return logits.sum() * 0.0
-    pos = heatmap_positions(model.heatmap(logits), model.grid, "soft-argmax") + offsets_xz_m
+    pos = heatmap_positions(model.heatmap(logits), model.head_grid, "soft-argmax") + offsets_xz_m
     err = torch.linalg.vector_norm(pos - torch.nan_to_num(true_xz_m.to(pos.dtype)), dim=-1)
     return err[valid].mean()
 
@@ -227,18 +252,30 @@ def _check_batch_grid(model: ConvLSTMENet, batch: Mapping[str, Any]) -> None:
 
 @dataclass(frozen=True, eq=False)
 class WindowPredictions:
-    """Per-window results. model_xz_m, cv_xz_m, kalman_xz_m, true_xz_m: (W, F, 2) metres;
-    topk_errors_m: (W, F) best-of-top-k heatmap-peak errors; future_in_grid: (W, F);
-    loss: mean autoregressive KL over the windows."""
+    """Per-window results. model_xz_m, true_xz_m: (W, F, 2) metres; baselines: every
+    :data:`forecast.baselines.BASELINES` method's (W, F, 2) on the same observed centres;
+    history_xz_m: (W, T_obs, 2) those centres; topk_errors_m: (W, F) best-of-top-k
+    heatmap-peak errors; best_of_k_xz_m: (W, k, F, 2) the model's k candidate trajectories
+    (:func:`forecast.metrics.best_of_k_trajectories`); future_in_grid: (W, F); loss: mean
+    autoregressive KL over the windows."""
 
     model_xz_m: np.ndarray
-    cv_xz_m: np.ndarray
-    kalman_xz_m: np.ndarray
+    baselines: dict[str, np.ndarray]
     true_xz_m: np.ndarray
     topk_errors_m: np.ndarray
     future_in_grid: np.ndarray
     loss: float
     sequence: list[str] = field(default_factory=list)
+    history_xz_m: np.ndarray | None = None
+    best_of_k_xz_m: np.ndarray | None = None
+
+    @property
+    def cv_xz_m(self) -> np.ndarray:
+        return self.baselines["constant-velocity"]
+
+    @property
+    def kalman_xz_m(self) -> np.ndarray:
+        return self.baselines["kalman-cv"]
 
 
 def _loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int = 0) -> DataLoader:
@@ -261,7 +298,8 @@ def predict_windows(
     every window of ``dataset``."""
     was_training = model.training
     model.eval()
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("model", "cv", "kalman", "true", "topk", "in_grid")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("model", "true", "topk", "in_grid", "hist", "bok",
+                                                          *BASELINES)}
     seqs: list[str] = []
     losses, n = 0.0, 0
     for batch in _progress(_loader(dataset, batch_size, False), "eval", progress):
@@ -278,12 +316,16 @@ def predict_windows(
         true = batch["future_xz_m"].numpy()
         hist = batch["history_xz_m"].numpy()
         off = offsets.cpu().numpy().astype(np.float64)
-        parts["model"].append((model.positions(heat) + offsets).cpu().numpy().astype(np.float64))
+        traj = (model.positions(heat) + offsets).cpu().numpy().astype(np.float64)
+        parts["model"].append(traj)
+        heat_np = heat.cpu().numpy()
         # a peak q of a map on its frame is the point q + offset: compare q with truth − offset
-        parts["topk"].append(topk_peak_errors(heat.cpu().numpy(), true - off, model.grid, top_k))
-        parts["cv"].append(constant_velocity(hist, steps))
-        parts["kalman"].append(kalman_constant_velocity(hist, steps))
+        parts["topk"].append(topk_peak_errors(heat_np, true - off, model.head_grid, top_k))
+        parts["bok"].append(best_of_k_trajectories(traj, heat_np[:, -1], off[:, -1], model.head_grid, top_k))
+        for name, fn in BASELINES.items():
+            parts[name].append(fn(hist, steps))
         parts["true"].append(true)
+        parts["hist"].append(hist.astype(np.float64))
         parts["in_grid"].append(batch["future_in_grid"].numpy())
         seqs.extend(batch["sequence"])
     if was_training:
@@ -291,8 +333,8 @@ def predict_windows(
     if not n:
         raise BevappsError("no windows to evaluate")
     cat = {k: np.concatenate(v) for k, v in parts.items()}
-    return WindowPredictions(cat["model"], cat["cv"], cat["kalman"], cat["true"], cat["topk"], cat["in_grid"],
-                             losses / n, seqs)
+    return WindowPredictions(cat["model"], {name: cat[name] for name in BASELINES}, cat["true"], cat["topk"],
+                             cat["in_grid"], losses / n, seqs, cat["hist"], cat["bok"])
 
 
 def evaluate_methods(
@@ -301,8 +343,10 @@ def evaluate_methods(
     frame_rate_hz: float = 10.0,
     miss_threshold_m: float = 2.0,
     windows: np.ndarray | None = None,
+    best_of_k: bool = True,
 ) -> dict[str, list[HorizonMetrics]]:
-    """The metric rows of the model and both baselines (optionally on a subset of windows).
+    """The metric rows of the model (top-1 and, with ``best_of_k``, its best of k candidate
+    trajectories) and every baseline (optionally on a subset of windows).
 
     Horizons longer than the windows' future are dropped (with none left: the whole future).
     """
@@ -311,12 +355,15 @@ def evaluate_methods(
     horizons_s = tuple(h for h in horizons_s if round(h * frame_rate_hz) <= steps) or (steps / frame_rate_hz,)
     kw = {"horizons_s": horizons_s, "frame_rate_hz": frame_rate_hz, "miss_threshold_m": miss_threshold_m}
     true = p.true_xz_m[sel]
-    return {
-        "convlstm-enet": summarise_errors(displacement_errors(p.model_xz_m[sel], true),
-                                          topk_errors_m=p.topk_errors_m[sel], **kw),
-        "constant-velocity": summarise_errors(displacement_errors(p.cv_xz_m[sel], true), **kw),
-        "kalman-cv": summarise_errors(displacement_errors(p.kalman_xz_m[sel], true), **kw),
-    }
+    out = {"convlstm-enet": summarise_errors(displacement_errors(p.model_xz_m[sel], true),
+                                             topk_errors_m=p.topk_errors_m[sel], **kw)}
+    if best_of_k and p.best_of_k_xz_m is not None:
+        cand = p.best_of_k_xz_m[sel]  # (W, k, F, 2)
+        err = np.linalg.norm(cand - true[:, None], axis=-1)  # (W, k, F)
+        out[f"convlstm-enet best-of-{cand.shape[1]}"] = summarise_best_of_k(err, **kw)
+    for name, xz in p.baselines.items():
+        out[name] = summarise_errors(displacement_errors(xz[sel], true), **kw)
+    return out
 
 
 # -- training -------------------------------------------------------------------------------------------------
@@ -333,9 +380,33 @@ class EpochRecord:
     iterations: int
     seconds: float
     best: bool = False
+    score: float = float("nan")
+    val: dict[str, list[float]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def validation_scores(model: ConvLSTMENet, val_sets: Mapping[str, Dataset], adapter: AdapterConfig,
+                      batch_size: int, frame_rate_hz: float, progress: bool = False
+                      ) -> tuple[float, dict[str, list[float]], float]:
+    """Roll out every validation set: (score, per set [ADE, FDE, ratio of ADE to the
+    strongest baseline's on that set] at the last horizon, mean loss). score: the mean ratio."""
+    per, ratios, losses = {}, [], []
+    for name, data in val_sets.items():
+        pred = predict_windows(model, data, adapter, batch_size=batch_size, progress=progress)
+        rows = evaluate_methods(pred, frame_rate_hz=frame_rate_hz, best_of_k=False)
+        m = rows["convlstm-enet"][-1]
+        best = min(v[-1].ade_m for k, v in rows.items() if k in BASELINES)
+        ratio = m.ade_m / best if best > 0 else float("nan")
+        per[name] = [m.ade_m, m.fde_m, ratio]
+        ratios.append(ratio)
+        losses.append(pred.loss)
+    return float(np.mean(ratios)), per, float(np.mean(losses))
+
+
+def _fmt_val(per: Mapping[str, list[float]]) -> str:
+    return "; ".join(f"{k}: ADE {v[0]:.3f} FDE {v[1]:.3f} m ({v[2]:.3f}× best baseline)" for k, v in per.items())
 
 
 def _progress(iterable: Any, desc: str, enabled: bool) -> Any:
@@ -362,7 +433,7 @@ class ForecastTrainer:
         config: ForecastTrainConfig,
         adapter: AdapterConfig,
         train_set: Dataset,
-        val_set: Dataset,
+        val_set: Dataset | Mapping[str, Dataset],
         out: str | PathLike,
         *,
         resume: str | PathLike | None = None,
@@ -370,20 +441,28 @@ class ForecastTrainer:
         log: Callable[[str], None] = print,
     ) -> None:
         self.config, self.adapter, self.model_config = config, adapter, model_config
+        val_sets = dict(val_set) if isinstance(val_set, Mapping) else {"val": val_set}
         self.out = Path(out)
         self.extra = dict(extra or {})
         self.log = log
         if len(train_set) < 1:
             raise BevappsError("no training windows (check the sequences and the [windows] rule)")
-        if len(val_set) < 1:
+        if not val_sets or any(len(v) < 1 for v in val_sets.values()):
             raise BevappsError("no validation windows (check train.val_sequences)")
         torch.set_num_threads(config.threads)
         torch.set_flush_denormal(True)  # subnormal activations slow CPU kernels down many times
         torch.manual_seed(config.seed)
         self.gen = torch.Generator().manual_seed(config.seed + 1)
         self.model = ConvLSTMENet(model_config)
+        if config.init_checkpoint and resume is None:
+            init = ConvLSTMENet.load(config.init_checkpoint)
+            if init.config != model_config:
+                raise InputFormatError("train.init_checkpoint has another model config than [model]",
+                                       config.init_checkpoint)
+            self.model.load_state_dict(init.state_dict())
+            log(f"initialised from {config.init_checkpoint}")
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        self.train_set, self.val_set = train_set, val_set
+        self.train_set, self.val_sets = train_set, val_sets
         self.start_epoch = 0
         self.iteration = 0
         self.history: list[EpochRecord] = []
@@ -480,20 +559,34 @@ class ForecastTrainer:
             order = order[: self.config.max_train_windows]
         return order.tolist()
 
+    def _validate(self, epoch: int, train_loss: float, p: float, count: int, seconds: float) -> EpochRecord:
+        c = self.config
+        score, per, loss = validation_scores(self.model, self.val_sets, self.adapter, c.val_batch_size,
+                                             self.model_config.frame_rate_hz, c.progress)
+        first = next(iter(per.values()))
+        rec = EpochRecord(epoch, train_loss, loss, first[0], first[1], p, count, seconds, score=score, val=per)
+        if math.isfinite(score) and score < self.best:
+            self.best, rec.best = score, True
+        self.history.append(rec)
+        if rec.best:
+            self.model.save(self.out, extra=self._payload_extra())
+        self.model.train()
+        return rec
+
     def fit(self) -> list[EpochRecord]:
         c = self.config
         t0 = time.monotonic() - self.elapsed_s
         limit_s = c.time_limit_min * 60 if c.time_limit_min > 0 else math.inf
         per_epoch = math.ceil(len(self._subset(0)) / c.batch_size)
+        n_val = ", ".join(f"{k} {len(v)}" for k, v in self.val_sets.items())
         self.log(f"training {sum(p.numel() for p in self.model.parameters())} parameters on "
                  f"{len(self.train_set)} windows ({per_epoch} iterations/epoch), validating on "
-                 f"{len(self.val_set)}; {c.epochs} epochs, time limit "
+                 f"{n_val}; {c.epochs} epochs, time limit "
                  f"{'none' if limit_s == math.inf else f'{c.time_limit_min:g} min'}")
-        if self.start_epoch == 0:  # where training starts from ("cv" frame: constant velocity)
-            pred = predict_windows(self.model, self.val_set, self.adapter, batch_size=c.val_batch_size)
-            last = evaluate_methods(pred, frame_rate_hz=self.model_config.frame_rate_hz)["convlstm-enet"][-1]
-            self.log(f"before training: val loss {pred.loss:.4f}, val ADE@{last.horizon_s:g}s {last.ade_m:.3f} m, "
-                     f"FDE {last.fde_m:.3f} m")
+        if self.start_epoch == 0 and not self.history:  # where training starts from (the "cv" prior)
+            score, per, loss = validation_scores(self.model, self.val_sets, self.adapter, c.val_batch_size,
+                                                 self.model_config.frame_rate_hz)
+            self.log(f"before training: val loss {loss:.4f}, score {score:.4f}; {_fmt_val(per)}")
         stop = False
         for epoch in range(self.start_epoch, c.epochs):
             if stop:
@@ -516,22 +609,19 @@ class ForecastTrainer:
                              f"after {count} of {per_epoch} iterations")
                     stop = True
                     break
-            pred = predict_windows(self.model, self.val_set, self.adapter, batch_size=c.val_batch_size,
-                                   progress=c.progress)
-            last = evaluate_methods(pred, frame_rate_hz=self.model_config.frame_rate_hz)["convlstm-enet"][-1]
-            rec = EpochRecord(epoch + 1, total / max(count, 1), pred.loss, last.ade_m, last.fde_m, p, count,
-                              time.monotonic() - t_epoch)
-            if math.isfinite(last.ade_m) and last.ade_m < self.best:
-                self.best, rec.best = last.ade_m, True
-            self.history.append(rec)
+                if c.val_every_iterations and self.iteration % c.val_every_iterations == 0 and count < per_epoch:
+                    rec = self._validate(epoch + 1, total / count, p, count, time.monotonic() - t_epoch)
+                    self.elapsed_s = time.monotonic() - t0
+                    self._save_last(epoch)  # a resume re-runs this epoch from its start
+                    self.log(f"epoch {epoch + 1} iteration {self.iteration}: train loss {rec.train_loss:.4f} "
+                             f"(teacher forcing {p:.2f}), val score {rec.score:.4f}; {_fmt_val(rec.val)}"
+                             f"{' (best, saved)' if rec.best else ''}")
+            rec = self._validate(epoch + 1, total / max(count, 1), p, count, time.monotonic() - t_epoch)
             self.elapsed_s = time.monotonic() - t0
-            if rec.best:
-                self.model.save(self.out, extra=self._payload_extra())
             self._save_last(epoch + 1)
             self.log(f"epoch {rec.epoch}: train loss {rec.train_loss:.4f} (teacher forcing {p:.2f}), val loss "
-                     f"{rec.val_loss:.4f}, val ADE@{last.horizon_s:g}s {rec.val_ade_m:.3f} m, FDE "
-                     f"{rec.val_fde_m:.3f} m, {rec.iterations} it in {rec.seconds:.0f} s"
-                     f"{' (best, saved)' if rec.best else ''}")
+                     f"{rec.val_loss:.4f}, val score {rec.score:.4f}; {_fmt_val(rec.val)}; {rec.iterations} it in "
+                     f"{rec.seconds:.0f} s{' (best, saved)' if rec.best else ''}")
         return self.history
 
 
@@ -540,7 +630,7 @@ def train_forecaster(
     config: ForecastTrainConfig,
     adapter: AdapterConfig,
     train_set: Dataset,
-    val_set: Dataset,
+    val_set: Dataset | Mapping[str, Dataset],
     out: str | PathLike,
     *,
     resume: str | PathLike | None = None,

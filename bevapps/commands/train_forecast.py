@@ -41,15 +41,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads ([train] threads, default 2)")
     t.add_argument("--time-limit-min", type=float, default=None, help="stop cleanly after this many minutes")
     t.add_argument("--max-train-windows", type=int, default=None, help="train on a seeded subset per epoch")
+    t.add_argument("--synth-root", type=Path, default=None,
+                   help="bevapps synth root: all its sequences are training windows too ([train] synth_train_root)")
+    t.add_argument("--synth-val-root", type=Path, default=None,
+                   help="bevapps synth root of validation scenes ([train] synth_val_root)")
+    t.add_argument("--init", type=Path, default=None, help="start from these weights (fine-tuning; [train] "
+                   "init_checkpoint)")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.set_defaults(handler=run_train_forecast)
 
     e = subparsers.add_parser(
         "eval-forecast", help="ADE / FDE / miss rate / INFER top-5 of the forecaster vs baselines",
         description="Roll the forecaster out on the windows of the given sequences (autoregressive, context as "
-                    "the adapter config says) and print one table per horizon: the model, the constant-velocity "
-                    "baseline (last observed displacement) and a constant-velocity Kalman filter, on all windows "
-                    "and on the windows whose whole future stays on the grid.")
+                    "the adapter config says) and print one table per window set: the model (top-1 and best of "
+                    "its top-k candidates), constant velocity fitted over the observed second (cv-least-squares), "
+                    "the last displacement (constant-velocity), a constant-velocity Kalman filter and a "
+                    "constant-turn-rate model (ctrv), on all windows, on the windows whose whole future stays on "
+                    "the grid and on the turning windows; each table ends with the model's ratio to the "
+                    "strongest baseline.")
     e.add_argument("--kitti-root", type=Path, default=None, help="KITTI tracking root (default: the bundled sample)")
     e.add_argument("--seq", action="append", default=None, metavar="NNNN",
                    help="sequence to evaluate; repeat (default: the checkpoint's validation sequences)")
@@ -137,6 +146,9 @@ def run_train_forecast(args: argparse.Namespace) -> int:
     overrides = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
                  "threads": args.threads, "time_limit_min": args.time_limit_min,
                  "max_train_windows": args.max_train_windows,
+                 "synth_train_root": str(args.synth_root) if args.synth_root else None,
+                 "synth_val_root": str(args.synth_val_root) if args.synth_val_root else None,
+                 "init_checkpoint": str(args.init) if args.init else None,
                  "train_sequences": tuple(args.seq) if args.seq else None,
                  "val_sequences": tuple(args.val_seq) if args.val_seq else None,
                  "progress": False if args.no_progress else None}
@@ -167,18 +179,38 @@ def run_train_forecast(args: argparse.Namespace) -> int:
         log(f"bevapps train-forecast: train {', '.join(train_seqs)}; validate {', '.join(val_seqs)}; "
             f"root {dataset.base}; config {config_path or 'defaults'}")
         t0 = time.monotonic()
-        train_set = _windows(dataset, train_seqs, adapter,
-                             dataclasses.replace(windows, stride_frames=train.train_stride_frames), model_config)
-        val_set = _windows(dataset, val_seqs, adapter, windows, model_config)
-        log(f"windows: {len(train_set)} training (stride {train.train_stride_frames}), {len(val_set)} validation "
-            f"(stride {windows.stride_frames}), built in {time.monotonic() - t0:.1f} s")
-        history = train_forecaster(model_config, train, adapter, train_set, val_set, out, resume=args.resume,
+        from torch.utils.data import ConcatDataset
+
+        from bevapps.kitti import KittiTracking as _Kitti
+
+        train_parts = []
+        real_train = _windows(dataset, train_seqs, adapter,
+                              dataclasses.replace(windows, stride_frames=train.train_stride_frames), model_config)
+        train_parts += [real_train] * train.real_repeat
+        val_sets = {"real": _windows(dataset, val_seqs, adapter, windows, model_config)}
+        msg = [f"{len(real_train)} real training (stride {train.train_stride_frames}, served "
+               f"×{train.real_repeat})", f"{len(val_sets['real'])} real validation (stride {windows.stride_frames})"]
+        if train.synth_train_root:
+            synth = _Kitti(train.synth_train_root)
+            part = _windows(synth, synth.sequences(), adapter,
+                            dataclasses.replace(windows, stride_frames=train.synth_train_stride_frames), model_config)
+            train_parts.append(part)
+            msg.append(f"{len(part)} synthetic training from {len(synth.sequences())} scenes of {synth.base} "
+                       f"(stride {train.synth_train_stride_frames})")
+        if train.synth_val_root:
+            synth_val = _Kitti(train.synth_val_root)
+            val_sets["synth"] = _windows(synth_val, synth_val.sequences(), adapter, windows, model_config)
+            msg.append(f"{len(val_sets['synth'])} synthetic validation from {len(synth_val.sequences())} scenes "
+                       f"of {synth_val.base}")
+        train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
+        log(f"windows: {'; '.join(msg)}; built in {time.monotonic() - t0:.1f} s")
+        history = train_forecaster(model_config, train, adapter, train_set, val_sets, out, resume=args.resume,
                                    extra={"windows": dataclasses.asdict(windows)}, log=log)
         best = [r for r in history if r.best]
         if best:
             b = best[-1]
-            log(f"done: best epoch {b.epoch}, val ADE {b.val_ade_m:.3f} m, FDE {b.val_fde_m:.3f} m at the last "
-                f"horizon → {out}; "
+            log(f"done: best at epoch {b.epoch} ({b.iterations} iterations into it), val score {b.score:.4f}; "
+                f"{'; '.join(f'{k}: ADE {v[0]:.3f} FDE {v[1]:.3f} m' for k, v in b.val.items())} → {out}; "
                 f"resume state {last_path(out)}")
     return 0
 
@@ -196,7 +228,7 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     from bevapps.kitti import KittiTracking
     from forecast.dataset import WindowConfig
     from forecast.infer_adapter import AdapterConfig
-    from forecast.metrics import format_metric_table, metrics_json
+    from forecast.metrics import format_metric_table, format_ratio_line, metrics_json, turning_windows
     from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
     from forecast.train import evaluate_methods, predict_windows
     from layout.monolayout import load_weights_file
@@ -226,21 +258,28 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     seconds = time.monotonic() - t0
     kw = {"frame_rate_hz": model.config.frame_rate_hz, "miss_threshold_m": args.miss_threshold_m}
     in_grid = pred.future_in_grid.all(axis=1)
-    tables = {"all": evaluate_methods(pred, **kw)}
+    turning = turning_windows(pred.history_xz_m, pred.true_xz_m, frame_rate_hz=model.config.frame_rate_hz)
+    subsets = {"all": np.arange(len(data))}
     if in_grid.any():
-        tables["future-in-grid"] = evaluate_methods(pred, windows=np.flatnonzero(in_grid), **kw)
+        subsets["future-in-grid"] = np.flatnonzero(in_grid)
+    if turning.any():
+        subsets["turning"] = np.flatnonzero(turning)
+    tables = {name: evaluate_methods(pred, windows=idx, **kw) for name, idx in subsets.items()}
     print(f"checkpoint {ckpt}; sequences {', '.join(seqs)}; {len(data)} windows "
           f"({windows.history_frames} observed + {windows.future_frames} future frames, stride "
           f"{windows.stride_frames}); context {adapter.context}; ego compensation {adapter.ego_compensation}; "
           f"positions {model.config.position}; rolled out in {seconds:.1f} s")
+    print(f"turning windows (heading change >= 15 deg over the 3 s, 3-frame headings above 1.7 m/s): "
+          f"{int(turning.sum())} of {len(data)} ({turning.mean():.1%})")
     for name, table in tables.items():
-        n = len(data) if name == "all" else int(in_grid.sum())
-        print(f"\n[{name}: {n} windows]")
+        print(f"\n[{name}: {len(subsets[name])} windows]")
         print(format_metric_table(table, args.miss_threshold_m, args.top_k))
+        print(format_ratio_line(table))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"checkpoint": str(ckpt), "sequences": seqs, "windows": len(data), "context": adapter.context,
-                "top_k": args.top_k, "miss_threshold_m": args.miss_threshold_m}
+        meta = {"checkpoint": str(ckpt), "root": str(dataset.base), "sequences": seqs, "windows": len(data),
+                "context": adapter.context, "top_k": args.top_k, "miss_threshold_m": args.miss_threshold_m,
+                "turning_windows": int(turning.sum())}
         args.json.write_text(json.dumps({name: json.loads(metrics_json(t, **meta)) for name, t in tables.items()},
                                         indent=2) + "\n")
     return 0

@@ -12,6 +12,9 @@ Layout of ``OUT`` (sequence ``NNNN`` = scene index, frame ``FFFFFF``)::
       bev/road/NNNN_FFFFFF.png     road layout, BEV grid, 255 = road
       bev/vehicle/NNNN_FFFFFF.png  vehicle layout (the labels' Car/Van/Truck boxes rasterised)
       bev/visible/NNNN_FFFFFF.png  255 where the ground at the cell centre is seen by the camera
+      bev/lane/NNNN_FFFFFF.png     255 where a lane marking (lines, dashes, stop lines) touches the cell
+      bev/obstacles/NNNN_FFFFFF.png  255 on kerbed sidewalks (the static, non-drivable ground beside the
+                                   road); parked cars are vehicles, in bev/vehicle and the labels
       bev/train.txt, bev/val.txt   IDs by scene: the last ``val_scenes`` scenes are held out
       synth.json                   configuration, seed and per-scene summary
 
@@ -125,15 +128,32 @@ def format_poses(frame0_T_cam: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.9f}" for v in T[:3, :].reshape(-1)) + "\n" for T in frame0_T_cam)
 
 
-def bev_layouts(renderer: SceneRenderer, render: FrameRender, objects: KittiObjects, grid: BevGrid):
-    """(road, vehicle, visible) (N, N) bool layouts of one frame on ``grid``."""
+def _ground_cells(renderer: SceneRenderer, classes: np.ndarray, grid: BevGrid) -> np.ndarray:
+    """The top-view raster ``classes`` sampled at the grid's cell centres (nearest; 0 outside)."""
     cfg = renderer.cfg
     xz = grid.cell_centres_m()
     col = np.floor((xz[..., 0] + cfg.ground_half_width_m) / cfg.ground_res_m).astype(np.int64)
     row = np.floor((cfg.ground_far_m - xz[..., 1]) / cfg.ground_res_m).astype(np.int64)
+    inside = (row >= 0) & (row < classes.shape[0]) & (col >= 0) & (col < classes.shape[1])
+    return np.where(inside, classes[np.clip(row, 0, classes.shape[0] - 1), np.clip(col, 0, classes.shape[1] - 1)], 0)
+
+
+def bev_static_layouts(renderer: SceneRenderer, render: FrameRender, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """(lane, obstacles) (N, N) bool layouts of one frame on ``grid``: cells a lane marking
+    touches (the 0.08 m raster's markings dilated by half a grid cell before sampling, so
+    thin lines do not alias away) and kerbed sidewalk cells."""
     g = render.ground_class
-    inside = (row >= 0) & (row < g.shape[0]) & (col >= 0) & (col < g.shape[1])
-    cls = np.where(inside, g[np.clip(row, 0, g.shape[0] - 1), np.clip(col, 0, g.shape[1] - 1)], 0)
+    half = max(1, int(round(grid.res_m / 2 / renderer.cfg.ground_res_m)))
+    marks = cv2.dilate((g == 3).astype(np.uint8), np.ones((2 * half + 1, 2 * half + 1), np.uint8))
+    lane = _ground_cells(renderer, marks, grid) > 0
+    obstacles = _ground_cells(renderer, g, grid) == 1
+    return lane, obstacles
+
+
+def bev_layouts(renderer: SceneRenderer, render: FrameRender, objects: KittiObjects, grid: BevGrid):
+    """(road, vehicle, visible) (N, N) bool layouts of one frame on ``grid``."""
+    xz = grid.cell_centres_m()
+    cls = _ground_cells(renderer, render.ground_class, grid)
     road = cls >= 2
     vehicle = rasterise_frame(objects[np.isin(objects.type, TYPE_NAMES)], grid, RasterConfig()).occupancy > 0.5
     cam = renderer.camera
@@ -248,7 +268,9 @@ def write_dataset(
                     _link_or_copy(img_path, out / "bev" / "images" / f"{id_}.png")
             if oc.bev:
                 road, vehicle, visible = bev_layouts(renderer, r, objs, grid)
-                for kind, a in (("road", road), ("vehicle", vehicle), ("visible", visible)):
+                lane, obstacles = bev_static_layouts(renderer, r, grid)
+                for kind, a in (("road", road), ("vehicle", vehicle), ("visible", visible), ("lane", lane),
+                                ("obstacles", obstacles)):
                     _atomic_write_bytes(out / "bev" / kind / f"{id_}.png", _png(a.astype(np.uint8) * 255, 9))
             bar.update(1)
         objects = KittiObjects.concatenate(labels)
