@@ -25,7 +25,8 @@ from layout.grid import BevGrid
 from tracking.blobs import extract_blobs
 from tracking.tracker import BlobTracker, TrackerConfig
 
-__all__ = ["BenchRow", "bench_tracking", "format_rows", "pin_to_one_core"]
+__all__ = ["BenchRow", "OnlineForecastRow", "bench_forecast_online", "bench_tracking", "format_rows",
+           "pin_to_one_core"]
 
 
 @dataclass(frozen=True)
@@ -241,3 +242,66 @@ def format_forecast_rows(rows: list[ForecastBenchRow]) -> str:
         lines.append(f"{r.device:8s} {r.targets:7d} {r.threads or '-':>7} {r.ms_per_call:9.1f} "
                      f"{r.ms_per_call_median:9.1f} {r.targets_per_s:10.1f}  {r.notes}")
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class OnlineForecastRow:
+    """The online loop of ``bevapps forecast`` (tracking + adapter + forecaster, every eligible
+    target at every ``every``-th frame) on one real sequence: wall-clock frames/s, frames per
+    second of process CPU time (what an otherwise idle core would give), ms per batched
+    forecaster call, and the 1-minute load average before and after (other jobs)."""
+
+    sequence: str
+    source: str
+    method: str
+    every: int
+    threads: int
+    frames: int
+    forecasts: int
+    model_calls: int
+    frames_per_s: float
+    frames_per_cpu_s: float
+    ms_per_call: float
+    load_before: float
+    load_after: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def bench_forecast_online(dataset: KittiTracking, seq: str, source: str = "labels", method: str = "model",
+                          every: int = 1, threads: int = 1, checkpoint=None, repeat: int = 1) -> OnlineForecastRow:
+    """Run :func:`bevapps.forecast_run.forecast_sequence` on ``seq`` (nothing written), best
+    of ``repeat`` runs by wall time; see :class:`OnlineForecastRow`."""
+    import torch
+
+    from bevapps.forecast_run import ForecastRunConfig, forecast_sequence, make_forecaster
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    try:
+        forecaster = make_forecaster(method, checkpoint)
+        run = ForecastRunConfig(history_frames=forecaster.history_frames, every=every)
+        load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        best = None
+        for _ in range(max(1, repeat)):
+            c0 = time.process_time()
+            r = forecast_sequence(dataset, seq, source, forecaster, run=run)
+            cpu = time.process_time() - c0
+            if best is None or r.seconds < best[0].seconds:
+                best = (r, cpu)
+        load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    finally:
+        torch.set_num_threads(old)
+    r, cpu = best
+    return OnlineForecastRow(seq, source, method, every, threads, r.num_frames, len(r.forecasts), r.model_calls,
+                             r.frames_per_s, r.num_frames / max(cpu, 1e-9),
+                             1e3 * r.forecast_seconds / max(r.model_calls, 1), load0, load1)
+
+
+def format_online_row(r: OnlineForecastRow) -> str:
+    return (f"online {r.sequence} ({r.source}, {r.method}, --every {r.every}, {r.threads} thread(s)): "
+            f"{r.frames} frames, {r.forecasts} forecasts in {r.model_calls} calls, {r.ms_per_call:.1f} ms/call; "
+            f"{r.frames_per_s:.1f} frames/s wall, {r.frames_per_cpu_s:.1f} frames/CPU-s "
+            f"(load average {r.load_before:.1f} → {r.load_after:.1f})")

@@ -72,7 +72,7 @@ __all__ = [
     "make_forecaster",
 ]
 
-FORECAST_METHODS = ("model", "constant-velocity", "kalman-cv")
+FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")
 FORECAST_SOURCES = tuple(s for s in TRACK_SOURCES if s != "monolayout")
 
 
@@ -193,7 +193,7 @@ def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None 
 
     path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
     payload = load_weights_file(path)
-    model = ConvLSTMENet.from_checkpoint(payload, path).to(device).eval()
+    model = ConvLSTMENet.from_checkpoint(payload, path).to(device).eval().fused()  # batch norms folded
     adapter, history = _checkpoint_tables(payload, path)
     return ModelForecaster(model, adapter, history)
 

@@ -181,7 +181,10 @@ def render_channels(
     T = None if ref_T_frame is None else np.asarray(ref_T_frame, dtype=np.float64)
     if T is not None and T.shape != (t, 4, 4):
         raise BevappsError(f"ref_T_frame must have shape ({t}, 4, 4), got {T.shape}")
-    ctx = resample(shared, grid, out_grid, T, camera_height_m=config.camera_height_m)  # (T, 3, M, M)
+    if shared.any():  # (T, 3, M, M); all-zero context (real KITTI here: no road, lane, obstacles) stays zero
+        ctx = resample(shared, grid, out_grid, T, camera_height_m=config.camera_height_m)
+    else:
+        ctx = np.zeros((t, 3, m, m), np.float32)
     per_target = others[:, :, None] if config.target == "heatmap" else np.stack([others, mask], 2)
     flat = per_target.reshape(b * t, per_target.shape[2], n, n)
     Tb = None if T is None else np.broadcast_to(T, (b, t, 4, 4)).reshape(b * t, 4, 4)

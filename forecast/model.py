@@ -524,18 +524,19 @@ class ConvLSTMENet(nn.Module):
         nonnegative: the caller knows ``x >= 0`` (the fed-back heatmap), so ``|x| = x``."""
         # Gaussian tails and fed-back softmax maps hold float32 subnormals, which make CPU
         # convolutions many times slower; they carry no information, so they become zeros.
+        pool = self.config.input_pool
+        if pool > 2:  # pool first (pool² fewer values to clean); the pooled map is cleaned the same way
+            n = x.shape[-1] // pool
+            x = x.unflatten(-1, (n, pool)).unflatten(-3, (n, pool)).mean(dim=(-1, -3))
+            return torch.threshold(x, _TINY_BELOW, 0.0) if nonnegative else x.masked_fill(x.abs() < _TINY, 0.0)
         if nonnegative:  # x >= 0 and finite: keep x >= TINY, zero below, in one fused pass
             x = torch.threshold(x, _TINY_BELOW, 0.0)
         else:
             x = x.masked_fill(x.abs() < _TINY, 0.0)
-        pool = self.config.input_pool
         if pool == 2:
             # F.avg_pool2d(x, 2), summed in its order ((x00 + x01) + x10) + x11, then / 4:
             # the same numbers, about 3x faster on CPU for these small maps
             return (x[..., ::2, ::2] + x[..., ::2, 1::2] + x[..., 1::2, ::2] + x[..., 1::2, 1::2]) / 4
-        if pool > 1:  # the mean of each pool × pool block (as F.avg_pool2d, faster on CPU)
-            n = x.shape[-1] // pool
-            return x.unflatten(-1, (n, pool)).unflatten(-3, (n, pool)).mean(dim=(-1, -3))
         return x
 
     def _core(
@@ -803,10 +804,44 @@ class ConvLSTMENet(nn.Module):
         state = self.precondition(frames, history_xz_m)
         return self.rollout(steps, state=state, adapter=adapter, future_context=future_context)
 
+    # -- inference ------------------------------------------------------------------------------------
+
+    def fused(self) -> "ConvLSTMENet":
+        """An eval-mode copy for inference with every batch norm that follows a convolution
+        folded into it (the same function up to float rounding, about 18 fewer kernels per
+        step of the default model); it cannot be trained or saved."""
+        from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+        model = ConvLSTMENet(self.config).to(self.device)
+        model.load_state_dict(self.state_dict())
+        model.eval()
+        for module in list(model.modules()):
+            if not isinstance(module, nn.Sequential):
+                continue
+            layers, out, i = list(module), [], 0
+            while i < len(layers):
+                a, b = layers[i], layers[i + 1] if i + 1 < len(layers) else None
+                if isinstance(a, (nn.Conv2d, nn.ConvTranspose2d)) and isinstance(b, nn.BatchNorm2d):
+                    out.append(fuse_conv_bn_eval(a, b, transpose=isinstance(a, nn.ConvTranspose2d)))
+                    i += 2
+                else:
+                    out.append(a)
+                    i += 1
+            for k in list(module._modules):
+                del module._modules[k]
+            for k, layer in enumerate(out):
+                module.add_module(str(k), layer)
+        for p in model.parameters():
+            p.requires_grad_(False)
+        model._is_fused = True
+        return model
+
     # -- checkpoints ----------------------------------------------------------------------------------
 
     def checkpoint(self) -> dict[str, Any]:
         """The one-file checkpoint payload: format tag, config and CPU state dict."""
+        if getattr(self, "_is_fused", False):
+            raise BevappsError("a fused inference copy cannot be saved; save the model it was made from")
         return checkpoint_payload(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.config.to_dict(), self)
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:

@@ -50,8 +50,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     fc.add_argument("--targets", type=int, action="append", default=None, metavar="B",
                     help="batch size (targets per call); repeat for several (default 1 and 8)")
     fc.add_argument("--repeat", type=int, default=10, help="calls per row; the best counts (default 10)")
-    fc.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    fc.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     fc.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
+    fc.add_argument("--kitti-root", type=Path, default=None,
+                    help="root of the real sequence the online row runs on (default: the bundled sample)")
+    fc.add_argument("--seq", default="0000", metavar="NNNN",
+                    help="sequence of the online row: bevapps forecast --every 1 --source labels on it, tracking "
+                    "+ adapter + forecaster, 1 thread (default 0000)")
+    fc.add_argument("--no-online", action="store_true", help="skip the online row")
     fc.set_defaults(handler=run_forecast)
 
     register_layout_target(targets)  # `bench layout` lives beside the layout commands
@@ -132,6 +138,19 @@ def run_forecast(args: argparse.Namespace) -> int:
     rows = bench_forecast(targets, args.repeat, args.threads)
     print("forecast benchmark: ConvLSTM-ENet (packaged weights), 1 s pre-conditioning + 3 s roll-out per call")
     print(format_forecast_rows(rows))
+    out = [r.to_dict() for r in rows]
+    if not args.no_online:
+        from bevapps.bench import bench_forecast_online, format_online_row
+        from bevapps.commands.common import bundled_kitti_root
+        from bevapps.kitti import KittiTracking, normalise_sequence
+
+        dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+        seq = normalise_sequence(args.seq)
+        if seq not in dataset.sequences():
+            raise BevappsError(f"--seq {seq} not in {dataset.base}; available: {', '.join(dataset.sequences())}")
+        online = bench_forecast_online(dataset, seq)
+        print(format_online_row(online))
+        out.append({"online": online.to_dict()})
     if args.json is not None:
-        atomic_write_text(args.json, json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps(out, indent=2) + "\n")
     return 0

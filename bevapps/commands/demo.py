@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     add_viz_args(p)
     p.add_argument("--no-rrd", action="store_true", help="do not write OUT/demo.rrd")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads for the forecaster (default 2)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads for the forecaster (default 1)")
     p.set_defaults(handler=run)
 
 
@@ -90,7 +90,13 @@ def _forecasting(args, dataset, grid, config, recorder) -> None:
         offset += result.num_frames
         print(f"  {seq}: {len(result.forecasts)} forecasts of {result.targets} vehicles, "
               f"{1000 * result.forecast_seconds / max(result.model_calls, 1):.0f} ms per batched model call")
-    print("\nforecasting windows of the ground-truth tracks (1 s observed + 3 s future): model vs baselines")
+    from bevapps.commands.train_forecast import seen_sequences
+
+    seen = [s for s in dataset.sequences() if s in seen_sequences()]
+    print("\nforecasting windows of the ground-truth tracks (1 s observed + 3 s future): model vs baselines; "
+          + (f"NOTE: sequence(s) {', '.join(seen)} were used to train or select the packaged model (training "
+             "data, not a test)" if seen else "none of these sequences was used to train or select the packaged "
+             "model (they are in its test split)"))
     run_eval_forecast(argparse.Namespace(
         kitti_root=dataset.root, seq=dataset.sequences(), checkpoint=None, config=None, batch_size=16, top_k=5,
         miss_threshold_m=2.0, threads=max(1, args.threads), json=args.out / "forecast_metrics.json",

@@ -13,7 +13,7 @@ from bevapps.commands.common import add_kitti_args, open_dataset
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError
 
-FORECAST_METHODS = ("model", "constant-velocity", "kalman-cv")  # bevapps.forecast_run.FORECAST_METHODS
+FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")  # bevapps.forecast_run.FORECAST_METHODS
 FORECAST_SOURCES = ("labels", "detections")
 
 
@@ -33,14 +33,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--source", choices=FORECAST_SOURCES, required=True,
                    help="labels (rasterised ground truth) or detections (rasterised PointRCNN detections)")
     p.add_argument("--method", choices=FORECAST_METHODS, default="model",
-                   help="model (ConvLSTM-ENet, default), constant-velocity or kalman-cv (baselines)")
+                   help="model (ConvLSTM-ENet, default) or a baseline on the same compensated history: "
+                   "cv-least-squares (velocity fitted over the observed second), constant-velocity (last "
+                   "displacement), kalman-cv, ctrv (constant turn rate)")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="forecaster checkpoint for --method model (default: the packaged "
                    "forecast/weights/convlstm_enet_default.pt)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="forecast at every K-th frame (default 1)")
     p.add_argument("--out", type=Path, default=Path("forecasts"), help="output folder for NNNN.jsonl "
                    "(default ./forecasts)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: more threads on a busy machine were many times slower)")
     p.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_viz_args(p)

@@ -69,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--batch-size", type=int, default=16)
     e.add_argument("--top-k", type=int, default=5, help="heatmap peaks for INFER's metric")
     e.add_argument("--miss-threshold-m", type=float, default=2.0)
-    e.add_argument("--threads", type=int, default=2)
+    e.add_argument("--threads", type=int, default=1)
     e.add_argument("--json", type=Path, default=None, help="also write the tables as JSON")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(handler=run_eval_forecast)
@@ -216,6 +216,17 @@ def run_train_forecast(args: argparse.Namespace) -> int:
 
 
 # -- bevapps eval-forecast -------------------------------------------------------------------------
+
+
+def seen_sequences(checkpoint: Path | None = None) -> set[str]:
+    """The sequences a forecaster checkpoint (default: the packaged one) was trained or
+    selected on (its ``[train]`` train and validation sequences)."""
+    from forecast.model import DEFAULT_WEIGHTS
+    from layout.monolayout import load_weights_file
+
+    cfg = load_weights_file(checkpoint or DEFAULT_WEIGHTS).get("train_config", {})
+    return {str(s) for s in (*cfg.get("train_sequences", []), *cfg.get("val_sequences", []))}
+
 
 
 def run_eval_forecast(args: argparse.Namespace) -> int:

@@ -192,7 +192,7 @@ def test_bev_ground_truth_agrees_with_labels_and_train_layout_reads_it(small_dat
     data = DataSection(root=str(bev))
     assert dataset_split_ids(data, "val") == [f"0001_{f:06d}" for f in range(12)]
     assert dataset_split_ids(data, "train") == [f"0000_{f:06d}" for f in range(12)]
-    road_cells = 0
+    road_cells = lane_cells = 0
     for seq in ds.sequences():
         raster = rasterise_sequence(ds, seq, "labels")
         for f in range(12):
@@ -203,6 +203,13 @@ def test_bev_ground_truth_agrees_with_labels_and_train_layout_reads_it(small_dat
             visible = read_layout_file(bev / "visible" / f"{id_}.png")
             assert road.shape == visible.shape == (128, 128)
             road_cells += int(road.sum())
+            # lane markings lie on the road (dilated by half a cell: a few border cells may not),
+            # the kerbed sidewalks (obstacles) never do
+            lane = read_layout_file(bev / "lane" / f"{id_}.png")
+            obstacles = read_layout_file(bev / "obstacles" / f"{id_}.png")
+            lane_cells += int(lane.sum())
+            assert (lane & road).sum() >= 0.7 * lane.sum()
+            assert not (obstacles & road).any()
             # the camera sees the ground from about 6 m on (not the last rows, at z < 5 m), 10 m ahead
             # unless a vehicle stands there, and never the cells under a vehicle
             assert not visible[-16:].any() and (visible[96, 64] or vehicle[90:100, 60:68].any())
@@ -210,6 +217,7 @@ def test_bev_ground_truth_agrees_with_labels_and_train_layout_reads_it(small_dat
             assert (bev / "images" / f"{id_}.png").read_bytes() == (
                 small_dataset / "image_02" / seq / f"{f:06d}.png").read_bytes()
     assert road_cells > 0.1 * 24 * 128 * 128
+    assert 0 < lane_cells < 0.5 * road_cells
 
 
 def test_rendered_boxes_match_calibration_projection(small_dataset):
@@ -359,3 +367,14 @@ def test_cli_synth_logs_a_replay(tmp_path, capsys):
     counts = read_component(rrd, "metrics/synth/vehicles", "Scalars:scalars")
     labels = KittiTracking(out).labels("0000")
     assert [float(np.sum(counts[t])) for t in range(8)] == [float((labels.frame == t).sum()) for t in range(8)]
+
+
+def test_forecast_adapter_reads_the_lane_and_obstacle_layouts(small_dataset):
+    from bevapps.forecast_data import scene_from_kitti
+    from layout.train import read_layout_file
+
+    scene = scene_from_kitti(KittiTracking(small_dataset), "0000")
+    for kind in ("road", "lane", "obstacles"):
+        layer = getattr(scene, kind)
+        assert layer is not None and layer.shape == (12, 128, 128)
+        np.testing.assert_array_equal(layer[3] > 0.5, read_layout_file(small_dataset / "bev" / kind / "0000_000003.png"))

@@ -105,3 +105,46 @@ def test_shape_errors_and_table():
     lines = table.splitlines()
     assert "INFER top-5 m" in lines[0] and len(lines) == 2 + 6
     assert lines[2].split()[-1] == "0.250" and lines[-1].split()[-1] == "n/a"
+
+
+def test_turning_windows_hand_worked():
+    from forecast.metrics import turning_windows
+
+    k = np.arange(10.0)
+    hist = np.stack([np.zeros(10), 1.0 * k], -1)  # 10 m/s straight ahead
+    straight = np.stack([np.zeros(30), 9 + 1.0 * K], -1)
+    # turns right by 20° after 1 s and keeps that heading
+    a = np.radians(20.0)
+    d = np.where(K[:, None] <= 10, [0.0, 1.0], [np.sin(a), np.cos(a)])
+    turn = np.array([0.0, 9.0]) + np.cumsum(d, axis=0)
+    # the same turn at 1 m/s (0.1 m per frame): too slow to count
+    slow_hist, slow_turn = hist * 0.1, turn * 0.1
+    # only 10° of heading change: not a turn
+    b = np.radians(10.0)
+    d10 = np.where(K[:, None] <= 10, [0.0, 1.0], [np.sin(b), np.cos(b)])
+    turn10 = np.array([0.0, 9.0]) + np.cumsum(d10, axis=0)
+    got = turning_windows(np.stack([hist, hist, slow_hist, hist]), np.stack([straight, turn, slow_turn, turn10]))
+    assert got.tolist() == [False, True, False, False]
+
+
+def test_best_of_k_candidates_and_min_ade():
+    from forecast.metrics import best_of_k_trajectories, summarise_best_of_k
+
+    grid = BevGrid(32)  # 1.25 m cells
+    traj = np.stack([np.zeros(30), 10 + 0.2 * K], -1)[None]  # ends at (0, 16)
+    heat = np.zeros((1, 32, 32), np.float32)
+    rc_end = grid.metres_to_cells(traj[0, -1])
+    heat[0, rc_end[0], rc_end[1]] = 0.6  # the top-1 end itself (excluded as a candidate)
+    other = grid.cells_to_metres(grid.metres_to_cells(np.array([5.0, 16.0])))
+    rc = grid.metres_to_cells(other)
+    heat[0, rc[0], rc[1]] = 0.3
+    cand = best_of_k_trajectories(traj, heat, np.zeros((1, 2)), grid, k=3)
+    assert cand.shape == (1, 3, 30, 2)
+    np.testing.assert_allclose(cand[0, 0], traj[0])
+    np.testing.assert_allclose(cand[0, 1, -1], other)  # ends at the second peak ...
+    np.testing.assert_allclose(cand[0, 1, 0], traj[0, 0] + (other - traj[0, -1]) / 30)  # ... ramping linearly
+    np.testing.assert_allclose(cand[0, 2], traj[0])  # no third peak: the top-1 again
+    # the truth follows the second candidate: min-ADE and min-FDE are 0 there
+    err = np.linalg.norm(cand - cand[:, 1][:, None], axis=-1)
+    rows = summarise_best_of_k(err)
+    assert [r.ade_m for r in rows] == [0.0, 0.0, 0.0] and rows[-1].fde_m == 0.0

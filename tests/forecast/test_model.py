@@ -363,3 +363,60 @@ def test_cv_frame_from_given_centres():
     np.testing.assert_allclose(moving.trajectory_xz_m.numpy(), future[:5], atol=1e-4)
     with pytest.raises(BevappsError, match="history_xz_m"):
         m.precondition(x, torch.zeros(3, 2))
+
+
+# -- the CTRV frame, the pooled head, the fused inference copy ----------------------------------------
+
+
+def circle_history(t: int = 10, r: float = 20.0, step: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+    """A target on a circle (8 m/s, 20 m radius at 10 Hz): t observed centres and 30 future ones."""
+    ang = np.arange(-(t - 1), 31) * step / r
+    pts = np.stack([r * np.cos(ang) - r + 3.0, r * np.sin(ang) + 10.0], -1)
+    return pts[:t], pts[t:]
+
+
+@pytest.mark.parametrize("velocity", ["least-squares", "ctrv"])
+def test_untrained_model_equals_its_prior_baseline(velocity):
+    from forecast.baselines import constant_turn_rate, least_squares_velocity
+
+    base = {"least-squares": least_squares_velocity, "ctrv": constant_turn_rate}[velocity]
+    m = tiny_model(live_head=False, frame="cv", frame_velocity=velocity, input_pool=2, head="pooled")
+    past, future = circle_history()
+    x = torch.zeros(1, 10, 5, 32, 32)
+    with torch.no_grad():
+        out = m.forecast(x, 30, history_xz_m=torch.tensor(past[None], dtype=torch.float32))
+    np.testing.assert_allclose(out.trajectory_xz_m.numpy()[0], base(past, 30), atol=1e-3)
+    if velocity == "ctrv":  # and CTRV continues the circle
+        np.testing.assert_allclose(out.trajectory_xz_m.numpy()[0], future, atol=1e-3)
+
+
+def test_pooled_head_maps_live_on_the_pooled_grid_and_grid_heatmaps_on_the_input_grid():
+    m = tiny_model(frame="cv", input_pool=2, head="pooled")
+    assert m.head_grid == BevGrid(16)
+    with torch.no_grad():
+        out = m.forecast(frames(2, 4), 5)
+    assert out.heatmaps.shape == (2, 5, 16, 16)
+    full = out.grid_heatmaps()
+    assert full.shape == (2, 5, 32, 32)
+    # the part of each map that stays on the input grid keeps its probability mass
+    assert float(full.sum(dim=(-1, -2)).max()) <= 1.0 + 1e-4
+    with pytest.raises(BevappsError, match="needs model.frame = 'cv'"):
+        ForecastModelConfig(**{**TINY, "frame": "grid", "head": "pooled"})
+
+
+def test_fused_copy_forecasts_the_same_and_cannot_be_saved(tmp_path):
+    m = tiny_model(frame="cv", input_pool=2, head="pooled", frame_velocity="ctrv")
+    for mod in m.modules():  # non-trivial batch-norm statistics, so the folding is exercised
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.5, 2.0)
+    past, _ = circle_history(4)
+    hist = torch.tensor(past[None], dtype=torch.float32).repeat(2, 1, 1)
+    f = m.fused()
+    assert sum(isinstance(x, torch.nn.BatchNorm2d) for x in f.modules()) < sum(
+        isinstance(x, torch.nn.BatchNorm2d) for x in m.modules())
+    with torch.no_grad():
+        a, b = m.forecast(frames(2, 4), 8, history_xz_m=hist), f.forecast(frames(2, 4), 8, history_xz_m=hist)
+    np.testing.assert_allclose(a.trajectory_xz_m.numpy(), b.trajectory_xz_m.numpy(), atol=1e-4)
+    with pytest.raises(BevappsError, match="cannot be saved"):
+        f.save(tmp_path / "fused.pt")
