@@ -73,7 +73,7 @@ __all__ = [
 ]
 
 FORECAST_METHODS = ("model", "constant-velocity", "kalman-cv")
-FORECAST_SOURCES = tuple(s for s in TRACK_SOURCES if s != "monolayout")
+FORECAST_SOURCES = TRACK_SOURCES  # labels, detections, monolayout
 
 
 @dataclass(frozen=True)
@@ -498,28 +498,49 @@ def forecast_sequence(
     recorder: NullRecorder | None = None,
     frame_offset: int = 0,
     progress: bool = False,
+    model: Any = None,
+    layouts: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> ForecastRunResult:
-    """Rasterise ``source`` (``"labels"`` or ``"detections"``) of ``seq``, track and forecast
-    it online (see the module doc); writes ``out_dir/NNNN.jsonl`` when ``out_dir`` is given."""
+    """Track and forecast ``source`` of ``seq`` online (see the module doc); writes
+    ``out_dir/NNNN.jsonl`` when ``out_dir`` is given.
+
+    ``"labels"`` / ``"detections"``: rasterised boxes, with the road of the root's
+    ``bev/road`` layouts where it has them. ``"monolayout"``: ``model`` (a
+    :class:`layout.MonoLayout`) on the sequence's images gives both the vehicle occupancy and
+    the road channel, as MonoLayout's forecasting application does; ``layouts`` = (road,
+    vehicle) (T, N, N) already predicted skips running it again.
+    """
     from bevapps.forecast_data import read_bev_road
+    from bevapps.tracking_run import layouts_from_images
 
     if source not in FORECAST_SOURCES:
         raise BevappsError(f"unknown source {source!r}; valid sources: {', '.join(FORECAST_SOURCES)}")
     seq = normalise_sequence(seq)
     track_config = track_config or RUN_PRESETS["default"]
     grid = grid or getattr(forecaster, "grid", None) or BevGrid()
-    raster = rasterise_sequence(dataset, seq, source, grid, track_config.raster)
-    road = read_bev_road(dataset.root, seq, raster.num_frames, grid)
+    if source == "monolayout":
+        if layouts is None:
+            if model is None:
+                raise BevappsError("--source monolayout needs a layout model")
+            if model.grid != grid:
+                raise BevappsError(f"the layout model's grid {model.grid} differs from the forecaster's {grid}")
+            layouts = layouts_from_images(dataset, seq, model, progress=progress)
+        road, vehicle = layouts
+        num_frames = len(vehicle)
+    else:
+        raster = rasterise_sequence(dataset, seq, source, grid, track_config.raster)
+        vehicle, num_frames = raster.vehicle, raster.num_frames
+        road = read_bev_road(dataset.root, seq, num_frames, grid)
     poses = dataset.poses(seq)
-    if poses is not None and len(poses) < raster.num_frames:
-        raise InputFormatError(f"sequence {seq}: {len(poses)} poses for {raster.num_frames} frames",
+    if poses is not None and len(poses) < num_frames:
+        raise InputFormatError(f"sequence {seq}: {len(poses)} poses for {num_frames} frames",
                                dataset.pose_path(seq))
     if recorder is not None and recorder.enabled:
         recorder.log_text(f"sequence {seq} ({source}, forecast {getattr(forecaster, 'name', '?')}): frames "
-                          f"{frame_offset}…{frame_offset + raster.num_frames - 1}",
+                          f"{frame_offset}…{frame_offset + num_frames - 1}",
                           frame=frame_offset, time_s=frame_offset / track_config.tracker.frame_rate_hz)
     out_path = None if out_dir is None else Path(out_dir) / f"{seq}.jsonl"
-    return forecast_raster(raster.vehicle, grid, forecaster, sequence=seq, poses=poses, road=road,
+    return forecast_raster(vehicle, grid, forecaster, sequence=seq, poses=poses, road=road,
                            track_config=track_config, run=run, out_path=out_path, recorder=recorder,
                            frame_offset=frame_offset,
                            progress=f"forecast {seq} ({source})" if progress else None)

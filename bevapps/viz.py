@@ -106,6 +106,7 @@ TRACKS = "world/tracks"
 TRAILS = "world/tracks/trails"
 FORECAST = "world/forecast"
 TRUTH = "world/truth"
+TRUTH_BOXES = "world/truth/boxes"
 METRICS = "metrics"
 LOG = "log"
 ENTITY_PATHS = (CAMERA, BEV, ROAD, VEHICLES, DETECTIONS, TRACKS, TRAILS, FORECAST, TRUTH, METRICS, LOG)
@@ -386,6 +387,10 @@ class NullRecorder:
     def log_detections(self, frame: int, time_s: float, dets: "Detections") -> None:
         return None
 
+    def log_truth_boxes(self, frame: int, time_s: float, centre_xz_m: np.ndarray, size_lw_m: np.ndarray,
+                        yaw_rad: np.ndarray, grid: BevGrid) -> None:
+        return None
+
     def log_tracks(self, frame: int, time_s: float, tracked_dets: "Detections",
                    trails: Mapping[int, np.ndarray] | None = None) -> None:
         return None
@@ -653,6 +658,21 @@ class Recorder(NullRecorder):
         self._set_time(frame, time_s)
         strips = _outlines(dets.grid, dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad)
         self._rec.log(DETECTIONS, rr.LineStrips2D(strips, colors=_DETECTION_RGB, radii=0.15))
+
+    def log_truth_boxes(self, frame: int, time_s: float, centre_xz_m: np.ndarray, size_lw_m: np.ndarray,
+                        yaw_rad: np.ndarray, grid: BevGrid) -> None:
+        """Ground-truth footprints of one frame — centre_xz_m (K, 2), size_lw_m (K, 2) metres,
+        yaw_rad (K,) KITTI ``rotation_y`` — as green closed outlines at ``world/truth/boxes``
+        (an empty batch when K = 0)."""
+        rr = self._rr
+        centre = _check_xz("centre_xz_m", centre_xz_m)
+        size = _check_xz("size_lw_m", size_lw_m)
+        yaw = np.asarray(yaw_rad, np.float64).reshape(-1)
+        if not (len(centre) == len(size) == len(yaw)):
+            raise BevappsError(f"truth boxes: {len(centre)} centres, {len(size)} sizes, {len(yaw)} yaws")
+        self._set_time(frame, time_s)
+        strips = _outlines(grid, centre, size, yaw)
+        self._rec.log(TRUTH_BOXES, rr.LineStrips2D(strips, colors=_TRUTH_RGB, radii=0.12))
 
     def log_tracks(self, frame: int, time_s: float, tracked_dets: "Detections",
                    trails: Mapping[int, np.ndarray] | None = None) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["checkpoint_payload", "save_torch_atomic"]
+__all__ = ["INT8_STORAGE", "checkpoint_payload", "dequantise_state_dict", "quantise_state_dict", "save_torch_atomic"]
 
 
 def checkpoint_payload(fmt: str, version: int, config: Mapping[str, Any], module: nn.Module) -> dict[str, Any]:
@@ -40,3 +40,45 @@ def save_torch_atomic(payload: Mapping[str, Any], path: str | PathLike,
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+# -- compact storage: int8 weights with a per-output-channel scale -------------------------------------
+
+INT8_STORAGE = "int8-per-channel"
+
+
+def quantise_state_dict(state: Mapping[str, torch.Tensor]) -> dict[str, Any]:
+    """A state dict for shipping: every float tensor of 2+ dimensions (convolution and linear
+    weights) as int8 with one float32 scale per output channel (symmetric, ``scale = max|w| /
+    127``); the rest (biases, batch-norm parameters and statistics) unchanged. About a quarter
+    of the float32 size. :func:`dequantise_state_dict` inverts it (error ≤ scale / 2 per weight).
+    """
+    values: dict[str, torch.Tensor] = {}
+    scales: dict[str, torch.Tensor] = {}
+    for name, t in state.items():
+        t = t.detach().cpu()
+        if t.is_floating_point() and t.ndim >= 2:
+            w = t.float().reshape(t.shape[0], -1)
+            scale = (w.abs().amax(dim=1) / 127.0).clamp_min(torch.finfo(torch.float32).tiny)
+            values[name] = torch.round(w / scale[:, None]).clamp(-127, 127).to(torch.int8).reshape(t.shape)
+            scales[name] = scale
+        else:
+            values[name] = t.contiguous()
+    return {"storage": INT8_STORAGE, "values": values, "scales": scales}
+
+
+def dequantise_state_dict(packed: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    """The float32 state dict of a :func:`quantise_state_dict` result."""
+    if packed.get("storage") != INT8_STORAGE or not isinstance(packed.get("values"), Mapping) \
+            or not isinstance(packed.get("scales"), Mapping):
+        raise ValueError(f"not an {INT8_STORAGE!r} state dict")
+    out: dict[str, torch.Tensor] = {}
+    for name, t in packed["values"].items():
+        scale = packed["scales"].get(name)
+        if scale is None:
+            out[name] = t
+        else:
+            if t.dtype != torch.int8 or scale.shape != (t.shape[0],):
+                raise ValueError(f"quantised entry {name!r}: expected int8 values and {t.shape[0]} scales")
+            out[name] = (t.float().reshape(t.shape[0], -1) * scale.float()[:, None]).reshape(t.shape)
+    return out

@@ -45,7 +45,13 @@ import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor, nn
 
-from layout.checkpoint import checkpoint_payload, save_torch_atomic
+from layout.checkpoint import (
+    INT8_STORAGE,
+    checkpoint_payload,
+    dequantise_state_dict,
+    quantise_state_dict,
+    save_torch_atomic,
+)
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.resnet import ResNet, check_state_dict, load_resnet_state_dict, resnet18
@@ -142,6 +148,63 @@ class DecoderStage(nn.Module):
         return self.bn2(self.conv2(x))
 
 
+def _fold_batch_norm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor]:
+    """Weight and bias of ``bn(conv(x))`` as one convolution (batch norm in eval mode)."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+    return (conv.weight * scale[:, None, None, None]).detach(), ((bias - bn.running_mean) * scale + bn.bias).detach()
+
+
+# Sub-pixel form of "nearest 2x up-sampling, then a 3x3 convolution with zero padding 1": output
+# row 2i + a reads up-sampled rows 2i + a - 1 .. 2i + a + 1, i.e. input rows (i - 1, i, i) for a = 0
+# and (i, i, i + 1) for a = 1. So each output phase (a, b) is a 3x3 convolution of the input whose
+# taps are sums of the original taps: {input-row offset: original kernel rows} below, likewise for
+# columns. The four phases become 4x the output channels, interleaved by pixel_shuffle.
+_PHASE_TAPS = {0: ((0, (0,)), (1, (1, 2))), 1: ((1, (0, 1)), (2, (2,)))}
+
+
+def _subpixel_weight(weight: Tensor) -> Tensor:
+    """(O, I, 3, 3) kernel on the 2x nearest-up-sampled input → (4·O, I, 3, 3) kernel on the
+    input whose output channel ``4·o + 2·a + b`` is phase (a, b) of channel o (pixel_shuffle's order)."""
+    o, i = weight.shape[:2]
+    out = weight.new_zeros(o, 2, 2, i, 3, 3)
+    for a in (0, 1):
+        for b in (0, 1):
+            for row, src_rows in _PHASE_TAPS[a]:
+                for col, src_cols in _PHASE_TAPS[b]:
+                    out[:, a, b, :, row, col] = weight[:, :, list(src_rows)][:, :, :, list(src_cols)].sum(dim=(2, 3))
+    return out.reshape(o * 4, i, 3, 3)
+
+
+class FusedDecoder:
+    """An eval-mode :class:`LayoutDecoder` for inference: batch norms folded into the
+    convolutions and each "up-sample, convolve" pair done as one sub-pixel convolution at the
+    lower resolution (the same function, to float rounding; fewer and larger kernels), in
+    channels-last memory format. Built by :meth:`LayoutDecoder.fused`; a snapshot of the
+    weights at that moment."""
+
+    def __init__(self, decoder: "LayoutDecoder", dtype: torch.dtype | None = None) -> None:
+        fmt = torch.channels_last
+        self.stages: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
+        with torch.no_grad():
+            for stage in decoder.stages:
+                w1, b1 = _fold_batch_norm(stage.conv1, stage.bn1)
+                w2, b2 = _fold_batch_norm(stage.conv2, stage.bn2)
+                w2, b2 = _subpixel_weight(w2), b2.repeat_interleave(4)
+                self.stages.append(tuple(t.to(dtype or t.dtype).contiguous(memory_format=fmt) if t.ndim == 4
+                                         else t.to(dtype or t.dtype) for t in (w1, b1, w2, b2)))
+            head = decoder.head.conv
+            self.head = (head.weight.detach().to(dtype or head.weight.dtype).contiguous(memory_format=fmt),
+                         head.bias.detach().to(dtype or head.bias.dtype))
+
+    def __call__(self, x: Tensor) -> Tensor:
+        x = x.contiguous(memory_format=torch.channels_last)
+        for w1, b1, w2, b2 in self.stages:
+            x = F.relu(F.conv2d(x, w1, b1, padding=1))
+            x = F.pixel_shuffle(F.conv2d(x, w2, b2, padding=1), 2)
+        return F.conv2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), *self.head)
+
+
 class LayoutDecoder(nn.Module):
     """Features (B, 128, h, w) → layout logits (B, 2, 32h, 32w)."""
 
@@ -157,6 +220,10 @@ class LayoutDecoder(nn.Module):
         for stage in self.stages:
             x = stage(x)
         return self.head(x)
+
+    def fused(self, dtype: torch.dtype | None = None) -> FusedDecoder:
+        """The inference form of this decoder (eval-mode batch norm): see :class:`FusedDecoder`."""
+        return FusedDecoder(self, dtype)
 
 
 class PatchDiscriminator(nn.Module):
@@ -429,6 +496,7 @@ class MonoLayout(nn.Module):
         self.encoder = MonoLayoutEncoder()
         self.decoders = nn.ModuleDict({kind: LayoutDecoder() for kind in self.config.kinds})
         self._logits_fn: Callable[[Tensor], dict[str, Tensor]] = self.forward
+        self._fused: dict[str, FusedDecoder] | None = None
         #: {weight file name: unused keys it held} after :meth:`from_official` (old
         #: checkpoints carry e.g. ``fc_mu.*``, ``conv_mu.*``); empty otherwise.
         self.ignored_keys: dict[str, list[str]] = {}
@@ -472,9 +540,16 @@ class MonoLayout(nn.Module):
         return self._logits_fn(x)
 
     def optimise_for_inference(
-        self, device: str | torch.device | None = None, dtype: torch.dtype | None = None, compile: bool = False
+        self, device: str | torch.device | None = None, dtype: torch.dtype | None = None, compile: bool = False,
+        fuse: bool = True,
     ) -> "MonoLayout":
-        """Eval mode; optionally move, cast (fp16 on CUDA only; bf16) and ``torch.compile``. Returns self."""
+        """Eval mode; optionally move, cast (fp16 on CUDA only; bf16) and ``torch.compile``. Returns self.
+
+        fuse: run the decoders as :class:`FusedDecoder` (batch norm folded, sub-pixel
+        up-sampling) and the whole network in channels-last memory format: the same layouts,
+        to float rounding, faster. It snapshots the weights: call this again after changing
+        them; :meth:`train` drops it.
+        """
         device = torch.device(device) if device is not None else self.device
         if dtype is not None:
             if dtype not in (torch.float32, torch.float16, torch.bfloat16):
@@ -482,8 +557,24 @@ class MonoLayout(nn.Module):
             if dtype == torch.float16 and device.type != "cuda":
                 raise BevappsError(f"float16 inference is for CUDA devices, not {device}")
         self.to(device=device, dtype=dtype).eval()
-        self._logits_fn = torch.compile(self.forward) if compile else self.forward
+        if fuse:
+            self.to(memory_format=torch.channels_last)
+        self._fused = {kind: decoder.fused() for kind, decoder in self.decoders.items()} if fuse else None
+        forward = self._forward_fused if fuse else self.forward
+        self._logits_fn = torch.compile(forward) if compile else forward
         return self
+
+    def _forward_fused(self, x: Tensor) -> dict[str, Tensor]:
+        """forward() with the decoders of :meth:`optimise_for_inference` (channels-last tensors)."""
+        features = self.encoder(x.contiguous(memory_format=torch.channels_last))
+        return {kind: decoder(features).contiguous() for kind, decoder in self._fused.items()}
+
+    def train(self, mode: bool = True) -> "MonoLayout":
+        """As :meth:`nn.Module.train`; training mode drops the fused inference decoders."""
+        if mode:
+            self._fused = None
+            self._logits_fn = self.forward
+        return super().train(mode)
 
     @torch.inference_mode()
     def predict(
@@ -630,6 +721,14 @@ class MonoLayout(nn.Module):
         """Write config + state dict (+ ``extra`` plain data or tensors) to one file, atomically."""
         return save_torch_atomic(self.checkpoint(), path, extra)
 
+    def save_compact(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
+        """Like :meth:`save`, with the weights stored as int8 and a per-output-channel scale
+        (:func:`layout.checkpoint.quantise_state_dict`): a quarter of the size, for shipping.
+        :meth:`load` reads both kinds of file and returns a float32 model."""
+        payload = self.checkpoint()
+        payload["state_dict"] = quantise_state_dict(payload["state_dict"])
+        return save_torch_atomic(payload, path, extra)
+
     @classmethod
     def from_checkpoint(cls, payload: Mapping[str, Any], path: str | PathLike) -> "MonoLayout":
         if payload.get("format") != CHECKPOINT_FORMAT:
@@ -643,8 +742,24 @@ class MonoLayout(nn.Module):
         if not isinstance(payload.get("config"), Mapping) or not isinstance(payload.get("state_dict"), Mapping):
             raise InputFormatError("checkpoint lacks its 'config' or 'state_dict' entry", path)
         model = cls(MonoLayoutConfig.from_dict(payload["config"], path))
-        _load_checked(model, payload["state_dict"], path, "MonoLayout checkpoint")
+        state = payload["state_dict"]
+        if state.get("storage") == INT8_STORAGE:
+            try:
+                state = dequantise_state_dict(state)
+            except ValueError as exc:
+                raise InputFormatError(f"corrupt compact checkpoint: {exc}", path) from None
+        _load_checked(model, state, path, "MonoLayout checkpoint")
         return model
+
+    @classmethod
+    def pretrained(cls, *, device: str | torch.device = "cpu") -> "MonoLayout":
+        """The road+vehicle model shipped with the package (512 px input, 128 × 128 layouts),
+        trained on ``bevapps synth`` renders, not on KITTI photographs: see
+        ``layout/weights/MODEL_CARD.md`` for its data, recipe and scores. Eval mode."""
+        path = default_weights_path()
+        if not path.is_file():
+            raise BevappsError(f"the packaged layout weights are missing ({path}); reinstall bevapps")
+        return cls.load(path, device=device)
 
     @classmethod
     def load(cls, path: str | PathLike, *, device: str | torch.device = "cpu") -> "MonoLayout":
@@ -667,6 +782,14 @@ class MonoLayout(nn.Module):
 
 
 # -- named factories ---------------------------------------------------------------------------------
+
+
+DEFAULT_WEIGHTS_NAME = "monolayout_synth_road_vehicle_512.pt"
+
+
+def default_weights_path() -> Path:
+    """Where the packaged layout weights lie (``layout/weights/``)."""
+    return Path(__file__).resolve().parent / "weights" / DEFAULT_WEIGHTS_NAME
 
 
 def _monolayout(kinds: tuple[str, ...], input_size_px: int | tuple[int, int], range_m: float) -> MonoLayout:

@@ -123,6 +123,7 @@ class DataSection:
     val_fraction: float = 0.1
     real_road_dir: str = ""
     real_vehicle_dir: str = ""
+    val_root: str = ""
 
 
 @dataclass(frozen=True)
@@ -150,6 +151,19 @@ class TrainSection:
     pretrained_trunk: str = ""
     init_weights: str = ""
     progress: bool = True
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    weight_decay: float = 0.0
+    precision: str = "fp32"
+    time_limit_min: float = 0.0
+    cache_images: bool = False
+    best_metric: str = "iou_pooled"
+    threads: int = 0
+
+
+LR_SCHEDULES = ("constant", "cosine")
+PRECISIONS = ("fp32", "bf16")
+BEST_METRICS = ("iou_pooled", "iou")
 
 
 @dataclass(frozen=True)
@@ -173,6 +187,16 @@ class LayoutTrainConfig:
                 raise BevappsError(f"train.{name} must lie in [0, 1], got {getattr(t, name)}")
         if not 0.0 < self.data.val_fraction < 1.0:
             raise BevappsError(f"data.val_fraction must lie in (0, 1), got {self.data.val_fraction}")
+        for name, valid in (("lr_schedule", LR_SCHEDULES), ("precision", PRECISIONS),
+                            ("best_metric", BEST_METRICS)):
+            if getattr(t, name) not in valid:
+                raise BevappsError(f"train.{name} must be one of {', '.join(valid)}, got {getattr(t, name)!r}")
+        for name in ("warmup_steps", "threads"):
+            if getattr(t, name) < 0:
+                raise BevappsError(f"train.{name} must be >= 0, got {getattr(t, name)}")
+        for name in ("time_limit_min", "weight_decay", "lr"):
+            if not (math.isfinite(getattr(t, name)) and getattr(t, name) >= 0):
+                raise BevappsError(f"train.{name} must be a finite number >= 0, got {getattr(t, name)}")
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         out = {name: asdict(getattr(self, name)) for name in ("model", "data", "train")}
@@ -389,7 +413,8 @@ class LayoutDataset(Dataset):
     Item: ``{"id": str, "image": (3, H, W) float32 in [0, 1], kind: (S, S) int64 in {0, 1}
     for each kind}``, S = layout side. With ``augment`` a per-item generator seeded by
     ``(seed, epoch, index)`` (call :meth:`set_epoch`) draws the flip and jitter, so runs
-    are reproducible with any number of workers.
+    are reproducible with any number of workers. ``cache_images`` keeps each resized image
+    in memory (uint8, H·W·3 bytes per image) after its first use.
     """
 
     def __init__(
@@ -401,8 +426,11 @@ class LayoutDataset(Dataset):
         augment: TrainSection | None = None,
         seed: int = 0,
         with_visibility: bool = False,
+        cache_images: bool = False,
     ) -> None:
         self.data, self.model_config, self.augment, self.seed = data, model, augment, seed
+        self.cache_images = cache_images
+        self._cache: dict[int, np.ndarray] = {}
         self.root = Path(data.root)
         self.layout_size = model.layout_hw[0]
         if model.layout_hw[0] != model.layout_hw[1]:
@@ -435,28 +463,37 @@ class LayoutDataset(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def _rgb(self, index: int) -> np.ndarray:
+        """(H, W, 3) uint8 image of item ``index`` at the model's input size (cached if asked)."""
+        cached = self._cache.get(index)
+        if cached is not None:
+            return cached
+        cfg = self.model_config
+        rgb = (load_image(self.items[index]["image"], cfg.input_width_px, cfg.input_height_px)
+               .transpose(1, 2, 0) * 255).round().astype(np.uint8)
+        if self.cache_images:
+            self._cache[index] = rgb
+        return rgb
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         item = self.items[index]
         cfg = self.model_config
         layouts = {k: read_layout_file(item[k], self.layout_size, key=k) for k in cfg.kinds}
-        image_src: Any = item["image"]
+        rgb = self._rgb(index)
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             flip = rng.random() < self.augment.flip_probability
             jitter = rng.random() < self.augment.jitter_probability
             if flip or jitter:
-                rgb = Image.fromarray((load_image(image_src, cfg.input_width_px, cfg.input_height_px)
-                                       .transpose(1, 2, 0) * 255).round().astype(np.uint8))
+                img = Image.fromarray(rgb)
                 if flip:
-                    rgb = rgb.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
+                    img = img.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
                     layouts = {k: v[:, ::-1] for k, v in layouts.items()}
                 if jitter:
-                    rgb = _jitter(rgb, rng, self.augment)
-                image_src = np.asarray(rgb)
-        out: dict[str, Any] = {
-            "id": item["id"],
-            "image": torch.from_numpy(load_image(image_src, cfg.input_width_px, cfg.input_height_px)),
-        }
+                    img = _jitter(img, rng, self.augment)
+                rgb = np.asarray(img)
+        image = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float().div_(255.0)
+        out: dict[str, Any] = {"id": item["id"], "image": image}
         for k, v in layouts.items():
             out[k] = torch.from_numpy(np.ascontiguousarray(v).astype(np.int64))
         if "visible" in item:
@@ -620,6 +657,8 @@ class LayoutTrainer:
         if not d.root:
             raise BevappsError("no dataset: set [data] root (or --data)")
 
+        if t.threads:
+            torch.set_num_threads(t.threads)
         torch.manual_seed(t.seed)
         self.model = MonoLayout(self.model_config)
         self.discriminators = nn.ModuleDict({k: PatchDiscriminator() for k in self.kinds})
@@ -628,16 +667,35 @@ class LayoutTrainer:
             self.log(f"trunk initialised from {t.pretrained_trunk} ({len(unused)} unused keys)")
         if t.init_weights:
             self._init_from(Path(t.init_weights))
-        self.model.to(self.device)
-        self.discriminators.to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=t.lr)
+        # bf16 autocast with channels-last tensors: oneDNN's fast path on CPUs with AMX/AVX-512 bf16
+        # (about 3x fp32 here) and tensor cores on GPUs. Parameters and optimiser state stay fp32.
+        self.amp_dtype = torch.bfloat16 if t.precision == "bf16" else None
+        memory_format = torch.channels_last if self.amp_dtype is not None else torch.contiguous_format
+        self.model.to(self.device, memory_format=memory_format)
+        self.discriminators.to(self.device, memory_format=memory_format)
+        if t.weight_decay > 0:
+            self.optimizer: torch.optim.Optimizer = torch.optim.AdamW(self.model.parameters(), lr=t.lr,
+                                                                      weight_decay=t.weight_decay)
+        else:
+            self.optimizer = torch.optim.Adam(self.model.parameters(), lr=t.lr)
         self.optimizer_d = torch.optim.Adam(self.discriminators.parameters(), lr=t.lr_discriminator)
 
-        self.train_set = LayoutDataset(d, dataset_split_ids(d, "train"), self.model_config, augment=t, seed=t.seed)
-        self.val_set = LayoutDataset(d, dataset_split_ids(d, "val"), self.model_config)
+        self.train_set = LayoutDataset(d, dataset_split_ids(d, "train"), self.model_config, augment=t, seed=t.seed,
+                                       cache_images=t.cache_images)
+        if d.val_root:  # validation scenes from a dataset of their own (other seeds): all of its IDs
+            val_data = replace(d, root=d.val_root)
+            self.val_set = LayoutDataset(val_data, dataset_split_ids(val_data, "all"), self.model_config,
+                                         cache_images=t.cache_images)
+        else:
+            self.val_set = LayoutDataset(d, dataset_split_ids(d, "val"), self.model_config,
+                                         cache_images=t.cache_images)
         if len(self.train_set) < t.batch_size * self.dist.world_size:
             raise BevappsError(f"{len(self.train_set)} training pairs: fewer than one batch of "
                                f"{t.batch_size} per process; lower train.batch_size")
+        self.steps_per_epoch = len(self.train_set) // (t.batch_size * self.dist.world_size)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
+        self.skip_batches = 0  # batches of start_epoch already done (a run stopped by its time limit)
+        self._deadline = math.inf
         self.banks: dict[str, RealLayoutBank | None] = {}
         for k in self.kinds:
             folder = getattr(d, f"real_{k}_dir")
@@ -687,17 +745,39 @@ class LayoutTrainer:
             self.optimizer.load_state_dict(training["optimizer"])
             self.optimizer_d.load_state_dict(training["optimizer_discriminator"])
             self.start_epoch = int(training["epoch"])
+            self.skip_batches = int(training.get("batches_done", 0))
+            if "scheduler" in training:
+                self.scheduler.load_state_dict(training["scheduler"])
             self.history = [EpochRecord(**r) for r in training["history"]]
             self.best_score = float(training["best_score"])
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise InputFormatError(f"incomplete training state: {type(exc).__name__}: {exc}", path) from None
         self.model.to(self.device)
         self.discriminators.to(self.device)
-        self.log(f"resumed from {path} at epoch {self.start_epoch}")
+        where = f", batch {self.skip_batches}" if self.skip_batches else ""
+        self.log(f"resumed from {path} at epoch {self.start_epoch}{where}")
 
-    def _save(self, name: str, epoch_done: int) -> Path:
+    def _lr_factor(self, step: int) -> float:
+        """Learning-rate factor of optimiser step ``step``: linear warm-up, then constant or cosine."""
+        t = self.config.train
+        if t.warmup_steps and step < t.warmup_steps:
+            return (step + 1) / t.warmup_steps
+        if t.lr_schedule == "constant":
+            return 1.0
+        total = max(1, t.epochs * self.steps_per_epoch - t.warmup_steps)
+        progress = min(1.0, (step - t.warmup_steps) / total)
+        return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.amp_dtype)
+
+    def _save(self, name: str, epoch_done: int, batches_done: int = 0) -> Path:
         training = {
             "epoch": epoch_done,
+            "batches_done": batches_done,
+            "scheduler": self.scheduler.state_dict(),
             "discriminators": {k: v.detach().cpu() for k, v in self.discriminators.state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
             "optimizer_discriminator": self.optimizer_d.state_dict(),
@@ -709,22 +789,32 @@ class LayoutTrainer:
 
     # -- one epoch ---------------------------------------------------------------------------------
 
-    def _loader(self, dataset: LayoutDataset, epoch: int, train: bool) -> DataLoader:
+    def _loader(self, dataset: LayoutDataset, epoch: int, train: bool, skip_batches: int = 0) -> DataLoader:
+        """The epoch's batches; ``skip_batches`` leaves out the first ones (resuming inside an epoch)."""
         t = self.config.train
-        sampler = None
+        sampler: Any = None
         if self.dist.enabled and train:
             from torch.utils.data.distributed import DistributedSampler
 
             sampler = DistributedSampler(dataset, self.dist.world_size, self.dist.rank, shuffle=True, seed=t.seed,
                                          drop_last=True)
             sampler.set_epoch(epoch)
-        generator = torch.Generator().manual_seed(t.seed * 100_003 + epoch)
-        return DataLoader(dataset, batch_size=t.batch_size, shuffle=train and sampler is None, sampler=sampler,
-                          drop_last=train, num_workers=t.num_workers, generator=generator,
+            sampler = list(sampler)
+        elif train:  # the order RandomSampler would draw with this generator
+            generator = torch.Generator().manual_seed(t.seed * 100_003 + epoch)
+            sampler = torch.randperm(len(dataset), generator=generator).tolist()
+        if sampler is not None:
+            sampler = sampler[skip_batches * t.batch_size:]
+        return DataLoader(dataset, batch_size=t.batch_size, shuffle=False, sampler=sampler,
+                          drop_last=train, num_workers=t.num_workers,
                           pin_memory=self.device.type == "cuda", collate_fn=_collate)
 
-    def run_epoch(self, epoch: int) -> tuple[float, float, float]:
-        """One pass over the training set → (mean CE loss, mean adversarial term, mean D loss)."""
+    def run_epoch(self, epoch: int, skip_batches: int = 0) -> tuple[float, float, float]:
+        """One pass over the training set → (mean CE loss, mean adversarial term, mean D loss).
+
+        Starts after ``skip_batches`` batches; stops early when the run's time limit passes,
+        leaving the number of batches done in ``self.batches_done`` (the whole epoch otherwise).
+        """
         t = self.config.train
         adversarial = epoch >= t.adversarial_start_epoch and t.adversarial_weight > 0
         self.model.train()
@@ -733,55 +823,88 @@ class LayoutTrainer:
         rng = np.random.default_rng([t.seed, epoch, 1])
         sums = np.zeros(3)
         n = 0
-        batches = self._loader(self.train_set, epoch, train=True)
+        for _ in range(skip_batches):  # keep the discriminator samples of a resumed epoch in step
+            if adversarial:
+                for k in self.kinds:
+                    if self.banks[k] is not None:
+                        self.banks[k].sample(t.batch_size, rng)
+        batches = self._loader(self.train_set, epoch, train=True, skip_batches=skip_batches)
         bar = _progress(batches, f"epoch {epoch + 1}/{t.epochs}", t.progress and self.dist.main)
+        self.batches_done = skip_batches
+        start = time.perf_counter()
+        memory_format = torch.channels_last if self.amp_dtype is not None else torch.contiguous_format
         for batch in bar:
-            x = batch["image"].to(self.device, non_blocking=True)
+            x = batch["image"].to(self.device, non_blocking=True).contiguous(memory_format=memory_format)
             targets = {k: batch[k].to(self.device, non_blocking=True) for k in self.kinds}
-            logits = self._model_ddp(x)
+            with self._autocast():
+                logits = {k: v.float() for k, v in self._model_ddp(x).items()}
             loss_ce = sum(layout_loss(logits[k], targets[k], self.weights[k]) for k in self.kinds)
             loss_g = loss_ce
             loss_adv = torch.zeros((), device=self.device)
             probs: dict[str, Tensor] = {}
             if adversarial:
                 probs = {k: torch.softmax(logits[k], dim=1) for k in self.kinds}
-                with _frozen(self.discriminators):
-                    loss_adv = sum(generator_adversarial_loss(self.discriminators[k], probs[k]) for k in self.kinds)
+                with _frozen(self.discriminators), self._autocast():
+                    loss_adv = sum(generator_adversarial_loss(self.discriminators[k], probs[k]).float()
+                                   for k in self.kinds)
                 loss_g = loss_ce + t.adversarial_weight * loss_adv
             self.optimizer.zero_grad(set_to_none=True)
             loss_g.backward()
             self.optimizer.step()
+            self.scheduler.step()
             loss_d = torch.zeros((), device=self.device)
             if adversarial:
                 real = {k: (self.banks[k].sample(len(x), rng) if self.banks[k] is not None
                             else one_hot_layout(targets[k].cpu())) for k in self.kinds}
-                loss_d = sum(discriminator_loss(self._disc_ddp[k], probs[k], real[k].to(self.device))
-                             for k in self.kinds)
+                with self._autocast():
+                    loss_d = sum(discriminator_loss(self._disc_ddp[k], probs[k], real[k].to(self.device)).float()
+                                 for k in self.kinds)
                 self.optimizer_d.zero_grad(set_to_none=True)
                 loss_d.backward()
                 self.optimizer_d.step()
             sums += (loss_ce.item(), loss_adv.item(), loss_d.item())
             n += 1
+            self.batches_done += 1
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{sums[0] / n:.4f}")
+            elif self.dist.main and n % 50 == 0:
+                rate = n * t.batch_size / (time.perf_counter() - start)
+                self.log(f"  epoch {epoch + 1} batch {self.batches_done}/{self.steps_per_epoch}: loss "
+                         f"{sums[0] / n:.4f}, lr {self.scheduler.get_last_lr()[0]:.2e}, {rate:.1f} images/s")
+            if time.monotonic() > self._deadline:
+                break
         means = sums / max(n, 1)
         return float(means[0]), float(means[1]), float(means[2])
 
     def validate(self) -> dict[str, dict[str, float | None]]:
         """Scores of the current model on the validation split: {kind: {...}} (see EpochRecord)."""
-        scores = evaluate_on_dataset(self.model, self.val_set, batch_size=self.config.train.batch_size,
-                                     device=self.device, progress=False)
+        with self._autocast():
+            scores = evaluate_on_dataset(self.model, self.val_set, batch_size=self.config.train.batch_size,
+                                         device=self.device, progress=False)
         return {k: _summary(v["clean"], v["official"]) for k, v in scores.items()}
 
     def fit(self) -> list[EpochRecord]:
         """Train the remaining epochs; returns the whole history."""
         t = self.config.train
         self.log(f"training {'+'.join(self.kinds)} MonoLayout at {self.model_config.input_width_px}×"
-                 f"{self.model_config.input_height_px} px on {self.device}: {len(self.train_set)} train / "
+                 f"{self.model_config.input_height_px} px on {self.device} ({t.precision}): {len(self.train_set)} train / "
                  f"{len(self.val_set)} val pairs, epochs {self.start_epoch + 1}..{t.epochs}")
+        if t.time_limit_min > 0:
+            self._deadline = time.monotonic() + 60.0 * t.time_limit_min
         for epoch in range(self.start_epoch, t.epochs):
+            if time.monotonic() > self._deadline:
+                self.log(f"time limit of {t.time_limit_min:g} min reached before epoch {epoch + 1}; "
+                         f"continue with --resume {self.out_dir / 'last.pt'}")
+                break
             start = time.perf_counter()
-            loss, loss_adv, loss_d = self.run_epoch(epoch)
+            skip, self.skip_batches = self.skip_batches, 0
+            loss, loss_adv, loss_d = self.run_epoch(epoch, skip)
+            if self.batches_done < self.steps_per_epoch:  # stopped by the time limit inside the epoch
+                if self.dist.main:
+                    last = self._save("last.pt", epoch, self.batches_done)
+                    self.log(f"time limit of {t.time_limit_min:g} min reached in epoch {epoch + 1} after batch "
+                             f"{self.batches_done}/{self.steps_per_epoch}; continue with --resume {last}")
+                break
             if self.dist.enabled:  # every rank records the mean over all ranks
                 import torch.distributed as dist
 
@@ -794,7 +917,7 @@ class LayoutTrainer:
             record = EpochRecord(epoch + 1, loss, loss_adv, loss_d, val, time.perf_counter() - start)
             self.history.append(record)
             if self.dist.main:
-                ious = [v["iou_pooled"] for v in val.values() if v["iou_pooled"] is not None]
+                ious = [v[t.best_metric] for v in val.values() if v[t.best_metric] is not None]
                 score = sum(ious) / len(ious) if ious else math.nan
                 improved = not math.isnan(score) and score > self.best_score
                 if improved:

@@ -46,3 +46,21 @@ def open_dataset(args: argparse.Namespace) -> tuple[KittiTracking, list[str]]:
     else:
         seqs = available
     return dataset, seqs
+
+
+WEIGHTS_HELP = ("official MonoLayout weights folder or bevapps checkpoint (.pt); default: the packaged "
+                "road+vehicle model trained on synthetic renders (layout/weights/MODEL_CARD.md)")
+
+
+def load_layout_model(weights: Path | None, kind: str | None = None, device: str = "cpu"):
+    """The MonoLayout of ``--weights``, or the packaged one (:meth:`layout.MonoLayout.pretrained`)."""
+    from layout import MonoLayout
+
+    if weights is None:
+        model = MonoLayout.pretrained(device=device)
+        wanted = [k for k in (kind or "").replace(",", "+").split("+") if k]
+        missing = [k for k in wanted if k not in model.kinds]
+        if missing:
+            raise BevappsError(f"the packaged model predicts {'+'.join(model.kinds)}, not {'+'.join(missing)}")
+        return model
+    return MonoLayout.from_weights(weights, kind, device=device)

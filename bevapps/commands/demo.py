@@ -8,8 +8,13 @@ from pathlib import Path
 
 from bevapps.commands.common import bundled_kitti_root
 from bevapps.viz import Recorder, add_viz_args
+from layout.errors import BevappsError
 
 FORECAST_EVERY = 10  # one forecast per target per second keeps the demo under a minute on 2 cores
+# The synthetic camera scene: a seed never used to train or select the packaged layout network
+# (its training, validation and test scenes are seeds 1000, 2000 and 3000; layout/weights/MODEL_CARD.md).
+CAMERA_SEED = 7
+CAMERA_FRAMES = 80
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,13 +22,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="On the bundled KITTI sample: rasterise the ground truth and the PointRCNN "
                        "detections into BEV occupancy, track vehicles on both (default preset), forecast every "
                        f"tracked vehicle 3 s ahead once a second (ConvLSTM-ENet through the INFER-style "
-                       "adapter, on the detections), and print the tracking and forecasting tables. Writes "
-                       "everything under --out, with a Rerun replay OUT/demo.rrd.")
+                       "adapter, on the detections), and print the tracking and forecasting tables. Then the "
+                       "camera chain on a short seeded synthetic scene: rendered camera images → the packaged "
+                       "MonoLayout → tracking → forecasting, scored against the scene's ground truth beside the "
+                       "oracle layout. Writes everything under --out, with a Rerun replay OUT/demo.rrd.")
     p.add_argument("--kitti-root", type=Path, default=None, help="KITTI root (default: the bundled sample)")
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     add_viz_args(p)
     p.add_argument("--no-rrd", action="store_true", help="do not write OUT/demo.rrd")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads for the forecaster (default 2)")
+    p.add_argument("--threads", type=int, default=2,
+                   help="torch CPU threads for the networks (default 2)")
+    p.add_argument("--no-camera", action="store_true", help="skip the synthetic camera-image chain")
     p.set_defaults(handler=run)
 
 
@@ -41,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
         args.rrd = args.out / "demo.rrd"
     with Recorder.from_args(args, "bevapps_demo", grid=grid) as recorder:
         _tracking(args, dataset, grid, config)
-        _forecasting(args, dataset, grid, config, recorder)
+        offset = _forecasting(args, dataset, grid, config, recorder)
+        if not args.no_camera:
+            _camera(args, grid, config, recorder, offset)
     if args.rrd:
         print(f"replay → {args.rrd}  (bevapps replay {args.rrd})")
     print(f"demo finished in {time.perf_counter() - t0:.1f} s")
@@ -71,14 +82,11 @@ def _tracking(args, dataset, grid, config) -> None:
         print()
 
 
-def _forecasting(args, dataset, grid, config, recorder) -> None:
-    import torch
-
+def _forecasting(args, dataset, grid, config, recorder) -> int:
     from bevapps.commands.train_forecast import run_eval_forecast
     from bevapps.forecast_run import ForecastRunConfig, forecast_sequence, make_forecaster
 
-    torch.set_num_threads(max(1, args.threads))
-    torch.set_flush_denormal(True)  # as `bevapps forecast` runs it: subnormal activations slow CPU convolutions
+    _torch_threads(args.threads)
     forecaster = make_forecaster("model")
     offset = 0
     print(f"forecasting 3 s ahead every {FORECAST_EVERY} frames on the tracked detections "
@@ -95,4 +103,43 @@ def _forecasting(args, dataset, grid, config, recorder) -> None:
         kitti_root=dataset.root, seq=dataset.sequences(), checkpoint=None, config=None, batch_size=16, top_k=5,
         miss_threshold_m=2.0, threads=max(1, args.threads), json=args.out / "forecast_metrics.json",
         no_progress=False))
+    print()
+    return offset
+
+
+def _torch_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, threads))
+    torch.set_flush_denormal(True)  # as `bevapps forecast` runs it: subnormal activations slow CPU convolutions
+
+
+def _camera(args, grid, config, recorder, offset: int) -> None:
+    from bevapps.camera_chain import run_camera_chain
+    from bevapps.evaluation import format_table
+    from bevapps.forecast_run import ForecastRunConfig, make_forecaster
+    from layout import MonoLayout
+
+    _torch_threads(args.threads)
+    model = MonoLayout.pretrained()
+    if model.grid != grid:
+        raise BevappsError(f"the packaged layout model's grid {model.grid} is not the demo's {grid}")
+    out = args.out / "camera"
+    print(f"camera chain on a synthetic scene (bevapps synth seed {CAMERA_SEED}, {CAMERA_FRAMES} frames, "
+          f"never used in training): rendered image → packaged MonoLayout (512 px, road+vehicle) → "
+          f"tracking → forecasting → {out}")
+    result = run_camera_chain(out, model, make_forecaster("model"), seed=CAMERA_SEED, frames=CAMERA_FRAMES,
+                              track_config=config, run=ForecastRunConfig(every=FORECAST_EVERY),
+                              recorder=recorder, frame_offset=offset, progress=True)
+    secs = ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
+    print(f"  {result.num_frames} frames ({secs}); {len(result.forecast.forecasts)} forecasts of "
+          f"{result.forecast.targets} vehicles")
+    print("\nlayout network on the rendered images vs the scene's BEV ground truth (per-frame IoU, cells > 0.5):")
+    for kind, s in result.layout.items():
+        print(f"  {kind:8s} mIoU {s.iou:.3f}  pooled IoU {s.iou_pooled:.3f}  precision {s.precision_pooled:.3f}  "
+              f"recall {s.recall_pooled:.3f}  ({s.frames_iou} frames scored)")
+    print("\ntracking on the predicted vehicle layout (camera → MonoLayout → tracker):")
+    print(format_table(result.tracking))
+    print("\ntracking on the rasterised ground truth of the same scene (the oracle layout):")
+    print(format_table(result.oracle))
     print()

@@ -9,12 +9,12 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import WEIGHTS_HELP, add_kitti_args, load_layout_model, open_dataset
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError
 
 FORECAST_METHODS = ("model", "constant-velocity", "kalman-cv")  # bevapps.forecast_run.FORECAST_METHODS
-FORECAST_SOURCES = ("labels", "detections")
+FORECAST_SOURCES = ("labels", "detections", "monolayout")  # bevapps.forecast_run.FORECAST_SOURCES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_kitti_args(p, source=False)
     p.add_argument("--source", choices=FORECAST_SOURCES, required=True,
-                   help="labels (rasterised ground truth) or detections (rasterised PointRCNN detections)")
+                   help="labels (rasterised ground truth), detections (rasterised PointRCNN detections) or "
+                   "monolayout (the layout network on image_02 frames: its vehicle layout is tracked and its "
+                   "road layout fills the road channel)")
+    p.add_argument("--weights", type=Path, default=None, help="for --source monolayout: " + WEIGHTS_HELP)
     p.add_argument("--method", choices=FORECAST_METHODS, default="model",
                    help="model (ConvLSTM-ENet, default), constant-velocity or kalman-cv (baselines)")
     p.add_argument("--checkpoint", type=Path, default=None,
@@ -54,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         raise BevappsError(f"--threads must be >= 1, got {args.threads}")
     if args.checkpoint is not None and args.method != "model":
         raise BevappsError(f"--checkpoint is only used with --method model, not --method {args.method}")
+    if args.weights is not None and args.source != "monolayout":
+        raise BevappsError("--weights is only used with --source monolayout")
     if args.out.exists() and not args.out.is_dir():
         raise BevappsError(f"--out {args.out}: exists and is not a folder")
     import torch
@@ -64,12 +69,14 @@ def run(args: argparse.Namespace) -> int:
     torch.set_flush_denormal(True)
     dataset, seqs = open_dataset(args)
     forecaster = make_forecaster(args.method, args.checkpoint, args.device)
+    model = load_layout_model(args.weights, "road+vehicle", args.device) if args.source == "monolayout" else None
     run_cfg = ForecastRunConfig(history_frames=forecaster.history_frames, every=args.every)
     total_frames, total_s, t0 = 0, 0.0, time.perf_counter()
     with Recorder.from_args(args, "bevapps_forecast") as recorder:
         for seq in seqs:
             result = forecast_sequence(dataset, seq, args.source, forecaster, out_dir=args.out, run=run_cfg,
-                                       recorder=recorder, frame_offset=total_frames, progress=not args.quiet)
+                                       recorder=recorder, frame_offset=total_frames, progress=not args.quiet,
+                                       model=model)
             total_frames += result.num_frames
             total_s += result.seconds
             _report(seq, result, args.method)

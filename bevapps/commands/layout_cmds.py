@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from bevapps.commands.common import WEIGHTS_HELP, load_layout_model
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError, InputFormatError
 
@@ -29,8 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run MonoLayout on image files; write one .npz layout (arrays road, vehicle, "
                     "float32 probabilities, plus frame, time_s, grid_size, range_m) and one PNG preview each.")
     p.add_argument("--images", required=True, type=Path, help="an image file or a folder of images")
-    p.add_argument("--weights", required=True, type=Path,
-                   help="official MonoLayout weights folder, or a bevapps checkpoint file (.pt)")
+    p.add_argument("--weights", type=Path, default=None, help=WEIGHTS_HELP)
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (needed for a decoder.pth folder)")
     p.add_argument("--batch-size", type=int, default=8)
@@ -59,6 +59,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--pretrained-trunk", default=None, help="torchvision resnet18 state dict (.pth) for the trunk")
     t.add_argument("--init-weights", default=None, help="official folder or bevapps checkpoint to start from")
     t.add_argument("--resume", type=Path, default=None, help="continue from a last.pt checkpoint")
+    t.add_argument("--val-data", default=None, help="validation dataset root, all of its IDs ([data] val_root)")
+    t.add_argument("--precision", default=None, choices=["fp32", "bf16"],
+                   help="bf16 = autocast with channels-last tensors ([train] precision)")
+    t.add_argument("--time-limit-min", type=float, default=None,
+                   help="stop after this many minutes, saving last.pt to --resume from ([train] time_limit_min)")
+    t.add_argument("--threads", type=int, default=None, help="CPU threads (0 = torch's default)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(handler=run_train_layout)
 
@@ -67,8 +73,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Score MonoLayout (or saved .npz predictions) on a dataset in the train-layout format. "
                     "Prints clean scores and those under the official evaluation's empty-frame rules.")
     e.add_argument("--data", required=True, help="dataset root")
-    src = e.add_mutually_exclusive_group(required=True)
-    src.add_argument("--weights", type=Path, help="official weights folder or bevapps checkpoint")
+    src = e.add_mutually_exclusive_group()
+    src.add_argument("--weights", type=Path, help=WEIGHTS_HELP)
     src.add_argument("--predictions", type=Path, help="folder of ID.npz layouts (as `bevapps layout` writes)")
     e.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (default: the model's kinds)")
     e.add_argument("--split", default="val", choices=["train", "val", "all"])
@@ -116,12 +122,11 @@ def run_layout(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from bevapps.io import save_npz_atomic
-    from layout.monolayout import MonoLayout
 
     if args.batch_size < 1:
         raise BevappsError(f"--batch-size must be >= 1, got {args.batch_size}")
     paths = _image_paths(args.images)
-    model = MonoLayout.from_weights(args.weights, args.kind, device=args.device)
+    model = load_layout_model(args.weights, args.kind, device=args.device)
     model.optimise_for_inference(dtype=torch.float16 if args.half else None, compile=args.compile)
     args.out.mkdir(parents=True, exist_ok=True)
     n = 0
@@ -159,11 +164,12 @@ def run_train_layout(args: argparse.Namespace) -> int:
         model.update(input_height_px=args.input_size, input_width_px=args.input_size)
     overrides = {
         "model": model,
-        "data": {"root": args.data},
+        "data": {"root": args.data, "val_root": args.val_data},
         "train": {"out_dir": args.out, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
                   "seed": args.seed, "device": args.device, "num_workers": args.num_workers,
                   "pretrained_trunk": args.pretrained_trunk, "init_weights": args.init_weights,
-                  "progress": False if args.no_progress else None},
+                  "progress": False if args.no_progress else None, "precision": args.precision,
+                  "time_limit_min": args.time_limit_min, "threads": args.threads},
     }
     config = load_train_config(config_path, overrides)
     history = train_layout(config, resume=args.resume)
@@ -183,14 +189,14 @@ def _num(v: float | None) -> str:
 
 def run_eval_layout(args: argparse.Namespace) -> int:
     from layout.metrics import LayoutScorer
-    from layout.monolayout import MonoLayout, parse_kinds
+    from layout.monolayout import parse_kinds
     from layout.train import DataSection, LayoutDataset, dataset_split_ids, evaluate_on_dataset, load_train_config
 
     data = load_train_config(args.config).data if args.config is not None else DataSection()
     data = dataclasses.replace(data, root=args.data)
     ids = dataset_split_ids(data, args.split)
-    if args.weights is not None:
-        model = MonoLayout.from_weights(args.weights, args.kind, device=args.device)
+    if args.predictions is None:
+        model = load_layout_model(args.weights, args.kind, device=args.device)
         kinds = parse_kinds(args.kind) or model.kinds
         dataset = LayoutDataset(data, ids, dataclasses.replace(model.config, kinds=kinds), with_visibility=True)
         scores = evaluate_on_dataset(model, dataset, kinds=kinds, batch_size=args.batch_size, progress=True)

@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import WEIGHTS_HELP, add_kitti_args, load_layout_model, open_dataset
 from bevapps.kitti import write_results
 from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, load_track_config, track_sequence
 from layout.errors import BevappsError
@@ -26,9 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_kitti_args(p, source=False)
     p.add_argument("--source", choices=TRACK_SOURCES, default="labels",
                    help="labels (rasterised ground truth, the oracle layout), detections (rasterised PointRCNN "
-                   "detections) or monolayout (the layout network on image_02 frames; needs --weights)")
-    p.add_argument("--weights", type=Path, default=None,
-                   help="for --source monolayout: an official MonoLayout weights folder or a bevapps checkpoint")
+                   "detections) or monolayout (the layout network on image_02 frames)")
+    p.add_argument("--weights", type=Path, default=None, help="for --source monolayout: " + WEIGHTS_HELP)
     p.add_argument("--device", default="cpu", help="for --source monolayout: torch device (default cpu)")
     p.add_argument("--config", type=Path, default=None,
                    help="TOML file laid over the preset (see configs/tracking.toml); unknown keys are errors")
@@ -49,11 +48,7 @@ def run(args: argparse.Namespace) -> int:
     dataset, seqs = open_dataset(args)
     args.model = None
     if args.source == "monolayout":
-        if args.weights is None:
-            raise BevappsError("--source monolayout needs --weights FOLDER|CHECKPOINT")
-        from layout import MonoLayout
-
-        args.model = MonoLayout.from_weights(args.weights, "vehicle", device=args.device)
+        args.model = load_layout_model(args.weights, "vehicle", device=args.device)
     elif args.weights is not None:
         raise BevappsError("--weights is only used with --source monolayout")
     total_frames, track_s, t0 = 0, 0.0, time.perf_counter()

@@ -496,6 +496,39 @@ def test_checkpoint_round_trip_is_atomic_and_weights_only(tmp_path):
         MonoLayout.from_weights(path, "vehicle")
 
 
+def test_compact_checkpoint_is_int8_within_half_a_step(tmp_path):
+    torch.manual_seed(2)
+    model = monolayout_road_vehicle(128)
+    full, compact = model.save(tmp_path / "full.pt"), model.save_compact(tmp_path / "compact.pt")
+    assert compact.stat().st_size < 0.3 * full.stat().st_size
+    payload = torch.load(compact, map_location="cpu", weights_only=True)
+    packed = payload["state_dict"]
+    assert packed["storage"] == "int8-per-channel"
+    assert packed["values"]["encoder.trunk.conv1.weight"].dtype == torch.int8
+    loaded = MonoLayout.load(compact)
+    for k, v in model.state_dict().items():
+        w = loaded.state_dict()[k]
+        if k in packed["scales"]:  # rounding to the nearest of 255 levels per output channel
+            step = packed["scales"][k].reshape(-1, *[1] * (v.ndim - 1))
+            assert (w - v).abs().le(step / 2 + 1e-7).all(), k
+        else:
+            assert torch.equal(v, w), k
+    x = torch.rand(2, 3, 128, 128)
+    with torch.no_grad():
+        a, b = model.eval()(x), loaded(x)
+    for k in a:
+        assert torch.allclose(torch.softmax(a[k], 1), torch.softmax(b[k], 1), atol=0.05), k
+
+
+def test_corrupt_compact_checkpoint_is_named(tmp_path):
+    path = monolayout_road(128).save_compact(tmp_path / "c.pt")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    del payload["state_dict"]["scales"]
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(InputFormatError, match="corrupt compact checkpoint"):
+        MonoLayout.load(tmp_path / "bad.pt")
+
+
 def test_foreign_checkpoint_is_refused(tmp_path):
     torch.save({"state_dict": {}}, tmp_path / "x.pt")
     with pytest.raises(InputFormatError, match="not a bevapps MonoLayout checkpoint"):
