@@ -5,7 +5,7 @@ stays cheap; each lives in the module named in ``_LAZY``.
 """
 
 _LAZY = {
-    # INFER-style adapter (issue 3)
+    # INFER-style adapter (docs/forecasting.md)
     "AdapterConfig": "forecast.infer_adapter",
     "CHANNELS": "forecast.infer_adapter",
     "InferAdapter": "forecast.infer_adapter",
@@ -20,7 +20,7 @@ _LAZY = {
     "collate_samples": "forecast.dataset",
     "find_windows": "forecast.dataset",
     "InferNet": "forecast.infer_net",
-    # ConvLSTM-ENet forecaster and baselines (issue 4)
+    # ConvLSTM-ENet forecaster and baselines (docs/forecasting.md)
     "ConvLSTMENet": "forecast.model",
     "ForecastModelConfig": "forecast.model",
     "Forecast": "forecast.model",

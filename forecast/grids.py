@@ -10,7 +10,7 @@ Two grids are in use:
   ``x = z = 0``), so our grid occupies INFER rows 176–255 and columns 88–167; the rest of
   the INFER grid lies outside what a MonoLayout layout observes and is zero.
 
-Both grids share the camera-frame convention of DESIGN.md §2 (x right, z forward, row 0
+Both grids share the camera-frame convention of docs/conventions.md (x right, z forward, row 0
 farthest ahead) and expose the same methods (``metres_to_continuous``,
 ``continuous_to_metres``, ``metres_to_cells``, ``cells_to_metres``, ``contains``,
 ``cell_centres_m``, ``shape``, ``size``, ``res_m``), so code written for one takes either.

@@ -1,6 +1,6 @@
 """The bird's-eye-view grid: one definition used by every module.
 
-Convention (the official MonoLayout code's, see DESIGN.md §2):
+Convention (the official MonoLayout code's; see docs/conventions.md):
 
 * KITTI camera frame: x right, y down, z forward, metres; a box's ``(x, z)`` is its
   ground contact point.

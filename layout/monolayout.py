@@ -1,6 +1,6 @@
 """MonoLayout (Mani et al., WACV 2020) in plain PyTorch: network, official weights, our checkpoints.
 
-Architecture (the official ``manila95/monolayout`` code's, DESIGN.md §6):
+Architecture (the official ``manila95/monolayout`` code's; usage in docs/layout.md):
 
 * **Encoder** — input ``(B, 3, H, W)`` in [0, 1] is normalised ``(x − 0.45) / 0.225``;
   ResNet-18 up to ``layer4`` (``(B, 512, H/32, W/32)``); 3×3 conv 512→128 with reflection

@@ -51,7 +51,7 @@ EXPECTED_ENTITIES = {
 
 
 def _view_coords(grid: BevGrid, xz: np.ndarray) -> np.ndarray:
-    """Expected (col, row) of (x, z) metres, from the grid's definition (DESIGN.md §2)."""
+    """Expected (col, row) of (x, z) metres, from the grid's definition (docs/conventions.md)."""
     xz = np.asarray(xz, np.float64)
     col = (xz[:, 0] + grid.range_m / 2) / grid.res_m
     row = (grid.range_m - xz[:, 1]) / grid.res_m
