@@ -45,7 +45,8 @@ for k, tid in enumerate(now.track_id):
         future = constant_velocity(xz[-10:], steps=30)
         cv2.polylines(img, [px(np.vstack([xz[-1:], future]))], False, (230, 60, 220), 1, cv2.LINE_AA)
     lw = now.size_hwl_m[k, [2, 1]]
-    corners = box_corners_xz_m(now.location_xyz_m[k : k + 1, [0, 2]], lw[None], now.rotation_y_rad[k : k + 1])[0]
+    centre = now.location_xyz_m[k : k + 1, [0, 2]]
+    corners = box_corners_xz_m(centre, lw[None], now.rotation_y_rad[k : k + 1])[0]
     cv2.polylines(img, [px(corners)], True, colour, 2, cv2.LINE_AA)
     c = px(now.location_xyz_m[k, [0, 2]])
     cv2.putText(img, str(int(tid)), (int(c[0]) + 8, int(c[1]) - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1,

@@ -1,9 +1,9 @@
 """The README's two set-up commands, CI calling exactly the second, and the docs' code and links.
 
-Convention for code blocks in README.md, docs/*.md and the model cards: every ```` ```python ```` block is run
-(each in a fresh namespace, from an empty temporary directory) unless the line right before its
-opening fence is the HTML comment ``<!-- not-run -->``. Mark a block so when it needs weights,
-the full shared data, a display, or variables from the surrounding text. Other fences
+Convention for code blocks in README.md, docs/*.md and the model cards: every ```` ```python ````
+block is run (each in a fresh namespace, from an empty temporary directory) unless the line right
+before its opening fence is the HTML comment ``<!-- not-run -->``. Mark a block so when it needs
+weights, the full shared data, a display, or variables from the surrounding text. Other fences
 (```` ```bash ````, plain ```` ``` ````) are never run here; the first two ```` ```bash ```` blocks
 of the README are the set-up commands checked below.
 
