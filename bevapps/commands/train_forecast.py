@@ -61,7 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "strongest baseline.")
     e.add_argument("--kitti-root", type=Path, default=None, help="KITTI tracking root (default: the bundled sample)")
     e.add_argument("--seq", action="append", default=None, metavar="NNNN",
-                   help="sequence to evaluate; repeat (default: the checkpoint's validation sequences)")
+                   help="sequence to evaluate; repeat (default: the checkpoint's validation sequences, or every "
+                   "sequence of a root without them, e.g. a bevapps synth root)")
     e.add_argument("--checkpoint", type=Path, default=None,
                    help="forecaster checkpoint (default: the packaged forecast/weights/convlstm_enet_default.pt)")
     e.add_argument("--config", type=Path, default=None,
@@ -258,7 +259,9 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
         adapter = dataclass_from_dict(AdapterConfig, table("adapter"), ckpt, prefix="adapter.")
         windows = dataclass_from_dict(WindowConfig, table("windows"), ckpt, prefix="windows.")
     dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
-    seqs = args.seq or list(payload.get("train_config", {}).get("val_sequences", [])) or dataset.sequences()
+    val = [str(v) for v in payload.get("train_config", {}).get("val_sequences", [])]
+    # default: the checkpoint's validation sequences, or every sequence of a root that lacks them (synthetic)
+    seqs = args.seq or (val if val and set(val) <= set(dataset.sequences()) else dataset.sequences())
     seqs = _sequences(dataset, seqs, "sequence(s)")
     data = _windows(dataset, seqs, adapter, windows, model.config)
     if len(data) == 0:
