@@ -88,7 +88,8 @@ class ForecastTrainConfig:
     passed (0 = no limit). threads: ``torch.set_num_threads``. max_train_windows: use a
     seeded random subset (0 = all). position_loss_weight: weight of the mean distance,
     metres, between the soft-argmax of each predicted future heatmap and the true centre
-    (added to the heatmap KL; 0 = KL only).
+    (added to the heatmap KL; 0 = KL only). heatmap_loss_weight: weight of the roll-out's
+    heatmap KL (the history steps' KL has ``history_loss_weight``).
     synth_train_root / synth_val_root: ``bevapps synth`` roots whose every sequence is added
     to the training / validation windows ("" = none; training windows at
     ``synth_train_stride_frames``, validation at ``[windows] stride_frames``). real_repeat:
@@ -115,6 +116,7 @@ class ForecastTrainConfig:
     teacher_forcing_decay_epochs: float = 1.0
     history_loss_weight: float = 0.5
     position_loss_weight: float = 1.0
+    heatmap_loss_weight: float = 1.0
     detach_feedback: bool = True
     mirror_probability: float = 0.5
     time_limit_min: float = 65.0
@@ -143,7 +145,7 @@ class ForecastTrainConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise BevappsError(f"train.{name} must lie in [0, 1], got {getattr(self, name)!r}")
         for name in ("weight_decay", "teacher_forcing_decay_epochs", "history_loss_weight", "position_loss_weight",
-                     "time_limit_min"):
+                     "heatmap_loss_weight", "time_limit_min"):
             if getattr(self, name) < 0:
                 raise BevappsError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")
         if self.val_every_iterations < 0:
@@ -533,7 +535,7 @@ class ForecastTrainer:
         logits_f, _ = model.continue_rollout(state, steps, adapter=self.adapter,
                                              future_context=batch.get("future_context"), teacher_heatmaps=fut,
                                              teacher_mask=mask, detach_feedback=c.detach_feedback)
-        loss = heatmap_kl_loss(logits_f, fut, valid_f)
+        loss = c.heatmap_loss_weight * heatmap_kl_loss(logits_f, fut, valid_f)
         if c.position_loss_weight > 0:
             loss = loss + c.position_loss_weight * soft_position_loss(
                 model, logits_f, offsets, batch["future_xz_m"], valid_f)

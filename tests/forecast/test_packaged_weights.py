@@ -1,0 +1,32 @@
+"""The shipped default forecaster: it loads (weights_only), is the documented model, stays small
+and forecasts a plain straight drive close to that straight line."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from forecast.infer_adapter import gaussian_heatmaps
+from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
+from layout.grid import BevGrid
+
+
+def test_packaged_weights_load_and_forecast_a_straight_drive():
+    assert DEFAULT_WEIGHTS.stat().st_size <= 10 * 2**20
+    model = ConvLSTMENet.pretrained()
+    c = model.config
+    assert (c.frame, c.frame_velocity, c.head, c.input_pool) == ("cv", "ctrv", "pooled", 4)
+    assert not model.training
+    # a car 12 m ahead driving straight away at 8 m/s, nothing else in the scene
+    grid = BevGrid(c.grid_size, c.grid_range_m)
+    k = np.arange(40.0)
+    xz = np.stack([np.full(40, -1.5), 12.0 + 0.8 * k], -1)
+    frames = np.zeros((10, 5, c.grid_size, c.grid_size), np.float32)
+    frames[:, 0] = gaussian_heatmaps(xz[:10], grid, 1.0)
+    with torch.inference_mode():
+        out = model.forecast(torch.from_numpy(frames), 30, history_xz_m=torch.tensor(xz[:10], dtype=torch.float32))
+    traj = out.trajectory_xz_m.numpy()
+    assert traj.shape == (30, 2) and np.isfinite(traj).all()
+    err = np.linalg.norm(traj - xz[10:], axis=-1)
+    assert err[9] < 0.5 and err[-1] < 2.0, err  # the prior (CTRV) is exact here; the learned correction is small
+    assert out.grid_heatmaps().shape == (30, c.grid_size, c.grid_size)
