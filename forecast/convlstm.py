@@ -58,9 +58,11 @@ class ConvLSTMCell(nn.Module):
         if h.shape[0] != x.shape[0] or h.shape[2:] != x.shape[2:]:
             raise BevappsError(f"ConvLSTMCell state of shape {tuple(h.shape)} does not fit input "
                                f"{tuple(x.shape)}")
-        i, f, o, g = self.gates(torch.cat([x, h], dim=1)).chunk(4, dim=1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
+        gates = self.gates(torch.cat([x, h], dim=1))
+        n = self.hidden_channels
+        i, f, o = torch.sigmoid(gates[:, : 3 * n]).chunk(3, dim=1)  # one sigmoid for the three gates
+        c = f * c + i * torch.tanh(gates[:, 3 * n:])
+        h = o * torch.tanh(c)
         return h, (h, c)
 
     def unroll(self, xs: Tensor, state: LSTMState | None = None) -> tuple[Tensor, LSTMState]:

@@ -114,6 +114,11 @@ def _internal(channels: int, ratio: int) -> int:
     return max(1, channels // ratio)
 
 
+def _dropout(layer: nn.Dropout2d, x: Tensor) -> Tensor:
+    """``layer(x)``, skipped where it is the identity (inference, or p = 0)."""
+    return layer(x) if layer.training and layer.p > 0 else x
+
+
 class InitialBlock(nn.Module):
     """(B, C_in, H, W) → (B, out, H/2, W/2): ``[conv3×3/2 (out − C_in filters), maxpool2×2(x)]``, BN, PReLU."""
 
@@ -147,7 +152,7 @@ class Bottleneck(nn.Module):
         self.act = nn.PReLU(channels)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.act(x + self.dropout(self.expand(self.main(self.project(x)))))
+        return self.act(x + _dropout(self.dropout, self.expand(self.main(self.project(x)))))
 
 
 class DownsamplingBottleneck(nn.Module):
@@ -168,7 +173,7 @@ class DownsamplingBottleneck(nn.Module):
         shortcut, indices = F.max_pool2d(x, 2, return_indices=True)
         if self.pad_channels:
             shortcut = F.pad(shortcut, (0, 0, 0, 0, 0, self.pad_channels))
-        return self.act(shortcut + self.dropout(self.expand(self.main(self.project(x))))), indices
+        return self.act(shortcut + _dropout(self.dropout, self.expand(self.main(self.project(x))))), indices
 
 
 class UpsamplingBottleneck(nn.Module):
@@ -190,9 +195,10 @@ class UpsamplingBottleneck(nn.Module):
         self.act = nn.PReLU(out_channels)
 
     def forward(self, x: Tensor, indices: Tensor) -> Tensor:
-        size = (2 * x.shape[2], 2 * x.shape[3])
-        shortcut = F.max_unpool2d(self.shortcut(x), indices, 2, output_size=size)
-        return self.act(shortcut + self.dropout(self.expand(self.main(self.project(x)))))
+        # max_unpool2d's default output size with kernel 2 and stride 2 is (2H, 2W): no
+        # output_size argument (its checks cost more than the unpooling on these small maps)
+        shortcut = F.max_unpool2d(self.shortcut(x), indices, 2)
+        return self.act(shortcut + _dropout(self.dropout, self.expand(self.main(self.project(x)))))
 
 
 @dataclass(frozen=True)

@@ -93,6 +93,7 @@ POSITION_ESTIMATORS = ("argmax", "soft-argmax", "local-soft-argmax")
 FRAMES = ("grid", "cv")
 FRAME_VELOCITIES = ("last-frames", "least-squares", "ctrv")
 HEADS = ("grid", "pooled")
+_FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 _TINY = 1e-30  # below float32's smallest normal number (1.2e-38) only after a few products
 # the largest float32 below float32(_TINY): for float32 x, ``x > _TINY_BELOW`` ⇔ ``x >= _TINY``
 _TINY_BELOW = float(np.nextafter(np.float32(_TINY), np.float32(0)))
@@ -329,6 +330,7 @@ class RolloutState:
     anchor_xz_m: Tensor | None = None
     velocity_xz_m: Tensor | None = None
     frame_index: int = 1
+    prepared_last: Tensor | None = None  # the last observed frame as the encoder reads it (pooled), unshifted
 
 
 def heatmap_positions(
@@ -526,8 +528,7 @@ class ConvLSTMENet(nn.Module):
         # convolutions many times slower; they carry no information, so they become zeros.
         pool = self.config.input_pool
         if pool > 2:  # pool first (pool² fewer values to clean); the pooled map is cleaned the same way
-            n = x.shape[-1] // pool
-            x = x.unflatten(-1, (n, pool)).unflatten(-3, (n, pool)).mean(dim=(-1, -3))
+            x = F.avg_pool2d(x, pool)
             return torch.threshold(x, _TINY_BELOW, 0.0) if nonnegative else x.masked_fill(x.abs() < _TINY, 0.0)
         if nonnegative:  # x >= 0 and finite: keep x >= TINY, zero below, in one fused pass
             x = torch.threshold(x, _TINY_BELOW, 0.0)
@@ -686,7 +687,8 @@ class ConvLSTMENet(nn.Module):
         context), without recomputing what does not change: the frozen context channels are
         prepared (subnormals zeroed, pooled) once, and each step prepares only the fed-back
         target channel; the heatmaps the feedback needed are kept, not recomputed."""
-        ctx = self._prepare(state.last_observed[:, 1:])
+        # the context channels as the encoder reads them: pre-conditioning prepared them already
+        ctx = state.prepared_last[:, 1:] if state.prepared_last is not None else self._prepare(state.last_observed[:, 1:])
         ctx_steps = None
         if self.moving_frame and steps > 1:  # the context on every step's frame, in one resampling
             b = ctx.shape[0]
@@ -702,9 +704,10 @@ class ConvLSTMENet(nn.Module):
                 heat = heat.detach()
             target = heat[:, None]
             if adapter.minmax_feedback:
-                target = minmax_normalise(target, where=f"roll-out step {k}")
-            elif not torch.isfinite(target).all():
-                raise BevappsError(f"non-finite values in the fed-back heatmap (roll-out step {k})")
+                # minmax_normalise's numbers in three kernels (a softmax map is non-negative; a
+                # constant map gives zeros; non-finite values are caught once, after the roll-out)
+                lo, hi = torch.aminmax(target.flatten(1), dim=1)
+                target = (target - lo.view(-1, 1, 1, 1)) / (hi - lo).clamp_min(_FLOAT32_TINY).view(-1, 1, 1, 1)
             ctx_k = ctx if ctx_steps is None else ctx_steps[:, k - 1]
             tgt = target.to(ctx.dtype)
             tgt = torch.threshold(tgt, _TINY_BELOW, 0.0) if self.pooled_head else self._prepare(tgt, nonnegative=True)
@@ -712,6 +715,8 @@ class ConvLSTMENet(nn.Module):
             logits, lstm = self._core(x, lstm)
             out.append(logits)
         heats.append(self.heatmap(logits))
+        if not bool(torch.isfinite(torch.stack(torch.aminmax(logits))).all()):  # NaN / ±inf propagate to the end
+            raise BevappsError(f"non-finite scores in the roll-out (after {steps} steps)")
         return (torch.stack(out, dim=1), torch.stack(heats, dim=1),
                 dataclasses.replace(state, lstm=lstm, logits=logits, frame_index=state.frame_index + steps - 1))
 
@@ -732,6 +737,7 @@ class ConvLSTMENet(nn.Module):
         # batch; the ConvLSTMs then run frame by frame, and only the last frame is decoded
         # (the earlier frames' predictions are not part of the state).
         prepared = self._prepare(x.flatten(0, 1))
+        prepared_last = prepared.unflatten(0, (b, t))[:, -1]
         anchor = velocity = None
         if self.moving_frame:  # frame k of the observed frames sits at index k − (t − 1)
             hist = None
@@ -752,7 +758,8 @@ class ConvLSTMENet(nn.Module):
             h1, s_skip1 = self.lstm_skip1(frame(e.skips[1], k), s_skip1)
             hb, s_bott = self.lstm_bottleneck(frame(e.features, k), s_bott)
         logits = self._decode(hb, (h0, h1), (frame(e.indices[0], t - 1), frame(e.indices[1], t - 1)))
-        self._state = RolloutState((s_skip0, s_skip1, s_bott), logits, x[:, -1], batched, anchor, velocity, 1)
+        self._state = RolloutState((s_skip0, s_skip1, s_bott), logits, x[:, -1], batched, anchor, velocity, 1,
+                                   prepared_last)
         return self._state
 
     def rollout(

@@ -420,3 +420,11 @@ def test_fused_copy_forecasts_the_same_and_cannot_be_saved(tmp_path):
     np.testing.assert_allclose(a.trajectory_xz_m.numpy(), b.trajectory_xz_m.numpy(), atol=1e-4)
     with pytest.raises(BevappsError, match="cannot be saved"):
         f.save(tmp_path / "fused.pt")
+
+
+def test_non_finite_scores_during_the_rollout_are_an_error():
+    m = tiny_model(frame="cv", input_pool=2, head="pooled")
+    with torch.no_grad():
+        m.decoder.head.bias.fill_(float("nan"))
+        with pytest.raises(BevappsError, match="non-finite"):
+            m.forecast(frames(1, 3), 4)
