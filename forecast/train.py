@@ -589,6 +589,9 @@ class ForecastTrainer:
             score, per, loss = validation_scores(self.model, self.val_sets, self.adapter, c.val_batch_size,
                                                  self.model_config.frame_rate_hz)
             self.log(f"before training: val loss {loss:.4f}, score {score:.4f}; {_fmt_val(per)}")
+            if math.isfinite(score):  # the starting point is a candidate too: a run that never beats it keeps it
+                self.best = score
+                self.model.save(self.out, extra=self._payload_extra())
         stop = False
         for epoch in range(self.start_epoch, c.epochs):
             if stop:

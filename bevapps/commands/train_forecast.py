@@ -62,7 +62,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--kitti-root", type=Path, default=None, help="KITTI tracking root (default: the bundled sample)")
     e.add_argument("--seq", action="append", default=None, metavar="NNNN",
                    help="sequence to evaluate; repeat (default: the checkpoint's validation sequences, or every "
-                   "sequence of a root without them, e.g. a bevapps synth root)")
+                   "sequence of a root without them)")
+    e.add_argument("--all-sequences", action="store_true",
+                   help="evaluate every sequence of the root (e.g. a bevapps synth root of test scenes)")
     e.add_argument("--checkpoint", type=Path, default=None,
                    help="forecaster checkpoint (default: the packaged forecast/weights/convlstm_enet_default.pt)")
     e.add_argument("--config", type=Path, default=None,
@@ -261,7 +263,12 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
     val = [str(v) for v in payload.get("train_config", {}).get("val_sequences", [])]
     # default: the checkpoint's validation sequences, or every sequence of a root that lacks them (synthetic)
-    seqs = args.seq or (val if val and set(val) <= set(dataset.sequences()) else dataset.sequences())
+    if getattr(args, "all_sequences", False):
+        if args.seq:
+            raise BevappsError("--all-sequences and --seq exclude each other")
+        seqs = dataset.sequences()
+    else:
+        seqs = args.seq or (val if val and set(val) <= set(dataset.sequences()) else dataset.sequences())
     seqs = _sequences(dataset, seqs, "sequence(s)")
     data = _windows(dataset, seqs, adapter, windows, model.config)
     if len(data) == 0:
