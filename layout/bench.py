@@ -119,8 +119,9 @@ def bench_layout(
                 model.optimise_for_inference(device=device, dtype=dtype, compile=compiled)
                 trunk = model.encoder.trunk
 
-                def trunk_fn(x: Tensor) -> Tensor:
-                    return trunk.forward_features((x - INPUT_MEAN) / INPUT_STD)
+                def trunk_fn(x: Tensor) -> Tensor:  # the trunk as the full model runs it (channels-last)
+                    x = ((x - INPUT_MEAN) / INPUT_STD).contiguous(memory_format=torch.channels_last)
+                    return trunk.forward_features(x)
 
                 trunk_run = torch.compile(trunk_fn) if compiled else trunk_fn
                 for bs in batch_sizes:

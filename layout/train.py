@@ -892,7 +892,7 @@ class LayoutTrainer:
         if t.time_limit_min > 0:
             self._deadline = time.monotonic() + 60.0 * t.time_limit_min
         for epoch in range(self.start_epoch, t.epochs):
-            if time.monotonic() > self._deadline:
+            if epoch > self.start_epoch and time.monotonic() > self._deadline:  # every run does one batch
                 self.log(f"time limit of {t.time_limit_min:g} min reached before epoch {epoch + 1}; "
                          f"continue with --resume {self.out_dir / 'last.pt'}")
                 break

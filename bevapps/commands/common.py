@@ -53,7 +53,8 @@ WEIGHTS_HELP = ("official MonoLayout weights folder or bevapps checkpoint (.pt);
 
 
 def load_layout_model(weights: Path | None, kind: str | None = None, device: str = "cpu"):
-    """The MonoLayout of ``--weights``, or the packaged one (:meth:`layout.MonoLayout.pretrained`)."""
+    """The MonoLayout of ``--weights``, or the packaged one (:meth:`layout.MonoLayout.pretrained`),
+    in eval mode with the fused inference decoders (:meth:`layout.MonoLayout.optimise_for_inference`)."""
     from layout import MonoLayout
 
     if weights is None:
@@ -62,5 +63,6 @@ def load_layout_model(weights: Path | None, kind: str | None = None, device: str
         missing = [k for k in wanted if k not in model.kinds]
         if missing:
             raise BevappsError(f"the packaged model predicts {'+'.join(model.kinds)}, not {'+'.join(missing)}")
-        return model
-    return MonoLayout.from_weights(weights, kind, device=device)
+    else:
+        model = MonoLayout.from_weights(weights, kind, device=device)
+    return model.optimise_for_inference()

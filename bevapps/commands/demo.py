@@ -121,7 +121,7 @@ def _camera(args, grid, config, recorder, offset: int) -> None:
     from layout import MonoLayout
 
     _torch_threads(args.threads)
-    model = MonoLayout.pretrained()
+    model = MonoLayout.pretrained().optimise_for_inference()
     if model.grid != grid:
         raise BevappsError(f"the packaged layout model's grid {model.grid} is not the demo's {grid}")
     out = args.out / "camera"

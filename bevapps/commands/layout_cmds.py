@@ -59,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--pretrained-trunk", default=None, help="torchvision resnet18 state dict (.pth) for the trunk")
     t.add_argument("--init-weights", default=None, help="official folder or bevapps checkpoint to start from")
     t.add_argument("--resume", type=Path, default=None, help="continue from a last.pt checkpoint")
+    t.add_argument("--train-list", default=None,
+                   help="training IDs, one per line, relative to the dataset root ([data] train_list)")
     t.add_argument("--val-data", default=None, help="validation dataset root, all of its IDs ([data] val_root)")
     t.add_argument("--precision", default=None, choices=["fp32", "bf16"],
                    help="bf16 = autocast with channels-last tensors ([train] precision)")
@@ -164,7 +166,7 @@ def run_train_layout(args: argparse.Namespace) -> int:
         model.update(input_height_px=args.input_size, input_width_px=args.input_size)
     overrides = {
         "model": model,
-        "data": {"root": args.data, "val_root": args.val_data},
+        "data": {"root": args.data, "val_root": args.val_data, "train_list": args.train_list},
         "train": {"out_dir": args.out, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
                   "seed": args.seed, "device": args.device, "num_workers": args.num_workers,
                   "pretrained_trunk": args.pretrained_trunk, "init_weights": args.init_weights,

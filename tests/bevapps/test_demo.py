@@ -27,8 +27,16 @@ def test_demo_runs_the_chain_and_writes_a_replay(tmp_path, capsys):
     assert records and all(len(r["future_xz_m"]) == 30 for r in records)
     assert {r["frame"] % 10 for r in records} == {0}
 
+    # the camera chain: rendered frames → packaged MonoLayout → tracks → forecasts, scored beside the oracle
+    assert "layout network on the rendered images" in text and "(the oracle layout)" in text
+    for sub in ("camera/image_02/0000/000000.png", "camera/bev/vehicle/0000_000079.png", "camera/forecasts/0000.jsonl"):
+        assert (out / sub).is_file(), sub
+
     summary = summarise_rrd(out / "demo.rrd")
-    assert summary.frames == 154 + 270  # both sequences of the sample, one after the other
+    assert summary.frames == 154 + 270 + 80  # both sequences of the sample, then the synthetic scene
+    assert {"/world/camera/image", "/world/truth/boxes", "/world/bev/road"} <= set(summary.entities)
+    camera = read_component(out / "demo.rrd", "world/camera/image", "EncodedImage:blob")
+    assert sorted(camera) == list(range(424, 504))  # one camera frame per synthetic frame, after the KITTI part
     assert any(e.startswith("/world/forecast/") for e in summary.entities)
     assert {"/world/tracks", "/world/bev/vehicles", "/world/bev/detections"} <= set(summary.entities)
     # the forecast logged for a target at a frame is the one written to the JSONL file

@@ -20,6 +20,7 @@ from bevapps.forecast_run import (
     BaselineForecaster,
     ForecastRunConfig,
     forecast_raster,
+    forecast_sequence,
     make_forecaster,
 )
 from bevapps.kitti import KittiTracking
@@ -237,3 +238,43 @@ def test_without_poses_the_history_is_not_compensated(sample_root, tmp_path, cap
     assert "no ego poses" in capsys.readouterr().out
     recs = _read_jsonl(tmp_path / "out" / "0006.jsonl")
     assert recs and all(len(r["future_xz_m"]) == 30 for r in recs)
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory):
+    from bevapps.synth.config import RenderConfig, SynthConfig
+    from bevapps.synth.writer import write_dataset
+
+    root = tmp_path_factory.mktemp("synth") / "scene"
+    write_dataset(root, 1, 12, seed=3, config=SynthConfig(render=RenderConfig(image_scale=0.25)), progress=False)
+    return root
+
+
+def test_monolayout_source_tracks_the_given_layouts(synth_root, tmp_path):
+    """--source monolayout with layouts already predicted: the vehicle layout is tracked and forecast."""
+    grid = BevGrid()
+    vehicle = _straight_scene(grid, frames=12, late_from=99)
+    road = np.zeros_like(vehicle)
+    road[:, :, 40:88] = 1.0
+    dataset = KittiTracking(synth_root)
+    res = forecast_sequence(dataset, "0000", "monolayout", BaselineForecaster("constant-velocity"),
+                            layouts=(road, vehicle), out_dir=tmp_path)
+    assert res.num_frames == 12 and res.forecasts and {r["track_id"] for r in res.forecasts} == {1}
+    with pytest.raises(BevappsError, match="needs a layout model"):
+        forecast_sequence(dataset, "0000", "monolayout", BaselineForecaster("constant-velocity"))
+
+
+def test_monolayout_source_runs_the_network_on_the_images(synth_root, tmp_path):
+    import torch
+
+    from layout.monolayout import monolayout_road_vehicle
+
+    torch.manual_seed(0)
+    model = monolayout_road_vehicle(512).optimise_for_inference()
+    res = forecast_sequence(KittiTracking(synth_root), "0000", "monolayout", BaselineForecaster("constant-velocity"),
+                            model=model, out_dir=tmp_path)
+    assert res.num_frames == 12 and (tmp_path / "0000.jsonl").is_file()
+    small = monolayout_road_vehicle(128)
+    with pytest.raises(BevappsError, match="grid"):
+        forecast_sequence(KittiTracking(synth_root), "0000", "monolayout", BaselineForecaster("constant-velocity"),
+                          model=small)

@@ -213,6 +213,69 @@ def test_training_checkpoints_and_exact_resume(tmp_path):
     assert [r.loss for r in resumed.history] == pytest.approx([r.loss for r in history], rel=1e-5)
 
 
+def test_time_limit_stops_inside_an_epoch_and_resumes_exactly(tmp_path):
+    """A run stopped by its time limit after one batch, then resumed, equals an uninterrupted
+    run: same batches, same cosine learning-rate schedule, same weights."""
+    root = write_synthetic_dataset(tmp_path / "data", 8, image_size_px=128, seed=2, n_val=2)
+    cfg = small_config(root, tmp_path / "a", batch_size=2, lr_schedule="cosine", warmup_steps=2,
+                       weight_decay=1e-4)
+    LayoutTrainer(cfg, log=lambda _m: None).fit()
+    logs: list[str] = []
+    short = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, out_dir=str(tmp_path / "b"),
+                                                               time_limit_min=1e-9))
+    assert LayoutTrainer(short, log=logs.append).fit() == []
+    assert any("time limit" in m and "after batch 1/3" in m for m in logs)
+    payload = torch.load(tmp_path / "b" / "last.pt", map_location="cpu", weights_only=True)
+    assert payload["training"]["epoch"] == 0 and payload["training"]["batches_done"] == 1
+    assert not (tmp_path / "b" / "best.pt").exists()
+    resumed = LayoutTrainer(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, out_dir=str(tmp_path / "b"))),
+                            resume=tmp_path / "b" / "last.pt", log=lambda _m: None)
+    assert (resumed.start_epoch, resumed.skip_batches) == (0, 1)
+    resumed.fit()
+    a = MonoLayout.load(tmp_path / "a" / "last.pt").state_dict()
+    b = MonoLayout.load(tmp_path / "b" / "last.pt").state_dict()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_cosine_schedule_warms_up_then_decays(synthetic, tmp_path):
+    trainer = LayoutTrainer(small_config(synthetic, tmp_path, epochs=4, lr_schedule="cosine", warmup_steps=2),
+                            log=lambda _m: None)
+    total = 4 * trainer.steps_per_epoch
+    factors = [trainer._lr_factor(s) for s in range(total)]
+    assert factors[:2] == [0.5, 1.0]
+    assert all(a >= b for a, b in zip(factors[1:], factors[2:])) and factors[-1] < 0.1
+
+
+def test_bf16_training_runs_channels_last(synthetic, tmp_path):
+    cfg = small_config(synthetic, tmp_path, epochs=1, precision="bf16", cache_images=True)
+    trainer = LayoutTrainer(cfg, log=lambda _m: None)
+    assert trainer.model.encoder.trunk.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    history = trainer.fit()
+    assert np.isfinite(history[0].loss) and len(trainer.train_set._cache) == len(trainer.train_set)
+
+
+def test_separate_validation_root(synthetic, tmp_path):
+    other = write_synthetic_dataset(tmp_path / "val", 3, image_size_px=128, seed=5)
+    cfg = small_config(synthetic, tmp_path / "o", epochs=1)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, val_root=str(other)))
+    trainer = LayoutTrainer(cfg, log=lambda _m: None)
+    assert [it["id"] for it in trainer.val_set.items] == ["000000", "000001", "000002"]
+    assert len(trainer.train_set) == 8  # the training root's own train.txt
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("lr_schedule", "linear", "lr_schedule must be one of constant, cosine"),
+    ("precision", "fp16", "precision must be one of fp32, bf16"),
+    ("best_metric", "loss", "best_metric must be one of"),
+    ("time_limit_min", -1.0, "time_limit_min must be a finite number >= 0"),
+    ("warmup_steps", -1, "warmup_steps must be >= 0"),
+], ids=["schedule", "precision", "best-metric", "time-limit", "warmup"])
+def test_bad_training_options(synthetic, tmp_path, key, value, message):
+    with pytest.raises(BevappsError, match=message):
+        small_config(synthetic, tmp_path, **{key: value})
+
+
 def test_resume_refuses_other_checkpoints(synthetic, tmp_path):
     MonoLayout(MonoLayoutConfig(kinds=("road",), input_height_px=128, input_width_px=128)).save(tmp_path / "m.pt")
     with pytest.raises(InputFormatError, match="not a resumable"):
