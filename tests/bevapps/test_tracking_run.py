@@ -185,8 +185,9 @@ def test_track_source_monolayout_runs_the_network_on_image_02(tmp_path, sample_r
                      "--out", str(out), "--quiet", "--preset", "paper"]) == 0
     assert "0000: 7 frames" in capsys.readouterr().out
     assert (out / "0000.txt").is_file()
-    assert main(["track", "--kitti-root", str(root), "--source", "monolayout", "--out", str(out)]) == 2
-    assert "needs --weights" in capsys.readouterr().err
+    assert main(["track", "--kitti-root", str(root), "--source", "labels", "--weights", str(weights),
+                 "--out", str(out)]) == 2
+    assert "only used with --source monolayout" in capsys.readouterr().err
 
 
 def test_eval_track_rrd_holds_per_frame_events(tmp_path, sample_root, capsys):
