@@ -8,10 +8,11 @@ into plain typed arguments for the library (namespaces are never passed further 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
 
-from layout.errors import BevappsError
 
 # Sub-command modules, in the order `bevapps --help` lists them.
 COMMAND_MODULES = [
@@ -29,8 +30,15 @@ COMMAND_MODULES = [
 ]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors in the one-line form of every other error (exit 2)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="bevapps",
         description="Tracking and forecasting of vehicles on bird's-eye-view layouts.",
     )
@@ -51,16 +59,51 @@ def _version() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run one command. Every failure ends in one line on stderr, never a traceback: bad input,
+    bad paths and exhausted resources exit with status 2, an interrupt (also while starting up)
+    with 130. ``BEVAPPS_TRACEBACK=1`` re-raises instead (for debugging)."""
+    name = "bevapps"
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        name = f"bevapps {args.command}"
         return int(args.handler(args) or 0)
-    except BevappsError as exc:
-        print(f"bevapps {args.command}: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
-        print(f"bevapps {args.command}: interrupted", file=sys.stderr)
+        if os.environ.get("BEVAPPS_TRACEBACK"):
+            raise
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if os.environ.get("BEVAPPS_TRACEBACK") or not _user_error(exc):
+            raise  # a bug: the traceback is what its report needs
+        print(f"{name}: error: {error_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def _user_error(exc: BaseException) -> bool:
+    """Errors of the input, the paths or the machine (not of the code), translated to one line."""
+    from layout.errors import BevappsError
+
+    return isinstance(exc, (BevappsError, OSError, UnicodeError, MemoryError))
+
+
+def error_line(exc: BaseException) -> str:
+    """One line saying what went wrong, naming the file where the error knows it."""
+    from layout.errors import BevappsError
+
+    if isinstance(exc, BevappsError):
+        text = str(exc)
+    elif isinstance(exc, OSError):
+        reason = "symbolic link loop" if exc.errno == errno.ELOOP else (exc.strerror or str(exc) or type(exc).__name__)
+        files = [str(f) for f in (exc.filename, exc.filename2) if f is not None]
+        text = f"{' -> '.join(files)}: {reason}" if files else reason
+    elif isinstance(exc, UnicodeDecodeError):
+        text = f"input is not {exc.encoding} text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})"
+    elif isinstance(exc, MemoryError):
+        text = f"out of memory ({exc})" if str(exc) else "out of memory"
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    return " ".join(text.split())  # one line, whatever the message held
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
+from bevapps.fsutil import read_text
 from layout.errors import InputFormatError
 
 T = TypeVar("T")
@@ -18,12 +19,12 @@ __all__ = ["dataclass_from_dict", "load_toml"]
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a dict: a regular UTF-8 file of sane size (:func:`bevapps.fsutil.read_text`);
+    every problem raises :class:`InputFormatError` naming the file."""
     path = Path(path)
+    text = read_text(path, "configuration file", encoding="utf-8")
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise InputFormatError("configuration file not found", path) from None
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputFormatError(f"invalid TOML: {exc}", path) from None
 
@@ -82,7 +83,8 @@ def dataclass_from_dict(cls: type[T], data: dict[str, Any], path: Path | None = 
     kwargs = {}
     for name, value in data.items():
         v = _coerce(value, hints[name], prefix + name, path)
-        if isinstance(v, float) and not math.isfinite(v) and name not in ("min_score",):
+        # NaN never means anything; -inf is how TOML writes "no threshold" for min_score
+        if isinstance(v, float) and not math.isfinite(v) and not (name == "min_score" and v == -math.inf):
             raise InputFormatError(f"{prefix}{name} must be finite, got {value!r}", path)
         kwargs[name] = v
     try:

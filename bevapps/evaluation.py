@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+import math
+
 from bevapps.kitti import Calibration, KittiObjects, KittiTracking, read_labels
-from layout.errors import InputFormatError
+from layout.errors import BevappsError, InputFormatError
 from tracking.metrics import FrameTruth, MotAccumulator, summarise
 
 __all__ = [
@@ -31,6 +33,13 @@ __all__ = [
 ROI_X_M = (-20.0, 20.0)
 ROI_Z_M = (0.0, 40.0)
 IGNORED_TYPES = ("Van", "Truck")
+
+
+def check_gate(gate_m: float) -> float:
+    """The match gate must be a positive, finite number of metres."""
+    if isinstance(gate_m, bool) or not isinstance(gate_m, (int, float)) or not math.isfinite(gate_m) or gate_m <= 0:
+        raise BevappsError(f"gate_m must be a positive finite distance in metres, got {gate_m!r}")
+    return float(gate_m)
 
 
 def in_roi(xz_m: np.ndarray) -> np.ndarray:
@@ -55,10 +64,19 @@ def accumulate_sequence(
     calib: Calibration | None = None,
     gate_m: float = 2.0,
 ) -> MotAccumulator:
-    """Score one sequence's results against its labels with the protocol above."""
+    """Score one sequence's results against its labels with the protocol above.
+
+    Both must lie in frames ``0 … num_frames−1`` (read them with the sequence's length, see
+    :func:`read_results_dir`, to have the offending line named); ``gate_m`` must be a positive
+    finite distance."""
+    check_gate(gate_m)
+    for name, objs in (("ground truth", labels), ("results", results)):
+        late = (objs.frame < 0) | (objs.frame >= num_frames)
+        if late.any():
+            raise BevappsError(f"{name}: frame {int(objs.frame[late][0])} is outside the sequence's "
+                               f"{num_frames} frames")
     acc = MotAccumulator(gate_m)
     gt_frames = labels.split_by_frame(num_frames)
-    results = results[results.frame < num_frames]
     pred_frames = results.split_by_frame(num_frames)
     for t in range(num_frames):
         gt, pred = gt_frames[t], pred_frames[t]
@@ -80,10 +98,9 @@ def evaluate_sequences(
     """Score results per sequence (``{seq: objects}``) against the dataset's labels; per
     sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`. Pass a dict as
     ``accumulators`` to get each sequence's :class:`MotAccumulator` back (per-frame events)."""
+    check_gate(gate_m)
     accs = {
-        seq: accumulate_sequence(
-            dataset.labels(seq), objs, dataset.num_frames(seq), _calibration_or_none(dataset, seq), gate_m
-        )
+        seq: accumulate_sequence(dataset.labels(seq), objs, dataset.num_frames(seq), dataset.calibration(seq), gate_m)
         for seq, objs in results.items()
     }
     if accumulators is not None:
@@ -91,9 +108,12 @@ def evaluate_sequences(
     return summarise(accs)
 
 
-def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None) -> dict[str, KittiObjects]:
+def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None,
+                     dataset: KittiTracking | None = None) -> dict[str, KittiObjects]:
     """``DIR/NNNN.txt`` KITTI tracking results → ``{seq: objects}``; every requested
-    sequence must have a file (an empty file means no predictions)."""
+    sequence must have a file (an empty file means no predictions). With ``dataset``, every
+    frame must lie inside the sequence's length as ``track`` takes it
+    (:meth:`KittiTracking.length`), else the error names the line."""
     results_dir = Path(results_dir)
     if not results_dir.is_dir():
         raise InputFormatError("results folder not found", results_dir)
@@ -107,14 +127,8 @@ def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None) -> 
         raise InputFormatError(
             f"no results for sequence(s) {', '.join(missing)}; found: {', '.join(found) or 'none'}", results_dir
         )
-    return {s: read_labels(results_dir / f"{s}.txt") for s in seqs}
-
-
-def _calibration_or_none(dataset: KittiTracking, seq: str) -> Calibration | None:
-    try:
-        return dataset.calibration(seq)
-    except (FileNotFoundError, InputFormatError):
-        return None
+    return {s: read_labels(results_dir / f"{s}.txt", *(dataset.length(s) if dataset is not None else ()))
+            for s in seqs}
 
 
 TABLE_COLUMNS = (

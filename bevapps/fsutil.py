@@ -1,22 +1,39 @@
-"""Atomic file replacement that leaves files with the usual permissions."""
+"""Safe file input and output for every command: see :mod:`layout.fsutil`, re-exported here.
+
+(The implementation lives in the leaf package ``layout``, like the error types, so that
+``layout``, ``tracking`` and ``forecast`` can use it without importing ``bevapps``.)
+"""
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
+from layout.fsutil import (
+    MAX_TEXT_BYTES,
+    atomic_write,
+    atomic_write_bytes,
+    atomic_write_text,
+    check_input_file,
+    check_output_dir,
+    check_output_file,
+    check_output_names,
+    make_dirs,
+    publish,
+    read_bytes,
+    read_text,
+    text_lines,
+)
 
-__all__ = ["publish"]
-
-
-def _default_mode() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
-def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> Path:
-    """Rename the finished temporary file ``tmp`` onto ``path`` (atomic on one file system),
-    first giving it the mode a plain ``open(path, "w")`` would (``mkstemp`` makes 0600)."""
-    os.chmod(tmp, _default_mode())
-    os.replace(tmp, path)
-    return Path(path)
+__all__ = [
+    "MAX_TEXT_BYTES",
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "check_input_file",
+    "check_output_dir",
+    "check_output_file",
+    "check_output_names",
+    "make_dirs",
+    "publish",
+    "read_bytes",
+    "read_text",
+    "text_lines",
+]

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
@@ -26,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bevapps.fsutil import publish
+from bevapps.fsutil import atomic_write_text as _atomic_write_text
+from bevapps.fsutil import read_bytes, read_text, text_lines
 from layout.errors import BevappsError, InputFormatError
 
 __all__ = [
@@ -52,6 +52,19 @@ KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Person", 
 
 FRAME_RATE_HZ = 10.0
 
+#: Frame indices must be below this: a sequence is held as (T, N, N) grids, so a frame index of
+#: 10⁹ would ask for terabytes. 100 000 frames are 2.8 hours at 10 Hz (KITTI's longest sequence
+#: has 1 176); frame names have six digits.
+MAX_FRAMES = 100_000
+
+#: |x|, |y|, |z| of a box, metres: the grid arithmetic (cells of centimetres, int64 indices) and
+#: the Kalman filter stay exact far beyond any sensor's range, but not for 1e300.
+MAX_COORDINATE_M = 100_000.0
+#: Box sizes (h, w, l), metres: larger is not a vehicle or person.
+MAX_BOX_SIZE_M = 1_000.0
+#: Rotation part of a pose: ``RᵀR = I`` and ``det R = 1`` within this (ORB-SLAM3 writes 9 decimals).
+POSE_ORTHONORMAL_TOL = 1e-3
+
 
 # ---------------------------------------------------------------------------------------
 # small helpers
@@ -59,36 +72,21 @@ FRAME_RATE_HZ = 10.0
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="ascii", newline="\n") as f:
-            f.write(text)
-        publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write ASCII ``text`` to ``path`` through a temporary file in the same folder and a rename
+    (:func:`bevapps.fsutil.atomic_write_text`)."""
+    return _atomic_write_text(path, text, encoding="ascii")
 
 
 def _read_rows(path: Path, sep: str | None, expected: tuple[int, ...]) -> tuple[list[list[str]], np.ndarray]:
     """Split a text file into rows of fields; blank lines are skipped.
 
     Returns the rows and their 1-based line numbers. Raises on a row whose field count is
-    not in ``expected``.
+    not in ``expected``. The file is read with :func:`bevapps.fsutil.read_text` (a regular
+    file of at most 1 GiB, ASCII) and split with :func:`~bevapps.fsutil.text_lines`.
     """
-    try:
-        text = path.read_text(encoding="ascii", errors="strict")
-    except FileNotFoundError:
-        raise InputFormatError("file not found", path) from None
-    except UnicodeDecodeError as exc:
-        raise InputFormatError(f"not an ASCII text file ({exc.reason} at byte {exc.start})", path) from None
-    except IsADirectoryError:
-        raise InputFormatError("expected a file, found a folder", path) from None
+    text = read_text(path, "file", encoding="ascii")
     rows, line_numbers = [], []
-    for i, line in enumerate(text.splitlines(), start=1):
+    for i, line in text_lines(text, path):
         parts = line.split(sep) if sep else line.split()
         if sep:
             parts = [p.strip() for p in parts]
@@ -189,6 +187,9 @@ class KittiObjects:
             if not isinstance(value, np.ndarray) or value.shape != shape:
                 got = getattr(value, "shape", type(value).__name__)
                 raise BevappsError(f"KittiObjects.{name} must have shape {shape}, got {got}")
+        for name in ("frame", "track_id", "occluded"):
+            if not np.issubdtype(getattr(self, name).dtype, np.integer):
+                raise BevappsError(f"KittiObjects.{name} must hold integers, got dtype {getattr(self, name).dtype}")
 
     def __len__(self) -> int:
         return len(self.frame)
@@ -253,20 +254,78 @@ _LABEL_NAMES = [
 ]  # fmt: skip
 
 
+def _fmt(values: np.ndarray) -> str:
+    """Numbers as numbers: ``(1.5, -2, 3)``, not ``(np.float64(1.5), …)``."""
+    return "(" + ", ".join(f"{float(v):g}" for v in np.ravel(values)) + ")"
+
+
 def _check_sizes(path: Path, lines: np.ndarray, objs_type: np.ndarray, size_hwl: np.ndarray) -> None:
-    """Negative box sizes are an error, except the −1000 placeholders of DontCare."""
-    bad = (size_hwl < 0).any(axis=1) & (objs_type != "DontCare")
+    """Negative box sizes are an error, except the −1000 placeholders of DontCare; so are sizes
+    past :data:`MAX_BOX_SIZE_M`."""
+    real = objs_type != "DontCare"
+    bad = (size_hwl < 0).any(axis=1) & real
     if bad.any():
         k = int(np.argmax(bad))
-        raise InputFormatError(
-            f"box size (h, w, l) must be non-negative, got {tuple(size_hwl[k])}", path, int(lines[k])
-        )
+        raise InputFormatError(f"box size (h, w, l) must be non-negative, got {_fmt(size_hwl[k])}", path, int(lines[k]))
+    bad = (size_hwl > MAX_BOX_SIZE_M).any(axis=1) & real
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputFormatError(f"box size (h, w, l) {_fmt(size_hwl[k])} is larger than {MAX_BOX_SIZE_M:g} m",
+                               path, int(lines[k]))
 
 
-def read_labels(path: str | os.PathLike) -> KittiObjects:
+def _check_locations(path: Path, lines: np.ndarray, objs_type: np.ndarray, xyz: np.ndarray) -> None:
+    """Box positions must lie within :data:`MAX_COORDINATE_M` of the camera."""
+    bad = (np.abs(xyz) > MAX_COORDINATE_M).any(axis=1) & (objs_type != "DontCare")
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputFormatError(f"box location (x, y, z) {_fmt(xyz[k])} is more than {MAX_COORDINATE_M:g} m from "
+                               "the camera", path, int(lines[k]))
+
+
+def _frames(path: Path, rows: list[list[str]], lines: np.ndarray, values: np.ndarray, num_frames: int | None,
+            length_source: str | None) -> np.ndarray:
+    """The frame column (already checked integral) as int64: in ``0 … num_frames−1`` when the
+    length is known, below :data:`MAX_FRAMES` always; the message quotes the field's text."""
+    limit = MAX_FRAMES if num_frames is None else min(int(num_frames), MAX_FRAMES)
+    bad = (values < 0) | (values >= limit)
+    if bad.any():
+        k = int(np.argmax(bad))
+        text, v = rows[k][0], values[k]
+        if v < 0:
+            why = "must be >= 0"
+        elif num_frames is not None and v >= num_frames and num_frames <= MAX_FRAMES:
+            src = f" (the length comes from {length_source})" if length_source else ""
+            why = f"is beyond the sequence's last frame {int(num_frames) - 1}{src}"
+        else:
+            why = f"is too large: at most {MAX_FRAMES} frames ({MAX_FRAMES / FRAME_RATE_HZ / 3600:.1f} h at 10 Hz)"
+        raise InputFormatError(f"frame {text!r} {why}", path, int(lines[k]))
+    return values.astype(np.int64)
+
+
+def _check_unique_ids(path: Path, lines: np.ndarray, frame: np.ndarray, track_id: np.ndarray) -> None:
+    """A track id (>= 0) at most once per frame."""
+    ok = track_id >= 0
+    if ok.sum() < 2:
+        return
+    idx = np.flatnonzero(ok)
+    order = idx[np.lexsort((track_id[idx], frame[idx]))]
+    same = (frame[order][1:] == frame[order][:-1]) & (track_id[order][1:] == track_id[order][:-1])
+    if same.any():
+        j = int(np.argmax(same))
+        a, b = sorted((int(lines[order[j]]), int(lines[order[j + 1]])))
+        raise InputFormatError(f"track id {int(track_id[order[j]])} appears twice in frame {int(frame[order[j]])} "
+                               f"(lines {a} and {b})", path, b)
+
+
+def read_labels(path: str | os.PathLike, num_frames: int | None = None, length_source: str | None = None
+                ) -> KittiObjects:
     """Read a KITTI tracking label file (17 fields) or tracker results (18 fields, with score).
 
-    Frames without objects have no lines; empty files are valid.
+    Frames without objects have no lines; empty files are valid. Frames must lie in
+    ``0 … num_frames−1`` when the sequence length is known (``length_source`` says where it
+    came from, for the message), and below :data:`MAX_FRAMES` in any case; a track id may
+    appear once per frame (``-1``, DontCare and untracked, excepted).
     """
     path = Path(path)
     rows, lines = _read_rows(path, None, (17, 18))
@@ -281,10 +340,7 @@ def read_labels(path: str | os.PathLike) -> KittiObjects:
     ints = _numeric(path, rows, lines, [0, 1, 4], ["frame", "track_id", "occluded"], integer=True)
     num_cols = list(range(5, len(rows[0]))) + [3]
     nums = _numeric(path, rows, lines, num_cols, [_LABEL_NAMES[c] for c in num_cols])
-    frame = ints[:, 0].astype(np.int64)
-    if (frame < 0).any():
-        k = int(np.argmax(frame < 0))
-        raise InputFormatError(f"frame must be >= 0, got {frame[k]}", path, int(lines[k]))
+    frame = _frames(path, rows, lines, ints[:, 0], num_frames, length_source)
     types = np.array([r[2] for r in rows])
     unknown = ~np.isin(types, KITTI_TYPES)
     if unknown.any():
@@ -294,10 +350,13 @@ def read_labels(path: str | os.PathLike) -> KittiObjects:
         )
     size_hwl = nums[:, 5:8]
     _check_sizes(path, lines, types, size_hwl)
+    _check_locations(path, lines, types, nums[:, 8:11])
+    track_id = ints[:, 1].astype(np.int64)
+    _check_unique_ids(path, lines, frame, track_id)
     score = nums[:, 12] if len(rows[0]) == 18 else np.full(len(rows), np.nan)
     return KittiObjects(
         frame=frame,
-        track_id=ints[:, 1].astype(np.int64),
+        track_id=track_id,
         type=types,
         truncated=nums[:, -1],
         occluded=ints[:, 2].astype(np.int64),
@@ -335,11 +394,13 @@ def write_results(path: str | os.PathLike, objects: KittiObjects) -> Path:
     return atomic_write_text(path, format_results(objects))
 
 
-def read_detections_ab3dmot(path: str | os.PathLike) -> KittiObjects:
+def read_detections_ab3dmot(path: str | os.PathLike, num_frames: int | None = None,
+                            length_source: str | None = None) -> KittiObjects:
     """Read AB3DMOT-format 3D detections.
 
     Comma-separated, 15 fields: ``frame,type,x1,y1,x2,y2,score,h,w,l,x,y,z,rotation_y,alpha``
-    with ``type`` 1 = Pedestrian, 2 = Car, 3 = Cyclist. ``track_id`` is −1.
+    with ``type`` 1 = Pedestrian, 2 = Car, 3 = Cyclist. ``track_id`` is −1. Frames are checked
+    as in :func:`read_labels`.
     """
     path = Path(path)
     rows, lines = _read_rows(path, ",", (15,))
@@ -355,13 +416,11 @@ def read_detections_ab3dmot(path: str | os.PathLike) -> KittiObjects:
         raise InputFormatError(
             f"unknown AB3DMOT type code {codes[k]}; expected one of {AB3DMOT_TYPES}", path, int(lines[k])
         )
-    frame = ints[:, 0].astype(np.int64)
-    if (frame < 0).any():
-        k = int(np.argmax(frame < 0))
-        raise InputFormatError(f"frame must be >= 0, got {frame[k]}", path, int(lines[k]))
+    frame = _frames(path, rows, lines, ints[:, 0], num_frames, length_source)
     types = np.array([AB3DMOT_TYPES[c] for c in codes])
     size_hwl = nums[:, 5:8]
     _check_sizes(path, lines, types, size_hwl)
+    _check_locations(path, lines, types, nums[:, 8:11])
     k = len(rows)
     return KittiObjects(
         frame=frame,
@@ -441,16 +500,11 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
     ``Tr_imu_velo`` (with or without the colon).
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="ascii")
-    except FileNotFoundError:
-        raise InputFormatError("calibration file not found", path) from None
-    except UnicodeDecodeError:
-        raise InputFormatError("not an ASCII text file", path) from None
+    text = read_text(path, "calibration file", encoding="ascii")
     alias = {spelling: canon for canon, (spellings, _) in _CALIB_KEYS.items() for spelling in spellings}
     found: dict[str, np.ndarray] = {}
     keys_seen = []
-    for i, line in enumerate(text.splitlines(), start=1):
+    for i, line in text_lines(text, path):
         parts = line.split()
         if not parts:
             continue
@@ -503,7 +557,29 @@ def read_orbslam_poses(path: str | os.PathLike) -> np.ndarray:
     values = _numeric(path, rows, lines, list(range(12)), [f"T[{i // 4},{i % 4}]" for i in range(12)])
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = values.reshape(-1, 3, 4)
+    check_rigid(poses, path, lines)
     return poses
+
+
+def check_rigid(poses: np.ndarray, path: str | os.PathLike | None = None, lines: np.ndarray | None = None,
+                tol: float = POSE_ORTHONORMAL_TOL) -> None:
+    """(T, 4, 4) poses must be rigid: rotation orthonormal with determinant +1 within ``tol``
+    and a finite translation within :data:`MAX_COORDINATE_M`; the first bad one is named
+    (its line in ``path`` when ``lines`` are given)."""
+    R = poses[:, :3, :3]
+    err = np.abs(np.einsum("tji,tjk->tik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = ~(err <= tol) | ~(np.abs(det - 1.0) <= tol) | ~(np.abs(poses[:, :3, 3]) <= MAX_COORDINATE_M).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        if not (err[k] <= tol and abs(det[k] - 1.0) <= tol):
+            what = (f"rotation is not orthonormal (|RᵀR − I| up to {err[k]:.3g}, det {det[k]:.6g}; "
+                    f"tolerance {tol:g}): not a rigid pose")
+        else:
+            what = f"translation {_fmt(poses[k, :3, 3])} is more than {MAX_COORDINATE_M:g} m from the first frame"
+        if lines is not None:
+            raise InputFormatError(what, path, int(lines[k]))
+        raise InputFormatError(f"pose {k}: {what}", path)
 
 
 OXTS_FIELDS = (
@@ -522,10 +598,10 @@ def read_oxts(path: str | os.PathLike) -> np.ndarray:
     if not rows:
         raise InputFormatError("OXTS file has no lines", path)
     values = _numeric(path, rows, lines, list(range(30)), list(OXTS_FIELDS))
-    bad = (np.abs(values[:, 0]) > 90) | (np.abs(values[:, 1]) > 180)
+    bad = (np.abs(values[:, 0]) > 90) | (np.abs(values[:, 1]) > 180) | (np.abs(values[:, 2]) > MAX_COORDINATE_M)
     if bad.any():
         k = int(np.argmax(bad))
-        raise InputFormatError("latitude/longitude out of range", path, int(lines[k]))
+        raise InputFormatError(f"latitude/longitude/altitude {_fmt(values[k, :3])} out of range", path, int(lines[k]))
     return values
 
 
@@ -648,10 +724,14 @@ class KittiTracking:
         return sorted(d.glob("*.png")) if d.is_dir() else []
 
     def labels(self, seq: str) -> KittiObjects:
-        return read_labels(self.label_path(self._require(seq)))
+        """The sequence's ground truth; frames outside its length (when known) are errors."""
+        seq = self._require(seq)
+        return read_labels(self.label_path(seq), *self.known_length(seq))
 
     def detections_of(self, seq: str) -> KittiObjects:
-        return read_detections_ab3dmot(self.detections_path(self._require(seq)))
+        """The sequence's detections; frames outside its length (when known) are errors."""
+        seq = self._require(seq)
+        return read_detections_ab3dmot(self.detections_path(seq), *self.known_length(seq))
 
     def objects(self, seq: str, source: str) -> KittiObjects:
         """Objects of ``source`` (``"labels"`` or ``"detections"``)."""
@@ -667,33 +747,49 @@ class KittiTracking:
     def poses(self, seq: str) -> np.ndarray | None:
         """(T, 4, 4) ``frame0_T_cam`` from ORB-SLAM3 poses or OXTS; ``None`` if neither exists."""
         seq = self._require(seq)
-        if self.pose_path(seq).is_file():
+        if os.path.lexists(self.pose_path(seq)):  # a folder, FIFO or dangling link there is an error
             return read_orbslam_poses(self.pose_path(seq))
-        if self.oxts_path(seq).is_file():
+        if os.path.lexists(self.oxts_path(seq)):
             return camera_poses_from_imu(oxts_to_imu_poses(read_oxts(self.oxts_path(seq))), self.calibration(seq))
         return None
+
+    def known_length(self, seq: str) -> tuple[int | None, str | None]:
+        """``(frames, where that number comes from)`` from the images, OXTS or poses, or
+        ``(None, None)`` when the root has none of them for ``seq``. Every command takes a
+        sequence's length from here (through :meth:`num_frames`)."""
+        seq = self._require(seq)
+        images = self.image_paths(seq)
+        if images:
+            return len(images), f"the {len(images)} images in {self.image_dir(seq)}"
+        for path in (self.oxts_path(seq), self.pose_path(seq)):
+            if os.path.lexists(path):
+                n = sum(1 for line in read_bytes(path, "file").split(b"\n") if line.strip())
+                return n, f"{path} ({n} lines)"
+        return None, None
 
     def num_frames(self, seq: str) -> int:
         """Sequence length from images, OXTS or poses (label files skip empty frames).
 
         Falls back to the last labelled frame + 1, with a warning, when none is present.
         """
+        return self.length(seq, stacklevel=3)[0]
+
+    def length(self, seq: str, stacklevel: int = 2) -> tuple[int, str]:
+        """``(frames, where that number comes from)``: :meth:`known_length`, else the last
+        labelled frame + 1 (with a warning)."""
         seq = self._require(seq)
-        images = self.image_paths(seq)
-        if images:
-            return len(images)
-        for path in (self.oxts_path(seq), self.pose_path(seq)):
-            if path.is_file():
-                with open(path, "rb") as f:
-                    return sum(1 for line in f if line.strip())
-        if self.label_path(seq).is_file():
-            labels = read_labels(self.label_path(seq))
+        n, source = self.known_length(seq)
+        if n is not None:
+            return n, source
+        path = self.label_path(seq)
+        if os.path.lexists(path):
+            labels = read_labels(path)
             warnings.warn(
                 f"sequence {seq}: no images, OXTS or poses under {self.base}; the length is taken from "
                 "the last labelled frame, which misses trailing empty frames",
-                stacklevel=2,
+                stacklevel=stacklevel,
             )
-            return int(labels.frame.max()) + 1 if len(labels) else 0
+            return (int(labels.frame.max()) + 1 if len(labels) else 0), f"the last labelled frame in {path}"
         raise InputFormatError(f"sequence {seq}: cannot tell its length (no images, OXTS, poses or labels)", self.base)
 
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
+from bevapps.kitti import KITTI_TYPES, KittiObjects, KittiTracking, normalise_sequence
 from layout.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import RASTER_MODES, rasterise_boxes
@@ -40,6 +40,18 @@ class RasterConfig:
             raise BevappsError(f"unknown rasterisation mode {self.mode!r}; valid modes: {', '.join(RASTER_MODES)}")
         if not self.classes:
             raise BevappsError("classes must name at least one object type")
+        valid = [t for t in KITTI_TYPES if t != "DontCare"]  # DontCare boxes have no 3D extent
+        unknown = [c for c in self.classes if c not in valid]
+        if unknown:
+            hint = [t for t in valid if t.lower() == str(unknown[0]).lower()]
+            raise BevappsError(f"unknown class {unknown[0]!r}" + (f" (did you mean {hint[0]!r}? names are "
+                               "case-sensitive)" if hint else "") + f"; KITTI's classes are {', '.join(valid)}")
+        if isinstance(self.min_score, bool) or not isinstance(self.min_score, (int, float)) \
+                or math.isnan(self.min_score) or self.min_score == math.inf:
+            raise BevappsError(f"min_score must be a number or -inf (no threshold), got {self.min_score!r}")
+        for name in ("score_centre", "score_scale"):
+            if not math.isfinite(getattr(self, name)):
+                raise BevappsError(f"{name} must be finite, got {getattr(self, name)!r}")
         if not (self.score_scale > 0):
             raise BevappsError(f"score_scale must be positive, got {self.score_scale}")
 
@@ -91,6 +103,20 @@ class SequenceRaster:
         return len(self.vehicle)
 
 
+#: Largest (T, N, N) occupancy + label stack a sequence may take (float32 + int32 per cell): above
+#: it the machine would swap or fail; a smaller grid or fewer frames fit.
+MAX_RASTER_BYTES = 8 << 30
+
+
+def check_raster_memory(num_frames: int, grid: BevGrid, what: str) -> None:
+    """Refuse a (T, N, N) occupancy + label stack larger than :data:`MAX_RASTER_BYTES`."""
+    need = int(num_frames) * grid.size * grid.size * 8
+    if need > MAX_RASTER_BYTES:
+        raise BevappsError(f"{what}: {num_frames} frames of {grid.size}×{grid.size} cells need "
+                           f"{need / (1 << 30):.1f} GiB of grids, more than the {MAX_RASTER_BYTES >> 30} GiB "
+                           "allowed; use a smaller --grid-size or fewer frames")
+
+
 def rasterise_sequence(
     dataset: KittiTracking,
     seq: str,
@@ -105,12 +131,13 @@ def rasterise_sequence(
     seq = normalise_sequence(seq)
     num_frames = dataset.num_frames(seq)
     objects = select_objects(dataset.objects(seq, source), config)
-    late = objects.frame >= num_frames
+    late = objects.frame >= num_frames  # the readers refuse these with the line; objects from elsewhere
     if late.any():
         raise BevappsError(
             f"sequence {seq}: {int(late.sum())} {source} lie beyond the last frame {num_frames - 1} "
             f"(first at frame {int(objects.frame[late].min())})"
         )
+    check_raster_memory(num_frames, grid, f"sequence {seq}")
     order = np.argsort(objects.frame, kind="stable")
     objects = objects[order]
     bounds = np.searchsorted(objects.frame, np.arange(num_frames + 1))

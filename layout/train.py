@@ -58,6 +58,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from layout.errors import BevappsError, InputFormatError
+from layout.fsutil import read_text, text_lines
 from layout.metrics import ClassScores, LayoutScorer
 from layout.monolayout import (
     CHECKPOINT_FORMAT,
@@ -67,6 +68,7 @@ from layout.monolayout import (
     load_image,
     load_official_discriminator,
     load_weights_file,
+    to_8bit,
 )
 
 __all__ = [
@@ -250,10 +252,7 @@ def load_train_config(
     if path is not None:
         p = Path(path)
         try:
-            with p.open("rb") as f:
-                d = tomllib.load(f)
-        except FileNotFoundError:
-            raise InputFormatError("config file not found", p) from None
+            d = tomllib.loads(read_text(p, "config file"))  # a regular UTF-8 file of sane size
         except tomllib.TOMLDecodeError as exc:
             raise InputFormatError(f"invalid TOML: {exc}", p) from None
     cfg = _config_from_dict(d, path)
@@ -303,7 +302,7 @@ def read_layout_file(path: str | PathLike, size: int | None = None, key: str | N
             occ = a if a.dtype == np.bool_ else a > 0.5
         else:
             with Image.open(path) as img:
-                g = np.asarray(img.convert("L"))
+                g = np.asarray(to_8bit(img, path).convert("L"))
             if g.shape[0] != g.shape[1]:
                 raise InputFormatError(f"layout image must be square, got {g.shape[1]}×{g.shape[0]}", path)
             occ = g >= 128
@@ -316,7 +315,7 @@ def read_layout_file(path: str | PathLike, size: int | None = None, key: str | N
 
 def _read_ids(path: Path) -> list[str]:
     ids = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in text_lines(read_text(path, "ID list"), path):
         s = line.strip()
         if not s or s.startswith("#"):
             continue

@@ -6,10 +6,11 @@ import argparse
 import json
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import POSITIVE_M, add_kitti_args, check_outputs, open_dataset
 from bevapps.evaluation import evaluate_sequences, format_table, read_results_dir
 from bevapps.kitti import atomic_write_text
 from bevapps.viz import Recorder, add_viz_args
+from layout.errors import BevappsError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,23 +23,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_kitti_args(p, source=False)
     p.add_argument("--results", type=Path, required=True, help="folder of NNNN.txt results (e.g. from bevapps track)")
-    p.add_argument("--gate-m", type=float, default=2.0, help="match gate in metres (default 2)")
+    p.add_argument("--gate-m", type=POSITIVE_M, default=2.0, help="match gate in metres (default 2)")
     p.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
     add_viz_args(p)
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    check_outputs(args)
     dataset, seqs = open_dataset(args)
     if not args.seq:  # every sequence that has results
-        results = read_results_dir(args.results)
-        unknown = [s for s in results if s not in seqs]
-        for s in unknown:
-            del results[s]
+        found = sorted(p.stem for p in args.results.glob("[0-9][0-9][0-9][0-9].txt")) if args.results.is_dir() else []
+        unknown = [s for s in found if s not in seqs]
         if unknown:
+            if len(unknown) == len(found):
+                raise BevappsError(f"{args.results}: results for sequence(s) {', '.join(unknown)} only; "
+                                   f"{dataset.base} has {', '.join(seqs) or 'none'}")
             print(f"note: no ground truth for {', '.join(unknown)}; not scored")
+        results = read_results_dir(args.results, [s for s in found if s in seqs] or None, dataset)
     else:
-        results = read_results_dir(args.results, seqs)
+        results = read_results_dir(args.results, seqs, dataset)
     accumulators: dict = {}
     metrics = evaluate_sequences(dataset, results, args.gate_m, accumulators)
     print(format_table(metrics))
