@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -25,12 +24,15 @@ from PIL import Image
 from tqdm import tqdm
 
 from bevapps.config import dataclass_from_dict, load_toml
-from bevapps.kitti import KittiTracking, atomic_write_text, normalise_sequence, read_labels
+from bevapps.fsutil import atomic_write
+from bevapps.fsutil import atomic_write_text as _atomic_write_text
+from bevapps.kitti import KittiTracking, normalise_sequence, read_labels
 from bevapps.sources import RasterConfig, rasterise_sequence
 from forecast.dataset import ForecastWindows, SceneSequence, WindowConfig, WindowSpec, find_windows
 from forecast.infer_adapter import AdapterConfig, render_channels
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
+from layout.monolayout import to_8bit
 
 __all__ = [
     "INFER_FOLDERS",
@@ -107,9 +109,9 @@ def scene_from_kitti(
                 "source 'results' needs results_dir (a folder of NNNN.txt KITTI results files)"
             )
         path = Path(results_dir) / f"{seq}.txt"
-        if not path.is_file():
+        if not os.path.lexists(path):
             raise InputFormatError("tracking results file not found", path)
-        objects = read_labels(path)
+        objects = read_labels(path, *dataset.length(seq))  # frames inside the sequence, as for track
         r = rasterise_sequence(_ObjectsSource(dataset, objects), seq, "results", grid, raster)
     else:
         raise BevappsError(f"unknown track source {source!r}; valid: {', '.join(TRACK_SOURCES)}")
@@ -156,7 +158,7 @@ def read_bev_road(root: str | os.PathLike, seq: str, num_frames: int, grid: BevG
                 f"road layout of frame {f} missing (the folder has other frames of {seq})", path
             )
         with Image.open(path) as im:
-            a = np.asarray(im.convert("L"))
+            a = np.asarray(to_8bit(im, path).convert("L"))
         if a.shape != grid.shape:
             raise InputFormatError(
                 f"road layout is {a.shape[0]}x{a.shape[1]}, the grid {grid.size}x{grid.size}", path
@@ -198,18 +200,12 @@ class ExportSummary:
     seconds: float
 
 
-def _save_png_atomic(path: Path, image: np.ndarray) -> None:
-    """(M, M) float in [0, 1] → 8-bit grey PNG (``round(255 v)``), through a temporary file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+def _save_png_atomic(path: Path, image: np.ndarray, within: Path | None = None) -> None:
+    """(M, M) float in [0, 1] → 8-bit grey PNG (``round(255 v)``), through a temporary file
+    (no symbolic link below ``within``)."""
     data = np.round(np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            Image.fromarray(data, mode="L").save(f, format="PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb", within=within) as f:
+        Image.fromarray(data, mode="L").save(f, format="PNG")
 
 
 def infer_csv_rows(windows: list[WindowSpec]) -> str:
@@ -287,14 +283,14 @@ def export_infer(
                 stem = f"{scene.name}/{f:06d}"
                 if f not in shared_done:
                     for c, name in ((1, "lane"), (2, "obstacles"), (3, "road")):
-                        _save_png_atomic(out_dir / name / f"{stem}.png", heat[i, c])
+                        _save_png_atomic(out_dir / name / f"{stem}.png", heat[i, c], out_dir)
                     shared_done.add(f)
                     n_frame_png += 3
                 v = f"{stem}/{tid:06d}.png"
-                _save_png_atomic(out_dir / "targetGT" / v, heat[i, 0])
-                _save_png_atomic(out_dir / "target" / v, heat[i, 0])
-                _save_png_atomic(out_dir / "non-gaussian" / v, mask[i])
-                _save_png_atomic(out_dir / "vehicles" / v, heat[i, 4])
+                _save_png_atomic(out_dir / "targetGT" / v, heat[i, 0], out_dir)
+                _save_png_atomic(out_dir / "target" / v, heat[i, 0], out_dir)
+                _save_png_atomic(out_dir / "non-gaussian" / v, mask[i], out_dir)
+                _save_png_atomic(out_dir / "vehicles" / v, heat[i, 4], out_dir)
                 n_vehicle_png += 4
-    atomic_write_text(out_dir / csv_name, infer_csv_rows(all_windows))
+    _atomic_write_text(out_dir / csv_name, infer_csv_rows(all_windows), encoding="ascii", within=out_dir)
     return ExportSummary(out_dir, len(all_windows), n_frame_png, n_vehicle_png, time.perf_counter() - t0)

@@ -47,7 +47,7 @@ from typing import Any, Callable
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.fsutil import publish
+from bevapps.fsutil import check_output_file, publish
 from bevapps.kitti import KittiTracking, normalise_sequence
 from bevapps.sources import rasterise_sequence
 from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, _trails, ego_motion
@@ -382,8 +382,8 @@ class _JsonlWriter:
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
+        check_output_file(self.path)  # not a folder, a link or a special file; its folder writable
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
         except OSError as exc:
             raise InputFormatError(f"cannot write the forecasts ({exc.strerror or exc})", self.path) from None

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from bevapps.fsutil import publish
+from bevapps.fsutil import atomic_write
 from bevapps.sources import SequenceRaster
 from layout.errors import InputFormatError
 from layout.grid import BevGrid
@@ -18,22 +17,17 @@ __all__ = ["load_sequence_raster", "save_npz_atomic", "save_sequence_raster"]
 RASTER_FORMAT_VERSION = 1
 
 
-def save_npz_atomic(path: str | os.PathLike, compress: bool = True, **arrays: np.ndarray) -> Path:
-    """``np.savez(_compressed)`` through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            (np.savez_compressed if compress else np.savez)(f, **arrays)
-        publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+def save_npz_atomic(path: str | os.PathLike, compress: bool = True, within: str | os.PathLike | None = None,
+                    **arrays: np.ndarray) -> Path:
+    """``np.savez(_compressed)`` through a temporary file and a rename
+    (:func:`bevapps.fsutil.atomic_write`; ``within``: the output root, no links below it)."""
+    with atomic_write(path, "wb", within=within) as f:
+        (np.savez_compressed if compress else np.savez)(f, **arrays)
+    return Path(path)
 
 
-def save_sequence_raster(path: str | os.PathLike, raster: SequenceRaster, frames: slice | None = None) -> Path:
+def save_sequence_raster(path: str | os.PathLike, raster: SequenceRaster, frames: slice | None = None,
+                         within: str | os.PathLike | None = None) -> Path:
     """One ``.npz`` with ``vehicle (T, N, N)``, ``label_image (T, N, N)`` and the objects.
 
     ``label_image`` value k+1 refers to row k of the ``object_*`` arrays.
@@ -42,6 +36,7 @@ def save_sequence_raster(path: str | os.PathLike, raster: SequenceRaster, frames
     o = raster.objects
     return save_npz_atomic(
         path,
+        within=within,
         format_version=np.int64(RASTER_FORMAT_VERSION),
         sequence=np.str_(raster.sequence),
         source=np.str_(raster.source),

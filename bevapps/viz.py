@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bevapps.fsutil import publish
+from bevapps.fsutil import check_output_file, publish
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.raster import box_corners_xz_m
@@ -740,8 +740,7 @@ class Recorder(NullRecorder):
 def _check_rrd_path(path: Path) -> None:
     if path.suffix != ".rrd":
         raise BevappsError(f"--rrd {path}: expected a file name ending in .rrd")
-    if path.is_dir():
-        raise BevappsError(f"--rrd {path}: is a folder, expected a file name ending in .rrd")
+    check_output_file(path, "--rrd")  # not a folder, a link or a special file; its folder writable
 
 
 def _prepare_rrd(path: Path) -> tuple[Path, Path]:

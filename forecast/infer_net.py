@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from layout.errors import BevappsError, InputFormatError
+from layout.fsutil import check_input_file
 
 __all__ = ["InferNet", "InferState", "load_official_checkpoint", "save_official_checkpoint"]
 
@@ -160,20 +161,18 @@ def load_official_checkpoint(path: str | os.PathLike) -> dict:
     ``train_loss``, ``valid_loss``).
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputFormatError("INFER checkpoint not found", path)
+    check_input_file(path, "INFER checkpoint", max_bytes=None)
     try:
         with torch.serialization.safe_globals(_NUMPY_SAFE_GLOBALS):
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        text = str(exc)
-        glob = next((ln.strip() for ln in text.splitlines() if "Unsupported global" in ln), None)
-        if glob is None:  # not a pickle we understand at all
-            raise InputFormatError(
-                f"cannot read the INFER checkpoint: {text.splitlines()[-1] if text else exc!r}", path
-            ) from None
+        from layout.monolayout import _unpickler_reason  # the one line worth showing, without torch's hint
+
+        if "Unsupported global" not in str(exc):  # not a pickle we understand at all
+            raise InputFormatError(f"cannot read the INFER checkpoint: {_unpickler_reason(exc)}", path) from None
         raise InputFormatError(
-            f"refused: the checkpoint holds objects outside the weights-only allowlist ({glob})", path
+            f"refused: the checkpoint holds pickled objects outside the weights-only allowlist (possibly code; "
+            f"{_unpickler_reason(exc)})", path
         ) from None
     except Exception as exc:  # truncated, corrupt, not a torch file
         raise InputFormatError(

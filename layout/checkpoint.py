@@ -10,6 +10,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from layout.fsutil import atomic_write
+
 __all__ = ["checkpoint_payload", "save_torch_atomic"]
 
 
@@ -31,12 +33,6 @@ def save_torch_atomic(payload: Mapping[str, Any], path: str | PathLike,
     if extra:
         payload = {**payload, **extra}
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        torch.save(dict(payload), tmp)
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb") as f:  # never through a link; the old file intact on an error
+        torch.save(dict(payload), f)
     return path

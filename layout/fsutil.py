@@ -257,7 +257,7 @@ def check_output_file(path: str | os.PathLike, what: str | None = None, *, suffi
     _refuse_existing(path, what)
     parent = path.parent
     if parent.exists() and not parent.is_dir():
-        raise BevappsError(f"{_name(what, path)}: {parent} is not a folder")
+        raise BevappsError(f"{_name(what, path)}: cannot write in {parent}: it is a file, not a folder")
     make_dirs(parent, what=what)
     _probe(parent, what, path)
     return path

@@ -47,6 +47,7 @@ from torch import Tensor, nn
 
 from layout.checkpoint import checkpoint_payload, save_torch_atomic
 from layout.errors import BevappsError, InputFormatError
+from layout.fsutil import check_input_file
 from layout.grid import BevGrid
 from layout.resnet import ResNet, check_state_dict, load_resnet_state_dict, resnet18
 from layout.types import Layout
@@ -262,8 +263,7 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
     pickled code (refused) or is not a mapping.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputFormatError("weights file not found", path)
+    check_input_file(path, "weights file", max_bytes=None)  # a regular file: not a folder, FIFO, device
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:

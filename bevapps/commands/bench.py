@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import REPEATS, THREADS, add_kitti_args, check_outputs, count, open_dataset
 from bevapps.commands.layout_cmds import register_bench_target as register_layout_target
 from bevapps.kitti import atomic_write_text
 
@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                            "CPU core: blobs alone, + greedy IoU (paper), + Hungarian, + Kalman and ego motion "
                            "(default). Best of --repeat runs; wall-clock and CPU-time rates.")
     add_kitti_args(t)
-    t.add_argument("--repeat", type=int, default=3, help="runs per variant; the best counts (default 3)")
+    t.add_argument("--repeat", type=REPEATS, default=3, help="runs per variant; the best counts (default 3)")
     t.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
     t.set_defaults(handler=run_tracking)
 
@@ -29,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                             description="Log a typical frame (layout, 5 detections and tracks with trails, "
                             "a 30-step forecast, scalars) to a temporary .rrd; wall-clock and CPU-time rates "
                             "and bytes per frame.")
-    lg.add_argument("--frames", type=int, default=300, help="frames to log (default 300)")
+    lg.add_argument("--frames", type=count(1, 100_000, "frames; a few hundred give a stable rate"), default=300,
+                    help="frames to log (default 300)")
     lg.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     lg.set_defaults(handler=run_logging)
 
@@ -38,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                            "pinned core), Rerun logging and its overhead on the tracking pipeline, the layout "
                            "network at 512² (CPU, and GPU when present) and, when installed, the forecaster.")
     add_kitti_args(a)
-    a.add_argument("--repeat", type=int, default=2, help="runs per measurement; the best counts (default 2)")
+    a.add_argument("--repeat", type=REPEATS, default=2, help="runs per measurement; the best counts (default 2)")
     a.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
     a.set_defaults(handler=run_all)
 
@@ -47,10 +48,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                             "(1 s) and a 30-step roll-out (3 s) in one batched call, for each --targets batch size, "
                             "on CPU with --threads torch threads and on CUDA when available. Best of --repeat "
                             "calls; the issue's target is <= 100 ms for 1 target and <= 400 ms for 8 on 2 cores.")
-    fc.add_argument("--targets", type=int, action="append", default=None, metavar="B",
+    fc.add_argument("--targets", type=count(1, 1024, "targets per batched call"), action="append", default=None,
+                    metavar="B",
                     help="batch size (targets per call); repeat for several (default 1 and 8)")
-    fc.add_argument("--repeat", type=int, default=10, help="calls per row; the best counts (default 10)")
-    fc.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    fc.add_argument("--repeat", type=REPEATS, default=10, help="calls per row; the best counts (default 10)")
+    fc.add_argument("--threads", type=THREADS, default=2, help="torch CPU threads (default 2)")
     fc.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
     fc.set_defaults(handler=run_forecast)
 
@@ -61,6 +63,7 @@ def run_tracking(args: argparse.Namespace) -> int:
     from bevapps.bench import bench_tracking, format_rows, pin_to_one_core
 
     dataset, seqs = open_dataset(args)
+    check_outputs(args)
     with pin_to_one_core() as note:
         rows = bench_tracking(dataset, seqs, args.source, max(1, args.repeat))
     print(f"tracking benchmark on {dataset.root} ({note})")
@@ -73,6 +76,7 @@ def run_tracking(args: argparse.Namespace) -> int:
 def run_logging(args: argparse.Namespace) -> int:
     from bevapps.viz import bench_logging
 
+    check_outputs(args)
     figures = bench_logging(frames=args.frames)
     print(f"logging: {int(figures['frames'])} frames, {figures['frames_per_s']:.0f} frames/s "
           f"({figures['ms_per_frame']:.2f} ms/frame), {figures['frames_per_cpu_s']:.0f} frames/CPU-s, "
@@ -88,6 +92,7 @@ def run_all(args: argparse.Namespace) -> int:
     from bevapps.viz import bench_logging
 
     dataset, seqs = open_dataset(args)
+    check_outputs(args)
     repeat = max(1, args.repeat)
     rows: list[dict] = []
     with bench.pin_to_one_core() as note:
@@ -129,6 +134,7 @@ def run_forecast(args: argparse.Namespace) -> int:
                            f"{args.threads}")
     from bevapps.bench import bench_forecast, format_forecast_rows
 
+    check_outputs(args)
     rows = bench_forecast(targets, args.repeat, args.threads)
     print("forecast benchmark: ConvLSTM-ENet (packaged weights), 1 s pre-conditioning + 3 s roll-out per call")
     print(format_forecast_rows(rows))

@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import bundled_kitti_root
+from bevapps.commands.common import THREADS, bundled_kitti_root, check_outputs
 from bevapps.viz import Recorder, add_viz_args
 
 FORECAST_EVERY = 10  # one forecast per target per second keeps the demo under a minute on 2 cores
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     add_viz_args(p)
     p.add_argument("--no-rrd", action="store_true", help="do not write OUT/demo.rrd")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads for the forecaster (default 2)")
+    p.add_argument("--threads", type=THREADS, default=2, help="torch CPU threads for the forecaster (default 2)")
     p.set_defaults(handler=run)
 
 
@@ -39,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"KITTI root: {dataset.root}  grid: {grid.size}×{grid.size} cells, {grid.res_m} m/cell")
     if args.rrd is None and not args.no_rrd:
         args.rrd = args.out / "demo.rrd"
+    check_outputs(args, out="dir")
     with Recorder.from_args(args, "bevapps_demo", grid=grid) as recorder:
         _tracking(args, dataset, grid, config)
         _forecasting(args, dataset, grid, config, recorder)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import add_kitti_args, check_outputs, count, open_dataset
 
 # bevapps.forecast_data.TRACK_SOURCES; repeated here so that `bevapps --help` does not import torch
 TRACK_SOURCES = ("labels", "results")
@@ -43,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="folder of NNNN.txt KITTI tracking results (with --tracks results)",
     )
     p.add_argument(
-        "--stride", type=int, default=None, help="frames between window starts (overrides the config)"
+        "--stride", type=count(1, 100_000, "frames (the longest sequence a reader accepts)"), default=None,
+        help="frames between window starts (overrides the config)"
     )
     p.set_defaults(handler=run)
 
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     dataset, seqs = open_dataset(args)
     adapter, windows = load_forecast_data_config(args.config)
+    check_outputs(args, out="dir")
     if args.stride is not None:
         windows = replace(windows, stride_frames=args.stride)
     summary = export_infer(

@@ -9,7 +9,8 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import THREADS, add_kitti_args, check_outputs, count, open_dataset, torch_device
+from bevapps.fsutil import check_output_names
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError
 
@@ -37,10 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="forecaster checkpoint for --method model (default: the packaged "
                    "forecast/weights/convlstm_enet_default.pt)")
-    p.add_argument("--every", type=int, default=1, metavar="K", help="forecast at every K-th frame (default 1)")
+    p.add_argument("--every", type=count(1, 100_000, "frames (the longest sequence a reader accepts)"), default=1,
+                   metavar="K", help="forecast at every K-th frame (default 1)")
     p.add_argument("--out", type=Path, default=Path("forecasts"), help="output folder for NNNN.jsonl "
                    "(default ./forecasts)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=THREADS, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_viz_args(p)
@@ -54,16 +56,16 @@ def run(args: argparse.Namespace) -> int:
         raise BevappsError(f"--threads must be >= 1, got {args.threads}")
     if args.checkpoint is not None and args.method != "model":
         raise BevappsError(f"--checkpoint is only used with --method model, not --method {args.method}")
-    if args.out.exists() and not args.out.is_dir():
-        raise BevappsError(f"--out {args.out}: exists and is not a folder")
+    dataset, seqs = open_dataset(args)
+    check_outputs(args, out="dir")
+    check_output_names(args.out, [(f"{seq}.jsonl", f"sequence {seq}") for seq in seqs], "--out")
     import torch
 
     from bevapps.forecast_run import ForecastRunConfig, forecast_sequence, make_forecaster
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
-    dataset, seqs = open_dataset(args)
-    forecaster = make_forecaster(args.method, args.checkpoint, args.device)
+    forecaster = make_forecaster(args.method, args.checkpoint, torch_device(args.device))
     run_cfg = ForecastRunConfig(history_frames=forecaster.history_frames, every=args.every)
     total_frames, total_s, t0 = 0, 0.0, time.perf_counter()
     with Recorder.from_args(args, "bevapps_forecast") as recorder:

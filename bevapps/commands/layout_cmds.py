@@ -16,6 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from bevapps.commands.common import BATCH_SIZE, RATE_HZ, REPEATS, SEED, THREADS, check_outputs, count, number, \
+    torch_device
+from bevapps.fsutil import atomic_write, atomic_write_text, check_output_dir, check_output_names
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError, InputFormatError
 
@@ -33,11 +36,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="official MonoLayout weights folder, or a bevapps checkpoint file (.pt)")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (needed for a decoder.pth folder)")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=BATCH_SIZE, default=8)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 …")
     p.add_argument("--half", action="store_true", help="float16 inference (CUDA only)")
     p.add_argument("--compile", action="store_true", help="torch.compile the network")
-    p.add_argument("--frame-rate-hz", type=float, default=10.0, help="time_s = frame / rate (KITTI: 10)")
+    p.add_argument("--frame-rate-hz", type=RATE_HZ, default=10.0, help="time_s = frame / rate (KITTI: 10)")
     add_viz_args(p)
     p.set_defaults(handler=run_layout)
 
@@ -49,13 +52,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--data", default=None, help="dataset root ([data] root)")
     t.add_argument("--out", default=None, help="checkpoint folder ([train] out_dir)")
     t.add_argument("--kinds", default=None, help="road, vehicle or road+vehicle ([model] kinds)")
-    t.add_argument("--input-size", type=int, default=None, help="square input side, px (multiple of 128)")
-    t.add_argument("--epochs", type=int, default=None)
-    t.add_argument("--batch-size", type=int, default=None)
-    t.add_argument("--lr", type=float, default=None)
-    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--input-size", type=count(128, 4096, "input sides beyond 4096 px do not fit in memory"),
+                   default=None, help="square input side, px (multiple of 128)")
+    t.add_argument("--epochs", type=count(1, 100_000), default=None)
+    t.add_argument("--batch-size", type=BATCH_SIZE, default=None)
+    t.add_argument("--lr", type=number(0, 10, lo_open=True, why="a learning rate"), default=None)
+    t.add_argument("--seed", type=SEED, default=None)
     t.add_argument("--device", default=None, help="auto, cpu, cuda …")
-    t.add_argument("--num-workers", type=int, default=None)
+    t.add_argument("--num-workers", type=count(0, 64, "data-loading processes; each holds a copy of the dataset "
+                                                "index and more than a few do not load faster"), default=None)
     t.add_argument("--pretrained-trunk", default=None, help="torchvision resnet18 state dict (.pth) for the trunk")
     t.add_argument("--init-weights", default=None, help="official folder or bevapps checkpoint to start from")
     t.add_argument("--resume", type=Path, default=None, help="continue from a last.pt checkpoint")
@@ -73,7 +78,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (default: the model's kinds)")
     e.add_argument("--split", default="val", choices=["train", "val", "all"])
     e.add_argument("--config", type=Path, default=None, help="TOML config whose [data] names the sub-folders")
-    e.add_argument("--batch-size", type=int, default=8)
+    e.add_argument("--batch-size", type=BATCH_SIZE, default=8)
     e.add_argument("--device", default="cpu")
     e.add_argument("--json", type=Path, default=None, help="also write the scores as JSON")
     e.set_defaults(handler=run_eval_layout)
@@ -118,12 +123,15 @@ def run_layout(args: argparse.Namespace) -> int:
     from bevapps.io import save_npz_atomic
     from layout.monolayout import MonoLayout
 
-    if args.batch_size < 1:
-        raise BevappsError(f"--batch-size must be >= 1, got {args.batch_size}")
     paths = _image_paths(args.images)
-    model = MonoLayout.from_weights(args.weights, args.kind, device=args.device)
+    check_outputs(args, out="dir")
+    # one .npz and one .png per image: two images with one stem (a.png, a.jpg) would overwrite each other
+    check_output_names(args.out, [(f"{p.stem}{ext}", p) for p in paths for ext in (".npz", ".png")], "--out")
+    device = torch_device(args.device)
+    if args.half and device.type != "cuda":
+        raise BevappsError(f"--half needs a CUDA device (float16 convolutions are not supported on {device.type})")
+    model = MonoLayout.from_weights(args.weights, args.kind, device=device)
     model.optimise_for_inference(dtype=torch.float16 if args.half else None, compile=args.compile)
-    args.out.mkdir(parents=True, exist_ok=True)
     n = 0
     with Recorder.from_args(args, "bevapps_layout", grid=model.grid) as recorder:
         for start in range(0, len(paths), args.batch_size):
@@ -135,7 +143,8 @@ def run_layout(args: argparse.Namespace) -> int:
                                 frame=np.int64(lay.frame), time_s=np.float64(lay.time_s),
                                 grid_size=np.int64(lay.grid.size), range_m=np.float64(lay.grid.range_m),
                                 kinds=np.array(model.kinds))
-                Image.fromarray(preview_rgb(lay.road, lay.vehicle)).save(args.out / f"{path.stem}.png")
+                with atomic_write(args.out / f"{path.stem}.png", "wb") as f:
+                    Image.fromarray(preview_rgb(lay.road, lay.vehicle)).save(f, format="PNG")
                 if recorder.enabled:
                     with Image.open(path) as im:
                         recorder.log_image(lay.frame, lay.time_s, np.asarray(im.convert("RGB")))
@@ -166,6 +175,7 @@ def run_train_layout(args: argparse.Namespace) -> int:
                   "progress": False if args.no_progress else None},
     }
     config = load_train_config(config_path, overrides)
+    check_output_dir(config.train.out_dir, "--out" if args.out is not None else "[train] out_dir")
     history = train_layout(config, resume=args.resume)
     if history and os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
         last = history[-1]
@@ -186,11 +196,12 @@ def run_eval_layout(args: argparse.Namespace) -> int:
     from layout.monolayout import MonoLayout, parse_kinds
     from layout.train import DataSection, LayoutDataset, dataset_split_ids, evaluate_on_dataset, load_train_config
 
+    check_outputs(args)
     data = load_train_config(args.config).data if args.config is not None else DataSection()
     data = dataclasses.replace(data, root=args.data)
     ids = dataset_split_ids(data, args.split)
     if args.weights is not None:
-        model = MonoLayout.from_weights(args.weights, args.kind, device=args.device)
+        model = MonoLayout.from_weights(args.weights, args.kind, device=torch_device(args.device))
         kinds = parse_kinds(args.kind) or model.kinds
         dataset = LayoutDataset(data, ids, dataclasses.replace(model.config, kinds=kinds), with_visibility=True)
         scores = evaluate_on_dataset(model, dataset, kinds=kinds, batch_size=args.batch_size, progress=True)
@@ -206,8 +217,8 @@ def run_eval_layout(args: argparse.Namespace) -> int:
               f"{_num(o.iou):>15} {_num(o.precision):>15} {_num(c.iou_occluded):>12}")
         rows[k] = {"clean": c.to_dict(), "official": o.to_dict()}
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"split": args.split, "frames": len(ids), "scores": rows}, indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps({"split": args.split, "frames": len(ids), "scores": rows}, indent=2)
+                          + "\n")
     return 0
 
 
@@ -256,12 +267,13 @@ def _check_predicted_kinds(path: Path, kinds: tuple[str, ...]) -> None:
 
 def add_bench_layout_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bevapps bench layout`` options to ``parser``."""
-    parser.add_argument("--sizes", type=int, nargs="+", default=[512], help="square input sides, px (512 1024)")
-    parser.add_argument("--batch-size", type=int, nargs="+", default=[1], help="batch size(s), e.g. 1 8")
+    parser.add_argument("--sizes", type=count(1, 4096, "input sides beyond 4096 px do not fit in memory"), nargs="+",
+                        default=[512], help="square input sides, px (512 1024)")
+    parser.add_argument("--batch-size", type=BATCH_SIZE, nargs="+", default=[1], help="batch size(s), e.g. 1 8")
     parser.add_argument("--kind", default="vehicle", help="road, vehicle or road+vehicle")
-    parser.add_argument("--iterations", type=int, default=10)
-    parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
+    parser.add_argument("--iterations", type=REPEATS, default=10)
+    parser.add_argument("--warmup", type=count(0, 10_000), default=2)
+    parser.add_argument("--threads", type=THREADS, default=None, help="CPU threads (default: torch's)")
     parser.add_argument("--no-gpu", action="store_true", help="CPU only even when CUDA is available")
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile GPU run")
     parser.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
@@ -271,11 +283,11 @@ def run_bench_layout(args: argparse.Namespace) -> int:
     """Handler for ``bevapps bench layout`` (options from :func:`add_bench_layout_arguments`)."""
     from layout.bench import bench_layout, format_bench
 
+    check_outputs(args)
     results = bench_layout(args.sizes, batch_size=args.batch_size, kinds=args.kind, warmup=args.warmup,
                            iterations=args.iterations, gpu=False if args.no_gpu else None,
                            gpu_compile=not args.no_compile, threads=args.threads)
     print(format_bench(results))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps([r.to_dict() for r in results], indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps([r.to_dict() for r in results], indent=2) + "\n")
     return 0

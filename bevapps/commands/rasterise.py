@@ -6,7 +6,8 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import GRID_SIZE, add_kitti_args, check_outputs, number, open_dataset
+from bevapps.fsutil import check_output_names, make_dirs
 from bevapps.io import save_sequence_raster
 from bevapps.sources import RasterConfig, rasterise_sequence
 from layout.grid import BevGrid
@@ -23,31 +24,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_kitti_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--grid-size", type=int, default=128, help="cells per side (default 128)")
-    p.add_argument("--range-m", type=float, default=40.0, help="side of the grid in metres (default 40)")
+    p.add_argument("--grid-size", type=GRID_SIZE, default=128, help="cells per side (default 128)")
+    p.add_argument("--range-m", type=number(0, 1000, lo_open=True, why="metres in front of the camera"),
+                   default=40.0, help="side of the grid in metres (default 40)")
     p.add_argument("--classes", default="Car,Van,Truck", help="comma-separated object types (default Car,Van,Truck)")
-    p.add_argument("--min-score", type=float, default=float("-inf"), help="drop detections scoring below this")
+    p.add_argument("--min-score", type=number(allow_inf=True), default=float("-inf"),
+                   help="drop detections scoring below this")
     p.add_argument("--mode", choices=RASTER_MODES, default="subcell", help="rasterisation mode (default subcell)")
     p.add_argument("--per-frame", action="store_true", help="write one .npz per frame instead of per sequence")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    dataset, seqs = open_dataset(args)
     grid = BevGrid(args.grid_size, args.range_m)
     config = RasterConfig(
         classes=tuple(c.strip() for c in args.classes.split(",") if c.strip()),
         min_score=args.min_score,
         mode=args.mode,
     )
+    dataset, seqs = open_dataset(args)
+    check_outputs(args, out="dir")
+    if args.per_frame:
+        for seq in seqs:
+            make_dirs(args.out / seq, within=args.out, what="--out")
+    else:
+        check_output_names(args.out, [(f"{seq}.npz", f"sequence {seq}") for seq in seqs], "--out")
     total_frames, t0 = 0, time.perf_counter()
     for seq in seqs:
         raster = rasterise_sequence(dataset, seq, args.source, grid, config, progress=True)
         if args.per_frame:
             for t in range(raster.num_frames):
-                save_sequence_raster(args.out / seq / f"{t:06d}.npz", raster, frames=slice(t, t + 1))
+                save_sequence_raster(args.out / seq / f"{t:06d}.npz", raster, frames=slice(t, t + 1), within=args.out)
         else:
-            save_sequence_raster(args.out / f"{seq}.npz", raster)
+            save_sequence_raster(args.out / f"{seq}.npz", raster, within=args.out)
         occupied = (raster.vehicle > 0.5).sum(axis=(1, 2)).mean() * grid.cell_area_m2
         print(
             f"{seq}: {raster.num_frames} frames, {len(raster.objects)} {args.source} boxes, "

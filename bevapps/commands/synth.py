@@ -6,7 +6,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from bevapps.kitti import KittiTracking
+from bevapps.commands.common import GRID_SIZE, SEED, check_outputs, count, number
+from bevapps.kitti import MAX_FRAMES, KittiTracking
 from bevapps.viz import add_viz_args
 from layout.errors import BevappsError
 
@@ -21,15 +22,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "OUT/label_02, calib, ego_pose_orbslam3, image_02/NNNN/*.png (a KITTI tracking root) and "
         "OUT/bev/{images,road,vehicle,visible}/ID.png with train.txt/val.txt (the train-layout format).",
     )
-    p.add_argument("--scenes", type=int, required=True, help="number of scenes (sequences 0000 …)")
-    p.add_argument("--frames", type=int, required=True, help="frames per scene (10 Hz)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0); same seed, same bytes")
+    p.add_argument("--scenes", type=count(1, 10_000, "sequence names have 4 digits"), required=True,
+                   help="number of scenes (sequences 0000 …)")
+    p.add_argument("--frames", type=count(1, MAX_FRAMES, "the longest sequence the KITTI readers accept"),
+                   required=True, help="frames per scene (10 Hz)")
+    p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0); same seed, same bytes")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--config", type=Path, default=None,
                    help=f"TOML with [world], [render], [output] (default {DEFAULT_CONFIG} if present)")
-    p.add_argument("--image-scale", type=float, default=None, help="image size relative to KITTI's 1242×375")
-    p.add_argument("--grid-size", type=int, default=None, help="BEV cells per side (default 128)")
-    p.add_argument("--val-scenes", type=int, default=None, help="scenes held out in bev/val.txt (default 1)")
+    p.add_argument("--image-scale", type=number(0, 4, lo_open=True, why="4 × KITTI's images are 4968×1500 px"),
+                   default=None, help="image size relative to KITTI's 1242×375")
+    p.add_argument("--grid-size", type=GRID_SIZE, default=None, help="BEV cells per side (default 128)")
+    p.add_argument("--val-scenes", type=count(0, 10_000), default=None,
+                   help="scenes held out in bev/val.txt (default 1)")
     p.add_argument("--no-images", action="store_true", help="labels, poses and BEV layouts only (faster)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_viz_args(p)
@@ -41,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from bevapps.synth.stats import dataset_statistics
     from bevapps.synth.writer import write_dataset
 
+    check_outputs(args)  # --rrd; --out is checked by write_dataset before any work
     path = args.config if args.config is not None else (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
     config = load_synth_config(path)
     render, output = config.render, config.output

@@ -6,7 +6,8 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import add_kitti_args, open_dataset
+from bevapps.commands.common import SEED, add_kitti_args, check_outputs, open_dataset, torch_device
+from bevapps.fsutil import check_output_names
 from bevapps.kitti import write_results
 from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, load_track_config, track_sequence
 from layout.errors import BevappsError
@@ -37,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", choices=list(NOISE_LEVELS), default="none",
                    help="degrade the occupancy with the seeded layout-noise model first (robustness "
                    "studies: iou50 / iou30 = vehicle IoU about 0.5 / 0.3); default none")
-    p.add_argument("--noise-seed", type=int, default=0, help="seed of the noise model (default 0)")
+    p.add_argument("--noise-seed", type=SEED, default=0, help="seed of the noise model (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder for NNNN.txt")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_viz_args(p)
@@ -47,13 +48,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     config = load_track_config(args.config, args.preset)
     dataset, seqs = open_dataset(args)
+    check_outputs(args, out="dir")
+    check_output_names(args.out, [(f"{seq}.txt", f"sequence {seq}") for seq in seqs], "--out")
     args.model = None
     if args.source == "monolayout":
         if args.weights is None:
             raise BevappsError("--source monolayout needs --weights FOLDER|CHECKPOINT")
         from layout import MonoLayout
 
-        args.model = MonoLayout.from_weights(args.weights, "vehicle", device=args.device)
+        args.model = MonoLayout.from_weights(args.weights, "vehicle", device=torch_device(args.device))
     elif args.weights is not None:
         raise BevappsError("--weights is only used with --source monolayout")
     total_frames, track_s, t0 = 0, 0.0, time.perf_counter()

@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, check_outputs, count, number, unique_sequences
+from bevapps.fsutil import atomic_write_text, check_output_file
 from layout.errors import BevappsError
 
 DEFAULT_CONFIG = Path("configs/forecast.toml")
@@ -34,13 +36,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--config", type=Path, default=None, help=f"TOML config (default {DEFAULT_CONFIG} if present)")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file for the best model (.pt)")
     t.add_argument("--resume", type=Path, default=None, help="continue from a NAME.last.pt file")
-    t.add_argument("--epochs", type=int, default=None)
-    t.add_argument("--batch-size", type=int, default=None)
-    t.add_argument("--lr", type=float, default=None)
-    t.add_argument("--seed", type=int, default=None)
-    t.add_argument("--threads", type=int, default=None, help="torch CPU threads ([train] threads, default 2)")
-    t.add_argument("--time-limit-min", type=float, default=None, help="stop cleanly after this many minutes")
-    t.add_argument("--max-train-windows", type=int, default=None, help="train on a seeded subset per epoch")
+    t.add_argument("--epochs", type=count(1, 100_000), default=None)
+    t.add_argument("--batch-size", type=BATCH_SIZE, default=None)
+    t.add_argument("--lr", type=number(0, 10, lo_open=True, why="a learning rate"), default=None)
+    t.add_argument("--seed", type=SEED, default=None)
+    t.add_argument("--threads", type=THREADS, default=None, help="torch CPU threads ([train] threads, default 2)")
+    t.add_argument("--time-limit-min", type=number(0, 525_600, lo_open=True, why="minutes; a year at most"),
+                   default=None, help="stop cleanly after this many minutes")
+    t.add_argument("--max-train-windows", type=count(1), default=None, help="train on a seeded subset per epoch")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.set_defaults(handler=run_train_forecast)
 
@@ -57,10 +60,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="forecaster checkpoint (default: the packaged forecast/weights/convlstm_enet_default.pt)")
     e.add_argument("--config", type=Path, default=None,
                    help="TOML whose [adapter] and [windows] are used (default: those the checkpoint was trained with)")
-    e.add_argument("--batch-size", type=int, default=16)
-    e.add_argument("--top-k", type=int, default=5, help="heatmap peaks for INFER's metric")
-    e.add_argument("--miss-threshold-m", type=float, default=2.0)
-    e.add_argument("--threads", type=int, default=2)
+    e.add_argument("--batch-size", type=BATCH_SIZE, default=16)
+    e.add_argument("--top-k", type=count(1, 100, "heatmap peaks; INFER reports top-5"), default=5,
+                   help="heatmap peaks for INFER's metric")
+    e.add_argument("--miss-threshold-m", type=number(0, 1000, lo_open=True, why="metres"), default=2.0)
+    e.add_argument("--threads", type=THREADS, default=2)
     e.add_argument("--json", type=Path, default=None, help="also write the tables as JSON")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(handler=run_eval_forecast)
@@ -132,6 +136,14 @@ def run_train_forecast(args: argparse.Namespace) -> int:
     from bevapps.kitti import KittiTracking
     from forecast.train import last_path, train_forecaster
 
+    out = Path(args.out)
+    outputs = {out: "--out", out.with_suffix(".toml"): "its config", out.with_suffix(".log"): "its log",
+               last_path(out): "its resume state"}
+    if len(outputs) < 4:
+        raise BevappsError(f"--out {out}: the checkpoint, its .toml, .log and .last.pt would share a name; "
+                           "give a name ending in .pt")
+    for path, what in outputs.items():  # all four before any work: no folder, link or special file there
+        check_output_file(path, "--out" if what == "--out" else f"--out ({what})")
     config_path = args.config if args.config is not None else (DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None)
     adapter, windows, model_config, train = load_forecast_configs(config_path)
     overrides = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
@@ -149,13 +161,11 @@ def run_train_forecast(args: argparse.Namespace) -> int:
     val_seqs = _sequences(dataset, train.val_sequences, "validation sequence(s)")
     train = dataclasses.replace(train, train_sequences=tuple(train_seqs), val_sequences=tuple(val_seqs))
 
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     log_path = out.with_suffix(".log")
     sections = {"adapter": dataclasses.asdict(adapter), "windows": dataclasses.asdict(windows),
                 "model": model_config.to_dict(), "train": train.to_dict()}
-    out.with_suffix(".toml").write_text(
-        f"# config of the run that wrote {out.name} (bevapps train-forecast)\n" + config_toml(sections))
+    atomic_write_text(out.with_suffix(".toml"),
+                      f"# config of the run that wrote {out.name} (bevapps train-forecast)\n" + config_toml(sections))
     with open(log_path, "a", encoding="utf-8") as log_file:
 
         def log(msg: str) -> None:
@@ -201,6 +211,7 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     from forecast.train import evaluate_methods, predict_windows
     from layout.monolayout import load_weights_file
 
+    check_outputs(args)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     ckpt = args.checkpoint if args.checkpoint is not None else DEFAULT_WEIGHTS
@@ -238,9 +249,8 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
         print(f"\n[{name}: {n} windows]")
         print(format_metric_table(table, args.miss_threshold_m, args.top_k))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         meta = {"checkpoint": str(ckpt), "sequences": seqs, "windows": len(data), "context": adapter.context,
                 "top_k": args.top_k, "miss_threshold_m": args.miss_threshold_m}
-        args.json.write_text(json.dumps({name: json.loads(metrics_json(t, **meta)) for name, t in tables.items()},
-                                        indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps({name: json.loads(metrics_json(t, **meta))
+                                                 for name, t in tables.items()}, indent=2) + "\n")
     return 0

@@ -15,7 +15,11 @@ Layout of ``OUT`` (sequence ``NNNN`` = scene index, frame ``FFFFFF``)::
       bev/train.txt, bev/val.txt   IDs by scene: the last ``val_scenes`` scenes are held out
       synth.json                   configuration, seed and per-scene summary
 
-An existing ``OUT`` must be empty or an earlier synthetic dataset, which is replaced.
+An existing ``OUT`` must be empty or an earlier synthetic dataset, which is replaced: only when
+its ``synth.json`` says ``bevapps.synth`` wrote it and it holds nothing else than the entries
+above. The new dataset is built in a hidden folder beside ``OUT`` and swapped in at the end, so
+an error or an interrupt leaves the earlier dataset whole (and the hidden folder removed); the
+earlier tree is then deleted without following symbolic links inside it.
 
 ``OUT`` works as ``--kitti-root`` for the KITTI readers and ``OUT/bev`` as the dataset root of
 :mod:`layout.train` (``bevapps train-layout --data OUT/bev``). Every file is written through a
@@ -24,6 +28,7 @@ temporary file and a rename; the same seed and configuration give byte-identical
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -37,6 +42,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from bevapps.fsutil import atomic_write_bytes, make_dirs, read_text
 from bevapps.kitti import KittiObjects, atomic_write_text
 from bevapps.sources import RasterConfig, rasterise_frame
 from bevapps.synth.config import SynthConfig
@@ -146,15 +152,7 @@ def bev_layouts(renderer: SceneRenderer, render: FrameRender, objects: KittiObje
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, data)
 
 
 def _png(a: np.ndarray, level: int) -> bytes:
@@ -176,24 +174,61 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 
 _OUTPUTS = ("calib", "label_02", "ego_pose_orbslam3", "image_02", "bev", "synth.json")
+GENERATOR = "bevapps.synth"  # the marker: synth.json's "generator"
 
 
-def _prepare_out(out: Path) -> None:
-    """An empty or new folder is used as is; an earlier synthetic dataset is replaced (so that no
-    sequence of a larger earlier run is left behind); any other non-empty folder is an error."""
-    if out.exists() and not out.is_dir():
+def _check_out(out: Path) -> str:
+    """What ``out`` is: ``"new"``, ``"empty"`` or ``"dataset"`` (an earlier one of ours, to be
+    replaced). Anything else is an error, raised before any work."""
+    if os.path.lexists(out) and not out.is_dir():
         raise BevappsError(f"out {out} exists and is not a folder")
-    if not out.is_dir() or not any(out.iterdir()):
-        return
-    if not (out / "synth.json").is_file():
+    if not out.exists():
+        return "new"
+    entries = sorted(os.listdir(out))
+    if not entries:
+        return "empty"
+    marker = out / "synth.json"
+    if not marker.is_file() or marker.is_symlink():
         raise BevappsError(f"out {out} is not empty and holds no synth.json: expected a new or empty folder, "
                            "or an earlier bevapps synth dataset to replace")
-    for name in _OUTPUTS:
-        p = out / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    try:
+        meta = json.loads(read_text(marker, "synth.json"))
+    except ValueError:
+        meta = None
+    if not isinstance(meta, dict) or meta.get("generator") != GENERATOR \
+            or meta.get("format_version") != SYNTH_FORMAT_VERSION:
+        raise BevappsError(f"out {out}: its synth.json was not written by bevapps synth (format "
+                           f"{SYNTH_FORMAT_VERSION}); refusing to replace the folder")
+    extra = [e for e in entries if e not in _OUTPUTS]
+    if extra:
+        raise BevappsError(f"out {out} holds entries bevapps synth does not write ({', '.join(extra[:5])}"
+                           f"{' …' if len(extra) > 5 else ''}); refusing to replace the folder")
+    return "dataset"
+
+
+def _swap_in(build: Path, out: Path, state: str) -> None:
+    """Put the finished ``build`` folder at ``out``: renames only, the earlier dataset (if any)
+    moved aside first and deleted last (``shutil.rmtree`` unlinks symbolic links, never follows
+    them)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(build, 0o777 & ~umask)  # mkdtemp made it 0700
+    if state == "new":
+        os.rename(build, out)
+        return
+    if state == "empty":
+        os.rmdir(out)
+        os.rename(build, out)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-old-", dir=out.parent))
+    os.rmdir(old)
+    os.rename(out, old)
+    try:
+        os.rename(build, out)
+    except BaseException:
+        os.rename(old, out)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def write_dataset(
@@ -215,7 +250,26 @@ def write_dataset(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise BevappsError(f"seed must be a non-negative integer, got {seed!r}")
     out = Path(out)
-    _prepare_out(out)
+    if out.is_symlink():  # replace what the link points at, keep the link
+        out = Path(os.path.realpath(out))
+    state = _check_out(out)
+    make_dirs(out.parent, what="out")
+    try:
+        build = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
+    except OSError as exc:
+        raise BevappsError(f"out {out}: cannot write in {out.parent} ({exc.strerror or exc})") from None
+    try:
+        summary = _write_tree(build, num_scenes, num_frames, seed, config, progress, on_scene)
+        _swap_in(build, out, state)
+    except BaseException:
+        shutil.rmtree(build, ignore_errors=True)
+        raise
+    return dataclasses.replace(summary, out=out)
+
+
+def _write_tree(out: Path, num_scenes: int, num_frames: int, seed: int, config: SynthConfig, progress: bool,
+                on_scene: Callable[[int, SceneTrajectory, KittiObjects], None] | None) -> SynthSummary:
+    """Everything :func:`write_dataset` writes, into the (new, empty) folder ``out``."""
     oc = config.output
     grid = BevGrid(oc.grid_size, oc.range_m)
     level = config.render.png_compression
@@ -276,7 +330,7 @@ def write_dataset(
         val = [i for ids in ids_by_scene[num_scenes - n_val:] for i in ids]
         atomic_write_text(out / "bev" / "train.txt", "".join(i + "\n" for i in train))
         atomic_write_text(out / "bev" / "val.txt", "".join(i + "\n" for i in val))
-    meta = {"format_version": SYNTH_FORMAT_VERSION, "generator": "bevapps.synth", "seed": int(seed),
+    meta = {"format_version": SYNTH_FORMAT_VERSION, "generator": GENERATOR, "seed": int(seed),
             "scenes": num_scenes, "frames_per_scene": num_frames, "grid_size": grid.size, "range_m": grid.range_m,
             "config": config.to_dict(), "scene_summary": scene_info}
     atomic_write_text(out / "synth.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
