@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     name = "bevapps"
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        args = parser.parse_args(argv)  # SystemExit: --help, --version (0), a bad argument (2, one line)
         name = f"bevapps {args.command}"
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:

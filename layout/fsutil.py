@@ -186,7 +186,7 @@ def _refuse_existing(path: Path, what: str | None) -> None:
     """A file output may be new or a regular file to replace; nothing else."""
     try:
         st = os.lstat(path)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # a parent that is a file is reported by the caller
         return
     except OSError as exc:
         raise BevappsError(f"{_name(what, path)}: cannot use it as an output ({_os_reason(exc)})") from None

@@ -213,8 +213,11 @@ def test_rrd_holds_the_forecasts(sample_root, tmp_path):
     ids=["every-zero", "checkpoint-with-baseline", "missing-checkpoint"],
 )
 def test_bad_arguments_name_the_argument(sample_root, tmp_path, capsys, extra, message):
-    rc = main(["forecast", "--kitti-root", str(sample_root), "--seq", "0000", "--source", "labels",
-               "--out", str(tmp_path), "--quiet", *extra])
+    try:
+        rc = main(["forecast", "--kitti-root", str(sample_root), "--seq", "0000", "--source", "labels",
+                   "--out", str(tmp_path), "--quiet", *extra])
+    except SystemExit as exc:  # a value argparse refuses (--every 0)
+        rc = exc.code
     assert rc == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "0000.jsonl").exists()

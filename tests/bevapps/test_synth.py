@@ -306,8 +306,10 @@ def test_cli_synth_then_rasterise(tmp_path, capsys):
     # the tracker and its evaluation run on the synthetic root unchanged
     assert main(["track", "--kitti-root", str(out), "--source", "labels", "--out", str(tmp_path / "t"), "--quiet"]) == 0
     assert main(["eval-track", "--kitti-root", str(out), "--results", str(tmp_path / "t")]) == 0
-    assert main(["synth", "--scenes", "1", "--frames", "0", "--out", str(tmp_path / "bad")]) == 2
-    assert "--frames must be at least 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["synth", "--scenes", "1", "--frames", "0", "--out", str(tmp_path / "bad")])
+    assert exit_.value.code == 2
+    assert "--frames: must be at least 1" in capsys.readouterr().err
 
 
 # -- realism against the shared real KITTI sequences ------------------------------------------------
