@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bevapps.fsutil import check_output_file, publish
+from bevapps.fsutil import check_input_file, check_output_file, publish
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.raster import box_corners_xz_m
@@ -790,8 +790,9 @@ class RrdSummary:
 
 def _open_reader(path: str | Path):
     p = Path(path)
-    if not p.is_file():
+    if not os.path.lexists(p):
         raise InputFormatError("no such .rrd file", p)
+    check_input_file(p, ".rrd file", max_bytes=None)  # a regular file: a FIFO or device would hang the reader
     _import_rerun("reading .rrd files")
     import rerun.chunk as rrc
 

@@ -6,11 +6,28 @@ importing anything upstream. `bevapps` re-exports them.
 
 from __future__ import annotations
 
+import re
 from os import PathLike
+
+# numpy >= 2 writes scalars as ``np.float64(-1.5)``; a message shows the number
+_NUMPY_SCALAR = re.compile(r"\bnp\.(?:float|int|uint|complex|bool|str|bytes)\w*\(([^()]*)\)")
+
+
+def plain_numbers(text: str) -> str:
+    """``"got np.float64(-1.5)"`` → ``"got -1.5"`` (numpy scalar reprs as plain values)."""
+    return _NUMPY_SCALAR.sub(r"\1", text)
 
 
 class BevappsError(ValueError):
-    """Base class of every error bevapps raises for bad input or configuration."""
+    """Base class of every error bevapps raises for bad input or configuration.
+
+    Its message shows numbers as numbers (``-1.5``, not ``np.float64(-1.5)``), whatever
+    was formatted into it."""
+
+    def __init__(self, *args: object) -> None:
+        if len(args) == 1 and isinstance(args[0], str):
+            args = (plain_numbers(args[0]),)
+        super().__init__(*args)
 
 
 class InputFormatError(BevappsError):

@@ -19,7 +19,14 @@ import numpy as np
 
 from layout.errors import BevappsError
 
-__all__ = ["BevGrid"]
+__all__ = ["BevGrid", "MAX_GRID_SIZE", "MAX_METRES"]
+
+#: Cells per side at most: 4096 cells over 40 m are 1 cm cells, finer than any layout network
+#: predicts (MonoLayout: 128 or 256), and one float32 grid is already 64 MiB.
+MAX_GRID_SIZE = 4096
+#: Coordinates (and sizes) handed to the grid arithmetic, metres: within this, cell indices are
+#: exact in float64 and int64 (1e300 would overflow the cast to int64 silently).
+MAX_METRES = 1e6
 
 
 @dataclass(frozen=True)
@@ -37,8 +44,12 @@ class BevGrid:
     def __post_init__(self) -> None:
         if not isinstance(self.size, (int, np.integer)) or isinstance(self.size, bool) or self.size <= 0:
             raise BevappsError(f"BevGrid.size must be a positive integer, got {self.size!r}")
-        if not np.isfinite(self.range_m) or self.range_m <= 0:
-            raise BevappsError(f"BevGrid.range_m must be a positive finite number, got {self.range_m!r}")
+        if self.size > MAX_GRID_SIZE:
+            raise BevappsError(f"BevGrid.size must be at most {MAX_GRID_SIZE} cells per side, got {self.size}")
+        if isinstance(self.range_m, bool) or not isinstance(self.range_m, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(self.range_m) or self.range_m <= 0 or self.range_m > MAX_METRES:
+            raise BevappsError(f"BevGrid.range_m must be a positive finite number of metres up to {MAX_METRES:g}, "
+                               f"got {self.range_m!r}")
 
     @property
     def res_m(self) -> float:
@@ -89,8 +100,14 @@ class BevGrid:
         """Integer cell indices of points: xz_m (..., 2) → (..., 2) int64 ``(row, col)``.
 
         Points outside the grid give indices outside ``[0, N)``; see :meth:`contains`.
+        Coordinates must be finite and within :data:`MAX_METRES` (the int64 cast would
+        silently wrap otherwise).
         """
-        return np.floor(self.metres_to_continuous(xz_m)).astype(np.int64)
+        rc = self.metres_to_continuous(xz_m)
+        if not (np.abs(rc) <= MAX_METRES / self.res_m).all():
+            raise BevappsError(f"xz_m must be finite and within {MAX_METRES:g} m, got values up to "
+                               f"{float(np.nanmax(np.abs(np.asarray(xz_m, dtype=np.float64)))):g}")
+        return np.floor(rc).astype(np.int64)
 
     def continuous_to_metres(self, rc: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`metres_to_continuous`: (..., 2) ``(row, col)`` → (..., 2) ``(x, z)`` m."""

@@ -22,7 +22,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from layout.errors import BevappsError
-from layout.grid import BevGrid
+from layout.grid import MAX_METRES, BevGrid
 
 __all__ = ["RASTER_MODES", "Raster", "box_corners_xz_m", "rasterise_boxes"]
 
@@ -61,6 +61,9 @@ def _validate(centre: np.ndarray, size: np.ndarray, yaw: np.ndarray, values: np.
     for name, a in (("centre_xz_m", centre), ("size_lw_m", size), ("yaw_rad", yaw), ("values", values)):
         if not np.isfinite(a).all():
             raise BevappsError(f"{name} contains non-finite values")
+    for name, a in (("centre_xz_m", centre), ("size_lw_m", size)):
+        if a.size and np.abs(a).max() > MAX_METRES:  # the cell arithmetic would overflow int64
+            raise BevappsError(f"{name} must lie within {MAX_METRES:g} m, got {float(np.abs(a).max()):g}")
     if (size < 0).any():
         raise BevappsError(f"size_lw_m must be non-negative, got {size[(size < 0).any(axis=1)][0]}")
     if ((values < 0) | (values > 1)).any():

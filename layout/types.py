@@ -50,7 +50,7 @@ class Layout:
             raise BevappsError(f"Layout.grid must be a BevGrid, got {type(self.grid).__name__}")
         check_occupancy("Layout.road", self.road, self.grid)
         check_occupancy("Layout.vehicle", self.vehicle, self.grid)
-        if int(self.frame) != self.frame or self.frame < 0:
+        if isinstance(self.frame, bool) or not isinstance(self.frame, (int, np.integer)) or self.frame < 0:
             raise BevappsError(f"Layout.frame must be a non-negative integer, got {self.frame!r}")
         if not np.isfinite(self.time_s):
             raise BevappsError(f"Layout.time_s must be finite, got {self.time_s!r}")

@@ -160,6 +160,7 @@ class BlobTracker:
         self.tracks: list[Track] = []
         self.finished: list[Track] = []  # confirmed tracks that were deleted
         self._next_id = 1
+        self._last_frame: int | None = None  # update() refuses frames out of order
 
     # -- public API -------------------------------------------------------------------
 
@@ -173,6 +174,10 @@ class BlobTracker:
             raise BevappsError(f"update() expects Detections, got {type(detections).__name__}")
         if detections.grid != self.grid:
             raise BevappsError(f"detections are on {detections.grid}, the tracker on {self.grid}")
+        if self._last_frame is not None and detections.frame <= self._last_frame:
+            raise BevappsError(f"update(): frame {detections.frame} after frame {self._last_frame}: frames must be "
+                               "given in increasing order (call reset() between sequences)")
+        self._last_frame = int(detections.frame)
         cfg = self.config
         dets = detections
         if cfg.sigma_l > 0 and (detections.score < cfg.sigma_l).any():

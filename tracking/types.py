@@ -57,6 +57,8 @@ class Detections:
             )
         if self.label_image.dtype != np.int32:
             raise BevappsError(f"Detections.label_image must be int32, got {self.label_image.dtype}")
+        if isinstance(self.frame, bool) or not isinstance(self.frame, (int, np.integer)) or self.frame < 0:
+            raise BevappsError(f"Detections.frame must be a non-negative integer, got {self.frame!r}")
 
     def __len__(self) -> int:
         return len(self.centre_xz_m)

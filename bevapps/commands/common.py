@@ -139,8 +139,8 @@ THREADS = count(1, cpu_cores, "the CPU cores this process may use (more threads 
 #: ``--batch-size`` of the networks
 BATCH_SIZE = count(1, 4096, "a larger batch does not fit in memory at the networks' input sizes")
 #: ``--grid-size``: see :data:`layout.grid.MAX_GRID_SIZE`
-GRID_SIZE = count(1, 2048, "cells per side; 2048 cells over 40 m are 2 cm cells, finer than any layout "
-                           "network predicts, and a sequence of them would need tens of GB")
+GRID_SIZE = count(1, 4096, "cells per side (layout.grid.MAX_GRID_SIZE): 4096 cells over 40 m are 1 cm cells, "
+                           "finer than any layout network predicts (MonoLayout: 128 or 256)")
 #: ``--seed`` / ``--noise-seed``
 SEED = count(0, 2**63 - 1, "seeds are 64-bit")
 #: ``--repeat``, ``--iterations`` … of the benchmarks
