@@ -31,6 +31,7 @@ a file that holds pickled code is refused.
 from __future__ import annotations
 
 import logging
+import math
 import pickle
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -520,7 +521,12 @@ class MonoLayout(nn.Module):
         """
         single = isinstance(images, (str, PathLike, np.ndarray))
         items = [images] if single else list(images)
-        frames = list(range(len(items))) if frames is None else [int(f) for f in frames]
+        frames = list(range(len(items))) if frames is None else list(frames)
+        bad = [f for f in frames if isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 0]
+        if bad:
+            raise BevappsError(f"frame numbers must be non-negative integers, got {bad[0]!r}")
+        if not (isinstance(frame_rate_hz, (int, float)) and math.isfinite(frame_rate_hz) and frame_rate_hz > 0):
+            raise BevappsError(f"frame_rate_hz must be a positive number, got {frame_rate_hz!r}")
         if len(frames) != len(items):
             raise BevappsError(f"{len(items)} images but {len(frames)} frame numbers")
         if batch_size < 1:

@@ -1,0 +1,563 @@
+"""Every command over a table of bad inputs, bad paths and faults (issue 14).
+
+Each case builds its own sandbox (a copy of the bundled KITTI sample, a tiny MonoLayout
+checkpoint, a "victim" file that symbolic links point at) and runs the command in-process. It
+asserts the exit status, that stderr is exactly one line ``bevapps CMD: error: …`` naming what
+is wrong (no traceback), and that nothing in the sandbox outside the case's output changed: no
+file modified, created or removed, no temporary file left behind.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import shutil
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from bevapps import cli
+from bevapps.cli import main
+
+SAMPLE = Path(__file__).resolve().parents[2] / "bevapps" / "data" / "kitti_sample"
+LINUX = os.path.isdir("/proc/self")
+
+
+# -- the sandbox ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory) -> dict[str, Path]:
+    """Made once: a 128 px MonoLayout checkpoint, a pickled-code checkpoint, images."""
+    import torch
+
+    from layout.monolayout import monolayout_vehicle
+
+    d = tmp_path_factory.mktemp("assets")
+    torch.manual_seed(0)
+    monolayout_vehicle(128).save(d / "model.pt")
+
+    class Code:  # what a hostile checkpoint carries
+        def __reduce__(self):
+            return (print, ("this must never run",))
+
+    torch.save({"format": "x", "payload": Code()}, d / "pickled.pt")
+    rgb = np.random.default_rng(0).integers(0, 256, (40, 120, 3), dtype=np.uint8)
+    (d / "one").mkdir()
+    Image.fromarray(rgb).save(d / "one" / "a.png")
+    (d / "stems").mkdir()
+    Image.fromarray(rgb).save(d / "stems" / "a.png")
+    Image.fromarray(rgb).save(d / "stems" / "a.jpg")
+    return d
+
+
+@pytest.fixture
+def sb(tmp_path, assets) -> Path:
+    """A fresh sandbox per case."""
+    shutil.copytree(SAMPLE, tmp_path / "root")
+    for name in ("model.pt", "pickled.pt"):
+        shutil.copy(assets / name, tmp_path / name)
+    for name in ("one", "stems"):
+        shutil.copytree(assets / name, tmp_path / name)
+    (tmp_path / "victim.txt").write_text("precious\n")
+    (tmp_path / "a_file").write_text("not a folder\n")
+    (tmp_path / "a_folder").mkdir()
+    return tmp_path
+
+
+def _snapshot(root: Path, skip: Path | None) -> dict[str, tuple]:
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            if skip is not None and (p == skip or skip in p.parents):
+                continue
+            st = os.lstat(p)
+            if stat.S_ISLNK(st.st_mode):
+                sig = ("link", os.readlink(p))
+            elif stat.S_ISREG(st.st_mode):
+                digest = hashlib.sha1(p.read_bytes()).hexdigest() if st.st_size < 1 << 24 else None  # not 1 GiB
+                sig = ("file", st.st_size, st.st_mtime_ns, digest)
+            else:
+                sig = (stat.S_IFMT(st.st_mode),)
+            out[str(p.relative_to(root))] = sig
+    return out
+
+
+def _run(argv: list[str]) -> int:
+    try:
+        return main(argv)
+    except SystemExit as exc:  # argparse's refusals
+        return exc.code
+
+
+def _results_from_labels(labels: Path, out: Path, *, extra: str = "") -> None:
+    """KITTI tracking results (18 fields) made from the Car lines of a label file."""
+    lines = [ln + " 1.0" for ln in labels.read_text().splitlines() if " Car " in ln]
+    out.write_text("\n".join(lines) + "\n" + extra)
+
+
+def _car_line(sb: Path, frame: str, track_id: int | None = None) -> str:
+    line = next(ln for ln in (sb / "root/label_02/0000.txt").read_text().splitlines() if " Car " in ln)
+    fields = line.split()
+    fields[0] = frame
+    if track_id is not None:
+        fields[1] = str(track_id)
+    return " ".join(fields)
+
+
+def _append(path: Path, text: str) -> None:
+    with open(path, "a") as f:
+        f.write(text + "\n")
+
+
+def _fifo(path: Path) -> None:
+    path.unlink(missing_ok=True)
+    os.mkfifo(path)
+
+
+def _loop(path: Path) -> None:
+    path.unlink(missing_ok=True)
+    os.symlink(path.name, path)
+
+
+def _link_to_victim(path: Path) -> None:
+    """``path`` (created with its folder) as a symbolic link to the sandbox's victim file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    victim = next(p / "victim.txt" for p in path.parents if (p / "victim.txt").exists())
+    os.symlink(victim, path)
+
+
+def _synth_dataset(sb: Path, name: str = "ds") -> Path:
+    assert main(["synth", "--scenes", "1", "--frames", "2", "--out", str(sb / name), "--no-images",
+                 "--no-progress"]) == 0
+    return sb / name
+
+
+def _no_poses_frame_1e9(sb: Path) -> None:
+    shutil.rmtree(sb / "root/ego_pose_orbslam3")
+    _append(sb / "root/label_02/0000.txt", _car_line(sb, "1e9"))
+
+
+def _bad_pose(sb: Path) -> None:
+    p = sb / "root/ego_pose_orbslam3/0000.txt"
+    lines = p.read_text().splitlines()
+    lines[5] = " ".join(["2", "0", "0", "0", "0", "1", "0", "0", "0", "0", "1", "0"])  # scales x by 2
+    p.write_text("\n".join(lines) + "\n")
+
+
+def _glued(sb: Path) -> None:
+    p = sb / "root/label_02/0000.txt"
+    lines = p.read_text().split("\n")
+    lines[2] = lines[2] + "\x1c" + lines.pop(3)  # two records joined by a separator splitlines breaks at
+    p.write_text("\n".join(lines))
+
+
+def _huge_x(sb: Path) -> None:
+    fields = _car_line(sb, "5").split()
+    fields[13] = "1e300"
+    _append(sb / "root/label_02/0000.txt", " ".join(fields))
+
+
+def _results(sb: Path, extra: str = "") -> None:
+    (sb / "res").mkdir(exist_ok=True)
+    _results_from_labels(sb / "root/label_02/0000.txt", sb / "res/0000.txt", extra=extra)
+
+
+CUDA = False
+try:  # noqa: SIM105 - torch is installed with the package; only whether it has a GPU matters
+    import torch as _torch
+
+    CUDA = _torch.cuda.is_available()
+except ImportError:  # pragma: no cover
+    pass
+
+R = ["--kitti-root", "{sb}/root"]
+
+# id, argv, setup(sb), expected exit status, fragment of the message, the output the case may touch
+CASES = [
+    # -- rasterise
+    ("rasterise-out-is-a-file", ["rasterise", *R, "--out", "{sb}/a_file"], None, 2, "exists and is not a folder", None),
+    ("rasterise-out-under-proc", ["rasterise", *R, "--out", "/proc/bevapps-test/out"], None, 2,
+     "cannot create the folder", None),
+    ("rasterise-output-name-is-a-folder", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"],
+     lambda sb: (sb / "out/0000.npz").mkdir(parents=True), 2, "is a folder, expected a file name", None),
+    ("rasterise-output-name-is-a-link", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"],
+     lambda sb: _link_to_victim(sb / "out/0000.npz"), 2, "is a symbolic link", None),
+    ("rasterise-per-frame-folder-is-a-link", ["rasterise", *R, "--seq", "0", "--per-frame", "--out", "{sb}/out"],
+     lambda sb: (sb / "out").mkdir() or os.symlink(sb / "a_folder", sb / "out/0000"), 2, "symbolic link inside", None),
+    ("rasterise-two-inputs-one-output", ["rasterise", *R, "--seq", "0", "--seq", "0000", "--out", "{sb}/out"],
+     None, 2, "--seq 0000 given twice", None),
+    ("rasterise-class-case", ["rasterise", *R, "--classes", "car", "--out", "{sb}/out"], None, 2,
+     "did you mean 'Car'", None),
+    ("rasterise-min-score-nan", ["rasterise", *R, "--min-score", "nan", "--out", "{sb}/out"], None, 2,
+     "argument --min-score: expected a finite number", None),
+    ("rasterise-grid-size-bound", ["rasterise", *R, "--grid-size", "100000", "--out", "{sb}/out"], None, 2,
+     "--grid-size: must be at most 4096", None),
+    ("rasterise-label-fifo", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"],
+     lambda sb: _fifo(sb / "root/label_02/0000.txt"), 2, "0000.txt: expected a regular file, found a FIFO", "out"),
+    ("rasterise-label-link-loop", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"],
+     lambda sb: _loop(sb / "root/label_02/0000.txt"), 2, "0000.txt: file is a symbolic link loop", "out"),
+    ("rasterise-label-too-large", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"],
+     lambda sb: os.truncate(sb / "root/label_02/0000.txt", (1 << 30) + 1), 2, "inputs are limited to 1.0 GiB", "out"),
+    ("rasterise-label-control-character", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"], _glued, 2,
+     "0000.txt:3: file separator (U+001C)", "out"),
+    ("rasterise-frame-1e9", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"], _no_poses_frame_1e9, 2,
+     "0000.txt:1090: frame '1e9' is too large", "out"),
+    ("rasterise-coordinate-overflow", ["rasterise", *R, "--seq", "0", "--out", "{sb}/out"], _huge_x, 2,
+     "is more than 100000 m from the camera", "out"),
+    # -- track
+    ("track-out-is-a-file", ["track", *R, "--out", "{sb}/a_file"], None, 2, "exists and is not a folder", None),
+    ("track-result-name-is-a-folder", ["track", *R, "--seq", "0", "--out", "{sb}/out"],
+     lambda sb: (sb / "out/0000.txt").mkdir(parents=True), 2, "is a folder, expected a file name", None),
+    ("track-rrd-is-a-link", ["track", *R, "--seq", "0", "--out", "{sb}/out", "--rrd", "{sb}/run.rrd"],
+     lambda sb: os.symlink(sb / "victim.txt", sb / "run.rrd"), 2, "--rrd", "out"),
+    ("track-config-not-utf8", ["track", *R, "--config", "{sb}/c.toml", "--out", "{sb}/out"],
+     lambda sb: (sb / "c.toml").write_bytes(b'preset = "\xff"\n'), 2, "c.toml:1: not UTF-8 text", None),
+    ("track-config-fifo", ["track", *R, "--config", "{sb}/c.toml", "--out", "{sb}/out"],
+     lambda sb: os.mkfifo(sb / "c.toml"), 2, "c.toml: expected a regular configuration file, found a FIFO", None),
+    ("track-config-folder", ["track", *R, "--config", "{sb}/a_folder", "--out", "{sb}/out"], None, 2,
+     "found a folder", None),
+    ("track-config-min-score-nan", ["track", *R, "--config", "{sb}/c.toml", "--out", "{sb}/out"],
+     lambda sb: (sb / "c.toml").write_text("[raster]\nmin_score = nan\n"), 2, "raster.min_score must be finite", None),
+    ("track-non-rigid-pose", ["track", *R, "--seq", "0", "--out", "{sb}/out", "--quiet"], _bad_pose, 2,
+     "0000.txt:6: rotation is not orthonormal", "out"),
+    ("track-device-unknown", ["track", *R, "--seq", "0", "--source", "monolayout", "--weights", "{sb}/model.pt",
+                              "--device", "gpu9", "--out", "{sb}/out"], None, 2, "--device 'gpu9': not a device", "out"),
+    # -- eval-track
+    ("eval-track-json-is-a-folder", ["eval-track", *R, "--results", "{sb}/res", "--json", "{sb}/a_folder"], _results, 2,
+     "--json", None),
+    ("eval-track-gate-nan", ["eval-track", *R, "--results", "{sb}/res", "--gate-m", "nan"], _results, 2,
+     "--gate-m: expected a finite number", None),
+    ("eval-track-gate-zero", ["eval-track", *R, "--results", "{sb}/res", "--gate-m", "0"], _results, 2,
+     "--gate-m: must be > 0", None),
+    ("eval-track-bad-calibration", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"],
+     lambda sb: _results(sb) or (sb / "root/calib/0000.txt").write_text("garbage\n"), 2,
+     "calib/0000.txt: missing calibration keys", None),
+    ("eval-track-duplicate-id-in-results", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"],
+     lambda sb: _results(sb, _car_line(sb, "0", 7) + " 1.0\n" + _car_line(sb, "0", 7) + " 1.0\n"), 2,
+     "track id 7 appears twice in frame 0", None),
+    ("eval-track-duplicate-id-in-truth", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"],
+     lambda sb: _results(sb) or _append(sb / "root/label_02/0000.txt", _car_line(sb, "3", 1)), 2,
+     "label_02/0000.txt:1090: track id 1 appears twice in frame 3", None),
+    ("eval-track-results-past-the-length", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"],
+     lambda sb: _results(sb, _car_line(sb, "154", 99) + " 1.0\n"), 2, "frame '154' is beyond the sequence's last frame 153",
+     None),
+    ("eval-track-truth-past-the-length", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"],
+     lambda sb: _results(sb) or _append(sb / "root/label_02/0000.txt", _car_line(sb, "400", 99)), 2,
+     "frame '400' is beyond the sequence's last frame 153", None),
+    # -- layout
+    ("layout-out-is-a-file", ["layout", "--images", "{sb}/one", "--weights", "{sb}/model.pt", "--out", "{sb}/a_file"],
+     None, 2, "exists and is not a folder", None),
+    ("layout-two-images-one-output", ["layout", "--images", "{sb}/stems", "--weights", "{sb}/model.pt",
+                                      "--out", "{sb}/out"], None, 2, "would both be written to", "out"),
+    ("layout-preview-is-a-link", ["layout", "--images", "{sb}/one", "--weights", "{sb}/model.pt", "--out", "{sb}/out"],
+     lambda sb: _link_to_victim(sb / "out/a.png"), 2, "a.png: is a symbolic link", None),
+    ("layout-pickled-checkpoint", ["layout", "--images", "{sb}/one", "--weights", "{sb}/pickled.pt", "--out", "{sb}/out"],
+     None, 2, "refused: the file holds pickled objects", "out"),
+    ("layout-weights-fifo", ["layout", "--images", "{sb}/one", "--weights", "{sb}/w.pt", "--out", "{sb}/out"],
+     lambda sb: os.mkfifo(sb / "w.pt"), 2, "expected a regular weights file, found a FIFO", "out"),
+    ("layout-device-unknown", ["layout", "--images", "{sb}/one", "--weights", "{sb}/model.pt", "--device", "npu",
+                               "--out", "{sb}/out"], None, 2, "--device 'npu': not a device", "out"),
+    ("layout-zero-rate", ["layout", "--images", "{sb}/one", "--weights", "{sb}/model.pt", "--frame-rate-hz", "0",
+                          "--out", "{sb}/out"], None, 2, "--frame-rate-hz: must be > 0", None),
+    # -- eval-layout / train-layout
+    ("eval-layout-json-is-a-link", ["eval-layout", "--data", "{sb}/a_folder", "--weights", "{sb}/model.pt",
+                                    "--json", "{sb}/s.json"], lambda sb: os.symlink(sb / "victim.txt", sb / "s.json"), 2,
+     "s.json: is a symbolic link", None),
+    ("eval-layout-config-not-utf8", ["eval-layout", "--data", "{sb}/a_folder", "--weights", "{sb}/model.pt",
+                                     "--config", "{sb}/c.toml"], lambda sb: (sb / "c.toml").write_bytes(b"\xfe\n"), 2,
+     "c.toml:1: not UTF-8 text", None),
+    ("train-layout-out-is-a-file", ["train-layout", "--data", "{sb}/a_folder", "--out", "{sb}/a_file"], None, 2,
+     "exists and is not a folder", None),
+    ("train-layout-config-fifo", ["train-layout", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
+     lambda sb: os.mkfifo(sb / "c.toml"), 2, "expected a regular config file, found a FIFO", None),
+    ("train-layout-workers-bound", ["train-layout", "--num-workers", "100000", "--out", "{sb}/out"], None, 2,
+     "--num-workers: must be at most 64", None),
+    # -- synth
+    ("synth-out-is-a-file", ["synth", "--scenes", "1", "--frames", "2", "--out", "{sb}/a_file", "--no-images"], None, 2,
+     "exists and is not a folder", None),
+    ("synth-over-a-user-folder", ["synth", "--scenes", "1", "--frames", "2", "--out", "{sb}/mine", "--no-images"],
+     lambda sb: (sb / "mine").mkdir() or (sb / "mine/notes.txt").write_text("mine"), 2, "holds no synth.json", None),
+    ("synth-marker-not-ours", ["synth", "--scenes", "1", "--frames", "2", "--out", "{sb}/ds", "--no-images"],
+     lambda sb: _synth_dataset(sb) and (sb / "ds/synth.json").write_text('{"generator": "someone"}'), 2,
+     "was not written by bevapps synth", None),
+    ("synth-dataset-with-user-files", ["synth", "--scenes", "1", "--frames", "2", "--out", "{sb}/ds", "--no-images"],
+     lambda sb: _synth_dataset(sb) and (sb / "ds/notes.txt").write_text("mine"), 2,
+     "holds entries bevapps synth does not write (notes.txt)", None),
+    ("synth-bad-config-keeps-dataset", ["synth", "--scenes", "1", "--frames", "2", "--out", "{sb}/ds",
+                                        "--config", "{sb}/c.toml"],
+     lambda sb: _synth_dataset(sb) and (sb / "c.toml").write_text("[world]\nno_such_key = 1\n"), 2, "no_such_key",
+     None),
+    ("synth-frames-zero", ["synth", "--scenes", "1", "--frames", "0", "--out", "{sb}/ds"], None, 2,
+     "--frames: must be at least 1", None),
+    # -- export-infer
+    ("export-infer-out-is-a-file", ["export-infer", *R, "--seq", "0", "--out", "{sb}/a_file"], None, 2,
+     "exists and is not a folder", None),
+    ("export-infer-two-inputs-one-output", ["export-infer", *R, "--seq", "6", "--seq", "06", "--out", "{sb}/out"],
+     None, 2, "--seq 0006 given twice", None),
+    ("export-infer-stride-zero", ["export-infer", *R, "--stride", "0", "--out", "{sb}/out"], None, 2,
+     "--stride: must be at least 1", None),
+    # -- forecast / train-forecast / eval-forecast
+    ("forecast-output-is-a-link", ["forecast", *R, "--seq", "0", "--source", "labels", "--method", "kalman-cv",
+                                   "--out", "{sb}/out", "--quiet"], lambda sb: _link_to_victim(sb / "out/0000.jsonl"), 2,
+     "0000.jsonl: is a symbolic link", None),
+    ("forecast-device-unknown", ["forecast", *R, "--seq", "0", "--source", "labels", "--device", "tpu",
+                                 "--out", "{sb}/out", "--quiet"], None, 2, "--device 'tpu'", "out"),
+    ("forecast-threads-bound", ["forecast", *R, "--source", "labels", "--threads", "100000", "--out", "{sb}/out"],
+     None, 2, "--threads: must be at most", None),
+    ("forecast-pickled-checkpoint", ["forecast", *R, "--seq", "0", "--source", "labels", "--checkpoint",
+                                     "{sb}/pickled.pt", "--out", "{sb}/out", "--quiet"], None, 2,
+     "refused: the file holds pickled objects", "out"),
+    ("train-forecast-out-is-a-folder", ["train-forecast", *R, "--out", "{sb}/a_folder"], None, 2,
+     "is a folder, expected a file name", None),
+    ("train-forecast-config-file-is-a-link", ["train-forecast", *R, "--out", "{sb}/m.pt"],
+     lambda sb: os.symlink(sb / "victim.txt", sb / "m.toml"), 2, "m.toml: is a symbolic link", None),
+    ("train-forecast-time-limit-nan", ["train-forecast", *R, "--out", "{sb}/m.pt", "--time-limit-min", "nan"], None, 2,
+     "--time-limit-min: expected a finite number", None),
+    ("train-forecast-config-fifo", ["train-forecast", *R, "--out", "{sb}/m.pt", "--config", "{sb}/c.toml"],
+     lambda sb: os.mkfifo(sb / "c.toml"), 2, "found a FIFO", None),
+    ("eval-forecast-json-is-a-folder", ["eval-forecast", *R, "--json", "{sb}/a_folder"], None, 2, "--json", None),
+    ("eval-forecast-pickled-checkpoint", ["eval-forecast", *R, "--checkpoint", "{sb}/pickled.pt"], None, 2,
+     "refused: the file holds pickled objects", None),
+    ("eval-forecast-miss-threshold-nan", ["eval-forecast", *R, "--miss-threshold-m", "nan"], None, 2,
+     "expected a finite number", None),
+    # -- replay, bench, demo
+    ("replay-fifo", ["replay", "{sb}/r.rrd", "--summary"], lambda sb: os.mkfifo(sb / "r.rrd"), 2,
+     "r.rrd: expected a regular .rrd file, found a FIFO", None),
+    ("replay-link-loop", ["replay", "{sb}/r.rrd", "--summary"], lambda sb: _loop(sb / "r.rrd"), 2,
+     "r.rrd: .rrd file is a symbolic link loop", None),
+    ("bench-logging-json-is-a-folder", ["bench", "logging", "--frames", "2", "--json", "{sb}/a_folder"], None, 2,
+     "--json", None),
+    ("bench-forecast-threads-bound", ["bench", "forecast", "--threads", "100000"], None, 2, "--threads: must be at most",
+     None),
+    ("bench-tracking-json-under-proc", ["bench", "tracking", *R, "--json", "/proc/bevapps-test.json"], None, 2,
+     "cannot write in /proc", None),
+    ("demo-out-is-a-file", ["demo", "--out", "{sb}/a_file"], None, 2, "exists and is not a folder", None),
+    ("demo-threads-bound", ["demo", "--out", "{sb}/out", "--threads", "100000"], None, 2, "--threads: must be at most",
+     None),
+]
+
+
+@pytest.mark.parametrize("argv, setup, status, fragment, output", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_command_refuses_in_one_line_and_touches_nothing(sb, capsys, argv, setup, status, fragment, output):
+    if any("/proc/" in a for a in argv) and not LINUX:
+        pytest.skip("needs /proc")
+    if "cuda" in argv and CUDA:
+        pytest.skip("this machine has CUDA")
+    if setup is not None:
+        setup(sb)
+    capsys.readouterr()
+    out_path = sb / output if output else None
+    before = _snapshot(sb, out_path)
+    rc = _run([a.format(sb=sb) for a in argv])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == status, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    command = argv[0] if argv[0] != "bench" else "bench"
+    assert lines[0].startswith(f"bevapps {command}") and ": error: " in lines[0], lines[0]
+    assert fragment in lines[0], lines[0]
+    assert _snapshot(sb, out_path) == before, "a file outside the output changed"
+    assert (sb / "victim.txt").read_text() == "precious\n"
+
+
+# -- faults while running: the earlier output is kept whole -----------------------------------------
+
+
+@pytest.mark.parametrize("fault, status", [(KeyboardInterrupt, 130), (OSError(errno.ENOSPC, "No space left on device",
+                                                                              "x.png"), 2)],
+                         ids=["interrupt", "disk-full"])
+def test_synth_fault_keeps_the_earlier_dataset(sb, capsys, monkeypatch, fault, status):
+    from bevapps.synth import writer
+
+    ds = _synth_dataset(sb)
+    before = _snapshot(sb, None)
+    real = writer._write_tree
+
+    def failing(out, *args, **kwargs):
+        real(out, *args, **kwargs)  # the whole new tree is written, then the fault hits before the swap
+        raise fault
+
+    monkeypatch.setattr(writer, "_write_tree", failing)
+    capsys.readouterr()
+    rc = _run(["synth", "--scenes", "2", "--frames", "3", "--out", str(ds), "--no-images", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == status and len(err) == 1 and "Traceback" not in err[0]
+    assert _snapshot(sb, None) == before  # the earlier dataset whole, no hidden build folder left
+
+
+def test_synth_replaces_its_dataset_without_following_links(sb):
+    ds = _synth_dataset(sb)
+    shutil.rmtree(ds / "calib")
+    (sb / "a_folder" / "keep.txt").write_text("keep")
+    os.symlink(sb / "a_folder", ds / "calib")  # a linked sub-folder: removed as a link, never entered
+    assert main(["synth", "--scenes", "2", "--frames", "2", "--out", str(ds), "--no-images", "--no-progress"]) == 0
+    assert (sb / "a_folder" / "keep.txt").read_text() == "keep"
+    assert sorted(p.name for p in (ds / "calib").iterdir()) == ["0000.txt", "0001.txt"]
+    assert json.loads((ds / "synth.json").read_text())["scenes"] == 2
+    assert not [p for p in sb.iterdir() if p.name.startswith(".ds.")]
+
+
+@pytest.mark.parametrize(
+    "fault, status, message",
+    [
+        (KeyboardInterrupt(), 130, "bevapps: interrupted"),
+        (MemoryError("Unable to allocate 560. TiB for an array"), 2, "bevapps: error: out of memory (Unable"),
+        (OSError(errno.EACCES, "Permission denied", "/x/y.txt"), 2, "bevapps: error: /x/y.txt: Permission denied"),
+        (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), 2, "bevapps: error: input is not utf-8 text"),
+    ],
+    ids=["interrupt-at-start-up", "memory-error", "os-error", "unicode-error"],
+)
+def test_cli_translates_faults_at_start_up(monkeypatch, capsys, fault, status, message):
+    def broken():
+        raise fault
+
+    monkeypatch.setattr(cli, "build_parser", broken)
+    assert main(["track"]) == status
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(message), err
+
+
+def test_a_bug_still_shows_its_traceback(monkeypatch):
+    monkeypatch.setattr(cli, "build_parser", lambda: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        main(["track"])
+
+
+# -- the Python API: meaningless values are refused -----------------------------------------------------
+
+
+def _tracker_out_of_order():
+    from layout.grid import BevGrid
+    from tracking.tracker import BlobTracker
+    from tracking.types import Detections
+
+    tracker = BlobTracker()
+    tracker.update(Detections.empty(BevGrid(), 5))
+    tracker.update(Detections.empty(BevGrid(), 4))
+
+
+def _tracker_reset_starts_over():
+    from layout.grid import BevGrid
+    from tracking.tracker import BlobTracker
+    from tracking.types import Detections
+
+    tracker = BlobTracker()
+    tracker.update(Detections.empty(BevGrid(), 5))
+    tracker.reset()
+    tracker.update(Detections.empty(BevGrid(), 0))  # fine: a new sequence
+    tracker.update(Detections.empty(BevGrid(), 1))
+
+
+def _detections_float_frame():
+    from layout.grid import BevGrid
+    from tracking.types import Detections
+
+    Detections.empty(BevGrid(), 1.5)
+
+
+def _layout_float_frame():
+    from layout.types import Layout
+
+    Layout.empty(frame=2.0)
+
+
+def _raster_overflow():
+    from layout.grid import BevGrid
+    from layout.raster import rasterise_boxes
+
+    rasterise_boxes(np.array([[1e300, 10.0]]), np.array([[4.0, 2.0]]), np.zeros(1), BevGrid())
+
+
+def _cells_overflow():
+    from layout.grid import BevGrid
+
+    BevGrid().metres_to_cells(np.array([[0.0, 1e200]]))
+
+
+def _raster_class_case():
+    from bevapps.sources import RasterConfig
+
+    RasterConfig(classes=("car",))
+
+
+def _raster_nan_threshold():
+    from bevapps.sources import RasterConfig
+
+    RasterConfig(min_score=float("nan"))
+
+
+def _gate_nan():
+    from bevapps.evaluation import accumulate_sequence
+    from bevapps.kitti import KittiObjects
+
+    accumulate_sequence(KittiObjects.empty(), KittiObjects.empty(), 10, gate_m=float("nan"))
+
+
+def _numpy_number_in_message():
+    from layout.grid import BevGrid
+
+    BevGrid(128, np.float64(-1.5))
+
+
+def _control_character(tmp_path):
+    from bevapps.kitti import read_calibration
+
+    p = tmp_path / "calib.txt"
+    p.write_text("P0: 1 2 3\x0c4\n")
+    read_calibration(p)
+
+
+def _big_frame_text(tmp_path):
+    from bevapps.kitti import read_detections_ab3dmot
+
+    p = tmp_path / "det.txt"
+    p.write_text("1e9,2,0,0,1,1,5,1.5,1.8,4,0,1.6,10,0,0\n")
+    read_detections_ab3dmot(p)
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (_tracker_out_of_order, "frame 4 after frame 5: frames must be given in increasing order"),
+        (_detections_float_frame, "Detections.frame must be a non-negative integer, got 1.5"),
+        (_layout_float_frame, "Layout.frame must be a non-negative integer, got 2.0"),
+        (_raster_overflow, "centre_xz_m must lie within 1e+06 m"),
+        (_cells_overflow, "xz_m must be finite and within 1e+06 m"),
+        (_raster_class_case, "unknown class 'car' (did you mean 'Car'?"),
+        (_raster_nan_threshold, "min_score must be a number or -inf"),
+        (_gate_nan, "gate_m must be a positive finite distance"),
+        (_numpy_number_in_message, "got -1.5"),
+        (_control_character, "calib.txt:1: form feed (U+000C)"),
+        (_big_frame_text, "det.txt:1: frame '1e9' is too large"),
+    ],
+    ids=["tracker-frames-out-of-order", "detections-float-frame", "layout-float-frame", "raster-overflow",
+         "cells-overflow", "class-case", "nan-threshold", "gate-nan", "numbers-as-numbers", "control-character",
+         "frame-1e9-named"],
+)
+def test_api_refuses_meaningless_values(tmp_path, call, message):
+    from layout.errors import BevappsError
+
+    with pytest.raises(BevappsError) as info:
+        call(tmp_path) if call.__code__.co_argcount else call()
+    assert message in str(info.value)
+    assert "np.float64" not in str(info.value)
+
+
+def test_tracker_reset_starts_a_new_sequence():
+    _tracker_reset_starts_over()
+
+
+def test_sixteen_bit_images_are_scaled_not_clipped(tmp_path):
+    from layout.monolayout import load_image
+
+    grey = np.full((8, 8), 32768, np.uint16)  # half of the 16-bit range
+    Image.fromarray(grey).save(tmp_path / "g16.png")
+    x = load_image(tmp_path / "g16.png", 8, 8)
+    np.testing.assert_allclose(x, 128 / 255, atol=1e-6)  # not 1.0, as a plain convert("RGB") clips it
