@@ -15,7 +15,7 @@ from layout.errors import InputFormatError
 
 T = TypeVar("T")
 
-__all__ = ["dataclass_from_dict", "load_toml"]
+__all__ = ["dataclass_from_dict", "load_toml", "refuse_nan"]
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -91,3 +91,14 @@ def dataclass_from_dict(cls: type[T], data: dict[str, Any], path: Path | None = 
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:
         raise InputFormatError(str(exc), path) from None
+
+
+def refuse_nan(config: Any, prefix: str = "") -> None:
+    """Raise naming the first float field of a (nested) dataclass that is NaN: a NaN threshold
+    compares false with everything, so it silently disables whatever it guards."""
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            refuse_nan(v, f"{prefix}{f.name}.")
+        elif isinstance(v, float) and math.isnan(v):
+            raise InputFormatError(f"{prefix}{f.name} must be a number, got nan")

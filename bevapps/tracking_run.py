@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.config import dataclass_from_dict, load_toml
+from bevapps.config import dataclass_from_dict, load_toml, refuse_nan
 from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
 from bevapps.viz import NullRecorder
@@ -54,6 +54,7 @@ class TrackRunConfig:
     def __post_init__(self) -> None:
         if not self.box_height_m > 0:
             raise BevappsError(f"box_height_m must be positive, got {self.box_height_m}")
+        refuse_nan(self)  # tracker, blob and raster thresholds included
 
 
 #: Named run configurations: the tracker preset of the same name, and the detection score
