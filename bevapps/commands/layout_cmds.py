@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from bevapps.commands.common import BATCH_SIZE, RATE_HZ, REPEATS, SEED, THREADS, check_outputs, count, number, \
-    torch_device
+from bevapps.commands.common import BATCH_SIZE, RATE_HZ, REPEATS, SEED, THREADS, check_outputs, count, cpu_cores, \
+    number, torch_device
+from bevapps.commands.common import WEIGHTS_HELP, load_layout_model
 from bevapps.fsutil import atomic_write, atomic_write_text, check_output_dir, check_output_names
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError, InputFormatError
@@ -32,8 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run MonoLayout on image files; write one .npz layout (arrays road, vehicle, "
                     "float32 probabilities, plus frame, time_s, grid_size, range_m) and one PNG preview each.")
     p.add_argument("--images", required=True, type=Path, help="an image file or a folder of images")
-    p.add_argument("--weights", required=True, type=Path,
-                   help="official MonoLayout weights folder, or a bevapps checkpoint file (.pt)")
+    p.add_argument("--weights", type=Path, default=None, help=WEIGHTS_HELP)
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (needed for a decoder.pth folder)")
     p.add_argument("--batch-size", type=BATCH_SIZE, default=8)
@@ -64,6 +64,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--pretrained-trunk", default=None, help="torchvision resnet18 state dict (.pth) for the trunk")
     t.add_argument("--init-weights", default=None, help="official folder or bevapps checkpoint to start from")
     t.add_argument("--resume", type=Path, default=None, help="continue from a last.pt checkpoint")
+    t.add_argument("--val-data", default=None, help="validation dataset root, all of its IDs ([data] val_root)")
+    t.add_argument("--precision", default=None, choices=["fp32", "bf16"],
+                   help="bf16 = autocast with channels-last tensors ([train] precision)")
+    t.add_argument("--time-limit-min", type=number(0, 525_600, lo_open=True, why="minutes; a year at most"),
+                   default=None,
+                   help="stop after this many minutes, saving last.pt to --resume from ([train] time_limit_min)")
+    t.add_argument("--threads", type=count(0, cpu_cores, "the CPU cores this process may use (more threads only "
+                                                   "compete for them)"), default=None,
+                   help="CPU threads (0 = torch's default)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(handler=run_train_layout)
 
@@ -72,8 +81,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Score MonoLayout (or saved .npz predictions) on a dataset in the train-layout format. "
                     "Prints clean scores and those under the official evaluation's empty-frame rules.")
     e.add_argument("--data", required=True, help="dataset root")
-    src = e.add_mutually_exclusive_group(required=True)
-    src.add_argument("--weights", type=Path, help="official weights folder or bevapps checkpoint")
+    src = e.add_mutually_exclusive_group()
+    src.add_argument("--weights", type=Path, help=WEIGHTS_HELP)
     src.add_argument("--predictions", type=Path, help="folder of ID.npz layouts (as `bevapps layout` writes)")
     e.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (default: the model's kinds)")
     e.add_argument("--split", default="val", choices=["train", "val", "all"])
@@ -121,7 +130,6 @@ def run_layout(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from bevapps.io import save_npz_atomic
-    from layout.monolayout import MonoLayout
 
     paths = _image_paths(args.images)
     check_outputs(args, out="dir")
@@ -130,7 +138,7 @@ def run_layout(args: argparse.Namespace) -> int:
     device = torch_device(args.device)
     if args.half and device.type != "cuda":
         raise BevappsError(f"--half needs a CUDA device (float16 convolutions are not supported on {device.type})")
-    model = MonoLayout.from_weights(args.weights, args.kind, device=device)
+    model = load_layout_model(args.weights, args.kind, device=device)
     model.optimise_for_inference(dtype=torch.float16 if args.half else None, compile=args.compile)
     n = 0
     with Recorder.from_args(args, "bevapps_layout", grid=model.grid) as recorder:
@@ -168,11 +176,12 @@ def run_train_layout(args: argparse.Namespace) -> int:
         model.update(input_height_px=args.input_size, input_width_px=args.input_size)
     overrides = {
         "model": model,
-        "data": {"root": args.data},
+        "data": {"root": args.data, "val_root": args.val_data},
         "train": {"out_dir": args.out, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
                   "seed": args.seed, "device": args.device, "num_workers": args.num_workers,
                   "pretrained_trunk": args.pretrained_trunk, "init_weights": args.init_weights,
-                  "progress": False if args.no_progress else None},
+                  "progress": False if args.no_progress else None, "precision": args.precision,
+                  "time_limit_min": args.time_limit_min, "threads": args.threads},
     }
     config = load_train_config(config_path, overrides)
     check_output_dir(config.train.out_dir, "--out" if args.out is not None else "[train] out_dir")
@@ -193,15 +202,15 @@ def _num(v: float | None) -> str:
 
 def run_eval_layout(args: argparse.Namespace) -> int:
     from layout.metrics import LayoutScorer
-    from layout.monolayout import MonoLayout, parse_kinds
+    from layout.monolayout import parse_kinds
     from layout.train import DataSection, LayoutDataset, dataset_split_ids, evaluate_on_dataset, load_train_config
 
     check_outputs(args)
     data = load_train_config(args.config).data if args.config is not None else DataSection()
     data = dataclasses.replace(data, root=args.data)
     ids = dataset_split_ids(data, args.split)
-    if args.weights is not None:
-        model = MonoLayout.from_weights(args.weights, args.kind, device=torch_device(args.device))
+    if args.predictions is None:
+        model = load_layout_model(args.weights, args.kind, device=torch_device(args.device))
         kinds = parse_kinds(args.kind) or model.kinds
         dataset = LayoutDataset(data, ids, dataclasses.replace(model.config, kinds=kinds), with_visibility=True)
         scores = evaluate_on_dataset(model, dataset, kinds=kinds, batch_size=args.batch_size, progress=True)
