@@ -561,3 +561,17 @@ def test_sixteen_bit_images_are_scaled_not_clipped(tmp_path):
     Image.fromarray(grey).save(tmp_path / "g16.png")
     x = load_image(tmp_path / "g16.png", 8, 8)
     np.testing.assert_allclose(x, 128 / 255, atol=1e-6)  # not 1.0, as a plain convert("RGB") clips it
+
+
+@pytest.mark.parametrize("fault", [KeyboardInterrupt, RuntimeError], ids=["interrupt", "error"])
+def test_atomic_write_keeps_the_old_file_on_a_fault(tmp_path, fault):
+    from bevapps.fsutil import atomic_write
+
+    path = tmp_path / "results.txt"
+    path.write_text("old\n")
+    with pytest.raises(fault):
+        with atomic_write(path) as f:
+            f.write("half of the new")
+            raise fault()
+    assert path.read_text() == "old\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["results.txt"]  # no temporary file left
