@@ -166,9 +166,9 @@ def load_official_checkpoint(path: str | os.PathLike) -> dict:
         with torch.serialization.safe_globals(_NUMPY_SAFE_GLOBALS):
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        from layout.monolayout import _unpickler_reason  # the one line worth showing, without torch's hint
+        from layout.monolayout import _unpickler_reason, refused_pickle  # without torch's weights_only=False hint
 
-        if "Unsupported global" not in str(exc):  # not a pickle we understand at all
+        if not refused_pickle(exc, path):  # not a pickle at all
             raise InputFormatError(f"cannot read the INFER checkpoint: {_unpickler_reason(exc)}", path) from None
         raise InputFormatError(
             f"refused: the checkpoint holds pickled objects outside the weights-only allowlist (possibly code; "

@@ -335,7 +335,7 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "Unsupported global" not in str(exc):  # garbage bytes, not a refused object
+        if not refused_pickle(exc, path):  # garbage bytes, not a refused object
             raise InputFormatError(f"cannot read PyTorch weights (not a PyTorch file, or corrupt): "
                                    f"{_unpickler_reason(exc)}", path) from None
         raise InputFormatError(
@@ -351,16 +351,41 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
 
 
 def _unpickler_reason(exc: Exception) -> str:
-    """The informative line of a weights-only unpickling error (it is many lines long)."""
+    """The informative line of a weights-only unpickling error (it is many lines long), without
+    PyTorch's advice to load the file with ``weights_only=False`` (which would run its code)."""
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))
-    m = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    m = re.search(r"unsupported global:? (?:GLOBAL )?([\w.]+)(?: whose module (\S+) is blocked)?", text, flags=re.I)
     if m:
-        return f"unsupported global {m[1]}"
+        return f"unsupported global {m[1]}" + (f", module {m[2]} is blocked" if m[2] else "")
     m = re.search(r"WeightsUnpickler error:\s*(.+?)\s*(?:\n\s*\n|Check the documentation|$)", text, flags=re.S)
     if m:
         return " ".join(m[1].split())
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    boilerplate = ("Weights only load failed", "Please file an issue", "Check the documentation", "In PyTorch 2.6")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(boilerplate)]
     return lines[0] if lines else type(exc).__name__
+
+
+def refused_pickle(exc: Exception, path: str | PathLike) -> bool:
+    """Whether a weights-only load failed because the file holds pickled objects it refuses
+    (code, classes: "unsupported global", or opcodes such as INST that only build objects), as
+    opposed to bytes that are no pickle at all (a corrupt or foreign file)."""
+    if re.search(r"unsupported global", str(exc), flags=re.I):
+        return True
+    import pickletools
+    import zipfile
+
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as z:
+                name = next(n for n in z.namelist() if n.endswith("data.pkl"))
+                data = z.read(name)
+        else:
+            data = Path(path).read_bytes()
+        for _ in pickletools.genops(data):  # a well-formed pickle stream, up to its STOP
+            pass
+    except Exception:  # noqa: BLE001 - anything that is not a readable pickle
+        return False
+    return True
 
 
 def _load_checked(

@@ -575,3 +575,51 @@ def test_atomic_write_keeps_the_old_file_on_a_fault(tmp_path, fault):
             raise fault()
     assert path.read_text() == "old\n"
     assert [p.name for p in tmp_path.iterdir()] == ["results.txt"]  # no temporary file left
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (os.system, ("echo this must never run",))
+
+
+def _write_plain_pickle(path: Path) -> None:
+    import pickle
+
+    path.write_bytes(pickle.dumps({"state_dict": _RunsCode()}, protocol=2))
+
+
+def _write_legacy_torch(path: Path) -> None:
+    import torch
+
+    torch.save({"state_dict": _RunsCode()}, path, _use_new_zipfile_serialization=False)
+
+
+def _write_inst_opcode(path: Path) -> None:
+    path.write_bytes(b"(ios\nsystem\nS'echo hi'\np0\n.")  # protocol 0, INST: builds an object
+
+
+def _write_garbage(path: Path) -> None:
+    path.write_bytes(b"\x00not a pickle" * 8)
+
+
+@pytest.mark.parametrize(
+    "write, message",
+    [
+        (_write_plain_pickle, "refused: the file holds pickled objects"),
+        (_write_legacy_torch, "refused: the file holds pickled objects"),
+        (_write_inst_opcode, "refused: the file holds pickled objects"),
+        (_write_garbage, "not a PyTorch file, or corrupt"),
+    ],
+    ids=["plain-pickle", "legacy-torch-format", "inst-opcode", "garbage"],
+)
+def test_pickled_checkpoints_are_called_refused(tmp_path, write, message):
+    from layout.errors import InputFormatError
+    from layout.monolayout import load_weights_file
+
+    path = tmp_path / "w.pt"
+    write(path)
+    with pytest.raises(InputFormatError) as info:
+        load_weights_file(path)
+    text = str(info.value)
+    assert message in text and "\n" not in text
+    assert "False" not in text  # never PyTorch's advice to load with weights_only=False
