@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, check_outputs, count, number, unique_sequences
+from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, check_outputs, count, number
 from bevapps.fsutil import atomic_write_text, check_output_file
 from layout.errors import BevappsError
 
