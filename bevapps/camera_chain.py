@@ -51,7 +51,8 @@ def _synthesise(out: Path, seed: int, frames: int, progress: bool) -> None:
     from bevapps.synth.config import SynthConfig
     from bevapps.synth.writer import write_dataset
 
-    write_dataset(out, 1, frames, seed=seed, config=SynthConfig(), progress=progress)
+    # the chain's own forecasts/ live inside the scene folder: replaced with it on the next run
+    write_dataset(out, 1, frames, seed=seed, config=SynthConfig(), progress=progress, also_replace=("forecasts",))
 
 
 def _score_layouts(root: Path, road: np.ndarray, vehicle: np.ndarray) -> dict[str, ClassScores]:
@@ -97,9 +98,7 @@ def run_camera_chain(
     frame_offset: int = 0,
     progress: bool = False,
 ) -> CameraChainResult:
-    """Render scene 0 of ``seed`` (``frames`` frames) into ``out/scene`` and run the chain on it;
-    the forecasts go to ``out/forecasts`` (beside the scene: ``bevapps synth`` replaces only a
-    folder that holds nothing but its own dataset).
+    """Render scene 0 of ``seed`` (``frames`` frames) into ``out`` and run the chain on it.
 
     model: a road+vehicle :class:`layout.MonoLayout` whose grid is the forecaster's.
     """
@@ -109,16 +108,15 @@ def run_camera_chain(
     recorder = recorder or NullRecorder()
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    scene = out / "scene"
-    _synthesise(scene, seed, frames, progress)
+    _synthesise(out, seed, frames, progress)
     seconds["synthesise"] = time.perf_counter() - t0
-    dataset = KittiTracking(scene)
+    dataset = KittiTracking(out)
     grid = model.grid
 
     t0 = time.perf_counter()
     road, vehicle = layouts_from_images(dataset, SEQUENCE, model, progress=progress)
     seconds["layout"] = time.perf_counter() - t0
-    layout_scores = _score_layouts(scene, road, vehicle)
+    layout_scores = _score_layouts(out, road, vehicle)
 
     t0 = time.perf_counter()
     poses = dataset.poses(SEQUENCE) if track_config.tracker.ego_motion else None

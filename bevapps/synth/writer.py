@@ -177,9 +177,10 @@ _OUTPUTS = ("calib", "label_02", "ego_pose_orbslam3", "image_02", "bev", "synth.
 GENERATOR = "bevapps.synth"  # the marker: synth.json's "generator"
 
 
-def _check_out(out: Path) -> str:
+def _check_out(out: Path, also_replace: tuple[str, ...] = ()) -> str:
     """What ``out`` is: ``"new"``, ``"empty"`` or ``"dataset"`` (an earlier one of ours, to be
-    replaced). Anything else is an error, raised before any work."""
+    replaced; ``also_replace`` names entries a caller keeps inside it). Anything else is an
+    error, raised before any work."""
     if os.path.lexists(out) and not out.is_dir():
         raise BevappsError(f"out {out} exists and is not a folder")
     if not out.exists():
@@ -199,7 +200,7 @@ def _check_out(out: Path) -> str:
             or meta.get("format_version") != SYNTH_FORMAT_VERSION:
         raise BevappsError(f"out {out}: its synth.json was not written by bevapps synth (format "
                            f"{SYNTH_FORMAT_VERSION}); refusing to replace the folder")
-    extra = [e for e in entries if e not in _OUTPUTS]
+    extra = [e for e in entries if e not in _OUTPUTS and e not in also_replace]
     if extra:
         raise BevappsError(f"out {out} holds entries bevapps synth does not write ({', '.join(extra[:5])}"
                            f"{' …' if len(extra) > 5 else ''}); refusing to replace the folder")
@@ -239,8 +240,12 @@ def write_dataset(
     config: SynthConfig | None = None,
     progress: bool = True,
     on_scene: Callable[[int, SceneTrajectory, KittiObjects], None] | None = None,
+    also_replace: tuple[str, ...] = (),
 ) -> SynthSummary:
-    """Generate ``num_scenes`` scenes of ``num_frames`` frames each into ``out`` (see the module docstring)."""
+    """Generate ``num_scenes`` scenes of ``num_frames`` frames each into ``out`` (see the module docstring).
+
+    also_replace: entry names besides the dataset's own that an earlier ``out`` may hold and that
+    are replaced with it (a caller's outputs written inside the dataset folder)."""
     config = config or SynthConfig()
     for name, value, lo in (("num_scenes", num_scenes, 1), ("num_frames", num_frames, 1)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
@@ -252,7 +257,7 @@ def write_dataset(
     out = Path(out)
     if out.is_symlink():  # replace what the link points at, keep the link
         out = Path(os.path.realpath(out))
-    state = _check_out(out)
+    state = _check_out(out, tuple(also_replace))
     make_dirs(out.parent, what="out")
     try:
         build = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
