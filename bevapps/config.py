@@ -10,20 +10,21 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
+from bevapps.fsutil import read_text
 from layout.errors import InputFormatError
 
 T = TypeVar("T")
 
-__all__ = ["dataclass_from_dict", "load_toml"]
+__all__ = ["dataclass_from_dict", "load_toml", "refuse_nan"]
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a dict: a regular UTF-8 file of sane size (:func:`bevapps.fsutil.read_text`);
+    every problem raises :class:`InputFormatError` naming the file."""
     path = Path(path)
+    text = read_text(path, "configuration file", encoding="utf-8")
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise InputFormatError("configuration file not found", path) from None
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputFormatError(f"invalid TOML: {exc}", path) from None
 
@@ -82,10 +83,22 @@ def dataclass_from_dict(cls: type[T], data: dict[str, Any], path: Path | None = 
     kwargs = {}
     for name, value in data.items():
         v = _coerce(value, hints[name], prefix + name, path)
-        if isinstance(v, float) and not math.isfinite(v) and name not in ("min_score",):
+        # NaN never means anything; -inf is how TOML writes "no threshold" for min_score
+        if isinstance(v, float) and not math.isfinite(v) and not (name == "min_score" and v == -math.inf):
             raise InputFormatError(f"{prefix}{name} must be finite, got {value!r}", path)
         kwargs[name] = v
     try:
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:
         raise InputFormatError(str(exc), path) from None
+
+
+def refuse_nan(config: Any, prefix: str = "") -> None:
+    """Raise naming the first float field of a (nested) dataclass that is NaN: a NaN threshold
+    compares false with everything, so it silently disables whatever it guards."""
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            refuse_nan(v, f"{prefix}{f.name}.")
+        elif isinstance(v, float) and math.isnan(v):
+            raise InputFormatError(f"{prefix}{f.name} must be a number, got nan")

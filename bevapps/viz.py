@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bevapps.fsutil import publish
+from bevapps.fsutil import check_input_file, check_output_file, publish
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.raster import box_corners_xz_m
@@ -760,8 +760,7 @@ class Recorder(NullRecorder):
 def _check_rrd_path(path: Path) -> None:
     if path.suffix != ".rrd":
         raise BevappsError(f"--rrd {path}: expected a file name ending in .rrd")
-    if path.is_dir():
-        raise BevappsError(f"--rrd {path}: is a folder, expected a file name ending in .rrd")
+    check_output_file(path, "--rrd")  # not a folder, a link or a special file; its folder writable
 
 
 def _prepare_rrd(path: Path) -> tuple[Path, Path]:
@@ -811,8 +810,9 @@ class RrdSummary:
 
 def _open_reader(path: str | Path):
     p = Path(path)
-    if not p.is_file():
+    if not os.path.lexists(p):
         raise InputFormatError("no such .rrd file", p)
+    check_input_file(p, ".rrd file", max_bytes=None)  # a regular file: a FIFO or device would hang the reader
     _import_rerun("reading .rrd files")
     import rerun.chunk as rrc
 

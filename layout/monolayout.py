@@ -31,6 +31,7 @@ a file that holds pickled code is refused.
 from __future__ import annotations
 
 import logging
+import math
 import pickle
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -53,6 +54,7 @@ from layout.checkpoint import (
     save_torch_atomic,
 )
 from layout.errors import BevappsError, InputFormatError
+from layout.fsutil import check_input_file
 from layout.grid import BevGrid
 from layout.resnet import ResNet, check_state_dict, load_resnet_state_dict, resnet18
 from layout.types import Layout
@@ -329,12 +331,11 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
     pickled code (refused) or is not a mapping.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputFormatError("weights file not found", path)
+    check_input_file(path, "weights file", max_bytes=None)  # a regular file: not a folder, FIFO, device
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "Unsupported global" not in str(exc):  # garbage bytes, not a refused object
+        if not refused_pickle(exc, path):  # garbage bytes, not a refused object
             raise InputFormatError(f"cannot read PyTorch weights (not a PyTorch file, or corrupt): "
                                    f"{_unpickler_reason(exc)}", path) from None
         raise InputFormatError(
@@ -350,16 +351,41 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
 
 
 def _unpickler_reason(exc: Exception) -> str:
-    """The informative line of a weights-only unpickling error (it is many lines long)."""
+    """The informative line of a weights-only unpickling error (it is many lines long), without
+    PyTorch's advice to load the file with ``weights_only=False`` (which would run its code)."""
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))
-    m = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    m = re.search(r"unsupported global:? (?:GLOBAL )?([\w.]+)(?: whose module (\S+) is blocked)?", text, flags=re.I)
     if m:
-        return f"unsupported global {m[1]}"
+        return f"unsupported global {m[1]}" + (f", module {m[2]} is blocked" if m[2] else "")
     m = re.search(r"WeightsUnpickler error:\s*(.+?)\s*(?:\n\s*\n|Check the documentation|$)", text, flags=re.S)
     if m:
         return " ".join(m[1].split())
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    boilerplate = ("Weights only load failed", "Please file an issue", "Check the documentation", "In PyTorch 2.6")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(boilerplate)]
     return lines[0] if lines else type(exc).__name__
+
+
+def refused_pickle(exc: Exception, path: str | PathLike) -> bool:
+    """Whether a weights-only load failed because the file holds pickled objects it refuses
+    (code, classes: "unsupported global", or opcodes such as INST that only build objects), as
+    opposed to bytes that are no pickle at all (a corrupt or foreign file)."""
+    if re.search(r"unsupported global", str(exc), flags=re.I):
+        return True
+    import pickletools
+    import zipfile
+
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as z:
+                name = next(n for n in z.namelist() if n.endswith("data.pkl"))
+                data = z.read(name)
+        else:
+            data = Path(path).read_bytes()
+        for _ in pickletools.genops(data):  # a well-formed pickle stream, up to its STOP
+            pass
+    except Exception:  # noqa: BLE001 - anything that is not a readable pickle
+        return False
+    return True
 
 
 def _load_checked(
@@ -442,12 +468,30 @@ def load_official_discriminator(path: str | PathLike) -> PatchDiscriminator:
 # -- images ----------------------------------------------------------------------------------------
 
 
+def to_8bit(img: Image.Image, path: str | PathLike | None = None) -> Image.Image:
+    """An image of more than 8 bits per channel as 8-bit grey, scaled (65535 → 255), not clipped
+    as Pillow's ``convert`` would (a 16-bit PNG would come out nearly white). 32-bit float images
+    and integer images outside 0 … 65535 are refused. Other images are returned as they are."""
+    if img.mode.startswith("I;16"):
+        a = np.asarray(img, dtype=np.uint16)
+    elif img.mode == "I":
+        a = np.asarray(img)
+        if a.size and (a.min() < 0 or a.max() > 65535):
+            raise InputFormatError(f"32-bit integer image with values {int(a.min())} … {int(a.max())}: "
+                                   "expected 8 or 16 bits per channel", path)
+    elif img.mode == "F":
+        raise InputFormatError("32-bit floating-point image: expected 8 or 16 bits per channel", path)
+    else:
+        return img
+    return Image.fromarray(np.round(a.astype(np.float64) / 257.0).astype(np.uint8), mode="L")
+
+
 def load_image(source: ImageSource, width_px: int, height_px: int) -> np.ndarray:
     """Pre-process one image exactly like the official test script.
 
     source: an image file path, or an ``(H, W, 3)`` RGB / ``(H, W)`` grey / ``(H, W, 4)``
     RGBA uint8 array → ``(3, height_px, width_px)`` float32 in [0, 1]: Pillow, converted to
-    RGB, resized with LANCZOS to ``width_px × height_px`` (aspect not kept), divided by 255.
+    RGB (16-bit files scaled to 8 bits first, see :func:`to_8bit`), resized with LANCZOS to ``width_px × height_px`` (aspect not kept), divided by 255.
     """
     if isinstance(source, np.ndarray):
         a = source
@@ -466,7 +510,7 @@ def load_image(source: ImageSource, width_px: int, height_px: int) -> np.ndarray
         try:
             with Image.open(path) as opened:
                 opened.load()
-                img = opened.convert("RGB")
+                img = to_8bit(opened, path).convert("RGB")
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
             raise InputFormatError(f"cannot read image: {exc}", path) from None
     else:
@@ -593,7 +637,12 @@ class MonoLayout(nn.Module):
         """
         single = isinstance(images, (str, PathLike, np.ndarray))
         items = [images] if single else list(images)
-        frames = list(range(len(items))) if frames is None else [int(f) for f in frames]
+        frames = list(range(len(items))) if frames is None else list(frames)
+        bad = [f for f in frames if isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 0]
+        if bad:
+            raise BevappsError(f"frame numbers must be non-negative integers, got {bad[0]!r}")
+        if not (isinstance(frame_rate_hz, (int, float)) and math.isfinite(frame_rate_hz) and frame_rate_hz > 0):
+            raise BevappsError(f"frame_rate_hz must be a positive number, got {frame_rate_hz!r}")
         if len(frames) != len(items):
             raise BevappsError(f"{len(items)} images but {len(frames)} frame numbers")
         if batch_size < 1:
