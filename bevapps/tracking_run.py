@@ -20,6 +20,7 @@ from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
 from tracking.blobs import extract_blobs
+from tracking.classes import VEHICLE_CLASSES
 from tracking.tracker import PRESETS, BlobTracker, TrackerConfig
 from tracking.types import Detections
 
@@ -189,30 +190,30 @@ def _trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: 
 
 
 def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:
-    """Confirmed tracks → KITTI tracking results (type Car, image fields −1, alpha −10)."""
-    parts = []
-    for track in tracker.confirmed_tracks():
-        frames = np.asarray(track.frames, np.int64)
-        keep = np.ones(len(frames), bool) if config.backfill else frames >= track.confirmed_at
-        k = int(keep.sum())
-        xz = np.asarray(track.centres_xz_m)[keep]
-        lw = np.asarray(track.sizes_lw_m)[keep]
-        parts.append(
-            KittiObjects(
-                frame=frames[keep],
-                track_id=np.full(k, track.track_id, np.int64),
-                type=np.full(k, "Car"),
-                truncated=np.zeros(k),
-                occluded=np.zeros(k, np.int64),
-                alpha_rad=np.full(k, -10.0),
-                bbox_xyxy_px=np.full((k, 4), -1.0),
-                size_hwl_m=np.stack([np.full(k, config.box_height_m), lw[:, 1], lw[:, 0]], axis=1),
-                location_xyz_m=np.stack([xz[:, 0], np.full(k, config.tracker.camera_height_m), xz[:, 1]], axis=1),
-                rotation_y_rad=np.asarray(track.yaws_rad)[keep],
-                score=np.full(k, track.mean_score),
-            )
-        )
-    return KittiObjects.concatenate(parts)
+    """Confirmed tracks → KITTI tracking results: type = the track's vehicle class (the
+    majority of its blobs' footprint classes; ``Car`` for every track without classes),
+    image fields −1, alpha −10, score = the track's mean blob score. Boxes whose blob
+    scores below the tracker's ``sigma_report`` are left out."""
+    h = tracker.history()
+    keep = np.ones(len(h), bool) if config.backfill else h.frame >= h.confirmed_at
+    if config.tracker.sigma_report > 0:
+        keep &= h.score >= config.tracker.sigma_report
+    k = int(keep.sum())
+    xz, lw = h.centre_xz_m[keep], h.size_lw_m[keep]
+    return KittiObjects(
+        frame=h.frame[keep],
+        track_id=h.track_id[keep],
+        type=np.asarray(VEHICLE_CLASSES)[h.class_id[keep]].astype("<U14"),
+        truncated=np.zeros(k),
+        occluded=np.zeros(k, np.int64),
+        alpha_rad=np.full(k, -10.0),
+        bbox_xyxy_px=np.full((k, 4), -1.0),
+        size_hwl_m=np.stack([np.full(k, config.box_height_m), lw[:, 1], lw[:, 0]], axis=1).reshape(k, 3),
+        location_xyz_m=np.stack([xz[:, 0], np.full(k, config.tracker.camera_height_m), xz[:, 1]],
+                                axis=1).reshape(k, 3),
+        rotation_y_rad=h.yaw_rad[keep],
+        score=h.mean_score[keep],
+    )
 
 
 TRACK_SOURCES = ("labels", "detections", "monolayout")

@@ -14,29 +14,32 @@ from scipy.optimize import linear_sum_assignment
 
 from layout.errors import BevappsError
 
-__all__ = ["ASSOCIATIONS", "get_association", "greedy_iou", "hungarian_iou", "mask_iou", "no_association"]
+__all__ = ["ASSOCIATIONS", "distance_assign", "get_association", "greedy_iou", "hungarian_iou", "mask_iou",
+           "no_association"]
 
 Association = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
 
 
 def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, label_image: np.ndarray,
-             num_dets: int, det_area: np.ndarray | None = None) -> np.ndarray:
+             num_dets: int, det_area: np.ndarray | None = None, track_area: np.ndarray | None = None) -> np.ndarray:
     """IoU of track masks with the detections of a label image, by counting.
 
     track_cells: (P, 2) ``(row, col)`` cells of all tracks' (predicted) masks, possibly off
     the grid; track_index: (P,) which track each cell belongs to; label_image: (N, N) int32
     with detection k at value k+1. Returns (num_tracks, num_dets) float64.
-    det_area: (num_dets,) cells of each detection, when the caller has it.
-    One ``np.bincount`` over (track, label) pairs; no per-pair mask loops.
+    det_area / track_area: (num_dets,) / (num_tracks,) cells of each detection / track mask,
+    when the caller has them. One ``np.bincount`` over (track, label) pairs; no per-pair
+    mask loops.
     """
     if num_tracks == 0 or num_dets == 0:
         return np.zeros((num_tracks, num_dets))
     n = label_image.shape[0]
     if det_area is None:
         det_area = np.bincount(label_image.reshape(-1), minlength=num_dets + 1)[1 : num_dets + 1]
-    track_area = np.bincount(track_index, minlength=num_tracks)
+    if track_area is None:
+        track_area = np.bincount(track_index, minlength=num_tracks)
     r, c = track_cells[:, 0], track_cells[:, 1]
-    if track_cells.min() >= 0 and track_cells.max() < n:
+    if 0 <= track_cells.min() and track_cells.max() < n:
         det = label_image[r, c]
     else:  # cells shifted off the grid overlap nothing
         on = (r >= 0) & (r < n) & (c >= 0) & (c < n)
@@ -69,12 +72,33 @@ def greedy_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarra
 
 
 def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:
-    """The assignment maximising total IoU (scipy's ``linear_sum_assignment``), gated at sigma_iou."""
+    """The assignment maximising the total IoU of the pairs that reach sigma_iou (scipy's
+    ``linear_sum_assignment`` on the gated matrix). When no track and no detection has two
+    candidates, the candidates are that assignment and scipy is not called."""
     if iou.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    t, d = linear_sum_assignment(-iou)
-    ok = iou[t, d] >= max(sigma_iou, np.finfo(float).tiny)
+    candidate = iou >= max(sigma_iou, np.finfo(float).tiny)
+    if candidate.sum(axis=0).max() <= 1 and candidate.sum(axis=1).max() <= 1:
+        t, d = np.nonzero(candidate)
+        return t.astype(np.int64), d.astype(np.int64)
+    t, d = linear_sum_assignment(np.where(candidate, -iou, 0.0))
+    ok = candidate[t, d]
     return t[ok].astype(np.int64), d[ok].astype(np.int64)
+
+
+def distance_assign(a_xz_m: np.ndarray, b_xz_m: np.ndarray, gate_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum total distance assignment between points a (A, 2) and b (B, 2), pairs at most
+    ``gate_m`` apart (scipy's ``linear_sum_assignment``); returns index arrays into a and b."""
+    if len(a_xz_m) == 0 or len(b_xz_m) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    diff = a_xz_m[:, None, :] - b_xz_m[None, :, :]
+    dist = np.sqrt((diff * diff).sum(axis=2))
+    near = dist <= gate_m
+    if not near.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rows, cols = linear_sum_assignment(np.where(near, dist, 1e9))
+    ok = near[rows, cols]
+    return rows[ok].astype(np.int64), cols[ok].astype(np.int64)
 
 
 def no_association(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:

@@ -14,12 +14,14 @@ import numpy as np
 from layout.errors import BevappsError
 from layout.grid import BevGrid
 from layout.types import check_occupancy
+from tracking.classes import CLASS_METHODS, FootprintClasses, classify_footprints
 from tracking.types import Detections
 
-__all__ = ["SPLIT_METHODS", "BlobConfig", "extract_blobs"]
+__all__ = ["FOOTPRINT_METHODS", "SPLIT_METHODS", "BlobConfig", "extract_blobs"]
 
 SPLIT_METHODS = ("none", "size-prior")
 SCORE_METHODS = ("mean", "peak")
+FOOTPRINT_METHODS = ("min-area-rect", "moments")
 
 
 @dataclass(frozen=True)
@@ -32,13 +34,23 @@ class BlobConfig:
     split: ``"none"`` or ``"size-prior"``: a blob much longer or wider than one vehicle
     (``vehicle_length_m`` × ``vehicle_width_m``) is cut along its axes into
     ``round(length / vehicle_length_m)`` × ``round(width / vehicle_width_m)`` pieces;
-    considered only for blobs above ``split_min_area_m2``.
+    considered only for blobs above ``split_min_area_m2``. A truck-shaped blob
+    (:func:`tracking.classes.truck_shaped`), or one as wide as a truck that the grid's
+    border cuts, is one vehicle and never cut.
+    vehicle_class: ``"none"`` (every blob a ``Car``, the paper) or ``"footprint"`` (``Car``,
+    ``Van`` or ``Truck`` by the blob's length and width, :mod:`tracking.classes`, with the
+    thresholds of ``class_thresholds``; these also say what is truck-shaped for the split).
     score: ``"mean"`` (the paper: mean occupancy over the blob) or ``"peak"`` (its highest
     occupancy; the same for rasterised detections, but robust to the soft edges of a
     network's or a blurred layout's blobs).
     edge_completion: a blob touching the grid's border is a vehicle cut by it; its extent
     across that border is grown to the prior vehicle size (length when the blob is narrow
     in the other direction, else width) and its centre moved outward accordingly.
+    footprint: how length, width and yaw are measured: ``"min-area-rect"`` (OpenCV's
+    minimum-area rectangle around the cells, one call per blob) or ``"moments"`` (the
+    rectangle with the blob's second moments: heading = principal axis, side =
+    ``sqrt(12 variance + 1)`` cells, exact for a rectangle of cells; all blobs at once from
+    the same segment sums as the centroid).
     """
 
     threshold: float = 0.5
@@ -51,8 +63,15 @@ class BlobConfig:
     split_min_area_m2: float = 11.0
     edge_completion: bool = False
     score: str = "mean"
+    vehicle_class: str = "none"
+    class_thresholds: FootprintClasses = FootprintClasses()
+    footprint: str = "min-area-rect"
 
     def __post_init__(self) -> None:
+        if self.footprint not in FOOTPRINT_METHODS:
+            raise BevappsError(f"unknown footprint {self.footprint!r}; valid: {', '.join(FOOTPRINT_METHODS)}")
+        if self.vehicle_class not in CLASS_METHODS:
+            raise BevappsError(f"unknown vehicle_class {self.vehicle_class!r}; valid: {', '.join(CLASS_METHODS)}")
         if self.score not in SCORE_METHODS:
             raise BevappsError(f"unknown blob score {self.score!r}; valid: {', '.join(SCORE_METHODS)}")
         if not 0.0 <= self.threshold < 1.0:
@@ -71,9 +90,11 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
     """occupancy: (N, N) float32 in [0, 1] → :class:`Detections` (no track ids).
 
     Centre = centroid of the blob's cells; length, width and yaw from the minimum-area
-    rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell; score =
-    mean occupancy over the blob. Per-blob statistics are segment reductions over the
-    occupied cells sorted by blob (``np.add.reduceat``), not per-blob mask loops.
+    rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell, or from
+    the blob's second moments (``footprint``); score = mean (or peak) occupancy over the
+    blob; class from the footprint (``vehicle_class``). Per-blob statistics are segment
+    reductions over the occupied cells sorted by blob (``np.add.reduceat``), not per-blob
+    mask loops.
     """
     config = config or BlobConfig()
     check_occupancy("occupancy", occupancy, grid)
@@ -83,36 +104,47 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         return Detections.empty(grid, frame)
     rows, cols, lab, starts, cells = _cells_by_blob(mask, labels, count)
     if config.split != "none":
-        labels, rows, cols, lab, starts, cells = _split_merged(labels, rows, cols, lab, starts, cells, grid, config)
+        cut = _split_merged(rows, cols, lab, starts, cells, grid, config)
+        if cut is not None:
+            labels, rows, cols, lab, starts, cells = cut
     area = cells * grid.cell_area_m2
     keep = (area >= config.min_area_m2) & (area <= config.max_area_m2)
     if not keep.any():
         return Detections.empty(grid, frame)
 
-    # one segment reduction for the three per-blob sums: occupancy, row, column
-    sums = np.add.reduceat(np.stack([occupancy[rows, cols], rows, cols], axis=1).astype(np.float64), starts)
-    score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occupancy[rows, cols], starts)
-    centre = grid.cells_to_metres(sums[:, 1:] / cells[:, None])
-    size, yaw = _footprints(rows, cols, starts, grid)
+    occ = occupancy[rows, cols]
+    if config.footprint == "moments":
+        # one segment reduction for occupancy, the first and the second moments
+        r, c = rows.astype(np.float64), cols.astype(np.float64)
+        sums = np.add.reduceat(np.stack([occ, r, c, r * r, c * c, r * c], axis=1), starts)
+        size, yaw = _moment_footprints(sums, cells, grid)
+    else:
+        # one segment reduction for the three per-blob sums: occupancy, row, column
+        sums = np.add.reduceat(np.stack([occ, rows, cols], axis=1).astype(np.float64), starts)
+        size, yaw = _footprints(rows, cols, starts, grid)
+    score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occ, starts)
+    centre = grid.cells_to_metres(sums[:, 1:3] / cells[:, None])
     if config.edge_completion and (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()):
         centre = _complete_at_edges(centre, rows, cols, starts, grid, config)
 
     kept = np.flatnonzero(keep)
     if len(kept) == len(keep):
-        label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts)
+        label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts, cells)
     else:  # renumber the kept blobs 1..K in the label image
         lut = np.zeros(len(keep) + 1, np.int32)
         lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
         label_image, cell_order = lut[labels], None
+    size = size[kept]
     dets = Detections(
         centre_xz_m=centre[kept],
-        size_lw_m=size[kept],
+        size_lw_m=size,
         yaw_rad=yaw[kept],
         score=score[kept].astype(np.float64),
         area_m2=area[kept].astype(np.float64),
         label_image=label_image,
         grid=grid,
         frame=frame,
+        class_id=classify_footprints(size, config.class_thresholds) if config.vehicle_class == "footprint" else None,
     )
     if cell_order is not None:
         dets.prime_instance_cells(*cell_order)
@@ -148,6 +180,24 @@ def _footprints(rows, cols, starts, grid: BevGrid) -> tuple[np.ndarray, np.ndarr
     return (lwa[:, :2] + 1.0) * grid.res_m, yaw  # + 1: cell centres → cell edges
 
 
+def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Length, width (m) and yaw (KITTI rotation_y, in [−π/2, π/2)) of the rectangle with
+    each blob's second moments. sums: (K, 6) per-blob sums of (occupancy, r, c, r², c², rc)."""
+    n = cells.astype(np.float64)
+    mr, mc = sums[:, 1] / n, sums[:, 2] / n
+    vrr = sums[:, 3] / n - mr * mr
+    vcc = sums[:, 4] / n - mc * mc
+    vrc = sums[:, 5] / n - mr * mc
+    mean = 0.5 * (vrr + vcc)
+    half_gap = np.sqrt(0.25 * (vcc - vrr) ** 2 + vrc * vrc)
+    # a run of n cells has variance (n² − 1) / 12, so n = sqrt(12 variance + 1)
+    length = np.sqrt(12.0 * (mean + half_gap) + 1.0)
+    width = np.sqrt(np.maximum(12.0 * (mean - half_gap), 0.0) + 1.0)
+    # the major axis's direction (d col, d row); rotation_y = atan2(d row, d col) as in _footprints
+    yaw = (0.5 * np.arctan2(2.0 * vrc, vcc - vrr) + np.pi / 2) % np.pi - np.pi / 2
+    return np.stack([length, width], axis=1) * grid.res_m, yaw
+
+
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
     """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be."""
     n, res = grid.size, grid.res_m
@@ -174,38 +224,55 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     return centre
 
 
-def _split_merged(labels, rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig):
-    """Cut over-sized blobs into a grid of vehicle-sized pieces along their principal axes."""
-    res = grid.res_m
-    bounds = np.append(starts, len(rows))
+def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig):
+    """Cut over-sized blobs into a grid of vehicle-sized pieces along their principal axes.
+
+    Returns None when no blob is cut, else the new label image and the cells sorted by the
+    new labels (the same tuple as :func:`_cells_by_blob` gives, after the label image)."""
     big = np.flatnonzero(cells * grid.cell_area_m2 > config.split_min_area_m2)
     if len(big) == 0:
-        return labels, rows, cols, lab, starts, cells
-    labels = labels.copy()
-    next_label = len(bounds)  # labels 1..count-1 are in use
-    for b in big:
-        sl = slice(bounds[b], bounds[b + 1])
-        r, c = rows[sl].astype(np.float64), cols[sl].astype(np.float64)
+        return None
+    res, last = grid.res_m, grid.size - 1
+    thresholds = config.class_thresholds
+    bounds = np.append(starts, len(rows))
+    new_lab = None
+    next_label = len(cells) + 1  # labels 1..len(cells) are in use
+    for b in big.tolist():
+        a, e = int(bounds[b]), int(bounds[b + 1])
+        r, c = rows[a:e].astype(np.float64), cols[a:e].astype(np.float64)
         pr, pc = r - r.mean(), c - c.mean()
-        cov = np.cov(np.stack([pc, pr]))
-        _, vecs = np.linalg.eigh(cov)
-        major = vecs[:, 1]
-        u = pc * major[0] + pr * major[1]
-        v = -pc * major[1] + pr * major[0]
-        length = (u.max() - u.min() + 1) * res
-        width = (v.max() - v.min() + 1) * res
+        # principal axis of the 2 × 2 covariance in closed form: angle of the major eigenvector
+        theta = 0.5 * np.arctan2(2.0 * (pc * pr).sum(), (pc * pc).sum() - (pr * pr).sum())
+        cos, sin = np.cos(theta), np.sin(theta)
+        u = pc * cos + pr * sin
+        v = -pc * sin + pr * cos
+        u_min, v_min = u.min(), v.min()
+        length = (u.max() - u_min + 1) * res
+        width = (v.max() - v_min + 1) * res
+        wide = thresholds.truck_min_width_m <= width <= thresholds.truck_max_width_m
+        if wide and (length >= thresholds.truck_min_length_m or r.min() == 0 or r.max() == last
+                     or c.min() == 0 or c.max() == last):
+            continue  # one truck, or the part of one that the grid shows
         n_l = max(1, int(round(length / config.vehicle_length_m)))
         n_w = max(1, int(round(width / config.vehicle_width_m)))
         if n_l * n_w == 1:
             continue
-        iu = np.minimum(((u - u.min()) / (u.max() - u.min() + 1) * n_l).astype(int), n_l - 1)
-        iv = np.minimum(((v - v.min()) / (v.max() - v.min() + 1) * n_w).astype(int), n_w - 1)
+        iu = np.minimum(((u - u_min) / (length / res) * n_l).astype(np.int64), n_l - 1)
+        iv = np.minimum(((v - v_min) / (width / res) * n_w).astype(np.int64), n_w - 1)
         piece = iu * n_w + iv
-        new = np.where(piece == 0, b + 1, next_label + piece - 1)
-        labels[rows[sl], cols[sl]] = new
+        if new_lab is None:
+            new_lab = lab.astype(np.int64)
+        new_lab[a:e] = np.where(piece == 0, b + 1, next_label + piece - 1)
         next_label += n_l * n_w - 1
-    used, labels = np.unique(labels, return_inverse=True)  # drop pieces that got no cell
-    labels = labels.reshape(grid.shape).astype(np.int32)
-    if used[0] != 0:  # every cell occupied: no background label
-        labels += 1
-    return (labels, *_cells_by_blob((labels > 0).view(np.uint8), labels, int(labels.max()) + 1))
+    if new_lab is None:
+        return None
+    _, new_lab = np.unique(new_lab, return_inverse=True)  # drop pieces that got no cell
+    new_lab = new_lab.astype(np.int32) + 1
+    order = np.argsort(new_lab, kind="stable")  # cells of each blob stay in raster order
+    rows, cols, new_lab = rows[order], cols[order], new_lab[order]
+    counts = np.bincount(new_lab)[1:]
+    new_starts = np.zeros(len(counts), np.int64)
+    np.cumsum(counts[:-1], out=new_starts[1:])
+    labels = np.zeros(grid.shape, np.int32)
+    labels[rows, cols] = new_lab
+    return labels, rows, cols, new_lab, new_starts, counts

@@ -6,28 +6,36 @@ The per-frame contract (norfair, supervision): ``tracker = BlobTracker(config)``
 when a track is confirmed.
 
 Knob names follow the IoU tracker (Bochinski et al. 2017: ``sigma_l``, ``sigma_h``,
-``sigma_iou``) and SORT (``max_age``, ``min_hits``) where they mean the same.
+``sigma_iou``), SORT (``max_age``, ``min_hits``) and ByteTrack (a second association pass
+for low-score blobs) where they mean the same.
+
+The live tracks are held as stacked arrays (one row per track: Kalman state and
+covariance, centre, counters, class votes; one array of all mask cells with their owner),
+so that a frame costs a fixed number of array operations whatever the number of tracks.
+:attr:`BlobTracker.tracks` and :meth:`BlobTracker.confirmed_tracks` give per-track
+:class:`Track` views, built on demand from the per-frame history.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
-from filterpy.kalman import predict as kalman_predict
-from filterpy.kalman import update as kalman_update
-from scipy.optimize import linear_sum_assignment
 
 from layout.errors import BevappsError
 from layout.grid import BevGrid
-from tracking.associate import ASSOCIATIONS, get_association, mask_iou
+from tracking.associate import ASSOCIATIONS, distance_assign, get_association
 from tracking.blobs import BlobConfig
+from tracking.classes import VEHICLE_CLASSES
+from tracking.kalman import ConstantVelocityModel
 from tracking.types import Detections
 
 __all__ = ["MOTION_MODELS", "PRESETS", "BlobTracker", "Track", "TrackState", "TrackerConfig", "preset"]
 
 MOTION_MODELS = ("none", "kalman")
+_CLASS_NAMES = np.asarray(VEHICLE_CLASSES)
 
 
 @dataclass(frozen=True)
@@ -35,23 +43,31 @@ class TrackerConfig:
     """Tracker settings (see ``configs/tracking.toml`` for a documented file).
 
     association: ``"greedy-iou"`` (the paper's maximum-overlap association) or
-    ``"hungarian-iou"``. sigma_iou: minimum mask IoU of a match. sigma_l: detections whose
-    score (mean occupancy) is below it are ignored. sigma_h: a track is confirmed only when
-    its mean detection score reaches it (track-level confidence). min_hits: matched frames
+    ``"hungarian-iou"``. sigma_iou: minimum mask IoU of a match. sigma_l: blobs whose
+    score is below it are ignored. sigma_high: blobs scoring at least this are associated
+    first and may start tracks; blobs between sigma_l and sigma_high are only matched to
+    the tracks that the first pass left, in a second pass (ByteTrack's low-score recovery),
+    and never start a track (0: one pass over every blob). sigma_h: a track is confirmed
+    only when its mean blob score reaches it (track-level confidence). sigma_report: a
+    confirmed track's box is reported in a frame only when its blob scores at least this
+    (the low-score blobs below it still keep the track alive). min_hits: matched frames
     before a track is confirmed. max_age: frames a track survives without a match
-    (coasting). motion: ``"none"`` (the previous mask as it was) or ``"kalman"`` (a
-    constant-velocity Kalman filter shifts the mask to the predicted centre).
-    ego_motion: warp previous masks and states into the current frame when the caller
-    passes the ego motion. frame_rate_hz: for the Kalman filter's time step.
-    process_noise / measurement_noise_m: Kalman filter noise (acceleration spectral density
-    in m²/s³, position noise standard deviation in m).
-    camera_height_m: height of the camera above the road, for ego-motion warping.
+    (coasting on its prediction; not reported). motion: ``"none"`` (the previous mask as
+    it was) or ``"kalman"`` (a constant-velocity Kalman filter shifts the mask to the
+    predicted centre). ego_motion: warp previous masks and states into the current frame
+    when the caller passes the ego motion. frame_rate_hz: for the Kalman filter's time
+    step. process_noise / measurement_noise_m: Kalman filter noise (acceleration spectral
+    density in m²/s³, position noise standard deviation in m). camera_height_m: height of
+    the camera above the road, for ego-motion warping. distance_gate_m: a second stage of
+    each pass matches what IoU left by predicted-centre distance up to this (0 = off).
     """
 
     association: str = "hungarian-iou"
     sigma_iou: float = 0.05
     sigma_l: float = 0.0
+    sigma_high: float = 0.0
     sigma_h: float = 0.0
+    sigma_report: float = 0.0
     min_hits: int = 1
     max_age: int = 0
     motion: str = "none"
@@ -70,6 +86,9 @@ class TrackerConfig:
             raise BevappsError(f"unknown motion model {self.motion!r}; valid: {', '.join(MOTION_MODELS)}")
         if not 0.0 <= self.sigma_iou <= 1.0:
             raise BevappsError(f"sigma_iou must be in [0, 1], got {self.sigma_iou}")
+        for name in ("sigma_l", "sigma_high", "sigma_h", "sigma_report"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise BevappsError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.min_hits < 1 or self.max_age < 0:
             raise BevappsError(f"need min_hits >= 1 and max_age >= 0, got {self.min_hits}, {self.max_age}")
         if self.distance_gate_m < 0:
@@ -79,8 +98,8 @@ class TrackerConfig:
 
 
 #: Named configurations. ``paper``: MonoLayout's method and nothing else — connected
-#: components and greedy max-IoU between consecutive frames. ``default``: see the README
-#: for what each option adds and the measurements behind the choice.
+#: components and greedy max-IoU between consecutive frames. ``default``: see the
+#: documentation for what each option adds and the measurements behind the choice.
 PRESETS: dict[str, TrackerConfig] = {
     "paper": TrackerConfig(association="greedy-iou", sigma_iou=1e-9, min_hits=1, max_age=0),
     "default": TrackerConfig(
@@ -92,7 +111,7 @@ PRESETS: dict[str, TrackerConfig] = {
         motion="kalman",
         ego_motion=True,
         distance_gate_m=2.5,
-        blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak"),
+        blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak", vehicle_class="footprint"),
     ),
 }
 
@@ -112,21 +131,16 @@ class TrackState(Enum):
 
 @dataclass(eq=False)
 class Track:
-    """One vehicle's track.
+    """One vehicle's track (a view built from the tracker's history).
 
     ``frames`` and the per-frame lists hold every matched observation (tentative ones
-    included, so that offline writers can report a track from its first frame);
-    ``cells`` is the (P, 2) ``(row, col)`` mask of the last observation, in the frame of
-    the latest update. ``x`` (4,) = ``(x, z, vx, vz)`` and ``P`` (4, 4) are the Kalman
-    state and covariance (``None`` without motion model).
+    included, so that offline writers can report a track from its first frame), each in
+    the camera frame of its own frame. ``class_name``: the track's vehicle class, the
+    majority of its blobs' footprint classes so far.
     """
 
     track_id: int  # 0 until confirmed
     state: TrackState
-    cells: np.ndarray
-    centre_xz_m: np.ndarray  # (2,) last observed (or coasted) centre, current ego frame
-    x: np.ndarray | None = None
-    P: np.ndarray | None = None
     frames: list[int] = field(default_factory=list)
     centres_xz_m: list[np.ndarray] = field(default_factory=list)
     sizes_lw_m: list[np.ndarray] = field(default_factory=list)
@@ -134,7 +148,7 @@ class Track:
     scores: list[float] = field(default_factory=list)
     misses: int = 0
     confirmed_at: int | None = None
-    score_sum: float = 0.0
+    class_name: str = "Car"
 
     @property
     def hits(self) -> int:
@@ -142,7 +156,34 @@ class Track:
 
     @property
     def mean_score(self) -> float:
-        return self.score_sum / len(self.scores) if self.scores else 0.0
+        return float(np.mean(self.scores)) if self.scores else 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class TrackHistory:
+    """Every recorded observation of the confirmed tracks, one array per field (length N),
+    ordered by track id then frame: frame, track_id, centre_xz_m (N, 2), size_lw_m (N, 2),
+    yaw_rad, score (the blob's), confirmed_at (the track's confirmation frame),
+    class_id (the track's final class) and mean_score (the track's mean blob score)."""
+
+    frame: np.ndarray
+    track_id: np.ndarray
+    centre_xz_m: np.ndarray
+    size_lw_m: np.ndarray
+    yaw_rad: np.ndarray
+    score: np.ndarray
+    confirmed_at: np.ndarray
+    class_id: np.ndarray
+    mean_score: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+
+# columns of the per-track arrays (one row per live track)
+_UID, _TID, _CONFIRMED_AT, _SEEN = 0, 1, 2, 3  # int64 (T, 4); _SEEN: the update() call of the last match
+_HITS, _SCORE = 0, 1  # float (T, 2 + classes): counters, then class votes
+_VOTES = slice(2, 2 + len(VEHICLE_CLASSES))
 
 
 class BlobTracker:
@@ -151,185 +192,392 @@ class BlobTracker:
     def __init__(self, config: TrackerConfig | None = None, grid: BevGrid | None = None):
         self.config = config or TrackerConfig()
         self.grid = grid or BevGrid()
-        self._associate = get_association(self.config.association)
-        self._kalman = self._kalman_matrices() if self.config.motion == "kalman" else None
+        cfg = self.config
+        self._associate = get_association(cfg.association)
+        self._kalman = (ConstantVelocityModel(1.0 / cfg.frame_rate_hz, cfg.process_noise, cfg.measurement_noise_m)
+                        if cfg.motion == "kalman" else None)
+        # the predict step of [state (4) | covariance (a, b, c)] is one affine map, x @ B + b;
+        # the state block is rebuilt per frame when the ego moves
+        self._B = np.eye(7)
+        self._b = np.zeros(7)
+        if self._kalman is not None:
+            self._B[:4, :4] = self._kalman.F.T
+            self._B[4:, 4:] = self._kalman._cov_step
+            self._b[4:] = self._kalman._cov_noise
+        self._dt = 1.0 / cfg.frame_rate_hz
+        self._to_cells = np.array([1.0, -1.0]) / self.grid.res_m  # (dx, dz) m → (d col, d row) cells
+        # masks are flat indices into the grid padded by _margin cells on every side, so
+        # that a shifted mask needs no bounds check (a mask that drifts further is dropped)
+        n = self.grid.size
+        self._margin = n
+        self._stride = n + 2 * n
+        self._padded = np.zeros((self._stride, self._stride), np.int32)  # this frame's label image, centred
+        self._flat_offset = self._margin * (self._stride + 1)
+        self._increment = np.concatenate([np.ones((len(VEHICLE_CLASSES), 1)), np.zeros((len(VEHICLE_CLASSES), 1)),
+                                          np.eye(len(VEHICLE_CLASSES))], axis=1)  # rows of _counts, by class
+        self._no_track = np.zeros((1, 4), np.int64)  # the row that owner −1 (no track) picks
+        self._r2 = cfg.measurement_noise_m**2
         self.reset()
 
     def reset(self) -> None:
         """Forget all tracks (call between sequences); ids restart at 1."""
-        self.tracks: list[Track] = []
-        self.finished: list[Track] = []  # confirmed tracks that were deleted
+        self._kf = np.zeros((0, 7))  # (x, z, vx, vz, a, b, c): state, Kalman covariance (tracking.kalman)
+        self._centre = np.zeros((0, 2))  # last observed (or coasted) centre, current ego frame
+        self._cnt = np.zeros((0, 2 + len(VEHICLE_CLASSES)))  # hits, score sum, class votes
+        self._I = np.zeros((0, 4), np.int64)  # uid (internal serial), track id (0 = tentative), confirmed at, seen
+        self._step = 0  # update() calls so far: a track's misses are _step − its _SEEN
+        self._cells = np.zeros(0, np.int64)  # every live track's mask cell, flat index into _padded
+        self._owner = np.zeros(0, np.int64)  # the track (row) each cell belongs to
+        self._area = np.zeros(0, np.int64)  # cells per track
+        self._drift = np.zeros(0, np.int64)  # cells a coasting mask has moved since it was observed
+        self._tentative = 0
+        self._next_uid = 1
         self._next_id = 1
+        # history: per frame (frame, uid per detection (0 = not kept), the detections' arrays)
+        self._log: list[tuple] = []
+        self._ended: dict[int, tuple[int, int, int, float]] = {}  # uid → (id, confirmed_at, class, mean score)
+        self._views: dict[int, Track] = {}
+        self._synced = 0
 
     # -- public API -------------------------------------------------------------------
 
     def update(self, detections: Detections, cur_T_prev: np.ndarray | None = None) -> Detections:
-        """Associate one frame's detections; returns those of confirmed tracks, with ``track_id``.
+        """Associate one frame's detections; returns those of confirmed tracks, with
+        ``track_id`` and the track's ``class_id``.
 
         cur_T_prev: optional (4, 4) rigid transform from the previous frame's camera frame
         to this frame's (ego motion), used when ``config.ego_motion`` is on.
         """
         if not isinstance(detections, Detections):
             raise BevappsError(f"update() expects Detections, got {type(detections).__name__}")
-        if detections.grid != self.grid:
+        if detections.grid is not self.grid and detections.grid != self.grid:
             raise BevappsError(f"detections are on {detections.grid}, the tracker on {self.grid}")
         cfg = self.config
         dets = detections
         if cfg.sigma_l > 0 and (detections.score < cfg.sigma_l).any():
             dets = detections[detections.score >= cfg.sigma_l]
-        frame = dets.frame
+        warp = self._warp(cur_T_prev) if cfg.ego_motion and cur_T_prev is not None else None
+        num_tracks, num_dets = len(self._kf), len(dets)
+        if num_tracks == 0 and num_dets == 0:
+            return dets
+        self._step += 1
+        if num_tracks:
+            self._predict(warp)
+        det_cells = dets.instance_cells()[0]
+        det_area = dets.instance_counts()
+        if num_tracks and num_dets:
+            n, m = self.grid.size, self._margin
+            self._padded[m:m + n, m:m + n] = dets.label_image
 
-        if cfg.ego_motion and cur_T_prev is not None:
-            self._apply_ego_motion(np.asarray(cur_T_prev, dtype=np.float64))
-        predicted = [self._predicted(t) for t in self.tracks]
-        cells, starts = dets.instance_cells()
-        ends = np.append(starts[1:], len(cells))
-        iou = self._iou([p[0] for p in predicted], dets, ends - starts)
-        t_idx, d_idx = self._associate(iou, cfg.sigma_iou)
-        if cfg.distance_gate_m > 0 and len(t_idx) < min(len(self.tracks), len(dets)):
-            t_idx, d_idx = self._second_stage(t_idx, d_idx, predicted, dets)
+        t_idx, d_idx, new = self._associate_frame(dets, det_area)
+        owner_of_det = np.full(num_dets, -1, np.int64)
+        owner_of_det[d_idx] = t_idx
+        self._observe(t_idx, d_idx, dets)
+        if len(new):
+            owner_of_det[new] = np.arange(num_tracks, num_tracks + len(new))
+            self._start(dets, new)
+        self._rebuild_masks(det_cells, det_area, owner_of_det, num_tracks, t_idx)
+        if self._tentative:
+            self._confirm(dets.frame)
+        rows = np.concatenate([self._I, self._no_track])[owner_of_det]
+        ids = rows[:, _TID]
+        self._log.append((dets.frame, rows[:, _UID], dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad, dets.score))
+        cls = self._cnt[owner_of_det, _VOTES].argmax(axis=1)  # owner −1 (no track) is never reported
+        if len(self._I) and self._I[:, _SEEN].min() < self._step - cfg.max_age:
+            self._prune()
 
-        owner: list[Track | None] = [None] * len(dets)
-        for t, d in zip(t_idx.tolist(), d_idx.tolist()):
-            owner[d] = self.tracks[t]
-            self._observe(self.tracks[t], dets, d, cells[starts[d] : ends[d]], frame, predicted[t])
-        matched = np.zeros(len(self.tracks), bool)
-        matched[t_idx] = True
-        for i in np.flatnonzero(~matched).tolist():
-            track = self.tracks[i]
-            track.misses += 1
-            if track.state is TrackState.CONFIRMED:
-                track.state = TrackState.LOST
-            if track.x is not None:  # coast: move the mask with the prediction
-                track.cells, track.x, track.P = predicted[i]
-                track.centre_xz_m = track.x[:2].copy()
-        for d in range(len(dets)):
-            if owner[d] is None:
-                owner[d] = self._new_track(dets, d, cells[starts[d] : ends[d]], frame)
-                self.tracks.append(owner[d])
-        self._prune()
+        report = ids > 0
+        if cfg.sigma_report > 0:
+            report &= dets.score >= cfg.sigma_report
+        if report.all():
+            return dets._with_tracks(ids, cls)
+        keep = np.flatnonzero(report)
+        return dets._subset_tracked(keep, ids[keep], cls[keep])
 
-        confirmed = np.array([o.state is TrackState.CONFIRMED for o in owner], bool)
-        ids = np.array([o.track_id for o in owner], np.int64)
-        if confirmed.all():
-            return dets.with_track_ids(ids)
-        return dets[confirmed].with_track_ids(ids[confirmed])
+    @property
+    def tracks(self) -> list[Track]:
+        """The live tracks (tentative, confirmed and coasting), as :class:`Track` views."""
+        self._sync_views()
+        return [self._views[u] for u in self._I[:, _UID].tolist()]
 
     def confirmed_tracks(self) -> list[Track]:
-        """Every track confirmed so far (finished and live), in order of their ids."""
-        live = [t for t in self.tracks if t.track_id > 0]
-        return sorted(self.finished + live, key=lambda t: t.track_id)
+        """Every track confirmed so far (ended and live), in order of their ids."""
+        self._sync_views()
+        out = [v for v in self._views.values() if v.track_id > 0]
+        return sorted(out, key=lambda t: t.track_id)
 
-    # -- internals --------------------------------------------------------------------
+    def history(self) -> TrackHistory:
+        """Every recorded observation of the tracks confirmed so far (:class:`TrackHistory`)."""
+        live = self._I[:, _TID] > 0
+        uid_table = np.concatenate([np.fromiter(self._ended.keys(), np.int64, len(self._ended)),
+                                    self._I[live, _UID]])
+        info = np.array(list(self._ended.values()), np.float64).reshape(-1, 4)
+        if live.any():
+            cnt = self._cnt[live]
+            info = np.concatenate([info, np.stack([self._I[live, _TID], self._I[live, _CONFIRMED_AT],
+                                                   cnt[:, _VOTES].argmax(axis=1), cnt[:, _SCORE] / cnt[:, _HITS]],
+                                                  axis=1)])
+        if not self._log or len(uid_table) == 0:
+            z = np.zeros(0)
+            zi = z.astype(np.int64)
+            return TrackHistory(zi, zi, np.zeros((0, 2)), np.zeros((0, 2)), z, z, zi, zi, z)
+        order = np.argsort(uid_table)
+        uid_table, info = uid_table[order], info[order]
+        frames = np.concatenate([np.full(len(r[1]), r[0], np.int64) for r in self._log])
+        uid = np.concatenate([r[1] for r in self._log])
+        pos = np.clip(np.searchsorted(uid_table, uid), 0, len(uid_table) - 1)
+        keep = np.flatnonzero(uid_table[pos] == uid)
+        pos = pos[keep]
+        order = np.lexsort((frames[keep], info[pos, 0]))
+        pick, pos = keep[order], pos[order]
 
-    def _second_stage(self, t_idx, d_idx, predicted, dets: Detections):
-        free_t = np.setdiff1d(np.arange(len(self.tracks)), t_idx)
-        free_d = np.setdiff1d(np.arange(len(dets)), d_idx)
-        centres = np.stack([self.tracks[i].centre_xz_m if predicted[i][1] is None else predicted[i][1][:2]
-                            for i in free_t.tolist()])
-        dist = np.linalg.norm(centres[:, None, :] - dets.centre_xz_m[free_d][None, :, :], axis=-1)
-        rows, cols = linear_sum_assignment(np.where(dist <= self.config.distance_gate_m, dist, 1e9))
-        ok = dist[rows, cols] <= self.config.distance_gate_m
-        return np.concatenate([t_idx, free_t[rows[ok]]]), np.concatenate([d_idx, free_d[cols[ok]]])
+        def column(i: int) -> np.ndarray:
+            return np.concatenate([r[i] for r in self._log])[pick]
 
-    def _iou(self, predicted: list[np.ndarray], dets: Detections, det_area: np.ndarray) -> np.ndarray:
-        if not self.tracks or len(dets) == 0:
-            return np.zeros((len(self.tracks), len(dets)))
-        cells = np.concatenate(predicted)
-        index = np.repeat(np.arange(len(predicted)), [len(p) for p in predicted])
-        return mask_iou(cells, index, len(predicted), dets.label_image, len(dets), det_area)
+        return TrackHistory(
+            frame=frames[pick], track_id=info[pos, 0].astype(np.int64), centre_xz_m=column(2),
+            size_lw_m=column(3), yaw_rad=column(4), score=column(5), confirmed_at=info[pos, 1].astype(np.int64),
+            class_id=info[pos, 2].astype(np.int64), mean_score=info[pos, 3],
+        )
 
-    def _predicted(self, track: Track):
-        """The track's mask where it is expected now, with the predicted Kalman state."""
-        if track.x is None:
-            return track.cells, None, None
-        F, Q = self._kalman[0], self._kalman[1]
-        x, P = kalman_predict(track.x, track.P, F, Q)
-        shift_m = x[:2] - track.centre_xz_m
-        # +x → more columns, +z → fewer rows
-        shift_rc = np.round(np.array([-shift_m[1], shift_m[0]]) / self.grid.res_m).astype(np.int64)
-        return track.cells + shift_rc, x, P
+    # -- one frame, in steps ----------------------------------------------------------
 
-    def _kalman_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """F, Q, H, R of the constant-velocity model on ``(x, z, vx, vz)``."""
-        cfg = self.config
-        dt = 1.0 / cfg.frame_rate_hz
-        F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
-        H = np.array([[1, 0, 0, 0], [0, 1, 0, 0]], dtype=float)
-        # white-noise acceleration model, per axis
-        block = cfg.process_noise * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        Q = np.zeros((4, 4))
-        Q[np.ix_([0, 2], [0, 2])] = block
-        Q[np.ix_([1, 3], [1, 3])] = block
-        R = np.eye(2) * cfg.measurement_noise_m**2
-        return F, Q, H, R
+    def _warp(self, cur_T_prev) -> tuple[list[list[float]], list[float]]:
+        """The ego motion on the ground plane as Python floats: R_xz (2 × 2), offset (2)."""
+        m = np.asarray(cur_T_prev, dtype=np.float64)
+        if m.shape != (4, 4):
+            raise BevappsError(f"cur_T_prev must be a finite (4, 4) transform, got shape {m.shape}")
+        rows = m.tolist()
+        if not math.isfinite(sum(rows[0]) + sum(rows[1]) + sum(rows[2]) + sum(rows[3])):  # NaN and inf spread
+            raise BevappsError("cur_T_prev must be a finite (4, 4) transform, got non-finite values")
+        (r00, r01, r02, t0), _, (r20, r21, r22, t2), _ = rows
+        h = self.config.camera_height_m
+        # a ground point (x, h, z) maps to R (x, h, z) + t; keep the x and z rows
+        return [[r00, r02], [r20, r22]], [r01 * h + t0, r21 * h + t2]
 
-    def _new_track(self, dets: Detections, d: int, cells: np.ndarray, frame: int) -> Track:
-        track = Track(track_id=0, state=TrackState.TENTATIVE, cells=cells, centre_xz_m=dets.centre_xz_m[d].copy())
+    def _predict(self, warp) -> None:
+        """Move every track into this frame (ego motion, then the motion model) and shift
+        its mask by the predicted displacement of its centre."""
         if self._kalman is not None:
-            sd = self.config.measurement_noise_m
-            track.x = np.array([dets.centre_xz_m[d, 0], dets.centre_xz_m[d, 1], 0.0, 0.0])
-            track.P = np.diag([sd**2, sd**2, 10.0**2, 10.0**2])
-        self._record(track, dets, d, cells, frame)
-        return track
+            B, b = self._B, self._b
+            if warp is not None:
+                # state' = F J state + (offset, 0); the transpose of [[R, dt R], [0, R]]
+                (r00, r01), (r10, r11) = warp[0]
+                dt = self._dt
+                B = B.copy()
+                B[:4, :4] = ((r00, r10, 0.0, 0.0), (r01, r11, 0.0, 0.0),
+                             (dt * r00, dt * r10, r00, r10), (dt * r01, dt * r11, r01, r11))
+                b = b.copy()
+                b[:2] = warp[1]
+            self._kf = self._kf @ B + b
+        elif warp is not None:
+            self._kf[:, :2] = self._kf[:, :2] @ np.array(warp[0]).T + warp[1]
+        else:
+            return
+        shift = np.rint((self._kf[:, :2] - self._centre) * self._to_cells).astype(np.int64)  # (d col, d row)
+        self._cells = self._cells + (shift[:, 1] * self._stride + shift[:, 0])[self._owner]
+        self._drift += np.abs(shift).max(axis=1)
+        if self._drift.max() >= self._margin:  # off the padded grid: forget those masks
+            keep = (self._drift < self._margin)[self._owner]
+            self._cells, self._owner = self._cells[keep], self._owner[keep]
+            self._area = np.bincount(self._owner, minlength=len(self._kf))
 
-    def _observe(self, track: Track, dets: Detections, d: int, cells: np.ndarray, frame: int, predicted) -> None:
-        if track.x is not None:
-            _, x, P = predicted
-            _, _, H, R = self._kalman
-            track.x, track.P = kalman_update(x, P, dets.centre_xz_m[d], R, H)
-        self._record(track, dets, d, cells, frame)
-
-    def _record(self, track: Track, dets: Detections, d: int, cells: np.ndarray, frame: int) -> None:
+    def _associate_frame(self, dets: Detections, det_area: np.ndarray):
+        """Matched (track, detection) index pairs and the detections that start tracks."""
         cfg = self.config
-        track.cells = cells
-        track.centre_xz_m = dets.centre_xz_m[d].copy()
-        track.misses = 0
-        track.frames.append(frame)
-        track.centres_xz_m.append(track.centre_xz_m)
-        track.sizes_lw_m.append(dets.size_lw_m[d].copy())
-        track.yaws_rad.append(float(dets.yaw_rad[d]))
-        score = float(dets.score[d])
-        track.scores.append(score)
-        track.score_sum += score
-        if track.track_id == 0 and track.hits >= cfg.min_hits and track.mean_score >= cfg.sigma_h:
-            track.track_id = self._next_id
-            self._next_id += 1
-            track.confirmed_at = frame
-        if track.track_id > 0:
-            track.state = TrackState.CONFIRMED
+        num_tracks, num_dets = len(self._kf), len(dets)
+        high = dets.score >= cfg.sigma_high if cfg.sigma_high > 0 else None
+        if num_tracks == 0 or num_dets == 0:
+            z = np.zeros(0, np.int64)
+            return z, z, (z if num_dets == 0 else np.arange(num_dets) if high is None else np.flatnonzero(high))
+        iou = self._iou(num_dets, det_area)
+        centre_pred = self._kf[:, :2]
+        if high is None or high.all():
+            t_idx, d_idx = self._match(iou, centre_pred, dets.centre_xz_m, None, None)
+            if len(d_idx) == num_dets:
+                return t_idx, d_idx, _EMPTY
+            unmatched = np.ones(num_dets, bool)
+        else:
+            hi = np.flatnonzero(high)
+            t_idx, d_idx = self._match(iou[:, hi], centre_pred, dets.centre_xz_m[hi], None, hi)
+            if len(t_idx) < num_tracks:  # second pass: the low-score blobs, the tracks left over
+                lo = np.flatnonzero(~high)
+                free = _complement(t_idx, num_tracks)
+                t2, d2 = self._match(iou[np.ix_(free, lo)], centre_pred[free], dets.centre_xz_m[lo], free, lo)
+                if len(t2):
+                    t_idx, d_idx = np.concatenate([t_idx, t2]), np.concatenate([d_idx, d2])
+            unmatched = high.copy()
+        unmatched[d_idx] = False
+        return t_idx, d_idx, np.flatnonzero(unmatched)
+
+    def _iou(self, num_dets: int, det_area: np.ndarray) -> np.ndarray:
+        """(T, K) mask IoU of the (predicted) track masks with this frame's blobs, by
+        counting (as :func:`tracking.associate.mask_iou`, on flat indices)."""
+        num_tracks = len(self._kf)
+        det = self._padded.ravel()[self._cells]
+        joint = np.bincount(self._owner * (num_dets + 1) + det, minlength=num_tracks * (num_dets + 1))
+        inter = joint.reshape(num_tracks, num_dets + 1)[:, 1:]
+        union = self._area[:, None] + det_area - inter
+        return inter / np.maximum(union, 1)
+
+    def _match(self, iou, centre_pred, det_xz, track_rows, det_rows):
+        """One pass: IoU association, then centre distance for what it left. ``iou``,
+        ``centre_pred`` and ``det_xz`` are restricted to the candidates; returns indices
+        mapped through ``track_rows`` and ``det_rows`` (None: identity)."""
+        t, d = self._associate(iou, self.config.sigma_iou)
+        gate = self.config.distance_gate_m
+        if gate > 0 and len(t) < min(iou.shape):
+            free_t, free_d = _complement(t, iou.shape[0]), _complement(d, iou.shape[1])
+            t2, d2 = distance_assign(centre_pred[free_t], det_xz[free_d], gate)
+            if len(t2):
+                t, d = np.concatenate([t, free_t[t2]]), np.concatenate([d, free_d[d2]])
+        return (t if track_rows is None else track_rows[t]), (d if det_rows is None else det_rows[d])
+
+    def _observe(self, t_idx: np.ndarray, d_idx: np.ndarray, dets: Detections) -> None:
+        """Kalman update and counters of the matched tracks; the others coast on their
+        prediction."""
+        centre = self._kf[:, :2].copy()  # coasting tracks: the prediction
+        if len(t_idx):
+            self._I[t_idx, _SEEN] = self._step
+            z = dets.centre_xz_m[d_idx]
+            centre[t_idx] = z
+            if self._kalman is not None:
+                # one column at a time: 1-D operations are the cheapest on a few rows
+                G = self._kf[t_idx]
+                a, b = G[:, 4], G[:, 5]
+                s = a + self._r2
+                k_pos, k_vel = a / s, b / s  # the gain K = [k_pos I; k_vel I]
+                yx, yz = z[:, 0] - G[:, 0], z[:, 1] - G[:, 1]
+                G[:, 0] += k_pos * yx
+                G[:, 1] += k_pos * yz
+                G[:, 2] += k_vel * yx
+                G[:, 3] += k_vel * yz
+                G[:, 6] -= k_vel * b  # c − b² / s
+                keep = 1.0 - k_pos
+                G[:, 4] *= keep  # a r² / s
+                G[:, 5] *= keep  # b r² / s
+                self._kf[t_idx] = G
+            else:
+                self._kf[t_idx, :2] = z
+            self._cnt[t_idx] += self._counts(dets)[d_idx]
+        self._centre = centre
+
+    def _counts(self, dets: Detections) -> np.ndarray:
+        """(K, 2 + classes): what one observation adds to hits, score sum and class votes."""
+        inc = self._increment[dets.class_id]  # (1, 0, one-hot class), a copy
+        inc[:, 1] = dets.score
+        return inc
+
+    def _start(self, dets: Detections, new: np.ndarray) -> None:
+        k = len(new)
+        centre = dets.centre_xz_m[new]
+        kf = np.zeros((k, 7))
+        kf[:, :2] = centre
+        if self._kalman is not None:
+            kf[:, 4] = self._r2
+            kf[:, 6] = self._kalman.initial_speed_sd_m_s**2
+        cnt = self._counts(dets)[new]
+        ints = np.zeros((k, 4), np.int64)
+        ints[:, _UID] = np.arange(self._next_uid, self._next_uid + k)
+        ints[:, _CONFIRMED_AT] = -1
+        ints[:, _SEEN] = self._step
+        self._next_uid += k
+        self._tentative += k
+        self._kf = np.concatenate([self._kf, kf])
+        self._centre = np.concatenate([self._centre, centre])
+        self._cnt = np.concatenate([self._cnt, cnt])
+        self._I = np.concatenate([self._I, ints])
+        self._drift = np.concatenate([self._drift, np.zeros(k, np.int64)])
+
+    def _rebuild_masks(self, det_cells, det_area, owner_of_det, num_old: int, t_idx: np.ndarray) -> None:
+        """Masks of this frame: each matched or new track takes its blob's cells; a coasting
+        track keeps its (shifted) mask."""
+        cells = det_cells[:, 0] * self._stride + det_cells[:, 1] + self._flat_offset
+        cell_owner = np.repeat(owner_of_det, det_area)
+        if len(owner_of_det) and owner_of_det.min() < 0:
+            sel = cell_owner >= 0
+            cells, cell_owner = cells[sel], cell_owner[sel]
+        if len(t_idx) < num_old:  # coasting tracks keep their masks
+            coast = np.ones(num_old, bool)
+            coast[t_idx] = False
+            sel = coast[self._owner]
+            cells = np.concatenate([cells, self._cells[sel]])
+            cell_owner = np.concatenate([cell_owner, self._owner[sel]])
+        self._cells, self._owner = cells, cell_owner
+        self._area = np.bincount(cell_owner, minlength=len(self._kf))
+        if len(t_idx):
+            self._drift[t_idx] = 0
+
+    def _confirm(self, frame: int) -> None:
+        """Give ids to the tentative tracks that now qualify (in row order)."""
+        cfg = self.config
+        cnt = self._cnt
+        ok = (self._I[:, _TID] == 0) & (self._I[:, _SEEN] == self._step) & (cnt[:, _HITS] >= cfg.min_hits)
+        ok &= cnt[:, _SCORE] >= cfg.sigma_h * cnt[:, _HITS]
+        rows = np.flatnonzero(ok)
+        if len(rows):
+            self._I[rows, _TID] = np.arange(self._next_id, self._next_id + len(rows))
+            self._I[rows, _CONFIRMED_AT] = frame
+            self._next_id += len(rows)
+            self._tentative -= len(rows)
 
     def _prune(self) -> None:
-        keep = []
-        for t in self.tracks:
-            if t.misses > self.config.max_age:
-                if t.track_id > 0:
-                    self.finished.append(t)
+        cnt, I = self._cnt, self._I
+        dead = I[:, _SEEN] < self._step - self.config.max_age
+        for r in np.flatnonzero(dead).tolist():
+            if I[r, _TID] > 0:
+                self._ended[int(I[r, _UID])] = (int(I[r, _TID]), int(I[r, _CONFIRMED_AT]),
+                                                int(cnt[r, _VOTES].argmax()), float(cnt[r, _SCORE] / cnt[r, _HITS]))
             else:
-                keep.append(t)
-        self.tracks = keep
+                self._tentative -= 1
+        keep = ~dead
+        remap = np.cumsum(keep) - 1
+        cell_keep = keep[self._owner]
+        self._cells = self._cells[cell_keep]
+        self._owner = remap[self._owner[cell_keep]]
+        self._kf, self._centre, self._cnt, self._I = self._kf[keep], self._centre[keep], cnt[keep], I[keep]
+        self._area, self._drift = self._area[keep], self._drift[keep]
 
-    def _apply_ego_motion(self, cur_T_prev: np.ndarray) -> None:
-        """Express every track's mask, centre and Kalman state in the current camera frame."""
-        if cur_T_prev.shape != (4, 4) or not np.isfinite(cur_T_prev).all():
-            raise BevappsError(f"cur_T_prev must be a finite (4, 4) transform, got shape {cur_T_prev.shape}")
-        if not self.tracks:
-            return
-        R, t = cur_T_prev[:3, :3], cur_T_prev[:3, 3]
-        # a ground point (x, h, z) maps to R (x, h, z) + t; keep the x and z rows
-        R_xz = R[np.ix_([0, 2], [0, 2])]
-        offset = R[[0, 2], 1] * self.config.camera_height_m + t[[0, 2]]
-        centres = np.stack([tr.centre_xz_m for tr in self.tracks])
-        warped = centres @ R_xz.T + offset
-        # move each mask rigidly with its centre; its own rotation over one frame is negligible
-        shift = np.round(np.stack([-(warped[:, 1] - centres[:, 1]), warped[:, 0] - centres[:, 0]], axis=1)
-                         / self.grid.res_m).astype(np.int64)
-        J = np.zeros((4, 4))
-        J[:2, :2] = R_xz
-        J[2:, 2:] = R_xz
-        for i, track in enumerate(self.tracks):
-            track.cells = track.cells + shift[i]
-            track.centre_xz_m = warped[i]
-            if track.x is not None:
-                track.x = np.concatenate([track.x[:2] @ R_xz.T + offset, R_xz @ track.x[2:]])
-                track.P = J @ track.P @ J.T
+    # -- Track views ------------------------------------------------------------------
+
+    def _sync_views(self) -> None:
+        views = self._views
+        for frame, uid, centre, size, yaw, score in self._log[self._synced:]:
+            for k in np.flatnonzero(uid > 0).tolist():
+                u = int(uid[k])
+                view = views.get(u)
+                if view is None:
+                    view = views[u] = Track(track_id=0, state=TrackState.TENTATIVE)
+                view.frames.append(frame)
+                view.centres_xz_m.append(centre[k])
+                view.sizes_lw_m.append(size[k])
+                view.yaws_rad.append(float(yaw[k]))
+                view.scores.append(float(score[k]))
+        self._synced = len(self._log)
+        live = set(self._I[:, _UID].tolist())
+        for u in [u for u in views if u not in live]:
+            ended = self._ended.get(u)
+            if ended is None:
+                del views[u]  # never confirmed: gone for good
+            else:
+                v = views[u]
+                v.track_id, v.confirmed_at, v.class_name = ended[0], ended[1], VEHICLE_CLASSES[ended[2]]
+                v.state = TrackState.LOST
+                v.misses = self.config.max_age + 1
+        cls = self._cnt[:, _VOTES].argmax(axis=1).tolist()
+        for (u, tid, at, seen), c in zip(self._I.tolist(), cls):
+            misses = self._step - seen
+            v = views[u]
+            v.track_id, v.misses, v.class_name = tid, int(misses), VEHICLE_CLASSES[c]
+            v.confirmed_at = at if tid > 0 else None
+            v.state = TrackState.TENTATIVE if tid == 0 else TrackState.CONFIRMED if misses == 0 else TrackState.LOST
+
+
+_EMPTY = np.zeros(0, np.int64)
+
+
+def _complement(idx: np.ndarray, n: int) -> np.ndarray:
+    """0…n−1 without ``idx``."""
+    keep = np.ones(n, bool)
+    keep[idx] = False
+    return np.flatnonzero(keep)

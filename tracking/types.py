@@ -10,6 +10,9 @@ import numpy as np
 
 from layout.errors import BevappsError
 from layout.grid import BevGrid
+from tracking.classes import VEHICLE_CLASSES
+
+_CLASS_NAMES = np.asarray(VEHICLE_CLASSES)
 
 __all__ = ["Detections"]
 
@@ -22,7 +25,10 @@ class Detections:
     yaw_rad: (K,) heading as KITTI's ``rotation_y`` (0 = length along +x), defined modulo π
     for blobs; score: (K,) mean occupancy of the blob in [0, 1]; area_m2: (K,);
     label_image: (N, N) int32, 0 = none and k+1 = instance k; track_id: (K,) int64, −1
-    until a tracker fills it in. Index with a boolean mask or an index array.
+    until a tracker fills it in; class_id: (K,) int64 vehicle class, an index into
+    :data:`tracking.classes.VEHICLE_CLASSES` (``Car``, ``Van``, ``Truck``; default all
+    ``Car``), from the blob's footprint, and the track's class once tracked. Index with a
+    boolean mask or an index array.
     """
 
     centre_xz_m: np.ndarray
@@ -34,12 +40,15 @@ class Detections:
     grid: BevGrid = field(default_factory=BevGrid)
     frame: int = 0
     track_id: np.ndarray | None = None
-    _cells: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
+    class_id: np.ndarray | None = None
+    _cells: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         k = len(self.centre_xz_m)
         if self.track_id is None:
             object.__setattr__(self, "track_id", np.full(k, -1, np.int64))
+        if self.class_id is None:
+            object.__setattr__(self, "class_id", np.zeros(k, np.int64))
         for name, shape in (
             ("centre_xz_m", (k, 2)),
             ("size_lw_m", (k, 2)),
@@ -47,6 +56,7 @@ class Detections:
             ("score", (k,)),
             ("area_m2", (k,)),
             ("track_id", (k,)),
+            ("class_id", (k,)),
         ):
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.shape != shape:
@@ -57,9 +67,18 @@ class Detections:
             )
         if self.label_image.dtype != np.int32:
             raise BevappsError(f"Detections.label_image must be int32, got {self.label_image.dtype}")
+        if self.class_id.dtype.kind not in "iu" or (k and not 0 <= self.class_id.min() <= self.class_id.max() < len(
+                VEHICLE_CLASSES)):
+            raise BevappsError(f"Detections.class_id must be integers indexing {VEHICLE_CLASSES}, got "
+                               f"{self.class_id.tolist()}")
 
     def __len__(self) -> int:
         return len(self.centre_xz_m)
+
+    @property
+    def class_name(self) -> np.ndarray:
+        """(K,) str: the vehicle class of each instance (the KITTI ``type`` field)."""
+        return _CLASS_NAMES[self.class_id]
 
     @classmethod
     def empty(cls, grid: BevGrid | None = None, frame: int = 0) -> "Detections":
@@ -88,8 +107,39 @@ class Detections:
             score=self.score[keep],
             area_m2=self.area_m2[keep],
             track_id=self.track_id[keep],
+            class_id=self.class_id[keep],
             label_image=lut[self.label_image],
         )
+
+    def _subset_tracked(self, keep: np.ndarray, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
+        """``self[keep]`` with ``track_id`` and ``class_id`` (one per kept instance), for the
+        tracker's per-frame output: the fields are already validated, and the label image
+        is rebuilt from the kept instances' cells (cheaper than relabelling every cell)."""
+        keep = np.asarray(keep, np.int64)
+        cells, starts = self.instance_cells()
+        counts = self._cells[2][keep]
+        new_starts = np.zeros(len(keep), np.int64)
+        np.cumsum(counts[:-1], out=new_starts[1:])
+        take = np.repeat(starts[keep] - new_starts, counts) + np.arange(int(counts.sum()))
+        kept_cells = cells[take]
+        label_image = np.zeros(self.label_image.shape, np.int32)
+        label_image[kept_cells[:, 0], kept_cells[:, 1]] = np.repeat(np.arange(1, len(keep) + 1, dtype=np.int32),
+                                                                    counts)
+        out = object.__new__(Detections)
+        d = out.__dict__
+        d.update(self.__dict__)
+        for name in ("centre_xz_m", "size_lw_m", "yaw_rad", "score", "area_m2"):
+            d[name] = d[name][keep]
+        d["track_id"], d["class_id"], d["label_image"] = track_id, class_id, label_image
+        d["_cells"] = (kept_cells, new_starts, counts)
+        return out
+
+    def _with_tracks(self, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
+        """:meth:`with_track_ids` for the tracker's own output (already int64 and valid)."""
+        out = object.__new__(Detections)
+        out.__dict__.update(self.__dict__)
+        out.__dict__["track_id"], out.__dict__["class_id"] = track_id, class_id
+        return out
 
     def instance_cells(self) -> tuple[np.ndarray, np.ndarray]:
         """The label image's cells grouped by instance: ``cells (P, 2)`` ``(row, col)`` sorted
@@ -102,20 +152,36 @@ class Detections:
             order = np.argsort(lab, kind="stable")
             counts = np.bincount(lab, minlength=len(self) + 1)[1:]
             starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-            object.__setattr__(self, "_cells", (pts[order][:, ::-1].copy(), starts))
-        return self._cells
+            object.__setattr__(self, "_cells", (pts[order][:, ::-1].copy(), starts, counts))
+        return self._cells[:2]
 
-    def prime_instance_cells(self, cells: np.ndarray, starts: np.ndarray) -> None:
-        """Hand over :meth:`instance_cells` when the producer already has them."""
+    def instance_counts(self) -> np.ndarray:
+        """(K,) int64: the cells of each instance (the lengths of :meth:`instance_cells`' groups)."""
+        if self._cells is None:
+            self.instance_cells()
+        return self._cells[2]
+
+    def prime_instance_cells(self, cells: np.ndarray, starts: np.ndarray, counts: np.ndarray | None = None) -> None:
+        """Hand over :meth:`instance_cells` (and the cells per instance) when the producer
+        already has them."""
         if len(starts) != len(self) or cells.ndim != 2 or cells.shape[1] != 2:
             raise BevappsError("prime_instance_cells: cells do not match the label image")
-        object.__setattr__(self, "_cells", (cells, starts))
+        if counts is None:
+            counts = np.diff(starts, append=len(cells))
+        object.__setattr__(self, "_cells", (cells, starts, np.asarray(counts, np.int64)))
 
-    def with_track_ids(self, track_id: np.ndarray) -> "Detections":
-        """The same detections with ``track_id`` (K,) filled in (the label image is shared)."""
+    def with_track_ids(self, track_id: np.ndarray, class_id: np.ndarray | None = None) -> "Detections":
+        """The same detections with ``track_id`` (K,) (and optionally ``class_id`` (K,))
+        filled in; the label image is shared."""
         track_id = np.asarray(track_id, dtype=np.int64)
         if track_id.shape != (len(self),):
             raise BevappsError(f"track_id must have shape ({len(self)},), got {track_id.shape}")
         out = copy.copy(self)  # fields are already validated; keeps the instance-cell cache
         object.__setattr__(out, "track_id", track_id)
+        if class_id is not None:
+            class_id = np.asarray(class_id, dtype=np.int64)
+            if class_id.shape != (len(self),) or (len(self) and not 0 <= class_id.min() <= class_id.max() < len(
+                    VEHICLE_CLASSES)):
+                raise BevappsError(f"class_id must be ({len(self)},) indices into {VEHICLE_CLASSES}")
+            object.__setattr__(out, "class_id", class_id)
         return out

@@ -1,0 +1,123 @@
+"""Constant-velocity Kalman filter on the ground plane, over all tracks at once.
+
+The state of a track is ``(x, z, vx, vz)`` (m, m/s). The model is isotropic: the same
+white-noise acceleration on both axes (``process_noise``, m²/s³), the same position noise
+(``measurement_noise_m``) on both measured coordinates, and a diagonal initial
+covariance with equal position and equal velocity variances. Its covariance then always
+has the form ``P = [[a, b], [b, c]] ⊗ I₂`` (in the order x, z, vx, vz): predict and update
+act on both axes alike and never couple them, and a rotation of the ground plane (ego
+motion) leaves it unchanged. So three numbers per track, ``(a, b, c)``, carry the whole
+4 × 4 covariance, and a frame's predict and update are a few array operations over the
+stacked tracks instead of one filterpy call per track. The equations are filterpy's
+(``filterpy.kalman.predict`` / ``update``, the test suite checks them against it); the
+covariance update ``P − K H P`` equals filterpy's Joseph form for the optimal gain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from layout.errors import BevappsError
+
+__all__ = ["ConstantVelocityModel", "ground_rotation"]
+
+
+def ground_rotation(cur_T_prev: np.ndarray, camera_height_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(4, 4) rigid ``cur_T_prev`` → ``(R_xz (2, 2), offset_xz_m (2,))``: a ground point
+    ``(x, h, z)`` of the previous camera frame lands at ``R_xz (x, z) + offset`` in the
+    current one (h = camera height above the road; the y row is dropped)."""
+    R, t = cur_T_prev[:3, :3], cur_T_prev[:3, 3]
+    return R[np.ix_([0, 2], [0, 2])], R[[0, 2], 1] * camera_height_m + t[[0, 2]]
+
+
+@dataclass(frozen=True)
+class ConstantVelocityModel:
+    """dt_s: time step; process_noise: acceleration spectral density (m²/s³);
+    measurement_noise_m: position noise standard deviation; initial_speed_sd_m_s: the
+    velocity standard deviation of a new track."""
+
+    dt_s: float = 0.1
+    process_noise: float = 4.0
+    measurement_noise_m: float = 0.15
+    initial_speed_sd_m_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not (self.dt_s > 0 and self.process_noise > 0 and self.measurement_noise_m > 0
+                and self.initial_speed_sd_m_s > 0):
+            raise BevappsError("dt_s, process_noise, measurement_noise_m and initial_speed_sd_m_s must be positive")
+        dt, q = self.dt_s, self.process_noise
+        object.__setattr__(self, "_cov_step", np.array([[1.0, 2 * dt, dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]).T)
+        object.__setattr__(self, "_cov_noise", q * np.array([dt**3 / 3, dt**2 / 2, dt]))
+
+    # -- the 4 × 4 matrices (filterpy's arguments; the reference) -------------------------
+
+    @property
+    def F(self) -> np.ndarray:
+        dt = self.dt_s
+        return np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+
+    @property
+    def Q(self) -> np.ndarray:
+        dt = self.dt_s
+        block = self.process_noise * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        return np.kron(block, np.eye(2))
+
+    @property
+    def H(self) -> np.ndarray:
+        return np.array([[1, 0, 0, 0], [0, 1, 0, 0]], dtype=float)
+
+    @property
+    def R(self) -> np.ndarray:
+        return np.eye(2) * self.measurement_noise_m**2
+
+    @staticmethod
+    def full_covariance(cov: np.ndarray) -> np.ndarray:
+        """(T, 3) ``(a, b, c)`` → (T, 4, 4) covariance ``[[a, b], [b, c]] ⊗ I₂``."""
+        cov = np.asarray(cov, np.float64).reshape(-1, 3)
+        a, b, c = cov[:, 0], cov[:, 1], cov[:, 2]
+        block = np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)  # (T, 2, 2)
+        return np.einsum("tij,kl->tikjl", block, np.eye(2)).reshape(-1, 4, 4)
+
+    # -- stacked operations ----------------------------------------------------------------
+
+    def initial(self, centre_xz_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 2) first positions → states (K, 4) at rest and covariances (K, 3)."""
+        k = len(centre_xz_m)
+        state = np.zeros((k, 4))
+        state[:, :2] = centre_xz_m
+        cov = np.empty((k, 3))
+        cov[:, 0] = self.measurement_noise_m**2
+        cov[:, 1] = 0.0
+        cov[:, 2] = self.initial_speed_sd_m_s**2
+        return state, cov
+
+    def transition(self, R_xz: np.ndarray | None = None, offset_xz_m: np.ndarray | None = None):
+        """``(A (4, 4), c (4,))`` with ``predict(x) = A x + c``: warp into the current ego
+        frame (``R_xz``, ``offset_xz_m`` of :func:`ground_rotation`; positions and
+        velocities rotate, positions shift), then step with ``F``."""
+        F = self.F
+        if R_xz is None:
+            return F, np.zeros(4)
+        J = np.zeros((4, 4))
+        J[:2, :2] = R_xz
+        J[2:, 2:] = R_xz
+        c = np.zeros(4)
+        c[:2] = offset_xz_m  # F leaves a pure position offset unchanged
+        return F @ J, c
+
+    def predict(self, state: np.ndarray, cov: np.ndarray, A: np.ndarray, c: np.ndarray):
+        """states (T, 4), covariances (T, 3) → predicted ones (new arrays)."""
+        return state @ A.T + c, cov @ self._cov_step + self._cov_noise
+
+    def update(self, state: np.ndarray, cov: np.ndarray, z_xz_m: np.ndarray):
+        """states (M, 4), covariances (M, 3), measured positions (M, 2) → posteriors."""
+        a, b = cov[:, 0:1], cov[:, 1:2]
+        s = a + self.measurement_noise_m**2
+        k_pos, k_vel = a / s, b / s  # the gain K = [k_pos I; k_vel I]
+        y = z_xz_m - state[:, :2]
+        out = np.concatenate([state[:, :2] + k_pos * y, state[:, 2:] + k_vel * y], axis=1)
+        keep = 1.0 - k_pos
+        new_cov = np.concatenate([a * keep, b * keep, cov[:, 2:3] - k_vel * b], axis=1)
+        return out, new_cov
