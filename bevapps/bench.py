@@ -76,7 +76,11 @@ def bench_tracking(
     repeat: int = 3,
     grid: BevGrid | None = None,
 ) -> list[BenchRow]:
-    """Frames/s of the tracking stage on ``seqs``' rasterised ``source`` (best of ``repeat``)."""
+    """Frames/s of the tracking stage on ``seqs``' rasterised ``source`` (best of ``repeat``).
+
+    The variants take turns, one sequence at a time (round-robin), and each keeps its best
+    time per sequence: on a busy machine every variant then sees the same conditions, and
+    the ratios between rows (see :func:`tracking_ratio`) are meaningful."""
     grid = grid or BevGrid()
     raster_cfg = RasterConfig(min_score=0.0)
     rasters = [rasterise_sequence(dataset, s, source, grid, raster_cfg).vehicle for s in seqs]
@@ -84,28 +88,44 @@ def bench_tracking(
     frames = sum(len(v) for v in rasters)
     default = RUN_PRESETS["default"].tracker
     paper = RUN_PRESETS["paper"].tracker
-    variants: list[tuple[str, TrackerConfig | None, bool]] = [
-        ("blobs only (connected components + footprints)", None, False),
-        ("blobs + greedy IoU (paper preset)", paper, False),
-        ("blobs + Hungarian IoU", replace(paper, association="hungarian-iou"), False),
-        ("blobs + Hungarian IoU + Kalman + ego motion (default preset)", default, True),
+    variants: list[tuple[str, TrackerConfig | None, object, bool]] = [
+        (BLOBS_ONLY, None, paper.blobs, False),
+        ("blobs only, the default preset's blob settings", None, default.blobs, False),
+        ("blobs + greedy IoU (paper preset)", paper, paper.blobs, False),
+        ("blobs + Hungarian IoU", replace(paper, association="hungarian-iou"), paper.blobs, False),
+        (DEFAULT_PRESET, default, default.blobs, True),
     ]
+
+    def run(cfg, blob_cfg, use_poses, vehicle, pose) -> None:
+        tracker = BlobTracker(cfg, grid) if cfg is not None else None
+        for t in range(len(vehicle)):
+            dets = extract_blobs(vehicle[t], grid, blob_cfg, frame=t)
+            if tracker is not None:
+                tracker.update(dets, ego_motion(pose, t) if use_poses else None)
+
+    best = np.full((len(variants), len(seqs), 2), np.inf)  # (wall, cpu) per variant and sequence
+    for _ in range(repeat):
+        for j, (vehicle, pose) in enumerate(zip(rasters, poses)):
+            for i, (_, cfg, blob_cfg, use_poses) in enumerate(variants):
+                wall, cpu = _timed(lambda: run(cfg, blob_cfg, use_poses, vehicle, pose))
+                best[i, j] = np.minimum(best[i, j], (wall, cpu))
     rows = []
-    for what, cfg, use_poses in variants:
-        blob_cfg = (cfg or paper).blobs
-
-        def run() -> None:
-            for vehicle, pose in zip(rasters, poses):
-                tracker = BlobTracker(cfg, grid) if cfg is not None else None
-                for t in range(len(vehicle)):
-                    dets = extract_blobs(vehicle[t], grid, blob_cfg, frame=t)
-                    if tracker is not None:
-                        tracker.update(dets, ego_motion(pose, t) if use_poses else None)
-
-        best_wall, best_cpu = min(_timed(run) for _ in range(repeat))
-        rows.append(BenchRow("tracking", what, frames, frames / best_wall, frames / max(best_cpu, 1e-9),
+    for (what, *_), b in zip(variants, best):
+        wall, cpu = b.sum(axis=0)
+        rows.append(BenchRow("tracking", what, frames, frames / wall, frames / max(cpu, 1e-9),
                              f"{len(seqs)} sequences, {source}, {grid.size}² grid"))
     return rows
+
+
+BLOBS_ONLY = "blobs only (connected components + footprints)"
+DEFAULT_PRESET = "blobs + Hungarian IoU + Kalman + ego motion (default preset)"
+
+
+def tracking_ratio(rows: list[BenchRow]) -> tuple[float, float]:
+    """(wall, CPU) frames/s of the default preset as a fraction of blob extraction alone."""
+    by = {r.what: r for r in rows}
+    blobs, default = by[BLOBS_ONLY], by[DEFAULT_PRESET]
+    return default.frames_per_s / blobs.frames_per_s, default.frames_per_cpu_s / blobs.frames_per_cpu_s
 
 
 def format_rows(rows: list[BenchRow]) -> str:

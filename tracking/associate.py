@@ -80,7 +80,7 @@ def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.nda
     candidate = iou >= max(sigma_iou, np.finfo(float).tiny)
     if candidate.sum(axis=0).max() <= 1 and candidate.sum(axis=1).max() <= 1:
         t, d = np.nonzero(candidate)
-        return t.astype(np.int64), d.astype(np.int64)
+        return t.astype(np.int64, copy=False), d.astype(np.int64, copy=False)
     t, d = linear_sum_assignment(np.where(candidate, -iou, 0.0))
     ok = candidate[t, d]
     return t[ok].astype(np.int64), d[ok].astype(np.int64)

@@ -14,7 +14,7 @@ import numpy as np
 from layout.errors import BevappsError
 from layout.grid import BevGrid
 from layout.types import check_occupancy
-from tracking.classes import CLASS_METHODS, FootprintClasses, classify_footprints
+from tracking.classes import CLASS_METHODS, FootprintClasses, classify_footprints, truck_shaped
 from tracking.types import Detections
 
 __all__ = ["FOOTPRINT_METHODS", "SPLIT_METHODS", "BlobConfig", "extract_blobs"]
@@ -103,28 +103,35 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
     if count <= 1:
         return Detections.empty(grid, frame)
     rows, cols, lab, starts, cells = _cells_by_blob(mask, labels, count)
-    if config.split != "none":
-        cut = _split_merged(rows, cols, lab, starts, cells, grid, config)
-        if cut is not None:
-            labels, rows, cols, lab, starts, cells = cut
+    if config.footprint == "moments":
+        occ = occupancy[rows, cols]
+        sums = _moment_sums(occ, rows, cols, starts)
+        size, yaw = _moment_footprints(sums, cells, grid)
+        if config.split != "none":
+            cut = _split_merged(rows, cols, lab, starts, cells, grid, config, size)
+            if cut is not None:
+                labels, rows, cols, lab, starts, cells = cut
+                occ = occupancy[rows, cols]
+                sums = _moment_sums(occ, rows, cols, starts)
+                size, yaw = _moment_footprints(sums, cells, grid)
+    else:
+        if config.split != "none":
+            cut = _split_merged(rows, cols, lab, starts, cells, grid, config)
+            if cut is not None:
+                labels, rows, cols, lab, starts, cells = cut
+        occ = occupancy[rows, cols]
+        # one segment reduction for the three per-blob sums: occupancy, row, column
+        sums = np.add.reduceat(np.stack([occ, rows, cols], axis=1).astype(np.float64), starts)
     area = cells * grid.cell_area_m2
     keep = (area >= config.min_area_m2) & (area <= config.max_area_m2)
     if not keep.any():
         return Detections.empty(grid, frame)
-
-    occ = occupancy[rows, cols]
-    if config.footprint == "moments":
-        # one segment reduction for occupancy, the first and the second moments
-        r, c = rows.astype(np.float64), cols.astype(np.float64)
-        sums = np.add.reduceat(np.stack([occ, r, c, r * r, c * c, r * c], axis=1), starts)
-        size, yaw = _moment_footprints(sums, cells, grid)
-    else:
-        # one segment reduction for the three per-blob sums: occupancy, row, column
-        sums = np.add.reduceat(np.stack([occ, rows, cols], axis=1).astype(np.float64), starts)
+    if config.footprint != "moments":
         size, yaw = _footprints(rows, cols, starts, grid)
     score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occ, starts)
     centre = grid.cells_to_metres(sums[:, 1:3] / cells[:, None])
-    if config.edge_completion and (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()):
+    if config.edge_completion and (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1])
+                                   or np.count_nonzero(mask[:, 0]) or np.count_nonzero(mask[:, -1])):
         centre = _complete_at_edges(centre, rows, cols, starts, grid, config)
 
     kept = np.flatnonzero(keep)
@@ -180,22 +187,34 @@ def _footprints(rows, cols, starts, grid: BevGrid) -> tuple[np.ndarray, np.ndarr
     return (lwa[:, :2] + 1.0) * grid.res_m, yaw  # + 1: cell centres → cell edges
 
 
+def _moment_sums(occ: np.ndarray, rows: np.ndarray, cols: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """(K, 6) per-blob sums of occupancy, r, c, r², c² and r·c: one segment reduction."""
+    values = np.empty((6, len(rows)))
+    values[0] = occ
+    values[1] = rows
+    values[2] = cols
+    np.multiply(values[1], values[1], out=values[3])
+    np.multiply(values[2], values[2], out=values[4])
+    np.multiply(values[1], values[2], out=values[5])
+    return np.add.reduceat(values, starts, axis=1).T
+
+
 def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
-    """Length, width (m) and yaw (KITTI rotation_y, in [−π/2, π/2)) of the rectangle with
+    """Length, width (m) and yaw (KITTI rotation_y, in (−π/2, π/2]) of the rectangle with
     each blob's second moments. sums: (K, 6) per-blob sums of (occupancy, r, c, r², c², rc)."""
-    n = cells.astype(np.float64)
-    mr, mc = sums[:, 1] / n, sums[:, 2] / n
-    vrr = sums[:, 3] / n - mr * mr
-    vcc = sums[:, 4] / n - mc * mc
-    vrc = sums[:, 5] / n - mr * mc
+    m = sums[:, 1:] / cells[:, None]  # means of r, c, r², c², rc
+    mr, mc = m[:, 0], m[:, 1]
+    vrr = m[:, 2] - mr * mr
+    vcc = m[:, 3] - mc * mc
+    two_vrc = 2.0 * (m[:, 4] - mr * mc)
+    diff = vcc - vrr
+    # eigenvalues of the covariance: mean ± half_gap; a run of n cells has variance (n² − 1) / 12
+    half_gap = 0.5 * np.hypot(diff, two_vrc)
     mean = 0.5 * (vrr + vcc)
-    half_gap = np.sqrt(0.25 * (vcc - vrr) ** 2 + vrc * vrc)
-    # a run of n cells has variance (n² − 1) / 12, so n = sqrt(12 variance + 1)
-    length = np.sqrt(12.0 * (mean + half_gap) + 1.0)
-    width = np.sqrt(np.maximum(12.0 * (mean - half_gap), 0.0) + 1.0)
+    variances = np.stack([mean + half_gap, mean - half_gap], axis=1)
+    size = np.sqrt(np.maximum(12.0 * variances + 1.0, 1.0)) * grid.res_m
     # the major axis's direction (d col, d row); rotation_y = atan2(d row, d col) as in _footprints
-    yaw = (0.5 * np.arctan2(2.0 * vrc, vcc - vrr) + np.pi / 2) % np.pi - np.pi / 2
-    return np.stack([length, width], axis=1) * grid.res_m, yaw
+    return size, 0.5 * np.arctan2(two_vrc, diff)
 
 
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
@@ -224,12 +243,20 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     return centre
 
 
-def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig):
+def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig,
+                  size_lw_m: np.ndarray | None = None):
     """Cut over-sized blobs into a grid of vehicle-sized pieces along their principal axes.
 
+    size_lw_m: (K, 2) footprints, when the caller has them: only the blobs that they say
+    need cutting (more than one piece, not truck-shaped) are looked at one by one.
     Returns None when no blob is cut, else the new label image and the cells sorted by the
     new labels (the same tuple as :func:`_cells_by_blob` gives, after the label image)."""
-    big = np.flatnonzero(cells * grid.cell_area_m2 > config.split_min_area_m2)
+    big = cells * grid.cell_area_m2 > config.split_min_area_m2
+    if size_lw_m is not None and big.any():
+        pieces = (np.maximum(1, np.rint(size_lw_m[:, 0] / config.vehicle_length_m))
+                  * np.maximum(1, np.rint(size_lw_m[:, 1] / config.vehicle_width_m)))
+        big &= (pieces > 1) & ~truck_shaped(size_lw_m, config.class_thresholds)
+    big = np.flatnonzero(big)
     if len(big) == 0:
         return None
     res, last = grid.res_m, grid.size - 1

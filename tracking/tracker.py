@@ -111,7 +111,8 @@ PRESETS: dict[str, TrackerConfig] = {
         motion="kalman",
         ego_motion=True,
         distance_gate_m=2.5,
-        blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak", vehicle_class="footprint"),
+        blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak", vehicle_class="footprint",
+                         footprint="moments"),
     ),
 }
 
@@ -180,10 +181,15 @@ class TrackHistory:
         return len(self.frame)
 
 
-# columns of the per-track arrays (one row per live track)
-_UID, _TID, _CONFIRMED_AT, _SEEN = 0, 1, 2, 3  # int64 (T, 4); _SEEN: the update() call of the last match
-_HITS, _SCORE = 0, 1  # float (T, 2 + classes): counters, then class votes
-_VOTES = slice(2, 2 + len(VEHICLE_CLASSES))
+# the columns of the per-track float array (one row per live track)
+_STATE = slice(0, 4)  # x, z, vx, vz (m, m/s), current ego frame
+_COV = slice(4, 7)  # Kalman covariance (a, b, c), see tracking.kalman
+_MASK_AT = slice(7, 9)  # the centre the track's mask belongs to (last observation, or the prediction)
+_HITS, _SCORE = 9, 10  # matched frames, sum of the matched blobs' scores
+_VOTES = slice(11, 11 + len(VEHICLE_CLASSES))  # matched blobs per footprint class
+_SEEN = _VOTES.stop  # the update() call of the last match
+_COLUMNS = _SEEN + 1
+_UID, _TID, _CONFIRMED_AT = 0, 1, 2  # the int64 per-track array: internal serial, id (0 = tentative)
 
 
 class BlobTracker:
@@ -196,40 +202,45 @@ class BlobTracker:
         self._associate = get_association(cfg.association)
         self._kalman = (ConstantVelocityModel(1.0 / cfg.frame_rate_hz, cfg.process_noise, cfg.measurement_noise_m)
                         if cfg.motion == "kalman" else None)
-        # the predict step of [state (4) | covariance (a, b, c)] is one affine map, x @ B + b;
-        # the state block is rebuilt per frame when the ego moves
-        self._B = np.eye(7)
-        self._b = np.zeros(7)
+        # the whole predict step is one affine map of the rows, x @ B + b: the motion model
+        # (state and covariance), the mask's centre moving to the predicted position, the
+        # counters unchanged; the state block is rebuilt per frame when the ego moves
+        B = np.eye(_COLUMNS)
+        b = np.zeros(_COLUMNS)
         if self._kalman is not None:
-            self._B[:4, :4] = self._kalman.F.T
-            self._B[4:, 4:] = self._kalman._cov_step
-            self._b[4:] = self._kalman._cov_noise
+            B[:4, :4] = self._kalman.F.T
+            B[4:7, 4:7] = self._kalman._cov_step
+            b[4:7] = self._kalman._cov_noise
+        B[:, _MASK_AT] = B[:, 0:2]
+        self._B, self._b = B, b
         self._dt = 1.0 / cfg.frame_rate_hz
         self._to_cells = np.array([1.0, -1.0]) / self.grid.res_m  # (dx, dz) m → (d col, d row) cells
-        # masks are flat indices into the grid padded by _margin cells on every side, so
-        # that a shifted mask needs no bounds check (a mask that drifts further is dropped)
+        # masks are flat indices into the grid padded by _margin cells on every side, so that
+        # a shifted mask needs no bounds check: a mask moves at most _max_shift cells a frame
+        # (≥ 5 m, an implausible relative motion in 0.1 s) for at most max_age + 1 frames
         n = self.grid.size
-        self._margin = n
-        self._stride = n + 2 * n
+        self._max_shift = max(16, n // (cfg.max_age + 1))
+        self._margin = self._max_shift * (cfg.max_age + 1)
+        self._stride = n + 2 * self._margin
         self._padded = np.zeros((self._stride, self._stride), np.int32)  # this frame's label image, centred
         self._flat_offset = self._margin * (self._stride + 1)
-        self._increment = np.concatenate([np.ones((len(VEHICLE_CLASSES), 1)), np.zeros((len(VEHICLE_CLASSES), 1)),
-                                          np.eye(len(VEHICLE_CLASSES))], axis=1)  # rows of _counts, by class
-        self._no_track = np.zeros((1, 4), np.int64)  # the row that owner −1 (no track) picks
+        self._flat_step = np.array([1.0, float(self._stride)])  # (d col, d row) → flat index step
+        k = len(VEHICLE_CLASSES)
+        # what one matched blob adds to (hits, score sum, votes), by class (the score is filled in)
+        self._increment = np.concatenate([np.ones((k, 1)), np.zeros((k, 1)), np.eye(k)], axis=1)
         self._r2 = cfg.measurement_noise_m**2
+        self._classes = cfg.blobs.vehicle_class != "none"
+        self._no_track = np.zeros((1, 3), np.int64)  # the row that owner −1 (no track) picks
         self.reset()
 
     def reset(self) -> None:
         """Forget all tracks (call between sequences); ids restart at 1."""
-        self._kf = np.zeros((0, 7))  # (x, z, vx, vz, a, b, c): state, Kalman covariance (tracking.kalman)
-        self._centre = np.zeros((0, 2))  # last observed (or coasted) centre, current ego frame
-        self._cnt = np.zeros((0, 2 + len(VEHICLE_CLASSES)))  # hits, score sum, class votes
-        self._I = np.zeros((0, 4), np.int64)  # uid (internal serial), track id (0 = tentative), confirmed at, seen
-        self._step = 0  # update() calls so far: a track's misses are _step − its _SEEN
+        self._kf = np.zeros((0, _COLUMNS))  # see the column slices above
+        self._I = np.zeros((0, 3), np.int64)  # uid, track id (0 = tentative), confirmed at
         self._cells = np.zeros(0, np.int64)  # every live track's mask cell, flat index into _padded
         self._owner = np.zeros(0, np.int64)  # the track (row) each cell belongs to
         self._area = np.zeros(0, np.int64)  # cells per track
-        self._drift = np.zeros(0, np.int64)  # cells a coasting mask has moved since it was observed
+        self._step = 0  # update() calls so far: a track's misses are _step − its _SEEN
         self._tentative = 0
         self._next_uid = 1
         self._next_id = 1
@@ -263,27 +274,37 @@ class BlobTracker:
         self._step += 1
         if num_tracks:
             self._predict(warp)
-        det_cells = dets.instance_cells()[0]
-        det_area = dets.instance_counts()
+
+        # associate: the high-score blobs first, then the low-score ones with what is left
         if num_tracks and num_dets:
             n, m = self.grid.size, self._margin
             self._padded[m:m + n, m:m + n] = dets.label_image
+            t_idx, d_idx, new = self._associate_frame(dets)
+        else:
+            t_idx = d_idx = _EMPTY
+            new = np.arange(num_dets) if cfg.sigma_high <= 0 else np.flatnonzero(dets.score >= cfg.sigma_high)
 
-        t_idx, d_idx, new = self._associate_frame(dets, det_area)
+        # update the matched tracks (the others coast), start new ones, rebuild the masks
         owner_of_det = np.full(num_dets, -1, np.int64)
-        owner_of_det[d_idx] = t_idx
-        self._observe(t_idx, d_idx, dets)
+        if len(t_idx):
+            owner_of_det[d_idx] = t_idx
+            self._observe(t_idx, d_idx, dets)
         if len(new):
             owner_of_det[new] = np.arange(num_tracks, num_tracks + len(new))
             self._start(dets, new)
-        self._rebuild_masks(det_cells, det_area, owner_of_det, num_tracks, t_idx)
+        owned = num_dets == 0 or owner_of_det.min() >= 0
+        self._rebuild_masks(dets, owner_of_det, owned, num_tracks - len(t_idx), t_idx)
         if self._tentative:
             self._confirm(dets.frame)
-        rows = np.concatenate([self._I, self._no_track])[owner_of_det]
+
+        rows = (self._I if owned else np.concatenate([self._I, self._no_track]))[owner_of_det]
         ids = rows[:, _TID]
         self._log.append((dets.frame, rows[:, _UID], dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad, dets.score))
-        cls = self._cnt[owner_of_det, _VOTES].argmax(axis=1)  # owner −1 (no track) is never reported
-        if len(self._I) and self._I[:, _SEEN].min() < self._step - cfg.max_age:
+        if self._classes:  # the tracks' classes (owner −1 picks the last row, and is never reported)
+            cls = self._kf[owner_of_det, _VOTES].argmax(axis=1)
+        else:
+            cls = dets.class_id
+        if len(self._kf) and self._kf[:, _SEEN].min() < self._step - cfg.max_age:
             self._prune()
 
         report = ids > 0
@@ -313,9 +334,9 @@ class BlobTracker:
                                     self._I[live, _UID]])
         info = np.array(list(self._ended.values()), np.float64).reshape(-1, 4)
         if live.any():
-            cnt = self._cnt[live]
+            kf = self._kf[live]
             info = np.concatenate([info, np.stack([self._I[live, _TID], self._I[live, _CONFIRMED_AT],
-                                                   cnt[:, _VOTES].argmax(axis=1), cnt[:, _SCORE] / cnt[:, _HITS]],
+                                                   kf[:, _VOTES].argmax(axis=1), kf[:, _SCORE] / kf[:, _HITS]],
                                                   axis=1)])
         if not self._log or len(uid_table) == 0:
             z = np.zeros(0)
@@ -342,8 +363,9 @@ class BlobTracker:
 
     # -- one frame, in steps ----------------------------------------------------------
 
-    def _warp(self, cur_T_prev) -> tuple[list[list[float]], list[float]]:
-        """The ego motion on the ground plane as Python floats: R_xz (2 × 2), offset (2)."""
+    def _warp(self, cur_T_prev) -> tuple[float, ...]:
+        """The ego motion on the ground plane as Python floats (r00, r01, r10, r11, ox, oz):
+        a ground point (x, z) of the previous frame lands at R (x, z) + o in this one."""
         m = np.asarray(cur_T_prev, dtype=np.float64)
         if m.shape != (4, 4):
             raise BevappsError(f"cur_T_prev must be a finite (4, 4) transform, got shape {m.shape}")
@@ -353,45 +375,38 @@ class BlobTracker:
         (r00, r01, r02, t0), _, (r20, r21, r22, t2), _ = rows
         h = self.config.camera_height_m
         # a ground point (x, h, z) maps to R (x, h, z) + t; keep the x and z rows
-        return [[r00, r02], [r20, r22]], [r01 * h + t0, r21 * h + t2]
+        return r00, r02, r20, r22, r01 * h + t0, r21 * h + t2
 
     def _predict(self, warp) -> None:
         """Move every track into this frame (ego motion, then the motion model) and shift
         its mask by the predicted displacement of its centre."""
-        if self._kalman is not None:
-            B, b = self._B, self._b
-            if warp is not None:
-                # state' = F J state + (offset, 0); the transpose of [[R, dt R], [0, R]]
-                (r00, r01), (r10, r11) = warp[0]
-                dt = self._dt
-                B = B.copy()
-                B[:4, :4] = ((r00, r10, 0.0, 0.0), (r01, r11, 0.0, 0.0),
-                             (dt * r00, dt * r10, r00, r10), (dt * r01, dt * r11, r01, r11))
-                b = b.copy()
-                b[:2] = warp[1]
-            self._kf = self._kf @ B + b
-        elif warp is not None:
-            self._kf[:, :2] = self._kf[:, :2] @ np.array(warp[0]).T + warp[1]
-        else:
+        B, b = self._B, self._b
+        if warp is not None:
+            # state' = F J state + (o, 0), J = diag(R, R): the transpose of [[R, dt R], [0, R]]
+            # (without the Kalman filter, F = I and only the position moves)
+            r00, r01, r10, r11, ox, oz = warp
+            dt = self._dt if self._kalman is not None else 0.0
+            B, b = B.copy(), b.copy()
+            block = ((r00, r10, 0.0, 0.0), (r01, r11, 0.0, 0.0), (dt * r00, dt * r10, r00, r10),
+                     (dt * r01, dt * r11, r01, r11))
+            B[:4, :4] = block
+            B[:4, _MASK_AT] = B[:4, 0:2]
+            b[0], b[1], b[7], b[8] = ox, oz, ox, oz
+        elif self._kalman is None:
             return
-        shift = np.rint((self._kf[:, :2] - self._centre) * self._to_cells).astype(np.int64)  # (d col, d row)
-        self._cells = self._cells + (shift[:, 1] * self._stride + shift[:, 0])[self._owner]
-        self._drift += np.abs(shift).max(axis=1)
-        if self._drift.max() >= self._margin:  # off the padded grid: forget those masks
-            keep = (self._drift < self._margin)[self._owner]
-            self._cells, self._owner = self._cells[keep], self._owner[keep]
-            self._area = np.bincount(self._owner, minlength=len(self._kf))
+        old = self._kf
+        self._kf = old @ B + b
+        shift = np.rint((self._kf[:, _MASK_AT] - old[:, _MASK_AT]) * self._to_cells)  # (d col, d row)
+        np.minimum(np.maximum(shift, -self._max_shift, out=shift), self._max_shift, out=shift)
+        self._cells = self._cells + (shift @ self._flat_step).astype(np.int64)[self._owner]
 
-    def _associate_frame(self, dets: Detections, det_area: np.ndarray):
+    def _associate_frame(self, dets: Detections):
         """Matched (track, detection) index pairs and the detections that start tracks."""
         cfg = self.config
         num_tracks, num_dets = len(self._kf), len(dets)
+        iou = self._iou(num_dets, dets.instance_counts())
+        centre_pred = self._kf[:, 0:2]
         high = dets.score >= cfg.sigma_high if cfg.sigma_high > 0 else None
-        if num_tracks == 0 or num_dets == 0:
-            z = np.zeros(0, np.int64)
-            return z, z, (z if num_dets == 0 else np.arange(num_dets) if high is None else np.flatnonzero(high))
-        iou = self._iou(num_dets, det_area)
-        centre_pred = self._kf[:, :2]
         if high is None or high.all():
             t_idx, d_idx = self._match(iou, centre_pred, dets.centre_xz_m, None, None)
             if len(d_idx) == num_dets:
@@ -417,8 +432,7 @@ class BlobTracker:
         det = self._padded.ravel()[self._cells]
         joint = np.bincount(self._owner * (num_dets + 1) + det, minlength=num_tracks * (num_dets + 1))
         inter = joint.reshape(num_tracks, num_dets + 1)[:, 1:]
-        union = self._area[:, None] + det_area - inter
-        return inter / np.maximum(union, 1)
+        return inter / (self._area[:, None] + det_area - inter)  # the union is at least the blob's area ≥ 1
 
     def _match(self, iou, centre_pred, det_xz, track_rows, det_rows):
         """One pass: IoU association, then centre distance for what it left. ``iou``,
@@ -434,33 +448,24 @@ class BlobTracker:
         return (t if track_rows is None else track_rows[t]), (d if det_rows is None else det_rows[d])
 
     def _observe(self, t_idx: np.ndarray, d_idx: np.ndarray, dets: Detections) -> None:
-        """Kalman update and counters of the matched tracks; the others coast on their
-        prediction."""
-        centre = self._kf[:, :2].copy()  # coasting tracks: the prediction
-        if len(t_idx):
-            self._I[t_idx, _SEEN] = self._step
-            z = dets.centre_xz_m[d_idx]
-            centre[t_idx] = z
-            if self._kalman is not None:
-                # one column at a time: 1-D operations are the cheapest on a few rows
-                G = self._kf[t_idx]
-                a, b = G[:, 4], G[:, 5]
-                s = a + self._r2
-                k_pos, k_vel = a / s, b / s  # the gain K = [k_pos I; k_vel I]
-                yx, yz = z[:, 0] - G[:, 0], z[:, 1] - G[:, 1]
-                G[:, 0] += k_pos * yx
-                G[:, 1] += k_pos * yz
-                G[:, 2] += k_vel * yx
-                G[:, 3] += k_vel * yz
-                G[:, 6] -= k_vel * b  # c − b² / s
-                keep = 1.0 - k_pos
-                G[:, 4] *= keep  # a r² / s
-                G[:, 5] *= keep  # b r² / s
-                self._kf[t_idx] = G
-            else:
-                self._kf[t_idx, :2] = z
-            self._cnt[t_idx] += self._counts(dets)[d_idx]
-        self._centre = centre
+        """Kalman update and counters of the matched tracks (the others coast on their
+        prediction): one gather, the update of the gathered rows, one scatter."""
+        G = self._kf[t_idx]
+        z = dets.centre_xz_m[d_idx]
+        if self._kalman is not None:
+            s = G[:, 4] + self._r2
+            k_pos, k_vel = G[:, 4:5] / s[:, None], G[:, 5] / s  # the gain K = [k_pos I; k_vel I]
+            y = z - G[:, 0:2]
+            G[:, 6] -= k_vel * G[:, 5]  # c − b² / s
+            G[:, 4:6] *= 1.0 - k_pos  # a r² / s, b r² / s
+            G[:, 0:2] += k_pos * y
+            G[:, 2:4] += k_vel[:, None] * y
+        else:
+            G[:, 0:2] = z
+        G[:, _MASK_AT] = z
+        G[:, _HITS:_SEEN] += self._counts(dets)[d_idx]
+        G[:, _SEEN] = self._step
+        self._kf[t_idx] = G
 
     def _counts(self, dets: Detections) -> np.ndarray:
         """(K, 2 + classes): what one observation adds to hits, score sum and class votes."""
@@ -470,50 +475,48 @@ class BlobTracker:
 
     def _start(self, dets: Detections, new: np.ndarray) -> None:
         k = len(new)
+        rows = np.zeros((k, _COLUMNS))
         centre = dets.centre_xz_m[new]
-        kf = np.zeros((k, 7))
-        kf[:, :2] = centre
+        rows[:, 0:2] = centre
+        rows[:, _MASK_AT] = centre
         if self._kalman is not None:
-            kf[:, 4] = self._r2
-            kf[:, 6] = self._kalman.initial_speed_sd_m_s**2
-        cnt = self._counts(dets)[new]
-        ints = np.zeros((k, 4), np.int64)
+            rows[:, 4] = self._r2
+            rows[:, 6] = self._kalman.initial_speed_sd_m_s**2
+        rows[:, _HITS:_SEEN] = self._counts(dets)[new]
+        rows[:, _SEEN] = self._step
+        ints = np.zeros((k, 3), np.int64)
         ints[:, _UID] = np.arange(self._next_uid, self._next_uid + k)
         ints[:, _CONFIRMED_AT] = -1
-        ints[:, _SEEN] = self._step
         self._next_uid += k
         self._tentative += k
-        self._kf = np.concatenate([self._kf, kf])
-        self._centre = np.concatenate([self._centre, centre])
-        self._cnt = np.concatenate([self._cnt, cnt])
+        self._kf = np.concatenate([self._kf, rows])
         self._I = np.concatenate([self._I, ints])
-        self._drift = np.concatenate([self._drift, np.zeros(k, np.int64)])
 
-    def _rebuild_masks(self, det_cells, det_area, owner_of_det, num_old: int, t_idx: np.ndarray) -> None:
+    def _rebuild_masks(self, dets: Detections, owner_of_det, owned: bool, num_coasting: int,
+                       t_idx: np.ndarray) -> None:
         """Masks of this frame: each matched or new track takes its blob's cells; a coasting
         track keeps its (shifted) mask."""
+        det_cells = dets.instance_cells()[0]
         cells = det_cells[:, 0] * self._stride + det_cells[:, 1] + self._flat_offset
-        cell_owner = np.repeat(owner_of_det, det_area)
-        if len(owner_of_det) and owner_of_det.min() < 0:
+        cell_owner = np.repeat(owner_of_det, dets.instance_counts())
+        if not owned:
             sel = cell_owner >= 0
             cells, cell_owner = cells[sel], cell_owner[sel]
-        if len(t_idx) < num_old:  # coasting tracks keep their masks
-            coast = np.ones(num_old, bool)
+        if num_coasting:  # coasting tracks keep their masks
+            coast = np.ones(len(t_idx) + num_coasting, bool)
             coast[t_idx] = False
             sel = coast[self._owner]
             cells = np.concatenate([cells, self._cells[sel]])
             cell_owner = np.concatenate([cell_owner, self._owner[sel]])
         self._cells, self._owner = cells, cell_owner
         self._area = np.bincount(cell_owner, minlength=len(self._kf))
-        if len(t_idx):
-            self._drift[t_idx] = 0
 
     def _confirm(self, frame: int) -> None:
         """Give ids to the tentative tracks that now qualify (in row order)."""
         cfg = self.config
-        cnt = self._cnt
-        ok = (self._I[:, _TID] == 0) & (self._I[:, _SEEN] == self._step) & (cnt[:, _HITS] >= cfg.min_hits)
-        ok &= cnt[:, _SCORE] >= cfg.sigma_h * cnt[:, _HITS]
+        kf = self._kf
+        ok = (self._I[:, _TID] == 0) & (kf[:, _SEEN] == self._step) & (kf[:, _HITS] >= cfg.min_hits)
+        ok &= kf[:, _SCORE] >= cfg.sigma_h * kf[:, _HITS]
         rows = np.flatnonzero(ok)
         if len(rows):
             self._I[rows, _TID] = np.arange(self._next_id, self._next_id + len(rows))
@@ -522,12 +525,12 @@ class BlobTracker:
             self._tentative -= len(rows)
 
     def _prune(self) -> None:
-        cnt, I = self._cnt, self._I
-        dead = I[:, _SEEN] < self._step - self.config.max_age
+        kf, I = self._kf, self._I
+        dead = kf[:, _SEEN] < self._step - self.config.max_age
         for r in np.flatnonzero(dead).tolist():
             if I[r, _TID] > 0:
                 self._ended[int(I[r, _UID])] = (int(I[r, _TID]), int(I[r, _CONFIRMED_AT]),
-                                                int(cnt[r, _VOTES].argmax()), float(cnt[r, _SCORE] / cnt[r, _HITS]))
+                                                int(kf[r, _VOTES].argmax()), float(kf[r, _SCORE] / kf[r, _HITS]))
             else:
                 self._tentative -= 1
         keep = ~dead
@@ -535,8 +538,7 @@ class BlobTracker:
         cell_keep = keep[self._owner]
         self._cells = self._cells[cell_keep]
         self._owner = remap[self._owner[cell_keep]]
-        self._kf, self._centre, self._cnt, self._I = self._kf[keep], self._centre[keep], cnt[keep], I[keep]
-        self._area, self._drift = self._area[keep], self._drift[keep]
+        self._kf, self._I, self._area = kf[keep], I[keep], self._area[keep]
 
     # -- Track views ------------------------------------------------------------------
 
@@ -564,9 +566,9 @@ class BlobTracker:
                 v.track_id, v.confirmed_at, v.class_name = ended[0], ended[1], VEHICLE_CLASSES[ended[2]]
                 v.state = TrackState.LOST
                 v.misses = self.config.max_age + 1
-        cls = self._cnt[:, _VOTES].argmax(axis=1).tolist()
-        for (u, tid, at, seen), c in zip(self._I.tolist(), cls):
-            misses = self._step - seen
+        cls = self._kf[:, _VOTES].argmax(axis=1).tolist()
+        for (u, tid, at), seen, c in zip(self._I.tolist(), self._kf[:, _SEEN].tolist(), cls):
+            misses = self._step - int(seen)
             v = views[u]
             v.track_id, v.misses, v.class_name = tid, int(misses), VEHICLE_CLASSES[c]
             v.confirmed_at = at if tid > 0 else None

@@ -18,8 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     t = targets.add_parser("tracking", help="frames/s of blobs + association (+ Kalman) on one core",
                            description="Time the tracking stage on rasterised KITTI occupancy, pinned to one "
-                           "CPU core: blobs alone, + greedy IoU (paper), + Hungarian, + Kalman and ego motion "
-                           "(default). Best of --repeat runs; wall-clock and CPU-time rates.")
+                           "CPU core: blobs alone (the paper's and the default preset's blob settings), + greedy "
+                           "IoU (paper), + Hungarian, + Kalman and ego motion (default). The variants take turns "
+                           "sequence by sequence; best of --repeat turns; wall-clock and CPU-time rates, and the "
+                           "default preset's rate as a fraction of blob extraction alone.")
     add_kitti_args(t)
     t.add_argument("--repeat", type=int, default=3, help="runs per variant; the best counts (default 3)")
     t.add_argument("--json", type=Path, default=None, help="also write the rows as JSON")
@@ -58,13 +60,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_tracking(args: argparse.Namespace) -> int:
-    from bevapps.bench import bench_tracking, format_rows, pin_to_one_core
+    from bevapps.bench import bench_tracking, format_rows, pin_to_one_core, tracking_ratio
 
     dataset, seqs = open_dataset(args)
     with pin_to_one_core() as note:
         rows = bench_tracking(dataset, seqs, args.source, max(1, args.repeat))
     print(f"tracking benchmark on {dataset.root} ({note})")
     print(format_rows(rows))
+    wall, cpu = tracking_ratio(rows)
+    print(f"default preset / blobs only: {100 * wall:.0f} % (wall), {100 * cpu:.0f} % (CPU)")
     if args.json is not None:
         atomic_write_text(args.json, json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
     return 0

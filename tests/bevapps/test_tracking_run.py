@@ -127,7 +127,7 @@ def test_bench_tracking_runs(sample_root, capsys, tmp_path):
     assert main(["bench", "tracking", "--kitti-root", str(sample_root), "--seq", "0", "--repeat", "1",
                  "--json", str(tmp_path / "b.json")]) == 0
     rows = json.loads((tmp_path / "b.json").read_text())
-    assert [r["frames"] for r in rows] == [154] * 4
+    assert [r["frames"] for r in rows] == [154] * 5
     assert all(r["frames_per_s"] > 0 for r in rows)
 
 
