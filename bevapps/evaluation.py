@@ -1,11 +1,15 @@
 """The tracking evaluation protocol on KITTI (BEV centre distance, motmetrics).
 
-Ground truth: ``Car`` objects whose ``(x, z)`` lies in x ∈ [−20, 20], z ∈ [0, 40] m (bounds
-inclusive). ``Van`` and ``Truck`` are ignored: a prediction on one (within 2 m of its
-centre, or on its footprint grown by 0.3 m) that matches no car is neither a true nor a
-false positive, as in the KITTI devkit; so is a prediction whose ground point projects
-into a ``DontCare`` image region (those have no 3D position). Predictions outside the
-region are dropped. Matches are gated at 2 m.
+One vehicle class is scored at a time (``Car`` by default), the KITTI devkit's way:
+ground truth = the objects of that class whose ``(x, z)`` lies in x ∈ [−20, 20],
+z ∈ [0, 40] m (bounds inclusive); the other vehicle classes (``Van`` and ``Truck`` for
+``Car``) are ignored: a prediction on one (within 2 m of its centre, or on its footprint
+grown by 0.3 m) that matches no object of the class is neither a true nor a false
+positive; so is a prediction whose ground point projects into a ``DontCare`` image region
+(those have no 3D position). Predictions of another type than the class are neither true
+nor false positives, unless they match an object of the class (then they count, as a
+true positive or an identity switch). Predictions outside the region are dropped.
+Matches are gated at 2 m.
 """
 
 from __future__ import annotations
@@ -13,15 +17,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from bevapps.kitti import Calibration, KittiObjects, KittiTracking, read_labels
-from layout.errors import InputFormatError
+from layout.errors import BevappsError, InputFormatError
+from tracking.classes import VEHICLE_CLASSES
 from tracking.metrics import FrameTruth, MotAccumulator, summarise
 
 __all__ = [
     "ROI_X_M",
     "ROI_Z_M",
     "accumulate_sequence",
+    "class_confusion",
+    "format_confusion",
     "evaluate_sequences",
     "format_table",
     "in_roi",
@@ -30,7 +38,7 @@ __all__ = [
 
 ROI_X_M = (-20.0, 20.0)
 ROI_Z_M = (0.0, 40.0)
-IGNORED_TYPES = ("Van", "Truck")
+VEHICLE_TYPES = VEHICLE_CLASSES  # Car, Van, Truck: each can be scored; the others are then ignored
 
 
 def in_roi(xz_m: np.ndarray) -> np.ndarray:
@@ -48,27 +56,83 @@ def _in_dontcare(pred: KittiObjects, dontcare: KittiObjects, calib: Calibration 
     return inside.any(axis=1)
 
 
+def _check_class(vehicle_class: str) -> str:
+    if vehicle_class not in VEHICLE_TYPES:
+        raise BevappsError(f"unknown class {vehicle_class!r} to score; valid: {', '.join(VEHICLE_TYPES)}")
+    return vehicle_class
+
+
 def accumulate_sequence(
     labels: KittiObjects,
     results: KittiObjects,
     num_frames: int,
     calib: Calibration | None = None,
     gate_m: float = 2.0,
+    vehicle_class: str = "Car",
 ) -> MotAccumulator:
-    """Score one sequence's results against its labels with the protocol above."""
+    """Score one sequence's results for one vehicle class with the protocol above."""
+    _check_class(vehicle_class)
+    others = [c for c in VEHICLE_TYPES if c != vehicle_class]
     acc = MotAccumulator(gate_m)
     gt_frames = labels.split_by_frame(num_frames)
     results = results[results.frame < num_frames]
     pred_frames = results.split_by_frame(num_frames)
     for t in range(num_frames):
         gt, pred = gt_frames[t], pred_frames[t]
-        cars = gt[(gt.type == "Car") & in_roi(gt.centre_xz_m)]
-        ignored = gt[np.isin(gt.type, IGNORED_TYPES)]
+        objects = gt[(gt.type == vehicle_class) & in_roi(gt.centre_xz_m)]
+        ignored = gt[np.isin(gt.type, others)]
         pred = pred[in_roi(pred.centre_xz_m)]
-        truth = FrameTruth(cars.track_id, cars.centre_xz_m, ignored.centre_xz_m, ignored.size_lw_m, ignored.rotation_y_rad)
+        truth = FrameTruth(objects.track_id, objects.centre_xz_m, ignored.centre_xz_m, ignored.size_lw_m,
+                           ignored.rotation_y_rad)
         dontcare = gt[gt.type == "DontCare"]
-        acc.update(t, truth, pred.track_id, pred.centre_xz_m, ignore_pred=_in_dontcare(pred, dontcare, calib))
+        acc.update(t, truth, pred.track_id, pred.centre_xz_m, ignore_pred=_in_dontcare(pred, dontcare, calib),
+                   optional_pred=pred.type != vehicle_class)
     return acc
+
+
+def class_confusion(dataset: KittiTracking, results: dict[str, KittiObjects],
+                    gate_m: float = 2.0) -> dict[str, dict[str, int]]:
+    """Boxes by labelled class × predicted type: per frame, an optimal assignment of the
+    predictions to the labelled vehicles (Car, Van, Truck; both in the region), centres
+    within ``gate_m``. ``{label: {type: count}}``; the label ``"none"`` counts the
+    predictions that match no vehicle, the type ``"none"`` the vehicles no prediction
+    matches."""
+    rows = list(VEHICLE_TYPES) + ["none"]
+    out = {r: dict.fromkeys(rows, 0) for r in rows}
+    for seq, objs in results.items():
+        n = dataset.num_frames(seq)
+        gt_frames = dataset.labels(seq).split_by_frame(n)
+        pred_frames = objs[objs.frame < n].split_by_frame(n)
+        for gt, pred in zip(gt_frames, pred_frames):
+            gt = gt[np.isin(gt.type, VEHICLE_TYPES) & in_roi(gt.centre_xz_m)]
+            pred = pred[in_roi(pred.centre_xz_m)]
+            matched_g, matched_p = np.zeros(len(gt), bool), np.zeros(len(pred), bool)
+            if len(gt) and len(pred):
+                d = np.linalg.norm(gt.centre_xz_m[:, None] - pred.centre_xz_m[None], axis=-1)
+                g, p = linear_sum_assignment(np.where(d <= gate_m, d, 1e6))
+                ok = d[g, p] <= gate_m
+                for i, j in zip(g[ok].tolist(), p[ok].tolist()):
+                    out[str(gt.type[i])][_type_column(pred.type[j])] += 1
+                matched_g[g[ok]], matched_p[p[ok]] = True, True
+            for typ in gt.type[~matched_g].tolist():
+                out[typ]["none"] += 1
+            for typ in pred.type[~matched_p].tolist():
+                out["none"][_type_column(typ)] += 1
+    return out
+
+
+def _type_column(typ: str) -> str:
+    return typ if typ in VEHICLE_TYPES else "none"
+
+
+def format_confusion(confusion: dict[str, dict[str, int]]) -> str:
+    """The table of :func:`class_confusion`: rows = labelled class, columns = predicted type."""
+    cols = list(next(iter(confusion.values())))
+    corner = "label \\ type"
+    lines = [f"{corner:>12s} " + " ".join(f"{c:>7s}" for c in cols)]
+    for label, row in confusion.items():
+        lines.append(f"{label:>12s} " + " ".join(f"{row[c]:7d}" for c in cols))
+    return "\n".join(lines)
 
 
 def evaluate_sequences(
@@ -76,13 +140,17 @@ def evaluate_sequences(
     results: dict[str, KittiObjects],
     gate_m: float = 2.0,
     accumulators: dict[str, MotAccumulator] | None = None,
+    vehicle_class: str = "Car",
 ) -> dict[str, dict[str, float]]:
-    """Score results per sequence (``{seq: objects}``) against the dataset's labels; per
-    sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`. Pass a dict as
-    ``accumulators`` to get each sequence's :class:`MotAccumulator` back (per-frame events)."""
+    """Score results per sequence (``{seq: objects}``) against the dataset's labels for one
+    vehicle class; per sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`.
+    Pass a dict as ``accumulators`` to get each sequence's :class:`MotAccumulator` back
+    (per-frame events)."""
+    _check_class(vehicle_class)
     accs = {
         seq: accumulate_sequence(
-            dataset.labels(seq), objs, dataset.num_frames(seq), _calibration_or_none(dataset, seq), gate_m
+            dataset.labels(seq), objs, dataset.num_frames(seq), _calibration_or_none(dataset, seq), gate_m,
+            vehicle_class,
         )
         for seq, objs in results.items()
     }

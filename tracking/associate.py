@@ -18,6 +18,8 @@ __all__ = ["ASSOCIATIONS", "distance_assign", "get_association", "greedy_iou", "
            "no_association"]
 
 Association = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
+_TINY = np.finfo(float).tiny
+_all, _max = np.logical_and.reduce, np.maximum.reduce
 
 
 def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, label_image: np.ndarray,
@@ -77,9 +79,10 @@ def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.nda
     candidates, the candidates are that assignment and scipy is not called."""
     if iou.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    candidate = iou >= max(sigma_iou, np.finfo(float).tiny)
-    if candidate.sum(axis=0).max() <= 1 and candidate.sum(axis=1).max() <= 1:
-        t, d = np.nonzero(candidate)
+    candidate = iou >= max(sigma_iou, _TINY)
+    t, d = candidate.nonzero()
+    # row-major order: t is sorted, so no track has two candidates when no t repeats
+    if len(t) < 2 or (_all(t[1:] != t[:-1]) and _max(np.bincount(d)) <= 1):
         return t.astype(np.int64, copy=False), d.astype(np.int64, copy=False)
     t, d = linear_sum_assignment(np.where(candidate, -iou, 0.0))
     ok = candidate[t, d]

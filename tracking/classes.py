@@ -46,11 +46,13 @@ CLASS_METHODS = ("none", "footprint")
 class FootprintClasses:
     """Footprint thresholds (metres) between the vehicle classes; see the module docstring."""
 
-    van_min_length_m: float = 5.2
-    van_min_width_m: float = 2.25
-    truck_min_length_m: float = 7.2
-    truck_min_width_m: float = 2.25
-    truck_max_width_m: float = 3.4
+    # fitted on the moment footprints of single labelled vehicles on a 128² grid
+    # (benchmarks/fit_footprint_classes.py, sequences 0000, 0002–0005, 0007, 0009)
+    van_min_length_m: float = 5.0
+    van_min_width_m: float = 2.0
+    truck_min_length_m: float = 6.95
+    truck_min_width_m: float = 2.0
+    truck_max_width_m: float = 3.425
 
     def __post_init__(self) -> None:
         values = (self.van_min_length_m, self.van_min_width_m, self.truck_min_length_m, self.truck_min_width_m,

@@ -53,12 +53,19 @@ class MotAccumulator:
         self.num_ignored = 0
 
     def update(self, frame: int, truth: FrameTruth, pred_id: np.ndarray, pred_xz_m: np.ndarray,
-               ignore_pred: np.ndarray | None = None) -> None:
+               ignore_pred: np.ndarray | None = None, optional_pred: np.ndarray | None = None) -> None:
+        """ignore_pred: (P,) bool, predictions that are neither true nor false positives;
+        optional_pred: (P,) bool, predictions that count only where they match ground
+        truth (e.g. those of another class): an optimal assignment of the predictions to
+        the ground truth within the gate, preferring the other predictions, keeps those
+        it assigns and ignores the rest."""
         pred_id = np.asarray(pred_id, np.int64)
         pred_xz = np.asarray(pred_xz_m, np.float64).reshape(-1, 2)
         if len(np.unique(pred_id)) != len(pred_id):
             raise BevappsError(f"frame {frame}: duplicate predicted track ids {pred_id.tolist()}")
         keep = np.ones(len(pred_id), bool) if ignore_pred is None else ~np.asarray(ignore_pred, bool)
+        if optional_pred is not None and np.any(optional := np.asarray(optional_pred, bool) & keep):
+            keep &= ~optional | self._matches_truth(pred_xz, optional & keep, keep, truth)
         if len(truth.ignore_xz_m) and keep.any():
             keep &= ~self._on_ignored(pred_xz, truth)
         self.num_ignored += int((~keep).sum())
@@ -70,6 +77,22 @@ class MotAccumulator:
             self._gt[(frame, i)] = g
         for i, p in zip(pred_id.tolist(), pred_xz):
             self._pred[(frame, i)] = p
+
+    def _matches_truth(self, pred_xz: np.ndarray, optional: np.ndarray, candidate: np.ndarray,
+                       truth: FrameTruth) -> np.ndarray:
+        """(P,) bool: the optional predictions that an optimal assignment of the candidate
+        predictions to the ground truth (gated; an optional one costs one gate more, so a
+        regular prediction wins a tie) gives a ground-truth object."""
+        out = np.zeros(len(pred_xz), bool)
+        rows = np.flatnonzero(candidate)
+        if len(truth.gt_xz_m) == 0 or len(rows) == 0:
+            return out
+        d = _pairwise(pred_xz[rows], truth.gt_xz_m)
+        cost = np.where(d <= self.gate_m, d + np.where(optional[rows], self.gate_m, 0.0)[:, None], 1e6)
+        p, _ = linear_sum_assignment(cost)
+        p = p[cost[p, _] < 1e6]
+        out[rows[p]] = True
+        return out & optional
 
     def _on_ignored(self, pred_xz: np.ndarray, truth: FrameTruth) -> np.ndarray:
         """Predictions that an optimal assignment to ground truth ∪ ignored gives to an ignored object,

@@ -216,13 +216,15 @@ class BlobTracker:
         self._dt = 1.0 / cfg.frame_rate_hz
         self._to_cells = np.array([1.0, -1.0]) / self.grid.res_m  # (dx, dz) m → (d col, d row) cells
         # masks are flat indices into the grid padded by _margin cells on every side, so that
-        # a shifted mask needs no bounds check: a mask moves at most _max_shift cells a frame
-        # (≥ 5 m, an implausible relative motion in 0.1 s) for at most max_age + 1 frames
+        # a shifted mask needs no bounds check: a mask moves at most _max_shift cells (5 m) a
+        # frame, an implausible relative motion in 0.1 s, for at most max_age + 1 frames
         n = self.grid.size
-        self._max_shift = max(16, n // (cfg.max_age + 1))
+        self._max_shift = max(1, int(5.0 / self.grid.res_m))
         self._margin = self._max_shift * (cfg.max_age + 1)
         self._stride = n + 2 * self._margin
-        self._padded = np.zeros((self._stride, self._stride), np.int32)  # this frame's label image, centred
+        # this frame's label image, centred (int16 while every label fits: a smaller buffer)
+        label_type = np.int16 if n * n // 2 + 1 < np.iinfo(np.int16).max else np.int32
+        self._padded = np.zeros((self._stride, self._stride), label_type)
         self._flat_offset = self._margin * (self._stride + 1)
         self._flat_step = np.array([1.0, float(self._stride)])  # (d col, d row) → flat index step
         k = len(VEHICLE_CLASSES)
@@ -292,7 +294,7 @@ class BlobTracker:
         if len(new):
             owner_of_det[new] = np.arange(num_tracks, num_tracks + len(new))
             self._start(dets, new)
-        owned = num_dets == 0 or owner_of_det.min() >= 0
+        owned = num_dets == 0 or _min(owner_of_det) >= 0
         self._rebuild_masks(dets, owner_of_det, owned, num_tracks - len(t_idx), t_idx)
         if self._tentative:
             self._confirm(dets.frame)
@@ -304,15 +306,15 @@ class BlobTracker:
             cls = self._kf[owner_of_det, _VOTES].argmax(axis=1)
         else:
             cls = dets.class_id
-        if len(self._kf) and self._kf[:, _SEEN].min() < self._step - cfg.max_age:
+        if len(self._kf) and _min(self._kf[:, _SEEN]) < self._step - cfg.max_age:
             self._prune()
 
         report = ids > 0
         if cfg.sigma_report > 0:
             report &= dets.score >= cfg.sigma_report
-        if report.all():
+        if _all(report):
             return dets._with_tracks(ids, cls)
-        keep = np.flatnonzero(report)
+        keep = report.nonzero()[0]
         return dets._subset_tracked(keep, ids[keep], cls[keep])
 
     @property
@@ -407,7 +409,7 @@ class BlobTracker:
         iou = self._iou(num_dets, dets.instance_counts())
         centre_pred = self._kf[:, 0:2]
         high = dets.score >= cfg.sigma_high if cfg.sigma_high > 0 else None
-        if high is None or high.all():
+        if high is None or _all(high):
             t_idx, d_idx = self._match(iou, centre_pred, dets.centre_xz_m, None, None)
             if len(d_idx) == num_dets:
                 return t_idx, d_idx, _EMPTY
@@ -423,7 +425,7 @@ class BlobTracker:
                     t_idx, d_idx = np.concatenate([t_idx, t2]), np.concatenate([d_idx, d2])
             unmatched = high.copy()
         unmatched[d_idx] = False
-        return t_idx, d_idx, np.flatnonzero(unmatched)
+        return t_idx, d_idx, unmatched.nonzero()[0]
 
     def _iou(self, num_dets: int, det_area: np.ndarray) -> np.ndarray:
         """(T, K) mask IoU of the (predicted) track masks with this frame's blobs, by
@@ -498,7 +500,7 @@ class BlobTracker:
         track keeps its (shifted) mask."""
         det_cells = dets.instance_cells()[0]
         cells = det_cells[:, 0] * self._stride + det_cells[:, 1] + self._flat_offset
-        cell_owner = np.repeat(owner_of_det, dets.instance_counts())
+        cell_owner = owner_of_det.repeat(dets.instance_counts())
         if not owned:
             sel = cell_owner >= 0
             cells, cell_owner = cells[sel], cell_owner[sel]
@@ -576,10 +578,11 @@ class BlobTracker:
 
 
 _EMPTY = np.zeros(0, np.int64)
+_min, _all = np.minimum.reduce, np.logical_and.reduce
 
 
 def _complement(idx: np.ndarray, n: int) -> np.ndarray:
     """0…n−1 without ``idx``."""
     keep = np.ones(n, bool)
     keep[idx] = False
-    return np.flatnonzero(keep)
+    return keep.nonzero()[0]

@@ -7,7 +7,8 @@ import json
 from pathlib import Path
 
 from bevapps.commands.common import add_kitti_args, open_dataset
-from bevapps.evaluation import evaluate_sequences, format_table, read_results_dir
+from bevapps.evaluation import (VEHICLE_TYPES, class_confusion, evaluate_sequences, format_confusion, format_table,
+                                read_results_dir)
 from bevapps.kitti import atomic_write_text
 from bevapps.viz import Recorder, add_viz_args
 
@@ -16,14 +17,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "eval-track",
         help="MOTA, MOTP, IDF1, ID switches and BEV errors of KITTI tracking results",
-        description="Protocol: ground truth = Car objects with x in [-20, 20] m and z in [0, 40] m; "
-        "Van, Truck and DontCare are ignored (a prediction on one is neither TP nor FP); "
-        "predictions outside the region are dropped; matches by BEV centre distance, 2 m gate.",
+        description="Protocol, for each class of --classes (default Car), the KITTI devkit's way: ground truth = "
+        "the objects of that class with x in [-20, 20] m and z in [0, 40] m; the other vehicle classes and "
+        "DontCare are ignored (a prediction on one is neither TP nor FP); predictions of another type are neither "
+        "TP nor FP unless they match an object of the class; predictions outside the region are dropped; matches "
+        "by BEV centre distance, 2 m gate. Also prints the confusion of labelled class and predicted type.",
     )
     add_kitti_args(p, source=False)
     p.add_argument("--results", type=Path, required=True, help="folder of NNNN.txt results (e.g. from bevapps track)")
     p.add_argument("--gate-m", type=float, default=2.0, help="match gate in metres (default 2)")
-    p.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
+    p.add_argument("--classes", nargs="+", choices=VEHICLE_TYPES, default=["Car"], metavar="CLASS",
+                   help=f"vehicle classes to score, one table each ({', '.join(VEHICLE_TYPES)}; default Car)")
+    p.add_argument("--json", type=Path, default=None,
+                   help="also write the metrics to this JSON file (the first class's rows per sequence and "
+                   "'overall'; 'classes' with every class's when several; 'class_confusion')")
     add_viz_args(p)
     p.set_defaults(handler=run)
 
@@ -39,9 +46,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"note: no ground truth for {', '.join(unknown)}; not scored")
     else:
         results = read_results_dir(args.results, seqs)
+    classes = list(dict.fromkeys(args.classes))
     accumulators: dict = {}
-    metrics = evaluate_sequences(dataset, results, args.gate_m, accumulators)
-    print(format_table(metrics))
+    by_class = {}
+    for i, cls in enumerate(classes):
+        by_class[cls] = evaluate_sequences(dataset, results, args.gate_m, accumulators if i == 0 else None, cls)
+        print(f"class {cls}")
+        print(format_table(by_class[cls]))
+    metrics = dict(by_class[classes[0]])
+    confusion = class_confusion(dataset, results, args.gate_m)
+    print("boxes by labelled class (rows) and predicted type (columns), centres within the gate:")
+    print(format_confusion(confusion))
     with Recorder.from_args(args, "bevapps_eval_track") as recorder:
         if recorder.enabled:  # per-frame events as scalars, sequences one after the other
             offset = 0
@@ -54,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
                         recorder.log_scalar(f"eval/{name}", offset + t, (offset + t) / 10, float(values[t]))
                 offset += n
     if args.json is not None:
+        if len(classes) > 1:
+            metrics["classes"] = by_class
+        metrics["class_confusion"] = confusion
         atomic_write_text(args.json, json.dumps(metrics, indent=2) + "\n")
         print(f"metrics → {args.json}")
     return 0
