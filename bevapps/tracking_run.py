@@ -43,13 +43,17 @@ class TrackRunConfig:
     tracker: the :class:`TrackerConfig` (its ``camera_height_m`` is also the ``y`` written
     for every box). raster: how labels/detections become occupancy (``min_score`` only
     affects detections). backfill: report a confirmed track from its first observation
-    (offline results), not only from the frame it was confirmed in. box_height_m: the ``h``
-    written for every box (occupancy has no height).
+    (offline results), not only from the frame it was confirmed in. final_confirmation:
+    write a track only when its mean blob score over its whole life still reaches the
+    tracker's ``sigma_h`` (the confirmation test, redone once the track is known; low-score
+    blobs matched after the confirmation can pull a track below it). box_height_m: the
+    ``h`` written for every box (occupancy has no height).
     """
 
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     raster: RasterConfig = field(default_factory=RasterConfig)
     backfill: bool = True
+    final_confirmation: bool = False
     box_height_m: float = 1.5
 
     def __post_init__(self) -> None:
@@ -64,7 +68,7 @@ class TrackRunConfig:
 #: (``sigma_h``) decide.
 RUN_PRESETS: dict[str, TrackRunConfig] = {
     "paper": TrackRunConfig(tracker=PRESETS["paper"], raster=RasterConfig(min_score=3.24)),
-    "default": TrackRunConfig(tracker=PRESETS["default"], raster=RasterConfig(min_score=0.0)),
+    "default": TrackRunConfig(tracker=PRESETS["default"], raster=RasterConfig(min_score=0.0), final_confirmation=True),
 }
 
 
@@ -193,9 +197,12 @@ def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObject
     """Confirmed tracks → KITTI tracking results: type = the track's vehicle class (the
     majority of its blobs' footprint classes; ``Car`` for every track without classes),
     image fields −1, alpha −10, score = the track's mean blob score. Boxes whose blob
-    scores below the tracker's ``sigma_report`` are left out."""
+    scores below the tracker's ``sigma_report`` are left out, and with
+    ``final_confirmation`` the tracks whose mean score ends below ``sigma_h``."""
     h = tracker.history()
     keep = np.ones(len(h), bool) if config.backfill else h.frame >= h.confirmed_at
+    if config.final_confirmation:
+        keep &= h.mean_score >= config.tracker.sigma_h
     if config.tracker.sigma_report > 0:
         keep &= h.score >= config.tracker.sigma_report
     k = int(keep.sum())

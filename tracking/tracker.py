@@ -106,7 +106,8 @@ PRESETS: dict[str, TrackerConfig] = {
         association="hungarian-iou",
         sigma_iou=0.05,
         sigma_h=0.797,  # the occupancy of a raw PointRCNN score of 4 (bevapps.sources.score_to_occupancy)
-        min_hits=2,
+        sigma_high=0.797,  # blobs below the confirmation score only extend tracks (second pass)
+        min_hits=3,
         max_age=3,
         motion="kalman",
         ego_motion=True,
@@ -302,7 +303,7 @@ class BlobTracker:
         rows = (self._I if owned else np.concatenate([self._I, self._no_track]))[owner_of_det]
         ids = rows[:, _TID]
         self._log.append((dets.frame, rows[:, _UID], dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad, dets.score))
-        if self._classes:  # the tracks' classes (owner −1 picks the last row, and is never reported)
+        if self._classes and len(self._kf):  # the tracks' classes (owner −1 picks the last row, never reported)
             cls = self._kf[owner_of_det, _VOTES].argmax(axis=1)
         else:
             cls = dets.class_id
