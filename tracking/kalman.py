@@ -82,42 +82,47 @@ class ConstantVelocityModel:
 
     # -- stacked operations ----------------------------------------------------------------
 
-    def initial(self, centre_xz_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(K, 2) first positions → states (K, 4) at rest and covariances (K, 3)."""
-        k = len(centre_xz_m)
-        state = np.zeros((k, 4))
-        state[:, :2] = centre_xz_m
-        cov = np.empty((k, 3))
-        cov[:, 0] = self.measurement_noise_m**2
-        cov[:, 1] = 0.0
-        cov[:, 2] = self.initial_speed_sd_m_s**2
-        return state, cov
+    def initial(self, centre_xz_m: np.ndarray) -> np.ndarray:
+        """(K, 2) first positions → (K, 7) rows ``[x, z, vx, vz, a, b, c]``: at rest, position
+        variance = measurement variance, speed variance = ``initial_speed_sd_m_s²``."""
+        rows = np.zeros((len(centre_xz_m), 7))
+        rows[:, :2] = centre_xz_m
+        rows[:, 4] = self.measurement_noise_m**2
+        rows[:, 6] = self.initial_speed_sd_m_s**2
+        return rows
 
-    def transition(self, R_xz: np.ndarray | None = None, offset_xz_m: np.ndarray | None = None):
-        """``(A (4, 4), c (4,))`` with ``predict(x) = A x + c``: warp into the current ego
-        frame (``R_xz``, ``offset_xz_m`` of :func:`ground_rotation`; positions and
-        velocities rotate, positions shift), then step with ``F``."""
+    def predict_map(self, R_xz=None, offset_xz_m=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(B (7, 7), b (7,))`` with ``predicted rows = rows @ B + b`` for rows
+        ``[x, z, vx, vz, a, b, c]``: warp into the current ego frame (``R_xz`` (2, 2) and
+        ``offset_xz_m`` (2,) of :func:`ground_rotation`; positions and velocities rotate,
+        positions shift), then step with ``F``, and add ``Q`` to the covariance."""
+        B = np.zeros((7, 7))
+        b = np.zeros(7)
         F = self.F
         if R_xz is None:
-            return F, np.zeros(4)
-        J = np.zeros((4, 4))
-        J[:2, :2] = R_xz
-        J[2:, 2:] = R_xz
-        c = np.zeros(4)
-        c[:2] = offset_xz_m  # F leaves a pure position offset unchanged
-        return F @ J, c
+            B[:4, :4] = F.T
+        else:
+            J = np.zeros((4, 4))
+            J[:2, :2] = R_xz
+            J[2:, 2:] = R_xz
+            B[:4, :4] = (F @ J).T
+            b[:2] = offset_xz_m  # F leaves a pure position offset unchanged
+        B[4:, 4:] = self._cov_step
+        b[4:] = self._cov_noise
+        return B, b
 
-    def predict(self, state: np.ndarray, cov: np.ndarray, A: np.ndarray, c: np.ndarray):
-        """states (T, 4), covariances (T, 3) → predicted ones (new arrays)."""
-        return state @ A.T + c, cov @ self._cov_step + self._cov_noise
+    def predict(self, rows: np.ndarray, R_xz=None, offset_xz_m=None) -> np.ndarray:
+        """(T, 7) rows → the predicted rows (a new array); see :meth:`predict_map`."""
+        B, b = self.predict_map(R_xz, offset_xz_m)
+        return rows @ B + b
 
-    def update(self, state: np.ndarray, cov: np.ndarray, z_xz_m: np.ndarray):
-        """states (M, 4), covariances (M, 3), measured positions (M, 2) → posteriors."""
-        a, b = cov[:, 0:1], cov[:, 1:2]
-        s = a + self.measurement_noise_m**2
-        k_pos, k_vel = a / s, b / s  # the gain K = [k_pos I; k_vel I]
-        y = z_xz_m - state[:, :2]
-        out = np.concatenate([state[:, :2] + k_pos * y, state[:, 2:] + k_vel * y], axis=1)
-        keep = 1.0 - k_pos
-        new_cov = np.concatenate([a * keep, b * keep, cov[:, 2:3] - k_vel * b], axis=1)
-        return out, new_cov
+    def update(self, rows: np.ndarray, z_xz_m: np.ndarray) -> None:
+        """Update (M, ≥ 7) rows ``[x, z, vx, vz, a, b, c, …]`` in place with the measured
+        positions (M, 2): gain ``K = [k_pos I; k_vel I]``, ``k = (a, b) / (a + r²)``."""
+        s = rows[:, 4] + self.measurement_noise_m**2
+        k_pos, k_vel = rows[:, 4:5] / s[:, None], rows[:, 5] / s
+        y = z_xz_m - rows[:, 0:2]
+        rows[:, 6] -= k_vel * rows[:, 5]  # c − b² / s
+        rows[:, 4:6] *= 1.0 - k_pos  # a r² / s, b r² / s
+        rows[:, 0:2] += k_pos * y
+        rows[:, 2:4] += k_vel[:, None] * y

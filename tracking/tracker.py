@@ -209,12 +209,15 @@ class BlobTracker:
         B = np.eye(_COLUMNS)
         b = np.zeros(_COLUMNS)
         if self._kalman is not None:
-            B[:4, :4] = self._kalman.F.T
-            B[4:7, 4:7] = self._kalman._cov_step
-            b[4:7] = self._kalman._cov_noise
+            B[:7, :7], b[:7] = self._kalman.predict_map()
         B[:, _MASK_AT] = B[:, 0:2]
+        b[_MASK_AT] = b[0:2]
         self._B, self._b = B, b
         self._dt = 1.0 / cfg.frame_rate_hz
+        # where the rotation goes in B: rows 0–3 of columns x, z, (mask x, mask z) and vx, vz
+        self._warp_index = np.array([r * _COLUMNS + c for r, c in (
+            (0, 0), (0, 1), (0, 7), (0, 8), (1, 0), (1, 1), (1, 7), (1, 8),
+            (2, 0), (2, 1), (2, 7), (2, 8), (2, 2), (2, 3), (3, 0), (3, 1), (3, 7), (3, 8), (3, 2), (3, 3))])
         self._to_cells = np.array([1.0, -1.0]) / self.grid.res_m  # (dx, dz) m → (d col, d row) cells
         # masks are flat indices into the grid padded by _margin cells on every side, so that
         # a shifted mask needs no bounds check: a mask moves at most _max_shift cells (5 m) a
@@ -386,14 +389,14 @@ class BlobTracker:
         B, b = self._B, self._b
         if warp is not None:
             # state' = F J state + (o, 0), J = diag(R, R): the transpose of [[R, dt R], [0, R]]
-            # (without the Kalman filter, F = I and only the position moves)
+            # (tracking.kalman.ConstantVelocityModel.predict_map, written out for speed;
+            # without the Kalman filter, F = I and only the position moves)
             r00, r01, r10, r11, ox, oz = warp
             dt = self._dt if self._kalman is not None else 0.0
             B, b = B.copy(), b.copy()
-            block = ((r00, r10, 0.0, 0.0), (r01, r11, 0.0, 0.0), (dt * r00, dt * r10, r00, r10),
-                     (dt * r01, dt * r11, r01, r11))
-            B[:4, :4] = block
-            B[:4, _MASK_AT] = B[:4, 0:2]
+            B.flat[self._warp_index] = (r00, r10, r00, r10, r01, r11, r01, r11,
+                                        dt * r00, dt * r10, dt * r00, dt * r10, r00, r10,
+                                        dt * r01, dt * r11, dt * r01, dt * r11, r01, r11)
             b[0], b[1], b[7], b[8] = ox, oz, ox, oz
         elif self._kalman is None:
             return
@@ -456,13 +459,7 @@ class BlobTracker:
         G = self._kf[t_idx]
         z = dets.centre_xz_m[d_idx]
         if self._kalman is not None:
-            s = G[:, 4] + self._r2
-            k_pos, k_vel = G[:, 4:5] / s[:, None], G[:, 5] / s  # the gain K = [k_pos I; k_vel I]
-            y = z - G[:, 0:2]
-            G[:, 6] -= k_vel * G[:, 5]  # c − b² / s
-            G[:, 4:6] *= 1.0 - k_pos  # a r² / s, b r² / s
-            G[:, 0:2] += k_pos * y
-            G[:, 2:4] += k_vel[:, None] * y
+            self._kalman.update(G, z)
         else:
             G[:, 0:2] = z
         G[:, _MASK_AT] = z
@@ -483,8 +480,7 @@ class BlobTracker:
         rows[:, 0:2] = centre
         rows[:, _MASK_AT] = centre
         if self._kalman is not None:
-            rows[:, 4] = self._r2
-            rows[:, 6] = self._kalman.initial_speed_sd_m_s**2
+            rows[:, :7] = self._kalman.initial(centre)
         rows[:, _HITS:_SEEN] = self._counts(dets)[new]
         rows[:, _SEEN] = self._step
         ints = np.zeros((k, 3), np.int64)
