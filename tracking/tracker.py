@@ -333,6 +333,15 @@ class BlobTracker:
         out = [v for v in self._views.values() if v.track_id > 0]
         return sorted(out, key=lambda t: t.track_id)
 
+    def kalman_states(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """``{track id: (state (4,) = (x, z, vx, vz), covariance (4, 4))}`` of the live
+        confirmed tracks (for inspection and tests; empty without the Kalman filter)."""
+        if self._kalman is None:
+            return {}
+        live = self._I[:, _TID] > 0
+        covariances = self._kalman.full_covariance(self._kf[live, _COV])
+        return {int(i): (s.copy(), c) for i, s, c in zip(self._I[live, _TID], self._kf[live, _STATE], covariances)}
+
     def history(self) -> TrackHistory:
         """Every recorded observation of the tracks confirmed so far (:class:`TrackHistory`)."""
         live = self._I[:, _TID] > 0

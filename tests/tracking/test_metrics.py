@@ -57,3 +57,18 @@ def test_footprint_ignore_and_errors():
         acc.update(1, _truth([], []), [1, 1], [[0, 1], [0, 2]])
     with pytest.raises(BevappsError):
         MotAccumulator(gate_m=0.0)
+
+
+def test_optional_predictions_count_only_where_they_match():
+    """Predictions of another class than the scored one: a Van-typed prediction on a car is
+    a true positive, one on nothing is neither TP nor FP; a regular prediction wins a tie."""
+    acc = MotAccumulator()
+    truth = _truth([1, 2], [[0, 10], [5, 20]])
+    # preds: 1 optional on car 1, 2 optional on nothing, 3 regular on nothing (FP); car 2 missed
+    acc.update(0, truth, [1, 2, 3], [[0.2, 10], [-8, 30], [12, 35]], optional_pred=np.array([True, True, False]))
+    # both a regular and an optional prediction near car 1: the regular one is matched (a
+    # switch from id 1), the optional one is dropped, not an FP
+    acc.update(1, truth, [4, 1, 5], [[0.3, 10], [0.1, 10], [5, 20]], optional_pred=np.array([False, True, False]))
+    m = summarise({"s": acc})["s"]
+    assert (m["GT"], m["matches"], m["IDSW"], m["FP"], m["FN"]) == (4, 2, 1, 1, 1)
+    assert acc.num_ignored == 2

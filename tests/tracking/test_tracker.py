@@ -10,7 +10,7 @@ from layout.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 from tracking.blobs import BlobConfig, extract_blobs
-from tracking.tracker import PRESETS, BlobTracker, TrackerConfig, preset
+from tracking.tracker import PRESETS, BlobTracker, TrackerConfig, TrackState, preset
 from tracking.types import Detections
 
 GRID = BevGrid()
@@ -165,3 +165,64 @@ def test_second_stage_distance_matching_bridges_non_overlapping_jumps():
         assert ids == expected
     with pytest.raises(BevappsError, match="distance_gate_m"):
         TrackerConfig(distance_gate_m=-1.0)
+
+
+def test_low_score_blobs_keep_a_track_alive_but_never_start_one():
+    """ByteTrack's second pass on occupancy: a car scoring 0.9, then 0.6 for five frames
+    (below sigma_high), then 0.9 again keeps one id; without the second pass the low-score
+    frames start no track, the first one dies after max_age and the car comes back with a
+    new id. A car that only ever scores 0.6 gets no track."""
+    car = [(0.0, 15.0, 4.2, 1.8, -np.pi / 2)]
+    values = [0.9] * 3 + [0.6] * 5 + [0.9] * 3
+    two_pass = TrackerConfig(sigma_high=0.8, min_hits=2, max_age=1, motion="kalman")
+    high_only = TrackerConfig(sigma_l=0.8, min_hits=2, max_age=1, motion="kalman")
+    for config, expected in ((two_pass, {1}), (high_only, {1, 2})):
+        tracker = BlobTracker(config)
+        seen = set()
+        for t, v in enumerate(values):
+            out = tracker.update(frame_of(car, t, value=v))
+            seen |= set(out.track_id.tolist())
+            if config is two_pass and v < 0.8 and t > 2:
+                assert out.track_id.tolist() == [1]  # reported through the low-score frames
+        assert seen == expected
+    tracker = BlobTracker(two_pass)
+    assert all(len(tracker.update(frame_of(car, t, value=0.6))) == 0 for t in range(6))
+    assert tracker.tracks == []
+
+
+def test_a_track_takes_the_majority_class_of_its_blobs():
+    """A truck whose blob is cut to a van's size for two frames stays a Truck; the online
+    output and the history carry the track's class, not the frame's."""
+    config = TrackerConfig(min_hits=1, max_age=2, motion="kalman",
+                           blobs=BlobConfig(vehicle_class="footprint", footprint="moments"))
+    tracker = BlobTracker(config)
+    lengths = [11.0, 11.0, 11.0, 5.5, 5.5, 11.0]
+    blob_classes = []
+    for t, length in enumerate(lengths):
+        b = np.array([[0.0, 20.0, length, 2.6, -np.pi / 2]])
+        occ = rasterise_boxes(b[:, :2], b[:, 2:4], b[:, 4], GRID, values=np.ones(1)).occupancy
+        dets = extract_blobs(occ, GRID, config.blobs, frame=t)
+        blob_classes.append(dets.class_name[0])
+        out = tracker.update(dets)
+        assert out.class_name.tolist() == ["Truck"]
+    assert blob_classes == ["Truck", "Truck", "Truck", "Van", "Van", "Truck"]
+    (track,) = tracker.confirmed_tracks()
+    assert track.class_name == "Truck" and track.hits == 6
+    assert set(tracker.history().class_id.tolist()) == {2}
+
+
+def test_track_views_are_stable_objects_with_their_history():
+    tracker = BlobTracker(preset("default"))
+    car = [(0.0, 15.0, 4.2, 1.8, -np.pi / 2)]
+    tracker.update(frame_of(car, 0))
+    (first,) = tracker.tracks
+    for t in (1, 2, 3):
+        tracker.update(frame_of(car, t))
+    (again,) = tracker.tracks
+    assert again is first  # the same object: callers may key dictionaries by track
+    assert again.frames == [0, 1, 2, 3] and again.track_id == 1 and again.state is TrackState.CONFIRMED
+    np.testing.assert_allclose(again.centres_xz_m[-1], tracker.history().centre_xz_m[-1])
+    for t in range(4, 9):
+        tracker.update(frame_of([], t))
+    assert tracker.tracks == [] and [t.track_id for t in tracker.confirmed_tracks()] == [1]
+    assert tracker.confirmed_tracks()[0] is first and first.state is TrackState.LOST

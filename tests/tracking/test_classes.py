@@ -1,0 +1,114 @@
+"""Vehicle classes from the footprint: hand-worked blobs, the truck-safe split, the fit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from layout.errors import BevappsError
+from layout.grid import BevGrid
+from layout.raster import rasterise_boxes
+from tracking.blobs import BlobConfig, extract_blobs
+from tracking.classes import (VEHICLE_CLASSES, FootprintClasses, class_ids, classify_footprints,
+                              fit_footprint_classes, truck_shaped)
+from tracking.types import Detections
+
+GRID = BevGrid()
+CLASSIFY = BlobConfig(vehicle_class="footprint", footprint="moments")
+
+
+def _boxes(*boxes):
+    b = np.asarray(boxes, float)
+    return rasterise_boxes(b[:, :2], b[:, 2:4], b[:, 4], GRID, values=np.ones(len(b))).occupancy
+
+
+@pytest.mark.parametrize("length, width, expected", [
+    (4.2, 1.7, "Car"),      # a typical car
+    (5.6, 1.9, "Van"),      # longer than any car
+    (4.8, 2.1, "Van"),      # wider than any car
+    (11.0, 2.6, "Truck"),   # longer than any van, truck-wide
+    (9.0, 1.7, "Van"),      # long but car-narrow: not a truck (two cars in a row would be split)
+], ids=["car", "long-van", "wide-van", "truck", "long-narrow"])
+def test_a_blob_gets_the_class_of_its_footprint(length, width, expected):
+    # along z (rotation_y = −π/2) and rotated by 30°: the class does not depend on heading
+    for yaw in (-np.pi / 2, np.pi / 6):
+        dets = extract_blobs(_boxes((0.0, 20.0, length, width, yaw)), GRID, CLASSIFY)
+        assert len(dets) == 1
+        assert dets.class_name.tolist() == [expected], (length, width, yaw, dets.size_lw_m)
+
+
+def test_moment_footprint_of_a_rectangle_of_cells_is_exact():
+    # 12 × 6 cells: the moments give exactly 12 and 6 cells (variance (n² − 1) / 12)
+    dets = extract_blobs(_boxes((0.0, 10.0, 4.0, 2.0, -np.pi / 2)), GRID, BlobConfig(footprint="moments"))
+    np.testing.assert_allclose(dets.size_lw_m[0], [3.75, 1.875], atol=1e-9)
+    assert abs(abs(dets.yaw_rad[0]) - np.pi / 2) < 1e-9
+
+
+def test_the_split_cuts_cars_in_a_row_but_never_a_truck():
+    split = BlobConfig(split="size-prior", vehicle_class="footprint", footprint="moments")
+    # two 4.2 m cars nose to tail (touching): one 8.4 m × 1.8 m blob, cut into two cars
+    cars = extract_blobs(_boxes((0.0, 20.0, 4.2, 1.8, -np.pi / 2), (0.0, 24.2, 4.2, 1.8, -np.pi / 2)), GRID, split)
+    assert len(cars) == 2 and cars.class_name.tolist() == ["Car", "Car"]
+    # a truck 11.8 m × 2.6 m (KITTI's longest, 0002) is one vehicle, at any heading
+    for yaw in (-np.pi / 2, 1.79):
+        truck = extract_blobs(_boxes((-9.7, 14.4, 11.8, 2.6, yaw)), GRID, split)
+        assert len(truck) == 1 and truck.class_name.tolist() == ["Truck"]
+        np.testing.assert_allclose(truck.centre_xz_m[0], [-9.7, 14.4], atol=0.2)
+    # with trucks no wider than 2.2 m, a 2.4 m wide, 26 m long blob is no truck: it is cut
+    long = extract_blobs(_boxes((0.0, 20.0, 14.0, 2.4, -np.pi / 2), (0.0, 34.0, 12.0, 2.4, -np.pi / 2)), GRID,
+                         BlobConfig(split="size-prior", footprint="moments", class_thresholds=FootprintClasses(
+                             truck_max_width_m=2.2)))
+    assert len(long) > 2
+
+
+def test_a_truck_cut_by_the_border_is_not_split():
+    # 6.5 m of a 2.6 m wide truck visible at the left border: as wide as a truck, cut by the grid
+    occ = _boxes((-20.0 + 3.25 - 3.0, 20.0, 12.5, 2.6, 0.0))
+    dets = extract_blobs(occ, GRID, BlobConfig(split="size-prior", vehicle_class="footprint", footprint="moments"))
+    assert len(dets) == 1
+
+
+def test_classify_and_truck_shape_by_hand():
+    t = FootprintClasses(van_min_length_m=5.0, van_min_width_m=2.0, truck_min_length_m=7.0, truck_min_width_m=2.0,
+                         truck_max_width_m=3.4)
+    sizes = np.array([[4.0, 1.7], [5.0, 1.7], [4.0, 2.0], [7.0, 2.0], [7.0, 3.4], [7.0, 3.5], [6.9, 2.5]])
+    assert [VEHICLE_CLASSES[c] for c in classify_footprints(sizes, t)] == [
+        "Car", "Van", "Van", "Truck", "Truck", "Van", "Van"]
+    assert truck_shaped(sizes, t).tolist() == [False, False, False, True, True, False, False]
+
+
+def test_fit_puts_thresholds_just_above_the_smaller_class():
+    rng = np.random.default_rng(7)
+    cars = np.stack([rng.uniform(3.2, 4.9, 200), rng.uniform(1.4, 1.9, 200)], axis=1)
+    vans = np.stack([rng.uniform(5.2, 6.5, 40), rng.uniform(1.8, 2.2, 40)], axis=1)
+    trucks = np.stack([rng.uniform(8.0, 12.0, 20), rng.uniform(2.3, 2.9, 20)], axis=1)
+    sizes = np.concatenate([cars, vans, trucks])
+    truth = np.repeat([0, 1, 2], [200, 40, 20])
+    fit = fit_footprint_classes(sizes, truth)
+    assert cars[:, 0].max() < fit.van_min_length_m <= cars[:, 0].max() + 0.05 + 1e-9
+    assert vans[:, 0].max() < fit.truck_min_length_m <= vans[:, 0].max() + 0.05 + 1e-9
+    assert fit.truck_max_width_m == pytest.approx(trucks[:, 1].max() + 0.3, abs=1e-4)
+    assert (classify_footprints(sizes, fit) == truth).mean() > 0.97
+    with pytest.raises(BevappsError, match="cars and trucks"):
+        fit_footprint_classes(cars, np.zeros(len(cars), np.int64))
+
+
+def test_bad_thresholds_names_and_class_ids():
+    with pytest.raises(BevappsError, match="truck_min_length_m"):
+        FootprintClasses(van_min_length_m=6.0, truck_min_length_m=5.0)
+    with pytest.raises(BevappsError, match="positive"):
+        FootprintClasses(van_min_width_m=-1.0)
+    assert class_ids(["Car", "Truck", "Van"]).tolist() == [0, 2, 1]
+    with pytest.raises(BevappsError, match="unknown vehicle class.*Bus.*valid: Car, Van, Truck"):
+        class_ids(["Car", "Bus"])
+    with pytest.raises(BevappsError, match="unknown vehicle_class.*valid: none, footprint"):
+        BlobConfig(vehicle_class="colour")
+    with pytest.raises(BevappsError, match="unknown footprint.*min-area-rect, moments"):
+        BlobConfig(footprint="hull")
+    empty = Detections.empty(GRID)
+    with pytest.raises(BevappsError, match="class_id"):
+        Detections(empty.centre_xz_m, empty.size_lw_m, empty.yaw_rad, empty.score, empty.area_m2,
+                   empty.label_image, class_id=np.zeros(0))  # float, not integer
+    d = extract_blobs(_boxes((0.0, 20.0, 4.2, 1.7, 0.0)), GRID, CLASSIFY)
+    with pytest.raises(BevappsError, match="class_id"):
+        d.with_track_ids(np.array([1]), np.array([3]))
