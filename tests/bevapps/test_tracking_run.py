@@ -108,7 +108,8 @@ def test_track_and_eval_track_commands(tmp_path, sample_root, capsys):
                  "--quiet"]) == 0
     assert "frames/s" in capsys.readouterr().out
     results = read_labels(out / "0000.txt")
-    assert len(results) > 0 and (results.type == "Car").all()
+    assert len(results) > 0 and set(results.type.tolist()) <= {"Car", "Van", "Truck"}
+    assert (results.type == "Car").mean() > 0.6  # 0000 holds 9 cars and 3 vans
     np.testing.assert_allclose(results.location_xyz_m[:, 1], 1.65)
     np.testing.assert_allclose(results.size_hwl_m[:, 0], 1.5)
     assert (results.alpha_rad == -10).all() and (results.bbox_xyxy_px == -1).all()
@@ -123,12 +124,66 @@ def test_track_and_eval_track_commands(tmp_path, sample_root, capsys):
     assert "no results for sequence(s) 0006" in capsys.readouterr().err
 
 
+def test_eval_track_scores_a_class_the_devkit_way(tmp_path, sample_root, capsys):
+    """Predictions typed as another class are neither TP nor FP unless they match the
+    scored class: retyping every prediction Van leaves the Car scores' true positives, and
+    removes the false positives; --classes Van scores the vans; the confusion counts boxes."""
+    out = tmp_path / "t"
+    assert main(["track", "--kitti-root", str(sample_root), "--seq", "0", "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--classes", "Car", "Van",
+                 "--json", str(tmp_path / "m.json")]) == 0
+    text = capsys.readouterr().out
+    assert "class Car" in text and "class Van" in text and "label \\ type" in text
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["overall"] == m["classes"]["Car"]["overall"]
+    confusion = m["class_confusion"]
+    assert sum(confusion["Car"].values()) == sum(1 for line in open(
+        sample_root / "label_02" / "0000.txt") if line.split()[2] == "Car")  # every car box once
+    assert confusion["Car"]["Car"] > 200 and confusion["Van"]["Van"] > 0 and confusion["Truck"]["Truck"] == 0
+    # every prediction retyped Van: on class Car the matches stay, the false positives go
+    retyped = tmp_path / "v"
+    retyped.mkdir()
+    (retyped / "0000.txt").write_text("".join(
+        " ".join(f[:2] + ["Van"] + f[3:]) + "\n" for f in (line.split() for line in open(out / "0000.txt"))))
+    assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(retyped), "--json",
+                 str(tmp_path / "v.json")]) == 0
+    v = json.loads((tmp_path / "v.json").read_text())["overall"]
+    car = m["classes"]["Car"]["overall"]
+    assert v["FP"] == 0 and v["matches"] + v["IDSW"] >= car["matches"] + car["IDSW"] - 2
+    with pytest.raises(SystemExit):
+        main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--classes", "Bus"])
+    assert "invalid choice: 'Bus'" in capsys.readouterr().err
+
+
+def test_final_confirmation_drops_tracks_that_end_below_sigma_h():
+    """Two high-score frames confirm a track; ten low-score ones then extend it (second
+    pass) and pull its mean below sigma_h: the offline results leave it out, unless
+    final_confirmation is off."""
+    from layout.raster import rasterise_boxes
+    from tracking.blobs import extract_blobs
+    from tracking.tracker import BlobTracker, TrackerConfig
+    from bevapps.tracking_run import TrackRunConfig, tracks_to_kitti
+
+    grid = BevGrid()
+    config = TrackerConfig(sigma_high=0.8, sigma_h=0.8, min_hits=2, max_age=2)
+    tracker = BlobTracker(config, grid)
+    for t, v in enumerate([0.95, 0.95] + [0.6] * 10):
+        occ = rasterise_boxes(np.array([[0.0, 20.0]]), np.array([[4.2, 1.8]]), np.array([0.0]), grid,
+                              values=np.array([v])).occupancy
+        tracker.update(extract_blobs(occ, grid, config.blobs, frame=t))
+    assert [t.track_id for t in tracker.confirmed_tracks()] == [1]
+    assert len(tracks_to_kitti(tracker, TrackRunConfig(tracker=config, final_confirmation=False))) == 12
+    assert len(tracks_to_kitti(tracker, TrackRunConfig(tracker=config, final_confirmation=True))) == 0
+
+
 def test_bench_tracking_runs(sample_root, capsys, tmp_path):
     assert main(["bench", "tracking", "--kitti-root", str(sample_root), "--seq", "0", "--repeat", "1",
                  "--json", str(tmp_path / "b.json")]) == 0
     rows = json.loads((tmp_path / "b.json").read_text())
     assert [r["frames"] for r in rows] == [154] * 5
     assert all(r["frames_per_s"] > 0 for r in rows)
+    assert "default preset / blobs only:" in capsys.readouterr().out
 
 
 def test_track_rrd_replay_matches_the_results(tmp_path, sample_root, capsys):
