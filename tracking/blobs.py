@@ -19,6 +19,8 @@ from tracking.types import Detections
 
 __all__ = ["FOOTPRINT_METHODS", "SPLIT_METHODS", "BlobConfig", "extract_blobs"]
 
+_any = np.logical_or.reduce
+
 SPLIT_METHODS = ("none", "size-prior")
 SCORE_METHODS = ("mean", "peak")
 FOOTPRINT_METHODS = ("min-area-rect", "moments")
@@ -211,35 +213,40 @@ def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tu
     # eigenvalues of the covariance: mean ± half_gap; a run of n cells has variance (n² − 1) / 12
     half_gap = 0.5 * np.hypot(diff, two_vrc)
     mean = 0.5 * (vrr + vcc)
-    variances = np.stack([mean + half_gap, mean - half_gap], axis=1)
-    size = np.sqrt(np.maximum(12.0 * variances + 1.0, 1.0)) * grid.res_m
+    size = np.empty((len(mean), 2))
+    np.add(mean, half_gap, out=size[:, 0])
+    np.subtract(mean, half_gap, out=size[:, 1])
+    size *= 12.0
+    size += 1.0
+    np.sqrt(np.maximum(size, 1.0, out=size), out=size)
+    size *= grid.res_m
     # the major axis's direction (d col, d row); rotation_y = atan2(d row, d col) as in _footprints
     return size, 0.5 * np.arctan2(two_vrc, diff)
 
 
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
     """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be."""
-    n, res = grid.size, grid.res_m
+    last, res, half = grid.size - 1, grid.res_m, grid.range_m / 2
     r_min, r_max = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
     c_min, c_max = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
-    touches = (r_min == 0) | (r_max == n - 1) | (c_min == 0) | (c_max == n - 1)
-    if not touches.any():
+    top, bottom, left, right = r_min == 0, r_max == last, c_min == 0, c_max == last
+    if not _any(top | bottom | left | right):
         return centre
     ez = (r_max - r_min + 1) * res  # extent along z (rows)
     ex = (c_max - c_min + 1) * res  # extent along x (columns)
     L, W = config.vehicle_length_m, config.vehicle_width_m
-    centre = centre.copy()
     # extent a whole vehicle would have across a horizontal (top/bottom) or vertical (left/right) border
     need_z = np.where(ex <= 1.3 * W, L, W)
     need_x = np.where(ez <= 1.3 * W, L, W)
-    z_far, z_near = grid.range_m - r_min * res, grid.range_m - (r_max + 1) * res
-    x_left, x_right = c_min * res - grid.range_m / 2, (c_max + 1) * res - grid.range_m / 2
-    top, bottom = (r_min == 0) & (ez < need_z), (r_max == n - 1) & (ez < need_z)
-    left, right = (c_min == 0) & (ex < need_x), (c_max == n - 1) & (ex < need_x)
-    centre[top & ~bottom, 1] = z_near[top & ~bottom] + need_z[top & ~bottom] / 2
-    centre[bottom & ~top, 1] = z_far[bottom & ~top] - need_z[bottom & ~top] / 2
-    centre[left & ~right, 0] = x_right[left & ~right] - need_x[left & ~right] / 2
-    centre[right & ~left, 0] = x_left[right & ~left] + need_x[right & ~left] / 2
+    short_z, short_x = ez < need_z, ex < need_x
+    centre = centre.copy()
+    # cut at the far edge only: the near end is seen, the centre lies half a vehicle beyond it; and so on
+    z = centre[:, 1]
+    z[:] = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z)
+    z[:] = np.where(bottom & ~top & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
+    x = centre[:, 0]
+    x[:] = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x)
+    x[:] = np.where(right & ~left & short_x, (c_min * res - half) + need_x / 2, x)
     return centre
 
 
@@ -251,8 +258,10 @@ def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobCon
     need cutting (more than one piece, not truck-shaped) are looked at one by one.
     Returns None when no blob is cut, else the new label image and the cells sorted by the
     new labels (the same tuple as :func:`_cells_by_blob` gives, after the label image)."""
-    big = cells * grid.cell_area_m2 > config.split_min_area_m2
-    if size_lw_m is not None and big.any():
+    big = cells > config.split_min_area_m2 / grid.cell_area_m2
+    if not _any(big):
+        return None
+    if size_lw_m is not None:
         pieces = (np.maximum(1, np.rint(size_lw_m[:, 0] / config.vehicle_length_m))
                   * np.maximum(1, np.rint(size_lw_m[:, 1] / config.vehicle_width_m)))
         big &= (pieces > 1) & ~truck_shaped(size_lw_m, config.class_thresholds)

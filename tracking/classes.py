@@ -77,10 +77,11 @@ def truck_shaped(size_lw_m: np.ndarray, config: FootprintClasses) -> np.ndarray:
 def classify_footprints(size_lw_m: np.ndarray, config: FootprintClasses) -> np.ndarray:
     """size_lw_m: (K, 2) length, width (m) → (K,) int64 index into :data:`VEHICLE_CLASSES`."""
     size_lw_m = np.asarray(size_lw_m, dtype=np.float64).reshape(-1, 2)
-    van = (size_lw_m[:, 0] >= config.van_min_length_m) | (size_lw_m[:, 1] >= config.van_min_width_m)
-    out = van.astype(np.int64)
-    out[truck_shaped(size_lw_m, config)] = TRUCK
-    return out
+    length, width = size_lw_m[:, 0], size_lw_m[:, 1]
+    out = (length >= config.van_min_length_m) | (width >= config.van_min_width_m)  # a van at least
+    truck = (length >= config.truck_min_length_m) & (width >= config.truck_min_width_m)
+    truck &= width <= config.truck_max_width_m
+    return np.add(out, truck, dtype=np.int64)  # 0 car, 1 van, 2 truck (a truck is a van too)
 
 
 def class_ids(names) -> np.ndarray:
