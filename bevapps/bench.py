@@ -20,7 +20,7 @@ import numpy as np
 
 from bevapps.kitti import KittiTracking
 from bevapps.sources import RasterConfig, rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, ego_motion
+from bevapps.tracking_run import RUN_PRESETS, ego_motions
 from layout.grid import BevGrid
 from tracking.blobs import extract_blobs
 from tracking.tracker import BlobTracker, TrackerConfig
@@ -84,7 +84,7 @@ def bench_tracking(
     grid = grid or BevGrid()
     raster_cfg = RasterConfig(min_score=0.0)
     rasters = [rasterise_sequence(dataset, s, source, grid, raster_cfg).vehicle for s in seqs]
-    poses = [dataset.poses(s) for s in seqs]
+    poses = [ego_motions(dataset.poses(s)) for s in seqs]
     frames = sum(len(v) for v in rasters)
     default = RUN_PRESETS["default"].tracker
     paper = RUN_PRESETS["paper"].tracker
@@ -101,7 +101,7 @@ def bench_tracking(
         for t in range(len(vehicle)):
             dets = extract_blobs(vehicle[t], grid, blob_cfg, frame=t)
             if tracker is not None:
-                tracker.update(dets, ego_motion(pose, t) if use_poses else None)
+                tracker.update(dets, pose[t] if use_poses and pose is not None else None)
 
     best = np.full((len(variants), len(seqs), 2), np.inf)  # (wall, cpu) per variant and sequence
     for _ in range(repeat):

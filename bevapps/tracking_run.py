@@ -29,6 +29,7 @@ __all__ = [
     "TrackRunConfig",
     "TrackRunResult",
     "ego_motion",
+    "ego_motions",
     "load_track_config",
     "track_raster",
     "track_sequence",
@@ -116,6 +117,22 @@ class TrackRunResult:
     skipped_frames: list[int]
 
 
+def ego_motions(poses: np.ndarray | None) -> list[np.ndarray | None] | None:
+    """:func:`ego_motion` of every frame at once: (T, 4, 4) ``frame0_T_cam`` poses → a list of
+    T (4, 4) ``cur_T_prev`` (None at frame 0), one stacked computation; None without poses."""
+    if poses is None:
+        return None
+    poses = np.asarray(poses, np.float64)
+    if len(poses) < 2:
+        return [None] * len(poses)
+    R, p = poses[1:, :3, :3], poses[1:, :3, 3]
+    cur_T_0 = np.zeros((len(R), 4, 4))
+    cur_T_0[:, :3, :3] = R.transpose(0, 2, 1)
+    cur_T_0[:, :3, 3] = -np.einsum("tji,tj->ti", R, p)  # rigid inverse
+    cur_T_0[:, 3, 3] = 1.0
+    return [None, *(cur_T_0 @ poses[:-1])]
+
+
 def ego_motion(poses: np.ndarray | None, t: int) -> np.ndarray | None:
     """(4, 4) ``cur_T_prev`` from (T, 4, 4) ``frame0_T_cam`` poses, or None."""
     if poses is None or t == 0 or t >= len(poses):
@@ -152,6 +169,7 @@ def track_raster(
         frames = tqdm(frames, desc=progress, unit="frame", leave=False, disable=None)
     elapsed, skipped = 0.0, []
     blob_cfg = config.tracker.blobs
+    motions = ego_motions(poses[:len(raster_vehicle)]) if poses is not None and config.tracker.ego_motion else None
     for t in frames:
         t0 = time.perf_counter()
         try:
@@ -160,7 +178,7 @@ def track_raster(
             warnings.warn(f"frame {t}: skipped ({exc})", stacklevel=2)
             skipped.append(t)
             dets = Detections.empty(grid, t)
-        tracked = tracker.update(dets, ego_motion(poses, t) if config.tracker.ego_motion else None)
+        tracked = tracker.update(dets, motions[t] if motions is not None and t < len(motions) else None)
         elapsed += time.perf_counter() - t0
         if recorder.enabled:
             f, ts = frame_offset + t, (frame_offset + t) / rate_hz
