@@ -24,11 +24,11 @@ GOLDEN_SAMPLE = [
     ("labels", "none", "paper", 0.9044, 0.9544, 0.0624),
     ("labels", "none", "default", 0.9947, 0.9973, 0.0585),
     ("labels", "iou50", "paper", 0.4673, 0.3543, 0.5174),
-    ("labels", "iou50", "default", 0.8212, 0.8995, 0.5268),
+    ("labels", "iou50", "default", 0.7947, 0.8846, 0.5198),
     ("labels", "iou30", "paper", 0.1363, 0.2086, 0.8744),
-    ("labels", "iou30", "default", 0.5381, 0.5210, 0.8729),
+    ("labels", "iou30", "default", 0.4690, 0.4957, 0.8419),
     ("detections", "none", "paper", 0.7788, 0.8405, 0.1197),
-    ("detections", "none", "default", 0.9027, 0.9521, 0.1195),
+    ("detections", "none", "default", 0.9009, 0.9502, 0.1136),
 ]
 
 
@@ -67,18 +67,34 @@ def test_noise_levels_reach_their_iou(sample):
         np.testing.assert_array_equal(again, noisy[: r[0].num_frames])  # seeded: reproducible
 
 
+# (source, preset) → overall MOTA, IDF1, mean L2 (m) on the shared sequences 0000–0010 and on
+# the four held out when the default preset's thresholds were chosen (0001, 0006, 0008, 0010,
+# AB3DMOT's validation sequences); docs/tracking.md holds the full tables.
+HELD_OUT = ["0001", "0006", "0008", "0010"]
+GOLDEN_SHARED = [
+    ("labels", "paper", (0.9504, 0.9650, 0.078), (0.9528, 0.9573, 0.081)),
+    ("labels", "default", (0.9904, 0.9879, 0.069), (0.9927, 0.9830, 0.074)),
+    ("detections", "paper", (0.8331, 0.8804, 0.142), (0.8232, 0.8675, 0.148)),
+    ("detections", "default", (0.9069, 0.9390, 0.139), (0.9113, 0.9249, 0.147)),
+]
+
+
 @pytest.mark.slow
-def test_targets_on_all_shared_sequences(shared_root):
-    """The issue's targets with the default preset; the paper preset stays well below."""
+@pytest.mark.parametrize("source, preset, overall, held_out", GOLDEN_SHARED,
+                         ids=[f"{s}-{p}" for s, p, *_ in GOLDEN_SHARED])
+def test_golden_shared_table(shared_root, source, preset, overall, held_out):
     dataset = KittiTracking(shared_root)
-    oracle = _overall(dataset, "labels", "default")
-    assert oracle["MOTA"] >= 0.96 and oracle["IDF1"] >= 0.95 and oracle["mean_l2_m"] <= 0.08
-    assert oracle["MOTA"] == pytest.approx(0.9903, abs=0.002)
-    real = _overall(dataset, "detections", "default")
-    assert real["MOTA"] >= 0.87 and real["IDF1"] >= 0.92
-    assert real["MOTA"] == pytest.approx(0.8847, abs=0.002) and real["IDF1"] == pytest.approx(0.9270, abs=0.002)
-    paper = _overall(dataset, "detections", "paper")
-    assert real["MOTA"] - paper["MOTA"] >= 0.03 and real["IDF1"] - paper["IDF1"] >= 0.03
+    config = RUN_PRESETS[preset]
+    results = {s: track_sequence(dataset, s, source, config).results for s in dataset.sequences()}
+    for seqs, (mota, idf1, l2) in ((dataset.sequences(), overall), (HELD_OUT, held_out)):
+        m = evaluate_sequences(dataset, {s: results[s] for s in seqs})["overall"]
+        assert (m["MOTA"], m["IDF1"], m["mean_l2_m"]) == pytest.approx((mota, idf1, l2), abs=0.002)
+    if preset == "default":  # the issue's targets that the default preset meets
+        m = evaluate_sequences(dataset, results)["overall"]
+        if source == "labels":
+            assert m["MOTA"] >= 0.99 and m["mean_l2_m"] <= 0.07
+        else:
+            assert m["MOTA"] >= 0.90 and m["IDF1"] >= 0.93
 
 
 def test_config_file_and_presets(tmp_path):
