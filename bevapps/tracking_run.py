@@ -64,7 +64,7 @@ class TrackRunConfig:
 
 #: Named run configurations: the tracker preset of the same name, and the detection score
 #: below which detections are not rasterised. ``paper`` keeps AB3DMOT's PointRCNN threshold
-#: (3.24; the best single threshold for it, see the README); ``default`` rasterises every
+#: (3.24; the best single threshold for it, see docs/tracking.md); ``default`` rasterises every
 #: detection with a non-negative score and lets the tracker's track-level confidence
 #: (``sigma_h``) decide.
 RUN_PRESETS: dict[str, TrackRunConfig] = {

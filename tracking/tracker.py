@@ -98,8 +98,8 @@ class TrackerConfig:
 
 
 #: Named configurations. ``paper``: MonoLayout's method and nothing else — connected
-#: components and greedy max-IoU between consecutive frames. ``default``: see the
-#: documentation for what each option adds and the measurements behind the choice.
+#: components and greedy max-IoU between consecutive frames. ``default``: see docs/tracking.md
+#: for what each option adds and the measurements behind the choice.
 PRESETS: dict[str, TrackerConfig] = {
     "paper": TrackerConfig(association="greedy-iou", sigma_iou=1e-9, min_hits=1, max_age=0),
     "default": TrackerConfig(

@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="track vehicles on rasterised BEV occupancy; writes KITTI tracking results",
         description="Rasterise the chosen source of each sequence into the BEV grid, extract "
         "vehicle blobs, track them and write OUT/NNNN.txt in KITTI tracking results format "
-        "(type Car, x/z = blob centre, y = camera height, l/w/rotation_y from the footprint, "
+        "(type = the track's vehicle class Car/Van/Truck from the footprint, Car with --preset paper; x/z = "
+        "blob centre, y = camera height, l/w/rotation_y from the footprint, "
         "h = box height, image fields -1, alpha -10, score = track confidence).",
     )
     add_kitti_args(p, source=False)
