@@ -298,7 +298,7 @@ class BlobTracker:
         if len(new):
             owner_of_det[new] = np.arange(num_tracks, num_tracks + len(new))
             self._start(dets, new)
-        owned = num_dets == 0 or _min(owner_of_det) >= 0
+        owned = len(d_idx) + len(new) == num_dets  # every blob has a track
         self._rebuild_masks(dets, owner_of_det, owned, num_tracks - len(t_idx), t_idx)
         if self._tentative:
             self._confirm(dets.frame)
@@ -310,9 +310,11 @@ class BlobTracker:
             cls = self._kf[owner_of_det, _VOTES].argmax(axis=1)
         else:
             cls = dets.class_id
-        if len(self._kf) and _min(self._kf[:, _SEEN]) < self._step - cfg.max_age:
-            self._prune()
+        if len(t_idx) < num_tracks and _min(self._kf[:, _SEEN]) < self._step - cfg.max_age:
+            self._prune()  # only a track that coasted this frame can have grown too old
 
+        if owned and not self._tentative and cfg.sigma_report <= 0:  # every blob's track is confirmed
+            return dets._with_tracks(ids, cls)
         report = ids > 0
         if cfg.sigma_report > 0:
             report &= dets.score >= cfg.sigma_report
