@@ -137,8 +137,9 @@ def test_constant_velocity_on_a_straight_track_and_short_histories(tmp_path):
         c = np.array(r["centre_xz_m"])
         expected = c + np.arange(1, 31)[:, None] * np.array([0.0, grid.res_m])
         np.testing.assert_allclose(r["future_xz_m"], expected, atol=1e-3)
-    # A: reported from its confirmation (frame 1) to 8 with < 10 frames; B: 36–39 (appeared at 35)
-    assert res.skipped_short == 8 + 4
+    # A: reported from its confirmation (frame 2: min_hits 3) to 8 with < 10 frames; B: 37–39
+    # (appeared at 35)
+    assert res.skipped_short == 7 + 3
     assert res.skipped_targets == {1, 2}
     assert not res.ego_compensated  # no poses: nothing to compensate with
 
