@@ -13,7 +13,7 @@ from bevapps.commands.common import WEIGHTS_HELP, add_kitti_args, load_layout_mo
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError
 
-FORECAST_METHODS = ("model", "constant-velocity", "kalman-cv")  # bevapps.forecast_run.FORECAST_METHODS
+FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")  # forecast_run's
 FORECAST_SOURCES = ("labels", "detections", "monolayout")  # bevapps.forecast_run.FORECAST_SOURCES
 
 
@@ -36,14 +36,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "road layout fills the road channel)")
     p.add_argument("--weights", type=Path, default=None, help="for --source monolayout: " + WEIGHTS_HELP)
     p.add_argument("--method", choices=FORECAST_METHODS, default="model",
-                   help="model (ConvLSTM-ENet, default), constant-velocity or kalman-cv (baselines)")
+                   help="model (ConvLSTM-ENet, default) or a baseline on the same compensated history: "
+                   "cv-least-squares (velocity fitted over the observed second), constant-velocity (last "
+                   "displacement), kalman-cv, ctrv (constant turn rate)")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="forecaster checkpoint for --method model (default: the packaged "
                    "forecast/weights/convlstm_enet_default.pt)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="forecast at every K-th frame (default 1)")
     p.add_argument("--out", type=Path, default=Path("forecasts"), help="output folder for NNNN.jsonl "
                    "(default ./forecasts)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: more threads on a busy machine were many times slower)")
     p.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_viz_args(p)
