@@ -51,7 +51,8 @@ def _synthesise(out: Path, seed: int, frames: int, progress: bool) -> None:
     from bevapps.synth.config import SynthConfig
     from bevapps.synth.writer import write_dataset
 
-    write_dataset(out, 1, frames, seed=seed, config=SynthConfig(), progress=progress)
+    # the chain's own forecasts/ live inside the scene folder: replaced with it on the next run
+    write_dataset(out, 1, frames, seed=seed, config=SynthConfig(), progress=progress, also_replace=("forecasts",))
 
 
 def _score_layouts(root: Path, road: np.ndarray, vehicle: np.ndarray) -> dict[str, ClassScores]:

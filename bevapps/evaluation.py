@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+import math
+
 from bevapps.kitti import Calibration, KittiObjects, KittiTracking, read_labels
 from layout.errors import BevappsError, InputFormatError
 from tracking.classes import VEHICLE_CLASSES
@@ -39,6 +41,13 @@ __all__ = [
 ROI_X_M = (-20.0, 20.0)
 ROI_Z_M = (0.0, 40.0)
 VEHICLE_TYPES = VEHICLE_CLASSES  # Car, Van, Truck: each can be scored; the others are then ignored
+
+
+def check_gate(gate_m: float) -> float:
+    """The match gate must be a positive, finite number of metres."""
+    if isinstance(gate_m, bool) or not isinstance(gate_m, (int, float)) or not math.isfinite(gate_m) or gate_m <= 0:
+        raise BevappsError(f"gate_m must be a positive finite distance in metres, got {gate_m!r}")
+    return float(gate_m)
 
 
 def in_roi(xz_m: np.ndarray) -> np.ndarray:
@@ -70,12 +79,21 @@ def accumulate_sequence(
     gate_m: float = 2.0,
     vehicle_class: str = "Car",
 ) -> MotAccumulator:
-    """Score one sequence's results for one vehicle class with the protocol above."""
+    """Score one sequence's results for one vehicle class with the protocol above.
+
+    Both must lie in frames ``0 … num_frames−1`` (read them with the sequence's length, see
+    :func:`read_results_dir`, to have the offending line named); ``gate_m`` must be a positive
+    finite distance."""
+    check_gate(gate_m)
     _check_class(vehicle_class)
+    for name, objs in (("ground truth", labels), ("results", results)):
+        late = (objs.frame < 0) | (objs.frame >= num_frames)
+        if late.any():
+            raise BevappsError(f"{name}: frame {int(objs.frame[late][0])} is outside the sequence's "
+                               f"{num_frames} frames")
     others = [c for c in VEHICLE_TYPES if c != vehicle_class]
     acc = MotAccumulator(gate_m)
     gt_frames = labels.split_by_frame(num_frames)
-    results = results[results.frame < num_frames]
     pred_frames = results.split_by_frame(num_frames)
     for t in range(num_frames):
         gt, pred = gt_frames[t], pred_frames[t]
@@ -146,12 +164,11 @@ def evaluate_sequences(
     vehicle class; per sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`.
     Pass a dict as ``accumulators`` to get each sequence's :class:`MotAccumulator` back
     (per-frame events)."""
+    check_gate(gate_m)
     _check_class(vehicle_class)
     accs = {
-        seq: accumulate_sequence(
-            dataset.labels(seq), objs, dataset.num_frames(seq), _calibration_or_none(dataset, seq), gate_m,
-            vehicle_class,
-        )
+        seq: accumulate_sequence(dataset.labels(seq), objs, dataset.num_frames(seq), dataset.calibration(seq), gate_m,
+                                 vehicle_class)
         for seq, objs in results.items()
     }
     if accumulators is not None:
@@ -159,9 +176,12 @@ def evaluate_sequences(
     return summarise(accs)
 
 
-def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None) -> dict[str, KittiObjects]:
+def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None,
+                     dataset: KittiTracking | None = None) -> dict[str, KittiObjects]:
     """``DIR/NNNN.txt`` KITTI tracking results → ``{seq: objects}``; every requested
-    sequence must have a file (an empty file means no predictions)."""
+    sequence must have a file (an empty file means no predictions). With ``dataset``, every
+    frame must lie inside the sequence's length as ``track`` takes it
+    (:meth:`KittiTracking.length`), else the error names the line."""
     results_dir = Path(results_dir)
     if not results_dir.is_dir():
         raise InputFormatError("results folder not found", results_dir)
@@ -175,14 +195,8 @@ def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None) -> 
         raise InputFormatError(
             f"no results for sequence(s) {', '.join(missing)}; found: {', '.join(found) or 'none'}", results_dir
         )
-    return {s: read_labels(results_dir / f"{s}.txt") for s in seqs}
-
-
-def _calibration_or_none(dataset: KittiTracking, seq: str) -> Calibration | None:
-    try:
-        return dataset.calibration(seq)
-    except (FileNotFoundError, InputFormatError):
-        return None
+    return {s: read_labels(results_dir / f"{s}.txt", *(dataset.length(s) if dataset is not None else ()))
+            for s in seqs}
 
 
 TABLE_COLUMNS = (

@@ -255,6 +255,7 @@ class BlobTracker:
         self._ended: dict[int, tuple[int, int, int, float]] = {}  # uid → (id, confirmed_at, class, mean score)
         self._views: dict[int, Track] = {}
         self._synced = 0
+        self._last_frame: int | None = None  # update() refuses frames out of order
 
     # -- public API -------------------------------------------------------------------
 
@@ -269,6 +270,10 @@ class BlobTracker:
             raise BevappsError(f"update() expects Detections, got {type(detections).__name__}")
         if detections.grid is not self.grid and detections.grid != self.grid:
             raise BevappsError(f"detections are on {detections.grid}, the tracker on {self.grid}")
+        if self._last_frame is not None and detections.frame <= self._last_frame:
+            raise BevappsError(f"update(): frame {detections.frame} after frame {self._last_frame}: frames must be "
+                               "given in increasing order (call reset() between sequences)")
+        self._last_frame = int(detections.frame)
         cfg = self.config
         dets = detections
         if cfg.sigma_l > 0 and (detections.score < cfg.sigma_l).any():

@@ -71,6 +71,8 @@ class Detections:
                 VEHICLE_CLASSES)):
             raise BevappsError(f"Detections.class_id must be integers indexing {VEHICLE_CLASSES}, got "
                                f"{self.class_id.tolist()}")
+        if isinstance(self.frame, bool) or not isinstance(self.frame, (int, np.integer)) or self.frame < 0:
+            raise BevappsError(f"Detections.frame must be a non-negative integer, got {self.frame!r}")
 
     def __len__(self) -> int:
         return len(self.centre_xz_m)

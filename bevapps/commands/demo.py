@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import bundled_kitti_root
+from bevapps.commands.common import THREADS, bundled_kitti_root, check_outputs
 from bevapps.viz import Recorder, add_viz_args
 from layout.errors import BevappsError
 
@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default ./demo_out)")
     add_viz_args(p)
     p.add_argument("--no-rrd", action="store_true", help="do not write OUT/demo.rrd")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=THREADS, default=1,
                    help="torch CPU threads for the networks (default 1: more threads on a busy machine were "
                    "many times slower)")
     p.add_argument("--no-camera", action="store_true", help="skip the synthetic camera-image chain")
@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"KITTI root: {dataset.root}  grid: {grid.size}×{grid.size} cells, {grid.res_m} m/cell")
     if args.rrd is None and not args.no_rrd:
         args.rrd = args.out / "demo.rrd"
+    check_outputs(args, out="dir")
     with Recorder.from_args(args, "bevapps_demo", grid=grid) as recorder:
         _tracking(args, dataset, grid, config)
         offset = _forecasting(args, dataset, grid, config, recorder)
