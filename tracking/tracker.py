@@ -32,10 +32,9 @@ from tracking.classes import VEHICLE_CLASSES
 from tracking.kalman import ConstantVelocityModel
 from tracking.types import Detections
 
-__all__ = ["MOTION_MODELS", "PRESETS", "BlobTracker", "Track", "TrackState", "TrackerConfig", "preset"]
+__all__ = ["MOTION_MODELS", "PRESETS", "BlobTracker", "Track", "TrackHistory", "TrackState", "TrackerConfig", "preset"]
 
 MOTION_MODELS = ("none", "kalman")
-_CLASS_NAMES = np.asarray(VEHICLE_CLASSES)
 
 
 @dataclass(frozen=True)
@@ -234,7 +233,6 @@ class BlobTracker:
         k = len(VEHICLE_CLASSES)
         # what one matched blob adds to (hits, score sum, votes), by class (the score is filled in)
         self._increment = np.concatenate([np.ones((k, 1)), np.zeros((k, 1)), np.eye(k)], axis=1)
-        self._r2 = cfg.measurement_noise_m**2
         self._classes = cfg.blobs.vehicle_class != "none"
         self._no_track = np.zeros((1, 3), np.int64)  # the row that owner −1 (no track) picks
         self.reset()
