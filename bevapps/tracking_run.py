@@ -20,6 +20,7 @@ from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
 from tracking.blobs import extract_blobs
+from tracking.classes import VEHICLE_CLASSES
 from tracking.tracker import PRESETS, BlobTracker, TrackerConfig
 from tracking.types import Detections
 
@@ -28,6 +29,7 @@ __all__ = [
     "TrackRunConfig",
     "TrackRunResult",
     "ego_motion",
+    "ego_motions",
     "load_track_config",
     "track_raster",
     "track_sequence",
@@ -42,13 +44,17 @@ class TrackRunConfig:
     tracker: the :class:`TrackerConfig` (its ``camera_height_m`` is also the ``y`` written
     for every box). raster: how labels/detections become occupancy (``min_score`` only
     affects detections). backfill: report a confirmed track from its first observation
-    (offline results), not only from the frame it was confirmed in. box_height_m: the ``h``
-    written for every box (occupancy has no height).
+    (offline results), not only from the frame it was confirmed in. final_confirmation:
+    write a track only when its mean blob score over its whole life still reaches the
+    tracker's ``sigma_h`` (the confirmation test, redone once the track is known; low-score
+    blobs matched after the confirmation can pull a track below it). box_height_m: the
+    ``h`` written for every box (occupancy has no height).
     """
 
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     raster: RasterConfig = field(default_factory=RasterConfig)
     backfill: bool = True
+    final_confirmation: bool = False
     box_height_m: float = 1.5
 
     def __post_init__(self) -> None:
@@ -59,12 +65,12 @@ class TrackRunConfig:
 
 #: Named run configurations: the tracker preset of the same name, and the detection score
 #: below which detections are not rasterised. ``paper`` keeps AB3DMOT's PointRCNN threshold
-#: (3.24; the best single threshold for it, see the README); ``default`` rasterises every
+#: (3.24; the best single threshold for it, see docs/tracking.md); ``default`` rasterises every
 #: detection with a non-negative score and lets the tracker's track-level confidence
 #: (``sigma_h``) decide.
 RUN_PRESETS: dict[str, TrackRunConfig] = {
     "paper": TrackRunConfig(tracker=PRESETS["paper"], raster=RasterConfig(min_score=3.24)),
-    "default": TrackRunConfig(tracker=PRESETS["default"], raster=RasterConfig(min_score=0.0)),
+    "default": TrackRunConfig(tracker=PRESETS["default"], raster=RasterConfig(min_score=0.0), final_confirmation=True),
 }
 
 
@@ -112,6 +118,22 @@ class TrackRunResult:
     skipped_frames: list[int]
 
 
+def ego_motions(poses: np.ndarray | None) -> list[np.ndarray | None] | None:
+    """:func:`ego_motion` of every frame at once: (T, 4, 4) ``frame0_T_cam`` poses → a list of
+    T (4, 4) ``cur_T_prev`` (None at frame 0), one stacked computation; None without poses."""
+    if poses is None:
+        return None
+    poses = np.asarray(poses, np.float64)
+    if len(poses) < 2:
+        return [None] * len(poses)
+    R, p = poses[1:, :3, :3], poses[1:, :3, 3]
+    cur_T_0 = np.zeros((len(R), 4, 4))
+    cur_T_0[:, :3, :3] = R.transpose(0, 2, 1)
+    cur_T_0[:, :3, 3] = -np.einsum("tji,tj->ti", R, p)  # rigid inverse
+    cur_T_0[:, 3, 3] = 1.0
+    return [None, *(cur_T_0 @ poses[:-1])]
+
+
 def ego_motion(poses: np.ndarray | None, t: int) -> np.ndarray | None:
     """(4, 4) ``cur_T_prev`` from (T, 4, 4) ``frame0_T_cam`` poses, or None."""
     if poses is None or t == 0 or t >= len(poses):
@@ -148,6 +170,7 @@ def track_raster(
         frames = tqdm(frames, desc=progress, unit="frame", leave=False, disable=None)
     elapsed, skipped = 0.0, []
     blob_cfg = config.tracker.blobs
+    motions = ego_motions(poses[:len(raster_vehicle)]) if poses is not None and config.tracker.ego_motion else None
     for t in frames:
         t0 = time.perf_counter()
         try:
@@ -156,7 +179,7 @@ def track_raster(
             warnings.warn(f"frame {t}: skipped ({exc})", stacklevel=2)
             skipped.append(t)
             dets = Detections.empty(grid, t)
-        tracked = tracker.update(dets, ego_motion(poses, t) if config.tracker.ego_motion else None)
+        tracked = tracker.update(dets, motions[t] if motions is not None and t < len(motions) else None)
         elapsed += time.perf_counter() - t0
         if recorder.enabled:
             f, ts = frame_offset + t, (frame_offset + t) / rate_hz
@@ -190,30 +213,33 @@ def _trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: 
 
 
 def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:
-    """Confirmed tracks → KITTI tracking results (type Car, image fields −1, alpha −10)."""
-    parts = []
-    for track in tracker.confirmed_tracks():
-        frames = np.asarray(track.frames, np.int64)
-        keep = np.ones(len(frames), bool) if config.backfill else frames >= track.confirmed_at
-        k = int(keep.sum())
-        xz = np.asarray(track.centres_xz_m)[keep]
-        lw = np.asarray(track.sizes_lw_m)[keep]
-        parts.append(
-            KittiObjects(
-                frame=frames[keep],
-                track_id=np.full(k, track.track_id, np.int64),
-                type=np.full(k, "Car"),
-                truncated=np.zeros(k),
-                occluded=np.zeros(k, np.int64),
-                alpha_rad=np.full(k, -10.0),
-                bbox_xyxy_px=np.full((k, 4), -1.0),
-                size_hwl_m=np.stack([np.full(k, config.box_height_m), lw[:, 1], lw[:, 0]], axis=1),
-                location_xyz_m=np.stack([xz[:, 0], np.full(k, config.tracker.camera_height_m), xz[:, 1]], axis=1),
-                rotation_y_rad=np.asarray(track.yaws_rad)[keep],
-                score=np.full(k, track.mean_score),
-            )
-        )
-    return KittiObjects.concatenate(parts)
+    """Confirmed tracks → KITTI tracking results: type = the track's vehicle class (the
+    majority of its blobs' footprint classes; ``Car`` for every track without classes),
+    image fields −1, alpha −10, score = the track's mean blob score. Boxes whose blob
+    scores below the tracker's ``sigma_report`` are left out, and with
+    ``final_confirmation`` the tracks whose mean score ends below ``sigma_h``."""
+    h = tracker.history()
+    keep = np.ones(len(h), bool) if config.backfill else h.frame >= h.confirmed_at
+    if config.final_confirmation:
+        keep &= h.mean_score >= config.tracker.sigma_h
+    if config.tracker.sigma_report > 0:
+        keep &= h.score >= config.tracker.sigma_report
+    k = int(keep.sum())
+    xz, lw = h.centre_xz_m[keep], h.size_lw_m[keep]
+    return KittiObjects(
+        frame=h.frame[keep],
+        track_id=h.track_id[keep],
+        type=np.asarray(VEHICLE_CLASSES)[h.class_id[keep]].astype("<U14"),
+        truncated=np.zeros(k),
+        occluded=np.zeros(k, np.int64),
+        alpha_rad=np.full(k, -10.0),
+        bbox_xyxy_px=np.full((k, 4), -1.0),
+        size_hwl_m=np.stack([np.full(k, config.box_height_m), lw[:, 1], lw[:, 0]], axis=1).reshape(k, 3),
+        location_xyz_m=np.stack([xz[:, 0], np.full(k, config.tracker.camera_height_m), xz[:, 1]],
+                                axis=1).reshape(k, 3),
+        rotation_y_rad=h.yaw_rad[keep],
+        score=h.mean_score[keep],
+    )
 
 
 TRACK_SOURCES = ("labels", "detections", "monolayout")

@@ -14,12 +14,16 @@ import numpy as np
 from layout.errors import BevappsError
 from layout.grid import BevGrid
 from layout.types import check_occupancy
+from tracking.classes import CLASS_METHODS, FootprintClasses, classify_footprints, truck_shaped
 from tracking.types import Detections
 
-__all__ = ["SPLIT_METHODS", "BlobConfig", "extract_blobs"]
+__all__ = ["FOOTPRINT_METHODS", "SPLIT_METHODS", "BlobConfig", "extract_blobs"]
+
+_any = np.logical_or.reduce
 
 SPLIT_METHODS = ("none", "size-prior")
 SCORE_METHODS = ("mean", "peak")
+FOOTPRINT_METHODS = ("min-area-rect", "moments")
 
 
 @dataclass(frozen=True)
@@ -32,13 +36,23 @@ class BlobConfig:
     split: ``"none"`` or ``"size-prior"``: a blob much longer or wider than one vehicle
     (``vehicle_length_m`` × ``vehicle_width_m``) is cut along its axes into
     ``round(length / vehicle_length_m)`` × ``round(width / vehicle_width_m)`` pieces;
-    considered only for blobs above ``split_min_area_m2``.
+    considered only for blobs above ``split_min_area_m2``. A truck-shaped blob
+    (:func:`tracking.classes.truck_shaped`), or one as wide as a truck that the grid's
+    border cuts, is one vehicle and never cut.
+    vehicle_class: ``"none"`` (every blob a ``Car``, the paper) or ``"footprint"`` (``Car``,
+    ``Van`` or ``Truck`` by the blob's length and width, :mod:`tracking.classes`, with the
+    thresholds of ``class_thresholds``; these also say what is truck-shaped for the split).
     score: ``"mean"`` (the paper: mean occupancy over the blob) or ``"peak"`` (its highest
     occupancy; the same for rasterised detections, but robust to the soft edges of a
     network's or a blurred layout's blobs).
     edge_completion: a blob touching the grid's border is a vehicle cut by it; its extent
     across that border is grown to the prior vehicle size (length when the blob is narrow
     in the other direction, else width) and its centre moved outward accordingly.
+    footprint: how length, width and yaw are measured: ``"min-area-rect"`` (OpenCV's
+    minimum-area rectangle around the cells, one call per blob) or ``"moments"`` (the
+    rectangle with the blob's second moments: heading = principal axis, side =
+    ``sqrt(12 variance + 1)`` cells, exact for a rectangle of cells; all blobs at once from
+    the same segment sums as the centroid).
     """
 
     threshold: float = 0.5
@@ -51,8 +65,15 @@ class BlobConfig:
     split_min_area_m2: float = 11.0
     edge_completion: bool = False
     score: str = "mean"
+    vehicle_class: str = "none"
+    class_thresholds: FootprintClasses = FootprintClasses()
+    footprint: str = "min-area-rect"
 
     def __post_init__(self) -> None:
+        if self.footprint not in FOOTPRINT_METHODS:
+            raise BevappsError(f"unknown footprint {self.footprint!r}; valid: {', '.join(FOOTPRINT_METHODS)}")
+        if self.vehicle_class not in CLASS_METHODS:
+            raise BevappsError(f"unknown vehicle_class {self.vehicle_class!r}; valid: {', '.join(CLASS_METHODS)}")
         if self.score not in SCORE_METHODS:
             raise BevappsError(f"unknown blob score {self.score!r}; valid: {', '.join(SCORE_METHODS)}")
         if not 0.0 <= self.threshold < 1.0:
@@ -71,9 +92,11 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
     """occupancy: (N, N) float32 in [0, 1] → :class:`Detections` (no track ids).
 
     Centre = centroid of the blob's cells; length, width and yaw from the minimum-area
-    rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell; score =
-    mean occupancy over the blob. Per-blob statistics are segment reductions over the
-    occupied cells sorted by blob (``np.add.reduceat``), not per-blob mask loops.
+    rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell, or from
+    the blob's second moments (``footprint``); score = mean (or peak) occupancy over the
+    blob; class from the footprint (``vehicle_class``). Per-blob statistics are segment
+    reductions over the occupied cells sorted by blob (``np.add.reduceat``), not per-blob
+    mask loops.
     """
     config = config or BlobConfig()
     check_occupancy("occupancy", occupancy, grid)
@@ -82,37 +105,55 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
     if count <= 1:
         return Detections.empty(grid, frame)
     rows, cols, lab, starts, cells = _cells_by_blob(mask, labels, count)
-    if config.split != "none":
-        labels, rows, cols, lab, starts, cells = _split_merged(labels, rows, cols, lab, starts, cells, grid, config)
+    if config.footprint == "moments":
+        occ = occupancy[rows, cols]
+        sums = _moment_sums(occ, rows, cols, starts)
+        size, yaw = _moment_footprints(sums, cells, grid)
+        if config.split != "none":
+            cut = _split_merged(rows, cols, lab, starts, cells, grid, config, size)
+            if cut is not None:
+                labels, rows, cols, lab, starts, cells = cut
+                occ = occupancy[rows, cols]
+                sums = _moment_sums(occ, rows, cols, starts)
+                size, yaw = _moment_footprints(sums, cells, grid)
+    else:
+        if config.split != "none":
+            cut = _split_merged(rows, cols, lab, starts, cells, grid, config)
+            if cut is not None:
+                labels, rows, cols, lab, starts, cells = cut
+        occ = occupancy[rows, cols]
+        # one segment reduction for the three per-blob sums: occupancy, row, column
+        sums = np.add.reduceat(np.stack([occ, rows, cols], axis=1).astype(np.float64), starts)
     area = cells * grid.cell_area_m2
     keep = (area >= config.min_area_m2) & (area <= config.max_area_m2)
     if not keep.any():
         return Detections.empty(grid, frame)
-
-    # one segment reduction for the three per-blob sums: occupancy, row, column
-    sums = np.add.reduceat(np.stack([occupancy[rows, cols], rows, cols], axis=1).astype(np.float64), starts)
-    score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occupancy[rows, cols], starts)
-    centre = grid.cells_to_metres(sums[:, 1:] / cells[:, None])
-    size, yaw = _footprints(rows, cols, starts, grid)
-    if config.edge_completion and (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()):
+    if config.footprint != "moments":
+        size, yaw = _footprints(rows, cols, starts, grid)
+    score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occ, starts)
+    centre = grid.cells_to_metres(sums[:, 1:3] / cells[:, None])
+    if config.edge_completion and (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1])
+                                   or np.count_nonzero(mask[:, 0]) or np.count_nonzero(mask[:, -1])):
         centre = _complete_at_edges(centre, rows, cols, starts, grid, config)
 
     kept = np.flatnonzero(keep)
     if len(kept) == len(keep):
-        label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts)
+        label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts, cells)
     else:  # renumber the kept blobs 1..K in the label image
         lut = np.zeros(len(keep) + 1, np.int32)
         lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
         label_image, cell_order = lut[labels], None
+    size = size[kept]
     dets = Detections(
         centre_xz_m=centre[kept],
-        size_lw_m=size[kept],
+        size_lw_m=size,
         yaw_rad=yaw[kept],
         score=score[kept].astype(np.float64),
         area_m2=area[kept].astype(np.float64),
         label_image=label_image,
         grid=grid,
         frame=frame,
+        class_id=classify_footprints(size, config.class_thresholds) if config.vehicle_class == "footprint" else None,
     )
     if cell_order is not None:
         dets.prime_instance_cells(*cell_order)
@@ -148,64 +189,126 @@ def _footprints(rows, cols, starts, grid: BevGrid) -> tuple[np.ndarray, np.ndarr
     return (lwa[:, :2] + 1.0) * grid.res_m, yaw  # + 1: cell centres → cell edges
 
 
+def _moment_sums(occ: np.ndarray, rows: np.ndarray, cols: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """(K, 6) per-blob sums of occupancy, r, c, r², c² and r·c: one segment reduction."""
+    values = np.empty((6, len(rows)))
+    values[0] = occ
+    values[1] = rows
+    values[2] = cols
+    np.multiply(values[1], values[1], out=values[3])
+    np.multiply(values[2], values[2], out=values[4])
+    np.multiply(values[1], values[2], out=values[5])
+    return np.add.reduceat(values, starts, axis=1).T
+
+
+def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Length, width (m) and yaw (KITTI rotation_y, in (−π/2, π/2]) of the rectangle with
+    each blob's second moments. sums: (K, 6) per-blob sums of (occupancy, r, c, r², c², rc)."""
+    m = sums[:, 1:] / cells[:, None]  # means of r, c, r², c², rc
+    mr, mc = m[:, 0], m[:, 1]
+    vrr = m[:, 2] - mr * mr
+    vcc = m[:, 3] - mc * mc
+    two_vrc = 2.0 * (m[:, 4] - mr * mc)
+    diff = vcc - vrr
+    # eigenvalues of the covariance: mean ± half_gap; a run of n cells has variance (n² − 1) / 12
+    half_gap = 0.5 * np.hypot(diff, two_vrc)
+    mean = 0.5 * (vrr + vcc)
+    size = np.empty((len(mean), 2))
+    np.add(mean, half_gap, out=size[:, 0])
+    np.subtract(mean, half_gap, out=size[:, 1])
+    size *= 12.0
+    size += 1.0
+    np.sqrt(np.maximum(size, 1.0, out=size), out=size)
+    size *= grid.res_m
+    # the major axis's direction (d col, d row); rotation_y = atan2(d row, d col) as in _footprints
+    return size, 0.5 * np.arctan2(two_vrc, diff)
+
+
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
     """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be."""
-    n, res = grid.size, grid.res_m
+    last, res, half = grid.size - 1, grid.res_m, grid.range_m / 2
     r_min, r_max = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
     c_min, c_max = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
-    touches = (r_min == 0) | (r_max == n - 1) | (c_min == 0) | (c_max == n - 1)
-    if not touches.any():
+    top, bottom, left, right = r_min == 0, r_max == last, c_min == 0, c_max == last
+    if not _any(top | bottom | left | right):
         return centre
     ez = (r_max - r_min + 1) * res  # extent along z (rows)
     ex = (c_max - c_min + 1) * res  # extent along x (columns)
     L, W = config.vehicle_length_m, config.vehicle_width_m
-    centre = centre.copy()
     # extent a whole vehicle would have across a horizontal (top/bottom) or vertical (left/right) border
     need_z = np.where(ex <= 1.3 * W, L, W)
     need_x = np.where(ez <= 1.3 * W, L, W)
-    z_far, z_near = grid.range_m - r_min * res, grid.range_m - (r_max + 1) * res
-    x_left, x_right = c_min * res - grid.range_m / 2, (c_max + 1) * res - grid.range_m / 2
-    top, bottom = (r_min == 0) & (ez < need_z), (r_max == n - 1) & (ez < need_z)
-    left, right = (c_min == 0) & (ex < need_x), (c_max == n - 1) & (ex < need_x)
-    centre[top & ~bottom, 1] = z_near[top & ~bottom] + need_z[top & ~bottom] / 2
-    centre[bottom & ~top, 1] = z_far[bottom & ~top] - need_z[bottom & ~top] / 2
-    centre[left & ~right, 0] = x_right[left & ~right] - need_x[left & ~right] / 2
-    centre[right & ~left, 0] = x_left[right & ~left] + need_x[right & ~left] / 2
+    short_z, short_x = ez < need_z, ex < need_x
+    centre = centre.copy()
+    # cut at the far edge only: the near end is seen, the centre lies half a vehicle beyond it; and so on
+    z = centre[:, 1]
+    z[:] = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z)
+    z[:] = np.where(bottom & ~top & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
+    x = centre[:, 0]
+    x[:] = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x)
+    x[:] = np.where(right & ~left & short_x, (c_min * res - half) + need_x / 2, x)
     return centre
 
 
-def _split_merged(labels, rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig):
-    """Cut over-sized blobs into a grid of vehicle-sized pieces along their principal axes."""
-    res = grid.res_m
-    bounds = np.append(starts, len(rows))
-    big = np.flatnonzero(cells * grid.cell_area_m2 > config.split_min_area_m2)
+def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig,
+                  size_lw_m: np.ndarray | None = None):
+    """Cut over-sized blobs into a grid of vehicle-sized pieces along their principal axes.
+
+    size_lw_m: (K, 2) footprints, when the caller has them: only the blobs that they say
+    need cutting (more than one piece, not truck-shaped) are looked at one by one.
+    Returns None when no blob is cut, else the new label image and the cells sorted by the
+    new labels (the same tuple as :func:`_cells_by_blob` gives, after the label image)."""
+    big = cells > config.split_min_area_m2 / grid.cell_area_m2
+    if not _any(big):
+        return None
+    if size_lw_m is not None:
+        pieces = (np.maximum(1, np.rint(size_lw_m[:, 0] / config.vehicle_length_m))
+                  * np.maximum(1, np.rint(size_lw_m[:, 1] / config.vehicle_width_m)))
+        big &= (pieces > 1) & ~truck_shaped(size_lw_m, config.class_thresholds)
+    big = np.flatnonzero(big)
     if len(big) == 0:
-        return labels, rows, cols, lab, starts, cells
-    labels = labels.copy()
-    next_label = len(bounds)  # labels 1..count-1 are in use
-    for b in big:
-        sl = slice(bounds[b], bounds[b + 1])
-        r, c = rows[sl].astype(np.float64), cols[sl].astype(np.float64)
+        return None
+    res, last = grid.res_m, grid.size - 1
+    thresholds = config.class_thresholds
+    bounds = np.append(starts, len(rows))
+    new_lab = None
+    next_label = len(cells) + 1  # labels 1..len(cells) are in use
+    for b in big.tolist():
+        a, e = int(bounds[b]), int(bounds[b + 1])
+        r, c = rows[a:e].astype(np.float64), cols[a:e].astype(np.float64)
         pr, pc = r - r.mean(), c - c.mean()
-        cov = np.cov(np.stack([pc, pr]))
-        _, vecs = np.linalg.eigh(cov)
-        major = vecs[:, 1]
-        u = pc * major[0] + pr * major[1]
-        v = -pc * major[1] + pr * major[0]
-        length = (u.max() - u.min() + 1) * res
-        width = (v.max() - v.min() + 1) * res
+        # principal axis of the 2 × 2 covariance in closed form: angle of the major eigenvector
+        theta = 0.5 * np.arctan2(2.0 * (pc * pr).sum(), (pc * pc).sum() - (pr * pr).sum())
+        cos, sin = np.cos(theta), np.sin(theta)
+        u = pc * cos + pr * sin
+        v = -pc * sin + pr * cos
+        u_min, v_min = u.min(), v.min()
+        length = (u.max() - u_min + 1) * res
+        width = (v.max() - v_min + 1) * res
+        wide = thresholds.truck_min_width_m <= width <= thresholds.truck_max_width_m
+        if wide and (length >= thresholds.truck_min_length_m or r.min() == 0 or r.max() == last
+                     or c.min() == 0 or c.max() == last):
+            continue  # one truck, or the part of one that the grid shows
         n_l = max(1, int(round(length / config.vehicle_length_m)))
         n_w = max(1, int(round(width / config.vehicle_width_m)))
         if n_l * n_w == 1:
             continue
-        iu = np.minimum(((u - u.min()) / (u.max() - u.min() + 1) * n_l).astype(int), n_l - 1)
-        iv = np.minimum(((v - v.min()) / (v.max() - v.min() + 1) * n_w).astype(int), n_w - 1)
+        iu = np.minimum(((u - u_min) / (length / res) * n_l).astype(np.int64), n_l - 1)
+        iv = np.minimum(((v - v_min) / (width / res) * n_w).astype(np.int64), n_w - 1)
         piece = iu * n_w + iv
-        new = np.where(piece == 0, b + 1, next_label + piece - 1)
-        labels[rows[sl], cols[sl]] = new
+        if new_lab is None:
+            new_lab = lab.astype(np.int64)
+        new_lab[a:e] = np.where(piece == 0, b + 1, next_label + piece - 1)
         next_label += n_l * n_w - 1
-    used, labels = np.unique(labels, return_inverse=True)  # drop pieces that got no cell
-    labels = labels.reshape(grid.shape).astype(np.int32)
-    if used[0] != 0:  # every cell occupied: no background label
-        labels += 1
-    return (labels, *_cells_by_blob((labels > 0).view(np.uint8), labels, int(labels.max()) + 1))
+    if new_lab is None:
+        return None
+    _, new_lab = np.unique(new_lab, return_inverse=True)  # drop pieces that got no cell
+    new_lab = new_lab.astype(np.int32) + 1
+    order = np.argsort(new_lab, kind="stable")  # cells of each blob stay in raster order
+    rows, cols, new_lab = rows[order], cols[order], new_lab[order]
+    counts = np.bincount(new_lab)[1:]
+    new_starts = np.zeros(len(counts), np.int64)
+    np.cumsum(counts[:-1], out=new_starts[1:])
+    labels = np.zeros(grid.shape, np.int32)
+    labels[rows, cols] = new_lab
+    return labels, rows, cols, new_lab, new_starts, counts

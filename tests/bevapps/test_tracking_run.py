@@ -24,11 +24,11 @@ GOLDEN_SAMPLE = [
     ("labels", "none", "paper", 0.9044, 0.9544, 0.0624),
     ("labels", "none", "default", 0.9947, 0.9973, 0.0585),
     ("labels", "iou50", "paper", 0.4673, 0.3543, 0.5174),
-    ("labels", "iou50", "default", 0.8212, 0.8995, 0.5268),
+    ("labels", "iou50", "default", 0.7947, 0.8846, 0.5198),
     ("labels", "iou30", "paper", 0.1363, 0.2086, 0.8744),
-    ("labels", "iou30", "default", 0.5381, 0.5210, 0.8729),
+    ("labels", "iou30", "default", 0.4690, 0.4957, 0.8419),
     ("detections", "none", "paper", 0.7788, 0.8405, 0.1197),
-    ("detections", "none", "default", 0.9027, 0.9521, 0.1195),
+    ("detections", "none", "default", 0.9009, 0.9502, 0.1136),
 ]
 
 
@@ -67,18 +67,34 @@ def test_noise_levels_reach_their_iou(sample):
         np.testing.assert_array_equal(again, noisy[: r[0].num_frames])  # seeded: reproducible
 
 
+# (source, preset) → overall MOTA, IDF1, mean L2 (m) on the shared sequences 0000–0010 and on
+# the four held out when the default preset's thresholds were chosen (0001, 0006, 0008, 0010,
+# AB3DMOT's validation sequences); docs/tracking.md holds the full tables.
+HELD_OUT = ["0001", "0006", "0008", "0010"]
+GOLDEN_SHARED = [
+    ("labels", "paper", (0.9504, 0.9650, 0.078), (0.9528, 0.9573, 0.081)),
+    ("labels", "default", (0.9904, 0.9879, 0.069), (0.9927, 0.9830, 0.074)),
+    ("detections", "paper", (0.8331, 0.8804, 0.142), (0.8232, 0.8675, 0.148)),
+    ("detections", "default", (0.9069, 0.9390, 0.139), (0.9113, 0.9249, 0.147)),
+]
+
+
 @pytest.mark.slow
-def test_targets_on_all_shared_sequences(shared_root):
-    """The issue's targets with the default preset; the paper preset stays well below."""
+@pytest.mark.parametrize("source, preset, overall, held_out", GOLDEN_SHARED,
+                         ids=[f"{s}-{p}" for s, p, *_ in GOLDEN_SHARED])
+def test_golden_shared_table(shared_root, source, preset, overall, held_out):
     dataset = KittiTracking(shared_root)
-    oracle = _overall(dataset, "labels", "default")
-    assert oracle["MOTA"] >= 0.96 and oracle["IDF1"] >= 0.95 and oracle["mean_l2_m"] <= 0.08
-    assert oracle["MOTA"] == pytest.approx(0.9903, abs=0.002)
-    real = _overall(dataset, "detections", "default")
-    assert real["MOTA"] >= 0.87 and real["IDF1"] >= 0.92
-    assert real["MOTA"] == pytest.approx(0.8847, abs=0.002) and real["IDF1"] == pytest.approx(0.9270, abs=0.002)
-    paper = _overall(dataset, "detections", "paper")
-    assert real["MOTA"] - paper["MOTA"] >= 0.03 and real["IDF1"] - paper["IDF1"] >= 0.03
+    config = RUN_PRESETS[preset]
+    results = {s: track_sequence(dataset, s, source, config).results for s in dataset.sequences()}
+    for seqs, (mota, idf1, l2) in ((dataset.sequences(), overall), (HELD_OUT, held_out)):
+        m = evaluate_sequences(dataset, {s: results[s] for s in seqs})["overall"]
+        assert (m["MOTA"], m["IDF1"], m["mean_l2_m"]) == pytest.approx((mota, idf1, l2), abs=0.002)
+    if preset == "default":  # the issue's targets that the default preset meets
+        m = evaluate_sequences(dataset, results)["overall"]
+        if source == "labels":
+            assert m["MOTA"] >= 0.99 and m["mean_l2_m"] <= 0.07
+        else:
+            assert m["MOTA"] >= 0.90 and m["IDF1"] >= 0.93
 
 
 def test_config_file_and_presets(tmp_path):
@@ -108,7 +124,8 @@ def test_track_and_eval_track_commands(tmp_path, sample_root, capsys):
                  "--quiet"]) == 0
     assert "frames/s" in capsys.readouterr().out
     results = read_labels(out / "0000.txt")
-    assert len(results) > 0 and (results.type == "Car").all()
+    assert len(results) > 0 and set(results.type.tolist()) <= {"Car", "Van", "Truck"}
+    assert (results.type == "Car").mean() > 0.6  # 0000 holds 9 cars and 3 vans
     np.testing.assert_allclose(results.location_xyz_m[:, 1], 1.65)
     np.testing.assert_allclose(results.size_hwl_m[:, 0], 1.5)
     assert (results.alpha_rad == -10).all() and (results.bbox_xyxy_px == -1).all()
@@ -123,12 +140,66 @@ def test_track_and_eval_track_commands(tmp_path, sample_root, capsys):
     assert "no results for sequence(s) 0006" in capsys.readouterr().err
 
 
+def test_eval_track_scores_a_class_the_devkit_way(tmp_path, sample_root, capsys):
+    """Predictions typed as another class are neither TP nor FP unless they match the
+    scored class: retyping every prediction Van leaves the Car scores' true positives, and
+    removes the false positives; --classes Van scores the vans; the confusion counts boxes."""
+    out = tmp_path / "t"
+    assert main(["track", "--kitti-root", str(sample_root), "--seq", "0", "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--classes", "Car", "Van",
+                 "--json", str(tmp_path / "m.json")]) == 0
+    text = capsys.readouterr().out
+    assert "class Car" in text and "class Van" in text and "label \\ type" in text
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["overall"] == m["classes"]["Car"]["overall"]
+    confusion = m["class_confusion"]
+    assert sum(confusion["Car"].values()) == sum(1 for line in open(
+        sample_root / "label_02" / "0000.txt") if line.split()[2] == "Car")  # every car box once
+    assert confusion["Car"]["Car"] > 200 and confusion["Van"]["Van"] > 0 and confusion["Truck"]["Truck"] == 0
+    # every prediction retyped Van: on class Car the matches stay, the false positives go
+    retyped = tmp_path / "v"
+    retyped.mkdir()
+    (retyped / "0000.txt").write_text("".join(
+        " ".join(f[:2] + ["Van"] + f[3:]) + "\n" for f in (line.split() for line in open(out / "0000.txt"))))
+    assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(retyped), "--json",
+                 str(tmp_path / "v.json")]) == 0
+    v = json.loads((tmp_path / "v.json").read_text())["overall"]
+    car = m["classes"]["Car"]["overall"]
+    assert v["FP"] == 0 and v["matches"] + v["IDSW"] >= car["matches"] + car["IDSW"] - 2
+    with pytest.raises(SystemExit):
+        main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--classes", "Bus"])
+    assert "invalid choice: 'Bus'" in capsys.readouterr().err
+
+
+def test_final_confirmation_drops_tracks_that_end_below_sigma_h():
+    """Two high-score frames confirm a track; ten low-score ones then extend it (second
+    pass) and pull its mean below sigma_h: the offline results leave it out, unless
+    final_confirmation is off."""
+    from layout.raster import rasterise_boxes
+    from tracking.blobs import extract_blobs
+    from tracking.tracker import BlobTracker, TrackerConfig
+    from bevapps.tracking_run import TrackRunConfig, tracks_to_kitti
+
+    grid = BevGrid()
+    config = TrackerConfig(sigma_high=0.8, sigma_h=0.8, min_hits=2, max_age=2)
+    tracker = BlobTracker(config, grid)
+    for t, v in enumerate([0.95, 0.95] + [0.6] * 10):
+        occ = rasterise_boxes(np.array([[0.0, 20.0]]), np.array([[4.2, 1.8]]), np.array([0.0]), grid,
+                              values=np.array([v])).occupancy
+        tracker.update(extract_blobs(occ, grid, config.blobs, frame=t))
+    assert [t.track_id for t in tracker.confirmed_tracks()] == [1]
+    assert len(tracks_to_kitti(tracker, TrackRunConfig(tracker=config, final_confirmation=False))) == 12
+    assert len(tracks_to_kitti(tracker, TrackRunConfig(tracker=config, final_confirmation=True))) == 0
+
+
 def test_bench_tracking_runs(sample_root, capsys, tmp_path):
     assert main(["bench", "tracking", "--kitti-root", str(sample_root), "--seq", "0", "--repeat", "1",
                  "--json", str(tmp_path / "b.json")]) == 0
     rows = json.loads((tmp_path / "b.json").read_text())
-    assert [r["frames"] for r in rows] == [154] * 4
+    assert [r["frames"] for r in rows] == [154] * 5
     assert all(r["frames_per_s"] > 0 for r in rows)
+    assert "default preset / blobs only:" in capsys.readouterr().out
 
 
 def test_track_rrd_replay_matches_the_results(tmp_path, sample_root, capsys):
