@@ -47,5 +47,5 @@ def test_demo_runs_the_chain_and_writes_a_replay(tmp_path, capsys):
     results = read_labels(out / "tracks" / "detections" / "0000.txt")
     assert len(results) > 0
     tracks = read_component(out / "demo.rrd", "world/tracks", "Points2D:positions")
-    assert len(tracks) == 424 and np.isfinite(np.concatenate([np.asarray(v).reshape(-1, 2) for v in tracks.values()
+    assert len(tracks) == 504 and np.isfinite(np.concatenate([np.asarray(v).reshape(-1, 2) for v in tracks.values()
                                                              if v is not None and len(v)])).all()
