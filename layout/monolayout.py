@@ -150,63 +150,6 @@ class DecoderStage(nn.Module):
         return self.bn2(self.conv2(x))
 
 
-def _fold_batch_norm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor]:
-    """Weight and bias of ``bn(conv(x))`` as one convolution (batch norm in eval mode)."""
-    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
-    return (conv.weight * scale[:, None, None, None]).detach(), ((bias - bn.running_mean) * scale + bn.bias).detach()
-
-
-# Sub-pixel form of "nearest 2x up-sampling, then a 3x3 convolution with zero padding 1": output
-# row 2i + a reads up-sampled rows 2i + a - 1 .. 2i + a + 1, i.e. input rows (i - 1, i, i) for a = 0
-# and (i, i, i + 1) for a = 1. So each output phase (a, b) is a 3x3 convolution of the input whose
-# taps are sums of the original taps: {input-row offset: original kernel rows} below, likewise for
-# columns. The four phases become 4x the output channels, interleaved by pixel_shuffle.
-_PHASE_TAPS = {0: ((0, (0,)), (1, (1, 2))), 1: ((1, (0, 1)), (2, (2,)))}
-
-
-def _subpixel_weight(weight: Tensor) -> Tensor:
-    """(O, I, 3, 3) kernel on the 2x nearest-up-sampled input → (4·O, I, 3, 3) kernel on the
-    input whose output channel ``4·o + 2·a + b`` is phase (a, b) of channel o (pixel_shuffle's order)."""
-    o, i = weight.shape[:2]
-    out = weight.new_zeros(o, 2, 2, i, 3, 3)
-    for a in (0, 1):
-        for b in (0, 1):
-            for row, src_rows in _PHASE_TAPS[a]:
-                for col, src_cols in _PHASE_TAPS[b]:
-                    out[:, a, b, :, row, col] = weight[:, :, list(src_rows)][:, :, :, list(src_cols)].sum(dim=(2, 3))
-    return out.reshape(o * 4, i, 3, 3)
-
-
-class FusedDecoder:
-    """An eval-mode :class:`LayoutDecoder` for inference: batch norms folded into the
-    convolutions and each "up-sample, convolve" pair done as one sub-pixel convolution at the
-    lower resolution (the same function, to float rounding; fewer and larger kernels), in
-    channels-last memory format. Built by :meth:`LayoutDecoder.fused`; a snapshot of the
-    weights at that moment."""
-
-    def __init__(self, decoder: "LayoutDecoder", dtype: torch.dtype | None = None) -> None:
-        fmt = torch.channels_last
-        self.stages: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
-        with torch.no_grad():
-            for stage in decoder.stages:
-                w1, b1 = _fold_batch_norm(stage.conv1, stage.bn1)
-                w2, b2 = _fold_batch_norm(stage.conv2, stage.bn2)
-                w2, b2 = _subpixel_weight(w2), b2.repeat_interleave(4)
-                self.stages.append(tuple(t.to(dtype or t.dtype).contiguous(memory_format=fmt) if t.ndim == 4
-                                         else t.to(dtype or t.dtype) for t in (w1, b1, w2, b2)))
-            head = decoder.head.conv
-            self.head = (head.weight.detach().to(dtype or head.weight.dtype).contiguous(memory_format=fmt),
-                         head.bias.detach().to(dtype or head.bias.dtype))
-
-    def __call__(self, x: Tensor) -> Tensor:
-        x = x.contiguous(memory_format=torch.channels_last)
-        for w1, b1, w2, b2 in self.stages:
-            x = F.relu(F.conv2d(x, w1, b1, padding=1))
-            x = F.pixel_shuffle(F.conv2d(x, w2, b2, padding=1), 2)
-        return F.conv2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), *self.head)
-
-
 class LayoutDecoder(nn.Module):
     """Features (B, 128, h, w) → layout logits (B, 2, 32h, 32w)."""
 
@@ -223,8 +166,10 @@ class LayoutDecoder(nn.Module):
             x = stage(x)
         return self.head(x)
 
-    def fused(self, dtype: torch.dtype | None = None) -> FusedDecoder:
-        """The inference form of this decoder (eval-mode batch norm): see :class:`FusedDecoder`."""
+    def fused(self, dtype: torch.dtype | None = None) -> "FusedDecoder":
+        """The inference form of this decoder (eval-mode batch norm): see :class:`layout.fused.FusedDecoder`."""
+        from layout.fused import FusedDecoder
+
         return FusedDecoder(self, dtype)
 
 
@@ -540,7 +485,7 @@ class MonoLayout(nn.Module):
         self.encoder = MonoLayoutEncoder()
         self.decoders = nn.ModuleDict({kind: LayoutDecoder() for kind in self.config.kinds})
         self._logits_fn: Callable[[Tensor], dict[str, Tensor]] = self.forward
-        self._fused: dict[str, FusedDecoder] | None = None
+        self._fused: dict[str, Callable[[Tensor], Tensor]] | None = None
         #: {weight file name: unused keys it held} after :meth:`from_official` (old
         #: checkpoints carry e.g. ``fc_mu.*``, ``conv_mu.*``); empty otherwise.
         self.ignored_keys: dict[str, list[str]] = {}
@@ -589,7 +534,7 @@ class MonoLayout(nn.Module):
     ) -> "MonoLayout":
         """Eval mode; optionally move, cast (fp16 on CUDA only; bf16) and ``torch.compile``. Returns self.
 
-        fuse: run the decoders as :class:`FusedDecoder` (batch norm folded, sub-pixel
+        fuse: run the decoders as :class:`layout.fused.FusedDecoder` (batch norm folded, sub-pixel
         up-sampling) and the whole network in channels-last memory format: the same layouts,
         to float rounding, faster. It snapshots the weights: call this again after changing
         them; :meth:`train` drops it.

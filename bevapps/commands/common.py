@@ -184,11 +184,11 @@ def load_layout_model(weights: Path | None, kind: str | None = None, device: str
     """The MonoLayout of ``--weights``, or the packaged one (:meth:`layout.MonoLayout.pretrained`),
     in eval mode with the fused inference decoders (:meth:`layout.MonoLayout.optimise_for_inference`)."""
     from layout import MonoLayout
+    from layout.monolayout import parse_kinds
 
     if weights is None:
         model = MonoLayout.pretrained(device=device)
-        wanted = [k for k in (kind or "").replace(",", "+").split("+") if k]
-        missing = [k for k in wanted if k not in model.kinds]
+        missing = [k for k in parse_kinds(kind) or () if k not in model.kinds]
         if missing:
             raise BevappsError(f"the packaged model predicts {'+'.join(model.kinds)}, not {'+'.join(missing)}")
     else:

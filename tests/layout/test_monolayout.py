@@ -573,3 +573,28 @@ def test_import_layout_does_not_import_torch():
     code = ("import sys, layout; assert 'torch' not in sys.modules, 'torch imported'; "
             "layout.MonoLayout; assert 'torch' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])
+
+
+def test_fused_inference_gives_the_same_logits_and_training_drops_it():
+    """optimise_for_inference(fuse=True): batch norm folded, sub-pixel up-sampling, channels-last —
+    the same function to float rounding, on weights and batch-norm statistics far from the defaults."""
+    torch.manual_seed(3)
+    model = monolayout_road_vehicle(128)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    x = torch.rand(2, 3, 128, 128)
+    with torch.no_grad():
+        plain = model.eval().logits(x)
+        fused = model.optimise_for_inference().logits(x)
+        unfused = model.optimise_for_inference(fuse=False).logits(x)
+    for k in plain:
+        assert fused[k].shape == plain[k].shape and fused[k].is_contiguous()
+        torch.testing.assert_close(fused[k], plain[k], rtol=0, atol=1e-5, msg=k)
+        torch.testing.assert_close(unfused[k], plain[k], rtol=0, atol=1e-6, msg=k)
+    model.optimise_for_inference()
+    model.train()
+    assert model._fused is None and model._logits_fn == model.forward
