@@ -11,7 +11,7 @@ def __getattr__(name: str):
     # lazy, so that importing the command line's entry point is instant and a Ctrl-C while the
     # rest (numpy …) loads is caught by `bevapps.cli.main` (one line, exit 130)
     if name in __all__:
-        from layout import errors
+        from bevcore import errors
 
         return getattr(errors, name)
     raise AttributeError(f"module 'bevapps' has no attribute {name!r}")

@@ -23,7 +23,7 @@ from bevapps.forecast_run import ForecastRunConfig, ForecastRunResult, forecast_
 from bevapps.kitti import KittiTracking
 from bevapps.tracking_run import TrackRunConfig, layouts_from_images, track_raster, track_sequence, tracks_to_kitti
 from bevapps.viz import NullRecorder
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.metrics import ClassScores, LayoutScorer
 from layout.train import read_layout_file
 

@@ -82,14 +82,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def _user_error(exc: BaseException) -> bool:
     """Errors of the input, the paths or the machine (not of the code), translated to one line."""
-    from layout.errors import BevappsError
+    from bevcore.errors import BevappsError
 
     return isinstance(exc, (BevappsError, OSError, UnicodeError, MemoryError))
 
 
 def error_line(exc: BaseException) -> str:
     """One line saying what went wrong, naming the file where the error knows it."""
-    from layout.errors import BevappsError
+    from bevcore.errors import BevappsError
 
     if isinstance(exc, BevappsError):
         text = str(exc)

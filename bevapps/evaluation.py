@@ -22,7 +22,7 @@ from scipy.optimize import linear_sum_assignment
 import math
 
 from bevapps.kitti import Calibration, KittiObjects, KittiTracking, read_labels
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
 from tracking.classes import VEHICLE_CLASSES
 from tracking.metrics import FrameTruth, MotAccumulator, summarise
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bevapps.fsutil import atomic_write
+from bevcore.files import atomic_write
 from bevapps.sources import SequenceRaster
-from layout.errors import InputFormatError
+from bevcore.errors import InputFormatError
 from layout.grid import BevGrid
 
 __all__ = ["load_sequence_raster", "save_npz_atomic", "save_sequence_raster"]
@@ -20,7 +20,7 @@ RASTER_FORMAT_VERSION = 1
 def save_npz_atomic(path: str | os.PathLike, compress: bool = True, within: str | os.PathLike | None = None,
                     **arrays: np.ndarray) -> Path:
     """``np.savez(_compressed)`` through a temporary file and a rename
-    (:func:`bevapps.fsutil.atomic_write`; ``within``: the output root, no links below it)."""
+    (:func:`bevcore.files.atomic_write`; ``within``: the output root, no links below it)."""
     with atomic_write(path, "wb", within=within) as f:
         (np.savez_compressed if compress else np.savez)(f, **arrays)
     return Path(path)

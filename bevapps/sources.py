@@ -9,7 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bevapps.kitti import KITTI_TYPES, KittiObjects, KittiTracking, normalise_sequence
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import RASTER_MODES, rasterise_boxes
 

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.config import dataclass_from_dict, load_toml, refuse_nan
+from bevcore.tomlconfig import dataclass_from_dict, load_toml, merge_tables, refuse_nan
 from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
 from bevapps.viz import NullRecorder
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
 from tracking.blobs import extract_blobs
@@ -83,13 +83,6 @@ def _plain(value):
     return value
 
 
-def _merge(base: dict, override: dict) -> dict:
-    out = dict(base)
-    for key, value in override.items():
-        out[key] = _merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
-    return out
-
-
 def load_track_config(path: str | Path | None = None, preset: str | None = None) -> TrackRunConfig:
     """The run configuration: a preset (``preset`` argument, else the file's top-level
     ``preset`` key, else ``"default"``) with the file's tables laid over it.
@@ -103,7 +96,7 @@ def load_track_config(path: str | Path | None = None, preset: str | None = None)
     if name not in RUN_PRESETS:
         raise InputFormatError(f"unknown preset {name!r}; valid: {', '.join(RUN_PRESETS)}",
                                Path(path) if path is not None and preset is None else None)
-    merged = _merge(_plain(RUN_PRESETS[name]), data)
+    merged = merge_tables(_plain(RUN_PRESETS[name]), data)
     # TOML has no way to write "no threshold" except -inf; keep it allowed
     if merged["raster"].get("min_score") is None:
         merged["raster"]["min_score"] = -math.inf

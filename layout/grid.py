@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = ["BevGrid", "MAX_GRID_SIZE", "MAX_METRES"]
 

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.types import Layout
 
 __all__ = ["ClassScores", "LayoutScorer", "evaluate_layouts", "frame_iou", "frame_precision", "occupied"]

@@ -30,9 +30,7 @@ a file that holds pickled code is refused.
 
 from __future__ import annotations
 
-import logging
 import math
-import pickle
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -46,17 +44,20 @@ import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 from torch import Tensor, nn
 
-from layout.checkpoint import (
+from bevcore.checkpoints import (
     INT8_STORAGE,
     checkpoint_payload,
     dequantise_state_dict,
+    load_checked,
+    load_weights_file,
     quantise_state_dict,
+    refused_pickle,  # noqa: F401 - re-exported (see below)
     save_torch_atomic,
+    unpickler_reason,
 )
-from layout.errors import BevappsError, InputFormatError
-from layout.fsutil import check_input_file
+from bevcore.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
-from layout.resnet import ResNet, check_state_dict, load_resnet_state_dict, resnet18
+from layout.resnet import ResNet, load_resnet_state_dict, resnet18
 from layout.types import Layout
 
 __all__ = [
@@ -76,7 +77,10 @@ __all__ = [
     "monolayout_vehicle",
 ]
 
-log = logging.getLogger(__name__)
+# ``load_weights_file``, ``refused_pickle`` and ``_unpickler_reason`` are re-exported for
+# forecast/infer_net.py, forecast/model.py and forecast/train.py, which import them from here;
+# their home is bevcore.checkpoints (convert those imports, then drop these names).
+_unpickler_reason = unpickler_reason
 
 KINDS = ("road", "vehicle")
 OFFICIAL_KIND_NAMES = {"road": "static", "vehicle": "dynamic"}
@@ -266,88 +270,7 @@ class MonoLayoutConfig:
             raise InputFormatError(f"bad model config: {exc}", path) from None
 
 
-# -- weight files --------------------------------------------------------------------------------
-
-
-def load_weights_file(path: str | PathLike) -> dict[str, Any]:
-    """``torch.load`` a weights file safely: CPU, ``weights_only=True``, must hold a dict.
-
-    Raises :class:`InputFormatError` naming the file if it is missing, unreadable, holds
-    pickled code (refused) or is not a mapping.
-    """
-    path = Path(path)
-    check_input_file(path, "weights file", max_bytes=None)  # a regular file: not a folder, FIFO, device
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        if not refused_pickle(exc, path):  # garbage bytes, not a refused object
-            raise InputFormatError(f"cannot read PyTorch weights (not a PyTorch file, or corrupt): "
-                                   f"{_unpickler_reason(exc)}", path) from None
-        raise InputFormatError(
-            "refused: the file holds pickled objects other than tensors and plain containers "
-            f"(possibly code); it is only ever loaded with weights_only=True ({_unpickler_reason(exc)})",
-            path) from None
-    except Exception as exc:  # corrupt zip, truncated file, not a torch file, ...
-        detail = f"{type(exc).__name__}: {exc}" if str(exc) else f"{type(exc).__name__} (empty or truncated file)"
-        raise InputFormatError(f"cannot read PyTorch weights: {detail}", path) from None
-    if not isinstance(obj, Mapping):
-        raise InputFormatError(f"expected a state dict (a mapping), found {type(obj).__name__}", path)
-    return dict(obj)
-
-
-def _unpickler_reason(exc: Exception) -> str:
-    """The informative line of a weights-only unpickling error (it is many lines long), without
-    PyTorch's advice to load the file with ``weights_only=False`` (which would run its code)."""
-    text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))
-    m = re.search(r"unsupported global:? (?:GLOBAL )?([\w.]+)(?: whose module (\S+) is blocked)?", text, flags=re.I)
-    if m:
-        return f"unsupported global {m[1]}" + (f", module {m[2]} is blocked" if m[2] else "")
-    m = re.search(r"WeightsUnpickler error:\s*(.+?)\s*(?:\n\s*\n|Check the documentation|$)", text, flags=re.S)
-    if m:
-        return " ".join(m[1].split())
-    boilerplate = ("Weights only load failed", "Please file an issue", "Check the documentation", "In PyTorch 2.6")
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(boilerplate)]
-    return lines[0] if lines else type(exc).__name__
-
-
-def refused_pickle(exc: Exception, path: str | PathLike) -> bool:
-    """Whether a weights-only load failed because the file holds pickled objects it refuses
-    (code, classes: "unsupported global", or opcodes such as INST that only build objects), as
-    opposed to bytes that are no pickle at all (a corrupt or foreign file)."""
-    if re.search(r"unsupported global", str(exc), flags=re.I):
-        return True
-    import pickletools
-    import zipfile
-
-    try:
-        if zipfile.is_zipfile(path):
-            with zipfile.ZipFile(path) as z:
-                name = next(n for n in z.namelist() if n.endswith("data.pkl"))
-                data = z.read(name)
-        else:
-            data = Path(path).read_bytes()
-        for _ in pickletools.genops(data):  # a well-formed pickle stream, up to its STOP
-            pass
-    except Exception:  # noqa: BLE001 - anything that is not a readable pickle
-        return False
-    return True
-
-
-def _load_checked(
-    module: nn.Module,
-    state: Mapping[str, object],
-    path: str | PathLike,
-    what: str,
-    file_key: Callable[[str], str] | None = None,
-) -> list[str]:
-    """Strictly load ``state`` (missing / mis-shaped keys raise); returns and logs the unused keys."""
-    filtered, unused = check_state_dict(module, state, path, what=what, file_key=file_key)
-    module.load_state_dict(filtered, strict=True)
-    if unused:
-        log.info("%s: ignored %d unused key(s) of %s: %s", path, len(unused), what,
-                 ", ".join(unused[:8]) + (" …" if len(unused) > 8 else ""))
-    return unused
-
+# -- official weight files -------------------------------------------------------------------
 
 _DECODER_PARTS = {"conv1": 0, "bn1": 1, "conv2": 3, "bn2": 4}  # official index within a stage of 5
 _DECODER_STAGE_RE = re.compile(r"stages\.(\d+)\.(conv1|bn1|conv2|bn2)\.(.+)")
@@ -406,7 +329,7 @@ def _integer_entry(state: dict[str, Any], key: str, path: Path) -> int:
 def load_official_discriminator(path: str | PathLike) -> PatchDiscriminator:
     """A :class:`PatchDiscriminator` from an official ``discriminator.pth`` (``main.*`` keys)."""
     disc = PatchDiscriminator()
-    _load_checked(disc, load_weights_file(path), path, "discriminator")
+    load_checked(disc, load_weights_file(path), path, "discriminator")
     return disc
 
 
@@ -673,11 +596,11 @@ class MonoLayout(nn.Module):
         except BevappsError as exc:
             raise InputFormatError(str(exc), encoder_path) from None
         model = cls(config)
-        ignored = {encoder_path.name: _load_checked(
+        ignored = {encoder_path.name: load_checked(
             model.encoder, _renamed(encoder_state, _from_official_encoder_key), encoder_path,
             "official encoder", _to_official_encoder_key)}
         for k, path in decoder_files.items():
-            ignored[path.name] = _load_checked(
+            ignored[path.name] = load_checked(
                 model.decoders[k], _renamed(load_weights_file(path), _from_official_decoder_key), path,
                 f"official {OFFICIAL_KIND_NAMES[k]} ({k}) decoder", _to_official_decoder_key)
         model.ignored_keys = ignored
@@ -717,7 +640,7 @@ class MonoLayout(nn.Module):
 
     def save_compact(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
         """Like :meth:`save`, with the weights stored as int8 and a per-output-channel scale
-        (:func:`layout.checkpoint.quantise_state_dict`): a quarter of the size, for shipping.
+        (:func:`bevcore.checkpoints.quantise_state_dict`): a quarter of the size, for shipping.
         :meth:`load` reads both kinds of file and returns a float32 model."""
         payload = self.checkpoint()
         payload["state_dict"] = quantise_state_dict(payload["state_dict"])
@@ -742,7 +665,7 @@ class MonoLayout(nn.Module):
                 state = dequantise_state_dict(state)
             except ValueError as exc:
                 raise InputFormatError(f"corrupt compact checkpoint: {exc}", path) from None
-        _load_checked(model, state, path, "MonoLayout checkpoint")
+        load_checked(model, state, path, "MonoLayout checkpoint")
         return model
 
     @classmethod

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageDraw
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import MAX_METRES, BevGrid
 
 __all__ = ["RASTER_MODES", "Raster", "box_corners_xz_m", "rasterise_boxes"]

@@ -18,7 +18,7 @@ from os import PathLike
 import torch
 from torch import Tensor, nn
 
-from layout.errors import InputFormatError
+from bevcore.checkpoints import check_state_dict
 
 __all__ = ["BasicBlock", "ResNet", "check_state_dict", "load_resnet_state_dict", "resnet18"]
 
@@ -146,63 +146,6 @@ def resnet18(*, num_classes: int | None = 1000, norm_layer: NormLayer = nn.Batch
     ``num_classes=None`` gives the trunk without ``avgpool``/``fc``.
     """
     return _resnet((2, 2, 2, 2), num_classes=num_classes, norm_layer=norm_layer)
-
-
-# -- state-dict checking, shared with layout.monolayout --------------------------------------
-
-_OPTIONAL_SUFFIXES = ("num_batches_tracked",)  # absent from checkpoints older than PyTorch 0.4.1
-
-
-def check_state_dict(
-    module: nn.Module,
-    state: Mapping[str, object],
-    path: str | PathLike | None,
-    *,
-    what: str = "checkpoint",
-    file_key: Callable[[str], str] | None = None,
-) -> tuple[dict[str, Tensor], list[str]]:
-    """Match a state dict against a module's, strictly but tolerant of unused extras.
-
-    Returns ``(filtered, unused)``: the entries the module expects (plus zero-filled
-    optional ``num_batches_tracked`` buffers where the file has none) and the sorted names
-    of extra keys that were dropped. Raises :class:`InputFormatError` naming ``path`` and
-    listing every missing, mis-shaped or non-tensor key. ``file_key`` maps a module key to
-    the name it has in the file (for messages about renamed, e.g. official, checkpoints).
-    """
-    name = file_key or (lambda k: k)
-    expected = module.state_dict()
-    filtered: dict[str, Tensor] = {}
-    missing, misshaped, not_tensor = [], [], []
-    for key, ref in expected.items():
-        if key not in state:
-            if key.endswith(_OPTIONAL_SUFFIXES):
-                filtered[key] = torch.zeros_like(ref)
-            else:
-                missing.append(name(key))
-            continue
-        value = state[key]
-        if not isinstance(value, Tensor):
-            not_tensor.append(f"{name(key)} ({type(value).__name__})")
-        elif tuple(value.shape) != tuple(ref.shape):
-            misshaped.append(f"{name(key)}: file {tuple(value.shape)}, expected {tuple(ref.shape)}")
-        else:
-            filtered[key] = value
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing key(s): {_listing(missing)}")
-    if misshaped:
-        problems.append(f"{len(misshaped)} mis-shaped key(s): {_listing(misshaped)}")
-    if not_tensor:
-        problems.append(f"{len(not_tensor)} non-tensor value(s): {_listing(not_tensor)}")
-    if problems:
-        raise InputFormatError(f"{what} does not match the model: " + "; ".join(problems), path)
-    unused = sorted(name(k) for k in state if k not in expected)
-    return filtered, unused
-
-
-def _listing(items: list[str], limit: int = 12) -> str:
-    shown = ", ".join(items[:limit])
-    return shown if len(items) <= limit else f"{shown}, … (+{len(items) - limit} more)"
 
 
 def load_resnet_state_dict(

@@ -84,7 +84,7 @@ def run_tracking(args: argparse.Namespace) -> int:
 
 
 def run_logging(args: argparse.Namespace) -> int:
-    from bevapps.viz import bench_logging
+    from bevapps.bench import bench_logging
 
     check_outputs(args)
     figures = bench_logging(frames=args.frames)
@@ -99,7 +99,7 @@ def run_logging(args: argparse.Namespace) -> int:
 def run_all(args: argparse.Namespace) -> int:
     """``bench all``: one table, one row per measured figure."""
     from bevapps import bench
-    from bevapps.viz import bench_logging
+    from bevapps.bench import bench_logging
 
     dataset, seqs = open_dataset(args)
     check_outputs(args)
@@ -117,7 +117,7 @@ def run_all(args: argparse.Namespace) -> int:
                  "rate": 100 * overhead["overhead_fraction"], "unit": "% wall time",
                  "notes": f"{overhead['pipeline_s']:.2f} s → {overhead['pipeline_with_rrd_s']:.2f} s for "
                           f"{overhead['frames']} frames; {overhead['rrd_bytes_per_frame'] / 1024:.1f} KB/frame"})
-    from layout.bench import bench_layout
+    from bevapps.bench import bench_layout
 
     for r in bench_layout([512], batch_size=[1], iterations=3, warmup=1, gpu_compile=False):
         rows.append({"stage": "layout", "what": f"{r.network} {r.size_px}² batch {r.batch_size} {r.dtype}",
@@ -136,7 +136,7 @@ def run_all(args: argparse.Namespace) -> int:
 
 
 def run_forecast(args: argparse.Namespace) -> int:
-    from layout.errors import BevappsError
+    from bevcore.errors import BevappsError
 
     targets = tuple(args.targets or (1, 8))
     if min(targets) < 1 or args.repeat < 1 or args.threads < 1:

@@ -8,9 +8,9 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from bevapps.fsutil import check_output_dir, check_output_file
+from bevcore.files import check_output_dir, check_output_file
 from bevapps.kitti import SOURCES, KittiTracking, normalise_sequence
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 
 def bundled_kitti_root() -> Path:
@@ -53,7 +53,7 @@ def open_dataset(args: argparse.Namespace) -> tuple[KittiTracking, list[str]]:
 
 
 def check_outputs(args: argparse.Namespace, out: str | None = None, out_suffix: str | None = None) -> None:
-    """Check a command's outputs before it does any work (:mod:`bevapps.fsutil`): ``--out`` as a
+    """Check a command's outputs before it does any work (:mod:`bevcore.files`): ``--out`` as a
     folder (``out="dir"``) or a file (``out="file"``, with ``out_suffix``), and ``--json`` and
     ``--rrd`` files when given. Raises naming the option and the path."""
     value = getattr(args, "out", None)

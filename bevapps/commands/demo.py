@@ -8,7 +8,7 @@ from pathlib import Path
 
 from bevapps.commands.common import THREADS, bundled_kitti_root, check_outputs
 from bevapps.viz import Recorder, add_viz_args
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 FORECAST_EVERY = 10  # one forecast per target per second keeps the demo under a minute on 2 cores
 # The synthetic camera scene: a seed never used to train or select the packaged layout network

@@ -11,7 +11,7 @@ from bevapps.evaluation import (VEHICLE_TYPES, class_confusion, evaluate_sequenc
                                 read_results_dir)
 from bevapps.kitti import atomic_write_text
 from bevapps.viz import Recorder, add_viz_args
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

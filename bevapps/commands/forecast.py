@@ -11,9 +11,9 @@ from pathlib import Path
 
 from bevapps.commands.common import THREADS, WEIGHTS_HELP, add_kitti_args, check_outputs, count, load_layout_model, \
     open_dataset, torch_device
-from bevapps.fsutil import check_output_names
+from bevcore.files import check_output_names
 from bevapps.viz import Recorder, add_viz_args
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")  # forecast_run's
 FORECAST_SOURCES = ("labels", "detections", "monolayout")  # bevapps.forecast_run.FORECAST_SOURCES

@@ -19,9 +19,9 @@ import numpy as np
 from bevapps.commands.common import BATCH_SIZE, RATE_HZ, REPEATS, SEED, THREADS, check_outputs, count, cpu_cores, \
     number, torch_device
 from bevapps.commands.common import WEIGHTS_HELP, load_layout_model
-from bevapps.fsutil import atomic_write, atomic_write_text, check_output_dir, check_output_names
+from bevcore.files import atomic_write, atomic_write_text, check_output_dir, check_output_names
 from bevapps.viz import Recorder, add_viz_args
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm")
 DEFAULT_CONFIG = Path("configs/layout.toml")
@@ -234,7 +234,7 @@ def run_eval_layout(args: argparse.Namespace) -> int:
 
 
 def _score_predictions(folder: Path, data: Any, ids: list[str], kinds: tuple[str, ...], scorer_cls: Any) -> dict:
-    from layout.train import LAYOUT_EXTENSIONS, _find_file, read_layout_file
+    from layout.train import LAYOUT_EXTENSIONS, find_file, read_layout_file
 
     if not folder.is_dir():
         raise InputFormatError("predictions folder not found", folder)
@@ -245,10 +245,10 @@ def _score_predictions(folder: Path, data: Any, ids: list[str], kinds: tuple[str
         if not pred_path.is_file():
             raise InputFormatError(f"no prediction for ID {id_!r}", pred_path)
         _check_predicted_kinds(pred_path, kinds)
-        vis_path = _find_file(root / data.visible_dir, id_, LAYOUT_EXTENSIONS)
+        vis_path = find_file(root / data.visible_dir, id_, LAYOUT_EXTENSIONS)
         for k in kinds:
             pred = read_layout_file(pred_path, key=k)
-            true_path = _find_file(root / getattr(data, f"{k}_dir"), id_, LAYOUT_EXTENSIONS)
+            true_path = find_file(root / getattr(data, f"{k}_dir"), id_, LAYOUT_EXTENSIONS)
             if true_path is None:
                 raise InputFormatError(f"no {k} ground truth for ID {id_!r}", root / getattr(data, f"{k}_dir"))
             true = read_layout_file(true_path, pred.shape[0], key=k)
@@ -292,7 +292,7 @@ def add_bench_layout_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_bench_layout(args: argparse.Namespace) -> int:
     """Handler for ``bevapps bench layout`` (options from :func:`add_bench_layout_arguments`)."""
-    from layout.bench import bench_layout, format_bench
+    from bevapps.bench import bench_layout, format_bench
 
     check_outputs(args)
     results = bench_layout(args.sizes, batch_size=args.batch_size, kinds=args.kind, warmup=args.warmup,

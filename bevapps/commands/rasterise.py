@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from bevapps.commands.common import GRID_SIZE, add_kitti_args, check_outputs, number, open_dataset
-from bevapps.fsutil import check_output_names, make_dirs
+from bevcore.files import check_output_names, make_dirs
 from bevapps.io import save_sequence_raster
 from bevapps.sources import RasterConfig, rasterise_sequence
 from layout.grid import BevGrid

@@ -12,7 +12,7 @@ import argparse
 import subprocess
 from pathlib import Path
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 from bevapps.commands.common import GRID_SIZE, SEED, check_outputs, count, number
 from bevapps.kitti import MAX_FRAMES, KittiTracking
 from bevapps.viz import add_viz_args
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 DEFAULT_CONFIG = Path("configs/synth.toml")
 

@@ -8,10 +8,10 @@ from pathlib import Path
 
 from bevapps.commands.common import SEED, WEIGHTS_HELP, add_kitti_args, check_outputs, load_layout_model, \
     open_dataset, torch_device
-from bevapps.fsutil import check_output_names
+from bevcore.files import check_output_names
 from bevapps.kitti import write_results
 from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, load_track_config, track_sequence
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from bevapps.viz import Recorder, add_viz_args
 from layout.noise import NOISE_LEVELS, noise_level
 

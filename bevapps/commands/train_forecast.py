@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, check_outputs, count, number
-from bevapps.fsutil import atomic_write_text, check_output_file
-from layout.errors import BevappsError
+from bevcore.files import atomic_write_text, check_output_file
+from bevcore.errors import BevappsError
 
 DEFAULT_CONFIG = Path("configs/forecast.toml")
 
@@ -87,7 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def load_forecast_configs(path: Path | None) -> tuple[Any, Any, Any, Any]:
     """``[adapter]``, ``[windows]``, ``[model]``, ``[train]`` of a forecast TOML (defaults without one)."""
-    from bevapps.config import dataclass_from_dict, load_toml
+    from bevcore.tomlconfig import dataclass_from_dict, load_toml
     from bevapps.forecast_data import load_forecast_data_config
     from forecast.model import ForecastModelConfig
     from forecast.train import ForecastTrainConfig
@@ -247,7 +247,7 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     import torch
 
     from bevapps.commands.common import bundled_kitti_root
-    from bevapps.config import dataclass_from_dict
+    from bevcore.tomlconfig import dataclass_from_dict
     from bevapps.forecast_data import load_forecast_data_config
     from bevapps.kitti import KittiTracking
     from forecast.dataset import WindowConfig

@@ -2,7 +2,7 @@
 
 Three frozen sections — :class:`WorldConfig` (roads and traffic), :class:`RenderConfig`
 (camera image) and :class:`OutputConfig` (what is written) — read with
-:func:`bevapps.config.dataclass_from_dict`, so unknown keys are errors. Ranges are
+:func:`bevcore.tomlconfig.dataclass_from_dict`, so unknown keys are errors. Ranges are
 ``(low, high)`` tuples drawn uniformly once per scene; ``*_choices`` tuples are drawn from
 uniformly (repeat a value to weight it).
 """
@@ -14,8 +14,9 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from bevapps.config import dataclass_from_dict, load_toml
-from layout.errors import BevappsError, InputFormatError
+from bevcore.constants import KITTI_CAMERA_HEIGHT_M
+from bevcore.errors import BevappsError, InputFormatError
+from bevcore.tomlconfig import dataclass_from_dict, load_toml
 
 __all__ = ["OutputConfig", "RenderConfig", "SynthConfig", "WorldConfig", "load_synth_config"]
 
@@ -76,7 +77,7 @@ class WorldConfig:
     truck_share: float = 0.04
     # -- ego
     ego_speed_factor: tuple[float, float] = (0.7, 1.0)
-    camera_height_m: float = 1.65
+    camera_height_m: float = KITTI_CAMERA_HEIGHT_M  # 1.65
     camera_forward_offset_m: float = 0.8
     warmup_s: float = 25.0
 

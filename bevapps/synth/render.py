@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 
 from bevapps.synth.config import RenderConfig
-from bevapps.synth.world import SceneTrajectory, _right_normal, _tangents
+from bevapps.synth.world import SceneTrajectory
+from bevapps.synth.world.geometry import right_normal, tangents
 from layout.raster import box_corners_xz_m
 
 __all__ = [
@@ -250,7 +251,7 @@ class SceneRenderer:
     def _world_geometry(self) -> None:
         net = self.scene.network
         c = net.centreline
-        n = _right_normal(_tangents(c))
+        n = right_normal(tangents(c))
         rw, lw, sw, w = net.right_width_m, net.left_width_m, net.sidewalk_width_m, net.lane_width_m
 
         def band(lo: float, hi: float) -> np.ndarray:
@@ -281,11 +282,11 @@ class SceneRenderer:
             lines.append(c + n * net.forward_lanes * w)
         if net.parking[1] and net.backward_lanes > 0:
             lines.append(c - n * net.backward_lanes * w)
-        tang = _tangents(c)
+        tang = tangents(c)
         for jn in net.junctions:
             q = np.array(jn.centre_xz_m)
             u = np.array(jn.direction_xz)
-            un = _right_normal(u)
+            un = right_normal(u)
             k = int(round(jn.s_m / 0.5))
             half = jn.lane_width_m
             for arm in jn.arms:
@@ -298,12 +299,12 @@ class SceneRenderer:
                 start = q + d * (edge + 1.0)
                 dashed(np.array([start + d * t for t in np.arange(0, 70.0 - edge, 0.5)]))
                 # stop line on the incoming half of the arm
-                inc = _right_normal(-d)
+                inc = right_normal(-d)
                 sp = q + d * (edge + 2.0)
                 stops.append(np.array([sp, sp + inc * half]))
             # junction box: the cross road's width across the whole carriageway (clears the markings)
             t = tang[k]
-            hw = half / abs(float(np.dot(u, _right_normal(t)))) + 0.5
+            hw = half / abs(float(np.dot(u, right_normal(t)))) + 0.5
             junction_boxes.append(np.array([q - t * hw - n[k] * lw, q + t * hw - n[k] * lw,
                                             q + t * hw + n[k] * rw, q - t * hw + n[k] * rw]))
             for direction, n_l in ((1, net.forward_lanes), (-1, net.backward_lanes)):

@@ -45,13 +45,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.fsutil import atomic_write_bytes, make_dirs, read_text
+from bevcore.files import atomic_link, atomic_write_bytes, make_dirs, read_text
 from bevapps.kitti import KittiObjects, atomic_write_text
 from bevapps.sources import RasterConfig, rasterise_frame
 from bevapps.synth.config import SynthConfig
 from bevapps.synth.render import FrameRender, SceneRenderer, calibration_text
 from bevapps.synth.world import TYPE_NAMES, SceneTrajectory, simulate_scene
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 
 __all__ = ["SYNTH_FORMAT_VERSION", "SynthSummary", "format_labels", "frame_labels", "generate_scene",
@@ -184,13 +184,7 @@ def _png(a: np.ndarray, level: int) -> bytes:
 
 def _link_or_copy(src: Path, dst: Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(src, tmp)
-    except OSError:
-        shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+    atomic_link(src, dst)
 
 
 _OUTPUTS = ("calib", "label_02", "ego_pose_orbslam3", "image_02", "bev", "synth.json")

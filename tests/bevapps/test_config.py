@@ -2,7 +2,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from bevapps.config import dataclass_from_dict, load_toml
+from bevcore.tomlconfig import dataclass_from_dict, load_toml
 from bevapps.sources import RasterConfig
 from layout import InputFormatError
 

@@ -26,7 +26,7 @@ from bevapps.forecast_run import (
 from bevapps.kitti import KittiTracking
 from bevapps.sources import rasterise_sequence
 from bevapps.tracking_run import RUN_PRESETS, track_sequence
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 
@@ -188,7 +188,7 @@ def test_model_batches_all_targets_of_a_frame(sample_root):
 
 def test_rrd_holds_the_forecasts(sample_root, tmp_path):
     pytest.importorskip("rerun")
-    from bevapps.viz import _to_view, read_component
+    from bevapps.viz import read_component, to_view
 
     rrd = tmp_path / "fc.rrd"
     rc = main(["forecast", "--kitti-root", str(sample_root), "--seq", "0000", "--source", "labels",
@@ -201,7 +201,7 @@ def test_rrd_holds_the_forecasts(sample_root, tmp_path):
     logged = read_component(rrd, f"world/forecast/{tid}", "Points2D:positions")
     assert set(mine) <= set(logged)
     for f, r in mine.items():
-        np.testing.assert_allclose(logged[f], _to_view(BevGrid(), np.asarray(r["future_xz_m"])), atol=1e-2)
+        np.testing.assert_allclose(logged[f], to_view(BevGrid(), np.asarray(r["future_xz_m"])), atol=1e-2)
     assert read_component(rrd, "world/tracks", "Points2D:positions")  # tracks are logged too
 
 

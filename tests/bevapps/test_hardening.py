@@ -542,7 +542,7 @@ def _big_frame_text(tmp_path):
          "frame-1e9-named"],
 )
 def test_api_refuses_meaningless_values(tmp_path, call, message):
-    from layout.errors import BevappsError
+    from bevcore.errors import BevappsError
 
     with pytest.raises(BevappsError) as info:
         call(tmp_path) if call.__code__.co_argcount else call()
@@ -565,7 +565,7 @@ def test_sixteen_bit_images_are_scaled_not_clipped(tmp_path):
 
 @pytest.mark.parametrize("fault", [KeyboardInterrupt, RuntimeError], ids=["interrupt", "error"])
 def test_atomic_write_keeps_the_old_file_on_a_fault(tmp_path, fault):
-    from bevapps.fsutil import atomic_write
+    from bevcore.files import atomic_write
 
     path = tmp_path / "results.txt"
     path.write_text("old\n")
@@ -613,7 +613,7 @@ def _write_garbage(path: Path) -> None:
     ids=["plain-pickle", "legacy-torch-format", "inst-opcode", "garbage"],
 )
 def test_pickled_checkpoints_are_called_refused(tmp_path, write, message):
-    from layout.errors import InputFormatError
+    from bevcore.errors import InputFormatError
     from layout.monolayout import load_weights_file
 
     path = tmp_path / "w.pt"

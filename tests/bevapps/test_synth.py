@@ -19,7 +19,7 @@ from bevapps.synth.render import PinholeCamera, box_corners_cam, calibration_tex
 from bevapps.synth.stats import dataset_statistics
 from bevapps.synth.world import DT_S, simulate_scene
 from bevapps.synth.writer import write_dataset
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
 from layout.raster import box_corners_xz_m
 
 REPO = Path(__file__).resolve().parents[2]

@@ -13,7 +13,7 @@ from bevapps.evaluation import evaluate_sequences
 from bevapps.kitti import KittiTracking, read_labels
 from bevapps.sources import RasterConfig, rasterise_sequence
 from bevapps.tracking_run import RUN_PRESETS, load_track_config, track_sequence
-from layout.errors import InputFormatError
+from bevcore.errors import InputFormatError
 from layout.grid import BevGrid
 from layout.noise import NOISE_LEVELS, degrade_occupancy, noise_level, vehicle_iou
 from tests.conftest import REPO

@@ -14,19 +14,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bevapps.bench import bench_logging
 from bevapps.cli import main
 from bevapps.viz import (
     NullRecorder,
     Recorder,
     add_viz_args,
-    bench_logging,
     plan_serve,
     read_component,
     rerun_binary,
     summarise_rrd,
     track_colours,
 )
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 from tracking.types import Detections
@@ -361,10 +361,10 @@ def test_spawn_without_display_falls_back(tmp_path, monkeypatch, capsys):
 
 
 def test_spawn_viewer_that_fails_to_start_is_not_fatal(tmp_path, monkeypatch):
-    import bevapps.viz as viz
+    from bevapps.viz import viewer
 
-    monkeypatch.setattr(viz, "_can_spawn", lambda: True)
-    monkeypatch.setattr(viz, "_spawn_viewer", lambda: None)
+    monkeypatch.setattr(viewer, "can_spawn", lambda: True)
+    monkeypatch.setattr(viewer, "spawn_viewer", lambda: None)
     assert isinstance(Recorder.open(spawn=True, app_id="t"), NullRecorder)
 
 

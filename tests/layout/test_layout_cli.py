@@ -11,15 +11,14 @@ import torch
 from PIL import Image
 
 from bevapps.cli import main
-from layout.train import write_synthetic_dataset
 
 from .test_monolayout import write_official_folder
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory) -> dict[str, Path]:
+def workdir(tmp_path_factory, write_layout_dataset) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("cli")
-    data = write_synthetic_dataset(root / "data", 6, image_size_px=128, seed=2, n_val=2)
+    data = write_layout_dataset(root / "data", 6, image_size_px=128, seed=2, n_val=2)
     write_official_folder(root / "official", "both", size=128, seed=5)
     return {"root": root, "data": data, "official": root / "official"}
 

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
 from layout.monolayout import MonoLayout, MonoLayoutConfig, PatchDiscriminator
 from layout.train import (
     DataSection,
@@ -25,7 +25,6 @@ from layout.train import (
     layout_loss,
     load_train_config,
     read_layout_file,
-    write_synthetic_dataset,
 )
 
 REPO = Path(__file__).resolve().parents[2]
@@ -33,8 +32,8 @@ MODEL_128 = MonoLayoutConfig(kinds=("road", "vehicle"), input_height_px=128, inp
 
 
 @pytest.fixture(scope="module")
-def synthetic(tmp_path_factory) -> Path:
-    return write_synthetic_dataset(tmp_path_factory.mktemp("synthetic"), 12, image_size_px=128, seed=0, n_val=4)
+def synthetic(tmp_path_factory, write_layout_dataset) -> Path:
+    return write_layout_dataset(tmp_path_factory.mktemp("synthetic"), 12, image_size_px=128, seed=0, n_val=4)
 
 
 def small_config(root: Path, out: Path, **train) -> LayoutTrainConfig:
@@ -58,7 +57,7 @@ def test_shipped_config_holds_the_defaults():
     [
         ("[train]\nepoch = 3\n", "unknown key(s) ['epoch'] in [train]"),
         ("[optim]\nlr = 1\n", "unknown section(s) ['optim']"),
-        ("[train]\nbatch_size = 'big'\n", "[train] batch_size must be int, got str"),
+        ("[train]\nbatch_size = 'big'\n", "[train] batch_size must be an integer, got 'big'"),
         ("[train]\nbatch_size = 1\n", "train.batch_size must be >= 2"),
         ("[model]\ninput_height_px = 200\n", "multiple of 128"),
         ("[model]\nkinds = ['lanes']\n", "unknown layout kind"),
@@ -185,9 +184,9 @@ def test_adversarial_losses_use_logits_and_detach_the_fake():
 
 
 @pytest.mark.slow
-def test_training_checkpoints_and_exact_resume(tmp_path):
+def test_training_checkpoints_and_exact_resume(tmp_path, write_layout_dataset):
     """Two epochs in one go equal one epoch plus a resumed one; the adversarial term runs in epoch 2."""
-    root = write_synthetic_dataset(tmp_path / "data", 6, image_size_px=128, seed=1, n_val=2)
+    root = write_layout_dataset(tmp_path / "data", 6, image_size_px=128, seed=1, n_val=2)
     cfg = small_config(root, tmp_path / "a", batch_size=2, adversarial_start_epoch=1)
     history = LayoutTrainer(cfg, log=lambda _m: None).fit()
     assert [r.epoch for r in history] == [1, 2]
@@ -213,10 +212,10 @@ def test_training_checkpoints_and_exact_resume(tmp_path):
     assert [r.loss for r in resumed.history] == pytest.approx([r.loss for r in history], rel=1e-5)
 
 
-def test_time_limit_stops_inside_an_epoch_and_resumes_exactly(tmp_path):
+def test_time_limit_stops_inside_an_epoch_and_resumes_exactly(tmp_path, write_layout_dataset):
     """A run stopped by its time limit after one batch, then resumed, equals an uninterrupted
     run: same batches, same cosine learning-rate schedule, same weights."""
-    root = write_synthetic_dataset(tmp_path / "data", 8, image_size_px=128, seed=2, n_val=2)
+    root = write_layout_dataset(tmp_path / "data", 8, image_size_px=128, seed=2, n_val=2)
     cfg = small_config(root, tmp_path / "a", batch_size=2, lr_schedule="cosine", warmup_steps=2,
                        weight_decay=1e-4)
     LayoutTrainer(cfg, log=lambda _m: None).fit()
@@ -255,8 +254,8 @@ def test_bf16_training_runs_channels_last(synthetic, tmp_path):
     assert np.isfinite(history[0].loss) and len(trainer.train_set._cache) == len(trainer.train_set)
 
 
-def test_separate_validation_root(synthetic, tmp_path):
-    other = write_synthetic_dataset(tmp_path / "val", 3, image_size_px=128, seed=5)
+def test_separate_validation_root(synthetic, tmp_path, write_layout_dataset):
+    other = write_layout_dataset(tmp_path / "val", 3, image_size_px=128, seed=5)
     cfg = small_config(synthetic, tmp_path / "o", epochs=1)
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, val_root=str(other)))
     trainer = LayoutTrainer(cfg, log=lambda _m: None)
@@ -288,8 +287,8 @@ def test_too_few_pairs_for_a_batch(synthetic, tmp_path):
 
 
 @pytest.mark.slow
-def test_seeded_training_drives_loss_down_and_iou_up(tmp_path):
-    root = write_synthetic_dataset(tmp_path / "data", 16, image_size_px=128, seed=0, n_val=4)
+def test_seeded_training_drives_loss_down_and_iou_up(tmp_path, write_layout_dataset):
+    root = write_layout_dataset(tmp_path / "data", 16, image_size_px=128, seed=0, n_val=4)
     cfg = small_config(root, tmp_path / "out", epochs=5, adversarial_start_epoch=99)
     history = LayoutTrainer(cfg, log=lambda _m: None).fit()
     losses = [r.loss for r in history]

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from layout import BevGrid, InputFormatError, Layout, MonoLayout
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.monolayout import (
     MonoLayoutConfig,
     load_image,

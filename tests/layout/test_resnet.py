@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from layout.errors import InputFormatError
+from bevcore.errors import InputFormatError
 from layout.resnet import check_state_dict, load_resnet_state_dict, resnet18
 
 BN = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")

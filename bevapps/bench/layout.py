@@ -1,4 +1,4 @@
-"""Throughput of MonoLayout and of its bare ResNet-18 trunk, in images per second.
+"""Throughput of MonoLayout and of its bare ResNet-18 trunk (not a test), in images per second.
 
 ``bench_layout()`` times ``MonoLayout.logits`` (encoder + decoders, random weights) and the
 ResNet-18 trunk alone (``forward_features`` to ``layer4``) on the same input, at each size:
@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.monolayout import INPUT_MEAN, INPUT_STD, MonoLayout, MonoLayoutConfig, check_input_size, parse_kinds
 
 __all__ = ["BenchResult", "bench_layout", "format_bench"]

@@ -1,0 +1,40 @@
+"""Throughput benchmarks (figures, not tests), run by ``bevapps bench TARGET``.
+
+One module per target: :mod:`~bevapps.bench.tracking`, :mod:`~bevapps.bench.rerun_logging`,
+:mod:`~bevapps.bench.layout` and :mod:`~bevapps.bench.forecast`. Offline studies that are
+not throughput (fitting footprint classes, ridge baselines) are scripts in ``benchmarks/``.
+Figures, machine and date: docs/benchmarks.md.
+
+Names are exported lazily, so that ``import bevapps.bench`` imports neither torch nor OpenCV.
+"""
+
+_LAZY = {
+    "BenchRow": "bevapps.bench.tracking",
+    "bench_tracking": "bevapps.bench.tracking",
+    "format_rows": "bevapps.bench.tracking",
+    "pin_to_one_core": "bevapps.bench.tracking",
+    "tracking_ratio": "bevapps.bench.tracking",
+    "bench_logging": "bevapps.bench.rerun_logging",
+    "bench_logging_overhead": "bevapps.bench.rerun_logging",
+    "BenchResult": "bevapps.bench.layout",
+    "bench_layout": "bevapps.bench.layout",
+    "format_bench": "bevapps.bench.layout",
+    "ForecastBenchRow": "bevapps.bench.forecast",
+    "OnlineForecastRow": "bevapps.bench.forecast",
+    "bench_forecast": "bevapps.bench.forecast",
+    "bench_forecast_online": "bevapps.bench.forecast",
+    "format_forecast_rows": "bevapps.bench.forecast",
+    "format_online_row": "bevapps.bench.forecast",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'bevapps.bench' has no attribute {name!r}")

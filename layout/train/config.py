@@ -1,0 +1,186 @@
+"""The training job's configuration: ``[model]``, ``[data]``, ``[train]`` of ``configs/layout.toml``.
+
+Options and their defaults (the official MonoLayout recipe's) are described in docs/layout.md.
+"""
+
+from __future__ import annotations
+
+import math
+import typing
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
+from os import PathLike
+from typing import Any
+
+from bevcore.errors import BevappsError, InputFormatError
+from bevcore.tomlconfig import coerce_value, load_toml, merge_tables
+from layout.monolayout import MonoLayoutConfig
+
+__all__ = [
+    "BEST_METRICS",
+    "DataSection",
+    "LR_SCHEDULES",
+    "LayoutTrainConfig",
+    "ModelSection",
+    "PRECISIONS",
+    "TrainSection",
+    "load_train_config",
+]
+
+
+@dataclass(frozen=True)
+class ModelSection:
+    """[model]: kinds trained on one shared encoder, input size (multiples of 128), BEV extent."""
+
+    kinds: tuple[str, ...] = ("vehicle",)
+    input_height_px: int = 512
+    input_width_px: int = 512
+    range_m: float = 40.0
+
+    def to_model_config(self) -> MonoLayoutConfig:
+        return MonoLayoutConfig(kinds=self.kinds, input_height_px=self.input_height_px,
+                                input_width_px=self.input_width_px, range_m=self.range_m)
+
+
+@dataclass(frozen=True)
+class DataSection:
+    """[data]: where the dataset is (the layout on disk: docs/layout.md, "Training data on disk")."""
+
+    root: str = ""
+    image_dir: str = "images"
+    road_dir: str = "road"
+    vehicle_dir: str = "vehicle"
+    visible_dir: str = "visible"
+    train_list: str = "train.txt"
+    val_list: str = "val.txt"
+    val_fraction: float = 0.1
+    real_road_dir: str = ""
+    real_vehicle_dir: str = ""
+    val_root: str = ""
+
+
+@dataclass(frozen=True)
+class TrainSection:
+    """[train]: optimisation, augmentation, checkpoints. Defaults are the official recipe's."""
+
+    epochs: int = 100
+    batch_size: int = 16
+    lr: float = 1e-5
+    lr_discriminator: float = 1e-5
+    road_weight: float = 5.0
+    vehicle_weight: float = 15.0
+    adversarial_weight: float = 0.01
+    adversarial_start_epoch: int = 6
+    flip_probability: float = 0.5
+    jitter_probability: float = 0.5
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.1
+    seed: int = 0
+    num_workers: int = 0
+    device: str = "auto"
+    out_dir: str = "out/layout"
+    pretrained_trunk: str = ""
+    init_weights: str = ""
+    progress: bool = True
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    weight_decay: float = 0.0
+    precision: str = "fp32"
+    time_limit_min: float = 0.0
+    cache_images: bool = False
+    best_metric: str = "iou_pooled"
+    threads: int = 0
+
+
+LR_SCHEDULES = ("constant", "cosine")
+PRECISIONS = ("fp32", "bf16")
+BEST_METRICS = ("iou_pooled", "iou")
+
+
+@dataclass(frozen=True)
+class LayoutTrainConfig:
+    """The whole training job: ``[model]``, ``[data]``, ``[train]`` of ``configs/layout.toml``."""
+
+    model: ModelSection = field(default_factory=ModelSection)
+    data: DataSection = field(default_factory=DataSection)
+    train: TrainSection = field(default_factory=TrainSection)
+
+    def __post_init__(self) -> None:
+        self.model.to_model_config()  # validates kinds and sizes
+        t = self.train
+        for name in ("epochs", "batch_size"):
+            if getattr(t, name) < 1:
+                raise BevappsError(f"train.{name} must be >= 1, got {getattr(t, name)}")
+        if t.batch_size < 2:
+            raise BevappsError("train.batch_size must be >= 2 (batch norm on the 1×1 bottleneck)")
+        for name in ("flip_probability", "jitter_probability"):
+            if not 0.0 <= getattr(t, name) <= 1.0:
+                raise BevappsError(f"train.{name} must lie in [0, 1], got {getattr(t, name)}")
+        if not 0.0 < self.data.val_fraction < 1.0:
+            raise BevappsError(f"data.val_fraction must lie in (0, 1), got {self.data.val_fraction}")
+        for name, valid in (("lr_schedule", LR_SCHEDULES), ("precision", PRECISIONS),
+                            ("best_metric", BEST_METRICS)):
+            if getattr(t, name) not in valid:
+                raise BevappsError(f"train.{name} must be one of {', '.join(valid)}, got {getattr(t, name)!r}")
+        for name in ("warmup_steps", "threads"):
+            if getattr(t, name) < 0:
+                raise BevappsError(f"train.{name} must be >= 0, got {getattr(t, name)}")
+        for name in ("time_limit_min", "weight_decay", "lr"):
+            if not (math.isfinite(getattr(t, name)) and getattr(t, name) >= 0):
+                raise BevappsError(f"train.{name} must be a finite number >= 0, got {getattr(t, name)}")
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        out = {name: asdict(getattr(self, name)) for name in ("model", "data", "train")}
+        out["model"]["kinds"] = list(self.model.kinds)
+        return out
+
+    def with_overrides(self, overrides: Mapping[str, Mapping[str, Any]]) -> "LayoutTrainConfig":
+        """A copy with ``{section: {key: value}}`` replaced (None values are skipped)."""
+        return _config_from_dict(merge_tables(self.to_dict(), overrides, skip_none=True), None)
+
+
+_SECTIONS = {"model": ModelSection, "data": DataSection, "train": TrainSection}
+
+
+def _coerce(section: str, key: str, value: Any, hint: Any, path: str | PathLike | None) -> Any:
+    """One value of ``[section]``, checked by :func:`bevcore.tomlconfig.coerce_value`; a tuple of
+    names may also be given as one string, ``"road+vehicle"`` or ``"road,vehicle"`` (the CLI's form)."""
+    if isinstance(value, str) and typing.get_origin(hint) is tuple:
+        value = value.replace(",", "+").split("+")
+    return coerce_value(value, hint, f"[{section}] {key}", path)
+
+
+def _config_from_dict(d: Mapping[str, Any], path: str | PathLike | None) -> LayoutTrainConfig:
+    unknown = sorted(set(d) - set(_SECTIONS))
+    if unknown:
+        raise InputFormatError(f"unknown section(s) {unknown}; valid: {sorted(_SECTIONS)}", path)
+    sections = {}
+    for name, cls in _SECTIONS.items():
+        values = d.get(name, {})
+        if not isinstance(values, Mapping):
+            raise InputFormatError(f"[{name}] must be a table", path)
+        defaults = cls()
+        hints = typing.get_type_hints(cls)
+        valid = {f.name for f in fields(cls)}
+        bad = sorted(set(values) - valid)
+        if bad:
+            raise InputFormatError(f"unknown key(s) {bad} in [{name}]; valid: {sorted(valid)}", path)
+        sections[name] = replace(defaults, **{k: _coerce(name, k, v, hints[k], path)
+                                              for k, v in values.items()})
+    try:
+        return LayoutTrainConfig(**sections)
+    except BevappsError as exc:
+        if path is None:
+            raise
+        raise InputFormatError(str(exc), path) from None
+
+
+def load_train_config(
+    path: str | PathLike | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None
+) -> LayoutTrainConfig:
+    """Read ``configs/layout.toml`` (unknown sections/keys are errors); apply ``overrides``."""
+    d = load_toml(path, "config file") if path is not None else {}
+    cfg = _config_from_dict(d, path)
+    return cfg.with_overrides(overrides) if overrides else cfg

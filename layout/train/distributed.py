@@ -1,0 +1,59 @@
+"""Devices and DistributedDataParallel set-up for training (torchrun's environment variables)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+
+from bevcore.errors import BevappsError
+
+__all__ = ["Distributed", "init_distributed", "resolve_device"]
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` (CUDA if available, else CPU) or a torch device name, checked to exist."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise BevappsError(f"bad device {name!r}: {exc}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise BevappsError(f"device {name!r} requested but CUDA is not available")
+    return device
+
+
+@dataclass
+class Distributed:
+    """This process's place in a torchrun job (rank 0 of 1 without one)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_name: str) -> tuple[Distributed, torch.device]:
+    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; single-process otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed(), resolve_device(device_name)
+    import torch.distributed as dist
+
+    dd = Distributed(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
+    use_cuda = torch.cuda.is_available() and device_name in ("auto", "cuda")
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+    if use_cuda:
+        torch.cuda.set_device(dd.local_rank)
+        return dd, torch.device("cuda", dd.local_rank)
+    return dd, torch.device("cpu")

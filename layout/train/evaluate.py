@@ -1,0 +1,74 @@
+"""Scoring a model on a layout dataset (mean IoU, pooled IoU, precision; clean and official rules)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader
+
+from bevcore.errors import BevappsError
+from layout.metrics import ClassScores, LayoutScorer
+from layout.monolayout import MonoLayout
+from layout.train.data import LayoutDataset, collate_items
+
+__all__ = ["evaluate_on_dataset", "progress_bar"]
+
+
+def progress_bar(iterable: Any, desc: str, enabled: bool) -> Any:
+    """``iterable`` wrapped in a tqdm bar when ``enabled``, else unchanged."""
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, desc=desc, leave=False, dynamic_ncols=True)
+
+
+@torch.inference_mode()
+def evaluate_on_dataset(
+    model: MonoLayout,
+    dataset: LayoutDataset,
+    *,
+    kinds: Sequence[str] | None = None,
+    batch_size: int = 8,
+    device: torch.device | str | None = None,
+    progress: bool = False,
+) -> dict[str, dict[str, ClassScores]]:
+    """Run ``model`` over a dataset → {kind: {"clean": ClassScores, "official": ClassScores}}.
+
+    kinds: which of the model's kinds to score (default all). "official" applies the
+    official evaluation's empty-frame rules (``empty_frames_score_one``). Cells count as
+    occupied where the softmax's channel 1 > 0.5 (the official argmax). Visibility masks,
+    where the dataset has them, give the occluded-region IoU.
+    """
+    kinds = tuple(model.kinds if kinds is None else kinds)
+    not_predicted = [k for k in kinds if k not in model.kinds]
+    if not_predicted:
+        raise BevappsError(f"the model predicts {'+'.join(model.kinds)}, not {not_predicted}")
+    missing = [k for k in kinds if k not in dataset.model_config.kinds]
+    if missing:
+        raise BevappsError(f"the dataset was opened without {missing} layouts")
+    if model.config.layout_hw[0] != dataset.layout_size:
+        raise BevappsError(f"model layouts are {model.config.layout_hw}, dataset's {dataset.layout_size}²")
+    device = torch.device(device) if device is not None else model.device
+    was_training = model.training
+    model.eval()
+    scorers = {k: {"clean": LayoutScorer(), "official": LayoutScorer(empty_frames_score_one=True)}
+               for k in kinds}
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_items)
+    try:
+        for batch in progress_bar(loader, "eval", progress):
+            logits = model(batch["image"].to(device=device, dtype=model.dtype))
+            for k in kinds:
+                pred = (torch.softmax(logits[k].float(), 1)[:, 1] > 0.5).cpu().numpy()
+                true = batch[k].numpy().astype(bool)
+                for j in range(len(pred)):
+                    vis = None
+                    if "visible" in batch and batch["has_visible"][j]:
+                        vis = batch["visible"][j].numpy()
+                    for s in scorers[k].values():
+                        s.update(pred[j], true[j], vis)
+    finally:
+        model.train(was_training)
+    return {k: {name: s.result() for name, s in v.items()} for k, v in scorers.items()}
