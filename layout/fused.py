@@ -1,4 +1,4 @@
-"""The inference form of MonoLayout's decoder (:meth:`layout.monolayout.LayoutDecoder.fused`).
+"""The inference form of MonoLayout's decoder (:meth:`layout.blocks.LayoutDecoder.fused`).
 
 Batch norms are folded into the convolutions (torch's ``fuse_conv_bn_weights``) and each
 "nearest 2x up-sample, then 3x3 convolution" pair runs as one sub-pixel convolution at the lower
@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 if TYPE_CHECKING:
-    from layout.monolayout import LayoutDecoder
+    from layout.blocks import LayoutDecoder
 
 __all__ = ["FusedDecoder"]
 

@@ -29,11 +29,22 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from bevapps.synth.camera import (
+    BOX_FACES,
+    KITTI_CALIB_0000,
+    KITTI_IMAGE_SIZE_PX,
+    Z_NEAR_M,
+    PinholeCamera,
+    box_corners_cam,
+    calibration_text,
+    clip_near,
+)
 from bevapps.synth.config import RenderConfig
 from bevapps.synth.world import SceneTrajectory
 from bevapps.synth.world.geometry import right_normal, tangents
 from layout.raster import box_corners_xz_m
 
+# The camera's names are re-exported: bevapps.synth.camera is their home.
 __all__ = [
     "KITTI_CALIB_0000",
     "KITTI_IMAGE_SIZE_PX",
@@ -44,109 +55,7 @@ __all__ = [
     "calibration_text",
 ]
 
-#: KITTI image_02 size (width, height), pixels.
-KITTI_IMAGE_SIZE_PX = (1242, 375)
-#: Calibration of KITTI tracking sequences 0000–0013 (2011-09-26), copied from
-#: ``bevapps/data/kitti_sample/calib/0000.txt`` (a test checks the two agree).
-KITTI_CALIB_0000 = {
-    "P0": (7.215377e02, 0.0, 6.095593e02, 0.0, 0.0, 7.215377e02, 1.728540e02, 0.0, 0.0, 0.0, 1.0, 0.0),
-    "P1": (7.215377e02, 0.0, 6.095593e02, -3.875744e02, 0.0, 7.215377e02, 1.728540e02, 0.0, 0.0, 0.0, 1.0, 0.0),
-    "P2": (7.215377e02, 0.0, 6.095593e02, 4.485728e01, 0.0, 7.215377e02, 1.728540e02, 2.163791e-01, 0.0, 0.0, 1.0,
-           2.745884e-03),
-    "P3": (7.215377e02, 0.0, 6.095593e02, -3.395242e02, 0.0, 7.215377e02, 1.728540e02, 2.199936e00, 0.0, 0.0, 1.0,
-           2.729905e-03),
-    "R0_rect": (9.999239e-01, 9.837760e-03, -7.445048e-03, -9.869795e-03, 9.999421e-01, -4.278459e-03, 7.402527e-03,
-                4.351614e-03, 9.999631e-01),
-    "Tr_velo_to_cam": (7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03, 1.480249e-02, 7.280733e-04,
-                       -9.998902e-01, -7.631618e-02, 9.998621e-01, 7.523790e-03, 1.480755e-02, -2.717806e-01),
-    "Tr_imu_to_velo": (9.999976e-01, 7.553071e-04, -2.035826e-03, -8.086759e-01, -7.854027e-04, 9.998898e-01,
-                       -1.482298e-02, 3.195559e-01, 2.024406e-03, 1.482454e-02, 9.998881e-01, -7.997231e-01),
-}
-
 _GROUND, _SIDEWALK, _ROAD, _MARKING = 0, 1, 2, 3
-_Z_NEAR_M = 0.1
-
-
-def calibration_text(image_scale: float = 1.0) -> str:
-    """KITTI calibration file text; P0…P3 rows 0–1 scaled for an image scaled by ``image_scale``."""
-    lines = []
-    for key, values in KITTI_CALIB_0000.items():
-        v = np.array(values, dtype=np.float64)
-        if key.startswith("P"):
-            v = v.reshape(3, 4)
-            v[:2] *= image_scale
-            v = v.reshape(-1)
-        lines.append(f"{key}: " + " ".join(f"{x:.12e}" for x in v))
-    return "\n".join(lines) + "\n"
-
-
-@dataclass(frozen=True, eq=False)
-class PinholeCamera:
-    """P: (3, 4) projection of rectified-camera points into the image; width_px, height_px."""
-
-    P: np.ndarray
-    width_px: int
-    height_px: int
-
-    @classmethod
-    def kitti(cls, image_scale: float = 1.0) -> "PinholeCamera":
-        P = np.array(KITTI_CALIB_0000["P2"], dtype=np.float64).reshape(3, 4)
-        P[:2] *= image_scale
-        w, h = KITTI_IMAGE_SIZE_PX
-        return cls(P, max(8, int(round(w * image_scale))), max(8, int(round(h * image_scale))))
-
-    @property
-    def centre_m(self) -> np.ndarray:
-        """(3,) optical centre in the rectified camera frame."""
-        return -np.linalg.solve(self.P[:, :3], self.P[:, 3])
-
-    def project(self, xyz_m: np.ndarray) -> np.ndarray:
-        """(..., 3) camera points → (..., 2) pixels (u, v)."""
-        h = np.asarray(xyz_m, dtype=np.float64) @ self.P[:, :3].T + self.P[:, 3]
-        return h[..., :2] / h[..., 2:3]
-
-
-def box_corners_cam(location_xyz_m: np.ndarray, size_hwl_m: np.ndarray, rotation_y_rad: np.ndarray) -> np.ndarray:
-    """KITTI boxes → (K, 8, 3) corners: 0–3 bottom, 4–7 top, in the order of ``_FACES``.
-
-    location: (K, 3) bottom centre; size: (K, 3) h, w, l; rotation_y: (K,).
-    """
-    loc = np.asarray(location_xyz_m, dtype=np.float64).reshape(-1, 3)
-    size = np.asarray(size_hwl_m, dtype=np.float64).reshape(-1, 3)
-    ry = np.asarray(rotation_y_rad, dtype=np.float64).reshape(-1)
-    ldir = np.stack([np.cos(ry), np.zeros_like(ry), -np.sin(ry)], 1)
-    wdir = np.stack([np.sin(ry), np.zeros_like(ry), np.cos(ry)], 1)
-    a = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=np.float64)
-    b = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=np.float64)
-    c = np.array([0, 0, 0, 0, 1, 1, 1, 1], dtype=np.float64)
-    return (loc[:, None, :] + (a[None, :, None] * size[:, None, 2:3] / 2) * ldir[:, None, :]
-            + (b[None, :, None] * size[:, None, 1:2] / 2) * wdir[:, None, :]
-            - (c[None, :, None] * size[:, None, 0:1]) * np.array([0, 1, 0.0]))
-
-
-# faces: corner indices (outward normal by the right-hand rule seen from outside) and kind
-_FACES = (
-    ((0, 1, 5, 4), "front"),  # +length
-    ((2, 3, 7, 6), "back"),  # −length
-    ((1, 2, 6, 5), "side"),  # −width
-    ((3, 0, 4, 7), "side"),  # +width
-    ((4, 5, 6, 7), "top"),
-)
-
-
-def _clip_near(poly: np.ndarray, z_near: float = _Z_NEAR_M) -> np.ndarray:
-    """Sutherland–Hodgman clip of a 3-D polygon (n, 3) to z ≥ z_near."""
-    out = []
-    n = len(poly)
-    for i in range(n):
-        p, q = poly[i], poly[(i + 1) % n]
-        pin, qin = p[2] >= z_near, q[2] >= z_near
-        if pin:
-            out.append(p)
-        if pin != qin:
-            t = (z_near - p[2]) / (q[2] - p[2])
-            out.append(p + t * (q - p))
-    return np.array(out).reshape(-1, 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -385,91 +294,101 @@ class SceneRenderer:
         cos_psi, sin_psi = math.cos(psi), math.sin(psi)
         R_cam_from_world = np.array([[cos_psi, 0, -sin_psi], [0, 1, 0], [sin_psi, 0, cos_psi]])
         sun = R_cam_from_world @ self.sun_world
-        centre = cam.centre_m
         bbox = np.full((K, 4), np.nan)
         trunc = np.zeros(K)
         proj_px = np.zeros(K)
         depth_ok = np.zeros(K, bool)
-        S = 8
         far = cfg.max_label_distance_m * 1.5
         # cull boxes wholly behind the camera, too far, or wholly left / right of the image
         zc = corners[..., 2]
-        in_front = zc >= _Z_NEAR_M
+        in_front = zc >= Z_NEAR_M
         with np.errstate(divide="ignore", invalid="ignore"):
             u_c = cam.project(corners)[..., 0]
         all_front = in_front.all(axis=1)
         off_side = all_front & ((u_c < 0).all(axis=1) | (u_c > W).all(axis=1))
         keep = in_front.any(axis=1) & ~off_side & (np.hypot(loc[:, 0], loc[:, 2]) < far + 60)
-        ldir = np.stack([np.cos(ry), np.zeros(K), -np.sin(ry)], 1)
-        wdir = np.stack([np.sin(ry), np.zeros(K), np.cos(ry)], 1)
-        up = np.broadcast_to(np.array([0.0, -1.0, 0.0]), (K, 3))
-        normals = np.stack([ldir, -ldir, -wdir, wdir, up], axis=1)  # (K, 5, 3) in _FACES order
-        face_centres = corners[:, [list(f) for f, _ in _FACES]].mean(axis=2)  # (K, 5, 3)
-        facing = ((face_centres - centre) * normals).sum(-1) < 0
+        normals, facing = self._face_normals(corners, ry)
         for k in order:
             if not keep[k]:
                 continue
             box = corners[k]
-            pts2d = []
-            faces = []
-            for fi, (idx, kind) in enumerate(_FACES):
-                poly = box[list(idx)] if all_front[k] else _clip_near(box[list(idx)])
-                if len(poly) < 3:
-                    continue
-                pts2d.append(poly)
-                if facing[k, fi]:
-                    faces.append((poly, normals[k, fi], kind, idx))
-            # bottom face for the 2-D hull
-            bottom = box[[0, 1, 2, 3]] if all_front[k] else _clip_near(box[[0, 1, 2, 3]])
-            if len(bottom) >= 3:
-                pts2d.append(bottom)
+            pts2d, faces = _box_polygons(box, all_front[k], normals[k], facing[k])
             if not pts2d:
                 continue
             depth_ok[k] = True
-            uv = cam.project(np.vstack(pts2d))
-            hull = cv2.convexHull(uv.astype(np.float32))
-            area_all = float(cv2.contourArea(hull))
-            rect = np.array([[0, 0], [W, 0], [W, H], [0, H]], np.float32)
-            area_in, inter = cv2.intersectConvexConvex(hull.reshape(-1, 2), rect)
-            x1, y1 = np.clip(uv.min(0), 0, [W - 1, H - 1])
-            x2, y2 = np.clip(uv.max(0), 0, [W - 1, H - 1])
-            if area_in <= 0 or x2 <= x1 or y2 <= y1:
+            extent = self._image_extent(np.vstack(pts2d))
+            if extent is None:
                 continue
-            bbox[k] = (x1, y1, x2, y2)
-            trunc[k] = 1 - area_in / max(area_all, 1e-9)
-            proj_px[k] = area_in
+            bbox[k], trunc[k], proj_px[k] = extent
             base = self.track_colour[sc.track_id[frame][k] % len(self.track_colour)]
-            for poly, normal, kind, idx in faces:
-                q = np.round(cam.project(poly) * S).astype(np.int32)
-                q = np.clip(q, -(1 << 26), 1 << 26)
-                cv2.fillConvexPoly(ids, q, int(k + 1), cv2.LINE_8, 3)
-                if img is None:
-                    continue
-                shade = self.ambient + (1 - self.ambient) * max(0.0, float(np.dot(normal, sun)))
-                col = base * (shade * (1.08 if kind == "top" else 1.0))
-                cv2.fillConvexPoly(img, q, tuple(float(x) for x in col), cv2.LINE_8, 3)
-                if kind == "top" or (sc.type_index[frame][k] == 2 and kind != "front"):
-                    continue
-                # window: upper band of the face, inset from its edges
-                p0, p1, p2, p3 = box[list(idx)]  # bottom-a, bottom-b, top-b, top-a
-                lo, hi, inset = 0.6, 0.9, 0.12
-                wa = p0 + (p3 - p0) * lo
-                wb = p1 + (p2 - p1) * lo
-                wc = p1 + (p2 - p1) * hi
-                wd = p0 + (p3 - p0) * hi
-                ab = wb - wa
-                win = np.array([wa + ab * inset, wb - ab * inset, wc - ab * inset, wd + ab * inset])
-                win = _clip_near(win)
-                if len(win) >= 3:
-                    wq = np.round(cam.project(win) * S).astype(np.int32)
-                    wcol = np.array([35, 40, 50], np.float32) + 0.25 * self.sky_top * shade
-                    cv2.fillConvexPoly(img, np.clip(wq, -(1 << 26), 1 << 26), tuple(float(x) for x in wcol),
-                                       cv2.LINE_8, 3)
+            self._fill_faces(ids, img, k, faces, box, base, sun, windows=sc.type_index[frame][k] != 2)
         visible = np.bincount(ids.reshape(-1), minlength=K + 1)[1:K + 1].astype(np.float64)
         rgb = None
         if img is not None:
             rgb = np.clip(img * self.exposure, 0, 255).astype(np.uint8)
         return FrameRender(rgb, ids, classes, bbox, trunc, visible, proj_px, depth_ok)
+
+    def _face_normals(self, corners: np.ndarray, ry: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outward normals (K, 5, 3) of the faces of ``BOX_FACES`` and whether each faces the camera (K, 5)."""
+        K = len(corners)
+        ldir = np.stack([np.cos(ry), np.zeros(K), -np.sin(ry)], 1)
+        wdir = np.stack([np.sin(ry), np.zeros(K), np.cos(ry)], 1)
+        up = np.broadcast_to(np.array([0.0, -1.0, 0.0]), (K, 3))
+        normals = np.stack([ldir, -ldir, -wdir, wdir, up], axis=1)  # (K, 5, 3) in BOX_FACES order
+        face_centres = corners[:, [list(f) for f, _ in BOX_FACES]].mean(axis=2)  # (K, 5, 3)
+        facing = ((face_centres - self.camera.centre_m) * normals).sum(-1) < 0
+        return normals, facing
+
+    def _image_extent(self, points_cam: np.ndarray) -> tuple[tuple[float, float, float, float], float, float] | None:
+        """2-D box ``(x1, y1, x2, y2)`` clipped to the image, truncation and area inside the image of
+        the convex hull of ``points_cam`` (n, 3); None when nothing of it is inside."""
+        cam = self.camera
+        W, H = cam.width_px, cam.height_px
+        uv = cam.project(points_cam)
+        hull = cv2.convexHull(uv.astype(np.float32))
+        area_all = float(cv2.contourArea(hull))
+        rect = np.array([[0, 0], [W, 0], [W, H], [0, H]], np.float32)
+        area_in, inter = cv2.intersectConvexConvex(hull.reshape(-1, 2), rect)
+        x1, y1 = np.clip(uv.min(0), 0, [W - 1, H - 1])
+        x2, y2 = np.clip(uv.max(0), 0, [W - 1, H - 1])
+        if area_in <= 0 or x2 <= x1 or y2 <= y1:
+            return None
+        return (x1, y1, x2, y2), 1 - area_in / max(area_all, 1e-9), area_in
+
+    def _fill_faces(self, ids: np.ndarray, img: np.ndarray | None, k: int, faces: list, box: np.ndarray,
+                    base: np.ndarray, sun: np.ndarray, windows: bool) -> None:
+        """Fill vehicle ``k``'s camera-facing faces into the id buffer and, with ``img``, shaded into
+        the image, with windows on the faces other than the top (trucks: on the front only)."""
+        cam = self.camera
+        for poly, normal, kind, idx in faces:
+            q = np.round(cam.project(poly) * _SUBPIXEL).astype(np.int32)
+            q = np.clip(q, -(1 << 26), 1 << 26)
+            cv2.fillConvexPoly(ids, q, int(k + 1), cv2.LINE_8, 3)
+            if img is None:
+                continue
+            shade = self.ambient + (1 - self.ambient) * max(0.0, float(np.dot(normal, sun)))
+            col = base * (shade * (1.08 if kind == "top" else 1.0))
+            cv2.fillConvexPoly(img, q, tuple(float(x) for x in col), cv2.LINE_8, 3)
+            if kind == "top" or (not windows and kind != "front"):
+                continue
+            self._fill_window(img, box[list(idx)], shade)
+
+    def _fill_window(self, img: np.ndarray, face: np.ndarray, shade: float) -> None:
+        """A window on one face (4, 3) — bottom-a, bottom-b, top-b, top-a: the upper band, inset from its edges."""
+        p0, p1, p2, p3 = face
+        lo, hi, inset = 0.6, 0.9, 0.12
+        wa = p0 + (p3 - p0) * lo
+        wb = p1 + (p2 - p1) * lo
+        wc = p1 + (p2 - p1) * hi
+        wd = p0 + (p3 - p0) * hi
+        ab = wb - wa
+        win = np.array([wa + ab * inset, wb - ab * inset, wc - ab * inset, wd + ab * inset])
+        win = clip_near(win)
+        if len(win) >= 3:
+            wq = np.round(self.camera.project(win) * _SUBPIXEL).astype(np.int32)
+            wcol = np.array([35, 40, 50], np.float32) + 0.25 * self.sky_top * shade
+            cv2.fillConvexPoly(img, np.clip(wq, -(1 << 26), 1 << 26), tuple(float(x) for x in wcol),
+                               cv2.LINE_8, 3)
 
     def _ground_image(self, classes: np.ndarray, loc, size, ry, psi: float, frame: int) -> np.ndarray:
         """(H, W, 3) float32 ground, haze, sky and skyline for one frame (no vehicles yet)."""
@@ -514,3 +433,26 @@ class SceneRenderer:
         sky = np.where(bld[..., None], 0.55 * grey + 0.45 * self.haze, sky)
         img[:top_rows] = np.where(self.ground_row[:top_rows, None, None], img[:top_rows], sky)
         return img
+
+
+_SUBPIXEL = 8  # polygons are filled with 3 fractional bits (cv2.fillConvexPoly shift=3)
+
+
+def _box_polygons(box: np.ndarray, all_front: bool, normals: np.ndarray, facing: np.ndarray
+                  ) -> tuple[list[np.ndarray], list[tuple]]:
+    """The faces of one box (8, 3), clipped at the near plane unless the box is ``all_front``:
+    every polygon for the 2-D hull (the bottom face included), and the camera-facing faces as
+    ``(polygon, normal, kind, corner indices)``."""
+    pts2d = []
+    faces = []
+    for fi, (idx, kind) in enumerate(BOX_FACES):
+        poly = box[list(idx)] if all_front else clip_near(box[list(idx)])
+        if len(poly) < 3:
+            continue
+        pts2d.append(poly)
+        if facing[fi]:
+            faces.append((poly, normals[fi], kind, idx))
+    bottom = box[[0, 1, 2, 3]] if all_front else clip_near(box[[0, 1, 2, 3]])
+    if len(bottom) >= 3:
+        pts2d.append(bottom)
+    return pts2d, faces

@@ -1,4 +1,4 @@
-"""Every command over a table of bad inputs, bad paths and faults (issue 14).
+"""Every command over a table of bad inputs, bad paths and faults.
 
 Each case builds its own sandbox (a copy of the bundled KITTI sample, a tiny MonoLayout
 checkpoint, a "victim" file that symbolic links point at) and runs the command in-process. It

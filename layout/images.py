@@ -1,0 +1,67 @@
+"""Camera images in, exactly as the official MonoLayout test script pre-processes them."""
+
+from __future__ import annotations
+
+from os import PathLike
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from bevcore.errors import BevappsError, InputFormatError
+
+__all__ = ["ImageSource", "load_image", "to_8bit"]
+
+ImageSource = Union[str, PathLike, np.ndarray]
+
+
+def to_8bit(img: Image.Image, path: str | PathLike | None = None) -> Image.Image:
+    """An image of more than 8 bits per channel as 8-bit grey, scaled (65535 → 255), not clipped
+    as Pillow's ``convert`` would (a 16-bit PNG would come out nearly white). 32-bit float images
+    and integer images outside 0 … 65535 are refused. Other images are returned as they are."""
+    if img.mode.startswith("I;16"):
+        a = np.asarray(img, dtype=np.uint16)
+    elif img.mode == "I":
+        a = np.asarray(img)
+        if a.size and (a.min() < 0 or a.max() > 65535):
+            raise InputFormatError(f"32-bit integer image with values {int(a.min())} … {int(a.max())}: "
+                                   "expected 8 or 16 bits per channel", path)
+    elif img.mode == "F":
+        raise InputFormatError("32-bit floating-point image: expected 8 or 16 bits per channel", path)
+    else:
+        return img
+    return Image.fromarray(np.round(a.astype(np.float64) / 257.0).astype(np.uint8), mode="L")
+
+
+def load_image(source: ImageSource, width_px: int, height_px: int) -> np.ndarray:
+    """Pre-process one image exactly like the official test script.
+
+    source: an image file path, or an ``(H, W, 3)`` RGB / ``(H, W)`` grey / ``(H, W, 4)``
+    RGBA uint8 array → ``(3, height_px, width_px)`` float32 in [0, 1]: Pillow, converted to
+    RGB (16-bit files scaled to 8 bits first, see :func:`to_8bit`), resized with LANCZOS to ``width_px × height_px`` (aspect not kept), divided by 255.
+    """
+    if isinstance(source, np.ndarray):
+        a = source
+        if a.dtype != np.uint8:
+            raise BevappsError(f"image arrays must be uint8, got {a.dtype}")
+        if a.ndim == 3 and a.shape[2] == 1:
+            a = a[:, :, 0]
+        if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4))) or min(a.shape[:2]) == 0:
+            raise BevappsError(f"image arrays must be (H, W, 3) RGB, (H, W) grey or (H, W, 4) RGBA, "
+                               f"got shape {a.shape}")
+        img = Image.fromarray(np.ascontiguousarray(a)).convert("RGB")
+    elif isinstance(source, (str, PathLike)):
+        path = Path(source)
+        if not path.is_file():
+            raise InputFormatError("image file not found", path)
+        try:
+            with Image.open(path) as opened:
+                opened.load()
+                img = to_8bit(opened, path).convert("RGB")
+        except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
+            raise InputFormatError(f"cannot read image: {exc}", path) from None
+    else:
+        raise BevappsError(f"an image must be a file path or a uint8 numpy array, got {type(source).__name__}")
+    img = img.resize((width_px, height_px), Image.Resampling.LANCZOS)
+    return (np.asarray(img, dtype=np.float32) / np.float32(255.0)).transpose(2, 0, 1).copy()
