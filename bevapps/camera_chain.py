@@ -21,7 +21,13 @@ import numpy as np
 from bevapps.evaluation import evaluate_sequences
 from bevapps.forecast_run import ForecastRunConfig, ForecastRunResult, forecast_sequence
 from bevapps.kitti import KittiTracking
-from bevapps.tracking_run import TrackRunConfig, layouts_from_images, track_raster, track_sequence, tracks_to_kitti
+from bevapps.tracking_run import (
+    TrackRunConfig,
+    layouts_from_images,
+    track_raster,
+    track_sequence,
+    tracks_to_kitti,
+)
 from bevapps.viz import NullRecorder
 from bevcore.errors import BevappsError
 from layout.metrics import ClassScores, LayoutScorer

@@ -13,7 +13,6 @@ import importlib
 import os
 import sys
 
-
 # Sub-command modules, in the order `bevapps --help` lists them.
 COMMAND_MODULES = [
     "bevapps.commands.demo",

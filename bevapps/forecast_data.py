@@ -24,14 +24,14 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from bevcore.tomlconfig import dataclass_from_dict, load_toml
-from bevcore.files import atomic_write
-from bevcore.files import atomic_write_text as _atomic_write_text
 from bevapps.kitti import KittiTracking, normalise_sequence, read_labels
 from bevapps.sources import RasterConfig, rasterise_sequence
+from bevcore.errors import BevappsError, InputFormatError
+from bevcore.files import atomic_write
+from bevcore.files import atomic_write_text as _atomic_write_text
+from bevcore.tomlconfig import dataclass_from_dict, load_toml
 from forecast.dataset import ForecastWindows, SceneSequence, WindowConfig, WindowSpec, find_windows
 from forecast.infer_adapter import AdapterConfig, render_channels
-from bevcore.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.monolayout import to_8bit
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bevcore.files import atomic_write
 from bevapps.sources import SequenceRaster
 from bevcore.errors import InputFormatError
+from bevcore.files import atomic_write
 from layout.grid import BevGrid
 
 __all__ = ["load_sequence_raster", "save_npz_atomic", "save_sequence_raster"]

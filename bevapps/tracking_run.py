@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bevcore.tomlconfig import dataclass_from_dict, load_toml, merge_tables, refuse_nan
 from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
 from bevapps.viz import NullRecorder
 from bevcore.errors import BevappsError, InputFormatError
+from bevcore.tomlconfig import dataclass_from_dict, load_toml, merge_tables, refuse_nan
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
 from tracking.blobs import extract_blobs

@@ -46,7 +46,17 @@ log = logging.getLogger(__name__)
 
 
 def checkpoint_payload(fmt: str, version: int, config: Mapping[str, Any], module: nn.Module) -> dict[str, Any]:
-    """Format tag and version, the config (plain data) and the CPU state dict."""
+    """The one-file checkpoint payload of a network.
+
+    Args:
+        fmt: the format tag (``"bevapps.monolayout"``).
+        version: the format version.
+        config: the network's config as plain data.
+        module: the network.
+
+    Returns:
+        ``{"format", "format_version", "config", "state_dict"}``, the state dict on the CPU.
+    """
     return {
         "format": fmt,
         "format_version": version,
@@ -57,9 +67,20 @@ def checkpoint_payload(fmt: str, version: int, config: Mapping[str, Any], module
 
 def save_torch_atomic(payload: Mapping[str, Any], path: str | PathLike,
                       extra: Mapping[str, Any] | None = None) -> Path:
-    """``torch.save`` of ``payload`` (plus the entries of ``extra``, plain data or tensors)
-    through a temporary file in the same folder and a rename, so an interrupted write never
-    leaves a truncated checkpoint."""
+    """``torch.save`` of ``payload`` through a temporary file in the same folder and a rename, so
+    an interrupted write never leaves a truncated checkpoint (:func:`bevcore.files.atomic_write`).
+
+    Args:
+        payload: the checkpoint (see :func:`checkpoint_payload`).
+        path: the output file.
+        extra: more entries (plain data or tensors) merged into the payload.
+
+    Returns:
+        ``path`` as a Path.
+
+    Raises:
+        BevappsError: if ``path`` is a folder, a link or a special file, or cannot be written.
+    """
     if extra:
         payload = {**payload, **extra}
     path = Path(path)
@@ -77,7 +98,13 @@ def quantise_state_dict(state: Mapping[str, torch.Tensor]) -> dict[str, Any]:
     """A state dict for shipping: every float tensor of 2+ dimensions (convolution and linear
     weights) as int8 with one float32 scale per output channel (symmetric, ``scale = max|w| /
     127``); the rest (biases, batch-norm parameters and statistics) unchanged. About a quarter
-    of the float32 size. :func:`dequantise_state_dict` inverts it (error ≤ scale / 2 per weight).
+    of the float32 size; :func:`dequantise_state_dict` inverts it (error ≤ scale / 2 per weight).
+
+    Args:
+        state: a state dict.
+
+    Returns:
+        ``{"storage": INT8_STORAGE, "values": {name: tensor}, "scales": {name: (C_out,) float32}}``.
     """
     values: dict[str, torch.Tensor] = {}
     scales: dict[str, torch.Tensor] = {}
@@ -94,7 +121,17 @@ def quantise_state_dict(state: Mapping[str, torch.Tensor]) -> dict[str, Any]:
 
 
 def dequantise_state_dict(packed: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-    """The float32 state dict of a :func:`quantise_state_dict` result."""
+    """The float32 state dict of a :func:`quantise_state_dict` result.
+
+    Args:
+        packed: what :func:`quantise_state_dict` returned.
+
+    Returns:
+        ``{name: tensor}``, the quantised weights as float32.
+
+    Raises:
+        ValueError: if ``packed`` is not an int8 state dict or an entry's scales do not match it.
+    """
     if packed.get("storage") != INT8_STORAGE or not isinstance(packed.get("values"), Mapping) \
             or not isinstance(packed.get("scales"), Mapping):
         raise ValueError(f"not an {INT8_STORAGE!r} state dict")
@@ -114,10 +151,17 @@ def dequantise_state_dict(packed: Mapping[str, Any]) -> dict[str, torch.Tensor]:
 
 
 def load_weights_file(path: str | PathLike) -> dict[str, Any]:
-    """``torch.load`` a weights file safely: CPU, ``weights_only=True``, must hold a dict.
+    """``torch.load`` a weights file safely: CPU, ``weights_only=True``, must hold a mapping.
 
-    Raises :class:`InputFormatError` naming the file if it is missing, unreadable, holds
-    pickled code (refused) or is not a mapping.
+    Args:
+        path: the weights file (a regular file; any size).
+
+    Returns:
+        Its content as a dict.
+
+    Raises:
+        InputFormatError: naming the file if it is missing, unreadable, not a PyTorch file, holds
+            pickled code (refused, with :func:`unpickler_reason`) or is not a mapping.
     """
     path = Path(path)
     check_input_file(path, "weights file", max_bytes=None)  # a regular file: not a folder, FIFO, device
@@ -141,7 +185,14 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
 
 def unpickler_reason(exc: Exception) -> str:
     """The informative line of a weights-only unpickling error (it is many lines long), without
-    PyTorch's advice to load the file with ``weights_only=False`` (which would run its code)."""
+    PyTorch's advice to load the file with ``weights_only=False`` (which would run its code).
+
+    Args:
+        exc: the error ``torch.load(..., weights_only=True)`` raised.
+
+    Returns:
+        One line (``"unsupported global os.system"`` …).
+    """
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))
     m = re.search(r"unsupported global:? (?:GLOBAL )?([\w.]+)(?: whose module (\S+) is blocked)?", text, flags=re.I)
     if m:
@@ -155,9 +206,17 @@ def unpickler_reason(exc: Exception) -> str:
 
 
 def refused_pickle(exc: Exception, path: str | PathLike) -> bool:
-    """Whether a weights-only load failed because the file holds pickled objects it refuses
-    (code, classes: "unsupported global", or opcodes such as INST that only build objects), as
-    opposed to bytes that are no pickle at all (a corrupt or foreign file)."""
+    """Whether a weights-only load failed because the file holds pickled objects it refuses (code,
+    classes: "unsupported global", or opcodes such as INST that only build objects), as opposed to
+    bytes that are no pickle at all (a corrupt or foreign file).
+
+    Args:
+        exc: the error ``torch.load(..., weights_only=True)`` raised.
+        path: the file (its pickle stream is scanned, not run).
+
+    Returns:
+        True for a refused pickle, False for garbage.
+    """
     if re.search(r"unsupported global", str(exc), flags=re.I):
         return True
     import pickletools
@@ -184,7 +243,21 @@ def load_checked(
     what: str,
     file_key: Callable[[str], str] | None = None,
 ) -> list[str]:
-    """Strictly load ``state`` (missing / mis-shaped keys raise); returns and logs the unused keys."""
+    """Strictly load ``state`` into ``module``; unused keys are dropped, logged and returned.
+
+    Args:
+        module: the network (or part) to load into.
+        state: the state dict read from ``path``.
+        path: the file, for messages.
+        what: how messages name the state dict (``"official encoder"``).
+        file_key: maps a module key to its name in the file (renamed, e.g. official, checkpoints).
+
+    Returns:
+        The sorted names of the unused keys.
+
+    Raises:
+        InputFormatError: as :func:`check_state_dict`.
+    """
     filtered, unused = check_state_dict(module, state, path, what=what, file_key=file_key)
     module.load_state_dict(filtered, strict=True)
     if unused:
@@ -208,11 +281,21 @@ def check_state_dict(
 ) -> tuple[dict[str, Tensor], list[str]]:
     """Match a state dict against a module's, strictly but tolerant of unused extras.
 
-    Returns ``(filtered, unused)``: the entries the module expects (plus zero-filled
-    optional ``num_batches_tracked`` buffers where the file has none) and the sorted names
-    of extra keys that were dropped. Raises :class:`InputFormatError` naming ``path`` and
-    listing every missing, mis-shaped or non-tensor key. ``file_key`` maps a module key to
-    the name it has in the file (for messages about renamed, e.g. official, checkpoints).
+    Args:
+        module: the network whose ``state_dict()`` is the reference.
+        state: the state dict to check.
+        path: the file it came from, for messages (None: none).
+        what: how messages name it.
+        file_key: maps a module key to the name it has in the file (for messages about renamed,
+            e.g. official, checkpoints).
+
+    Returns:
+        ``(filtered, unused)``: the entries the module expects (plus zero-filled optional
+        ``num_batches_tracked`` buffers where the file has none) and the sorted names of the extra
+        keys that were dropped.
+
+    Raises:
+        InputFormatError: naming ``path`` and listing every missing, mis-shaped or non-tensor key.
     """
     name = file_key or (lambda k: k)
     expected = module.state_dict()

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bevcore.checks import check_shape
 from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 
@@ -13,12 +14,24 @@ __all__ = ["Layout", "check_occupancy"]
 
 
 def check_occupancy(name: str, grid_values: np.ndarray, grid: BevGrid) -> np.ndarray:
-    """Validate one occupancy grid: (N, N) float32, finite, in [0, 1]. Returns it."""
+    """Validate one occupancy grid: (N, N) float32, finite, in [0, 1].
+
+    Args:
+        name: the argument or field, for messages (``"Layout.road"``).
+        grid_values: the grid, (N, N) float32 probabilities.
+        grid: the BEV grid it must match.
+
+    Returns:
+        ``grid_values``, unchanged.
+
+    Raises:
+        BevappsError: naming ``name`` and what is wrong (type, shape, dtype, non-finite or
+            out-of-range values).
+    """
     a = grid_values
     if not isinstance(a, np.ndarray):
         raise BevappsError(f"{name} must be a numpy array, got {type(a).__name__}")
-    if a.shape != grid.shape:
-        raise BevappsError(f"{name} must have shape {grid.shape} for {grid}, got {a.shape}")
+    check_shape(name, a, grid.shape, detail=f"for {grid}")
     if a.dtype != np.float32:
         raise BevappsError(f"{name} must be float32, got {a.dtype}")
     lo, hi = float(a.min()), float(a.max())  # NaN propagates into both

@@ -17,7 +17,14 @@ import torch
 from torch import Tensor
 
 from bevcore.errors import BevappsError
-from layout.monolayout import INPUT_MEAN, INPUT_STD, MonoLayout, MonoLayoutConfig, check_input_size, parse_kinds
+from layout.monolayout import (
+    INPUT_MEAN,
+    INPUT_STD,
+    MonoLayout,
+    MonoLayoutConfig,
+    check_input_size,
+    parse_kinds,
+)
 
 __all__ = ["BenchResult", "bench_layout", "format_bench"]
 

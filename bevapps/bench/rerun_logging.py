@@ -14,6 +14,7 @@ import numpy as np
 
 from bevapps.kitti import KittiTracking
 from bevapps.viz import Recorder
+from bevcore.constants import KITTI_FRAME_DT_S
 from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 
@@ -68,7 +69,7 @@ def bench_logging(frames: int = 300, grid: BevGrid | None = None, *, vehicles: i
         t0, c0 = time.perf_counter(), time.process_time()
         with Recorder.open(rrd=out, app_id="bevapps_bench_logging", grid=grid) as rec:
             for f, (road, vehicle, dets, trails) in enumerate(scene):
-                t = f * 0.1
+                t = f * KITTI_FRAME_DT_S
                 rec.log_layout(f, t, road, vehicle, grid)
                 rec.log_detections(f, t, dets)
                 rec.log_tracks(f, t, dets, trails)

@@ -8,9 +8,9 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from bevcore.files import check_output_dir, check_output_file
 from bevapps.kitti import SOURCES, KittiTracking, normalise_sequence
 from bevcore.errors import BevappsError
+from bevcore.files import check_output_dir, check_output_file
 
 
 def bundled_kitti_root() -> Path:

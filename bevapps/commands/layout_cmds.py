@@ -16,12 +16,24 @@ from typing import Any
 
 import numpy as np
 
-from bevapps.commands.common import BATCH_SIZE, RATE_HZ, REPEATS, SEED, THREADS, check_outputs, count, cpu_cores, \
-    number, torch_device
-from bevapps.commands.common import WEIGHTS_HELP, load_layout_model
-from bevcore.files import atomic_write, atomic_write_text, check_output_dir, check_output_names
+from bevapps.commands.common import (
+    BATCH_SIZE,
+    RATE_HZ,
+    REPEATS,
+    SEED,
+    THREADS,
+    WEIGHTS_HELP,
+    check_outputs,
+    count,
+    cpu_cores,
+    load_layout_model,
+    number,
+    torch_device,
+)
 from bevapps.viz import Recorder, add_viz_args
+from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
+from bevcore.files import atomic_write, atomic_write_text, check_output_dir, check_output_names
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm")
 DEFAULT_CONFIG = Path("configs/layout.toml")
@@ -40,7 +52,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 …")
     p.add_argument("--half", action="store_true", help="float16 inference (CUDA only)")
     p.add_argument("--compile", action="store_true", help="torch.compile the network")
-    p.add_argument("--frame-rate-hz", type=RATE_HZ, default=10.0, help="time_s = frame / rate (KITTI: 10)")
+    p.add_argument("--frame-rate-hz", type=RATE_HZ, default=KITTI_FRAME_RATE_HZ,
+                   help="time_s = frame / rate (KITTI: 10)")
     add_viz_args(p)
     p.set_defaults(handler=run_layout)
 
@@ -205,7 +218,13 @@ def _num(v: float | None) -> str:
 def run_eval_layout(args: argparse.Namespace) -> int:
     from layout.metrics import LayoutScorer
     from layout.monolayout import parse_kinds
-    from layout.train import DataSection, LayoutDataset, dataset_split_ids, evaluate_on_dataset, load_train_config
+    from layout.train import (
+        DataSection,
+        LayoutDataset,
+        dataset_split_ids,
+        evaluate_on_dataset,
+        load_train_config,
+    )
 
     check_outputs(args)
     data = load_train_config(args.config).data if args.config is not None else DataSection()

@@ -7,9 +7,9 @@ import time
 from pathlib import Path
 
 from bevapps.commands.common import GRID_SIZE, add_kitti_args, check_outputs, number, open_dataset
-from bevcore.files import check_output_names, make_dirs
 from bevapps.io import save_sequence_raster
 from bevapps.sources import RasterConfig, rasterise_sequence
+from bevcore.files import check_output_names, make_dirs
 from layout.grid import BevGrid
 from layout.raster import RASTER_MODES
 

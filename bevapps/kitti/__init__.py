@@ -12,7 +12,13 @@ Modules: :mod:`~bevapps.kitti.objects` (labels, detections, results), :mod:`~bev
 
 from bevapps.kitti.calib import Calibration, read_calibration
 from bevapps.kitti.dataset import SOURCES, KittiTracking, iter_frames, normalise_sequence
-from bevapps.kitti.objects import KittiObjects, format_results, read_detections_ab3dmot, read_labels, write_results
+from bevapps.kitti.objects import (
+    KittiObjects,
+    format_results,
+    read_detections_ab3dmot,
+    read_labels,
+    write_results,
+)
 from bevapps.kitti.parsing import (
     AB3DMOT_TYPES,
     FRAME_RATE_HZ,
@@ -22,7 +28,13 @@ from bevapps.kitti.parsing import (
     MAX_FRAMES,
     atomic_write_text,
 )
-from bevapps.kitti.poses import camera_poses_from_imu, check_rigid, oxts_to_imu_poses, read_orbslam_poses, read_oxts
+from bevapps.kitti.poses import (
+    camera_poses_from_imu,
+    check_rigid,
+    oxts_to_imu_poses,
+    read_orbslam_poses,
+    read_oxts,
+)
 
 __all__ = [
     "AB3DMOT_TYPES",

@@ -10,7 +10,13 @@ from pathlib import Path
 import numpy as np
 
 from bevapps.kitti.calib import Calibration
-from bevapps.kitti.parsing import MAX_COORDINATE_M, POSE_ORTHONORMAL_TOL, format_values, numeric_columns, read_rows
+from bevapps.kitti.parsing import (
+    MAX_COORDINATE_M,
+    POSE_ORTHONORMAL_TOL,
+    format_values,
+    numeric_columns,
+    read_rows,
+)
 from bevcore.errors import InputFormatError
 
 __all__ = ["camera_poses_from_imu", "check_rigid", "oxts_to_imu_poses", "read_orbslam_poses", "read_oxts"]

@@ -45,13 +45,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from bevcore.files import atomic_link, atomic_write_bytes, make_dirs, read_text
 from bevapps.kitti import KittiObjects, atomic_write_text
 from bevapps.sources import RasterConfig, rasterise_frame
 from bevapps.synth.config import SynthConfig
 from bevapps.synth.render import FrameRender, SceneRenderer, calibration_text
 from bevapps.synth.world import TYPE_NAMES, SceneTrajectory, simulate_scene
 from bevcore.errors import BevappsError
+from bevcore.files import atomic_link, atomic_write_bytes, make_dirs, read_text
 from layout.grid import BevGrid
 
 __all__ = ["SYNTH_FORMAT_VERSION", "SynthSummary", "format_labels", "frame_labels", "generate_scene",

@@ -113,10 +113,7 @@ def check_xz(name: str, a: Any) -> np.ndarray:
 
 def check_grid_image(name: str, a: Any, grid: BevGrid) -> np.ndarray:
     """``a`` must be a numpy array of ``grid.shape`` (else :class:`BevappsError`); returns it."""
-    if not isinstance(a, np.ndarray) or a.shape != grid.shape:
-        raise BevappsError(f"{name} must be an array of shape {grid.shape} for {grid}, got "
-                           f"{getattr(a, 'shape', type(a).__name__)}")
-    return a
+    return check_shape(name, a, grid.shape, detail=f"for {grid}")
 
 
 def check_entity_name(kind: str, name: str) -> str:

@@ -2,8 +2,8 @@ from dataclasses import dataclass
 
 import pytest
 
-from bevcore.tomlconfig import dataclass_from_dict, load_toml
 from bevapps.sources import RasterConfig
+from bevcore.tomlconfig import dataclass_from_dict, load_toml
 from layout import InputFormatError
 
 

@@ -176,10 +176,10 @@ def test_final_confirmation_drops_tracks_that_end_below_sigma_h():
     """Two high-score frames confirm a track; ten low-score ones then extend it (second
     pass) and pull its mean below sigma_h: the offline results leave it out, unless
     final_confirmation is off."""
+    from bevapps.tracking_run import TrackRunConfig, tracks_to_kitti
     from layout.raster import rasterise_boxes
     from tracking.blobs import extract_blobs
     from tracking.tracker import BlobTracker, TrackerConfig
-    from bevapps.tracking_run import TrackRunConfig, tracks_to_kitti
 
     grid = BevGrid()
     config = TrackerConfig(sigma_high=0.8, sigma_h=0.8, min_hits=2, max_age=2)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from layout import BevGrid, Layout
 from bevcore.errors import BevappsError
+from layout import BevGrid, Layout
 from layout.metrics import LayoutScorer, evaluate_layouts, frame_iou, frame_precision, occupied
 
 
