@@ -139,6 +139,7 @@ class TrainSection:
     road_weight: float = 5.0
     vehicle_weight: float = 15.0
     adversarial_weight: float = 0.01
+    jaccard_weight: float = 0.0
     adversarial_start_epoch: int = 6
     flip_probability: float = 0.5
     jitter_probability: float = 0.5
@@ -196,7 +197,7 @@ class LayoutTrainConfig:
         for name in ("warmup_steps", "threads"):
             if getattr(t, name) < 0:
                 raise BevappsError(f"train.{name} must be >= 0, got {getattr(t, name)}")
-        for name in ("time_limit_min", "weight_decay", "lr"):
+        for name in ("time_limit_min", "weight_decay", "lr", "jaccard_weight"):
             if not (math.isfinite(getattr(t, name)) and getattr(t, name) >= 0):
                 raise BevappsError(f"train.{name} must be a finite number >= 0, got {getattr(t, name)}")
 
@@ -540,6 +541,19 @@ def layout_loss(logits: Tensor, target: Tensor, foreground_weight: float) -> Ten
     return F.cross_entropy(logits, target, weight=weight)
 
 
+def soft_jaccard_loss(logits: Tensor, target: Tensor, smooth: float = 1.0) -> Tensor:
+    """1 − soft IoU of the occupied class, per frame and then averaged: the metric of the targets.
+
+    logits (B, 2, S, S), target (B, S, S) int64 → scalar. ``smooth`` (cells) keeps a frame whose
+    truth and prediction are both empty at zero loss and bounds the gradient of near-empty frames.
+    """
+    p = torch.softmax(logits.float(), dim=1)[:, 1]
+    t = target.float()
+    inter = (p * t).sum(dim=(1, 2))
+    union = p.sum(dim=(1, 2)) + t.sum(dim=(1, 2)) - inter
+    return (1.0 - (inter + smooth) / (union + smooth)).mean()
+
+
 def generator_adversarial_loss(discriminator: nn.Module, fake_probs: Tensor) -> Tensor:
     """The decoder's adversarial term: make D call its (B, 2, S, S) softmax layouts real."""
     pred = discriminator(fake_probs)
@@ -838,6 +852,8 @@ class LayoutTrainer:
             with self._autocast():
                 logits = {k: v.float() for k, v in self._model_ddp(x).items()}
             loss_ce = sum(layout_loss(logits[k], targets[k], self.weights[k]) for k in self.kinds)
+            if t.jaccard_weight > 0:
+                loss_ce = loss_ce + t.jaccard_weight * sum(soft_jaccard_loss(logits[k], targets[k]) for k in self.kinds)
             loss_g = loss_ce
             loss_adv = torch.zeros((), device=self.device)
             probs: dict[str, Tensor] = {}

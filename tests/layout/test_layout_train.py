@@ -25,6 +25,7 @@ from layout.train import (
     layout_loss,
     load_train_config,
     read_layout_file,
+    soft_jaccard_loss,
     write_synthetic_dataset,
 )
 
@@ -165,6 +166,23 @@ def test_layout_loss_is_weighted_cross_entropy():
     torch.testing.assert_close(layout_loss(logits, target, 15.0), expected)
 
 
+def test_soft_jaccard_loss_is_one_minus_soft_iou_per_frame():
+    # frame 0: truth = 2 cells, the prediction puts p = 0.5 on them and on 2 other cells:
+    #   inter 1, union 0.5*4 + 2 - 1 = 3, loss 1 - (1 + 1) / (3 + 1) = 0.5
+    # frame 1: empty truth, p = 0 everywhere: loss 1 - (0 + 1) / (0 + 1) = 0
+    target = torch.zeros(2, 4, 4, dtype=torch.long)
+    target[0, 0, :2] = 1
+    p = torch.zeros(2, 4, 4)
+    p[0, 0, :4] = 0.5
+    p = p.clamp(1e-9, 1 - 1e-9)
+    logits = torch.stack([torch.zeros_like(p), torch.log(p / (1 - p))], dim=1)
+    torch.testing.assert_close(soft_jaccard_loss(logits, target), torch.tensor(0.25), atol=1e-6, rtol=0)
+    # a perfect, confident prediction scores near zero, its inverse near one
+    perfect = torch.stack([-20 * (2 * target - 1).float(), 20 * (2 * target - 1).float()], dim=1)
+    assert soft_jaccard_loss(perfect, target) < 1e-6
+    assert soft_jaccard_loss(-perfect, target[:1]) > 0.6  # 1 - 1 / (14 + 2 + 1)
+
+
 def test_adversarial_losses_use_logits_and_detach_the_fake():
     torch.manual_seed(0)
     disc = PatchDiscriminator()
@@ -270,7 +288,8 @@ def test_separate_validation_root(synthetic, tmp_path):
     ("best_metric", "loss", "best_metric must be one of"),
     ("time_limit_min", -1.0, "time_limit_min must be a finite number >= 0"),
     ("warmup_steps", -1, "warmup_steps must be >= 0"),
-], ids=["schedule", "precision", "best-metric", "time-limit", "warmup"])
+    ("jaccard_weight", -0.5, "jaccard_weight must be a finite number >= 0"),
+], ids=["schedule", "precision", "best-metric", "time-limit", "warmup", "jaccard"])
 def test_bad_training_options(synthetic, tmp_path, key, value, message):
     with pytest.raises(BevappsError, match=message):
         small_config(synthetic, tmp_path, **{key: value})
