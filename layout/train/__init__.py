@@ -25,7 +25,7 @@ from layout.train.data import (
     read_layout_file,
 )
 from layout.train.evaluate import evaluate_on_dataset
-from layout.train.losses import discriminator_loss, generator_adversarial_loss, layout_loss
+from layout.train.losses import discriminator_loss, generator_adversarial_loss, layout_loss, soft_jaccard_loss
 from layout.train.trainer import EpochRecord, LayoutTrainer, train_layout
 
 __all__ = [
@@ -48,5 +48,6 @@ __all__ = [
     "load_train_config",
     "one_hot_layout",
     "read_layout_file",
+    "soft_jaccard_loss",
     "train_layout",
 ]

@@ -70,6 +70,7 @@ class TrainSection:
     road_weight: float = 5.0
     vehicle_weight: float = 15.0
     adversarial_weight: float = 0.01
+    jaccard_weight: float = 0.0
     adversarial_start_epoch: int = 6
     flip_probability: float = 0.5
     jitter_probability: float = 0.5
@@ -127,7 +128,7 @@ class LayoutTrainConfig:
         for name in ("warmup_steps", "threads"):
             if getattr(t, name) < 0:
                 raise BevappsError(f"train.{name} must be >= 0, got {getattr(t, name)}")
-        for name in ("time_limit_min", "weight_decay", "lr"):
+        for name in ("time_limit_min", "weight_decay", "lr", "jaccard_weight"):
             if not (math.isfinite(getattr(t, name)) and getattr(t, name) >= 0):
                 raise BevappsError(f"train.{name} must be a finite number >= 0, got {getattr(t, name)}")
 

@@ -29,7 +29,7 @@ from layout.train.config import LayoutTrainConfig
 from layout.train.data import LayoutDataset, RealLayoutBank, collate_items, dataset_split_ids, one_hot_layout
 from layout.train.distributed import init_distributed
 from layout.train.evaluate import evaluate_on_dataset, progress_bar
-from layout.train.losses import discriminator_loss, generator_adversarial_loss, layout_loss
+from layout.train.losses import discriminator_loss, generator_adversarial_loss, layout_loss, soft_jaccard_loss
 
 __all__ = ["EpochRecord", "LayoutTrainer", "train_layout"]
 
@@ -265,6 +265,8 @@ class LayoutTrainer:
             with self._autocast():
                 logits = {k: v.float() for k, v in self._model_ddp(x).items()}
             loss_ce = sum(layout_loss(logits[k], targets[k], self.weights[k]) for k in self.kinds)
+            if t.jaccard_weight > 0:
+                loss_ce = loss_ce + t.jaccard_weight * sum(soft_jaccard_loss(logits[k], targets[k]) for k in self.kinds)
             loss_g = loss_ce
             loss_adv = torch.zeros((), device=self.device)
             probs: dict[str, Tensor] = {}
