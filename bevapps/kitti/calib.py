@@ -71,6 +71,16 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
 
     ``R0_rect:``/``R_rect``, ``Tr_velo_to_cam:``/``Tr_velo_cam``, ``Tr_imu_to_velo:``/
     ``Tr_imu_velo`` (with or without the colon).
+
+    Args:
+        path: the calibration file.
+
+    Returns:
+        The :class:`Calibration` (P0…P3 (3, 4), R0_rect (3, 3), the rigid transforms (3, 4)).
+
+    Raises:
+        InputFormatError: naming the file and line of a missing key, a wrong number of values or
+            a value that is not a finite number.
     """
     path = Path(path)
     text = read_text(path, "calibration file", encoding="ascii")

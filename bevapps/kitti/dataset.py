@@ -162,7 +162,17 @@ class KittiTracking:
 
 
 def normalise_sequence(seq: str | int) -> str:
-    """``7``, ``"7"`` or ``"0007"`` → ``"0007"``."""
+    """A sequence name as four digits: ``7``, ``"7"`` or ``"0007"`` → ``"0007"``.
+
+    Args:
+        seq: the sequence, as an int or a string of digits.
+
+    Returns:
+        The name, zero-padded to at least four digits.
+
+    Raises:
+        BevappsError: if ``seq`` is not a non-negative integer (a string of digits).
+    """
     s = str(seq).strip()
     if not s.isdigit():
         raise BevappsError(f"sequence must be a number like 0004, got {seq!r}")
@@ -170,5 +180,13 @@ def normalise_sequence(seq: str | int) -> str:
 
 
 def iter_frames(objects: KittiObjects, num_frames: int) -> Iterator[tuple[int, KittiObjects]]:
-    """``(frame, objects of that frame)`` for every frame ``0 … num_frames−1``."""
+    """Every frame of a sequence with its objects, also the frames without any.
+
+    Args:
+        objects: the sequence's objects.
+        num_frames: the sequence's length.
+
+    Returns:
+        An iterator over ``(frame, objects of that frame)`` for ``frame`` = 0 … num_frames−1.
+    """
     yield from enumerate(objects.split_by_frame(num_frames))

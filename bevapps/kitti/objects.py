@@ -197,10 +197,22 @@ def read_labels(path: str | os.PathLike, num_frames: int | None = None, length_s
                 ) -> KittiObjects:
     """Read a KITTI tracking label file (17 fields) or tracker results (18 fields, with score).
 
-    Frames without objects have no lines; empty files are valid. Frames must lie in
-    ``0 … num_frames−1`` when the sequence length is known (``length_source`` says where it
-    came from, for the message), and below :data:`MAX_FRAMES` in any case; a track id may
-    appear once per frame (``-1``, DontCare and untracked, excepted).
+    Frames without objects have no lines; empty files are valid. A track id may appear once per
+    frame (``-1``, DontCare and untracked, excepted).
+
+    Args:
+        path: the label or results file (ASCII, whitespace-separated).
+        num_frames: the sequence's length when known: frames must lie in ``0 … num_frames−1``
+            (and below :data:`MAX_FRAMES` in any case).
+        length_source: where ``num_frames`` came from, for the message.
+
+    Returns:
+        The objects, in file order; ``score`` NaN for 17-field lines.
+
+    Raises:
+        InputFormatError: naming the file and 1-based line of a wrong field count, a field that
+            is not a (finite, integral where required) number, an out-of-range frame, size or
+            location, or a repeated track id.
     """
     path = Path(path)
     rows, lines = read_rows(path, None, (17, 18))
@@ -245,7 +257,14 @@ def read_labels(path: str | os.PathLike, num_frames: int | None = None, length_s
 
 
 def format_results(objects: KittiObjects) -> str:
-    """KITTI tracking result lines (18 fields; score written as 1 where unknown)."""
+    """KITTI tracking result lines (18 fields; score written as 1 where unknown).
+
+    Args:
+        objects: the tracker's output (sizes in metres, angles in radians).
+
+    Returns:
+        The text, one line per object, sorted by frame then track id.
+    """
     order = np.lexsort((objects.track_id, objects.frame))
     o = objects[order]
     score = np.where(np.isnan(o.score), 1.0, o.score)
@@ -264,7 +283,15 @@ def format_results(objects: KittiObjects) -> str:
 def write_results(path: str | os.PathLike, objects: KittiObjects) -> Path:
     """Write tracker results in the KITTI tracking format the official devkit reads.
 
-    Lines are sorted by frame then track id; the file is replaced atomically.
+    Args:
+        path: the output file, replaced atomically (temporary file + rename).
+        objects: the tracker's output.
+
+    Returns:
+        ``path`` as a Path.
+
+    Raises:
+        BevappsError: if ``path`` is a folder, a link or a special file, or cannot be written.
     """
     return atomic_write_text(path, format_results(objects))
 
@@ -274,8 +301,17 @@ def read_detections_ab3dmot(path: str | os.PathLike, num_frames: int | None = No
     """Read AB3DMOT-format 3D detections.
 
     Comma-separated, 15 fields: ``frame,type,x1,y1,x2,y2,score,h,w,l,x,y,z,rotation_y,alpha``
-    with ``type`` 1 = Pedestrian, 2 = Car, 3 = Cyclist. ``track_id`` is −1. Frames are checked
-    as in :func:`read_labels`.
+    with ``type`` 1 = Pedestrian, 2 = Car, 3 = Cyclist.
+
+    Args:
+        path: the detection file.
+        num_frames, length_source: as for :func:`read_labels`.
+
+    Returns:
+        The detections; ``track_id`` −1.
+
+    Raises:
+        InputFormatError: as :func:`read_labels`, or for an unknown type code.
     """
     path = Path(path)
     rows, lines = read_rows(path, ",", (15,))

@@ -25,8 +25,16 @@ __all__ = ["camera_poses_from_imu", "check_rigid", "oxts_to_imu_poses", "read_or
 def read_orbslam_poses(path: str | os.PathLike) -> np.ndarray:
     """Read poses in the KITTI odometry format (12 values a line, row-major ``[R | t]``).
 
-    Returns (T, 4, 4) ``frame0_T_cam``: the camera pose at frame k in the camera frame of
-    frame 0 (``p_frame0 = T[k] @ p_framek``).
+    Args:
+        path: the pose file (one line per frame).
+
+    Returns:
+        (T, 4, 4) float64 ``frame0_T_cam``: the camera pose at frame k in the camera frame of
+        frame 0 (``p_frame0 = T[k] @ p_framek``), metres.
+
+    Raises:
+        InputFormatError: naming the file and line of a wrong field count, a non-number, or a
+            pose that is not rigid (:func:`check_rigid`); also for a file with no poses.
     """
     path = Path(path)
     rows, lines = read_rows(path, None, (12,))
@@ -41,9 +49,19 @@ def read_orbslam_poses(path: str | os.PathLike) -> np.ndarray:
 
 def check_rigid(poses: np.ndarray, path: str | os.PathLike | None = None, lines: np.ndarray | None = None,
                 tol: float = POSE_ORTHONORMAL_TOL) -> None:
-    """(T, 4, 4) poses must be rigid: rotation orthonormal with determinant +1 within ``tol``
-    and a finite translation within :data:`MAX_COORDINATE_M`; the first bad one is named
-    (its line in ``path`` when ``lines`` are given)."""
+    """(T, 4, 4) poses must be rigid.
+
+    Args:
+        poses: the poses.
+        path: their file, for messages.
+        lines: the 1-based line of each pose in ``path``, for messages.
+        tol: tolerance of ``RᵀR = I`` and ``det R = 1``.
+
+    Raises:
+        InputFormatError: naming the first pose (its line where known) whose rotation is not
+            orthonormal with determinant +1 within ``tol``, or whose translation is not finite
+            within :data:`MAX_COORDINATE_M`.
+    """
     R = poses[:, :3, :3]
     err = np.abs(np.einsum("tji,tjk->tik", R, R) - np.eye(3)).max(axis=(1, 2))
     det = np.linalg.det(R)
@@ -70,7 +88,17 @@ EARTH_RADIUS_M = 6378137.0
 
 
 def read_oxts(path: str | os.PathLike) -> np.ndarray:
-    """Read a KITTI OXTS file: one line a frame, 30 fields → (T, 30) float64."""
+    """Read a KITTI OXTS file: one line a frame, 30 fields.
+
+    Args:
+        path: the OXTS file.
+
+    Returns:
+        (T, 30) float64, the fields of :data:`OXTS_FIELDS`.
+
+    Raises:
+        InputFormatError: naming the file and line of a wrong field count or a non-number.
+    """
     path = Path(path)
     rows, lines = read_rows(path, None, (30,))
     if not rows:
@@ -84,11 +112,15 @@ def read_oxts(path: str | os.PathLike) -> np.ndarray:
 
 
 def oxts_to_imu_poses(oxts: np.ndarray) -> np.ndarray:
-    """IMU poses from OXTS packets, as the KITTI devkit's ``convertOxtsToPose`` computes them.
-
+    """IMU poses from OXTS packets, as the KITTI devkit's ``convertOxtsToPose`` computes them:
     Mercator projection with the scale of the first latitude, rotation
     ``Rz(yaw) · Ry(pitch) · Rx(roll)``, all poses expressed relative to the first.
-    oxts: (T, ≥6) → (T, 4, 4) ``imu0_T_imu`` (IMU frame: x forward, y left, z up).
+
+    Args:
+        oxts: (T, ≥6) packets (lat, lon in degrees, alt in metres, roll, pitch, yaw in radians).
+
+    Returns:
+        (T, 4, 4) ``imu0_T_imu`` (IMU frame: x forward, y left, z up), metres.
     """
     oxts = np.asarray(oxts, dtype=np.float64)
     lat, lon, alt, roll, pitch, yaw = (oxts[:, i] for i in range(6))
@@ -116,10 +148,15 @@ def oxts_to_imu_poses(oxts: np.ndarray) -> np.ndarray:
 
 
 def camera_poses_from_imu(imu0_T_imu: np.ndarray, calib: Calibration) -> np.ndarray:
-    """Turn IMU poses into rectified-camera poses: (T, 4, 4) ``frame0_T_cam``.
+    """Turn IMU poses into rectified-camera poses, the convention of :func:`read_orbslam_poses`,
+    so either source can drive ego-motion compensation.
 
-    The same convention as :func:`read_orbslam_poses`, so either source can drive
-    ego-motion compensation.
+    Args:
+        imu0_T_imu: (T, 4, 4) IMU poses relative to the first.
+        calib: the sequence's calibration (``rect_T_imu``).
+
+    Returns:
+        (T, 4, 4) ``frame0_T_cam``, metres.
     """
     cam_T_imu = calib.rect_T_imu
     return cam_T_imu @ imu0_T_imu @ np.linalg.inv(cam_T_imu)

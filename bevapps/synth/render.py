@@ -1,24 +1,11 @@
 """Pinhole camera renders of synthetic scenes with OpenCV: ground, sky, shaded boxes.
 
-Per frame (:meth:`SceneRenderer.render`):
-
-1. **Ground.** The scene's road polygons, sidewalks and lane markings are moved into the
-   camera frame and filled into a top-view *class raster* (``ground_res_m`` per pixel,
-   ``x ∈ [−ground_half_width_m, +…]``, ``z ∈ [0, ground_far_m]``) — the same raster gives
-   the BEV road layout — and looked up from every ground pixel through the ground plane's
-   homography (``P2 ·`` the raster's metric frame at ``y = camera height``), precomputed
-   per scene as a ``cv2.remap`` table; colours come from a per-scene palette, a noise
-   texture that scrolls with the distance driven, and blurred vehicle shadows.
-2. **Sky and haze.** Rows above the horizon get a sky gradient and a skyline band; the
-   ground fades into haze with distance (``1 − exp(−z / fog_distance)``, per row).
-3. **Vehicles.** Boxes in painter's order (farthest first) with back-face culling, each
-   face clipped at ``z = 0.1 m`` before projection and shaded by a per-scene sun
-   (ambient + Lambert), windows on the sides; a ``uint16`` id buffer is filled with the
-   same polygons and gives each vehicle's visible pixels (occlusion) and the BEV
-   visibility mask.
-
-Everything is vectorised over pixels (OpenCV fills and remaps, numpy per-row fog); Python
-loops only run over vehicles and their faces.
+Per frame (:meth:`SceneRenderer.render`): the ground's class raster (road polygons, sidewalks,
+lane markings in a top view, which is also the BEV road layout) looked up through the ground
+plane's homography, coloured and hazed; sky and skyline above the horizon; vehicles as boxes in
+painter's order, near-clipped, shaded by a per-scene sun, with a ``uint16`` id buffer that gives
+occlusion and the BEV visibility mask. Described in docs/synthetic.md ("The renderer"); the
+camera itself is :mod:`bevapps.synth.camera`. Python loops run only over vehicles and their faces.
 """
 
 from __future__ import annotations
@@ -393,7 +380,7 @@ class SceneRenderer:
     def _ground_image(self, classes: np.ndarray, loc, size, ry, psi: float, frame: int) -> np.ndarray:
         """(H, W, 3) float32 ground, haze, sky and skyline for one frame (no vehicles yet)."""
         cam = self.camera
-        W, H = cam.width_px, cam.height_px
+        W = cam.width_px
         T0, T = self.scene.world_T_cam[0], self.scene.world_T_cam[frame]
         travelled = float(np.hypot(*(T[[0, 2], 3] - T0[[0, 2], 3])))
         cls_img = cv2.remap(classes, self.map_x, self.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
