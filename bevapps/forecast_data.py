@@ -29,7 +29,8 @@ from bevapps.fsutil import atomic_write
 from bevapps.fsutil import atomic_write_text as _atomic_write_text
 from bevapps.kitti import KittiTracking, normalise_sequence, read_labels
 from bevapps.sources import RasterConfig, rasterise_sequence
-from forecast.dataset import ForecastWindows, SceneSequence, WindowConfig, WindowSpec, find_windows
+from forecast.dataset import ForecastWindows
+from forecast.windows import SceneSequence, WindowConfig, WindowSpec, find_windows
 from forecast.infer_adapter import AdapterConfig, render_channels
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid

@@ -47,10 +47,17 @@ from typing import Any, Callable
 import numpy as np
 from tqdm import tqdm
 
+from bevapps.forecasters import (
+    FORECAST_METHODS,
+    BaselineForecaster,
+    ForecastBatch,
+    ModelForecaster,
+    make_forecaster,
+)
 from bevapps.fsutil import check_output_file, publish
 from bevapps.kitti import KittiTracking, normalise_sequence
 from bevapps.sources import rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, _trails, ego_motion
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, track_trails, ego_motion
 from bevapps.viz import NullRecorder
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
@@ -72,7 +79,6 @@ __all__ = [
     "make_forecaster",
 ]
 
-FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")
 FORECAST_SOURCES = TRACK_SOURCES  # labels, detections, monolayout
 
 
@@ -94,108 +100,6 @@ class ForecastRunConfig:
                 raise BevappsError(f"{name} must be a positive integer, got {v!r}")
         if self.history_frames < 2:
             raise BevappsError(f"history_frames must be >= 2, got {self.history_frames}")
-
-
-@dataclass(frozen=True, eq=False)
-class ForecastBatch:
-    """trajectory_xz_m: (B, steps, 2) metres in the reference camera frame; heatmap:
-    optional (B, N, N) summary of the roll-out (per-cell maximum over the steps)."""
-
-    trajectory_xz_m: np.ndarray
-    heatmap: np.ndarray | None = None
-
-
-# -- forecasters (strategies) ------------------------------------------------------------------------
-
-
-class BaselineForecaster:
-    """A trajectory baseline of :mod:`forecast.baselines` by name; needs no channels."""
-
-    needs_channels = False
-
-    def __init__(self, name: str) -> None:
-        from forecast.baselines import BASELINES
-
-        if name not in BASELINES:
-            raise BevappsError(f"unknown baseline {name!r}; valid: {', '.join(BASELINES)}")
-        self.name = name
-        self._fn = BASELINES[name]
-        from forecast.infer_adapter import AdapterConfig
-
-        self.adapter = AdapterConfig()
-        self.history_frames = 10
-
-    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
-                want_heatmap: bool = False) -> ForecastBatch:
-        """past_xz_m: (B, H, 2) → (B, steps, 2)."""
-        return ForecastBatch(np.asarray(self._fn(past_xz_m, steps), np.float64))
-
-
-class ModelForecaster:
-    """The ConvLSTM-ENet on the adapter's channels: (B, H, 5, N, N) → (B, steps, 2), one call."""
-
-    needs_channels = True
-    name = "model"
-
-    def __init__(self, model: Any, adapter: Any, history_frames: int = 10) -> None:
-        self.model = model.eval()
-        self.adapter = adapter
-        self.history_frames = history_frames
-        if adapter.grid != "native":
-            raise BevappsError(f"the forecaster runs on the adapter's native grid; adapter grid = {adapter.grid!r}")
-
-    @property
-    def grid(self) -> BevGrid:
-        return self.model.grid
-
-    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
-                want_heatmap: bool = False) -> ForecastBatch:
-        import torch
-
-        if channels is None:
-            raise BevappsError("the model forecaster needs the adapter's channels")
-        with torch.inference_mode():
-            out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter,
-                                      history_xz_m=torch.from_numpy(np.ascontiguousarray(past_xz_m)))
-            traj = out.trajectory_xz_m.cpu().numpy().astype(np.float64)
-            heat = out.grid_heatmaps().amax(dim=1).cpu().numpy() if want_heatmap else None
-        return ForecastBatch(traj, heat)
-
-
-def _checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:
-    """The adapter config and history length a checkpoint was trained with."""
-    from bevapps.config import dataclass_from_dict
-    from forecast.infer_adapter import AdapterConfig
-
-    def table(name: str) -> dict[str, Any]:
-        raw = payload.get(name, {})
-        if not isinstance(raw, dict):
-            raise InputFormatError(f"checkpoint entry {name!r} is not a table", path)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in raw.items()}
-
-    adapter = dataclass_from_dict(AdapterConfig, table("adapter"), path, prefix="adapter.")
-    history = int(table("windows").get("history_frames", 10))
-    return adapter, history
-
-
-def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None = None,
-                    device: str = "cpu") -> ModelForecaster | BaselineForecaster:
-    """A forecaster by name (:data:`FORECAST_METHODS`). ``"model"`` loads ``checkpoint``
-    (default: the packaged weights) with the adapter config it was trained with."""
-    if method not in FORECAST_METHODS:
-        raise BevappsError(f"unknown forecast method {method!r}; valid: {', '.join(FORECAST_METHODS)}")
-    if method != "model":
-        if checkpoint is not None:
-            raise BevappsError(f"--checkpoint is only used with --method model, not {method!r}")
-        return BaselineForecaster(method)
-    from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
-    from layout.monolayout import load_weights_file
-
-    path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
-    payload = load_weights_file(path)
-    model = ConvLSTMENet.from_checkpoint(payload, path).to(device).eval().fused()  # batch norms folded
-    adapter, history = _checkpoint_tables(payload, path)
-    return ModelForecaster(model, adapter, history)
 
 
 # -- the online loop --------------------------------------------------------------------------------
@@ -452,7 +356,7 @@ def forecast_raster(
                 empty = np.zeros(grid.shape, np.float32)
                 recorder.log_layout(f, ts, empty if road is None else road[t], online._vehicle[t], grid)
                 recorder.log_detections(f, ts, online.last_detections)
-                recorder.log_tracks(f, ts, tracked, _trails(online.tracker, tracked.track_id, poses, t))
+                recorder.log_tracks(f, ts, tracked, track_trails(online.tracker, tracked.track_id, poses, t))
                 forecast_now = t % online.run.every == 0
                 alive = set(int(i) for i in tracked.track_id.tolist())
                 for r in records:

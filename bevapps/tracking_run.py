@@ -33,6 +33,7 @@ __all__ = [
     "load_track_config",
     "track_raster",
     "track_sequence",
+    "track_trails",
     "tracks_to_kitti",
 ]
 
@@ -186,13 +187,13 @@ def track_raster(
             vehicle = raster_vehicle[t] if t not in skipped else np.zeros(grid.shape, np.float32)
             recorder.log_layout(f, ts, road[t] if road is not None else empty_road, vehicle, grid)
             recorder.log_detections(f, ts, dets)
-            recorder.log_tracks(f, ts, tracked, _trails(tracker, tracked.track_id, poses, t))
+            recorder.log_tracks(f, ts, tracked, track_trails(tracker, tracked.track_id, poses, t))
             recorder.log_scalar("tracking/live_tracks", f, ts, len(tracked))
             recorder.log_scalar("tracking/blobs", f, ts, len(dets))
     return tracker, elapsed, skipped
 
 
-def _trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: int,
+def track_trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: int,
             length: int = 20) -> dict[int, np.ndarray]:
     """The last ``length`` observed centres of each reported track, in frame t's camera
     frame (observations are stored in their own frame's; the poses move them)."""

@@ -89,8 +89,8 @@ def load_forecast_configs(path: Path | None) -> tuple[Any, Any, Any, Any]:
     """``[adapter]``, ``[windows]``, ``[model]``, ``[train]`` of a forecast TOML (defaults without one)."""
     from bevapps.config import dataclass_from_dict, load_toml
     from bevapps.forecast_data import load_forecast_data_config
-    from forecast.model import ForecastModelConfig
-    from forecast.train import ForecastTrainConfig
+    from forecast.model_config import ForecastModelConfig
+    from forecast.train_config import ForecastTrainConfig
 
     adapter, windows = load_forecast_data_config(path)
     data = load_toml(path) if path is not None else {}
@@ -250,11 +250,11 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     from bevapps.config import dataclass_from_dict
     from bevapps.forecast_data import load_forecast_data_config
     from bevapps.kitti import KittiTracking
-    from forecast.dataset import WindowConfig
+    from forecast.windows import WindowConfig
     from forecast.infer_adapter import AdapterConfig
     from forecast.metrics import format_metric_table, format_ratio_line, metrics_json, turning_windows
     from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
-    from forecast.train import evaluate_methods, predict_windows
+    from forecast.evaluation import evaluate_methods, predict_windows
     from layout.monolayout import load_weights_file
 
     check_outputs(args)

@@ -1,0 +1,124 @@
+"""The forecasters ``bevapps forecast`` can run (strategies of :mod:`bevapps.forecast_run`).
+
+:func:`make_forecaster` gives one by name (:data:`FORECAST_METHODS`): ``"model"``, the
+ConvLSTM-ENet (a checkpoint, default the packaged weights, with the adapter config it was
+trained with; its batch norms folded for inference) on the adapter's channels of every
+target of a frame in one batched call, or a baseline of :mod:`forecast.baselines` on the
+same ego-compensated 10 past centres. Both return a :class:`ForecastBatch`.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from layout.errors import BevappsError, InputFormatError
+from layout.grid import BevGrid
+
+__all__ = ["FORECAST_METHODS", "BaselineForecaster", "ForecastBatch", "ModelForecaster", "checkpoint_tables",
+           "make_forecaster"]
+
+FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")
+
+
+@dataclass(frozen=True, eq=False)
+class ForecastBatch:
+    """trajectory_xz_m: (B, steps, 2) metres in the reference camera frame; heatmap:
+    optional (B, N, N) summary of the roll-out (per-cell maximum over the steps)."""
+
+    trajectory_xz_m: np.ndarray
+    heatmap: np.ndarray | None = None
+
+
+class BaselineForecaster:
+    """A trajectory baseline of :mod:`forecast.baselines` by name; needs no channels."""
+
+    needs_channels = False
+
+    def __init__(self, name: str) -> None:
+        from forecast.baselines import BASELINES
+
+        if name not in BASELINES:
+            raise BevappsError(f"unknown baseline {name!r}; valid: {', '.join(BASELINES)}")
+        self.name = name
+        self._fn = BASELINES[name]
+        from forecast.infer_adapter import AdapterConfig
+
+        self.adapter = AdapterConfig()
+        self.history_frames = 10
+
+    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
+                want_heatmap: bool = False) -> ForecastBatch:
+        """past_xz_m: (B, H, 2) → (B, steps, 2)."""
+        return ForecastBatch(np.asarray(self._fn(past_xz_m, steps), np.float64))
+
+
+class ModelForecaster:
+    """The ConvLSTM-ENet on the adapter's channels: (B, H, 5, N, N) → (B, steps, 2), one call."""
+
+    needs_channels = True
+    name = "model"
+
+    def __init__(self, model: Any, adapter: Any, history_frames: int = 10) -> None:
+        self.model = model.eval()
+        self.adapter = adapter
+        self.history_frames = history_frames
+        if adapter.grid != "native":
+            raise BevappsError(f"the forecaster runs on the adapter's native grid; adapter grid = {adapter.grid!r}")
+
+    @property
+    def grid(self) -> BevGrid:
+        return self.model.grid
+
+    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
+                want_heatmap: bool = False) -> ForecastBatch:
+        import torch
+
+        if channels is None:
+            raise BevappsError("the model forecaster needs the adapter's channels")
+        with torch.inference_mode():
+            out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter,
+                                      history_xz_m=torch.from_numpy(np.ascontiguousarray(past_xz_m)))
+            traj = out.trajectory_xz_m.cpu().numpy().astype(np.float64)
+            heat = out.grid_heatmaps().amax(dim=1).cpu().numpy() if want_heatmap else None
+        return ForecastBatch(traj, heat)
+
+
+def checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:
+    """The adapter config and history length a checkpoint was trained with."""
+    from bevapps.config import dataclass_from_dict
+    from forecast.infer_adapter import AdapterConfig
+
+    def table(name: str) -> dict[str, Any]:
+        raw = payload.get(name, {})
+        if not isinstance(raw, dict):
+            raise InputFormatError(f"checkpoint entry {name!r} is not a table", path)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in raw.items()}
+
+    adapter = dataclass_from_dict(AdapterConfig, table("adapter"), path, prefix="adapter.")
+    history = int(table("windows").get("history_frames", 10))
+    return adapter, history
+
+
+def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None = None,
+                    device: str = "cpu") -> ModelForecaster | BaselineForecaster:
+    """A forecaster by name (:data:`FORECAST_METHODS`). ``"model"`` loads ``checkpoint``
+    (default: the packaged weights) with the adapter config it was trained with."""
+    if method not in FORECAST_METHODS:
+        raise BevappsError(f"unknown forecast method {method!r}; valid: {', '.join(FORECAST_METHODS)}")
+    if method != "model":
+        if checkpoint is not None:
+            raise BevappsError(f"--checkpoint is only used with --method model, not {method!r}")
+        return BaselineForecaster(method)
+    from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from layout.monolayout import load_weights_file
+
+    path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
+    payload = load_weights_file(path)
+    model = ConvLSTMENet.from_checkpoint(payload, path).to(device).eval().fused()  # batch norms folded
+    adapter, history = checkpoint_tables(payload, path)
+    return ModelForecaster(model, adapter, history)

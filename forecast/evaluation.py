@@ -1,0 +1,185 @@
+"""Evaluation of the forecaster on adapter windows: roll-outs, baselines, metric rows, selection.
+
+:func:`predict_windows` rolls the model out on every window (autoregressively, as at test
+time) and runs every baseline of :data:`forecast.baselines.BASELINES` on the same observed
+centres; :func:`evaluate_methods` turns that into metric rows; :func:`validation_scores`
+is the trainer's selection criterion (the mean over the validation sets of the model's ADE
+at the last horizon divided by the strongest baseline's on the same windows).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from forecast.baselines import BASELINES
+from forecast.dataset import collate_samples
+from forecast.infer_adapter import AdapterConfig
+from forecast.losses import check_batch_grid, future_targets, heatmap_kl_loss
+from forecast.metrics import (
+    HorizonMetrics,
+    best_of_k_trajectories,
+    displacement_errors,
+    summarise_best_of_k,
+    summarise_errors,
+    topk_peak_errors,
+)
+from forecast.model import ConvLSTMENet
+from layout.errors import BevappsError
+
+__all__ = ["WindowPredictions", "evaluate_methods", "format_validation", "predict_windows", "progress_bar",
+           "validation_scores", "window_loader"]
+
+
+@dataclass(frozen=True, eq=False)
+class WindowPredictions:
+    """Per-window results. model_xz_m, true_xz_m: (W, F, 2) metres; baselines: every
+    :data:`forecast.baselines.BASELINES` method's (W, F, 2) on the same observed centres;
+    history_xz_m: (W, T_obs, 2) those centres; topk_errors_m: (W, F) best-of-top-k
+    heatmap-peak errors; best_of_k_xz_m: (W, k, F, 2) the model's k candidate trajectories
+    (:func:`forecast.metrics.best_of_k_trajectories`); future_in_grid: (W, F); loss: mean
+    autoregressive KL over the windows."""
+
+    model_xz_m: np.ndarray
+    baselines: dict[str, np.ndarray]
+    true_xz_m: np.ndarray
+    topk_errors_m: np.ndarray
+    future_in_grid: np.ndarray
+    loss: float
+    sequence: list[str] = field(default_factory=list)
+    history_xz_m: np.ndarray | None = None
+    best_of_k_xz_m: np.ndarray | None = None
+
+    @property
+    def cv_xz_m(self) -> np.ndarray:
+        return self.baselines["constant-velocity"]
+
+    @property
+    def kalman_xz_m(self) -> np.ndarray:
+        return self.baselines["kalman-cv"]
+
+
+def window_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int = 0) -> DataLoader:
+    """A single-process loader of ``dataset`` batched by :func:`forecast.dataset.collate_samples`."""
+    g = torch.Generator().manual_seed(seed)
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, collate_fn=collate_samples, generator=g,
+                      num_workers=0)
+
+
+@torch.no_grad()
+def predict_windows(
+    model: ConvLSTMENet,
+    dataset: Dataset,
+    adapter: AdapterConfig,
+    *,
+    batch_size: int = 16,
+    top_k: int = 5,
+    progress: bool = False,
+) -> WindowPredictions:
+    """Roll the model out (autoregressively, as at test time) and run both baselines on
+    every window of ``dataset``."""
+    was_training = model.training
+    model.eval()
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("model", "true", "topk", "in_grid", "hist", "bok",
+                                                          *BASELINES)}
+    seqs: list[str] = []
+    losses, n = 0.0, 0
+    for batch in progress_bar(window_loader(dataset, batch_size, False), "eval", progress):
+        check_batch_grid(model, batch)
+        steps = batch["future_xz_m"].shape[1]
+        state = model.precondition(batch["inputs"], batch["history_xz_m"])
+        logits, _ = model.continue_rollout(state, steps, adapter=adapter, future_context=batch.get("future_context"))
+        heat = model.heatmap(logits)
+        b = heat.shape[0]
+        offsets = model.output_offsets(state, steps)
+        target, valid = future_targets(model, adapter, batch, offsets)
+        losses += float(heatmap_kl_loss(logits, target, valid)) * b
+        n += b
+        true = batch["future_xz_m"].numpy()
+        hist = batch["history_xz_m"].numpy()
+        off = offsets.cpu().numpy().astype(np.float64)
+        traj = (model.positions(heat) + offsets).cpu().numpy().astype(np.float64)
+        parts["model"].append(traj)
+        heat_np = heat.cpu().numpy()
+        # a peak q of a map on its frame is the point q + offset: compare q with truth − offset
+        parts["topk"].append(topk_peak_errors(heat_np, true - off, model.head_grid, top_k))
+        parts["bok"].append(best_of_k_trajectories(traj, heat_np[:, -1], off[:, -1], model.head_grid, top_k))
+        for name, fn in BASELINES.items():
+            parts[name].append(fn(hist, steps))
+        parts["true"].append(true)
+        parts["hist"].append(hist.astype(np.float64))
+        parts["in_grid"].append(batch["future_in_grid"].numpy())
+        seqs.extend(batch["sequence"])
+    if was_training:
+        model.train()
+    if not n:
+        raise BevappsError("no windows to evaluate")
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return WindowPredictions(cat["model"], {name: cat[name] for name in BASELINES}, cat["true"], cat["topk"],
+                             cat["in_grid"], losses / n, seqs, cat["hist"], cat["bok"])
+
+
+def evaluate_methods(
+    p: WindowPredictions,
+    horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0),
+    frame_rate_hz: float = 10.0,
+    miss_threshold_m: float = 2.0,
+    windows: np.ndarray | None = None,
+    best_of_k: bool = True,
+) -> dict[str, list[HorizonMetrics]]:
+    """The metric rows of the model (top-1 and, with ``best_of_k``, its best of k candidate
+    trajectories) and every baseline (optionally on a subset of windows).
+
+    Horizons longer than the windows' future are dropped (with none left: the whole future).
+    """
+    sel = slice(None) if windows is None else windows
+    steps = p.true_xz_m.shape[1]
+    horizons_s = tuple(h for h in horizons_s if round(h * frame_rate_hz) <= steps) or (steps / frame_rate_hz,)
+    kw = {"horizons_s": horizons_s, "frame_rate_hz": frame_rate_hz, "miss_threshold_m": miss_threshold_m}
+    true = p.true_xz_m[sel]
+    out = {"convlstm-enet": summarise_errors(displacement_errors(p.model_xz_m[sel], true),
+                                             topk_errors_m=p.topk_errors_m[sel], **kw)}
+    if best_of_k and p.best_of_k_xz_m is not None:
+        cand = p.best_of_k_xz_m[sel]  # (W, k, F, 2)
+        err = np.linalg.norm(cand - true[:, None], axis=-1)  # (W, k, F)
+        out[f"convlstm-enet best-of-{cand.shape[1]}"] = summarise_best_of_k(err, **kw)
+    for name, xz in p.baselines.items():
+        out[name] = summarise_errors(displacement_errors(xz[sel], true), **kw)
+    return out
+
+
+def validation_scores(model: ConvLSTMENet, val_sets: Mapping[str, Dataset], adapter: AdapterConfig,
+                      batch_size: int, frame_rate_hz: float, progress: bool = False
+                      ) -> tuple[float, dict[str, list[float]], float]:
+    """Roll out every validation set: (score, per set [ADE, FDE, ratio of ADE to the
+    strongest baseline's on that set] at the last horizon, mean loss). score: the mean ratio."""
+    per, ratios, losses = {}, [], []
+    for name, data in val_sets.items():
+        pred = predict_windows(model, data, adapter, batch_size=batch_size, progress=progress)
+        rows = evaluate_methods(pred, frame_rate_hz=frame_rate_hz, best_of_k=False)
+        m = rows["convlstm-enet"][-1]
+        best = min(v[-1].ade_m for k, v in rows.items() if k in BASELINES)
+        ratio = m.ade_m / best if best > 0 else float("nan")
+        per[name] = [m.ade_m, m.fde_m, ratio]
+        ratios.append(ratio)
+        losses.append(pred.loss)
+    return float(np.mean(ratios)), per, float(np.mean(losses))
+
+
+def format_validation(per: Mapping[str, list[float]]) -> str:
+    """Per validation set: ADE, FDE and the ratio to the strongest baseline, one line."""
+    return "; ".join(f"{k}: ADE {v[0]:.3f} FDE {v[1]:.3f} m ({v[2]:.3f}× best baseline)" for k, v in per.items())
+
+
+def progress_bar(iterable: Any, desc: str, enabled: bool) -> Any:
+    """``iterable`` wrapped in a tqdm bar when ``enabled``."""
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, desc=desc, leave=False, dynamic_ncols=True)

@@ -1,0 +1,103 @@
+"""Checkpoint I/O and inference copies of the ConvLSTM-ENet forecaster.
+
+One file per checkpoint (``torch.save`` of a dict: format tag, version, model config, CPU
+state dict, optional extras), written atomically and read with ``weights_only=True``
+(:meth:`forecast.model.ConvLSTMENet.save` / ``load`` / ``pretrained`` call these).
+:func:`fused_copy` folds batch norms into the convolutions for inference.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from os import PathLike
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from torch import nn
+
+from forecast.model_config import ForecastModelConfig
+from layout.checkpoint import checkpoint_payload
+from layout.errors import BevappsError, InputFormatError
+from layout.grid import BevGrid
+from layout.resnet import check_state_dict
+
+if TYPE_CHECKING:
+    from forecast.model import ConvLSTMENet
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "DEFAULT_WEIGHTS", "fused_copy", "model_checkpoint",
+           "model_from_checkpoint"]
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "convlstm_enet_default.pt"
+CHECKPOINT_FORMAT = "bevapps-forecast-convlstm-enet"
+CHECKPOINT_VERSION = 1
+
+
+def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
+    """An eval-mode copy of ``model`` for inference with every batch norm that follows a
+    convolution folded into it (the same function up to float rounding, about 18 fewer
+    kernels per step of the default model); it cannot be trained or saved
+    (``is_fused`` is True)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    copy = type(model)(model.config).to(model.device)
+    copy.load_state_dict(model.state_dict())
+    copy.eval()
+    for module in list(copy.modules()):
+        if not isinstance(module, nn.Sequential):
+            continue
+        layers, out, i = list(module), [], 0
+        while i < len(layers):
+            a, b = layers[i], layers[i + 1] if i + 1 < len(layers) else None
+            if isinstance(a, (nn.Conv2d, nn.ConvTranspose2d)) and isinstance(b, nn.BatchNorm2d):
+                out.append(fuse_conv_bn_eval(a, b, transpose=isinstance(a, nn.ConvTranspose2d)))
+                i += 2
+            else:
+                out.append(a)
+                i += 1
+        for k in list(module._modules):
+            del module._modules[k]
+        for k, layer in enumerate(out):
+            module.add_module(str(k), layer)
+    for p in copy.parameters():
+        p.requires_grad_(False)
+    copy.is_fused = True
+    return copy
+
+
+def model_checkpoint(model: ConvLSTMENet) -> dict[str, Any]:
+    """The one-file checkpoint payload of ``model``: format tag, config and CPU state dict.
+
+    Raises:
+        BevappsError: ``model`` is a fused inference copy.
+    """
+    if model.is_fused:
+        raise BevappsError("a fused inference copy cannot be saved; save the model it was made from")
+    return checkpoint_payload(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, model.config.to_dict(), model)
+
+
+def model_from_checkpoint(cls: type[ConvLSTMENet], payload: Mapping[str, Any], path: str | PathLike | None = None,
+                          *, grid: BevGrid | None = None) -> ConvLSTMENet:
+    """A model of class ``cls`` from a checkpoint payload (what :func:`model_checkpoint` makes).
+
+    Raises:
+        InputFormatError: another format or version, no config or state dict, another grid
+            than ``grid``, or missing / extra / mis-shaped keys (naming ``path``).
+    """
+    if payload.get("format") != CHECKPOINT_FORMAT:
+        raise InputFormatError(f"not a ConvLSTM-ENet forecaster checkpoint (format tag {payload.get('format')!r}, "
+                               f"expected {CHECKPOINT_FORMAT!r})", path)
+    if payload.get("format_version") != CHECKPOINT_VERSION:
+        raise InputFormatError(f"unsupported checkpoint format_version {payload.get('format_version')!r} "
+                               f"(this code reads {CHECKPOINT_VERSION})", path)
+    if not isinstance(payload.get("config"), Mapping) or not isinstance(payload.get("state_dict"), Mapping):
+        raise InputFormatError("checkpoint lacks its 'config' or 'state_dict' entry", path)
+    config = ForecastModelConfig.from_dict(payload["config"], path)
+    if grid is not None and config.grid != grid:
+        raise InputFormatError(f"checkpoint model runs on {config.grid}, the data on {grid}", path)
+    model = cls(config)
+    filtered, unused = check_state_dict(model, payload["state_dict"], path, what="forecaster checkpoint")
+    if unused:
+        raise InputFormatError(f"checkpoint has {len(unused)} key(s) this architecture lacks: "
+                               f"{', '.join(unused[:10])}{' …' if len(unused) > 10 else ''}", path)
+    model.load_state_dict(filtered, strict=True)
+    return model
