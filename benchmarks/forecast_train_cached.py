@@ -5,9 +5,9 @@ Two sub-commands, both on one thread:
     # render each split's windows once (the splits of the model card; stride 2 for training)
     python benchmarks/forecast_train_cached.py cache --kitti-root ../shared/data/kitti_tracking \\
         --synth-train out/synth_train --synth-val out/synth_val --synth-test out/synth_test --out out/cache
-    # train from the packaged CTRV prior with an offset head, select on the two validation caches
+    # train from the CTRV prior with an offset head, select on the two validation caches
     python benchmarks/forecast_train_cached.py train --cache out/cache --out out/run/convlstm_enet.pt \\
-        --offset-head 64 --lr 0.001 --batch-size 32 --time-limit-min 60
+        --offset-head 64 --offset-scale-m 0.1 --freeze-scores --lr 0.001 --batch-size 32 --time-limit-min 40
 
 The splits are fixed (the model card's): real training 0002 0003 0004 0007 0008 (stride 2),
 validation 0001 0010, test 0000 0005 0006 0009 (stride 10); synthetic training, validation and
@@ -27,10 +27,12 @@ import torch
 from bevapps.commands.train_forecast import load_forecast_configs
 from bevapps.forecast_data import make_windows
 from bevapps.kitti import KittiTracking
-from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
+from forecast.model import ConvLSTMENet
 from forecast.train_cached import CachedTrainConfig, build_cache, load_cache, save_cache, train_cached
 
-PRIOR_CONFIG = DEFAULT_WEIGHTS.with_suffix(".toml")
+# the CTRV prior: configs/forecast.toml's [adapter], [windows], [model] (offset_head = 0) with torch seed 0 is
+# bit for bit the previous packaged model (its output layer is zero: it forecasts exactly the ctrv baseline)
+PRIOR_CONFIG = Path("configs/forecast.toml")
 REAL = {"real_train": (("0002", "0003", "0004", "0007", "0008"), 2), "real_val": (("0001", "0010"), 10),
         "real_test": (("0000", "0005", "0006", "0009"), 10)}
 
@@ -60,9 +62,13 @@ def train(args: argparse.Namespace) -> None:
     adapter, windows, model_config, _ = load_forecast_configs(PRIOR_CONFIG)
     model_config = dataclasses.replace(model_config, offset_head=args.offset_head,
                                        offset_scale_m=args.offset_scale_m)
+    if args.init:
+        init = ConvLSTMENet.load(args.init)
+    else:
+        torch.manual_seed(0)
+        init = ConvLSTMENet(dataclasses.replace(model_config, offset_head=0))
     torch.manual_seed(args.seed)
     model = ConvLSTMENet(model_config)
-    init = ConvLSTMENet.load(args.init) if args.init else ConvLSTMENet.pretrained()
     missing = model.load_state_dict(init.state_dict(), strict=False)
     if missing.unexpected_keys:
         raise SystemExit(f"--init has keys this model lacks: {missing.unexpected_keys[:5]}")
@@ -88,7 +94,7 @@ def train(args: argparse.Namespace) -> None:
             f.flush()
 
         log(f"train_cached: {', '.join(f'{k} {len(c)} windows × {w}' for k, (c, w) in parts.items())}; "
-            f"val {', '.join(f'{k} {len(c)}' for k, c in val.items())}; init {args.init or DEFAULT_WEIGHTS}; "
+            f"val {', '.join(f'{k} {len(c)}' for k, c in val.items())}; init {args.init or 'the CTRV prior'}; "
             f"model offset_head {args.offset_head} scale {args.offset_scale_m} m; decoder frozen {args.freeze_scores}; "
             f"{config}")
         train_cached(model, parts, val, adapter, config, args.out,
@@ -107,7 +113,7 @@ def main() -> None:
     t = sub.add_parser("train")
     t.add_argument("--cache", type=Path, required=True)
     t.add_argument("--out", type=Path, required=True)
-    t.add_argument("--init", type=Path, default=None, help="default: the packaged prior")
+    t.add_argument("--init", type=Path, default=None, help="default: the CTRV prior (seed 0, zero output layer)")
     t.add_argument("--offset-head", type=int, default=64)
     t.add_argument("--offset-scale-m", type=float, default=0.1)
     t.add_argument("--lr", type=float, default=1e-3)

@@ -166,13 +166,13 @@ def load_official_checkpoint(path: str | os.PathLike) -> dict:
         with torch.serialization.safe_globals(_NUMPY_SAFE_GLOBALS):
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        from layout.monolayout import _unpickler_reason, refused_pickle  # without torch's weights_only=False hint
+        from layout.monolayout import unpickler_reason, refused_pickle  # without torch's weights_only=False hint
 
         if not refused_pickle(exc, path):  # not a pickle at all
-            raise InputFormatError(f"cannot read the INFER checkpoint: {_unpickler_reason(exc)}", path) from None
+            raise InputFormatError(f"cannot read the INFER checkpoint: {unpickler_reason(exc)}", path) from None
         raise InputFormatError(
             f"refused: the checkpoint holds pickled objects outside the weights-only allowlist (possibly code; "
-            f"{_unpickler_reason(exc)})", path
+            f"{unpickler_reason(exc)})", path
         ) from None
     except Exception as exc:  # truncated, corrupt, not a torch file
         raise InputFormatError(

@@ -176,7 +176,7 @@ class ConvLSTMENet(nn.Module):
 
     def step_on_frame(
         self, target: Tensor, context: Tensor, offset_xz_m: Tensor,
-        lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None, deviation_xz_m: Tensor | None = None,
+        lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None,
         head_input: HeadInput | None = None, frame_index: int = 0,
     ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
         """One roll-out step of a ``frame = "cv"`` model: target (B, 1, N, N) already on frame t
@@ -188,7 +188,7 @@ class ConvLSTMENet(nn.Module):
         else:
             tgt = self.prepare(target)
         x = torch.cat([tgt, self.shift(self.prepare(context), offset_xz_m)], dim=1)
-        return self.core_step(x, lstm, deviation_xz_m, head_input, frame_index)
+        return self.core_step(x, lstm, head_input, frame_index)
 
     # -- the constant-velocity frame ----------------------------------------------------------------
 
@@ -265,31 +265,28 @@ class ConvLSTMENet(nn.Module):
 
     def core_step(
         self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None,
-        deviation_xz_m: Tensor | None = None, head_input: HeadInput | None = None, frame_index: int = 0,
+        head_input: HeadInput | None = None, frame_index: int = 0,
     ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
         """Prepared inputs (B, C, N/p, N/p) → scores (B, N, N), new LSTM states. For the offset
-        head: ``deviation_xz_m`` (B, 2) where the fed-back map put the target, ``head_input``
-        and ``frame_index`` (the frame the scores are for) what it reads besides the states."""
+        head: ``head_input`` and ``frame_index`` (the frame the scores are for), what it reads
+        besides the states (without ``head_input`` the prior stays at the frame centre)."""
         s_skip0, s_skip1, s_bott = lstm if lstm is not None else (None, None, None)
         e = self.encoder(x)
         h0, s_skip0 = self.lstm_skip0(e.skips[0], s_skip0)
         h1, s_skip1 = self.lstm_skip1(e.skips[1], s_skip1)
         hb, s_bott = self.lstm_bottleneck(e.features, s_bott)
-        return self._decode(hb, (h0, h1), e.indices, deviation_xz_m, head_input, frame_index), (s_skip0, s_skip1, s_bott)
+        return self._decode(hb, (h0, h1), e.indices, head_input, frame_index), (s_skip0, s_skip1, s_bott)
 
     def _decode(self, hb: Tensor, skips: tuple[Tensor, Tensor], indices: tuple[Tensor, Tensor],
-                deviation_xz_m: Tensor | None = None, head_input: HeadInput | None = None,
-                frame_index: int = 0) -> Tensor:
+                head_input: HeadInput | None = None, frame_index: int = 0) -> Tensor:
         logits = self.decoder(hb, skips, indices)
         pool = self.config.input_pool
         if pool > 1 and not self.pooled_head:
             logits = F.interpolate(logits, scale_factor=pool, mode="bilinear", align_corners=False)
-        if self.offset_head is not None:  # the prior moved by the fed-back deviation + the learned increment
+        if self.offset_head is not None:  # the prior moved by the learned deviation from the frame centre
             mean = self._grid_centre.expand(hb.shape[0], 2)
             if head_input is not None:
-                mean = mean + self.offset_head(hb, skips[1], head_input, frame_index)
-            if deviation_xz_m is not None:
-                mean = mean + deviation_xz_m
+                mean = mean + self.offset_head(hb, skips[1], head_input, frame_index, self.config.frame_rate_hz)
             return logits[:, 0] + gaussian_log_prior(self._centres, mean, self.config.prior_sigma_m)
         if self._prior is not None:
             return logits[:, 0] + self._prior
@@ -298,13 +295,6 @@ class ConvLSTMENet(nn.Module):
     def heatmap(self, logits: Tensor) -> Tensor:
         """Scores (..., N, N) → spatial-softmax probabilities (..., N, N)."""
         return torch.softmax(logits.flatten(-2), dim=-1).view_as(logits)
-
-    def deviation(self, heatmaps: Tensor) -> Tensor | None:
-        """Where heatmaps (B, n, n) on their frames put the target relative to the frame
-        centre (B, 2) metres (their soft-argmax), for the offset head; None without one."""
-        if self.offset_head is None:
-            return None
-        return heatmap_positions(heatmaps, self.head_grid, "soft-argmax") - self._grid_centre
 
     def positions(self, heatmaps: Tensor) -> Tensor:
         """(..., N, N) probabilities → (..., 2) metres, by ``config.position``."""
@@ -416,7 +406,9 @@ class ConvLSTMENet(nn.Module):
             anchor, velocity = self.frame_motion(prepared.unflatten(0, (b, t)), history_xz_m)
             if self.offset_head is not None:
                 head_input = kinematic_features(torch.as_tensor(history_xz_m).to(anchor), velocity,
-                                                self.config.frame_rate_hz)
+                                                self.config.frame_rate_hz, anchor,
+                                                (10 * prepared_last[:, 1:].float().mean((-2, -1))).clamp(max=1.0))
+                head_input = self.offset_head.prepare(head_input, self.config.frame_rate_hz)
             offs = self.frame_offsets(anchor, velocity, list(range(1 - t, 1)))
             prepared = self.shift(prepared, offs.flatten(0, 1))
         e = self.encoder(prepared)
@@ -429,7 +421,7 @@ class ConvLSTMENet(nn.Module):
             h0, s_skip0 = self.lstm_skip0(frame(e.skips[0], k), s_skip0)
             h1, s_skip1 = self.lstm_skip1(frame(e.skips[1], k), s_skip1)
             hb, s_bott = self.lstm_bottleneck(frame(e.features, k), s_bott)
-        logits = self._decode(hb, (h0, h1), (frame(e.indices[0], t - 1), frame(e.indices[1], t - 1)), None,
+        logits = self._decode(hb, (h0, h1), (frame(e.indices[0], t - 1), frame(e.indices[1], t - 1)),
                               head_input, 1)
         last = last_observed if last_observed is not None else prepared_last
         self._state = RolloutState((s_skip0, s_skip1, s_bott), logits, last, batched, anchor, velocity, 1,

@@ -79,9 +79,10 @@ class ForecastModelConfig:
     the constant-velocity forecast and training learns the correction (0 = no prior).
     offset_head: hidden width of the residual read-out (:class:`forecast.offset_head.OffsetHead`;
     0 = none, the checkpoints before it). With it, every step moves the prior's centre from
-    the deviation from the frame centre that the previous heatmap reads (its soft-argmax) by
-    a learned sub-cell increment, ``offset_scale_m`` metres per unit of the head's output;
-    the head's last layer starts at zero, so the untrained model is still exactly its prior.
+    the frame centre by a learned sub-cell deviation (a polynomial in time whose
+    coefficients the head reads from the recurrent states and the observed track),
+    ``offset_scale_m`` metres per unit of the head's output; the head's last layer starts
+    at zero, so the untrained model is still exactly its prior.
     """
 
     grid_size: int = 128

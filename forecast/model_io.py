@@ -42,8 +42,8 @@ def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
     copy = type(model)(model.config).to(model.device)
     copy.load_state_dict(model.state_dict())
     copy.eval()
-    for module in list(copy.modules()):
-        if not isinstance(module, nn.Sequential):
+    for name, module in list(copy.named_modules()):
+        if not isinstance(module, nn.Sequential) or not name:
             continue
         layers, out, i = list(module), [], 0
         while i < len(layers):
@@ -54,10 +54,9 @@ def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
             else:
                 out.append(a)
                 i += 1
-        for k in list(module._modules):
-            del module._modules[k]
-        for k, layer in enumerate(out):
-            module.add_module(str(k), layer)
+        if len(out) < len(layers):  # replace the Sequential in its parent by the folded one
+            parent_name, _, attr = name.rpartition(".")
+            setattr(copy.get_submodule(parent_name), attr, nn.Sequential(*out))
     for p in copy.parameters():
         p.requires_grad_(False)
     copy.is_fused = True

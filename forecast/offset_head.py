@@ -2,31 +2,41 @@
 
 With ``[model] offset_head = H > 0`` every step of a ``frame = "cv"`` model adds to its
 scores a Gaussian log-prior whose centre is not fixed at the frame centre (the
-constant-turn-rate point) but at ``deviation + increment``: ``deviation`` (B, 2) metres is
-where the previous step's heatmap put the target relative to its frame centre (its
-soft-argmax; zero for the first prediction), ``increment`` (B, 2) metres is what this head
-reads from the recurrent states (spatially averaged) and from the observed track expressed in
-its own heading frame (:func:`kinematic_features`). The head's last layer starts at zero, so an untrained
-model keeps a zero deviation and forecasts exactly its prior baseline; training learns
-the increments, in metres, with a position loss (:mod:`forecast.train_cached`).
+constant-turn-rate point) but moved by the deviation this head predicts for the frame
+being forecast: from the recurrent states (spatially averaged) and the observed track
+expressed in its own heading frame (:func:`kinematic_features`), the head gives, along and
+across the heading, the coefficients of ``t``, ``t²`` and ``t³`` (``t`` the time of that
+frame after the last observed one, seconds); the deviation is that polynomial, turned into
+(x, z) by the constant-turn-rate heading at that frame. The head's last layer starts at
+zero, so an untrained model forecasts exactly its prior baseline; training learns the
+deviation, in metres, with a position loss (:mod:`forecast.train_cached`).
 
 Why an explicit move of the prior and not only the decoder's scores: a shift of the
 target by a fraction of a 1.25 m cell is a tiny, badly conditioned change of 32 × 32
 scores, while the soft-argmax of a Gaussian moves one-to-one with its centre, so the
-gradient of a position loss reaches the increment undiminished.
+gradient of a position loss reaches the deviation undiminished. Why a polynomial in time
+and not a per-step increment: what CTRV gets wrong is mostly a speed error (∝ t), an
+acceleration (∝ t²) and a change of yaw rate (∝ t² … t³); increments summed over 30 steps
+let early noise compound (a first run with them moved away from the prior on both
+validation sets within 50 iterations).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["KINEMATIC_FEATURES", "HeadInput", "OffsetHead", "gaussian_log_prior", "kinematic_features"]
+from layout.errors import BevappsError
+
+__all__ = ["CONTEXT_FEATURES", "KINEMATIC_FEATURES", "POLYNOMIAL_DEGREE", "HeadInput", "OffsetHead", "gaussian_log_prior", "kinematic_features"]
 
 
-KINEMATIC_FEATURES = 23  # 10 observed centres × (along, across) + speed + yaw rate + 1
+POLYNOMIAL_DEGREE = 3  # the deviation along and across the heading: c1 t + c2 t² + c3 t³
+KINEMATIC_FEATURES = 23  # 9 velocities × (along, across) + speed + yaw rate + last offset (2) + 1
+CONTEXT_FEATURES = 4  # the mean of each context channel (lane, obstacles, road, vehicles) of the last observed frame
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,43 +44,67 @@ class HeadInput:
     """What the offset head reads besides the recurrent states, fixed for a roll-out.
 
     kinematics: (B, K) :func:`kinematic_features`; heading_rad: (B,) heading of the frame's
-    motion at the last observed frame; yaw_rate_rad: (B,) per frame (0 for straight frames)."""
+    motion at the last observed frame; yaw_rate_rad: (B,) per frame (0 for straight frames);
+    context: (B, 4) the mean of each context channel of the last observed frame (which
+    layout channels a source fills: real KITTI here has no road, lane or obstacles, the
+    synthetic scenes do; their traffic moves differently)."""
 
     kinematics: Tensor
     heading_rad: Tensor
     yaw_rate_rad: Tensor
+    context: Tensor | None = None
+    # filled by OffsetHead.prepare, once per roll-out: the hidden layer's part from the inputs above
+    # (B, H), the time basis (K, 3) and the rotations (B, K, 2, 2) of frames 0 … K − 1
+    static_hidden: Tensor | None = None
+    basis: Tensor | None = None
+    rotations: Tensor | None = None
 
 
-def kinematic_features(history_xz_m: Tensor, velocity_xz_m: Tensor, frame_rate_hz: float) -> HeadInput:
+def kinematic_features(history_xz_m: Tensor, velocity_xz_m: Tensor, frame_rate_hz: float,
+                       anchor_xz_m: Tensor | None = None, context: Tensor | None = None) -> HeadInput:
     """The observed track in its own heading frame, for the offset head.
 
     Args:
-        history_xz_m: (B, T, 2) observed centres, metres (T = 10 for the features' size).
+        history_xz_m: (B, 10, 2) observed centres, metres.
         velocity_xz_m: (B, 2) metres per frame, or (B, 3) with the yaw rate (rad per frame),
             the frame's motion (:func:`forecast.moving_frame.fit_frame_motion`).
         frame_rate_hz: frames per second.
+        anchor_xz_m: (B, 2) where the frame's path starts (default: the last centre).
+        context: (B, 4) per context channel min(1, 10 × its mean) (:attr:`HeadInput.context`; default zeros).
 
     Returns:
-        :class:`HeadInput`: the centres relative to the last one, along and across the
-        heading (tenths of metres), speed (tens of m/s), yaw rate (rad/s) and a constant.
+        :class:`HeadInput` whose ``kinematics`` (B, 23) are, all of order 1: the 9
+        frame-to-frame velocities along the heading minus the fitted speed and across it
+        (m/s), the fitted speed (tens of m/s), the yaw rate (rad/s), the last centre's offset
+        from the path's start along and across the heading (m) and a constant. They do not
+        change when the whole track is turned (the head predicts in the same frame).
+
+    Raises:
+        BevappsError: not 10 observed centres.
     """
+    if history_xz_m.ndim != 3 or history_xz_m.shape[1:] != (10, 2):
+        raise BevappsError(f"the offset head reads 10 observed centres (B, 10, 2), got {tuple(history_xz_m.shape)}")
     v = velocity_xz_m[:, :2]
     w = velocity_xz_m[:, 2] if velocity_xz_m.shape[-1] == 3 else torch.zeros_like(v[:, 0])
     heading = torch.atan2(v[:, 1], v[:, 0])
     e1 = torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # (B, 2) along
     e2 = torch.stack([e1[:, 1], -e1[:, 0]], -1)  # across
-    rel = history_xz_m - history_xz_m[:, -1:]
-    along = (rel * e1[:, None]).sum(-1) / 10.0
-    across = (rel * e2[:, None]).sum(-1) / 10.0
-    speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True) * frame_rate_hz / 10.0
-    kin = torch.cat([along, across, speed, (w * frame_rate_hz)[:, None], torch.ones_like(speed)], -1)
-    return HeadInput(kin.float(), heading.float(), w.float())
+    speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True) * frame_rate_hz  # m/s
+    vel = (history_xz_m[:, 1:] - history_xz_m[:, :-1]) * frame_rate_hz  # (B, 9, 2) m/s
+    along = (vel * e1[:, None]).sum(-1) - speed
+    across = (vel * e2[:, None]).sum(-1)
+    start = anchor_xz_m if anchor_xz_m is not None else history_xz_m[:, -1]
+    last = history_xz_m[:, -1] - start
+    kin = torch.cat([along, across, speed / 10.0, (w * frame_rate_hz)[:, None], (last * e1).sum(-1, keepdim=True),
+                     (last * e2).sum(-1, keepdim=True), torch.ones_like(speed)], -1)
+    ctx = context if context is not None else torch.zeros_like(kin[:, :CONTEXT_FEATURES])
+    return HeadInput(kin.float(), heading.float(), w.float(), ctx.float())
 
 
 class OffsetHead(nn.Module):
-    """Recurrent states + the observed track → the increment (B, 2) metres of the prior's centre.
+    """Recurrent states + the observed track → the deviation (B, 2) metres of the prior's centre.
 
-    The increment is predicted along and across the frame's heading at the step's frame
+    The deviation is predicted along and across the frame's heading at the step's frame
     (the constant-turn-rate heading ``heading + yaw_rate · index``) and rotated back to
     (x, z), so that what is learned does not depend on the direction of travel.
 
@@ -87,25 +121,47 @@ class OffsetHead(nn.Module):
         super().__init__()
         self.scale_m = float(scale_m)
         self.layers = nn.Sequential(
-            nn.Linear(bottleneck_channels + skip_channels + kinematic_dim + 1, hidden),
+            nn.Linear(bottleneck_channels + skip_channels + kinematic_dim + CONTEXT_FEATURES + 1, hidden),
             nn.ReLU(),
-            nn.Linear(hidden, 2),
+            nn.Linear(hidden, 2 * POLYNOMIAL_DEGREE),
         )
         nn.init.zeros_(self.layers[2].weight)  # the untrained model is exactly its prior
         nn.init.zeros_(self.layers[2].bias)
 
-    def forward(self, h_bottleneck: Tensor, h_skip: Tensor, head_input: HeadInput, frame_index: int) -> Tensor:
-        """h_bottleneck (B, Cb, n, n), h_skip (B, Cs, m, m), the roll-out's :class:`HeadInput`
-        and the index (frames after the last observed one) of the frame being predicted →
-        increment (B, 2) metres (x, z)."""
-        a = h_bottleneck.mean((-2, -1))
-        b = h_skip.mean((-2, -1))
-        step = torch.full_like(a[:, :1], frame_index / 30.0)
-        out = self.layers(torch.cat([a, b, head_input.kinematics.to(a.dtype), step], dim=1)) * self.scale_m
-        th = head_input.heading_rad.to(a.dtype) + head_input.yaw_rate_rad.to(a.dtype) * frame_index
+    def prepare(self, head_input: HeadInput, frame_rate_hz: float = 10.0, frames: int = 64) -> HeadInput:
+        """What does not change during a roll-out, computed once: the hidden layer's part from
+        the kinematics and context (B, H), the time basis ``scale · (t, t², t³)`` and the
+        rotation from (along, across) to (x, z) of frames 0 … ``frames`` − 1."""
+        lin = self.layers[0]
+        kin = head_input.kinematics.to(lin.weight.dtype)
+        ctx = head_input.context if head_input.context is not None else kin.new_zeros(kin.shape[0], CONTEXT_FEATURES)
+        k0 = lin.in_features - kin.shape[1] - CONTEXT_FEATURES - 1  # the states' columns come first
+        static = torch.addmm(lin.bias, torch.cat([kin, ctx.to(kin.dtype)], 1), lin.weight[:, k0:-1].t())
+        t = torch.arange(frames, dtype=kin.dtype, device=kin.device) / frame_rate_hz
+        basis = torch.stack([t**p for p in range(1, POLYNOMIAL_DEGREE + 1)], -1) * self.scale_m  # (K, 3)
+        th = head_input.heading_rad.to(kin.dtype)[:, None] + head_input.yaw_rate_rad.to(kin.dtype)[:, None] * \
+            torch.arange(frames, dtype=kin.dtype, device=kin.device)
         c, s = torch.cos(th), torch.sin(th)
-        # along e1 = (cos, sin), across e2 = (sin, −cos)
-        return torch.stack([out[:, 0] * c + out[:, 1] * s, out[:, 0] * s - out[:, 1] * c], -1)
+        # along e1 = (cos, sin), across e2 = (sin, −cos): (x, z) = R (along, across)
+        rot = torch.stack([torch.stack([c, s], -1), torch.stack([s, -c], -1)], -2)  # (B, K, 2, 2)
+        return dataclasses.replace(head_input, static_hidden=static, basis=basis, rotations=rot)
+
+    def forward(self, h_bottleneck: Tensor, h_skip: Tensor, head_input: HeadInput, frame_index: int,
+                frame_rate_hz: float = 10.0) -> Tensor:
+        """h_bottleneck (B, Cb, n, n), h_skip (B, Cs, m, m), the roll-out's :class:`HeadInput`
+        (best through :meth:`prepare`) and the index (frames after the last observed one) of
+        the frame being predicted → its deviation from the frame centre (B, 2) metres (x, z)."""
+        hi = head_input
+        if hi.static_hidden is None or hi.basis is None or hi.rotations is None or frame_index >= hi.basis.shape[0]:
+            hi = self.prepare(head_input, frame_rate_hz, max(64, frame_index + 1))
+        lin = self.layers[0]
+        states = torch.cat([h_bottleneck.mean((-2, -1)), h_skip.mean((-2, -1))], 1)
+        n = states.shape[1]
+        bias = hi.static_hidden + (frame_index / 30.0) * lin.weight[:, -1]
+        h = torch.relu(torch.addmm(bias, states, lin.weight[:, :n].t()))
+        coeff = self.layers[2](h).view(-1, 2, POLYNOMIAL_DEGREE)
+        out = coeff @ hi.basis[frame_index]  # (B, 2) along, across, metres
+        return (hi.rotations[:, frame_index] @ out[:, :, None])[:, :, 0]
 
 
 def gaussian_log_prior(centres_xz_m: Tensor, mean_xz_m: Tensor, sigma_m: float) -> Tensor:

@@ -155,8 +155,8 @@ def continue_rollout(
                 m = teacher_mask[:, k - 1].view(-1, 1, 1, 1).to(tgt.dtype)
                 tgt = m * teacher_heatmaps[:, k - 1, None] + (1 - m) * tgt  # type: ignore[index]
             context = state.last_observed[:, 1:] if ctx is None or adapter.context == "frozen" else ctx
-            logits, lstm = model.step_on_frame(tgt, context, offs[:, k - 1], lstm, model.deviation(heat),
-                                               state.head_input, state.frame_index + k)
+            logits, lstm = model.step_on_frame(tgt, context, offs[:, k - 1], lstm, state.head_input,
+                                               state.frame_index + k)
             out.append(logits)
             continue
         x = rollout_input(heat[:, None], state.last_observed, adapter, ctx, where=f"roll-out step {k}")
@@ -166,8 +166,8 @@ def continue_rollout(
         if model.moving_frame:
             # the fed-back (or teacher) target map is on its frame already; the context is
             # on the input grid and is moved onto that frame
-            logits, lstm = model.step_on_frame(x[:, :1], x[:, 1:], offs[:, k - 1], lstm, model.deviation(heat),
-                                               state.head_input, state.frame_index + k)
+            logits, lstm = model.step_on_frame(x[:, :1], x[:, 1:], offs[:, k - 1], lstm, state.head_input,
+                                               state.frame_index + k)
         else:
             logits, lstm = model.step(x, lstm)
         out.append(logits)
@@ -198,7 +198,6 @@ def frozen_rollout(
     for k in range(1, steps):
         heat = model.heatmap(logits)
         heats.append(heat)
-        dev = model.deviation(heat)
         if detach_feedback:
             heat = heat.detach()
         target = heat[:, None]
@@ -211,7 +210,7 @@ def frozen_rollout(
         tgt = target.to(ctx.dtype)
         tgt = torch.threshold(tgt, TINY_BELOW, 0.0) if model.pooled_head else model.prepare(tgt, nonnegative=True)
         x = torch.cat([tgt, ctx_k], dim=1)
-        logits, lstm = model.core_step(x, lstm, dev, state.head_input, state.frame_index + k)
+        logits, lstm = model.core_step(x, lstm, state.head_input, state.frame_index + k)
         out.append(logits)
     heats.append(model.heatmap(logits))
     if not bool(torch.isfinite(torch.stack(torch.aminmax(logits))).all()):  # NaN / ±inf propagate to the end

@@ -225,9 +225,9 @@ def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter
     """The trainer's selection criterion on cached validation windows.
 
     Returns:
-        (score, per set [model ADE@3s, FDE@3s, strongest baseline's ADE@3s, ratio]): score
-        is the mean over the sets of the model's ADE at the last horizon divided by the
-        strongest baseline's (:data:`forecast.baselines.BASELINES`) on the same windows.
+        (score, per set [model ADE, FDE, strongest baseline's ADE, ratio] over the whole
+        future, 3 s for the default windows): score is the mean over the sets of the model's
+        ADE divided by the strongest baseline's (:data:`forecast.baselines.BASELINES`) on the same windows.
     """
     was = model.training
     model.eval()
@@ -239,9 +239,10 @@ def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter
                                                 steps, adapter) for i in range(0, len(cache), batch)])
             true = cache.future_xz_m.numpy().astype(np.float64)
             hist = cache.history_xz_m.numpy().astype(np.float64)
-            m = summarise_errors(displacement_errors(traj.numpy(), true), frame_rate_hz=frame_rate_hz)[-1]
-            best = min(summarise_errors(displacement_errors(fn(hist, steps), true),
-                                        frame_rate_hz=frame_rate_hz)[-1].ade_m for fn in BASELINES.values())
+            kw = {"horizons_s": (steps / frame_rate_hz,), "frame_rate_hz": frame_rate_hz}  # the whole future (3 s)
+            m = summarise_errors(displacement_errors(traj.numpy(), true), **kw)[-1]
+            best = min(summarise_errors(displacement_errors(fn(hist, steps), true), **kw)[-1].ade_m
+                       for fn in BASELINES.values())
             per[name] = [m.ade_m, m.fde_m, best, m.ade_m / best]
             ratios.append(m.ade_m / best)
     model.train(was)

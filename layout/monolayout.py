@@ -282,10 +282,10 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
     except pickle.UnpicklingError as exc:
         if not refused_pickle(exc, path):  # garbage bytes, not a refused object
             raise InputFormatError(f"cannot read PyTorch weights (not a PyTorch file, or corrupt): "
-                                   f"{_unpickler_reason(exc)}", path) from None
+                                   f"{unpickler_reason(exc)}", path) from None
         raise InputFormatError(
             "refused: the file holds pickled objects other than tensors and plain containers "
-            f"(possibly code); it is only ever loaded with weights_only=True ({_unpickler_reason(exc)})",
+            f"(possibly code); it is only ever loaded with weights_only=True ({unpickler_reason(exc)})",
             path) from None
     except Exception as exc:  # corrupt zip, truncated file, not a torch file, ...
         detail = f"{type(exc).__name__}: {exc}" if str(exc) else f"{type(exc).__name__} (empty or truncated file)"
@@ -295,7 +295,7 @@ def load_weights_file(path: str | PathLike) -> dict[str, Any]:
     return dict(obj)
 
 
-def _unpickler_reason(exc: Exception) -> str:
+def unpickler_reason(exc: Exception) -> str:
     """The informative line of a weights-only unpickling error (it is many lines long), without
     PyTorch's advice to load the file with ``weights_only=False`` (which would run its code)."""
     text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))

@@ -1,5 +1,6 @@
-"""The shipped default forecaster: it loads (weights_only), is the documented model, stays small
-and forecasts a plain straight drive close to that straight line."""
+"""The shipped default forecaster: it loads (weights_only), is the documented model (the CTRV
+prior with a trained residual read-out, selected on validation), stays small and forecasts a
+plain straight drive close to that straight line."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ def test_packaged_weights_load_and_forecast_a_straight_drive():
     assert DEFAULT_WEIGHTS.stat().st_size <= 10 * 2**20
     model = ConvLSTMENet.pretrained()
     c = model.config
-    assert (c.frame, c.frame_velocity, c.head, c.input_pool) == ("cv", "ctrv", "pooled", 4)
+    assert (c.frame, c.frame_velocity, c.head, c.input_pool, c.offset_head) == ("cv", "ctrv", "pooled", 4, 64)
     assert not model.training
+    # the residual read-out is trained (not the zero it starts at)
+    assert float(model.offset_head.layers[2].weight.detach().abs().max()) > 1e-3
     # a car 12 m ahead driving straight away at 8 m/s, nothing else in the scene
     grid = BevGrid(c.grid_size, c.grid_range_m)
     k = np.arange(40.0)
@@ -30,3 +33,19 @@ def test_packaged_weights_load_and_forecast_a_straight_drive():
     err = np.linalg.norm(traj - xz[10:], axis=-1)
     assert err[9] < 0.5 and err[-1] < 2.0, err  # the prior (CTRV) is exact here; the learned correction is small
     assert out.grid_heatmaps().shape == (30, c.grid_size, c.grid_size)
+
+
+def test_packaged_weights_record_their_selection():
+    """The checkpoint keeps the validation records of the run that selected it: the kept
+    weights score best by the criterion, below the starting point (the CTRV prior's 1.0512)."""
+    from layout.monolayout import load_weights_file
+
+    payload = load_weights_file(DEFAULT_WEIGHTS)
+    history = payload["history"]
+    best = [r for r in history if r["best"]]
+    assert best and best[-1]["score"] == min(r["score"] for r in history)
+    assert best[-1]["score"] < 1.0512
+    assert set(best[-1]["val"]) == {"real", "synth"}
+    cfg = payload["train_config"]
+    assert set(cfg["val_sequences"]).isdisjoint(cfg["train_sequences"])
+    assert not {"0000", "0005", "0006", "0009"} & {*cfg["train_sequences"], *cfg["val_sequences"]}  # the test split
