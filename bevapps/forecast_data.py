@@ -30,7 +30,8 @@ from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import atomic_write
 from bevcore.files import atomic_write_text as _atomic_write_text
 from bevcore.tomlconfig import dataclass_from_dict, load_toml
-from forecast.dataset import ForecastWindows, SceneSequence, WindowConfig, WindowSpec, find_windows
+from forecast.dataset import ForecastWindows
+from forecast.windows import SceneSequence, WindowConfig, WindowSpec, find_windows
 from forecast.infer_adapter import AdapterConfig, render_channels
 from layout.grid import BevGrid
 from layout.monolayout import to_8bit
