@@ -22,6 +22,7 @@ from bevapps.evaluation import evaluate_sequences
 from bevapps.forecast_run import ForecastRunConfig, ForecastRunResult, forecast_sequence
 from bevapps.kitti import KittiTracking
 from bevapps.tracking_run import (
+    RUN_PRESETS,
     TrackRunConfig,
     layouts_from_images,
     track_raster,
@@ -98,7 +99,8 @@ def run_camera_chain(
     *,
     seed: int,
     frames: int,
-    track_config: TrackRunConfig,
+    track_config: TrackRunConfig | None = None,
+    oracle_config: TrackRunConfig | None = None,
     run: ForecastRunConfig | None = None,
     recorder: NullRecorder | None = None,
     frame_offset: int = 0,
@@ -107,7 +109,11 @@ def run_camera_chain(
     """Render scene 0 of ``seed`` (``frames`` frames) into ``out`` and run the chain on it.
 
     model: a road+vehicle :class:`layout.MonoLayout` whose grid is the forecaster's.
+    track_config tracks (and forecasts) the network's layouts (default: the ``monolayout`` run
+    preset); oracle_config tracks the rasterised labels beside them (default: ``default``).
     """
+    track_config = track_config or RUN_PRESETS["monolayout"]
+    oracle_config = oracle_config or RUN_PRESETS["default"]
     if set(model.kinds) != {"road", "vehicle"}:
         raise BevappsError(f"the camera chain needs a road+vehicle layout model, got {'+'.join(model.kinds)}")
     out = Path(out)
@@ -128,7 +134,7 @@ def run_camera_chain(
     poses = dataset.poses(SEQUENCE) if track_config.tracker.ego_motion else None
     tracker, _, _ = track_raster(vehicle, grid, track_config, poses)
     tracking = evaluate_sequences(dataset, {SEQUENCE: tracks_to_kitti(tracker, track_config)})
-    oracle_run = track_sequence(dataset, SEQUENCE, "labels", track_config, grid)
+    oracle_run = track_sequence(dataset, SEQUENCE, "labels", oracle_config, grid)
     oracle = evaluate_sequences(dataset, {SEQUENCE: oracle_run.results})
     seconds["tracking"] = time.perf_counter() - t0
 

@@ -420,7 +420,7 @@ def forecast_sequence(
     if source not in FORECAST_SOURCES:
         raise BevappsError(f"unknown source {source!r}; valid sources: {', '.join(FORECAST_SOURCES)}")
     seq = normalise_sequence(seq)
-    track_config = track_config or RUN_PRESETS["default"]
+    track_config = track_config or RUN_PRESETS["monolayout" if source == "monolayout" else "default"]
     grid = grid or getattr(forecaster, "grid", None) or BevGrid()
     if source == "monolayout":
         if layouts is None:

@@ -26,6 +26,7 @@ from tracking.types import Detections
 
 __all__ = [
     "RUN_PRESETS",
+    "default_preset",
     "TrackRunConfig",
     "TrackRunResult",
     "ego_motion",
@@ -73,6 +74,20 @@ RUN_PRESETS: dict[str, TrackRunConfig] = {
     "paper": TrackRunConfig(tracker=PRESETS["paper"], raster=RasterConfig(min_score=3.24)),
     "default": TrackRunConfig(tracker=PRESETS["default"], raster=RasterConfig(min_score=0.0), final_confirmation=True),
 }
+#: ``monolayout``: the default preset for the packaged layout network's vehicle layouts, which are
+#: softer than rasterised boxes: cells count as occupied above 0.8 and a track is confirmed when its
+#: blobs' peak occupancy averages 0.9. Chosen on the network's validation scenes (bevapps synth seed
+#: 2000, layout/weights/MODEL_CARD.md), never on its test scenes.
+RUN_PRESETS["monolayout"] = dataclasses.replace(
+    RUN_PRESETS["default"],
+    tracker=dataclasses.replace(PRESETS["default"], sigma_h=0.9,
+                                blobs=dataclasses.replace(PRESETS["default"].blobs, threshold=0.8)))
+
+
+def default_preset(source: str) -> str:
+    """The run preset a source starts from when none is named: ``monolayout`` for the layout
+    network's occupancies, ``default`` for rasterised labels and detections."""
+    return "monolayout" if source == "monolayout" else "default"
 
 
 def _plain(value):
@@ -84,16 +99,17 @@ def _plain(value):
     return value
 
 
-def load_track_config(path: str | Path | None = None, preset: str | None = None) -> TrackRunConfig:
+def load_track_config(path: str | Path | None = None, preset: str | None = None,
+                      fallback: str = "default") -> TrackRunConfig:
     """The run configuration: a preset (``preset`` argument, else the file's top-level
-    ``preset`` key, else ``"default"``) with the file's tables laid over it.
+    ``preset`` key, else ``fallback``) with the file's tables laid over it.
 
     Unknown presets, sections and keys are errors naming the file and the valid names.
     """
     data = load_toml(path) if path is not None else {}
     data = dict(data)
     file_preset = data.pop("preset", None)
-    name = preset or file_preset or "default"
+    name = preset or file_preset or fallback
     if name not in RUN_PRESETS:
         raise InputFormatError(f"unknown preset {name!r}; valid: {', '.join(RUN_PRESETS)}",
                                Path(path) if path is not None and preset is None else None)

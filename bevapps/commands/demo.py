@@ -95,7 +95,8 @@ def _forecasting(args, dataset, grid, config, recorder) -> int:
           f"(ConvLSTM-ENet, packaged weights) → {args.out / 'forecasts'}")
     for seq in dataset.sequences():
         result = forecast_sequence(dataset, seq, "detections", forecaster, out_dir=args.out / "forecasts",
-                                   track_config=config, run=ForecastRunConfig(every=FORECAST_EVERY), grid=grid,
+                                   track_config=RUN_PRESETS["monolayout"], oracle_config=config,
+                              run=ForecastRunConfig(every=FORECAST_EVERY), grid=grid,
                                    recorder=recorder, frame_offset=offset, progress=True)
         offset += result.num_frames
         print(f"  {seq}: {len(result.forecasts)} forecasts of {result.targets} vehicles, "
@@ -126,6 +127,7 @@ def _camera(args, grid, config, recorder, offset: int) -> None:
     from bevapps.camera_chain import run_camera_chain
     from bevapps.evaluation import format_table
     from bevapps.forecast_run import ForecastRunConfig, make_forecaster
+    from bevapps.tracking_run import RUN_PRESETS
     from layout import MonoLayout
 
     _torch_threads(args.threads)
@@ -146,7 +148,7 @@ def _camera(args, grid, config, recorder, offset: int) -> None:
     for kind, s in result.layout.items():
         print(f"  {kind:8s} mIoU {s.iou:.3f}  pooled IoU {s.iou_pooled:.3f}  precision {s.precision_pooled:.3f}  "
               f"recall {s.recall_pooled:.3f}  ({s.frames_iou} frames scored)")
-    print("\ntracking on the predicted vehicle layout (camera → MonoLayout → tracker):")
+    print("\ntracking on the predicted vehicle layout (camera → MonoLayout → tracker, preset monolayout):")
     print(format_table(result.tracking))
     print("\ntracking on the rasterised ground truth of the same scene (the oracle layout):")
     print(format_table(result.oracle))

@@ -10,7 +10,7 @@ from bevapps.commands.common import SEED, WEIGHTS_HELP, add_kitti_args, check_ou
     open_dataset, torch_device
 from bevcore.files import check_output_names
 from bevapps.kitti import write_results
-from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, load_track_config, track_sequence
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, default_preset, load_track_config, track_sequence
 from bevcore.errors import BevappsError
 from bevapps.viz import Recorder, add_viz_args
 from layout.noise import NOISE_LEVELS, noise_level
@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="TOML file laid over the preset (see configs/tracking.toml); unknown keys are errors")
     p.add_argument("--preset", choices=list(RUN_PRESETS), default=None,
-                   help="starting configuration (default: the file's `preset` key, else 'default')")
+                   help="starting configuration (default: the file's `preset` key, else 'monolayout' for "
+                   "--source monolayout and 'default' for the others)")
     p.add_argument("--noise", choices=list(NOISE_LEVELS), default="none",
                    help="degrade the occupancy with the seeded layout-noise model first (robustness "
                    "studies: iou50 / iou30 = vehicle IoU about 0.5 / 0.3); default none")
@@ -47,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = load_track_config(args.config, args.preset)
+    config = load_track_config(args.config, args.preset, fallback=default_preset(args.source))
     dataset, seqs = open_dataset(args)
     check_outputs(args, out="dir")
     check_output_names(args.out, [(f"{seq}.txt", f"sequence {seq}") for seq in seqs], "--out")

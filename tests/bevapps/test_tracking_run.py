@@ -3,6 +3,7 @@ the noise model's levels, the configuration file and the track / eval-track comm
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -12,7 +13,7 @@ from bevapps.cli import main
 from bevapps.evaluation import evaluate_sequences
 from bevapps.kitti import KittiTracking, read_labels
 from bevapps.sources import RasterConfig, rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, load_track_config, track_sequence
+from bevapps.tracking_run import RUN_PRESETS, default_preset, load_track_config, track_sequence
 from bevcore.errors import InputFormatError
 from layout.grid import BevGrid
 from layout.noise import NOISE_LEVELS, degrade_occupancy, noise_level, vehicle_iou
@@ -116,6 +117,25 @@ def test_config_file_and_presets(tmp_path):
         with pytest.raises(InputFormatError, match=message) as err:
             load_track_config(f)
         assert str(f) in str(err.value)
+
+
+def test_network_layouts_start_from_the_monolayout_preset(tmp_path):
+    assert default_preset("monolayout") == "monolayout"
+    assert default_preset("labels") == default_preset("detections") == "default"
+    net = load_track_config(fallback="monolayout")
+    assert net == RUN_PRESETS["monolayout"]
+    assert load_track_config(REPO / "configs" / "tracking_monolayout.toml") == net  # the file writes it out
+    assert net.tracker.blobs.threshold == 0.8 and net.tracker.sigma_h == 0.9
+    # only those two differ from the default preset
+    base = RUN_PRESETS["default"]
+    assert dataclasses.replace(net.tracker, sigma_h=base.tracker.sigma_h,
+                               blobs=dataclasses.replace(net.tracker.blobs, threshold=base.tracker.blobs.threshold)) \
+        == base.tracker
+    # a named preset, or the file's own, wins over the fallback
+    assert load_track_config(preset="default", fallback="monolayout") == base
+    f = tmp_path / "t.toml"
+    f.write_text('preset = "paper"\n')
+    assert load_track_config(f, fallback="monolayout") == RUN_PRESETS["paper"]
 
 
 def test_track_and_eval_track_commands(tmp_path, sample_root, capsys):
