@@ -1,25 +1,26 @@
 """The tracking evaluation protocol on KITTI (BEV centre distance, motmetrics).
 
-One vehicle class is scored at a time (``Car`` by default), the KITTI devkit's way:
-ground truth = the objects of that class whose ``(x, z)`` lies in x ∈ [−20, 20],
-z ∈ [0, 40] m (bounds inclusive); the other vehicle classes (``Van`` and ``Truck`` for
-``Car``) are ignored: a prediction on one (within 2 m of its centre, or on its footprint
-grown by 0.3 m) that matches no object of the class is neither a true nor a false
-positive; so is a prediction whose ground point projects into a ``DontCare`` image region
-(those have no 3D position). Predictions of another type than the class are neither true
-nor false positives, unless they match an object of the class (then they count, as a
-true positive or an identity switch). Predictions outside the region are dropped.
-Matches are gated at 2 m.
+One vehicle class is scored at a time (``Car`` by default), in the KITTI devkit's order
+(``evaluate_tracking.py``): ground truth = the objects of that class whose ``(x, z)`` lies
+in x ∈ [−20, 20], z ∈ [0, 40] m (bounds inclusive); the other vehicle classes (``Van`` and
+``Truck`` for ``Car``) are ignored objects. Predictions outside the region are dropped.
+Per frame, **first** one optimal assignment (centre distance, gated at 2 m) of every
+prediction to the ground truth and the ignored objects together; **then** a prediction
+assigned to an ignored object is neither a true nor a false positive, and so is an
+unassigned one that is typed as another class, that lies on an ignored object (within
+the gate of its centre, or on its footprint grown by 0.3 m), or whose ground point
+projects into a ``DontCare`` image region (those have no 3D position). A prediction
+assigned to an object of the class counts whatever its type or region (a true positive,
+or an identity switch); see :func:`tracking.metrics.ignored_predictions`.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-
-import math
 
 from bevapps.kitti import Calibration, KittiObjects, KittiTracking, read_labels
 from layout.errors import BevappsError, InputFormatError
@@ -103,7 +104,7 @@ def accumulate_sequence(
         truth = FrameTruth(objects.track_id, objects.centre_xz_m, ignored.centre_xz_m, ignored.size_lw_m,
                            ignored.rotation_y_rad)
         dontcare = gt[gt.type == "DontCare"]
-        acc.update(t, truth, pred.track_id, pred.centre_xz_m, ignore_pred=_in_dontcare(pred, dontcare, calib),
+        acc.update(t, truth, pred.track_id, pred.centre_xz_m, dontcare_pred=_in_dontcare(pred, dontcare, calib),
                    optional_pred=pred.type != vehicle_class)
     return acc
 

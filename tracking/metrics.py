@@ -1,8 +1,17 @@
 """CLEAR-MOT and identity metrics on the ground plane (motmetrics, centre distance).
 
-A frame is given as ground-truth ids and centres, the centres of objects to ignore (a
-prediction on one is neither a true nor a false positive, as in the KITTI devkit), and the
-predicted ids and centres. Distances are Euclidean in metres, gated at ``gate_m``.
+A frame is given as ground-truth ids and centres, the objects to ignore (those of a
+neighbouring class, e.g. vans and trucks when cars are scored), and the predicted ids and
+centres. Distances are Euclidean in metres, gated at ``gate_m``.
+
+Which predictions are neither true nor false positives follows the KITTI devkit's order
+(``evaluate_tracking.py``): **first** one optimal assignment of all predictions to the
+ground truth and the ignored objects together, **then** the ignore rules for what it
+leaves. A prediction assigned to an ignored object is ignored; an unassigned one is
+ignored when it is of another type than the class scored, lies in a ``DontCare`` region,
+or lies on an ignored object (within the gate of its centre, or on its footprint); every
+other prediction is scored by motmetrics. A prediction on a labelled car inside a
+``DontCare`` region is therefore a true positive, not dropped before matching.
 """
 
 from __future__ import annotations
@@ -15,18 +24,23 @@ from scipy.optimize import linear_sum_assignment
 
 from layout.errors import BevappsError
 
-__all__ = ["FrameTruth", "MotAccumulator", "summarise"]
+__all__ = ["FrameTruth", "MotAccumulator", "ignored_predictions", "summarise"]
 
 _METRICS = ["mota", "motp", "idf1", "num_switches", "num_false_positives", "num_misses", "num_objects",
             "num_matches", "num_unique_objects", "mostly_tracked", "mostly_lost"]
+_UNMATCHED = 1e6  # the cost of a pair beyond the gate
 
 
 @dataclass(frozen=True, eq=False)
 class FrameTruth:
-    """gt_id: (G,) int; gt_xz_m: (G, 2); ignore_xz_m: (I, 2) centres of objects to ignore and,
-    optionally, their footprints ignore_size_lw_m (I, 2) and ignore_yaw_rad (I,): a
-    prediction within the gate of an ignored centre, or on its footprint grown by
-    ``footprint_margin_m``, and matched to no ground truth, is ignored."""
+    """One frame's ground truth.
+
+    gt_id: (G,) int track ids of the objects of the class scored; gt_xz_m: (G, 2) their
+    ground centres (m). ignore_xz_m: (I, 2) centres of the objects to ignore (m) and,
+    optionally, their footprints ignore_size_lw_m (I, 2) (length, width, m) and
+    ignore_yaw_rad (I,): an unassigned prediction on a footprint grown by
+    ``footprint_margin_m`` (m) is ignored too.
+    """
 
     gt_id: np.ndarray
     gt_xz_m: np.ndarray
@@ -40,8 +54,70 @@ def _pairwise(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1) if len(a) and len(b) else np.zeros((len(a), len(b)))
 
 
+def ignored_predictions(pred_xz_m: np.ndarray, truth: FrameTruth, gate_m: float,
+                        dontcare_pred: np.ndarray | None = None,
+                        optional_pred: np.ndarray | None = None) -> np.ndarray:
+    """Which predictions are neither true nor false positives, in the devkit's order.
+
+    Args:
+        pred_xz_m: (P, 2) predicted ground centres, m.
+        truth: the frame's ground truth and ignored objects.
+        gate_m: the largest centre distance of a pair, m.
+        dontcare_pred: (P,) bool, predictions that lie in a ``DontCare`` region.
+        optional_pred: (P,) bool, predictions of another type than the class scored.
+
+    Returns:
+        (P,) bool: True for a prediction that one optimal assignment (minimum total
+        distance among the largest number of pairs within the gate) of every prediction to
+        ground truth ∪ ignored objects gives an ignored object, or that it leaves
+        unassigned while it is optional, in a ``DontCare`` region, within the gate of an
+        ignored centre or on an ignored footprint. A prediction assigned to ground truth
+        is never ignored, whatever its type or region.
+    """
+    pred_xz = np.asarray(pred_xz_m, np.float64).reshape(-1, 2)
+    num_pred, num_gt = len(pred_xz), len(truth.gt_xz_m)
+    assigned = np.full(num_pred, -1, np.int64)  # target per prediction: ground truth, then ignored objects
+    targets = np.concatenate([np.asarray(truth.gt_xz_m, np.float64).reshape(-1, 2),
+                              np.asarray(truth.ignore_xz_m, np.float64).reshape(-1, 2)])
+    if num_pred and len(targets):
+        d = _pairwise(pred_xz, targets)
+        cost = np.where(d <= gate_m, d, _UNMATCHED)
+        p, t = linear_sum_assignment(cost)
+        ok = cost[p, t] < _UNMATCHED
+        assigned[p[ok]] = t[ok]
+    unassigned = assigned < 0
+    rule = np.zeros(num_pred, bool)
+    for flags in (dontcare_pred, optional_pred):
+        if flags is not None:
+            rule |= np.asarray(flags, bool).reshape(num_pred)
+    if len(truth.ignore_xz_m) and unassigned.any():
+        rule |= _on_ignored(pred_xz, truth, gate_m)
+    return (assigned >= num_gt) | (unassigned & rule)
+
+
+def _on_ignored(pred_xz: np.ndarray, truth: FrameTruth, gate_m: float) -> np.ndarray:
+    """(P,) bool: predictions within the gate of an ignored centre or on an ignored
+    footprint grown by the truth's margin."""
+    near = (_pairwise(pred_xz, truth.ignore_xz_m) <= gate_m).any(axis=1)
+    if truth.ignore_size_lw_m is not None:
+        d = pred_xz[:, None, :] - truth.ignore_xz_m[None, :, :]
+        cos, sin = np.cos(truth.ignore_yaw_rad), np.sin(truth.ignore_yaw_rad)
+        along = d[..., 0] * cos - d[..., 1] * sin
+        across = d[..., 0] * sin + d[..., 1] * cos
+        half = truth.ignore_size_lw_m / 2 + truth.footprint_margin_m
+        near |= ((np.abs(along) <= half[:, 0]) & (np.abs(across) <= half[:, 1])).any(axis=1)
+    return near
+
+
 class MotAccumulator:
-    """Accumulate one sequence's frames; :meth:`errors` gives the per-axis errors of matches."""
+    """Accumulate one sequence's frames; :meth:`errors` gives the per-axis errors of matches.
+
+    Args:
+        gate_m: the largest centre distance of a match, m (positive).
+
+    Raises:
+        BevappsError: a gate that is not positive.
+    """
 
     def __init__(self, gate_m: float = 2.0):
         if gate_m <= 0:
@@ -53,21 +129,27 @@ class MotAccumulator:
         self.num_ignored = 0
 
     def update(self, frame: int, truth: FrameTruth, pred_id: np.ndarray, pred_xz_m: np.ndarray,
-               ignore_pred: np.ndarray | None = None, optional_pred: np.ndarray | None = None) -> None:
-        """ignore_pred: (P,) bool, predictions that are neither true nor false positives;
-        optional_pred: (P,) bool, predictions that count only where they match ground
-        truth (e.g. those of another class): an optimal assignment of the predictions to
-        the ground truth within the gate, preferring the other predictions, keeps those
-        it assigns and ignores the rest."""
+               dontcare_pred: np.ndarray | None = None, optional_pred: np.ndarray | None = None) -> None:
+        """Score one frame.
+
+        Args:
+            frame: the frame number (increasing).
+            truth: its ground truth and ignored objects.
+            pred_id: (P,) int predicted track ids, unique in the frame.
+            pred_xz_m: (P, 2) predicted ground centres, m.
+            dontcare_pred: (P,) bool, predictions in a ``DontCare`` region: ignored unless
+                the assignment gives them ground truth (see :func:`ignored_predictions`).
+            optional_pred: (P,) bool, predictions of another type than the class scored:
+                they count only where the assignment gives them ground truth.
+
+        Raises:
+            BevappsError: duplicate predicted ids in the frame.
+        """
         pred_id = np.asarray(pred_id, np.int64)
         pred_xz = np.asarray(pred_xz_m, np.float64).reshape(-1, 2)
         if len(np.unique(pred_id)) != len(pred_id):
             raise BevappsError(f"frame {frame}: duplicate predicted track ids {pred_id.tolist()}")
-        keep = np.ones(len(pred_id), bool) if ignore_pred is None else ~np.asarray(ignore_pred, bool)
-        if optional_pred is not None and np.any(optional := np.asarray(optional_pred, bool) & keep):
-            keep &= ~optional | self._matches_truth(pred_xz, optional & keep, keep, truth)
-        if len(truth.ignore_xz_m) and keep.any():
-            keep &= ~self._on_ignored(pred_xz, truth)
+        keep = ~ignored_predictions(pred_xz, truth, self.gate_m, dontcare_pred, optional_pred)
         self.num_ignored += int((~keep).sum())
         pred_id, pred_xz = pred_id[keep], pred_xz[keep]
         d = _pairwise(truth.gt_xz_m, pred_xz)
@@ -77,42 +159,6 @@ class MotAccumulator:
             self._gt[(frame, i)] = g
         for i, p in zip(pred_id.tolist(), pred_xz):
             self._pred[(frame, i)] = p
-
-    def _matches_truth(self, pred_xz: np.ndarray, optional: np.ndarray, candidate: np.ndarray,
-                       truth: FrameTruth) -> np.ndarray:
-        """(P,) bool: the optional predictions that an optimal assignment of the candidate
-        predictions to the ground truth (gated; an optional one costs one gate more, so a
-        regular prediction wins a tie) gives a ground-truth object."""
-        out = np.zeros(len(pred_xz), bool)
-        rows = np.flatnonzero(candidate)
-        if len(truth.gt_xz_m) == 0 or len(rows) == 0:
-            return out
-        d = _pairwise(pred_xz[rows], truth.gt_xz_m)
-        cost = np.where(d <= self.gate_m, d + np.where(optional[rows], self.gate_m, 0.0)[:, None], 1e6)
-        p, _ = linear_sum_assignment(cost)
-        p = p[cost[p, _] < 1e6]
-        out[rows[p]] = True
-        return out & optional
-
-    def _on_ignored(self, pred_xz: np.ndarray, truth: FrameTruth) -> np.ndarray:
-        """Predictions that an optimal assignment to ground truth ∪ ignored gives to an ignored object,
-        or that lie within the gate of an ignored object and match no ground truth."""
-        targets = np.concatenate([truth.gt_xz_m, truth.ignore_xz_m])
-        d = _pairwise(pred_xz, targets)
-        cost = np.where(d <= self.gate_m, d, 1e6)
-        p, t = linear_sum_assignment(cost)
-        ok = cost[p, t] < 1e6
-        to_gt = np.zeros(len(pred_xz), bool)
-        to_gt[p[ok & (t < len(truth.gt_xz_m))]] = True
-        near_ignored = (_pairwise(pred_xz, truth.ignore_xz_m) <= self.gate_m).any(axis=1)
-        if truth.ignore_size_lw_m is not None:
-            d = pred_xz[:, None, :] - truth.ignore_xz_m[None, :, :]
-            cos, sin = np.cos(truth.ignore_yaw_rad), np.sin(truth.ignore_yaw_rad)
-            along = d[..., 0] * cos - d[..., 1] * sin
-            across = d[..., 0] * sin + d[..., 1] * cos
-            half = truth.ignore_size_lw_m / 2 + truth.footprint_margin_m
-            near_ignored |= ((np.abs(along) <= half[:, 0]) & (np.abs(across) <= half[:, 1])).any(axis=1)
-        return near_ignored & ~to_gt
 
     def frame_counts(self, num_frames: int) -> dict[str, np.ndarray]:
         """Per-frame event counts, (num_frames,) int each: ``matches`` (switches included),

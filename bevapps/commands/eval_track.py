@@ -18,11 +18,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "eval-track",
         help="MOTA, MOTP, IDF1, ID switches and BEV errors of KITTI tracking results",
-        description="Protocol, for each class of --classes (default Car), the KITTI devkit's way: ground truth = "
-        "the objects of that class with x in [-20, 20] m and z in [0, 40] m; the other vehicle classes and "
-        "DontCare are ignored (a prediction on one is neither TP nor FP); predictions of another type are neither "
-        "TP nor FP unless they match an object of the class; predictions outside the region are dropped; matches "
-        "by BEV centre distance, 2 m gate. Also prints the confusion of labelled class and predicted type.",
+        description="Protocol, for each class of --classes (default Car), in the KITTI devkit's order: ground "
+        "truth = the objects of that class with x in [-20, 20] m and z in [0, 40] m; predictions outside the region "
+        "are dropped; per frame, one optimal assignment (BEV centre distance, 2 m gate) of all predictions to the "
+        "ground truth and the other vehicle classes first, then a prediction assigned to another class is neither "
+        "TP nor FP, and so is an unassigned one of another type, on another class's object, or inside a DontCare "
+        "image box. Also prints the confusion of labelled class and predicted type.",
     )
     add_kitti_args(p, source=False)
     p.add_argument("--results", type=Path, required=True, help="folder of NNNN.txt results (e.g. from bevapps track)")

@@ -23,10 +23,10 @@ from tests.conftest import REPO
 GOLDEN_SAMPLE = [
     ("labels", "none", "paper", 0.9044, 0.9544, 0.0624),
     ("labels", "none", "default", 0.9947, 0.9973, 0.0585),
-    ("labels", "iou50", "paper", 0.4673, 0.3543, 0.5174),
-    ("labels", "iou50", "default", 0.7947, 0.8846, 0.5198),
-    ("labels", "iou30", "paper", 0.1363, 0.2086, 0.8744),
-    ("labels", "iou30", "default", 0.4690, 0.4957, 0.8419),
+    ("labels", "iou50", "paper", 0.4708, 0.3537, 0.5182),
+    ("labels", "iou50", "default", 0.7982, 0.8867, 0.5206),
+    ("labels", "iou30", "paper", 0.1451, 0.2077, 0.8712),
+    ("labels", "iou30", "default", 0.4743, 0.5005, 0.8385),
     ("detections", "none", "paper", 0.7788, 0.8405, 0.1197),
     ("detections", "none", "default", 0.9009, 0.9502, 0.1136),
 ]
@@ -72,10 +72,10 @@ def test_noise_levels_reach_their_iou(sample):
 # AB3DMOT's validation sequences); docs/tracking.md holds the full tables.
 HELD_OUT = ["0001", "0006", "0008", "0010"]
 GOLDEN_SHARED = [
-    ("labels", "paper", (0.9504, 0.9650, 0.078), (0.9528, 0.9573, 0.081)),
-    ("labels", "default", (0.9904, 0.9879, 0.069), (0.9927, 0.9830, 0.074)),
-    ("detections", "paper", (0.8331, 0.8804, 0.142), (0.8232, 0.8675, 0.148)),
-    ("detections", "default", (0.9069, 0.9390, 0.139), (0.9113, 0.9249, 0.147)),
+    ("labels", "paper", (0.9546, 0.9671, 0.078), (0.9562, 0.9590, 0.081)),
+    ("labels", "default", (0.9947, 0.9900, 0.069), (0.9961, 0.9847, 0.074)),
+    ("detections", "paper", (0.8368, 0.8810, 0.142), (0.8263, 0.8688, 0.149)),
+    ("detections", "default", (0.9109, 0.9401, 0.139), (0.9147, 0.9268, 0.147)),
 ]
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from layout.errors import BevappsError
-from tracking.metrics import FrameTruth, MotAccumulator, summarise
+from tracking.metrics import FrameTruth, MotAccumulator, ignored_predictions, summarise
 
 
 def _truth(ids, xz, ignore=np.zeros((0, 2))):
@@ -61,14 +61,46 @@ def test_footprint_ignore_and_errors():
 
 def test_optional_predictions_count_only_where_they_match():
     """Predictions of another class than the scored one: a Van-typed prediction on a car is
-    a true positive, one on nothing is neither TP nor FP; a regular prediction wins a tie."""
+    a true positive, one on nothing is neither TP nor FP; as in the devkit, both types
+    compete in one assignment, so the nearer prediction takes a car."""
     acc = MotAccumulator()
     truth = _truth([1, 2], [[0, 10], [5, 20]])
     # preds: 1 optional on car 1, 2 optional on nothing, 3 regular on nothing (FP); car 2 missed
     acc.update(0, truth, [1, 2, 3], [[0.2, 10], [-8, 30], [12, 35]], optional_pred=np.array([True, True, False]))
-    # both a regular and an optional prediction near car 1: the regular one is matched (a
-    # switch from id 1), the optional one is dropped, not an FP
+    # a regular prediction 0.3 m from car 1 and the optional one 0.1 m from it: the optional
+    # one keeps car 1 (no switch), the regular one is left over, a false positive
     acc.update(1, truth, [4, 1, 5], [[0.3, 10], [0.1, 10], [5, 20]], optional_pred=np.array([False, True, False]))
     m = summarise({"s": acc})["s"]
-    assert (m["GT"], m["matches"], m["IDSW"], m["FP"], m["FN"]) == (4, 2, 1, 1, 1)
-    assert acc.num_ignored == 2
+    assert (m["GT"], m["matches"], m["IDSW"], m["FP"], m["FN"]) == (4, 3, 0, 2, 1)
+    assert acc.num_ignored == 1
+
+
+def test_dontcare_applies_after_matching():
+    """The devkit's order: match first, then ignore the unmatched predictions in DontCare
+    regions. Masking them before matching would drop the prediction on car 1 (a miss) and
+    give (matches, FN, FP, ignored) = (0, 1, 1, 2) for frame 0."""
+    acc = MotAccumulator()
+    # frame 0: car 1 under a DontCare box, predicted there (TP); a prediction in a DontCare
+    # box on nothing (ignored); one outside any box on nothing (FP)
+    acc.update(0, _truth([1], [[0, 10]]), [1, 2, 3], [[0.3, 10], [-10, 30], [10, 30]],
+               dontcare_pred=np.array([True, True, False]))
+    m = summarise({"s": acc})["s"]
+    assert (m["matches"], m["FN"], m["FP"], acc.num_ignored) == (1, 0, 1, 1)
+    # frame 1: two predictions in a DontCare box near car 1: the nearer one is matched, the
+    # other is left unmatched and ignored (not an FP); a DontCare prediction on an ignored van
+    # is ignored too
+    acc.update(1, _truth([1], [[0, 11]], ignore=[[8, 20]]), [1, 4, 5], [[0, 11.1], [0.6, 11], [8.2, 20]],
+               dontcare_pred=np.array([True, True, True]))
+    m = summarise({"s": acc})["s"]
+    assert (m["matches"], m["FN"], m["FP"], m["IDSW"], acc.num_ignored) == (2, 0, 1, 0, 3)
+    np.testing.assert_array_equal(
+        ignored_predictions(np.array([[0.3, 10.0], [-10, 30]]), _truth([1], [[0, 10]]), 2.0,
+                            dontcare_pred=np.array([True, True])), [False, True])
+
+
+def test_a_prediction_on_an_ignored_object_is_ignored_even_when_typed_as_the_class():
+    """Assigned to an ignored van (nearer than the car): ignored, and the car is missed."""
+    truth = _truth([1], [[0, 10]], ignore=[[1.5, 10]])
+    assert ignored_predictions(np.array([[1.4, 10.0]]), truth, 2.0).tolist() == [True]
+    # with two predictions, each object gets one: the car's counts, the van's is ignored
+    assert ignored_predictions(np.array([[1.4, 10.0], [0.1, 10.0]]), truth, 2.0).tolist() == [True, False]
