@@ -1,0 +1,48 @@
+"""Vehicle tracking on BEV occupancy: blobs, association, the blob tracker, its metrics.
+
+The public API, importable from here (``from tracking import BlobTracker, extract_blobs``)
+or from the module named in ``_LAZY``; see docs/tracking.md. Names are exported lazily so
+that ``import tracking`` stays cheap (motmetrics is imported only for the metrics).
+"""
+
+_LAZY = {
+    # the per-frame container
+    "Detections": "tracking.types",
+    # blobs and their classes
+    "BlobConfig": "tracking.blobs",
+    "extract_blobs": "tracking.blobs",
+    "VEHICLE_CLASSES": "tracking.classes",
+    "FootprintClasses": "tracking.classes",
+    "classify_footprints": "tracking.classes",
+    "fit_footprint_classes": "tracking.classes",
+    # association strategies
+    "ASSOCIATIONS": "tracking.associate",
+    "get_association": "tracking.associate",
+    "mask_iou": "tracking.associate",
+    # the tracker, its settings and what it records
+    "TrackerConfig": "tracking.config",
+    "PRESETS": "tracking.config",
+    "preset": "tracking.config",
+    "BlobTracker": "tracking.tracker",
+    "Track": "tracking.history",
+    "TrackHistory": "tracking.history",
+    "TrackState": "tracking.history",
+    "ConstantVelocityModel": "tracking.kalman",
+    # metrics on the ground plane
+    "FrameTruth": "tracking.metrics",
+    "MotAccumulator": "tracking.metrics",
+    "ignored_predictions": "tracking.metrics",
+    "summarise": "tracking.metrics",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'tracking' has no attribute {name!r}")

@@ -54,7 +54,15 @@ def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, 
 
 
 def greedy_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:
-    """The IoU tracker's association: repeatedly take the highest remaining IoU ≥ sigma_iou."""
+    """The IoU tracker's association: repeatedly take the highest remaining IoU ≥ sigma_iou.
+
+    Args:
+        iou: (T, D) IoU of tracks with detections.
+        sigma_iou: the smallest IoU of a match (at least the smallest positive float).
+
+    Returns:
+        ``(track_idx (M,), det_idx (M,))`` int64 of the matched pairs.
+    """
     t_idx, d_idx = np.nonzero(iou >= max(sigma_iou, np.finfo(float).tiny))
     if len(t_idx) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -90,8 +98,17 @@ def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.nda
 
 
 def distance_assign(a_xz_m: np.ndarray, b_xz_m: np.ndarray, gate_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Minimum total distance assignment between points a (A, 2) and b (B, 2), pairs at most
-    ``gate_m`` apart (scipy's ``linear_sum_assignment``); returns index arrays into a and b."""
+    """Minimum total distance assignment between points, pairs at most ``gate_m`` apart.
+
+    Args:
+        a_xz_m: (A, 2) points, m.
+        b_xz_m: (B, 2) points, m.
+        gate_m: the largest distance of a pair, m.
+
+    Returns:
+        ``(a_idx (M,), b_idx (M,))`` int64 (scipy's ``linear_sum_assignment`` on the gated
+        distances).
+    """
     if len(a_xz_m) == 0 or len(b_xz_m) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     diff = a_xz_m[:, None, :] - b_xz_m[None, :, :]
@@ -117,6 +134,11 @@ ASSOCIATIONS: dict[str, Association] = {
 
 
 def get_association(name: str) -> Association:
+    """The strategy of :data:`ASSOCIATIONS` called ``name``.
+
+    Raises:
+        BevappsError: an unknown name (the message lists the valid ones).
+    """
     try:
         return ASSOCIATIONS[name]
     except KeyError:

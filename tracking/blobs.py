@@ -89,7 +89,21 @@ class BlobConfig:
 
 
 def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | None = None, frame: int = 0) -> Detections:
-    """occupancy: (N, N) float32 in [0, 1] → :class:`Detections` (no track ids).
+    """Vehicle instances of one occupancy grid.
+
+    Args:
+        occupancy: (N, N) float32 vehicle occupancy in [0, 1] on ``grid``.
+        grid: the BEV grid (N = ``grid.size``).
+        config: blob settings (default ``BlobConfig()``, the paper's).
+        frame: the frame index, stored in the result.
+
+    Returns:
+        :class:`Detections` (K instances, no track ids): ``centre_xz_m`` (K, 2) m,
+        ``size_lw_m`` (K, 2) m, ``yaw_rad`` (K,), ``score`` (K,), ``area_m2`` (K,) m²,
+        ``class_id`` (K,), ``label_image`` (N, N) int32.
+
+    Raises:
+        BevappsError: an occupancy of another shape or dtype, or values outside [0, 1].
 
     Centre = centroid of the blob's cells; length, width and yaw from the minimum-area
     rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell, or from
@@ -139,10 +153,15 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
     kept = np.flatnonzero(keep)
     if len(kept) == len(keep):
         label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts, cells)
-    else:  # renumber the kept blobs 1..K in the label image
+    else:  # renumber the kept blobs 1..K in the label image; their cells stay in order
         lut = np.zeros(len(keep) + 1, np.int32)
         lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
-        label_image, cell_order = lut[labels], None
+        label_image = lut[labels]
+        sel = keep[lab - 1]
+        counts = cells[kept]
+        kept_starts = np.zeros(len(kept), np.int64)
+        np.cumsum(counts[:-1], out=kept_starts[1:])
+        cell_order = (np.stack([rows[sel], cols[sel]], axis=1), kept_starts, counts)
     size = size[kept]
     dets = Detections(
         centre_xz_m=centre[kept],
@@ -155,8 +174,7 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         frame=frame,
         class_id=classify_footprints(size, config.class_thresholds) if config.vehicle_class == "footprint" else None,
     )
-    if cell_order is not None:
-        dets.prime_instance_cells(*cell_order)
+    dets.prime_instance_cells(*cell_order)
     return dets
 
 
@@ -225,13 +243,29 @@ def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tu
 
 
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
-    """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be."""
+    """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be.
+
+    Each blob's cells are in raster order, so its first and last cells give its row range;
+    the column range is reduced only for the blobs that touch the border (few per frame)."""
     last, res, half = grid.size - 1, grid.res_m, grid.range_m / 2
-    r_min, r_max = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
-    c_min, c_max = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
-    top, bottom, left, right = r_min == 0, r_max == last, c_min == 0, c_max == last
-    if not _any(top | bottom | left | right):
+    ends = np.empty_like(starts)
+    ends[:-1] = starts[1:]
+    ends[-1] = len(rows)
+    ends -= 1
+    r_min, r_max = rows[starts], rows[ends]
+    top, bottom = r_min == 0, r_max == last
+    # a blob touches a side column only if one of its cells does: look those cells' blobs up
+    side = (cols == 0) | (cols == last)
+    touch = top | bottom
+    if side.any():
+        touch[np.searchsorted(starts, side.nonzero()[0], side="right") - 1] = True
+    idx = touch.nonzero()[0]
+    if len(idx) == 0:
         return centre
+    r_min, r_max, top, bottom = r_min[idx], r_max[idx], top[idx], bottom[idx]
+    c_min = np.minimum.reduceat(cols, starts)[idx]
+    c_max = np.maximum.reduceat(cols, starts)[idx]
+    left, right = c_min == 0, c_max == last
     ez = (r_max - r_min + 1) * res  # extent along z (rows)
     ex = (c_max - c_min + 1) * res  # extent along x (columns)
     L, W = config.vehicle_length_m, config.vehicle_width_m
@@ -241,12 +275,12 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     short_z, short_x = ez < need_z, ex < need_x
     centre = centre.copy()
     # cut at the far edge only: the near end is seen, the centre lies half a vehicle beyond it; and so on
-    z = centre[:, 1]
-    z[:] = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z)
-    z[:] = np.where(bottom & ~top & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
-    x = centre[:, 0]
-    x[:] = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x)
-    x[:] = np.where(right & ~left & short_x, (c_min * res - half) + need_x / 2, x)
+    z, x = centre[idx, 1], centre[idx, 0]
+    z = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z)
+    z = np.where(bottom & ~top & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
+    x = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x)
+    x = np.where(right & ~left & short_x, (c_min * res - half) + need_x / 2, x)
+    centre[idx, 0], centre[idx, 1] = x, z
     return centre
 
 

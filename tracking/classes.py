@@ -75,7 +75,15 @@ def truck_shaped(size_lw_m: np.ndarray, config: FootprintClasses) -> np.ndarray:
 
 
 def classify_footprints(size_lw_m: np.ndarray, config: FootprintClasses) -> np.ndarray:
-    """size_lw_m: (K, 2) length, width (m) → (K,) int64 index into :data:`VEHICLE_CLASSES`."""
+    """The class of each footprint by the rules of the module docstring.
+
+    Args:
+        size_lw_m: (K, 2) length and width, m.
+        config: the thresholds.
+
+    Returns:
+        (K,) int64 indices into :data:`VEHICLE_CLASSES` (0 ``Car``, 1 ``Van``, 2 ``Truck``).
+    """
     size_lw_m = np.asarray(size_lw_m, dtype=np.float64).reshape(-1, 2)
     length, width = size_lw_m[:, 0], size_lw_m[:, 1]
     out = (length >= config.van_min_length_m) | (width >= config.van_min_width_m)  # a van at least

@@ -118,11 +118,14 @@ class ConstantVelocityModel:
 
     def update(self, rows: np.ndarray, z_xz_m: np.ndarray) -> None:
         """Update (M, ≥ 7) rows ``[x, z, vx, vz, a, b, c, …]`` in place with the measured
-        positions (M, 2): gain ``K = [k_pos I; k_vel I]``, ``k = (a, b) / (a + r²)``."""
-        s = rows[:, 4] + self.measurement_noise_m**2
-        k_pos, k_vel = rows[:, 4:5] / s[:, None], rows[:, 5] / s
+        positions (M, 2): gain ``K = [k_pos I; k_vel I]``, ``(k_pos, k_vel) = (a, b) / (a + r²)``;
+        state += K y, and ``(a, b, c) −= (k_pos a, k_pos b, k_vel b)`` (= ``P − K H P``)."""
+        gain = rows[:, 4:6] / (rows[:, 4:5] + self.measurement_noise_m**2)  # (M, 2): k_pos, k_vel
         y = z_xz_m - rows[:, 0:2]
-        rows[:, 6] -= k_vel * rows[:, 5]  # c − b² / s
-        rows[:, 4:6] *= 1.0 - k_pos  # a r² / s, b r² / s
-        rows[:, 0:2] += k_pos * y
-        rows[:, 2:4] += k_vel[:, None] * y
+        rows[:, 0:4] += (gain[:, :, None] * y[:, None, :]).reshape(-1, 4)  # k_pos y, k_vel y
+        rows[:, 4:7] -= gain.take(_GAIN_OF_COV, axis=1) * rows.take(_COV_OF_COV, axis=1)
+
+
+# (a, b, c) −= (k_pos a, k_pos b, k_vel b): which gain and which covariance term each one takes
+_GAIN_OF_COV = np.array([0, 0, 1])
+_COV_OF_COV = np.array([4, 5, 5])

@@ -181,8 +181,16 @@ class MotAccumulator:
 
 
 def summarise(accumulators: dict[str, MotAccumulator]) -> dict[str, dict[str, float]]:
-    """Per-sequence and ``"overall"`` metrics: MOTA, MOTP (m), IDF1, ID switches, FP, FN, and
-    MonoLayout's mean absolute error in z, in x and mean L2 over matched pairs (m)."""
+    """Per-sequence and overall metrics of accumulated sequences.
+
+    Args:
+        accumulators: ``{name: MotAccumulator}``, one per sequence.
+
+    Returns:
+        ``{name: row}`` and ``"overall"``: MOTA, MOTP_m (mean matched distance, m), IDF1,
+        IDSW, FP, FN, GT, matches, and MonoLayout's mean absolute error in z and in x and
+        mean L2 over matched pairs (``mean_err_z_m``, ``mean_err_x_m``, ``mean_l2_m``, m).
+    """
     names = list(accumulators)
     mh = mm.metrics.create()
     summary = mh.compute_many([accumulators[n].acc for n in names], metrics=_METRICS, names=names,

@@ -5,9 +5,9 @@ The per-frame contract (norfair, supervision): ``tracker = BlobTracker(config)``
 ``tracker.reset()`` between sequences. Track ids are numbered per tracker instance, from 1,
 when a track is confirmed.
 
-Knob names follow the IoU tracker (Bochinski et al. 2017: ``sigma_l``, ``sigma_h``,
-``sigma_iou``), SORT (``max_age``, ``min_hits``) and ByteTrack (a second association pass
-for low-score blobs) where they mean the same.
+The settings and presets live in :mod:`tracking.config`, the per-frame record and the
+:class:`~tracking.history.Track` / :class:`~tracking.history.TrackHistory` views built from
+it in :mod:`tracking.history`; both are re-exported here.
 
 The live tracks are held as stacked arrays (one row per track: Kalman state and
 covariance, centre, counters, class votes; one array of all mask cells with their owner),
@@ -19,166 +19,19 @@ so that a frame costs a fixed number of array operations whatever the number of 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 
 from layout.errors import BevappsError
 from layout.grid import BevGrid
-from tracking.associate import ASSOCIATIONS, distance_assign, get_association
-from tracking.blobs import BlobConfig
+from tracking.associate import distance_assign, get_association
 from tracking.classes import VEHICLE_CLASSES
+from tracking.config import MOTION_MODELS, PRESETS, TrackerConfig, preset
+from tracking.history import Track, TrackHistory, TrackLog, TrackState
 from tracking.kalman import ConstantVelocityModel
 from tracking.types import Detections
 
 __all__ = ["MOTION_MODELS", "PRESETS", "BlobTracker", "Track", "TrackHistory", "TrackState", "TrackerConfig", "preset"]
-
-MOTION_MODELS = ("none", "kalman")
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """Tracker settings (see ``configs/tracking.toml`` for a documented file).
-
-    association: ``"greedy-iou"`` (the paper's maximum-overlap association) or
-    ``"hungarian-iou"``. sigma_iou: minimum mask IoU of a match. sigma_l: blobs whose
-    score is below it are ignored. sigma_high: blobs scoring at least this are associated
-    first and may start tracks; blobs between sigma_l and sigma_high are only matched to
-    the tracks that the first pass left, in a second pass (ByteTrack's low-score recovery),
-    and never start a track (0: one pass over every blob). sigma_h: a track is confirmed
-    only when its mean blob score reaches it (track-level confidence). sigma_report: a
-    confirmed track's box is reported in a frame only when its blob scores at least this
-    (the low-score blobs below it still keep the track alive). min_hits: matched frames
-    before a track is confirmed. max_age: frames a track survives without a match
-    (coasting on its prediction; not reported). motion: ``"none"`` (the previous mask as
-    it was) or ``"kalman"`` (a constant-velocity Kalman filter shifts the mask to the
-    predicted centre). ego_motion: warp previous masks and states into the current frame
-    when the caller passes the ego motion. frame_rate_hz: for the Kalman filter's time
-    step. process_noise / measurement_noise_m: Kalman filter noise (acceleration spectral
-    density in m²/s³, position noise standard deviation in m). camera_height_m: height of
-    the camera above the road, for ego-motion warping. distance_gate_m: a second stage of
-    each pass matches what IoU left by predicted-centre distance up to this (0 = off).
-    """
-
-    association: str = "hungarian-iou"
-    sigma_iou: float = 0.05
-    sigma_l: float = 0.0
-    sigma_high: float = 0.0
-    sigma_h: float = 0.0
-    sigma_report: float = 0.0
-    min_hits: int = 1
-    max_age: int = 0
-    motion: str = "none"
-    ego_motion: bool = False
-    frame_rate_hz: float = 10.0
-    process_noise: float = 4.0
-    measurement_noise_m: float = 0.15
-    camera_height_m: float = 1.65
-    distance_gate_m: float = 0.0
-    blobs: BlobConfig = field(default_factory=BlobConfig)
-
-    def __post_init__(self) -> None:
-        if self.association not in ASSOCIATIONS:
-            raise BevappsError(f"unknown association {self.association!r}; valid: {', '.join(ASSOCIATIONS)}")
-        if self.motion not in MOTION_MODELS:
-            raise BevappsError(f"unknown motion model {self.motion!r}; valid: {', '.join(MOTION_MODELS)}")
-        if not 0.0 <= self.sigma_iou <= 1.0:
-            raise BevappsError(f"sigma_iou must be in [0, 1], got {self.sigma_iou}")
-        for name in ("sigma_l", "sigma_high", "sigma_h", "sigma_report"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise BevappsError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.min_hits < 1 or self.max_age < 0:
-            raise BevappsError(f"need min_hits >= 1 and max_age >= 0, got {self.min_hits}, {self.max_age}")
-        if self.distance_gate_m < 0:
-            raise BevappsError(f"distance_gate_m must be >= 0, got {self.distance_gate_m}")
-        if self.frame_rate_hz <= 0 or self.process_noise <= 0 or self.measurement_noise_m <= 0:
-            raise BevappsError("frame_rate_hz, process_noise and measurement_noise_m must be positive")
-
-
-#: Named configurations. ``paper``: MonoLayout's method and nothing else — connected
-#: components and greedy max-IoU between consecutive frames. ``default``: see docs/tracking.md
-#: for what each option adds and the measurements behind the choice.
-PRESETS: dict[str, TrackerConfig] = {
-    "paper": TrackerConfig(association="greedy-iou", sigma_iou=1e-9, min_hits=1, max_age=0),
-    "default": TrackerConfig(
-        association="hungarian-iou",
-        sigma_iou=0.05,
-        sigma_h=0.797,  # the occupancy of a raw PointRCNN score of 4 (bevapps.sources.score_to_occupancy)
-        sigma_high=0.797,  # blobs below the confirmation score only extend tracks (second pass)
-        min_hits=3,
-        max_age=3,
-        motion="kalman",
-        ego_motion=True,
-        distance_gate_m=2.5,
-        blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak", vehicle_class="footprint",
-                         footprint="moments"),
-    ),
-}
-
-
-def preset(name: str) -> TrackerConfig:
-    try:
-        return PRESETS[name]
-    except KeyError:
-        raise BevappsError(f"unknown tracker preset {name!r}; valid: {', '.join(PRESETS)}") from None
-
-
-class TrackState(Enum):
-    TENTATIVE = "tentative"
-    CONFIRMED = "confirmed"
-    LOST = "lost"
-
-
-@dataclass(eq=False)
-class Track:
-    """One vehicle's track (a view built from the tracker's history).
-
-    ``frames`` and the per-frame lists hold every matched observation (tentative ones
-    included, so that offline writers can report a track from its first frame), each in
-    the camera frame of its own frame. ``class_name``: the track's vehicle class, the
-    majority of its blobs' footprint classes so far.
-    """
-
-    track_id: int  # 0 until confirmed
-    state: TrackState
-    frames: list[int] = field(default_factory=list)
-    centres_xz_m: list[np.ndarray] = field(default_factory=list)
-    sizes_lw_m: list[np.ndarray] = field(default_factory=list)
-    yaws_rad: list[float] = field(default_factory=list)
-    scores: list[float] = field(default_factory=list)
-    misses: int = 0
-    confirmed_at: int | None = None
-    class_name: str = "Car"
-
-    @property
-    def hits(self) -> int:
-        return len(self.frames)
-
-    @property
-    def mean_score(self) -> float:
-        return float(np.mean(self.scores)) if self.scores else 0.0
-
-
-@dataclass(frozen=True, eq=False)
-class TrackHistory:
-    """Every recorded observation of the confirmed tracks, one array per field (length N),
-    ordered by track id then frame: frame, track_id, centre_xz_m (N, 2), size_lw_m (N, 2),
-    yaw_rad, score (the blob's), confirmed_at (the track's confirmation frame),
-    class_id (the track's final class) and mean_score (the track's mean blob score)."""
-
-    frame: np.ndarray
-    track_id: np.ndarray
-    centre_xz_m: np.ndarray
-    size_lw_m: np.ndarray
-    yaw_rad: np.ndarray
-    score: np.ndarray
-    confirmed_at: np.ndarray
-    class_id: np.ndarray
-    mean_score: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.frame)
 
 
 # the columns of the per-track float array (one row per live track)
@@ -188,12 +41,18 @@ _MASK_AT = slice(7, 9)  # the centre the track's mask belongs to (last observati
 _HITS, _SCORE = 9, 10  # matched frames, sum of the matched blobs' scores
 _VOTES = slice(11, 11 + len(VEHICLE_CLASSES))  # matched blobs per footprint class
 _SEEN = _VOTES.stop  # the update() call of the last match
-_COLUMNS = _SEEN + 1
+_SHIFT = slice(_SEEN + 1, _SEEN + 3)  # scratch: the mask's shift in this frame's predict, (d col, d row) cells
+_COLUMNS = _SHIFT.stop
 _UID, _TID, _CONFIRMED_AT = 0, 1, 2  # the int64 per-track array: internal serial, id (0 = tentative)
 
 
 class BlobTracker:
-    """Track vehicle blobs over time by mask IoU (optionally Kalman-predicted, ego-compensated)."""
+    """Track vehicle blobs over time by mask IoU (optionally Kalman-predicted, ego-compensated).
+
+    Args:
+        config: the settings (default ``TrackerConfig()``; see :func:`preset`).
+        grid: the BEV grid the detections are on (default ``BevGrid()``, 128² over 40 m).
+    """
 
     def __init__(self, config: TrackerConfig | None = None, grid: BevGrid | None = None):
         self.config = config or TrackerConfig()
@@ -203,21 +62,25 @@ class BlobTracker:
         self._kalman = (ConstantVelocityModel(1.0 / cfg.frame_rate_hz, cfg.process_noise, cfg.measurement_noise_m)
                         if cfg.motion == "kalman" else None)
         # the whole predict step is one affine map of the rows, x @ B + b: the motion model
-        # (state and covariance), the mask's centre moving to the predicted position, the
-        # counters unchanged; the state block is rebuilt per frame when the ego moves
+        # (state and covariance), the mask's centre moving to the predicted position and that
+        # move in cells (the _SHIFT columns), the counters unchanged; the entries that hold
+        # the ego rotation are rewritten per frame when the ego moves (see _predict)
+        self._dt = 1.0 / cfg.frame_rate_hz
+        self._to_cells = np.array([1.0, -1.0]) / self.grid.res_m  # (dx, dz) m → (d col, d row) cells
         B = np.eye(_COLUMNS)
         b = np.zeros(_COLUMNS)
         if self._kalman is not None:
             B[:7, :7], b[:7] = self._kalman.predict_map()
         B[:, _MASK_AT] = B[:, 0:2]
         b[_MASK_AT] = b[0:2]
+        B[:, _SHIFT] = (B[:, _MASK_AT] - np.eye(_COLUMNS)[:, _MASK_AT]) * self._to_cells
+        b[_SHIFT] = b[_MASK_AT] * self._to_cells
         self._B, self._b = B, b
-        self._dt = 1.0 / cfg.frame_rate_hz
-        # where the rotation goes in B: rows 0–3 of columns x, z, (mask x, mask z) and vx, vz
-        self._warp_index = np.array([r * _COLUMNS + c for r, c in (
-            (0, 0), (0, 1), (0, 7), (0, 8), (1, 0), (1, 1), (1, 7), (1, 8),
-            (2, 0), (2, 1), (2, 7), (2, 8), (2, 2), (2, 3), (3, 0), (3, 1), (3, 7), (3, 8), (3, 2), (3, 3))])
-        self._to_cells = np.array([1.0, -1.0]) / self.grid.res_m  # (dx, dz) m → (d col, d row) cells
+        mx, mz, sx, sz = _MASK_AT.start, _MASK_AT.start + 1, _SHIFT.start, _SHIFT.start + 1
+        # where the rotation goes in B: rows 0–3 (x, z, vx, vz) of columns x, z, mask x, mask z,
+        # shift x, shift z and (rows 2–3) vx, vz; the values in _predict follow this order
+        self._warp_index = np.array([r * _COLUMNS + c for r in range(4) for c in (0, 1, mx, mz, sx, sz)]
+                                    + [2 * _COLUMNS + 2, 2 * _COLUMNS + 3, 3 * _COLUMNS + 2, 3 * _COLUMNS + 3])
         # masks are flat indices into the grid padded by _margin cells on every side, so that
         # a shifted mask needs no bounds check: a mask moves at most _max_shift cells (5 m) a
         # frame, an implausible relative motion in 0.1 s, for at most max_age + 1 frames
@@ -238,7 +101,7 @@ class BlobTracker:
         self.reset()
 
     def reset(self) -> None:
-        """Forget all tracks (call between sequences); ids restart at 1."""
+        """Forget all tracks and the history (call between sequences); ids restart at 1."""
         self._kf = np.zeros((0, _COLUMNS))  # see the column slices above
         self._I = np.zeros((0, 3), np.int64)  # uid, track id (0 = tentative), confirmed at
         self._cells = np.zeros(0, np.int64)  # every live track's mask cell, flat index into _padded
@@ -248,21 +111,28 @@ class BlobTracker:
         self._tentative = 0
         self._next_uid = 1
         self._next_id = 1
-        # history: per frame (frame, uid per detection (0 = not kept), the detections' arrays)
-        self._log: list[tuple] = []
-        self._ended: dict[int, tuple[int, int, int, float]] = {}  # uid → (id, confirmed_at, class, mean score)
-        self._views: dict[int, Track] = {}
-        self._synced = 0
+        self._log = TrackLog()  # every frame's blobs and their tracks; the views and history
         self._last_frame: int | None = None  # update() refuses frames out of order
 
     # -- public API -------------------------------------------------------------------
 
     def update(self, detections: Detections, cur_T_prev: np.ndarray | None = None) -> Detections:
-        """Associate one frame's detections; returns those of confirmed tracks, with
-        ``track_id`` and the track's ``class_id``.
+        """Associate one frame's detections with the tracks (call every frame, also with none).
 
-        cur_T_prev: optional (4, 4) rigid transform from the previous frame's camera frame
-        to this frame's (ego motion), used when ``config.ego_motion`` is on.
+        Args:
+            detections: this frame's blobs (K instances) on the tracker's grid; ``frame``
+                must increase from call to call.
+            cur_T_prev: optional (4, 4) rigid transform from the previous frame's camera
+                frame to this frame's (ego motion, metres), used when ``config.ego_motion``
+                is on.
+
+        Returns:
+            The detections of confirmed tracks reported this frame (M ≤ K), with
+            ``track_id`` (M,) and the track's ``class_id`` (M,) filled in.
+
+        Raises:
+            BevappsError: not :class:`Detections`, another grid, a frame not after the
+                previous one, or a ``cur_T_prev`` that is not a finite (4, 4) matrix.
         """
         if not isinstance(detections, Detections):
             raise BevappsError(f"update() expects Detections, got {type(detections).__name__}")
@@ -308,7 +178,7 @@ class BlobTracker:
 
         rows = (self._I if owned else np.concatenate([self._I, self._no_track]))[owner_of_det]
         ids = rows[:, _TID]
-        self._log.append((dets.frame, rows[:, _UID], dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad, dets.score))
+        self._log.record(dets.frame, rows[:, _UID], dets)
         if self._classes and len(self._kf):  # the tracks' classes (owner −1 picks the last row, never reported)
             cls = self._kf[owner_of_det, _VOTES].argmax(axis=1)
         else:
@@ -317,30 +187,38 @@ class BlobTracker:
             self._prune()  # only a track that coasted this frame can have grown too old
 
         if owned and not self._tentative and cfg.sigma_report <= 0:  # every blob's track is confirmed
-            return dets._with_tracks(ids, cls)
+            return dets.tracked(ids, cls)
         report = ids > 0
         if cfg.sigma_report > 0:
             report &= dets.score >= cfg.sigma_report
         if _all(report):
-            return dets._with_tracks(ids, cls)
+            return dets.tracked(ids, cls)
         keep = report.nonzero()[0]
-        return dets._subset_tracked(keep, ids[keep], cls[keep])
+        return dets.tracked_subset(keep, ids[keep], cls[keep])
 
     @property
     def tracks(self) -> list[Track]:
         """The live tracks (tentative, confirmed and coasting), as :class:`Track` views."""
-        self._sync_views()
-        return [self._views[u] for u in self._I[:, _UID].tolist()]
+        views = self._views()
+        return [views[u] for u in self._I[:, _UID].tolist()]
 
     def confirmed_tracks(self) -> list[Track]:
         """Every track confirmed so far (ended and live), in order of their ids."""
-        self._sync_views()
-        out = [v for v in self._views.values() if v.track_id > 0]
+        out = [v for v in self._views().values() if v.track_id > 0]
         return sorted(out, key=lambda t: t.track_id)
 
+    @property
+    def motion_model(self) -> ConstantVelocityModel | None:
+        """The Kalman filter's model (``None`` with ``motion = "none"``)."""
+        return self._kalman
+
     def kalman_states(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """``{track id: (state (4,) = (x, z, vx, vz), covariance (4, 4))}`` of the live
-        confirmed tracks (for inspection and tests; empty without the Kalman filter)."""
+        """The Kalman filter of each live confirmed track (for inspection and tests).
+
+        Returns:
+            ``{track id: (state (4,) = (x, z, vx, vz) in m and m/s, covariance (4, 4))}``,
+            in this frame's camera frame; empty without the Kalman filter.
+        """
         if self._kalman is None:
             return {}
         live = self._I[:, _TID] > 0
@@ -350,36 +228,10 @@ class BlobTracker:
     def history(self) -> TrackHistory:
         """Every recorded observation of the tracks confirmed so far (:class:`TrackHistory`)."""
         live = self._I[:, _TID] > 0
-        uid_table = np.concatenate([np.fromiter(self._ended.keys(), np.int64, len(self._ended)),
-                                    self._I[live, _UID]])
-        info = np.array(list(self._ended.values()), np.float64).reshape(-1, 4)
-        if live.any():
-            kf = self._kf[live]
-            info = np.concatenate([info, np.stack([self._I[live, _TID], self._I[live, _CONFIRMED_AT],
-                                                   kf[:, _VOTES].argmax(axis=1), kf[:, _SCORE] / kf[:, _HITS]],
-                                                  axis=1)])
-        if not self._log or len(uid_table) == 0:
-            z = np.zeros(0)
-            zi = z.astype(np.int64)
-            return TrackHistory(zi, zi, np.zeros((0, 2)), np.zeros((0, 2)), z, z, zi, zi, z)
-        order = np.argsort(uid_table)
-        uid_table, info = uid_table[order], info[order]
-        frames = np.concatenate([np.full(len(r[1]), r[0], np.int64) for r in self._log])
-        uid = np.concatenate([r[1] for r in self._log])
-        pos = np.clip(np.searchsorted(uid_table, uid), 0, len(uid_table) - 1)
-        keep = np.flatnonzero(uid_table[pos] == uid)
-        pos = pos[keep]
-        order = np.lexsort((frames[keep], info[pos, 0]))
-        pick, pos = keep[order], pos[order]
-
-        def column(i: int) -> np.ndarray:
-            return np.concatenate([r[i] for r in self._log])[pick]
-
-        return TrackHistory(
-            frame=frames[pick], track_id=info[pos, 0].astype(np.int64), centre_xz_m=column(2),
-            size_lw_m=column(3), yaw_rad=column(4), score=column(5), confirmed_at=info[pos, 1].astype(np.int64),
-            class_id=info[pos, 2].astype(np.int64), mean_score=info[pos, 3],
-        )
+        kf = self._kf[live]
+        info = np.stack([self._I[live, _TID], self._I[live, _CONFIRMED_AT], kf[:, _VOTES].argmax(axis=1),
+                         kf[:, _SCORE] / kf[:, _HITS]], axis=1)
+        return self._log.history(self._I[live, _UID], info)
 
     # -- one frame, in steps ----------------------------------------------------------
 
@@ -404,21 +256,28 @@ class BlobTracker:
         if warp is not None:
             # state' = F J state + (o, 0), J = diag(R, R): the transpose of [[R, dt R], [0, R]]
             # (tracking.kalman.ConstantVelocityModel.predict_map, written out for speed;
-            # without the Kalman filter, F = I and only the position moves)
+            # without the Kalman filter, F = I and only the position moves); the mask follows
+            # the position, and the shift columns hold that move in cells
             r00, r01, r10, r11, ox, oz = warp
             dt = self._dt if self._kalman is not None else 0.0
+            cx, cz = self._to_cells.tolist()
             B, b = B.copy(), b.copy()
-            B.flat[self._warp_index] = (r00, r10, r00, r10, r01, r11, r01, r11,
-                                        dt * r00, dt * r10, dt * r00, dt * r10, r00, r10,
-                                        dt * r01, dt * r11, dt * r01, dt * r11, r01, r11)
-            b[0], b[1], b[7], b[8] = ox, oz, ox, oz
+            B.flat[self._warp_index] = (
+                r00, r10, r00, r10, r00 * cx, r10 * cz,
+                r01, r11, r01, r11, r01 * cx, r11 * cz,
+                dt * r00, dt * r10, dt * r00, dt * r10, dt * r00 * cx, dt * r10 * cz,
+                dt * r01, dt * r11, dt * r01, dt * r11, dt * r01 * cx, dt * r11 * cz,
+                r00, r10, r01, r11)
+            b[0], b[1], b[_MASK_AT.start], b[_MASK_AT.start + 1] = ox, oz, ox, oz
+            b[_SHIFT.start], b[_SHIFT.start + 1] = ox * cx, oz * cz
         elif self._kalman is None:
             return
-        old = self._kf
-        self._kf = old @ B + b
-        shift = np.rint((self._kf[:, _MASK_AT] - old[:, _MASK_AT]) * self._to_cells)  # (d col, d row)
-        np.minimum(np.maximum(shift, -self._max_shift, out=shift), self._max_shift, out=shift)
-        self._cells = self._cells + (shift @ self._flat_step).astype(np.int64)[self._owner]
+        self._kf = self._kf @ B + b
+        shift = np.rint(self._kf[:, _SHIFT])  # (d col, d row) cells
+        m = self._max_shift
+        if shift.max() > m or shift.min() < -m:
+            np.clip(shift, -m, m, out=shift)
+        self._cells += (shift @ self._flat_step).astype(np.int64)[self._owner]
 
     def _associate_frame(self, dets: Detections):
         """Matched (track, detection) index pairs and the detections that start tracks."""
@@ -542,8 +401,8 @@ class BlobTracker:
         dead = kf[:, _SEEN] < self._step - self.config.max_age
         for r in np.flatnonzero(dead).tolist():
             if I[r, _TID] > 0:
-                self._ended[int(I[r, _UID])] = (int(I[r, _TID]), int(I[r, _CONFIRMED_AT]),
-                                                int(kf[r, _VOTES].argmax()), float(kf[r, _SCORE] / kf[r, _HITS]))
+                self._log.end(int(I[r, _UID]), int(I[r, _TID]), int(I[r, _CONFIRMED_AT]), int(kf[r, _VOTES].argmax()),
+                              float(kf[r, _SCORE] / kf[r, _HITS]))
             else:
                 self._tentative -= 1
         keep = ~dead
@@ -555,37 +414,10 @@ class BlobTracker:
 
     # -- Track views ------------------------------------------------------------------
 
-    def _sync_views(self) -> None:
-        views = self._views
-        for frame, uid, centre, size, yaw, score in self._log[self._synced:]:
-            for k in np.flatnonzero(uid > 0).tolist():
-                u = int(uid[k])
-                view = views.get(u)
-                if view is None:
-                    view = views[u] = Track(track_id=0, state=TrackState.TENTATIVE)
-                view.frames.append(frame)
-                view.centres_xz_m.append(centre[k])
-                view.sizes_lw_m.append(size[k])
-                view.yaws_rad.append(float(yaw[k]))
-                view.scores.append(float(score[k]))
-        self._synced = len(self._log)
-        live = set(self._I[:, _UID].tolist())
-        for u in [u for u in views if u not in live]:
-            ended = self._ended.get(u)
-            if ended is None:
-                del views[u]  # never confirmed: gone for good
-            else:
-                v = views[u]
-                v.track_id, v.confirmed_at, v.class_name = ended[0], ended[1], VEHICLE_CLASSES[ended[2]]
-                v.state = TrackState.LOST
-                v.misses = self.config.max_age + 1
-        cls = self._kf[:, _VOTES].argmax(axis=1).tolist()
-        for (u, tid, at), seen, c in zip(self._I.tolist(), self._kf[:, _SEEN].tolist(), cls):
-            misses = self._step - int(seen)
-            v = views[u]
-            v.track_id, v.misses, v.class_name = tid, int(misses), VEHICLE_CLASSES[c]
-            v.confirmed_at = at if tid > 0 else None
-            v.state = TrackState.TENTATIVE if tid == 0 else TrackState.CONFIRMED if misses == 0 else TrackState.LOST
+    def _views(self) -> dict[int, Track]:
+        misses = (self._step - self._kf[:, _SEEN]).astype(np.int64).tolist()
+        return self._log.views(self._I.tolist(), misses, self._kf[:, _VOTES].argmax(axis=1).tolist(),
+                               self.config.max_age)
 
 
 _EMPTY = np.zeros(0, np.int64)

@@ -27,8 +27,12 @@ class Detections:
     label_image: (N, N) int32, 0 = none and k+1 = instance k; track_id: (K,) int64, −1
     until a tracker fills it in; class_id: (K,) int64 vehicle class, an index into
     :data:`tracking.classes.VEHICLE_CLASSES` (``Car``, ``Van``, ``Truck``; default all
-    ``Car``), from the blob's footprint, and the track's class once tracked. Index with a
-    boolean mask or an index array.
+    ``Car``), from the blob's footprint, and the track's class once tracked. Units: metres,
+    m², radians. Index with a boolean mask or an index array.
+
+    Raises:
+        BevappsError: on construction, a field of the wrong shape or dtype, a class index
+            out of range, or a negative frame.
     """
 
     centre_xz_m: np.ndarray
@@ -84,6 +88,7 @@ class Detections:
 
     @classmethod
     def empty(cls, grid: BevGrid | None = None, frame: int = 0) -> "Detections":
+        """No instances on ``grid`` (default ``BevGrid()``) at ``frame``."""
         grid = grid or BevGrid()
         return cls(
             centre_xz_m=np.zeros((0, 2)),
@@ -113,10 +118,20 @@ class Detections:
             label_image=lut[self.label_image],
         )
 
-    def _subset_tracked(self, keep: np.ndarray, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
-        """``self[keep]`` with ``track_id`` and ``class_id`` (one per kept instance), for the
-        tracker's per-frame output: the fields are already validated, and the label image
-        is rebuilt from the kept instances' cells (cheaper than relabelling every cell)."""
+    def tracked_subset(self, keep: np.ndarray, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
+        """``self[keep]`` with ``track_id`` and ``class_id`` filled in, for a tracker's
+        per-frame output, without validating again.
+
+        Args:
+            keep: (M,) int64 indices of the instances to keep, increasing.
+            track_id: (M,) int64 their track ids.
+            class_id: (M,) int64 their classes (indices into ``VEHICLE_CLASSES``).
+
+        Returns:
+            New detections; the label image is rebuilt from the kept instances' cells
+            (cheaper than relabelling every cell). The caller guarantees the shapes and
+            values (use :meth:`with_track_ids` and indexing for checked ones).
+        """
         keep = np.asarray(keep, np.int64)
         cells, starts = self.instance_cells()
         counts = self._cells[2][keep]
@@ -136,8 +151,17 @@ class Detections:
         d["_cells"] = (kept_cells, new_starts, counts)
         return out
 
-    def _with_tracks(self, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
-        """:meth:`with_track_ids` for the tracker's own output (already int64 and valid)."""
+    def tracked(self, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
+        """:meth:`with_track_ids` without the checks, for a tracker's own output.
+
+        Args:
+            track_id: (K,) int64 track ids.
+            class_id: (K,) int64 classes (indices into ``VEHICLE_CLASSES``).
+
+        Returns:
+            New detections sharing this one's arrays and label image; the caller
+            guarantees the shapes and values.
+        """
         out = object.__new__(Detections)
         out.__dict__.update(self.__dict__)
         out.__dict__["track_id"], out.__dict__["class_id"] = track_id, class_id
@@ -173,8 +197,18 @@ class Detections:
         object.__setattr__(self, "_cells", (cells, starts, np.asarray(counts, np.int64)))
 
     def with_track_ids(self, track_id: np.ndarray, class_id: np.ndarray | None = None) -> "Detections":
-        """The same detections with ``track_id`` (K,) (and optionally ``class_id`` (K,))
-        filled in; the label image is shared."""
+        """The same detections with track ids (and optionally classes) filled in.
+
+        Args:
+            track_id: (K,) integer track ids.
+            class_id: (K,) integer classes (indices into ``VEHICLE_CLASSES``), optional.
+
+        Returns:
+            New detections sharing this one's arrays and label image.
+
+        Raises:
+            BevappsError: a wrong shape, or a class index out of range.
+        """
         track_id = np.asarray(track_id, dtype=np.int64)
         if track_id.shape != (len(self),):
             raise BevappsError(f"track_id must have shape ({len(self)},), got {track_id.shape}")

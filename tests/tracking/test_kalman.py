@@ -72,9 +72,9 @@ def test_the_tracker_runs_the_same_filter():
         R_xz, offset = ground_rotation(pose, cfg.camera_height_m)
         J = np.zeros((4, 4))
         J[:2, :2], J[2:, 2:] = R_xz, R_xz
-        x, P = kalman_predict(J @ x + np.concatenate([offset, [0, 0]]), J @ P @ J.T, tracker._kalman.F,
-                              tracker._kalman.Q)
-        x, P = kalman_update(x, P, z, tracker._kalman.R, tracker._kalman.H)
+        x, P = kalman_predict(J @ x + np.concatenate([offset, [0, 0]]), J @ P @ J.T, tracker.motion_model.F,
+                              tracker.motion_model.Q)
+        x, P = kalman_update(x, P, z, tracker.motion_model.R, tracker.motion_model.H)
     (state, cov), = tracker.kalman_states().values()
     np.testing.assert_allclose(state, x, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(cov, P, rtol=1e-9, atol=1e-12)

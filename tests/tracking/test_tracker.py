@@ -3,6 +3,8 @@ and a seeded property test over thousands of random frames."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -226,3 +228,22 @@ def test_track_views_are_stable_objects_with_their_history():
         tracker.update(frame_of([], t))
     assert tracker.tracks == [] and [t.track_id for t in tracker.confirmed_tracks()] == [1]
     assert tracker.confirmed_tracks()[0] is first and first.state is TrackState.LOST
+
+
+def test_package_exports_its_public_api():
+    """``tracking`` names its public API; each name resolves to the object of its module,
+    and the modules import no private names from each other."""
+    import importlib
+    import re
+
+    import tracking
+
+    for name in tracking.__all__:
+        obj = getattr(tracking, name)
+        assert obj is getattr(importlib.import_module(tracking._LAZY[name]), name)
+    assert tracking.BlobTracker is BlobTracker and tracking.preset is preset
+    with pytest.raises(AttributeError, match="no attribute 'Tracker'"):
+        tracking.Tracker  # noqa: B018
+    package = Path(tracking.__file__).parent
+    for path in [*package.glob("*.py"), *(package.parent / "bevapps").rglob("*.py")]:
+        assert not re.search(r"from tracking[.\w]* import [^\n]*\b_[a-z]", path.read_text()), path
