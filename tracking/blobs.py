@@ -223,23 +223,20 @@ def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tu
     """Length, width (m) and yaw (KITTI rotation_y, in (−π/2, π/2]) of the rectangle with
     each blob's second moments. sums: (K, 6) per-blob sums of (occupancy, r, c, r², c², rc)."""
     m = sums[:, 1:] / cells[:, None]  # means of r, c, r², c², rc
-    mr, mc = m[:, 0], m[:, 1]
-    vrr = m[:, 2] - mr * mr
-    vcc = m[:, 3] - mc * mc
-    two_vrc = 2.0 * (m[:, 4] - mr * mc)
-    diff = vcc - vrr
-    # eigenvalues of the covariance: mean ± half_gap; a run of n cells has variance (n² − 1) / 12
-    half_gap = 0.5 * np.hypot(diff, two_vrc)
-    mean = 0.5 * (vrr + vcc)
-    size = np.empty((len(mean), 2))
-    np.add(mean, half_gap, out=size[:, 0])
-    np.subtract(mean, half_gap, out=size[:, 1])
-    size *= 12.0
-    size += 1.0
+    cov = m[:, 2:5] - m.take(_FIRST, axis=1) * m.take(_SECOND, axis=1)  # (K, 3): var r, var c, cov rc
+    diff = cov[:, 1] - cov[:, 0]
+    two_vrc = 2.0 * cov[:, 2]
+    # eigenvalues of the covariance: mean ± half_gap; a run of n cells has variance (n² − 1) / 12,
+    # so a side is sqrt(12 eigenvalue + 1) cells
+    size = (6.0 * (cov[:, 0] + cov[:, 1]) + 1.0)[:, None] + (6.0 * np.hypot(diff, two_vrc))[:, None] * _PLUS_MINUS
     np.sqrt(np.maximum(size, 1.0, out=size), out=size)
     size *= grid.res_m
     # the major axis's direction (d col, d row); rotation_y = atan2(d row, d col) as in _footprints
     return size, 0.5 * np.arctan2(two_vrc, diff)
+
+
+_FIRST, _SECOND = np.array([0, 1, 0]), np.array([0, 1, 1])  # r·r, c·c, r·c out of the means (r, c)
+_PLUS_MINUS = np.array([1.0, -1.0])
 
 
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:

@@ -88,9 +88,8 @@ class BlobTracker:
         self._max_shift = max(1, int(5.0 / self.grid.res_m))
         self._margin = self._max_shift * (cfg.max_age + 1)
         self._stride = n + 2 * self._margin
-        # this frame's label image, centred (int16 while every label fits: a smaller buffer)
-        label_type = np.int16 if n * n // 2 + 1 < np.iinfo(np.int16).max else np.int32
-        self._padded = np.zeros((self._stride, self._stride), label_type)
+        # this frame's label image, centred (int32 as the blobs' own: a plain copy, no cast)
+        self._padded = np.zeros((self._stride, self._stride), np.int32)
         self._flat_offset = self._margin * (self._stride + 1)
         self._flat_step = np.array([1.0, float(self._stride)])  # (d col, d row) → flat index step
         k = len(VEHICLE_CLASSES)
@@ -161,10 +160,11 @@ class BlobTracker:
             t_idx, d_idx, new = self._associate_frame(dets)
         else:
             t_idx = d_idx = _EMPTY
-            new = np.arange(num_dets) if cfg.sigma_high <= 0 else np.flatnonzero(dets.score >= cfg.sigma_high)
+            new = np.arange(num_dets) if cfg.sigma_high <= 0 else (dets.score >= cfg.sigma_high).nonzero()[0]
 
         # update the matched tracks (the others coast), start new ones, rebuild the masks
-        owner_of_det = np.full(num_dets, -1, np.int64)
+        owner_of_det = np.empty(num_dets, np.int64)  # the track (row) of each blob, −1 = none
+        owner_of_det.fill(-1)
         if len(t_idx):
             owner_of_det[d_idx] = t_idx
             self._observe(t_idx, d_idx, dets)
@@ -275,7 +275,7 @@ class BlobTracker:
         self._kf = self._kf @ B + b
         shift = np.rint(self._kf[:, _SHIFT])  # (d col, d row) cells
         m = self._max_shift
-        if shift.max() > m or shift.min() < -m:
+        if _max(shift, axis=None) > m or _min(shift, axis=None) < -m:
             np.clip(shift, -m, m, out=shift)
         self._cells += (shift @ self._flat_step).astype(np.int64)[self._owner]
 
@@ -292,10 +292,10 @@ class BlobTracker:
                 return t_idx, d_idx, _EMPTY
             unmatched = np.ones(num_dets, bool)
         else:
-            hi = np.flatnonzero(high)
+            hi = high.nonzero()[0]
             t_idx, d_idx = self._match(iou[:, hi], centre_pred, dets.centre_xz_m[hi], None, hi)
             if len(t_idx) < num_tracks:  # second pass: the low-score blobs, the tracks left over
-                lo = np.flatnonzero(~high)
+                lo = (~high).nonzero()[0]
                 free = _complement(t_idx, num_tracks)
                 t2, d2 = self._match(iou[np.ix_(free, lo)], centre_pred[free], dets.centre_xz_m[lo], free, lo)
                 if len(t2):
@@ -389,7 +389,7 @@ class BlobTracker:
         kf = self._kf
         ok = (self._I[:, _TID] == 0) & (kf[:, _SEEN] == self._step) & (kf[:, _HITS] >= cfg.min_hits)
         ok &= kf[:, _SCORE] >= cfg.sigma_h * kf[:, _HITS]
-        rows = np.flatnonzero(ok)
+        rows = ok.nonzero()[0]
         if len(rows):
             self._I[rows, _TID] = np.arange(self._next_id, self._next_id + len(rows))
             self._I[rows, _CONFIRMED_AT] = frame
@@ -399,7 +399,7 @@ class BlobTracker:
     def _prune(self) -> None:
         kf, I = self._kf, self._I
         dead = kf[:, _SEEN] < self._step - self.config.max_age
-        for r in np.flatnonzero(dead).tolist():
+        for r in dead.nonzero()[0].tolist():
             if I[r, _TID] > 0:
                 self._log.end(int(I[r, _UID]), int(I[r, _TID]), int(I[r, _CONFIRMED_AT]), int(kf[r, _VOTES].argmax()),
                               float(kf[r, _SCORE] / kf[r, _HITS]))
@@ -421,7 +421,7 @@ class BlobTracker:
 
 
 _EMPTY = np.zeros(0, np.int64)
-_min, _all = np.minimum.reduce, np.logical_and.reduce
+_min, _max, _all = np.minimum.reduce, np.maximum.reduce, np.logical_and.reduce
 
 
 def _complement(idx: np.ndarray, n: int) -> np.ndarray:
