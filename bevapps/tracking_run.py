@@ -21,6 +21,7 @@ from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
 from tracking.blobs import extract_blobs
 from tracking.classes import VEHICLE_CLASSES
+from tracking.history import refine_edge_centres
 from tracking.tracker import PRESETS, BlobTracker, TrackerConfig
 from tracking.types import Detections
 
@@ -217,15 +218,19 @@ def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObject
     majority of its blobs' footprint classes; ``Car`` for every track without classes),
     image fields −1, alpha −10, score = the track's mean blob score. Boxes whose blob
     scores below the tracker's ``sigma_report`` are left out, and with
-    ``final_confirmation`` the tracks whose mean score ends below ``sigma_h``."""
+    ``final_confirmation`` the tracks whose mean score ends below ``sigma_h``. With edge
+    completion, the centres of blobs cut by the grid's border are completed with the track's
+    own size where it was also seen whole (:func:`tracking.history.refine_edge_centres`)."""
     h = tracker.history()
+    centre = (refine_edge_centres(h) if config.tracker.blobs.edge_completion
+              else h.centre_xz_m)
     keep = np.ones(len(h), bool) if config.backfill else h.frame >= h.confirmed_at
     if config.final_confirmation:
         keep &= h.mean_score >= config.tracker.sigma_h
     if config.tracker.sigma_report > 0:
         keep &= h.score >= config.tracker.sigma_report
     k = int(keep.sum())
-    xz, lw = h.centre_xz_m[keep], h.size_lw_m[keep]
+    xz, lw = centre[keep], h.size_lw_m[keep]
     return KittiObjects(
         frame=h.frame[keep],
         track_id=h.track_id[keep],

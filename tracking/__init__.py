@@ -27,6 +27,7 @@ _LAZY = {
     "Track": "tracking.history",
     "TrackHistory": "tracking.history",
     "TrackState": "tracking.history",
+    "refine_edge_centres": "tracking.history",
     "ConstantVelocityModel": "tracking.kalman",
     # metrics on the ground plane
     "FrameTruth": "tracking.metrics",

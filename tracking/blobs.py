@@ -47,7 +47,9 @@ class BlobConfig:
     network's or a blurred layout's blobs).
     edge_completion: a blob touching the grid's border is a vehicle cut by it; its extent
     across that border is grown to the prior vehicle size (length when the blob is narrow
-    in the other direction, else width) and its centre moved outward accordingly.
+    in the other direction, else width) and its centre moved outward accordingly. What it
+    did is kept in ``Detections.edge_shift_m`` / ``edge_extent_m``, so that offline results
+    can redo it with the track's own size (:func:`tracking.history.refine_edge_centres`).
     footprint: how length, width and yaw are measured: ``"min-area-rect"`` (OpenCV's
     minimum-area rectangle around the cells, one call per blob) or ``"moments"`` (the
     rectangle with the blob's second moments: heading = principal axis, side =
@@ -146,9 +148,12 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         size, yaw = _footprints(rows, cols, starts, grid)
     score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occ, starts)
     centre = grid.cells_to_metres(sums[:, 1:3] / cells[:, None])
-    if config.edge_completion and (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1])
-                                   or np.count_nonzero(mask[:, 0]) or np.count_nonzero(mask[:, -1])):
-        centre = _complete_at_edges(centre, rows, cols, starts, grid, config)
+    edge = None
+    if config.edge_completion:
+        edge = np.zeros((2, len(centre), 2))  # the centre's shift and the extent assumed, along x and z
+        if (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1]) or np.count_nonzero(mask[:, 0])
+                or np.count_nonzero(mask[:, -1])):
+            centre = _complete_at_edges(centre, rows, cols, starts, grid, config, edge)
 
     kept = np.flatnonzero(keep)
     if len(kept) == len(keep):
@@ -173,6 +178,8 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         grid=grid,
         frame=frame,
         class_id=classify_footprints(size, config.class_thresholds) if config.vehicle_class == "footprint" else None,
+        edge_shift_m=None if edge is None else edge[0, kept],
+        edge_extent_m=None if edge is None else edge[1, kept],
     )
     dets.prime_instance_cells(*cell_order)
     return dets
@@ -239,8 +246,14 @@ _FIRST, _SECOND = np.array([0, 1, 0]), np.array([0, 1, 1])  # r·r, c·c, r·c o
 _PLUS_MINUS = np.array([1.0, -1.0])
 
 
-def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
+def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig,
+                       edge: np.ndarray) -> np.ndarray:
     """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be.
+
+    edge: (2, K, 2), filled in: ``edge[0]`` the ``(dx, dz)`` shift of each centre, ``edge[1]``
+    the visible extent along x and z of the blobs that one border cuts across that axis,
+    signed towards the hidden part (see :func:`tracking.history.refine_edge_centres`, which
+    redoes the completion with a track's own size).
 
     Each blob's cells are in raster order, so its first and last cells give its row range;
     the column range is reduced only for the blobs that touch the border (few per frame)."""
@@ -272,12 +285,15 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     short_z, short_x = ez < need_z, ex < need_x
     centre = centre.copy()
     # cut at the far edge only: the near end is seen, the centre lies half a vehicle beyond it; and so on
-    z, x = centre[idx, 1], centre[idx, 0]
-    z = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z)
+    z0, x0 = centre[idx, 1], centre[idx, 0]
+    z = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z0)
     z = np.where(bottom & ~top & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
-    x = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x)
+    x = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x0)
     x = np.where(right & ~left & short_x, (c_min * res - half) + need_x / 2, x)
     centre[idx, 0], centre[idx, 1] = x, z
+    edge[0, idx, 0], edge[0, idx, 1] = x - x0, z - z0
+    edge[1, idx, 0] = np.where(right & ~left, ex, 0.0) - np.where(left & ~right, ex, 0.0)
+    edge[1, idx, 1] = np.where(top & ~bottom, ez, 0.0) - np.where(bottom & ~top, ez, 0.0)  # the top row is far
     return centre
 
 

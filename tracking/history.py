@@ -16,7 +16,7 @@ import numpy as np
 
 from tracking.classes import VEHICLE_CLASSES
 
-__all__ = ["Track", "TrackHistory", "TrackLog", "TrackState"]
+__all__ = ["Track", "TrackHistory", "TrackLog", "TrackState", "refine_edge_centres"]
 
 
 class TrackState(Enum):
@@ -68,8 +68,9 @@ class TrackHistory:
     ordered by track id then frame: frame (N,) int64, track_id (N,) int64, centre_xz_m
     (N, 2) m, size_lw_m (N, 2) m, yaw_rad (N,), score (N,) (the blob's), confirmed_at (N,)
     int64 (the track's confirmation frame), class_id (N,) int64 (the track's final class,
-    an index into :data:`tracking.classes.VEHICLE_CLASSES`) and mean_score (N,) (the track's
-    mean blob score)."""
+    an index into :data:`tracking.classes.VEHICLE_CLASSES`), mean_score (N,) (the track's
+    mean blob score), and edge_shift_m / edge_extent_m (N, 2) m, what edge completion did to
+    each blob (:class:`tracking.types.Detections`; zeros without it)."""
 
     frame: np.ndarray
     track_id: np.ndarray
@@ -80,14 +81,16 @@ class TrackHistory:
     confirmed_at: np.ndarray
     class_id: np.ndarray
     mean_score: np.ndarray
+    edge_shift_m: np.ndarray
+    edge_extent_m: np.ndarray
 
     def __len__(self) -> int:
         return len(self.frame)
 
     @classmethod
     def empty(cls) -> "TrackHistory":
-        z, zi = np.zeros(0), np.zeros(0, np.int64)
-        return cls(zi, zi, np.zeros((0, 2)), np.zeros((0, 2)), z, z, zi, zi, z)
+        z, zi, z2 = np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 2))
+        return cls(zi, zi, z2, z2, z, z, zi, zi, z, z2, z2)
 
 
 class TrackLog:
@@ -98,14 +101,16 @@ class TrackLog:
 
     def reset(self) -> None:
         """Forget everything."""
-        self._frames: list[tuple] = []  # (frame, uid per blob (0 = no track), centre, size, yaw, score)
+        # (frame, uid per blob (0 = no track), centre, size, yaw, score, edge shift, edge prior)
+        self._frames: list[tuple] = []
         self._ended: dict[int, tuple[int, int, int, float]] = {}  # uid → (id, confirmed at, class, mean score)
         self._views: dict[int, Track] = {}
         self._synced = 0
 
     def record(self, frame: int, uid: np.ndarray, dets) -> None:
         """One frame: uid (K,) int64, the track serial of each of the ``dets`` (0 = none)."""
-        self._frames.append((frame, uid, dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad, dets.score))
+        self._frames.append((frame, uid, dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad, dets.score,
+                             dets.edge_shift_m, dets.edge_extent_m))
 
     def end(self, uid: int, track_id: int, confirmed_at: int, class_id: int, mean_score: float) -> None:
         """A confirmed track ended (its final id, confirmation frame, class and mean score)."""
@@ -140,10 +145,14 @@ class TrackLog:
         def column(i: int) -> np.ndarray:
             return np.concatenate([r[i] for r in log])[pick]
 
+        def edge_column(i: int) -> np.ndarray:  # None (no edge completion) → zeros
+            return np.concatenate([np.zeros((len(r[1]), 2)) if r[i] is None else r[i] for r in log])[pick]
+
         return TrackHistory(
             frame=frames[pick], track_id=info[pos, 0].astype(np.int64), centre_xz_m=column(2),
             size_lw_m=column(3), yaw_rad=column(4), score=column(5), confirmed_at=info[pos, 1].astype(np.int64),
-            class_id=info[pos, 2].astype(np.int64), mean_score=info[pos, 3],
+            class_id=info[pos, 2].astype(np.int64), mean_score=info[pos, 3], edge_shift_m=edge_column(6),
+            edge_extent_m=edge_column(7),
         )
 
     def views(self, live: list[tuple[int, int, int]], misses: list[int], class_id: list[int],
@@ -161,7 +170,7 @@ class TrackLog:
             that ended are dropped).
         """
         views = self._views
-        for frame, uid, centre, size, yaw, score in self._frames[self._synced:]:
+        for frame, uid, centre, size, yaw, score, *_ in self._frames[self._synced:]:
             for k in np.flatnonzero(uid > 0).tolist():
                 u = int(uid[k])
                 view = views.get(u)
@@ -189,3 +198,51 @@ class TrackLog:
             v.confirmed_at = at if tid > 0 else None
             v.state = TrackState.TENTATIVE if tid == 0 else TrackState.CONFIRMED if miss == 0 else TrackState.LOST
         return views
+
+
+def refine_edge_centres(history: TrackHistory) -> np.ndarray:
+    """Redo edge completion with each track's own size (offline: the whole track is known).
+
+    Edge completion moves the centre of a blob that the grid's border cuts as if a vehicle of
+    the prior size went on beyond the border. A vehicle's size does not change, so where the
+    track was also seen whole (no blob of it touching the border), the median extent of its
+    whole footprints along x and along z (the bounding extent of the length × width
+    rectangle at each blob's heading) replaces the prior: the centre is the visible part's
+    centroid moved, away from the border, by half of what that extent adds to the visible
+    extent (not at all where the visible part is already as long).
+
+    Args:
+        history: a tracker's :class:`TrackHistory` (with ``edge_shift_m`` and
+            ``edge_extent_m`` from blobs extracted with edge completion).
+
+    Returns:
+        (N, 2) ``(x, z)`` centres, m: ``history.centre_xz_m`` with the cut blobs of the tracks
+        that were also seen whole moved; the rest unchanged.
+    """
+    centre = history.centre_xz_m.copy()
+    extent = history.edge_extent_m
+    cut = extent != 0
+    whole = ~cut.any(axis=1)
+    if not cut.any() or not whole.any():
+        return centre
+    length, width = history.size_lw_m[whole, 0], history.size_lw_m[whole, 1]
+    cos, sin = np.abs(np.cos(history.yaw_rad[whole])), np.abs(np.sin(history.yaw_rad[whole]))
+    tid = history.track_id[whole]
+    ids, along_x = _median_by_group(tid, length * cos + width * sin)
+    _, along_z = _median_by_group(tid, length * sin + width * cos)
+    pos = np.clip(np.searchsorted(ids, history.track_id), 0, len(ids) - 1)
+    seen_whole = ids[pos] == history.track_id
+    for axis, whole_extent in ((0, along_x[pos]), (1, along_z[pos])):
+        e = extent[:, axis]
+        visible_centre = centre[:, axis] - history.edge_shift_m[:, axis]
+        completed = visible_centre + np.sign(e) * np.maximum(whole_extent - np.abs(e), 0.0) / 2
+        centre[:, axis] = np.where(cut[:, axis] & seen_whole, completed, centre[:, axis])
+    return centre
+
+
+def _median_by_group(group: np.ndarray, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted unique groups (G,) and the median of ``value`` in each (G,)."""
+    order = np.lexsort((value, group))
+    g, v = group[order], value[order]
+    ids, start, count = np.unique(g, return_index=True, return_counts=True)
+    return ids, (v[start + (count - 1) // 2] + v[start + count // 2]) / 2

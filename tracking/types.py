@@ -28,7 +28,12 @@ class Detections:
     until a tracker fills it in; class_id: (K,) int64 vehicle class, an index into
     :data:`tracking.classes.VEHICLE_CLASSES` (``Car``, ``Van``, ``Truck``; default all
     ``Car``), from the blob's footprint, and the track's class once tracked. Units: metres,
-    m², radians. Index with a boolean mask or an index array.
+    m², radians. edge_shift_m / edge_extent_m: (K, 2) or ``None``, set by edge completion
+    (:class:`tracking.blobs.BlobConfig`): the ``(dx, dz)`` by which it moved each centre
+    away from the grid's border, and, along x and z, the visible extent of a blob that one
+    border cuts across that axis, signed towards the hidden part (0 elsewhere); ``None`` =
+    no completion.
+    Index with a boolean mask or an index array.
 
     Raises:
         BevappsError: on construction, a field of the wrong shape or dtype, a class index
@@ -45,6 +50,8 @@ class Detections:
     frame: int = 0
     track_id: np.ndarray | None = None
     class_id: np.ndarray | None = None
+    edge_shift_m: np.ndarray | None = None
+    edge_extent_m: np.ndarray | None = None
     _cells: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -65,6 +72,11 @@ class Detections:
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.shape != shape:
                 raise BevappsError(f"Detections.{name} must have shape {shape}, got {getattr(a, 'shape', type(a))}")
+        for name in ("edge_shift_m", "edge_extent_m"):
+            a = getattr(self, name)
+            if a is not None and (not isinstance(a, np.ndarray) or a.shape != (k, 2)):
+                raise BevappsError(f"Detections.{name} must be None or have shape {(k, 2)}, got "
+                                   f"{getattr(a, 'shape', type(a))}")
         if not isinstance(self.label_image, np.ndarray) or self.label_image.shape != self.grid.shape:
             raise BevappsError(
                 f"Detections.label_image must have shape {self.grid.shape}, got {getattr(self.label_image, 'shape', None)}"
@@ -115,6 +127,8 @@ class Detections:
             area_m2=self.area_m2[keep],
             track_id=self.track_id[keep],
             class_id=self.class_id[keep],
+            edge_shift_m=None if self.edge_shift_m is None else self.edge_shift_m[keep],
+            edge_extent_m=None if self.edge_extent_m is None else self.edge_extent_m[keep],
             label_image=lut[self.label_image],
         )
 
@@ -147,6 +161,8 @@ class Detections:
         d.update(self.__dict__)
         for name in ("centre_xz_m", "size_lw_m", "yaw_rad", "score", "area_m2"):
             d[name] = d[name][keep]
+        if d["edge_shift_m"] is not None:
+            d["edge_shift_m"], d["edge_extent_m"] = d["edge_shift_m"][keep], d["edge_extent_m"][keep]
         d["track_id"], d["class_id"], d["label_image"] = track_id, class_id, label_image
         d["_cells"] = (kept_cells, new_starts, counts)
         return out

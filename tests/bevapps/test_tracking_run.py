@@ -22,13 +22,13 @@ from tests.conftest import REPO
 # (sequences 0000 and 0006, all frames); `bevapps eval-track` protocol.
 GOLDEN_SAMPLE = [
     ("labels", "none", "paper", 0.9044, 0.9544, 0.0624),
-    ("labels", "none", "default", 0.9947, 0.9973, 0.0585),
+    ("labels", "none", "default", 0.9947, 0.9973, 0.0530),
     ("labels", "iou50", "paper", 0.4708, 0.3537, 0.5182),
-    ("labels", "iou50", "default", 0.7982, 0.8867, 0.5206),
+    ("labels", "iou50", "default", 0.8018, 0.8891, 0.5192),
     ("labels", "iou30", "paper", 0.1451, 0.2077, 0.8712),
-    ("labels", "iou30", "default", 0.4743, 0.5005, 0.8385),
+    ("labels", "iou30", "default", 0.4779, 0.5038, 0.8361),
     ("detections", "none", "paper", 0.7788, 0.8405, 0.1197),
-    ("detections", "none", "default", 0.9009, 0.9502, 0.1136),
+    ("detections", "none", "default", 0.9027, 0.9510, 0.1112),
 ]
 
 
@@ -73,9 +73,9 @@ def test_noise_levels_reach_their_iou(sample):
 HELD_OUT = ["0001", "0006", "0008", "0010"]
 GOLDEN_SHARED = [
     ("labels", "paper", (0.9546, 0.9671, 0.078), (0.9562, 0.9590, 0.081)),
-    ("labels", "default", (0.9947, 0.9900, 0.069), (0.9961, 0.9847, 0.074)),
+    ("labels", "default", (0.9950, 0.9902, 0.065), (0.9972, 0.9853, 0.069)),
     ("detections", "paper", (0.8368, 0.8810, 0.142), (0.8263, 0.8688, 0.149)),
-    ("detections", "default", (0.9109, 0.9401, 0.139), (0.9147, 0.9268, 0.147)),
+    ("detections", "default", (0.9114, 0.9405, 0.137), (0.9161, 0.9280, 0.144)),
 ]
 
 
@@ -91,10 +91,12 @@ def test_golden_shared_table(shared_root, source, preset, overall, held_out):
         assert (m["MOTA"], m["IDF1"], m["mean_l2_m"]) == pytest.approx((mota, idf1, l2), abs=0.002)
     if preset == "default":  # the issue's targets that the default preset meets
         m = evaluate_sequences(dataset, results)["overall"]
+        h = evaluate_sequences(dataset, {s: results[s] for s in HELD_OUT})["overall"]
         if source == "labels":
-            assert m["MOTA"] >= 0.99 and m["mean_l2_m"] <= 0.07
+            assert m["MOTA"] >= 0.99 and m["IDF1"] >= 0.99 and m["mean_l2_m"] <= 0.07
+            assert h["MOTA"] >= 0.99 and h["mean_l2_m"] <= 0.07
         else:
-            assert m["MOTA"] >= 0.90 and m["IDF1"] >= 0.93
+            assert m["MOTA"] >= 0.91 and m["IDF1"] >= 0.94 and h["MOTA"] >= 0.91
 
 
 def test_config_file_and_presets(tmp_path):
@@ -204,7 +206,9 @@ def test_bench_tracking_runs(sample_root, capsys, tmp_path):
 
 def test_track_rrd_replay_matches_the_results(tmp_path, sample_root, capsys):
     """The replay's track centres are the tracker's: every box logged at a frame is a line
-    of the results file at that frame (the file also holds back-filled tentative frames)."""
+    of the results file at that frame (the file also holds back-filled tentative frames),
+    except that the file completes blobs cut by the grid's border with the track's own size
+    (those lie at the border and move by less than half a vehicle)."""
     from bevapps.viz import read_component
 
     out, rrd = tmp_path / "t", tmp_path / "t.rrd"
@@ -214,15 +218,18 @@ def test_track_rrd_replay_matches_the_results(tmp_path, sample_root, capsys):
     logged = read_component(rrd, "world/tracks", "Points2D:positions")
     assert len(logged) == 154
     grid = BevGrid()
-    checked = 0
+    checked = refined = 0
     for frame, points in logged.items():
         if points is None or len(points) == 0:
             continue
         expected = grid.metres_to_continuous(results[results.frame == frame].centre_xz_m)[:, ::-1]  # (col, row)
-        d = np.abs(np.asarray(points)[:, None, :] - expected[None, :, :]).max(axis=2).min(axis=1)
-        assert (d < 1e-3).all()
+        points = np.asarray(points)
+        d = np.abs(points[:, None, :] - expected[None, :, :]).max(axis=2).min(axis=1)
+        at_border = ((points < 10) | (points > grid.size - 10)).any(axis=1)  # within 3.1 m of it
+        assert ((d < 1e-3) | (at_border & (d < 2.1 / grid.res_m))).all()
         checked += len(points)
-    assert checked > 300
+        refined += int((d >= 1e-3).sum())
+    assert checked > 300 and refined < 0.1 * checked
 
 
 def test_track_source_monolayout_runs_the_network_on_image_02(tmp_path, sample_root, capsys):
@@ -275,3 +282,61 @@ def test_eval_track_rrd_holds_per_frame_events(tmp_path, sample_root, capsys):
     assert len(fp) == 154 + 270
     assert sum(float(np.sum(v)) for v in fp.values()) == metrics["FP"]
     assert sum(float(np.sum(v)) for v in misses.values()) == metrics["FN"]
+
+
+def test_refine_edge_centres_by_hand():
+    """Track 1 is seen whole (5.0 m × 1.9 m along z) and then cut by the far edge and by a
+    side edge; track 2 only cut. The cut centres move as a 5.0 m × 1.9 m vehicle's would."""
+    from tracking.history import TrackHistory, refine_edge_centres
+
+    n = 7
+    shift, extent = np.zeros((n, 2)), np.zeros((n, 2))
+    # frame 3: the far edge cuts it, 2.6 m visible; completion with a 4.2 m prior moved it +0.8 m
+    shift[3], extent[3] = (0.0, 0.8), (0.0, 2.6)
+    # frame 4: the left edge cuts it, 1.2 m visible, moved −0.3 m (hidden part towards −x)
+    shift[4], extent[4] = (-0.3, 0.0), (-1.2, 0.0)
+    # frame 5: cut, but 5.3 m visible: longer than the whole track, so no shift at all
+    shift[5], extent[5] = (0.0, 0.0), (0.0, 5.3)
+    # frame 3 of track 2 (never seen whole): unchanged
+    shift[6], extent[6] = (0.0, 0.8), (0.0, 2.6)
+    centre = np.array([[0.0, 30.0], [0.0, 31.0], [0.0, 32.0], [0.0, 38.0], [-18.0, 20.0], [0.0, 37.4], [5.0, 38.0]])
+    size = np.array([[5.0, 1.9], [4.9, 1.9], [5.1, 1.9], [2.6, 1.9], [5.0, 1.2], [5.3, 1.9], [2.6, 1.8]])
+    h = TrackHistory(frame=np.array([0, 1, 2, 3, 4, 5, 3]), track_id=np.array([1, 1, 1, 1, 1, 1, 2]),
+                     centre_xz_m=centre, size_lw_m=size, yaw_rad=np.full(n, -np.pi / 2), score=np.ones(n),
+                     confirmed_at=np.zeros(n, np.int64), class_id=np.zeros(n, np.int64), mean_score=np.ones(n),
+                     edge_shift_m=shift, edge_extent_m=extent)
+    out = refine_edge_centres(h)
+    expected = centre.copy()
+    expected[3, 1] = 38.0 - 0.8 + (5.0 - 2.6) / 2  # the visible part's centre + half the hidden length
+    expected[4, 0] = -18.0 + 0.3 - (1.9 - 1.2) / 2  # the median whole width is 1.9 m
+    np.testing.assert_allclose(out, expected, atol=1e-12)
+    assert (h.centre_xz_m == centre).all()  # not modified in place
+
+
+def test_offline_results_complete_a_cut_car_with_its_own_length():
+    """A 5.2 m car drives into the far edge: seen whole first, then cut. Online, edge
+    completion assumes 4.2 m; the offline results use the track's own length."""
+    from layout.raster import rasterise_boxes
+    from tracking.blobs import extract_blobs
+    from tracking.tracker import BlobTracker
+    from bevapps.tracking_run import tracks_to_kitti
+
+    grid = BevGrid()
+    config = RUN_PRESETS["default"]
+    tracker = BlobTracker(config.tracker, grid)
+    truth_z = 30.0 + 0.5 * np.arange(20)  # the car's front reaches z = 40 m at frame 15
+    online = []
+    for t, z in enumerate(truth_z):
+        occ = rasterise_boxes(np.array([[2.0, z]]), np.array([[5.2, 1.8]]), np.array([-np.pi / 2]), grid,
+                              values=np.ones(1)).occupancy
+        tracked = tracker.update(extract_blobs(occ, grid, config.tracker.blobs, frame=t))
+        online.append(tracked.centre_xz_m[0, 1] if len(tracked) else np.nan)
+    results = tracks_to_kitti(tracker, config)
+    offline = results.centre_xz_m[:, 1]
+    cut = (truth_z + 2.6 > 40.0) & (truth_z <= 40.0)  # cut by the far edge, centre in the grid
+    cut_frames = np.flatnonzero(cut)
+    assert len(cut_frames) >= 4 and set(cut_frames) <= set(results.frame.tolist())
+    off = offline[np.searchsorted(results.frame, cut_frames)]
+    on = np.asarray(online)[cut_frames]
+    assert np.abs(off - truth_z[cut]).max() < 0.25  # the track's own length
+    assert np.abs(on - truth_z[cut]).mean() > 0.3  # the 4.2 m prior: half a metre short of 5.2 m, halved
