@@ -13,7 +13,6 @@ import importlib
 import os
 import sys
 
-
 # Sub-command modules, in the order `bevapps --help` lists them.
 COMMAND_MODULES = [
     "bevapps.commands.demo",
@@ -82,14 +81,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def _user_error(exc: BaseException) -> bool:
     """Errors of the input, the paths or the machine (not of the code), translated to one line."""
-    from layout.errors import BevappsError
+    from bevcore.errors import BevappsError
 
     return isinstance(exc, (BevappsError, OSError, UnicodeError, MemoryError))
 
 
 def error_line(exc: BaseException) -> str:
     """One line saying what went wrong, naming the file where the error knows it."""
-    from layout.errors import BevappsError
+    from bevcore.errors import BevappsError
 
     if isinstance(exc, BevappsError):
         text = str(exc)

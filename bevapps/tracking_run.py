@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.config import dataclass_from_dict, load_toml, refuse_nan
 from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
 from bevapps.viz import NullRecorder
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
+from bevcore.tomlconfig import dataclass_from_dict, load_toml, merge_tables, refuse_nan
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
 from tracking.blobs import extract_blobs
@@ -34,6 +34,7 @@ __all__ = [
     "load_track_config",
     "track_raster",
     "track_sequence",
+    "track_trails",
     "tracks_to_kitti",
 ]
 
@@ -84,13 +85,6 @@ def _plain(value):
     return value
 
 
-def _merge(base: dict, override: dict) -> dict:
-    out = dict(base)
-    for key, value in override.items():
-        out[key] = _merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
-    return out
-
-
 def load_track_config(path: str | Path | None = None, preset: str | None = None) -> TrackRunConfig:
     """The run configuration: a preset (``preset`` argument, else the file's top-level
     ``preset`` key, else ``"default"``) with the file's tables laid over it.
@@ -104,7 +98,7 @@ def load_track_config(path: str | Path | None = None, preset: str | None = None)
     if name not in RUN_PRESETS:
         raise InputFormatError(f"unknown preset {name!r}; valid: {', '.join(RUN_PRESETS)}",
                                Path(path) if path is not None and preset is None else None)
-    merged = _merge(_plain(RUN_PRESETS[name]), data)
+    merged = merge_tables(_plain(RUN_PRESETS[name]), data)
     # TOML has no way to write "no threshold" except -inf; keep it allowed
     if merged["raster"].get("min_score") is None:
         merged["raster"]["min_score"] = -math.inf
@@ -187,14 +181,14 @@ def track_raster(
             vehicle = raster_vehicle[t] if t not in skipped else np.zeros(grid.shape, np.float32)
             recorder.log_layout(f, ts, road[t] if road is not None else empty_road, vehicle, grid)
             recorder.log_detections(f, ts, dets)
-            recorder.log_tracks(f, ts, tracked, _trails(tracker, tracked.track_id, poses, t))
+            recorder.log_tracks(f, ts, tracked, track_trails(tracker, tracked.track_id, poses, t))
             recorder.log_scalar("tracking/live_tracks", f, ts, len(tracked))
             recorder.log_scalar("tracking/blobs", f, ts, len(dets))
     return tracker, elapsed, skipped
 
 
-def _trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: int,
-            length: int = 20) -> dict[int, np.ndarray]:
+def track_trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: int,
+                 length: int = 20) -> dict[int, np.ndarray]:
     """The last ``length`` observed centres of each reported track, in frame t's camera
     frame (observations are stored in their own frame's; the poses move them)."""
     wanted = set(ids.tolist())
@@ -211,6 +205,10 @@ def _trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: 
             xz = np.einsum("nij,nj->ni", cur_T_k, p)[:, [0, 2]]
         trails[track.track_id] = xz
     return trails
+
+
+# Kept for bevapps/forecast_run.py, which imports the old private name; use track_trails.
+_trails = track_trails
 
 
 def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:
