@@ -42,7 +42,6 @@ LONG_FILES = {
     "forecast/model.py": "temporary: being split (network, roll-out, frames, checkpoints) by other work",
     "forecast/train.py": "temporary: being split by other work",
     "forecast/dataset.py": "temporary: being split by other work",
-    "tracking/tracker.py": "temporary: being rewritten by other work",
     "bevapps/forecast_run.py": "temporary: being rewritten with forecast/ by other work",
 }
 #: Functions over MAX_FUNCTION_LINES ("file:name"), and why.
@@ -59,9 +58,7 @@ PRIVATE_IMPORTS = {
         "bevapps.tracking_run.track_trails instead",
 }
 #: Packages whose __init__ has no __all__ yet, and why.
-NO_ALL = {
-    "tracking": "temporary: tracking/ is being rewritten by other work",
-}
+NO_ALL: dict[str, str] = {}
 
 
 def _python_files() -> list[str]:

@@ -12,7 +12,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = ["ASSOCIATIONS", "distance_assign", "get_association", "greedy_iou", "hungarian_iou", "mask_iou",
            "no_association"]

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.types import check_occupancy
 from tracking.classes import CLASS_METHODS, FootprintClasses, classify_footprints, truck_shaped
@@ -91,7 +91,10 @@ class BlobConfig:
 
 
 def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | None = None, frame: int = 0) -> Detections:
-    """Vehicle instances of one occupancy grid.
+    """Vehicle instances of one occupancy grid. Centre = centroid of the blob's cells; length,
+    width and yaw from ``cv2.minAreaRect`` around the cells' centres grown by one cell, or from
+    the blob's second moments (``footprint``); score = mean (or peak) occupancy; class from the
+    footprint. Per-blob statistics are segment reductions over the cells sorted by blob.
 
     Args:
         occupancy: (N, N) float32 vehicle occupancy in [0, 1] on ``grid``.
@@ -106,13 +109,6 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
 
     Raises:
         BevappsError: an occupancy of another shape or dtype, or values outside [0, 1].
-
-    Centre = centroid of the blob's cells; length, width and yaw from the minimum-area
-    rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell, or from
-    the blob's second moments (``footprint``); score = mean (or peak) occupancy over the
-    blob; class from the footprint (``vehicle_class``). Per-blob statistics are segment
-    reductions over the occupied cells sorted by blob (``np.add.reduceat``), not per-blob
-    mask loops.
     """
     config = config or BlobConfig()
     check_occupancy("occupancy", occupancy, grid)
@@ -156,17 +152,7 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
             centre = _complete_at_edges(centre, rows, cols, starts, grid, config, edge)
 
     kept = np.flatnonzero(keep)
-    if len(kept) == len(keep):
-        label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts, cells)
-    else:  # renumber the kept blobs 1..K in the label image; their cells stay in order
-        lut = np.zeros(len(keep) + 1, np.int32)
-        lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
-        label_image = lut[labels]
-        sel = keep[lab - 1]
-        counts = cells[kept]
-        kept_starts = np.zeros(len(kept), np.int64)
-        np.cumsum(counts[:-1], out=kept_starts[1:])
-        cell_order = (np.stack([rows[sel], cols[sel]], axis=1), kept_starts, counts)
+    label_image, cell_order = _kept_cells(keep, kept, labels, rows, cols, lab, starts, cells)
     size = size[kept]
     dets = Detections(
         centre_xz_m=centre[kept],
@@ -183,6 +169,20 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
     )
     dets.prime_instance_cells(*cell_order)
     return dets
+
+
+def _kept_cells(keep, kept, labels, rows, cols, lab, starts, cells):
+    """The label image of the kept blobs (renumbered 1..K where some were dropped) and their
+    cells in instance order ``(cells (P, 2), starts (K,), counts (K,))``."""
+    if len(kept) == len(keep):
+        return labels, (np.stack([rows, cols], axis=1), starts, cells)
+    lut = np.zeros(len(keep) + 1, np.int32)
+    lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
+    sel = keep[lab - 1]  # each blob's cells stay in order
+    counts = cells[kept]
+    kept_starts = np.zeros(len(kept), np.int64)
+    np.cumsum(counts[:-1], out=kept_starts[1:])
+    return lut[labels], (np.stack([rows[sel], cols[sel]], axis=1), kept_starts, counts)
 
 
 def _cells_by_blob(mask: np.ndarray, labels: np.ndarray, count: int):

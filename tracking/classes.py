@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = [
     "CLASS_METHODS",

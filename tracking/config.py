@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from tracking.associate import ASSOCIATIONS
 from tracking.blobs import BlobConfig
 
@@ -21,7 +21,7 @@ MOTION_MODELS = ("none", "kalman")
 @dataclass(frozen=True)
 class TrackerConfig:
     """Tracker settings (see ``configs/tracking.toml`` for a documented file); every value is
-    checked on construction and a bad one raises :class:`~layout.errors.BevappsError` naming it.
+    checked on construction and a bad one raises :class:`~bevcore.errors.BevappsError` naming it.
 
     association: ``"greedy-iou"`` (the paper's maximum-overlap association) or
     ``"hungarian-iou"``. sigma_iou: minimum mask IoU of a match. sigma_l: blobs whose

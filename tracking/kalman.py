@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = ["ConstantVelocityModel", "ground_rotation"]
 

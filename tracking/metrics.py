@@ -22,7 +22,7 @@ import motmetrics as mm
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = ["FrameTruth", "MotAccumulator", "ignored_predictions", "summarise"]
 

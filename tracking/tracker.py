@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from tracking.associate import distance_assign, get_association
 from tracking.classes import VEHICLE_CLASSES
