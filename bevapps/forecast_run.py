@@ -50,13 +50,11 @@ from tqdm import tqdm
 from bevapps.fsutil import check_output_file, publish
 from bevapps.kitti import KittiTracking, normalise_sequence
 from bevapps.sources import rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, _trails, ego_motion
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, ego_motion, track_trails
 from bevapps.viz import NullRecorder
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
-from tracking.blobs import extract_blobs
-from tracking.tracker import BlobTracker, Track
-from tracking.types import Detections
+from tracking import BlobTracker, Detections, Track, extract_blobs
 
 __all__ = [
     "FORECAST_METHODS",
@@ -452,7 +450,7 @@ def forecast_raster(
                 empty = np.zeros(grid.shape, np.float32)
                 recorder.log_layout(f, ts, empty if road is None else road[t], online._vehicle[t], grid)
                 recorder.log_detections(f, ts, online.last_detections)
-                recorder.log_tracks(f, ts, tracked, _trails(online.tracker, tracked.track_id, poses, t))
+                recorder.log_tracks(f, ts, tracked, track_trails(online.tracker, tracked.track_id, poses, t))
                 forecast_now = t % online.run.every == 0
                 alive = set(int(i) for i in tracked.track_id.tolist())
                 for r in records:

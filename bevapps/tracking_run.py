@@ -19,11 +19,8 @@ from bevcore.errors import BevappsError, InputFormatError
 from bevcore.tomlconfig import dataclass_from_dict, load_toml, merge_tables, refuse_nan
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
-from tracking.blobs import extract_blobs
-from tracking.classes import VEHICLE_CLASSES
-from tracking.history import refine_edge_centres
-from tracking.tracker import PRESETS, BlobTracker, TrackerConfig
-from tracking.types import Detections
+from tracking import (PRESETS, VEHICLE_CLASSES, BlobTracker, Detections, TrackerConfig, extract_blobs,
+                      refine_edge_centres)
 
 __all__ = [
     "RUN_PRESETS",
@@ -205,10 +202,6 @@ def track_trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None
             xz = np.einsum("nij,nj->ni", cur_T_k, p)[:, [0, 2]]
         trails[track.track_id] = xz
     return trails
-
-
-# Kept for bevapps/forecast_run.py, which imports the old private name; use track_trails.
-_trails = track_trails
 
 
 def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:

@@ -54,8 +54,6 @@ LONG_FUNCTIONS = {
 PRIVATE_IMPORTS = {
     "forecast/infer_net.py: layout.monolayout._unpickler_reason": "temporary: import "
         "bevcore.checkpoints.unpickler_reason instead",
-    "bevapps/forecast_run.py: bevapps.tracking_run._trails": "temporary: import "
-        "bevapps.tracking_run.track_trails instead",
 }
 #: Packages whose __init__ has no __all__ yet, and why.
 NO_ALL: dict[str, str] = {}

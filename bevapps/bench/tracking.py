@@ -22,8 +22,7 @@ from bevapps.kitti import KittiTracking
 from bevapps.sources import RasterConfig, rasterise_sequence
 from bevapps.tracking_run import RUN_PRESETS, ego_motions
 from layout.grid import BevGrid
-from tracking.blobs import extract_blobs
-from tracking.tracker import BlobTracker, TrackerConfig
+from tracking import BlobTracker, TrackerConfig, extract_blobs
 
 __all__ = ["BenchRow", "bench_tracking", "format_rows", "pin_to_one_core", "tracking_ratio"]
 

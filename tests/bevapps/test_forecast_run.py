@@ -71,7 +71,11 @@ def test_jsonl_format_and_ids_match_the_tracker(cv_run, reported, sample_root, c
         assert np.isfinite(np.asarray(r["future_xz_m"], float)).all()
         key = (r["frame"], r["track_id"])
         assert key in reported, f"forecast for {key}, which the tracker did not report"
-        np.testing.assert_allclose(r["centre_xz_m"], reported[key], atol=1e-4)
+        x, z = reported[key]
+        # the results file completes blobs cut by the grid's border with the track's own size
+        # (tracking.history.refine_edge_centres); the online forecaster sees the prior's
+        at_border = abs(x) > 20 - 3.2 or z > 40 - 3.2 or z < 3.2
+        np.testing.assert_allclose(r["centre_xz_m"], (x, z), atol=2.1 if at_border else 1e-4)
     keys = [(r["frame"], r["track_id"]) for r in cv_run]
     assert keys == sorted(keys) and len(set(keys)) == len(keys)
     # exactly the reported (frame, id) pairs whose track was first observed 9+ frames earlier
