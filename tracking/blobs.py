@@ -144,12 +144,11 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         size, yaw = _footprints(rows, cols, starts, grid)
     score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occ, starts)
     centre = grid.cells_to_metres(sums[:, 1:3] / cells[:, None])
-    edge = None
-    if config.edge_completion:
-        edge = np.zeros((2, len(centre), 2))  # the centre's shift and the extent assumed, along x and z
-        if (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1]) or np.count_nonzero(mask[:, 0])
-                or np.count_nonzero(mask[:, -1])):
-            centre = _complete_at_edges(centre, rows, cols, starts, grid, config, edge)
+    edge = None  # what edge completion did, where some blob touches the border
+    if config.edge_completion and (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1])
+                                   or np.count_nonzero(mask[:, 0]) or np.count_nonzero(mask[:, -1])):
+        edge = np.zeros((2, len(centre), 2))  # the centre's shift and the visible extent, along x and z
+        centre = _complete_at_edges(centre, rows, cols, starts, grid, config, edge)
 
     kept = np.flatnonzero(keep)
     label_image, cell_order = _kept_cells(keep, kept, labels, rows, cols, lab, starts, cells)
@@ -230,20 +229,23 @@ def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tu
     """Length, width (m) and yaw (KITTI rotation_y, in (−π/2, π/2]) of the rectangle with
     each blob's second moments. sums: (K, 6) per-blob sums of (occupancy, r, c, r², c², rc)."""
     m = sums[:, 1:] / cells[:, None]  # means of r, c, r², c², rc
-    cov = m[:, 2:5] - m.take(_FIRST, axis=1) * m.take(_SECOND, axis=1)  # (K, 3): var r, var c, cov rc
-    diff = cov[:, 1] - cov[:, 0]
-    two_vrc = 2.0 * cov[:, 2]
-    # eigenvalues of the covariance: mean ± half_gap; a run of n cells has variance (n² − 1) / 12,
-    # so a side is sqrt(12 eigenvalue + 1) cells
-    size = (6.0 * (cov[:, 0] + cov[:, 1]) + 1.0)[:, None] + (6.0 * np.hypot(diff, two_vrc))[:, None] * _PLUS_MINUS
+    mr, mc = m[:, 0], m[:, 1]
+    vrr = m[:, 2] - mr * mr
+    vcc = m[:, 3] - mc * mc
+    two_vrc = 2.0 * (m[:, 4] - mr * mc)
+    diff = vcc - vrr
+    # eigenvalues of the covariance: mean ± half_gap; a run of n cells has variance (n² − 1) / 12
+    half_gap = 0.5 * np.hypot(diff, two_vrc)
+    mean = 0.5 * (vrr + vcc)
+    size = np.empty((len(mean), 2))
+    np.add(mean, half_gap, out=size[:, 0])
+    np.subtract(mean, half_gap, out=size[:, 1])
+    size *= 12.0
+    size += 1.0
     np.sqrt(np.maximum(size, 1.0, out=size), out=size)
     size *= grid.res_m
     # the major axis's direction (d col, d row); rotation_y = atan2(d row, d col) as in _footprints
     return size, 0.5 * np.arctan2(two_vrc, diff)
-
-
-_FIRST, _SECOND = np.array([0, 1, 0]), np.array([0, 1, 1])  # r·r, c·c, r·c out of the means (r, c)
-_PLUS_MINUS = np.array([1.0, -1.0])
 
 
 def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig,
@@ -254,28 +256,13 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     the visible extent along x and z of the blobs that one border cuts across that axis,
     signed towards the hidden part (see :func:`tracking.history.refine_edge_centres`, which
     redoes the completion with a track's own size).
-
-    Each blob's cells are in raster order, so its first and last cells give its row range;
-    the column range is reduced only for the blobs that touch the border (few per frame)."""
+    """
     last, res, half = grid.size - 1, grid.res_m, grid.range_m / 2
-    ends = np.empty_like(starts)
-    ends[:-1] = starts[1:]
-    ends[-1] = len(rows)
-    ends -= 1
-    r_min, r_max = rows[starts], rows[ends]
-    top, bottom = r_min == 0, r_max == last
-    # a blob touches a side column only if one of its cells does: look those cells' blobs up
-    side = (cols == 0) | (cols == last)
-    touch = top | bottom
-    if side.any():
-        touch[np.searchsorted(starts, side.nonzero()[0], side="right") - 1] = True
-    idx = touch.nonzero()[0]
-    if len(idx) == 0:
+    r_min, r_max = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
+    c_min, c_max = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
+    top, bottom, left, right = r_min == 0, r_max == last, c_min == 0, c_max == last
+    if not _any(top | bottom | left | right):
         return centre
-    r_min, r_max, top, bottom = r_min[idx], r_max[idx], top[idx], bottom[idx]
-    c_min = np.minimum.reduceat(cols, starts)[idx]
-    c_max = np.maximum.reduceat(cols, starts)[idx]
-    left, right = c_min == 0, c_max == last
     ez = (r_max - r_min + 1) * res  # extent along z (rows)
     ex = (c_max - c_min + 1) * res  # extent along x (columns)
     L, W = config.vehicle_length_m, config.vehicle_width_m
@@ -283,18 +270,18 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     need_z = np.where(ex <= 1.3 * W, L, W)
     need_x = np.where(ez <= 1.3 * W, L, W)
     short_z, short_x = ez < need_z, ex < need_x
-    centre = centre.copy()
-    # cut at the far edge only: the near end is seen, the centre lies half a vehicle beyond it; and so on
-    z0, x0 = centre[idx, 1], centre[idx, 0]
-    z = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z0)
-    z = np.where(bottom & ~top & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
-    x = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x0)
-    x = np.where(right & ~left & short_x, (c_min * res - half) + need_x / 2, x)
-    centre[idx, 0], centre[idx, 1] = x, z
-    edge[0, idx, 0], edge[0, idx, 1] = x - x0, z - z0
-    edge[1, idx, 0] = np.where(right & ~left, ex, 0.0) - np.where(left & ~right, ex, 0.0)
-    edge[1, idx, 1] = np.where(top & ~bottom, ez, 0.0) - np.where(bottom & ~top, ez, 0.0)  # the top row is far
-    return centre
+    far, near = top & ~bottom, bottom & ~top  # cut at one end only (the top row is far)
+    towards_left, towards_right = left & ~right, right & ~left
+    # the near end is seen, the centre lies half a vehicle beyond it; and so on
+    z0, x0 = centre[:, 1], centre[:, 0]
+    z = np.where(far & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z0)
+    z = np.where(near & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
+    x = np.where(towards_left & short_x, ((c_max + 1) * res - half) - need_x / 2, x0)
+    x = np.where(towards_right & short_x, (c_min * res - half) + need_x / 2, x)
+    edge[0, :, 0], edge[0, :, 1] = x - x0, z - z0
+    edge[1, :, 0] = np.where(towards_right, ex, 0.0) - np.where(towards_left, ex, 0.0)
+    edge[1, :, 1] = np.where(far, ez, 0.0) - np.where(near, ez, 0.0)
+    return np.stack([x, z], axis=1)
 
 
 def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig,

@@ -65,13 +65,6 @@ class FootprintClasses:
         if self.truck_max_width_m < self.truck_min_width_m:
             raise BevappsError(f"truck_max_width_m ({self.truck_max_width_m}) must be >= truck_min_width_m "
                                f"({self.truck_min_width_m})")
-        object.__setattr__(self, "_lower_bounds", np.array([[self.van_min_length_m, self.van_min_width_m],
-                                                            [self.truck_min_length_m, self.truck_min_width_m]]))
-
-    @property
-    def lower_bounds(self) -> np.ndarray:
-        """(2, 2) ``[[van length, van width], [truck length, truck width]]`` lower bounds, m."""
-        return self._lower_bounds
 
 
 def truck_shaped(size_lw_m: np.ndarray, config: FootprintClasses) -> np.ndarray:
@@ -92,11 +85,11 @@ def classify_footprints(size_lw_m: np.ndarray, config: FootprintClasses) -> np.n
         (K,) int64 indices into :data:`VEHICLE_CLASSES` (0 ``Car``, 1 ``Van``, 2 ``Truck``).
     """
     size_lw_m = np.asarray(size_lw_m, dtype=np.float64).reshape(-1, 2)
-    # (K, 2, 2): length and width at least (van's, truck's) lower bounds
-    above = size_lw_m[:, None, :] >= config.lower_bounds
-    van = above[:, 0].any(axis=1)  # a van at least: longer or wider than any car
-    truck = above[:, 1].all(axis=1) & (size_lw_m[:, 1] <= config.truck_max_width_m)
-    return np.add(van, truck, dtype=np.int64)  # 0 car, 1 van, 2 truck (a truck is a van too)
+    length, width = size_lw_m[:, 0], size_lw_m[:, 1]
+    out = (length >= config.van_min_length_m) | (width >= config.van_min_width_m)  # a van at least
+    truck = (length >= config.truck_min_length_m) & (width >= config.truck_min_width_m)
+    truck &= width <= config.truck_max_width_m
+    return np.add(out, truck, dtype=np.int64)  # 0 car, 1 van, 2 truck (a truck is a van too)
 
 
 def class_ids(names) -> np.ndarray:

@@ -31,8 +31,8 @@ class Detections:
     m², radians. edge_shift_m / edge_extent_m: (K, 2) or ``None``, set by edge completion
     (:class:`tracking.blobs.BlobConfig`): the ``(dx, dz)`` by which it moved each centre
     away from the grid's border, and, along x and z, the visible extent of a blob that one
-    border cuts across that axis, signed towards the hidden part (0 elsewhere); ``None`` =
-    no completion.
+    border cuts across that axis, signed towards the hidden part (0 elsewhere); ``None``
+    where no blob was completed (or none touches the border).
     Index with a boolean mask or an index array.
 
     Raises:
@@ -72,9 +72,10 @@ class Detections:
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.shape != shape:
                 raise BevappsError(f"Detections.{name} must have shape {shape}, got {getattr(a, 'shape', type(a))}")
-        for name in ("edge_shift_m", "edge_extent_m"):
+        for name in ("edge_shift_m", "edge_extent_m") if self.edge_shift_m is not None or self.edge_extent_m is not None \
+                else ():
             a = getattr(self, name)
-            if a is not None and (not isinstance(a, np.ndarray) or a.shape != (k, 2)):
+            if not isinstance(a, np.ndarray) or a.shape != (k, 2):
                 raise BevappsError(f"Detections.{name} must be None or have shape {(k, 2)}, got "
                                    f"{getattr(a, 'shape', type(a))}")
         if not isinstance(self.label_image, np.ndarray) or self.label_image.shape != self.grid.shape:
