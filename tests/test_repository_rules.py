@@ -39,22 +39,19 @@ MAX_FUNCTION_LINES = 80
 
 #: Files over MAX_FILE_LINES, and why.
 LONG_FILES = {
-    "forecast/model.py": "temporary: being split (network, roll-out, frames, checkpoints) by other work",
-    "forecast/train.py": "temporary: being split by other work",
-    "forecast/dataset.py": "temporary: being split by other work",
-    "bevapps/forecast_run.py": "temporary: being rewritten with forecast/ by other work",
+    "forecast/model.py": "the ConvLSTM-ENet module and its step functions (515 lines): roll-out, frames, "
+                         "checkpoints and config already live in their own modules",
 }
 #: Functions over MAX_FUNCTION_LINES ("file:name"), and why.
 LONG_FUNCTIONS = {
+    "forecast/train_cached.py:train_cached": "one training loop: set-up, iterations, validation and "
+                                             "best-checkpoint bookkeeping read best in one place",
     "forecast/infer_adapter.py:render_channels": "temporary: forecast/ is being split by other work",
     "bevapps/commands/train_forecast.py:run_train_forecast": "temporary: the forecast commands are being "
                                                             "changed with forecast/ by other work",
 }
 #: Cross-module private imports ("file: module._name"), and why.
-PRIVATE_IMPORTS = {
-    "forecast/infer_net.py: layout.monolayout._unpickler_reason": "temporary: import "
-        "bevcore.checkpoints.unpickler_reason instead",
-}
+PRIVATE_IMPORTS: dict[str, str] = {}
 #: Packages whose __init__ has no __all__ yet, and why.
 NO_ALL: dict[str, str] = {}
 
