@@ -57,13 +57,11 @@ from bevapps.forecasters import (
 from bevapps.fsutil import check_output_file, publish
 from bevapps.kitti import KittiTracking, normalise_sequence
 from bevapps.sources import rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, track_trails, ego_motion
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, ego_motion, track_trails
 from bevapps.viz import NullRecorder
 from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
-from tracking.blobs import extract_blobs
-from tracking.tracker import BlobTracker, Track
-from tracking.types import Detections
+from tracking import BlobTracker, Detections, Track, extract_blobs
 
 __all__ = [
     "FORECAST_METHODS",

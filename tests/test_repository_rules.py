@@ -41,7 +41,6 @@ MAX_FUNCTION_LINES = 80
 LONG_FILES = {
     "forecast/model.py": "the ConvLSTM-ENet module and its step functions (515 lines): roll-out, frames, "
                          "checkpoints and config already live in their own modules",
-    "tracking/tracker.py": "temporary: being rewritten by other work",
 }
 #: Functions over MAX_FUNCTION_LINES ("file:name"), and why.
 LONG_FUNCTIONS = {
@@ -54,9 +53,7 @@ LONG_FUNCTIONS = {
 #: Cross-module private imports ("file: module._name"), and why.
 PRIVATE_IMPORTS: dict[str, str] = {}
 #: Packages whose __init__ has no __all__ yet, and why.
-NO_ALL = {
-    "tracking": "temporary: tracking/ is being rewritten by other work",
-}
+NO_ALL: dict[str, str] = {}
 
 
 def _python_files() -> list[str]:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.types import check_occupancy
 from tracking.classes import CLASS_METHODS, FootprintClasses, classify_footprints, truck_shaped
@@ -47,7 +47,9 @@ class BlobConfig:
     network's or a blurred layout's blobs).
     edge_completion: a blob touching the grid's border is a vehicle cut by it; its extent
     across that border is grown to the prior vehicle size (length when the blob is narrow
-    in the other direction, else width) and its centre moved outward accordingly.
+    in the other direction, else width) and its centre moved outward accordingly. What it
+    did is kept in ``Detections.edge_shift_m`` / ``edge_extent_m``, so that offline results
+    can redo it with the track's own size (:func:`tracking.history.refine_edge_centres`).
     footprint: how length, width and yaw are measured: ``"min-area-rect"`` (OpenCV's
     minimum-area rectangle around the cells, one call per blob) or ``"moments"`` (the
     rectangle with the blob's second moments: heading = principal axis, side =
@@ -89,14 +91,24 @@ class BlobConfig:
 
 
 def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | None = None, frame: int = 0) -> Detections:
-    """occupancy: (N, N) float32 in [0, 1] → :class:`Detections` (no track ids).
+    """Vehicle instances of one occupancy grid. Centre = centroid of the blob's cells; length,
+    width and yaw from ``cv2.minAreaRect`` around the cells' centres grown by one cell, or from
+    the blob's second moments (``footprint``); score = mean (or peak) occupancy; class from the
+    footprint. Per-blob statistics are segment reductions over the cells sorted by blob.
 
-    Centre = centroid of the blob's cells; length, width and yaw from the minimum-area
-    rectangle (``cv2.minAreaRect``) around the cells' centres, grown by one cell, or from
-    the blob's second moments (``footprint``); score = mean (or peak) occupancy over the
-    blob; class from the footprint (``vehicle_class``). Per-blob statistics are segment
-    reductions over the occupied cells sorted by blob (``np.add.reduceat``), not per-blob
-    mask loops.
+    Args:
+        occupancy: (N, N) float32 vehicle occupancy in [0, 1] on ``grid``.
+        grid: the BEV grid (N = ``grid.size``).
+        config: blob settings (default ``BlobConfig()``, the paper's).
+        frame: the frame index, stored in the result.
+
+    Returns:
+        :class:`Detections` (K instances, no track ids): ``centre_xz_m`` (K, 2) m,
+        ``size_lw_m`` (K, 2) m, ``yaw_rad`` (K,), ``score`` (K,), ``area_m2`` (K,) m²,
+        ``class_id`` (K,), ``label_image`` (N, N) int32.
+
+    Raises:
+        BevappsError: an occupancy of another shape or dtype, or values outside [0, 1].
     """
     config = config or BlobConfig()
     check_occupancy("occupancy", occupancy, grid)
@@ -132,17 +144,14 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         size, yaw = _footprints(rows, cols, starts, grid)
     score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occ, starts)
     centre = grid.cells_to_metres(sums[:, 1:3] / cells[:, None])
+    edge = None  # what edge completion did, where some blob touches the border
     if config.edge_completion and (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1])
                                    or np.count_nonzero(mask[:, 0]) or np.count_nonzero(mask[:, -1])):
-        centre = _complete_at_edges(centre, rows, cols, starts, grid, config)
+        edge = np.zeros((2, len(centre), 2))  # the centre's shift and the visible extent, along x and z
+        centre = _complete_at_edges(centre, rows, cols, starts, grid, config, edge)
 
     kept = np.flatnonzero(keep)
-    if len(kept) == len(keep):
-        label_image, cell_order = labels, (np.stack([rows, cols], axis=1), starts, cells)
-    else:  # renumber the kept blobs 1..K in the label image
-        lut = np.zeros(len(keep) + 1, np.int32)
-        lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
-        label_image, cell_order = lut[labels], None
+    label_image, cell_order = _kept_cells(keep, kept, labels, rows, cols, lab, starts, cells)
     size = size[kept]
     dets = Detections(
         centre_xz_m=centre[kept],
@@ -154,10 +163,25 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
         grid=grid,
         frame=frame,
         class_id=classify_footprints(size, config.class_thresholds) if config.vehicle_class == "footprint" else None,
+        edge_shift_m=None if edge is None else edge[0, kept],
+        edge_extent_m=None if edge is None else edge[1, kept],
     )
-    if cell_order is not None:
-        dets.prime_instance_cells(*cell_order)
+    dets.prime_instance_cells(*cell_order)
     return dets
+
+
+def _kept_cells(keep, kept, labels, rows, cols, lab, starts, cells):
+    """The label image of the kept blobs (renumbered 1..K where some were dropped) and their
+    cells in instance order ``(cells (P, 2), starts (K,), counts (K,))``."""
+    if len(kept) == len(keep):
+        return labels, (np.stack([rows, cols], axis=1), starts, cells)
+    lut = np.zeros(len(keep) + 1, np.int32)
+    lut[kept + 1] = np.arange(1, len(kept) + 1, dtype=np.int32)
+    sel = keep[lab - 1]  # each blob's cells stay in order
+    counts = cells[kept]
+    kept_starts = np.zeros(len(kept), np.int64)
+    np.cumsum(counts[:-1], out=kept_starts[1:])
+    return lut[labels], (np.stack([rows[sel], cols[sel]], axis=1), kept_starts, counts)
 
 
 def _cells_by_blob(mask: np.ndarray, labels: np.ndarray, count: int):
@@ -224,8 +248,15 @@ def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tu
     return size, 0.5 * np.arctan2(two_vrc, diff)
 
 
-def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig) -> np.ndarray:
-    """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be."""
+def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobConfig,
+                       edge: np.ndarray) -> np.ndarray:
+    """Move the centres of blobs cut by the grid's border to where a whole vehicle's would be.
+
+    edge: (2, K, 2), filled in: ``edge[0]`` the ``(dx, dz)`` shift of each centre, ``edge[1]``
+    the visible extent along x and z of the blobs that one border cuts across that axis,
+    signed towards the hidden part (see :func:`tracking.history.refine_edge_centres`, which
+    redoes the completion with a track's own size).
+    """
     last, res, half = grid.size - 1, grid.res_m, grid.range_m / 2
     r_min, r_max = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
     c_min, c_max = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
@@ -239,15 +270,18 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     need_z = np.where(ex <= 1.3 * W, L, W)
     need_x = np.where(ez <= 1.3 * W, L, W)
     short_z, short_x = ez < need_z, ex < need_x
-    centre = centre.copy()
-    # cut at the far edge only: the near end is seen, the centre lies half a vehicle beyond it; and so on
-    z = centre[:, 1]
-    z[:] = np.where(top & ~bottom & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z)
-    z[:] = np.where(bottom & ~top & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
-    x = centre[:, 0]
-    x[:] = np.where(left & ~right & short_x, ((c_max + 1) * res - half) - need_x / 2, x)
-    x[:] = np.where(right & ~left & short_x, (c_min * res - half) + need_x / 2, x)
-    return centre
+    far, near = top & ~bottom, bottom & ~top  # cut at one end only (the top row is far)
+    towards_left, towards_right = left & ~right, right & ~left
+    # the near end is seen, the centre lies half a vehicle beyond it; and so on
+    z0, x0 = centre[:, 1], centre[:, 0]
+    z = np.where(far & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z0)
+    z = np.where(near & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
+    x = np.where(towards_left & short_x, ((c_max + 1) * res - half) - need_x / 2, x0)
+    x = np.where(towards_right & short_x, (c_min * res - half) + need_x / 2, x)
+    edge[0, :, 0], edge[0, :, 1] = x - x0, z - z0
+    edge[1, :, 0] = np.where(towards_right, ex, 0.0) - np.where(towards_left, ex, 0.0)
+    edge[1, :, 1] = np.where(far, ez, 0.0) - np.where(near, ez, 0.0)
+    return np.stack([x, z], axis=1)
 
 
 def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig,

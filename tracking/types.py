@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from tracking.classes import VEHICLE_CLASSES
 
@@ -27,8 +27,17 @@ class Detections:
     label_image: (N, N) int32, 0 = none and k+1 = instance k; track_id: (K,) int64, −1
     until a tracker fills it in; class_id: (K,) int64 vehicle class, an index into
     :data:`tracking.classes.VEHICLE_CLASSES` (``Car``, ``Van``, ``Truck``; default all
-    ``Car``), from the blob's footprint, and the track's class once tracked. Index with a
-    boolean mask or an index array.
+    ``Car``), from the blob's footprint, and the track's class once tracked. Units: metres,
+    m², radians. edge_shift_m / edge_extent_m: (K, 2) or ``None``, set by edge completion
+    (:class:`tracking.blobs.BlobConfig`): the ``(dx, dz)`` by which it moved each centre
+    away from the grid's border, and, along x and z, the visible extent of a blob that one
+    border cuts across that axis, signed towards the hidden part (0 elsewhere); ``None``
+    where no blob was completed (or none touches the border).
+    Index with a boolean mask or an index array.
+
+    Raises:
+        BevappsError: on construction, a field of the wrong shape or dtype, a class index
+            out of range, or a negative frame.
     """
 
     centre_xz_m: np.ndarray
@@ -41,6 +50,8 @@ class Detections:
     frame: int = 0
     track_id: np.ndarray | None = None
     class_id: np.ndarray | None = None
+    edge_shift_m: np.ndarray | None = None
+    edge_extent_m: np.ndarray | None = None
     _cells: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -61,6 +72,12 @@ class Detections:
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.shape != shape:
                 raise BevappsError(f"Detections.{name} must have shape {shape}, got {getattr(a, 'shape', type(a))}")
+        for name in ("edge_shift_m", "edge_extent_m") if self.edge_shift_m is not None or self.edge_extent_m is not None \
+                else ():
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.shape != (k, 2):
+                raise BevappsError(f"Detections.{name} must be None or have shape {(k, 2)}, got "
+                                   f"{getattr(a, 'shape', type(a))}")
         if not isinstance(self.label_image, np.ndarray) or self.label_image.shape != self.grid.shape:
             raise BevappsError(
                 f"Detections.label_image must have shape {self.grid.shape}, got {getattr(self.label_image, 'shape', None)}"
@@ -84,6 +101,7 @@ class Detections:
 
     @classmethod
     def empty(cls, grid: BevGrid | None = None, frame: int = 0) -> "Detections":
+        """No instances on ``grid`` (default ``BevGrid()``) at ``frame``."""
         grid = grid or BevGrid()
         return cls(
             centre_xz_m=np.zeros((0, 2)),
@@ -110,13 +128,25 @@ class Detections:
             area_m2=self.area_m2[keep],
             track_id=self.track_id[keep],
             class_id=self.class_id[keep],
+            edge_shift_m=None if self.edge_shift_m is None else self.edge_shift_m[keep],
+            edge_extent_m=None if self.edge_extent_m is None else self.edge_extent_m[keep],
             label_image=lut[self.label_image],
         )
 
-    def _subset_tracked(self, keep: np.ndarray, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
-        """``self[keep]`` with ``track_id`` and ``class_id`` (one per kept instance), for the
-        tracker's per-frame output: the fields are already validated, and the label image
-        is rebuilt from the kept instances' cells (cheaper than relabelling every cell)."""
+    def tracked_subset(self, keep: np.ndarray, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
+        """``self[keep]`` with ``track_id`` and ``class_id`` filled in, for a tracker's
+        per-frame output, without validating again.
+
+        Args:
+            keep: (M,) int64 indices of the instances to keep, increasing.
+            track_id: (M,) int64 their track ids.
+            class_id: (M,) int64 their classes (indices into ``VEHICLE_CLASSES``).
+
+        Returns:
+            New detections; the label image is rebuilt from the kept instances' cells
+            (cheaper than relabelling every cell). The caller guarantees the shapes and
+            values (use :meth:`with_track_ids` and indexing for checked ones).
+        """
         keep = np.asarray(keep, np.int64)
         cells, starts = self.instance_cells()
         counts = self._cells[2][keep]
@@ -132,12 +162,23 @@ class Detections:
         d.update(self.__dict__)
         for name in ("centre_xz_m", "size_lw_m", "yaw_rad", "score", "area_m2"):
             d[name] = d[name][keep]
+        if d["edge_shift_m"] is not None:
+            d["edge_shift_m"], d["edge_extent_m"] = d["edge_shift_m"][keep], d["edge_extent_m"][keep]
         d["track_id"], d["class_id"], d["label_image"] = track_id, class_id, label_image
         d["_cells"] = (kept_cells, new_starts, counts)
         return out
 
-    def _with_tracks(self, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
-        """:meth:`with_track_ids` for the tracker's own output (already int64 and valid)."""
+    def tracked(self, track_id: np.ndarray, class_id: np.ndarray) -> "Detections":
+        """:meth:`with_track_ids` without the checks, for a tracker's own output.
+
+        Args:
+            track_id: (K,) int64 track ids.
+            class_id: (K,) int64 classes (indices into ``VEHICLE_CLASSES``).
+
+        Returns:
+            New detections sharing this one's arrays and label image; the caller
+            guarantees the shapes and values.
+        """
         out = object.__new__(Detections)
         out.__dict__.update(self.__dict__)
         out.__dict__["track_id"], out.__dict__["class_id"] = track_id, class_id
@@ -173,8 +214,18 @@ class Detections:
         object.__setattr__(self, "_cells", (cells, starts, np.asarray(counts, np.int64)))
 
     def with_track_ids(self, track_id: np.ndarray, class_id: np.ndarray | None = None) -> "Detections":
-        """The same detections with ``track_id`` (K,) (and optionally ``class_id`` (K,))
-        filled in; the label image is shared."""
+        """The same detections with track ids (and optionally classes) filled in.
+
+        Args:
+            track_id: (K,) integer track ids.
+            class_id: (K,) integer classes (indices into ``VEHICLE_CLASSES``), optional.
+
+        Returns:
+            New detections sharing this one's arrays and label image.
+
+        Raises:
+            BevappsError: a wrong shape, or a class index out of range.
+        """
         track_id = np.asarray(track_id, dtype=np.int64)
         if track_id.shape != (len(self),):
             raise BevappsError(f"track_id must have shape ({len(self)},), got {track_id.shape}")
