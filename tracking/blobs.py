@@ -255,33 +255,47 @@ def _complete_at_edges(centre, rows, cols, starts, grid: BevGrid, config: BlobCo
     edge: (2, K, 2), filled in: ``edge[0]`` the ``(dx, dz)`` shift of each centre, ``edge[1]``
     the visible extent along x and z of the blobs that one border cuts across that axis,
     signed towards the hidden part (see :func:`tracking.history.refine_edge_centres`, which
-    redoes the completion with a track's own size).
+    redoes the completion with a track's own size); it stays 0 for the other blobs.
+    Only the few blobs that touch the border are looked at, one by one, in plain floats
+    (a frame has one or two; the arithmetic is the same IEEE operations as array ones).
     """
-    last, res, half = grid.size - 1, grid.res_m, grid.range_m / 2
-    r_min, r_max = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
-    c_min, c_max = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
-    top, bottom, left, right = r_min == 0, r_max == last, c_min == 0, c_max == last
-    if not _any(top | bottom | left | right):
+    last, res, half, range_m = grid.size - 1, grid.res_m, grid.range_m / 2, grid.range_m
+    rc = np.stack([rows, cols], axis=1)
+    lo, hi = np.minimum.reduceat(rc, starts), np.maximum.reduceat(rc, starts)  # (K, 2) row, col bounds
+    cut = np.flatnonzero(_any(lo == 0, axis=1) | _any(hi == last, axis=1))
+    if len(cut) == 0:
         return centre
-    ez = (r_max - r_min + 1) * res  # extent along z (rows)
-    ex = (c_max - c_min + 1) * res  # extent along x (columns)
     L, W = config.vehicle_length_m, config.vehicle_width_m
-    # extent a whole vehicle would have across a horizontal (top/bottom) or vertical (left/right) border
-    need_z = np.where(ex <= 1.3 * W, L, W)
-    need_x = np.where(ez <= 1.3 * W, L, W)
-    short_z, short_x = ez < need_z, ex < need_x
-    far, near = top & ~bottom, bottom & ~top  # cut at one end only (the top row is far)
-    towards_left, towards_right = left & ~right, right & ~left
-    # the near end is seen, the centre lies half a vehicle beyond it; and so on
-    z0, x0 = centre[:, 1], centre[:, 0]
-    z = np.where(far & short_z, (grid.range_m - (r_max + 1) * res) + need_z / 2, z0)
-    z = np.where(near & short_z, (grid.range_m - r_min * res) - need_z / 2, z)
-    x = np.where(towards_left & short_x, ((c_max + 1) * res - half) - need_x / 2, x0)
-    x = np.where(towards_right & short_x, (c_min * res - half) + need_x / 2, x)
-    edge[0, :, 0], edge[0, :, 1] = x - x0, z - z0
-    edge[1, :, 0] = np.where(towards_right, ex, 0.0) - np.where(towards_left, ex, 0.0)
-    edge[1, :, 1] = np.where(far, ez, 0.0) - np.where(near, ez, 0.0)
-    return np.stack([x, z], axis=1)
+    centre = centre.copy()
+    for k, (r_min, c_min), (r_max, c_max) in zip(cut.tolist(), lo[cut].tolist(), hi[cut].tolist()):
+        top, bottom, left, right = r_min == 0, r_max == last, c_min == 0, c_max == last
+        ez = (r_max - r_min + 1) * res  # extent along z (rows)
+        ex = (c_max - c_min + 1) * res  # extent along x (columns)
+        # extent a whole vehicle would have across a horizontal (top/bottom) or vertical (left/right) border
+        need_z = L if ex <= 1.3 * W else W
+        need_x = L if ez <= 1.3 * W else W
+        far, near = top and not bottom, bottom and not top  # cut at one end only (the top row is far)
+        towards_left, towards_right = left and not right, right and not left
+        # the near end is seen, the centre lies half a vehicle beyond it; and so on
+        x0, z0 = centre[k].tolist()
+        z = x = None
+        if ez < need_z:
+            if near:
+                z = (range_m - r_min * res) - need_z / 2
+            elif far:
+                z = (range_m - (r_max + 1) * res) + need_z / 2
+        if ex < need_x:
+            if towards_right:
+                x = (c_min * res - half) + need_x / 2
+            elif towards_left:
+                x = ((c_max + 1) * res - half) - need_x / 2
+        if x is not None:
+            centre[k, 0], edge[0, k, 0] = x, x - x0
+        if z is not None:
+            centre[k, 1], edge[0, k, 1] = z, z - z0
+        edge[1, k, 0] = ex if towards_right else -ex if towards_left else 0.0
+        edge[1, k, 1] = ez if far else -ez if near else 0.0
+    return centre
 
 
 def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobConfig,
