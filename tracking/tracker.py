@@ -81,6 +81,11 @@ class BlobTracker:
         # shift x, shift z and (rows 2–3) vx, vz; the values in _predict follow this order
         self._warp_index = np.array([r * _COLUMNS + c for r in range(4) for c in (0, 1, mx, mz, sx, sz)]
                                     + [2 * _COLUMNS + 2, 2 * _COLUMNS + 3, 3 * _COLUMNS + 2, 3 * _COLUMNS + 3])
+        self._offset_index = np.array([0, 1, mx, mz, sx, sz])  # where the ego offset goes in b
+        # the map of a frame with ego motion: every entry the warp sets is rewritten each
+        # time, so one pair of work arrays serves all frames
+        self._B_warp, self._b_warp = B.copy(), b.copy()
+        self._cx, self._cz = self._to_cells.tolist()
         # masks are flat indices into the grid padded by _margin cells on every side, so that
         # a shifted mask needs no bounds check: a mask moves at most _max_shift cells (5 m) a
         # frame, an implausible relative motion in 0.1 s, for at most max_age + 1 frames
@@ -252,7 +257,6 @@ class BlobTracker:
     def _predict(self, warp) -> None:
         """Move every track into this frame (ego motion, then the motion model) and shift
         its mask by the predicted displacement of its centre."""
-        B, b = self._B, self._b
         if warp is not None:
             # state' = F J state + (o, 0), J = diag(R, R): the transpose of [[R, dt R], [0, R]]
             # (tracking.kalman.ConstantVelocityModel.predict_map, written out for speed;
@@ -260,24 +264,26 @@ class BlobTracker:
             # the position, and the shift columns hold that move in cells
             r00, r01, r10, r11, ox, oz = warp
             dt = self._dt if self._kalman is not None else 0.0
-            cx, cz = self._to_cells.tolist()
-            B, b = B.copy(), b.copy()
+            cx, cz = self._cx, self._cz
+            B, b = self._B_warp, self._b_warp
             B.flat[self._warp_index] = (
                 r00, r10, r00, r10, r00 * cx, r10 * cz,
                 r01, r11, r01, r11, r01 * cx, r11 * cz,
                 dt * r00, dt * r10, dt * r00, dt * r10, dt * r00 * cx, dt * r10 * cz,
                 dt * r01, dt * r11, dt * r01, dt * r11, dt * r01 * cx, dt * r11 * cz,
                 r00, r10, r01, r11)
-            b[0], b[1], b[_MASK_AT.start], b[_MASK_AT.start + 1] = ox, oz, ox, oz
-            b[_SHIFT.start], b[_SHIFT.start + 1] = ox * cx, oz * cz
+            b[self._offset_index] = (ox, oz, ox, oz, ox * cx, oz * cz)
         elif self._kalman is None:
             return
-        self._kf = self._kf @ B + b
-        shift = np.rint(self._kf[:, _SHIFT])  # (d col, d row) cells
-        m = self._max_shift
-        if _max(shift, axis=None) > m or _min(shift, axis=None) < -m:
-            np.clip(shift, -m, m, out=shift)
-        self._cells += (shift @ self._flat_step).astype(np.int64)[self._owner]
+        else:
+            B, b = self._B, self._b
+        kf = np.dot(self._kf, B)  # (the same product as kf @ B, with less call overhead)
+        kf += b
+        self._kf = kf
+        shift = np.rint(kf[:, _SHIFT])  # (d col, d row) cells
+        m = float(self._max_shift)
+        np.minimum(np.maximum(shift, -m, out=shift), m, out=shift)
+        self._cells += np.dot(shift, self._flat_step).astype(np.int64)[self._owner]
 
     def _associate_frame(self, dets: Detections):
         """Matched (track, detection) index pairs and the detections that start tracks."""
