@@ -181,11 +181,12 @@ class BlobTracker:
         if self._tentative:
             self._confirm(dets.frame)
 
-        rows = (self._I if owned else np.concatenate([self._I, self._no_track]))[owner_of_det]
+        # (take along axis 0: the same rows as fancy indexing, at a fraction of its fixed cost)
+        rows = (self._I if owned else np.concatenate([self._I, self._no_track])).take(owner_of_det, 0)
         ids = rows[:, _TID]
         self._log.record(dets.frame, rows[:, _UID], dets)
         if self._classes and len(self._kf):  # the tracks' classes (owner −1 picks the last row, never reported)
-            cls = self._kf[owner_of_det, _VOTES].argmax(axis=1)
+            cls = self._kf[:, _VOTES].take(owner_of_det, 0).argmax(axis=1)
         else:
             cls = dets.class_id
         if len(t_idx) < num_tracks and _min(self._kf[:, _SEEN]) < self._step - cfg.max_age:
@@ -299,11 +300,12 @@ class BlobTracker:
             unmatched = np.ones(num_dets, bool)
         else:
             hi = high.nonzero()[0]
-            t_idx, d_idx = self._match(iou[:, hi], centre_pred, dets.centre_xz_m[hi], None, hi)
+            t_idx, d_idx = self._match(iou.take(hi, 1), centre_pred, dets.centre_xz_m.take(hi, 0), None, hi)
             if len(t_idx) < num_tracks:  # second pass: the low-score blobs, the tracks left over
                 lo = (~high).nonzero()[0]
                 free = _complement(t_idx, num_tracks)
-                t2, d2 = self._match(iou[np.ix_(free, lo)], centre_pred[free], dets.centre_xz_m[lo], free, lo)
+                t2, d2 = self._match(iou.take(free, 0).take(lo, 1), centre_pred.take(free, 0),
+                                     dets.centre_xz_m.take(lo, 0), free, lo)
                 if len(t2):
                     t_idx, d_idx = np.concatenate([t_idx, t2]), np.concatenate([d_idx, d2])
             unmatched = high.copy()
@@ -327,7 +329,7 @@ class BlobTracker:
         gate = self.config.distance_gate_m
         if gate > 0 and len(t) < min(iou.shape):
             free_t, free_d = _complement(t, iou.shape[0]), _complement(d, iou.shape[1])
-            t2, d2 = distance_assign(centre_pred[free_t], det_xz[free_d], gate)
+            t2, d2 = distance_assign(centre_pred.take(free_t, 0), det_xz.take(free_d, 0), gate)
             if len(t2):
                 t, d = np.concatenate([t, free_t[t2]]), np.concatenate([d, free_d[d2]])
         return (t if track_rows is None else track_rows[t]), (d if det_rows is None else det_rows[d])
@@ -335,32 +337,32 @@ class BlobTracker:
     def _observe(self, t_idx: np.ndarray, d_idx: np.ndarray, dets: Detections) -> None:
         """Kalman update and counters of the matched tracks (the others coast on their
         prediction): one gather, the update of the gathered rows, one scatter."""
-        G = self._kf[t_idx]
-        z = dets.centre_xz_m[d_idx]
+        G = self._kf.take(t_idx, 0)
+        z = dets.centre_xz_m.take(d_idx, 0)
         if self._kalman is not None:
             self._kalman.update(G, z)
         else:
             G[:, 0:2] = z
         G[:, _MASK_AT] = z
-        G[:, _HITS:_SEEN] += self._counts(dets)[d_idx]
+        G[:, _HITS:_SEEN] += self._counts(dets).take(d_idx, 0)
         G[:, _SEEN] = self._step
         self._kf[t_idx] = G
 
     def _counts(self, dets: Detections) -> np.ndarray:
         """(K, 2 + classes): what one observation adds to hits, score sum and class votes."""
-        inc = self._increment[dets.class_id]  # (1, 0, one-hot class), a copy
+        inc = self._increment.take(dets.class_id, 0)  # (1, 0, one-hot class), a copy
         inc[:, 1] = dets.score
         return inc
 
     def _start(self, dets: Detections, new: np.ndarray) -> None:
         k = len(new)
         rows = np.zeros((k, _COLUMNS))
-        centre = dets.centre_xz_m[new]
+        centre = dets.centre_xz_m.take(new, 0)
         rows[:, 0:2] = centre
         rows[:, _MASK_AT] = centre
         if self._kalman is not None:
             rows[:, :7] = self._kalman.initial(centre)
-        rows[:, _HITS:_SEEN] = self._counts(dets)[new]
+        rows[:, _HITS:_SEEN] = self._counts(dets).take(new, 0)
         rows[:, _SEEN] = self._step
         ints = np.zeros((k, 3), np.int64)
         ints[:, _UID] = np.arange(self._next_uid, self._next_uid + k)

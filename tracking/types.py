@@ -153,17 +153,19 @@ class Detections:
         new_starts = np.zeros(len(keep), np.int64)
         np.cumsum(counts[:-1], out=new_starts[1:])
         take = np.repeat(starts[keep] - new_starts, counts) + np.arange(int(counts.sum()))
-        kept_cells = cells[take]
+        kept_cells = cells.take(take, 0)  # (take: far cheaper than fancy indexing on rows)
         label_image = np.zeros(self.label_image.shape, np.int32)
         label_image[kept_cells[:, 0], kept_cells[:, 1]] = np.repeat(np.arange(1, len(keep) + 1, dtype=np.int32),
                                                                     counts)
         out = object.__new__(Detections)
         d = out.__dict__
         d.update(self.__dict__)
-        for name in ("centre_xz_m", "size_lw_m", "yaw_rad", "score", "area_m2"):
+        for name in ("centre_xz_m", "size_lw_m"):
+            d[name] = d[name].take(keep, 0)
+        for name in ("yaw_rad", "score", "area_m2"):
             d[name] = d[name][keep]
         if d["edge_shift_m"] is not None:
-            d["edge_shift_m"], d["edge_extent_m"] = d["edge_shift_m"][keep], d["edge_extent_m"][keep]
+            d["edge_shift_m"], d["edge_extent_m"] = d["edge_shift_m"].take(keep, 0), d["edge_extent_m"].take(keep, 0)
         d["track_id"], d["class_id"], d["label_image"] = track_id, class_id, label_image
         d["_cells"] = (kept_cells, new_starts, counts)
         return out
