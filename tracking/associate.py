@@ -19,7 +19,6 @@ __all__ = ["ASSOCIATIONS", "distance_assign", "get_association", "greedy_iou", "
 
 Association = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
 _TINY = np.finfo(float).tiny
-_all, _max = np.logical_and.reduce, np.maximum.reduce
 
 
 def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, label_image: np.ndarray,
@@ -89,8 +88,10 @@ def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.nda
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     candidate = iou >= max(sigma_iou, _TINY)
     t, d = candidate.nonzero()
-    # row-major order: t is sorted, so no track has two candidates when no t repeats
-    if len(t) < 2 or (_all(t[1:] != t[:-1]) and _max(np.bincount(d)) <= 1):
+    # no track and no detection with two candidates (a handful of pairs: Python sets are cheaper
+    # than array tests)
+    t_list, d_list = t.tolist(), d.tolist()
+    if len(set(t_list)) == len(t_list) and len(set(d_list)) == len(d_list):
         return t.astype(np.int64, copy=False), d.astype(np.int64, copy=False)
     t, d = linear_sum_assignment(np.where(candidate, -iou, 0.0))
     ok = candidate[t, d]

@@ -377,19 +377,26 @@ class BlobTracker:
         """Masks of this frame: each matched or new track takes its blob's cells; a coasting
         track keeps its (shifted) mask."""
         det_cells = dets.instance_cells()[0]
+        counts = dets.instance_counts()
         cells = det_cells[:, 0] * self._stride + det_cells[:, 1] + self._flat_offset
-        cell_owner = owner_of_det.repeat(dets.instance_counts())
+        cell_owner = owner_of_det.repeat(counts)
+        # cells per track: a matched or new track has its blob's, a coasting one keeps its own
+        area = np.empty(len(self._kf), np.int64)
+        if num_coasting:
+            area[:len(self._area)] = self._area
         if not owned:
             sel = cell_owner >= 0
             cells, cell_owner = cells[sel], cell_owner[sel]
+            sel = owner_of_det >= 0
+            owner_of_det, counts = owner_of_det[sel], counts[sel]
+        area[owner_of_det] = counts
         if num_coasting:  # coasting tracks keep their masks
             coast = np.ones(len(t_idx) + num_coasting, bool)
             coast[t_idx] = False
             sel = coast[self._owner]
             cells = np.concatenate([cells, self._cells[sel]])
             cell_owner = np.concatenate([cell_owner, self._owner[sel]])
-        self._cells, self._owner = cells, cell_owner
-        self._area = np.bincount(cell_owner, minlength=len(self._kf))
+        self._cells, self._owner, self._area = cells, cell_owner, area
 
     def _confirm(self, frame: int) -> None:
         """Give ids to the tentative tracks that now qualify (in row order)."""
