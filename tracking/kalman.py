@@ -119,13 +119,28 @@ class ConstantVelocityModel:
     def update(self, rows: np.ndarray, z_xz_m: np.ndarray) -> None:
         """Update (M, ≥ 7) rows ``[x, z, vx, vz, a, b, c, …]`` in place with the measured
         positions (M, 2): gain ``K = [k_pos I; k_vel I]``, ``(k_pos, k_vel) = (a, b) / (a + r²)``;
-        state += K y, and ``(a, b, c) −= (k_pos a, k_pos b, k_vel b)`` (= ``P − K H P``)."""
-        gain = rows[:, 4:6] / (rows[:, 4:5] + self.measurement_noise_m**2)  # (M, 2): k_pos, k_vel
-        y = z_xz_m - rows[:, 0:2]
-        rows[:, 0:4] += (gain[:, :, None] * y[:, None, :]).reshape(-1, 4)  # k_pos y, k_vel y
-        rows[:, 4:7] -= gain.take(_GAIN_OF_COV, axis=1) * rows.take(_COV_OF_COV, axis=1)
+        state −= K (H x − z), and ``(a, b, c) −= (k_pos a, k_pos b, k_vel b)`` (= ``P − K H P``).
+
+        All seven columns change in one subtraction, ``rows[:, :7] −= g ⊙ (u − w)`` with
+        ``g = (k_pos, k_pos, k_vel, k_vel, k_pos, k_pos, k_vel)``, ``u = (x, z, x, z, a, b, b)``
+        and ``w = (z_x, z_z, z_x, z_z, 0, 0, 0)``: the same IEEE results as ``x + k (z − x)``
+        and ``a − k a`` (negation is exact), computed on contiguous copies of the columns,
+        which numpy handles at a fraction of the cost of strided column slices."""
+        m = len(rows)
+        gain = rows.take(_A_B, axis=1)  # (M, 2): a, b → k_pos, k_vel
+        den = rows.take(_A_A, axis=1)
+        den += self.measurement_noise_m**2
+        gain /= den
+        u = rows.take(_U, axis=1)
+        w = np.zeros((m, 7))
+        w[:, 0:2] = z_xz_m
+        w[:, 2:4] = z_xz_m
+        u -= w
+        u *= gain.take(_G, axis=1)
+        rows[:, 0:7] -= u
 
 
-# (a, b, c) −= (k_pos a, k_pos b, k_vel b): which gain and which covariance term each one takes
-_GAIN_OF_COV = np.array([0, 0, 1])
-_COV_OF_COV = np.array([4, 5, 5])
+# the columns (of a row [x, z, vx, vz, a, b, c]) and gains of the update, see ConstantVelocityModel.update
+_A_B, _A_A = np.array([4, 5]), np.array([4, 4])
+_U = np.array([0, 1, 0, 1, 4, 5, 5])
+_G = np.array([0, 0, 1, 1, 0, 0, 1])

@@ -95,6 +95,7 @@ class BlobTracker:
         self._stride = n + 2 * self._margin
         # this frame's label image, centred (int32 as the blobs' own: a plain copy, no cast)
         self._padded = np.zeros((self._stride, self._stride), np.int32)
+        self._padded_flat = self._padded.reshape(-1)  # a view
         self._flat_offset = self._margin * (self._stride + 1)
         self._flat_step = np.array([1.0, float(self._stride)])  # (d col, d row) → flat index step
         k = len(VEHICLE_CLASSES)
@@ -316,8 +317,9 @@ class BlobTracker:
         """(T, K) mask IoU of the (predicted) track masks with this frame's blobs, by
         counting (as :func:`tracking.associate.mask_iou`, on flat indices)."""
         num_tracks = len(self._kf)
-        det = self._padded.ravel()[self._cells]
-        joint = np.bincount(self._owner * (num_dets + 1) + det, minlength=num_tracks * (num_dets + 1))
+        pair = self._owner * (num_dets + 1)  # (track, label) → track · (K + 1) + label
+        pair += self._padded_flat.take(self._cells)
+        joint = np.bincount(pair, minlength=num_tracks * (num_dets + 1))
         inter = joint.reshape(num_tracks, num_dets + 1)[:, 1:]
         return inter / (self._area[:, None] + det_area - inter)  # the union is at least the blob's area ≥ 1
 
