@@ -145,8 +145,8 @@ def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | Non
     score = sums[:, 0] / cells if config.score == "mean" else np.maximum.reduceat(occ, starts)
     centre = grid.cells_to_metres(sums[:, 1:3] / cells[:, None])
     edge = None  # what edge completion did, where some blob touches the border
-    if config.edge_completion and (np.count_nonzero(mask[0]) or np.count_nonzero(mask[-1])
-                                   or np.count_nonzero(mask[:, 0]) or np.count_nonzero(mask[:, -1])):
+    step = max(grid.size - 1, 1)  # the first and the last row (column)
+    if config.edge_completion and (np.count_nonzero(mask[::step]) or np.count_nonzero(mask[:, ::step])):
         edge = np.zeros((2, len(centre), 2))  # the centre's shift and the visible extent, along x and z
         centre = _complete_at_edges(centre, rows, cols, starts, grid, config, edge)
 

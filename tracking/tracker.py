@@ -282,7 +282,8 @@ class BlobTracker:
         kf = np.dot(self._kf, B)  # (the same product as kf @ B, with less call overhead)
         kf += b
         self._kf = kf
-        shift = np.rint(kf[:, _SHIFT])  # (d col, d row) cells
+        shift = kf.take(_SHIFT_COLUMNS, 1)  # (d col, d row) cells, a contiguous copy
+        np.rint(shift, out=shift)
         m = float(self._max_shift)
         np.minimum(np.maximum(shift, -m, out=shift), m, out=shift)
         self._cells += np.dot(shift, self._flat_step).astype(np.int64)[self._owner]
@@ -403,9 +404,10 @@ class BlobTracker:
     def _confirm(self, frame: int) -> None:
         """Give ids to the tentative tracks that now qualify (in row order)."""
         cfg = self.config
-        kf = self._kf
-        ok = (self._I[:, _TID] == 0) & (kf[:, _SEEN] == self._step) & (kf[:, _HITS] >= cfg.min_hits)
-        ok &= kf[:, _SCORE] >= cfg.sigma_h * kf[:, _HITS]
+        seen, hits, score = self._kf.T.take(_CONFIRM_COLUMNS, 0)  # contiguous copies of the columns
+        ok = (seen == self._step) & (hits >= cfg.min_hits)
+        ok &= score >= cfg.sigma_h * hits
+        ok &= self._I[:, _TID] == 0
         rows = ok.nonzero()[0]
         if len(rows):
             self._I[rows, _TID] = np.arange(self._next_id, self._next_id + len(rows))
@@ -438,6 +440,8 @@ class BlobTracker:
 
 
 _EMPTY = np.zeros(0, np.int64)
+_CONFIRM_COLUMNS = np.array([_SEEN, _HITS, _SCORE])
+_SHIFT_COLUMNS = np.arange(_SHIFT.start, _SHIFT.stop)
 _min, _max, _all = np.minimum.reduce, np.maximum.reduce, np.logical_and.reduce
 
 
