@@ -182,7 +182,6 @@ class BlobTracker:
         if self._tentative:
             self._confirm(dets.frame)
 
-        # (take along axis 0: the same rows as fancy indexing, at a fraction of its fixed cost)
         rows = (self._I if owned else np.concatenate([self._I, self._no_track])).take(owner_of_det, 0)
         ids = rows[:, _TID]
         self._log.record(dets.frame, rows[:, _UID], dets)
