@@ -101,6 +101,10 @@ class BlobTracker:
         k = len(VEHICLE_CLASSES)
         # what one matched blob adds to (hits, score sum, votes), by class (the score is filled in)
         self._increment = np.concatenate([np.ones((k, 1)), np.zeros((k, 1)), np.eye(k)], axis=1)
+        # the same as whole rows, for one contiguous addition in _observe: −0.0 (the exact
+        # identity of IEEE addition, also for −0.0) in the columns that are not counters
+        self._increment_row = np.full((k, _COLUMNS), -0.0)
+        self._increment_row[:, _HITS:_SEEN] = self._increment
         self._classes = cfg.blobs.vehicle_class != "none"
         self._no_track = np.zeros((1, 3), np.int64)  # the row that owner −1 (no track) picks
         self.reset()
@@ -345,8 +349,10 @@ class BlobTracker:
             self._kalman.update(G, z)
         else:
             G[:, 0:2] = z
+        inc = self._increment_row.take(dets.class_id, 0)  # (K, columns): hits, score, votes; −0.0 elsewhere
+        inc[:, _SCORE] = dets.score
+        G += inc.take(d_idx, 0)
         G[:, _MASK_AT] = z
-        G[:, _HITS:_SEEN] += self._counts(dets).take(d_idx, 0)
         G[:, _SEEN] = self._step
         self._kf[t_idx] = G
 
