@@ -95,8 +95,7 @@ def _forecasting(args, dataset, grid, config, recorder) -> int:
           f"(ConvLSTM-ENet, packaged weights) → {args.out / 'forecasts'}")
     for seq in dataset.sequences():
         result = forecast_sequence(dataset, seq, "detections", forecaster, out_dir=args.out / "forecasts",
-                                   track_config=RUN_PRESETS["monolayout"], oracle_config=config,
-                              run=ForecastRunConfig(every=FORECAST_EVERY), grid=grid,
+                                   track_config=config, run=ForecastRunConfig(every=FORECAST_EVERY), grid=grid,
                                    recorder=recorder, frame_offset=offset, progress=True)
         offset += result.num_frames
         print(f"  {seq}: {len(result.forecasts)} forecasts of {result.targets} vehicles, "
@@ -139,7 +138,8 @@ def _camera(args, grid, config, recorder, offset: int) -> None:
           f"never used in training): rendered image → packaged MonoLayout (512 px, road+vehicle) → "
           f"tracking → forecasting → {out}")
     result = run_camera_chain(out, model, make_forecaster("model"), seed=CAMERA_SEED, frames=CAMERA_FRAMES,
-                              track_config=config, run=ForecastRunConfig(every=FORECAST_EVERY),
+                              track_config=RUN_PRESETS["monolayout"], oracle_config=config,
+                              run=ForecastRunConfig(every=FORECAST_EVERY),
                               recorder=recorder, frame_offset=offset, progress=True)
     secs = ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
     print(f"  {result.num_frames} frames ({secs}); {len(result.forecast.forecasts)} forecasts of "
