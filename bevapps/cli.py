@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "bevapps.commands.layout_cmds",
     "bevapps.commands.export_infer",
     "bevapps.commands.train_forecast",
+    "bevapps.commands.forecast_residual",
     "bevapps.commands.forecast",
     "bevapps.commands.synth",
     "bevapps.commands.replay",

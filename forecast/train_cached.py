@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,7 @@ from forecast.baselines import BASELINES
 from forecast.infer_adapter import AdapterConfig
 from forecast.metrics import displacement_errors, summarise_errors
 from forecast.model import ConvLSTMENet
+from forecast.model_config import ForecastModelConfig
 from layout.checkpoint import save_torch_atomic
 from layout.errors import BevappsError, InputFormatError
 from layout.monolayout import load_weights_file
@@ -52,6 +53,7 @@ __all__ = [
     "CACHE_FORMAT",
     "CachedTrainConfig",
     "WindowCache",
+    "residual_start_model",
     "build_cache",
     "load_cache",
     "mirror_cache_batch",
@@ -247,6 +249,53 @@ def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter
             ratios.append(m.ade_m / best)
     model.train(was)
     return float(np.mean(ratios)), per
+
+
+def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | None = None, seed: int = 0,
+                         freeze_scores: bool = False) -> ConvLSTMENet:
+    """The model :func:`train_cached` starts from: ``config`` (with its ``offset_head``) holding
+    the weights of ``init``, or of the CTRV prior.
+
+    The CTRV prior is ``config`` without the offset head built under torch seed 0: with
+    ``frame_velocity = "ctrv"`` and ``prior_sigma_m > 0`` its output layer is zero and it forecasts
+    exactly the ctrv baseline (the previous packaged model, bit for bit). The offset head's own
+    weights are drawn under ``seed`` (its output layer is zero too: the start forecasts as its
+    prior); a head in ``init`` is kept.
+
+    Args:
+        config: the model to train (``offset_head`` > 0 for a residual read-out).
+        init: a checkpoint to start from instead of the prior (fine-tuning); None: the prior.
+        seed: torch seed of the weights ``init`` (or the prior) does not give.
+        freeze_scores: keep the decoder fixed (no gradient): its zero output layer leaves the
+            heatmap the prior at the learned centre, so only the read-out moves the forecast.
+
+    Returns:
+        The model, in training mode.
+
+    Raises:
+        InputFormatError: ``init`` is no forecaster checkpoint, or its weights do not fit
+            ``config`` (keys this model lacks, another shape, or missing keys besides the offset head).
+    """
+    if init is not None:
+        start = ConvLSTMENet.load(init)
+    else:
+        torch.manual_seed(0)
+        start = ConvLSTMENet(replace(config, offset_head=0))
+    torch.manual_seed(seed)
+    model = ConvLSTMENet(config)
+    try:
+        result = model.load_state_dict(start.state_dict(), strict=False)
+    except RuntimeError as exc:  # a shape differs
+        raise InputFormatError(f"--init weights do not fit the model: {' '.join(str(exc).split())[:300]}",
+                               init) from None
+    missing = [k for k in result.missing_keys if not k.startswith("offset_head.")]
+    if result.unexpected_keys or missing:
+        raise InputFormatError(f"--init weights do not fit the model: keys it lacks {missing[:5]}, keys the model "
+                               f"lacks {result.unexpected_keys[:5]}", init)
+    if freeze_scores:
+        for p in model.decoder.parameters():
+            p.requires_grad_(False)
+    return model.train()
 
 
 def _draw_order(sizes: list[int], weights: list[float], rng: np.random.Generator) -> np.ndarray:
