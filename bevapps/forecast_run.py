@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -54,12 +53,12 @@ from bevapps.forecasters import (
     ModelForecaster,
     make_forecaster,
 )
-from bevapps.fsutil import check_output_file, publish
 from bevapps.kitti import KittiTracking, normalise_sequence
 from bevapps.sources import rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, track_trails, ego_motion
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, ego_motion, track_trails
 from bevapps.viz import NullRecorder
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
+from bevcore.files import check_output_file, publish, temp_file_beside
 from layout.grid import BevGrid
 from tracking.blobs import extract_blobs
 from tracking.tracker import BlobTracker, Track
@@ -288,11 +287,10 @@ class _JsonlWriter:
         self.path = Path(path)
         check_output_file(self.path)  # not a folder, a link or a special file; its folder writable
         try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+            self.tmp = temp_file_beside(self.path)
         except OSError as exc:
             raise InputFormatError(f"cannot write the forecasts ({exc.strerror or exc})", self.path) from None
-        self.tmp = Path(tmp)
-        self._f = os.fdopen(fd, "w", encoding="ascii", newline="\n")
+        self._f = open(self.tmp, "w", encoding="ascii", newline="\n")
 
     def write(self, record: dict) -> None:
         self._f.write(json.dumps(record, separators=(", ", ": ")) + "\n")

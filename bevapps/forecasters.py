@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from layout.errors import BevappsError, InputFormatError
+from bevcore.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 
 __all__ = ["FORECAST_METHODS", "BaselineForecaster", "ForecastBatch", "ModelForecaster", "checkpoint_tables",
@@ -90,7 +90,7 @@ class ModelForecaster:
 
 def checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:
     """The adapter config and history length a checkpoint was trained with."""
-    from bevapps.config import dataclass_from_dict
+    from bevcore.tomlconfig import dataclass_from_dict
     from forecast.infer_adapter import AdapterConfig
 
     def table(name: str) -> dict[str, Any]:
@@ -115,7 +115,7 @@ def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None 
             raise BevappsError(f"--checkpoint is only used with --method model, not {method!r}")
         return BaselineForecaster(method)
     from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
-    from layout.monolayout import load_weights_file
+    from bevcore.checkpoints import load_weights_file
 
     path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
     payload = load_weights_file(path)

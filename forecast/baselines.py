@@ -33,7 +33,8 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from layout.errors import BevappsError
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError
 
 __all__ = [
     "BASELINES",
@@ -147,7 +148,7 @@ def fit_constant_turn_rate(
     min_speed_mps: float = 1.0,
     min_step_m: float = 0.05,
     max_yaw_rate_rad_s: float = 1.0,
-    frame_rate_hz: float = 10.0,
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The CTRV fit of :func:`constant_turn_rate`: (B, T, 2) → anchors (B, 2) at the last frame,
     velocities (B, 2) metres per frame there, yaw rates (B,) rad per frame."""
@@ -194,7 +195,7 @@ def constant_turn_rate(
     min_speed_mps: float = 1.0,
     min_step_m: float = 0.05,
     max_yaw_rate_rad_s: float = 1.0,
-    frame_rate_hz: float = 10.0,
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
 ) -> np.ndarray:
     """CTRV: constant speed and yaw rate fitted over the observed frames: (B, T_obs, 2) →
     (B, steps, 2) metres ((T_obs, 2) → (steps, 2)).
@@ -232,7 +233,7 @@ class KalmanBaselineConfig:
     accel_noise: float = 2.0
     measurement_noise_m: float = 0.3
     initial_speed_std_mps: float = 10.0
-    frame_rate_hz: float = 10.0
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ
 
     def __post_init__(self) -> None:
         for name in ("accel_noise", "measurement_noise_m", "initial_speed_std_mps", "frame_rate_hz"):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = ["ConvLSTMCell", "LSTMState"]
 

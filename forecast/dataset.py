@@ -33,10 +33,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from bevcore.checks import check_shape
+from bevcore.constants import KITTI_FRAME_DT_S
+from bevcore.errors import BevappsError
 from forecast.grids import InferGrid, ground_transforms, transform_points_xz
 from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps, render_channels
 from forecast.windows import SceneSequence, WindowConfig, WindowSpec, find_windows, window_for
-from layout.errors import BevappsError
 from layout.grid import BevGrid
 
 __all__ = [
@@ -78,22 +80,17 @@ class ForecastSample:
     grid: BevGrid | InferGrid
     ego_compensated: bool
     future_context: np.ndarray | None = None
-    time_step_s: float = 0.1
+    time_step_s: float = KITTI_FRAME_DT_S
 
     def __post_init__(self) -> None:
         h, f, m = len(self.history_xz_m), len(self.future_xz_m), self.grid.size
         where = (
             f"sequence {self.sequence} frame {self.frames[0] if len(self.frames) else '?'} id {self.track_id}"
         )
-        if self.inputs.shape != (h, 5, m, m) or self.future_heatmaps.shape != (f, m, m):
-            raise BevappsError(
-                f"{where}: inputs must be ({h}, 5, {m}, {m}) and future_heatmaps ({f}, {m}, {m}); "
-                f"got {self.inputs.shape}, {self.future_heatmaps.shape}"
-            )
-        if self.future_context is not None and self.future_context.shape != (f, 4, m, m):
-            raise BevappsError(
-                f"{where}: future_context must be ({f}, 4, {m}, {m}), got {self.future_context.shape}"
-            )
+        check_shape(f"{where}: inputs", self.inputs, (h, 5, m, m))
+        check_shape(f"{where}: future_heatmaps", self.future_heatmaps, (f, m, m))
+        if self.future_context is not None:
+            check_shape(f"{where}: future_context", self.future_context, (f, 4, m, m))
         for name in ("inputs", "future_heatmaps", "history_xz_m", "future_xz_m", "future_context"):
             a = getattr(self, name)
             if a is not None and not np.isfinite(a).all():

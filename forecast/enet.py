@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = [
     "BLOCK_KINDS",

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from bevcore.constants import KITTI_FRAME_RATE_HZ
 from forecast.baselines import BASELINES
 from forecast.dataset import collate_samples
 from forecast.infer_adapter import AdapterConfig
@@ -29,8 +30,8 @@ from forecast.metrics import (
     summarise_errors,
     topk_peak_errors,
 )
+from bevcore.errors import BevappsError
 from forecast.model import ConvLSTMENet
-from layout.errors import BevappsError
 
 __all__ = ["WindowPredictions", "evaluate_methods", "format_validation", "predict_windows", "progress_bar",
            "validation_scores", "window_loader"]
@@ -127,7 +128,7 @@ def predict_windows(
 def evaluate_methods(
     p: WindowPredictions,
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0),
-    frame_rate_hz: float = 10.0,
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
     miss_threshold_m: float = 2.0,
     windows: np.ndarray | None = None,
     best_of_k: bool = True,

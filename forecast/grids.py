@@ -27,7 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from layout.errors import BevappsError
+from bevcore.constants import KITTI_CAMERA_HEIGHT_M
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 
 __all__ = [
@@ -129,7 +130,7 @@ def output_grid(mode: str, grid: BevGrid, infer_grid: InferGrid | None = None) -
     raise BevappsError(f"unknown grid mode {mode!r}; valid: {', '.join(GRID_MODES)}")
 
 
-def transform_points_xz(T: np.ndarray, xz_m: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
+def transform_points_xz(T: np.ndarray, xz_m: np.ndarray, camera_height_m: float = KITTI_CAMERA_HEIGHT_M) -> np.ndarray:
     """Ground points through rigid camera transforms.
 
     T: (..., 4, 4) ``dst_T_src``; xz_m: (..., P, 2) ground points ``(x, z)`` in the source
@@ -156,7 +157,7 @@ def ground_transforms(frame0_T_cam: np.ndarray, frames: np.ndarray, ref_frame: i
     return np.linalg.inv(poses[ref_frame])[None] @ poses[frames]
 
 
-def ground_affine(T: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
+def ground_affine(T: np.ndarray, camera_height_m: float = KITTI_CAMERA_HEIGHT_M) -> np.ndarray:
     """(..., 4, 4) rigid ``dst_T_src`` → (..., 3, 3) affine map of ground points ``(x, z, 1)``
     (taken at ``y = camera_height_m``; the height change is dropped)."""
     T = np.asarray(T, dtype=np.float64)
@@ -180,7 +181,7 @@ def resample(
     dst: BevGrid | InferGrid,
     dst_T_src: np.ndarray | None = None,
     mode: str = "bilinear",
-    camera_height_m: float = 1.65,
+    camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
 ) -> np.ndarray:
     """Resample images from grid ``src`` onto grid ``dst``, optionally moving them rigidly.
 

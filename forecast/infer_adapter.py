@@ -31,8 +31,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from bevcore.checks import check_shape
+from bevcore.constants import KITTI_CAMERA_HEIGHT_M
+from bevcore.errors import BevappsError
 from forecast.grids import GRID_MODES, InferGrid, output_grid, resample, transform_points_xz
-from layout.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 from layout.types import Layout
@@ -79,7 +81,7 @@ class AdapterConfig:
     minmax_feedback: bool = True
     infer_ego_row: float = 256.0
     infer_ego_col: float = 128.0
-    camera_height_m: float = 1.65
+    camera_height_m: float = KITTI_CAMERA_HEIGHT_M
 
     def __post_init__(self) -> None:
         if self.grid not in GRID_MODES:
@@ -284,8 +286,8 @@ class FrameChannels:
                 f"FrameChannels.channels must be float32 ({b}, 5, {m}, {m}), got "
                 f"{self.channels.dtype} {self.channels.shape}"
             )
-        if self.centre_xz_m.shape != (b, 2) or self.predicted.shape != (b,):
-            raise BevappsError("FrameChannels.centre_xz_m must be (B, 2) and predicted (B,)")
+        check_shape("FrameChannels.centre_xz_m", self.centre_xz_m, (b, 2), detail="(B = len(track_id))")
+        check_shape("FrameChannels.predicted", self.predicted, (b,))
         if not np.isfinite(self.channels).all():
             raise BevappsError(f"frame {self.frame}: channels contain non-finite values")
 

@@ -35,8 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from layout.errors import BevappsError, InputFormatError
-from layout.fsutil import check_input_file
+from bevcore.errors import BevappsError, InputFormatError
+from bevcore.files import atomic_write, check_input_file
 
 __all__ = ["InferNet", "InferState", "load_official_checkpoint", "save_official_checkpoint"]
 
@@ -227,7 +227,6 @@ def save_official_checkpoint(
     Losses are stored as numpy float64, as the official files have them.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     ckpt = {
         "epoch": int(epoch),
         "model_state_dict": net.state_dict(),
@@ -235,11 +234,6 @@ def save_official_checkpoint(
         "train_loss": np.float64(train_loss),
         "valid_loss": np.float64(valid_loss),
     }
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        torch.save(ckpt, tmp, _use_new_zipfile_serialization=not legacy_format)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb") as f:  # a temporary file beside it, renamed when complete
+        torch.save(ckpt, f, _use_new_zipfile_serialization=not legacy_format)
     return path

@@ -8,9 +8,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from bevcore.errors import BevappsError
 from forecast.infer_adapter import AdapterConfig
 from forecast.model import ConvLSTMENet, heatmap_positions
-from layout.errors import BevappsError
 
 __all__ = ["check_batch_grid", "future_targets", "heatmap_kl_loss", "in_grid", "soft_position_loss"]
 

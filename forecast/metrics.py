@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import maximum_filter
 
-from layout.errors import BevappsError
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 
 __all__ = [
@@ -135,7 +136,7 @@ def _mean_windows(per_window: np.ndarray) -> float:
 def summarise_errors(
     errors_m: np.ndarray,
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0),
-    frame_rate_hz: float = 10.0,
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
     miss_threshold_m: float = 2.0,
     topk_errors_m: np.ndarray | None = None,
 ) -> list[HorizonMetrics]:
@@ -231,7 +232,7 @@ def best_of_k_trajectories(
 def summarise_best_of_k(
     errors_m: np.ndarray,
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0),
-    frame_rate_hz: float = 10.0,
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
     miss_threshold_m: float = 2.0,
 ) -> list[HorizonMetrics]:
     """Errors (W, k, F) of k candidates → one row per horizon: minADE, minFDE (each the
@@ -253,7 +254,7 @@ def summarise_best_of_k(
 
 def turning_windows(
     history_xz_m: np.ndarray, future_xz_m: np.ndarray, *, min_angle_deg: float = 15.0,
-    min_speed_mps: float = 1.7, frames: int = 3, frame_rate_hz: float = 10.0,
+    min_speed_mps: float = 1.7, frames: int = 3, frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
 ) -> np.ndarray:
     """Which windows turn: (W, T, 2) observed and (W, F, 2) true future centres (one camera
     frame) → (W,) bool.

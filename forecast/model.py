@@ -74,12 +74,11 @@ from forecast.moving_frame import (
     least_squares_line_torch,
     shift_maps,
 )
+from bevcore.checkpoints import load_weights_file, save_torch_atomic
+from bevcore.errors import BevappsError
 from forecast.offset_head import HeadInput, OffsetHead, gaussian_log_prior, kinematic_features
 from forecast.rollout import Forecast, RolloutState, continue_rollout, frozen_rollout
-from layout.checkpoint import save_torch_atomic
-from layout.errors import BevappsError
 from layout.grid import BevGrid
-from layout.monolayout import load_weights_file
 
 __all__ = [
     "CHECKPOINT_FORMAT",

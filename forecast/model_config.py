@@ -14,9 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError, InputFormatError
 from forecast.enet import ENetConfig, parse_block
 from forecast.infer_adapter import CHANNELS
-from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 
 __all__ = [
@@ -97,7 +98,7 @@ class ForecastModelConfig:
     input_pool: int = 2
     position: str = "soft-argmax"
     soft_argmax_radius_cells: int = 3
-    frame_rate_hz: float = 10.0
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ
     frame: str = "cv"
     frame_velocity_frames: int = 3
     prior_sigma_m: float = 2.0

@@ -15,11 +15,10 @@ from typing import TYPE_CHECKING, Any
 
 from torch import nn
 
+from bevcore.checkpoints import check_state_dict, checkpoint_payload
+from bevcore.errors import BevappsError, InputFormatError
 from forecast.model_config import ForecastModelConfig
-from layout.checkpoint import checkpoint_payload
-from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
-from layout.resnet import check_state_dict
 
 if TYPE_CHECKING:
     from forecast.model import ConvLSTMENet

@@ -14,9 +14,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from bevcore.errors import BevappsError
 from forecast.baselines import fit_constant_turn_rate
 from forecast.model_config import POSITION_ESTIMATORS, ForecastModelConfig
-from layout.errors import BevappsError
 from layout.grid import BevGrid
 
 __all__ = ["fit_frame_motion", "frame_offsets", "heatmap_positions", "least_squares_line_torch", "shift_maps"]

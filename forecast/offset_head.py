@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from layout.errors import BevappsError
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError
 
 __all__ = ["CONTEXT_FEATURES", "KINEMATIC_FEATURES", "POLYNOMIAL_DEGREE", "HeadInput", "OffsetHead", "gaussian_log_prior", "kinematic_features"]
 
@@ -128,7 +129,7 @@ class OffsetHead(nn.Module):
         nn.init.zeros_(self.layers[2].weight)  # the untrained model is exactly its prior
         nn.init.zeros_(self.layers[2].bias)
 
-    def prepare(self, head_input: HeadInput, frame_rate_hz: float = 10.0, frames: int = 64) -> HeadInput:
+    def prepare(self, head_input: HeadInput, frame_rate_hz: float = KITTI_FRAME_RATE_HZ, frames: int = 64) -> HeadInput:
         """What does not change during a roll-out, computed once: the hidden layer's part from
         the kinematics and context (B, H), the time basis ``scale · (t, t², t³)`` and the
         rotation from (along, across) to (x, z) of frames 0 … ``frames`` − 1."""
@@ -147,7 +148,7 @@ class OffsetHead(nn.Module):
         return dataclasses.replace(head_input, static_hidden=static, basis=basis, rotations=rot)
 
     def forward(self, h_bottleneck: Tensor, h_skip: Tensor, head_input: HeadInput, frame_index: int,
-                frame_rate_hz: float = 10.0) -> Tensor:
+                frame_rate_hz: float = KITTI_FRAME_RATE_HZ) -> Tensor:
         """h_bottleneck (B, Cb, n, n), h_skip (B, Cs, m, m), the roll-out's :class:`HeadInput`
         (best through :meth:`prepare`) and the index (frames after the last observed one) of
         the frame being predicted → its deviation from the frame centre (B, 2) metres (x, z)."""

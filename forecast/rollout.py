@@ -20,12 +20,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from bevcore.errors import BevappsError
 from forecast.convlstm import LSTMState
 from forecast.infer_adapter import AdapterConfig, minmax_normalise, rollout_input
 from forecast.model_config import FLOAT32_TINY, TINY_BELOW
 from forecast.moving_frame import shift_maps
 from forecast.offset_head import HeadInput
-from layout.errors import BevappsError
 from layout.grid import BevGrid
 
 if TYPE_CHECKING:

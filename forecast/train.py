@@ -58,12 +58,12 @@ from forecast.evaluation import (
     validation_scores,
     window_loader,
 )
+from bevcore.checkpoints import load_weights_file
+from bevcore.errors import BevappsError, InputFormatError
 from forecast.infer_adapter import AdapterConfig
 from forecast.losses import check_batch_grid, future_targets, heatmap_kl_loss, in_grid, soft_position_loss
 from forecast.model import CHECKPOINT_FORMAT, ConvLSTMENet, ForecastModelConfig, RolloutState
 from forecast.train_config import ForecastTrainConfig, teacher_forcing_probability
-from layout.errors import BevappsError, InputFormatError
-from layout.monolayout import load_weights_file
 
 __all__ = [
     "EpochRecord",

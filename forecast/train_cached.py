@@ -40,14 +40,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.checkpoints import load_weights_file, save_torch_atomic
+from bevcore.errors import BevappsError, InputFormatError
 from forecast.baselines import BASELINES
 from forecast.infer_adapter import AdapterConfig
 from forecast.metrics import displacement_errors, summarise_errors
 from forecast.model import ConvLSTMENet
 from forecast.model_config import ForecastModelConfig
-from layout.checkpoint import save_torch_atomic
-from layout.errors import BevappsError, InputFormatError
-from layout.monolayout import load_weights_file
 
 __all__ = [
     "CACHE_FORMAT",
@@ -223,7 +223,7 @@ class CachedTrainConfig:
 
 
 def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter: AdapterConfig,
-                    frame_rate_hz: float = 10.0, batch: int = 32) -> tuple[float, dict[str, list[float]]]:
+                    frame_rate_hz: float = KITTI_FRAME_RATE_HZ, batch: int = 32) -> tuple[float, dict[str, list[float]]]:
     """The trainer's selection criterion on cached validation windows.
 
     Returns:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 __all__ = ["ForecastTrainConfig", "teacher_forcing_probability"]
 

@@ -22,7 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from layout.errors import BevappsError
+from bevcore.checks import check_shape
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.types import Layout
 from tracking.types import Detections
@@ -89,7 +91,7 @@ class SceneSequence:
     frame0_T_cam: np.ndarray | None = None
     lane: np.ndarray | None = None
     obstacles: np.ndarray | None = None
-    frame_rate_hz: float = 10.0
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ
 
     def __post_init__(self) -> None:
         t, n = len(self.vehicle), self.grid.size
@@ -235,10 +237,7 @@ class WindowSpec:
             ("predicted", (n,)),
             ("blob_missing", (n,)),
         ):
-            if getattr(self, name).shape != shape:
-                raise BevappsError(
-                    f"WindowSpec.{name} must have shape {shape}, got {getattr(self, name).shape}"
-                )
+            check_shape(f"WindowSpec.{name}", getattr(self, name), shape)
 
     @property
     def start_frame(self) -> int:

@@ -3,7 +3,7 @@ read-out trained on cached windows (:mod:`forecast.train_cached`), what the pack
 trained with (forecast/weights/MODEL_CARD.md).
 
 ``cache-forecast`` renders every split's windows once into a folder (one ``NAME.pt`` per split,
-``config.toml``: the ``[adapter]``, ``[windows]``, ``[model]`` and ``[train]`` tables used, and
+``<folder>/config.toml``: the ``[adapter]``, ``[windows]``, ``[model]`` and ``[train]`` tables used, and
 ``manifest.json``: each split's root, sequences, stride and window count);
 ``train-forecast-residual`` trains from that folder, never opening its test caches. The splits:
 real KITTI training and validation are the config's ``[train]`` sequences (training at
@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, count, number
-from bevapps.commands.train_forecast import DEFAULT_CONFIG, _sequences, config_toml, load_forecast_configs
+from bevapps.commands.train_forecast import (DEFAULT_CONFIG, checked_sequences, config_toml, load_forecast_configs,
+                                            native_windows)
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import atomic_write_text, check_output_dir, check_output_file, read_text
 
@@ -101,10 +102,10 @@ def _splits(args: argparse.Namespace, train: Any, windows: Any) -> list[tuple[st
     from bevapps.kitti import KittiTracking
 
     kitti = KittiTracking(args.kitti_root)
-    real = {"real_train": (_sequences(kitti, train.train_sequences, "[train] train_sequences"),
+    real = {"real_train": (checked_sequences(kitti, train.train_sequences, "[train] train_sequences"),
                            train.train_stride_frames),
-            "real_val": (_sequences(kitti, train.val_sequences, "[train] val_sequences"), windows.stride_frames),
-            "real_test": (_sequences(kitti, args.test_seq or REAL_TEST_SEQUENCES, "--test-seq"),
+            "real_val": (checked_sequences(kitti, train.val_sequences, "[train] val_sequences"), windows.stride_frames),
+            "real_test": (checked_sequences(kitti, args.test_seq or REAL_TEST_SEQUENCES, "--test-seq"),
                           windows.stride_frames)}
     seen: dict[str, str] = {}
     for name, (seqs, _) in real.items():
@@ -133,7 +134,6 @@ def _splits(args: argparse.Namespace, train: Any, windows: Any) -> list[tuple[st
 def run_cache_forecast(args: argparse.Namespace) -> int:
     import torch
 
-    from bevapps.commands.train_forecast import _windows
     from forecast.model import ConvLSTMENet
     from forecast.train_cached import build_cache, save_cache
 
@@ -147,7 +147,7 @@ def run_cache_forecast(args: argparse.Namespace) -> int:
     manifest: dict[str, Any] = {"format": MANIFEST_FORMAT, "config": str(config_path), "splits": {}}
     for name, ds, seqs, stride in jobs:
         t0 = time.monotonic()
-        data = _windows(ds, seqs, adapter, dataclasses.replace(windows, stride_frames=stride), model_config)
+        data = native_windows(ds, seqs, adapter, dataclasses.replace(windows, stride_frames=stride), model_config)
         if len(data) == 0:
             raise BevappsError(f"{name}: no forecasting windows in {ds.base} sequence(s) {', '.join(seqs)}")
         cache = build_cache(model, data, log=lambda msg: print(f"{name}: {msg}", flush=True))

@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, check_outputs, count, number
-from bevcore.files import atomic_write_text, check_output_file
 from bevcore.errors import BevappsError
+from bevcore.files import atomic_write_text, check_output_file
 
 DEFAULT_CONFIG = Path("configs/forecast.toml")
 
@@ -121,7 +121,12 @@ def config_toml(sections: dict[str, dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
-def _sequences(dataset: Any, seqs: list[str] | tuple[str, ...], what: str) -> list[str]:
+def checked_sequences(dataset: Any, seqs: list[str] | tuple[str, ...], what: str) -> list[str]:
+    """``seqs`` normalised (``"1"`` → ``"0001"``); every one must be in ``dataset``.
+
+    Raises:
+        BevappsError: naming ``what``, the missing sequences, the root and those available.
+    """
     from bevapps.kitti import normalise_sequence
 
     out = [normalise_sequence(s) for s in seqs]
@@ -132,7 +137,12 @@ def _sequences(dataset: Any, seqs: list[str] | tuple[str, ...], what: str) -> li
     return out
 
 
-def _windows(dataset: Any, seqs: list[str], adapter: Any, windows: Any, model_config: Any) -> Any:
+def native_windows(dataset: Any, seqs: list[str], adapter: Any, windows: Any, model_config: Any) -> Any:
+    """The forecasting windows of ``seqs`` on the model's grid (:func:`bevapps.forecast_data.make_windows`).
+
+    Raises:
+        BevappsError: if the adapter's grid is not the native one the forecaster runs on.
+    """
     from bevapps.forecast_data import make_windows
 
     if adapter.grid != "native":
@@ -172,8 +182,8 @@ def run_train_forecast(args: argparse.Namespace) -> int:
     except (TypeError, ValueError) as exc:
         raise BevappsError(str(exc)) from None
     dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
-    train_seqs = _sequences(dataset, train.train_sequences, "training sequence(s)")
-    val_seqs = _sequences(dataset, train.val_sequences, "validation sequence(s)")
+    train_seqs = checked_sequences(dataset, train.train_sequences, "training sequence(s)")
+    val_seqs = checked_sequences(dataset, train.val_sequences, "validation sequence(s)")
     train = dataclasses.replace(train, train_sequences=tuple(train_seqs), val_sequences=tuple(val_seqs))
 
     log_path = out.with_suffix(".log")
@@ -197,22 +207,22 @@ def run_train_forecast(args: argparse.Namespace) -> int:
         from bevapps.kitti import KittiTracking as _Kitti
 
         train_parts = []
-        real_train = _windows(dataset, train_seqs, adapter,
+        real_train = native_windows(dataset, train_seqs, adapter,
                               dataclasses.replace(windows, stride_frames=train.train_stride_frames), model_config)
         train_parts += [real_train] * train.real_repeat
-        val_sets = {"real": _windows(dataset, val_seqs, adapter, windows, model_config)}
+        val_sets = {"real": native_windows(dataset, val_seqs, adapter, windows, model_config)}
         msg = [f"{len(real_train)} real training (stride {train.train_stride_frames}, served "
                f"×{train.real_repeat})", f"{len(val_sets['real'])} real validation (stride {windows.stride_frames})"]
         if train.synth_train_root:
             synth = _Kitti(train.synth_train_root)
-            part = _windows(synth, synth.sequences(), adapter,
+            part = native_windows(synth, synth.sequences(), adapter,
                             dataclasses.replace(windows, stride_frames=train.synth_train_stride_frames), model_config)
             train_parts.append(part)
             msg.append(f"{len(part)} synthetic training from {len(synth.sequences())} scenes of {synth.base} "
                        f"(stride {train.synth_train_stride_frames})")
         if train.synth_val_root:
             synth_val = _Kitti(train.synth_val_root)
-            val_sets["synth"] = _windows(synth_val, synth_val.sequences(), adapter, windows, model_config)
+            val_sets["synth"] = native_windows(synth_val, synth_val.sequences(), adapter, windows, model_config)
             msg.append(f"{len(val_sets['synth'])} synthetic validation from {len(synth_val.sequences())} scenes "
                        f"of {synth_val.base}")
         train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
@@ -235,7 +245,7 @@ def seen_sequences(checkpoint: Path | None = None) -> set[str]:
     """The sequences a forecaster checkpoint (default: the packaged one) was trained or
     selected on (its ``[train]`` train and validation sequences)."""
     from forecast.model import DEFAULT_WEIGHTS
-    from layout.monolayout import load_weights_file
+    from bevcore.checkpoints import load_weights_file
 
     cfg = load_weights_file(checkpoint or DEFAULT_WEIGHTS).get("train_config", {})
     return {str(s) for s in (*cfg.get("train_sequences", []), *cfg.get("val_sequences", []))}
@@ -255,7 +265,7 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     from forecast.metrics import format_metric_table, format_ratio_line, metrics_json, turning_windows
     from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
     from forecast.evaluation import evaluate_methods, predict_windows
-    from layout.monolayout import load_weights_file
+    from bevcore.checkpoints import load_weights_file
 
     check_outputs(args)
     torch.set_num_threads(args.threads)
@@ -280,8 +290,8 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
         seqs = dataset.sequences()
     else:
         seqs = args.seq or (val if val and set(val) <= set(dataset.sequences()) else dataset.sequences())
-    seqs = _sequences(dataset, seqs, "sequence(s)")
-    data = _windows(dataset, seqs, adapter, windows, model.config)
+    seqs = checked_sequences(dataset, seqs, "sequence(s)")
+    data = native_windows(dataset, seqs, adapter, windows, model.config)
     if len(data) == 0:
         raise BevappsError(f"no forecasting windows in sequence(s) {', '.join(seqs)}")
     t0 = time.monotonic()

@@ -26,12 +26,13 @@ from bevapps.forecast_run import (
 from bevapps.kitti import KittiTracking
 from bevapps.sources import rasterise_sequence
 from bevapps.tracking_run import RUN_PRESETS, track_sequence
+from bevcore.constants import KITTI_CAMERA_HEIGHT_M
 from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 
 KEYS = {"frame", "track_id", "centre_xz_m", "future_xz_m"}
-H = 1.65  # camera height of the default tracker preset
+H = KITTI_CAMERA_HEIGHT_M  # camera height of the default tracker preset
 
 
 def _read_jsonl(path):

@@ -13,7 +13,8 @@ from forecast.infer_adapter import (
     render_channels,
     rollout_input,
 )
-from layout import BevappsError, BevGrid, Layout
+from bevcore.errors import BevappsError
+from layout import BevGrid, Layout
 from layout.raster import rasterise_boxes
 from tracking.types import Detections
 

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from bevcore.errors import BevappsError
 from forecast.grids import InferGrid, ground_transforms, output_grid, resample, transform_points_xz
-from layout import BevappsError, BevGrid
+from layout import BevGrid
 
 
 

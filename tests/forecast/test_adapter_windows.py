@@ -19,8 +19,9 @@ from forecast.dataset import (
     find_windows,
     window_for,
 )
+from bevcore.errors import BevappsError
 from forecast.infer_adapter import AdapterConfig
-from layout import BevappsError, BevGrid, Layout
+from layout import BevGrid, Layout
 from layout.raster import rasterise_boxes
 from tracking.types import Detections
 

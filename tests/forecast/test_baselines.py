@@ -15,7 +15,7 @@ from forecast.baselines import (
     least_squares_velocity,
     run_baseline,
 )
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 
 T = np.arange(10.0)
 STRAIGHT = np.stack([1 + 0.5 * T, 5 + 1.0 * T], -1)  # 0.5 m/frame right, 1 m/frame forward

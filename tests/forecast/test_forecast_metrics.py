@@ -13,7 +13,7 @@ from forecast.metrics import (
     summarise_errors,
     topk_peak_errors,
 )
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 
 K = np.arange(1, 31)

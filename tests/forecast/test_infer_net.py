@@ -6,10 +6,10 @@ import torch
 import torch.serialization as ser
 from torch import nn
 
+from bevcore.errors import BevappsError
 from forecast import InferNet
 from forecast.infer_adapter import AdapterConfig, rollout_input
 from forecast.infer_net import load_official_checkpoint, save_official_checkpoint
-from layout import BevappsError
 
 
 

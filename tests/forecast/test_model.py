@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from bevcore.errors import BevappsError, InputFormatError
 from forecast.convlstm import ConvLSTMCell
 from forecast.enet import ENet, ENetConfig, parse_block
 from forecast.infer_adapter import AdapterConfig, minmax_normalise
 from forecast.model import ConvLSTMENet, ForecastModelConfig, RolloutState, heatmap_positions
-from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 
 

@@ -38,7 +38,7 @@ def test_packaged_weights_load_and_forecast_a_straight_drive():
 def test_packaged_weights_record_their_selection():
     """The checkpoint keeps the validation records of the run that selected it: the kept
     weights score best by the criterion, below the starting point (the CTRV prior's 1.0512)."""
-    from layout.monolayout import load_weights_file
+    from bevcore.checkpoints import load_weights_file
 
     payload = load_weights_file(DEFAULT_WEIGHTS)
     history = payload["history"]

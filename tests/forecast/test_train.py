@@ -24,7 +24,7 @@ from forecast.train import (
     soft_position_loss,
     teacher_forcing_probability,
 )
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 
 

@@ -24,7 +24,8 @@ from forecast.train_cached import (
     selection_score,
     train_cached,
 )
-from layout.errors import BevappsError, InputFormatError
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 
 GRID = BevGrid(32)  # 1.25 m cells
@@ -96,7 +97,7 @@ def test_kinematic_features_are_the_same_in_every_direction_and_the_head_turns_w
     for t in (xz, rot):
         hist = torch.tensor(t[None, :10], dtype=torch.float32)
         _, motion = fit_frame_motion(hist, MODEL)
-        feats.append(kinematic_features(hist, motion, 10.0))
+        feats.append(kinematic_features(hist, motion, KITTI_FRAME_RATE_HZ))
     np.testing.assert_allclose(feats[0].kinematics.numpy(), feats[1].kinematics.numpy(), atol=1e-4)
     assert float(feats[1].heading_rad - feats[0].heading_rad) == pytest.approx(1.1, abs=1e-4)
     head = OffsetHead(4, 4, 8, 1.0)
@@ -105,7 +106,7 @@ def test_kinematic_features_are_the_same_in_every_direction_and_the_head_turns_w
     inc = [head(hb, hs, f, 3)[0].detach().numpy() for f in feats]
     np.testing.assert_allclose(inc[1], np.array([[c, s], [-s, c]]).T @ inc[0], atol=1e-4)  # turned by 1.1 rad too
     with pytest.raises(BevappsError, match="10 observed centres"):
-        kinematic_features(torch.zeros(1, 5, 2), torch.zeros(1, 3), 10.0)
+        kinematic_features(torch.zeros(1, 5, 2), torch.zeros(1, 3), KITTI_FRAME_RATE_HZ)
 
 
 def test_mirror_cache_batch_flips_columns_and_x_where_asked():
