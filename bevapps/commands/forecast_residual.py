@@ -45,14 +45,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "config's [train] train_sequences (stride [train] train_stride_frames) and val_sequences, and "
                     f"the test split {' '.join(REAL_TEST_SEQUENCES)}; validation and test at [windows] "
                     "stride_frames. Every file is written atomically.")
-    c.add_argument("--kitti-root", type=Path, required=True, help="KITTI tracking root holding the real splits")
-    c.add_argument("--synth-train", type=Path, default=None, help="bevapps synth root: training scenes")
-    c.add_argument("--synth-val", type=Path, default=None, help="bevapps synth root: validation scenes")
-    c.add_argument("--synth-test", type=Path, default=None, help="bevapps synth root: test scenes (evaluation only)")
-    c.add_argument("--config", type=Path, default=None, help=f"forecast TOML (default {DEFAULT_CONFIG})")
+    c.add_argument("--kitti-root", type=Path, required=True, metavar="DIR", help="KITTI tracking root holding the real splits")
+    c.add_argument("--synth-train", type=Path, default=None, metavar="DIR", help="bevapps synth root: training scenes")
+    c.add_argument("--synth-val", type=Path, default=None, metavar="DIR", help="bevapps synth root: validation scenes")
+    c.add_argument("--synth-test", type=Path, default=None, metavar="DIR", help="bevapps synth root: test scenes (evaluation only)")
+    c.add_argument("--config", type=Path, default=None, metavar="TOML", help=f"forecast TOML (default {DEFAULT_CONFIG})")
     c.add_argument("--test-seq", action="append", default=None, metavar="NNNN",
                    help=f"real test sequence; repeat (default {' '.join(REAL_TEST_SEQUENCES)}, the model card's)")
-    c.add_argument("--out", type=Path, required=True, help="cache folder (created; existing caches are replaced)")
+    c.add_argument("--out", type=Path, required=True, metavar="DIR", help="cache folder (created; existing caches are replaced)")
     c.add_argument("--threads", type=THREADS, default=1, help="torch CPU threads (default 1)")
     c.set_defaults(handler=run_cache_forecast)
 
@@ -64,9 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "of ADE@3s to the strongest baseline's and keep the best at --out (the starting point counts; "
                     "atomic writes). Also writes NAME.toml (the config) and appends to NAME.log. The model, "
                     "adapter and windows are those of the cache's config.toml; the test caches are never opened.")
-    t.add_argument("--cache", type=Path, required=True, help="folder written by bevapps cache-forecast")
-    t.add_argument("--out", type=Path, required=True, help="checkpoint of the best model (a name ending in .pt)")
-    t.add_argument("--init", type=Path, default=None,
+    t.add_argument("--cache", type=Path, required=True, metavar="DIR", help="folder written by bevapps cache-forecast")
+    t.add_argument("--out", type=Path, required=True, metavar="FILE.pt", help="checkpoint of the best model (a name ending in .pt)")
+    t.add_argument("--init", type=Path, default=None, metavar="CKPT",
                    help="start from this checkpoint (default: the CTRV prior: the cache config's model, seed 0)")
     t.add_argument("--offset-head", type=count(1, 4096, "hidden units"), default=64,
                    help="hidden width of the residual read-out (default 64)")
@@ -141,6 +141,7 @@ def run_cache_forecast(args: argparse.Namespace) -> int:
     config_path = args.config if args.config is not None else DEFAULT_CONFIG
     adapter, windows, model_config, train = load_forecast_configs(config_path)
     jobs = _splits(args, train, windows)
+    (out / MANIFEST).unlink(missing_ok=True)  # an interrupted run leaves no manifest over mixed caches
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     model = ConvLSTMENet(model_config)  # only its grid and input pooling are used
