@@ -26,12 +26,24 @@ def mask_iou(track_cells: np.ndarray, track_index: np.ndarray, num_tracks: int, 
              num_dets: int, det_area: np.ndarray | None = None, track_area: np.ndarray | None = None) -> np.ndarray:
     """IoU of track masks with the detections of a label image, by counting.
 
-    track_cells: (P, 2) ``(row, col)`` cells of all tracks' (predicted) masks, possibly off
-    the grid; track_index: (P,) which track each cell belongs to; label_image: (N, N) int32
-    with detection k at value k+1. Returns (num_tracks, num_dets) float64.
-    det_area / track_area: (num_dets,) / (num_tracks,) cells of each detection / track mask,
-    when the caller has them. One ``np.bincount`` over (track, label) pairs; no per-pair
-    mask loops.
+    One ``np.bincount`` over (track, label) pairs; no per-pair mask loops. Cells off the grid
+    overlap nothing.
+
+    Args:
+        track_cells: (P, 2) int ``(row, col)`` cells of all tracks' (predicted) masks, possibly
+            off the grid.
+        track_index: (P,) int which track (0 … num_tracks − 1) each cell belongs to.
+        num_tracks: number of tracks T.
+        label_image: (N, N) int32 label image, detection k at value k + 1, background 0.
+        num_dets: number of detections D.
+        det_area: (D,) cells of each detection, when the caller has them; else counted from
+            ``label_image``.
+        track_area: (T,) cells of each track mask, when the caller has them; else counted from
+            ``track_index``.
+
+    Returns:
+        (T, D) float64 IoU; zeros where the union is empty, and a (T, D) zero array when
+        either count is 0.
     """
     if num_tracks == 0 or num_dets == 0:
         return np.zeros((num_tracks, num_dets))
@@ -82,9 +94,18 @@ def greedy_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarra
 
 
 def hungarian_iou(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:
-    """The assignment maximising the total IoU of the pairs that reach sigma_iou (scipy's
-    ``linear_sum_assignment`` on the gated matrix). When no track and no detection has two
-    candidates, the candidates are that assignment and scipy is not called."""
+    """The assignment maximising the total IoU of the pairs that reach ``sigma_iou``.
+
+    scipy's ``linear_sum_assignment`` on the gated matrix. When no track and no detection has
+    two candidates, the candidates are that assignment and scipy is not called.
+
+    Args:
+        iou: (T, D) float IoU of tracks with detections.
+        sigma_iou: the smallest IoU of a match (at least the smallest positive float).
+
+    Returns:
+        ``(track_idx (M,), det_idx (M,))`` int64 of the matched pairs.
+    """
     if iou.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     candidate = iou >= max(sigma_iou, _TINY)
@@ -122,7 +143,15 @@ def distance_assign(a_xz_m: np.ndarray, b_xz_m: np.ndarray, gate_m: float) -> tu
 
 
 def no_association(iou: np.ndarray, sigma_iou: float) -> tuple[np.ndarray, np.ndarray]:
-    """The "no association" baseline: nothing matches, every detection starts a new track."""
+    """The "no association" baseline: nothing matches, every detection starts a new track.
+
+    Args:
+        iou: (T, D) float IoU of tracks with detections (unused).
+        sigma_iou: the smallest IoU of a match (unused).
+
+    Returns:
+        ``(track_idx (0,), det_idx (0,))`` empty int64 arrays.
+    """
     return np.zeros(0, np.int64), np.zeros(0, np.int64)
 
 
@@ -135,6 +164,12 @@ ASSOCIATIONS: dict[str, Association] = {
 
 def get_association(name: str) -> Association:
     """The strategy of :data:`ASSOCIATIONS` called ``name``.
+
+    Args:
+        name: ``"greedy-iou"``, ``"hungarian-iou"`` or ``"none"``.
+
+    Returns:
+        The association function ``(iou (T, D), sigma_iou) -> (track_idx (M,), det_idx (M,))``.
 
     Raises:
         BevappsError: an unknown name (the message lists the valid ones).

@@ -25,9 +25,19 @@ __all__ = ["ConstantVelocityModel", "ground_rotation"]
 
 
 def ground_rotation(cur_T_prev: np.ndarray, camera_height_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """(4, 4) rigid ``cur_T_prev`` → ``(R_xz (2, 2), offset_xz_m (2,))``: a ground point
-    ``(x, h, z)`` of the previous camera frame lands at ``R_xz (x, z) + offset`` in the
-    current one (h = camera height above the road; the y row is dropped)."""
+    """Ego motion between two camera frames, restricted to the ground plane.
+
+    A ground point ``(x, h, z)`` of the previous camera frame (``h`` = camera height above the
+    road) lands at ``R_xz (x, z) + offset_xz_m`` in the current one; the y row is dropped.
+
+    Args:
+        cur_T_prev: (4, 4) float rigid transform from the previous camera frame to the
+            current one, translation in metres.
+        camera_height_m: camera height above the road, metres.
+
+    Returns:
+        ``(R_xz, offset_xz_m)``: the (2, 2) rotation of ``(x, z)`` and the (2,) offset in metres.
+    """
     R, t = cur_T_prev[:3, :3], cur_T_prev[:3, 3]
     return R[np.ix_([0, 2], [0, 2])], R[[0, 2], 1] * camera_height_m + t[[0, 2]]
 
@@ -74,7 +84,16 @@ class ConstantVelocityModel:
 
     @staticmethod
     def full_covariance(cov: np.ndarray) -> np.ndarray:
-        """(T, 3) ``(a, b, c)`` → (T, 4, 4) covariance ``[[a, b], [b, c]] ⊗ I₂``."""
+        """Expand the stacked ``(a, b, c)`` terms to full 4 × 4 covariances ``[[a, b], [b, c]] ⊗ I₂``.
+
+        Args:
+            cov: (T, 3) float ``(a, b, c)`` per track (any shape with 3·T entries is reshaped):
+                position variance (m²), position–velocity covariance (m²/s), velocity variance
+                (m²/s²).
+
+        Returns:
+            (T, 4, 4) float64 covariance in the state order ``(x, z, vx, vz)``.
+        """
         cov = np.asarray(cov, np.float64).reshape(-1, 3)
         a, b, c = cov[:, 0], cov[:, 1], cov[:, 2]
         block = np.stack([np.stack([a, b], -1), np.stack([b, c], -1)], -2)  # (T, 2, 2)
@@ -83,8 +102,17 @@ class ConstantVelocityModel:
     # -- stacked operations ----------------------------------------------------------------
 
     def initial(self, centre_xz_m: np.ndarray) -> np.ndarray:
-        """(K, 2) first positions → (K, 7) rows ``[x, z, vx, vz, a, b, c]``: at rest, position
-        variance = measurement variance, speed variance = ``initial_speed_sd_m_s²``."""
+        """Filter rows of new tracks, at rest.
+
+        Position variance = measurement variance (``measurement_noise_m²``), velocity variance =
+        ``initial_speed_sd_m_s²``, no position–velocity covariance.
+
+        Args:
+            centre_xz_m: (K, 2) float first measured positions ``(x, z)``, metres.
+
+        Returns:
+            (K, 7) float64 rows ``[x, z, vx, vz, a, b, c]`` (m, m, m/s, m/s, m², m²/s, m²/s²).
+        """
         rows = np.zeros((len(centre_xz_m), 7))
         rows[:, :2] = centre_xz_m
         rows[:, 4] = self.measurement_noise_m**2
@@ -92,10 +120,21 @@ class ConstantVelocityModel:
         return rows
 
     def predict_map(self, R_xz=None, offset_xz_m=None) -> tuple[np.ndarray, np.ndarray]:
-        """``(B (7, 7), b (7,))`` with ``predicted rows = rows @ B + b`` for rows
-        ``[x, z, vx, vz, a, b, c]``: warp into the current ego frame (``R_xz`` (2, 2) and
-        ``offset_xz_m`` (2,) of :func:`ground_rotation`; positions and velocities rotate,
-        positions shift), then step with ``F``, and add ``Q`` to the covariance."""
+        """The affine map of one predict step on the stacked rows: ``predicted = rows @ B + b``.
+
+        For rows ``[x, z, vx, vz, a, b, c]``: warp into the current ego frame (positions and
+        velocities rotate by ``R_xz``, positions shift by ``offset_xz_m``), then step with ``F``,
+        and add ``Q`` to the covariance terms. Without ``R_xz`` there is no ego motion.
+
+        Args:
+            R_xz: (2, 2) float ground-plane rotation of :func:`ground_rotation`, or ``None`` (no
+                ego motion; ``offset_xz_m`` is then ignored).
+            offset_xz_m: (2,) float ground-plane offset of :func:`ground_rotation`, metres; needed
+                when ``R_xz`` is given.
+
+        Returns:
+            ``(B, b)``: the (7, 7) matrix and the (7,) offset, float64.
+        """
         B = np.zeros((7, 7))
         b = np.zeros(7)
         F = self.F
@@ -112,14 +151,34 @@ class ConstantVelocityModel:
         return B, b
 
     def predict(self, rows: np.ndarray, R_xz=None, offset_xz_m=None) -> np.ndarray:
-        """(T, 7) rows → the predicted rows (a new array); see :meth:`predict_map`."""
+        """Predict the rows one time step ``dt_s`` ahead; see :meth:`predict_map`.
+
+        Args:
+            rows: (T, 7) float rows ``[x, z, vx, vz, a, b, c]`` (m, m/s, and covariance terms).
+            R_xz: (2, 2) float ground-plane rotation of :func:`ground_rotation`, or ``None``.
+            offset_xz_m: (2,) float ground-plane offset, metres, used with ``R_xz``.
+
+        Returns:
+            (T, 7) float64 predicted rows (a new array; ``rows`` is not modified).
+        """
         B, b = self.predict_map(R_xz, offset_xz_m)
         return rows @ B + b
 
     def update(self, rows: np.ndarray, z_xz_m: np.ndarray) -> None:
-        """Update (M, ≥ 7) rows ``[x, z, vx, vz, a, b, c, …]`` in place with the measured
-        positions (M, 2): gain ``K = [k_pos I; k_vel I]``, ``(k_pos, k_vel) = (a, b) / (a + r²)``;
-        state += K y, and ``(a, b, c) −= (k_pos a, k_pos b, k_vel b)`` (= ``P − K H P``)."""
+        """Update the rows in place with measured positions.
+
+        Gain ``K = [k_pos I; k_vel I]``, ``(k_pos, k_vel) = (a, b) / (a + r²)`` with ``r`` =
+        ``measurement_noise_m``; state += ``K y`` for the innovation ``y = z − (x, z)``, and
+        ``(a, b, c) −= (k_pos a, k_pos b, k_vel b)`` (= ``P − K H P``).
+
+        Args:
+            rows: (M, ≥ 7) float rows ``[x, z, vx, vz, a, b, c, …]``, modified in place; columns
+                after the seventh are left alone.
+            z_xz_m: (M, 2) float measured positions ``(x, z)``, metres, one per row.
+
+        Returns:
+            ``None``.
+        """
         gain = rows[:, 4:6] / (rows[:, 4:5] + self.measurement_noise_m**2)  # (M, 2): k_pos, k_vel
         y = z_xz_m - rows[:, 0:2]
         rows[:, 0:4] += (gain[:, :, None] * y[:, None, :]).reshape(-1, 4)  # k_pos y, k_vel y
