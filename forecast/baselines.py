@@ -65,7 +65,21 @@ def _check_past(past_xz_m: np.ndarray, steps: int) -> np.ndarray:
 def constant_velocity(past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray:
     """Last observed displacement, extrapolated: (B, T_obs, 2) → (B, steps, 2) metres.
 
-    (T_obs, 2) in → (steps, 2) out. Vectorised over targets.
+    The displacement between the last two finite observations, divided by their frame gap,
+    repeated from the last observation. Vectorised over targets.
+
+    Args:
+        past_xz_m: (B, T_obs, 2) or (T_obs, 2) float observed centres ``(x, z)``, metres,
+            NaN where a frame has no observation.
+        steps: number of future frames to predict (a positive int), at the input frame rate.
+
+    Returns:
+        (B, steps, 2) float64 future centres, metres ((steps, 2) for a (T_obs, 2) input); a
+        target with one observation stands still, one with none gives NaN rows.
+
+    Raises:
+        BevappsError: ``past_xz_m`` of another shape or with infinite values, or ``steps`` not
+            a positive integer.
     """
     single = np.ndim(past_xz_m) == 2
     p = _check_past(past_xz_m, steps)
@@ -89,9 +103,20 @@ def constant_velocity(past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray:
 def least_squares_line(past_xz_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Straight-line fit ``p(k) = p_end + (k − (T − 1)) · v`` to the finite observations.
 
-    past_xz_m: (B, T, 2) → (p_end (B, 2) the fitted position at the last frame, v (B, 2)
-    metres per frame, n (B,) finite observations). One observation: v = 0, p_end = it;
-    none: NaN."""
+    One observation: ``v = 0``, ``p_end`` = it; none: ``p_end`` NaN.
+
+    Args:
+        past_xz_m: (B, T, 2) or (T, 2) float observed centres ``(x, z)``, metres, NaN where a
+            frame has no observation.
+
+    Returns:
+        ``(p_end, v, n)``: ``p_end`` (B, 2) the fitted position at the last frame, metres;
+        ``v`` (B, 2) velocity, metres per frame; ``n`` (B,) number of finite observations
+        (all float64; B = 1 for a (T, 2) input).
+
+    Raises:
+        BevappsError: ``past_xz_m`` of another shape or with infinite values.
+    """
     p = _check_past(past_xz_m, 1)
     b, t, _ = p.shape
     w = np.isfinite(p).all(-1).astype(np.float64)  # (B, T)
@@ -114,7 +139,19 @@ def least_squares_velocity(past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray
     """Constant velocity fitted over all observed frames: (B, T_obs, 2) → (B, steps, 2) metres.
 
     The least-squares line through the observed centres (:func:`least_squares_line`),
-    continued from its position at the last observed frame. (T_obs, 2) in → (steps, 2) out.
+    continued from its position at the last observed frame.
+
+    Args:
+        past_xz_m: (B, T_obs, 2) or (T_obs, 2) float observed centres ``(x, z)``, metres,
+            NaN where a frame has no observation.
+        steps: number of future frames to predict (a positive int), at the input frame rate.
+
+    Returns:
+        (B, steps, 2) float64 future centres, metres ((steps, 2) for a (T_obs, 2) input).
+
+    Raises:
+        BevappsError: ``past_xz_m`` of another shape or with infinite values, or ``steps`` not
+            a positive integer.
     """
     single = np.ndim(past_xz_m) == 2
     p = _check_past(past_xz_m, steps)
@@ -125,10 +162,20 @@ def least_squares_velocity(past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray
 
 def turn_rate_path(anchor_xz_m: np.ndarray, velocity_xz_m: np.ndarray, yaw_rate: np.ndarray,
                    index: np.ndarray) -> np.ndarray:
-    """Points of constant-speed, constant-yaw-rate paths: anchors (B, 2) at frame 0, velocities
-    (B, 2) metres per frame at frame 0, yaw rates (B,) rad per frame, frame indices (K,) (negative:
-    before frame 0) → (B, K, 2). The exact arc: p(k) = a + (s/ω)(sin(θ+ωk) − sin θ, cos θ − cos(θ+ωk))
-    with heading θ and speed s of the velocity in the (x, z) plane; a straight line for ω = 0."""
+    """Points of constant-speed, constant-yaw-rate paths.
+
+    The exact arc ``p(k) = a + (s/ω)(sin(θ+ωk) − sin θ, cos θ − cos(θ+ωk))`` with heading θ
+    and speed s of the velocity in the (x, z) plane; a straight line for ω = 0.
+
+    Args:
+        anchor_xz_m: (B, 2) float positions at frame 0, metres.
+        velocity_xz_m: (B, 2) float velocities at frame 0, metres per frame.
+        yaw_rate: (B,) float yaw rates, rad per frame.
+        index: (K,) frame indices relative to frame 0 (negative: before it).
+
+    Returns:
+        (B, K, 2) float64 path points ``(x, z)``, metres.
+    """
     a, v = np.asarray(anchor_xz_m, np.float64), np.asarray(velocity_xz_m, np.float64)
     w = np.asarray(yaw_rate, np.float64)[:, None]
     k = np.asarray(index, np.float64)[None]
@@ -149,8 +196,27 @@ def fit_constant_turn_rate(
     max_yaw_rate_rad_s: float = 1.0,
     frame_rate_hz: float = 10.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The CTRV fit of :func:`constant_turn_rate`: (B, T, 2) → anchors (B, 2) at the last frame,
-    velocities (B, 2) metres per frame there, yaw rates (B,) rad per frame."""
+    """The CTRV fit of :func:`constant_turn_rate` (see there for the method).
+
+    Targets with fewer than four finite observations, fewer than three displacements longer
+    than ``min_step_m``, or a fitted speed below ``min_speed_mps`` keep the least-squares line
+    (:func:`least_squares_line`) and yaw rate 0.
+
+    Args:
+        past_xz_m: (B, T, 2) or (T, 2) float observed centres ``(x, z)``, metres, NaN where a
+            frame has no observation.
+        min_speed_mps: slowest fitted speed that gets a turn rate, m/s.
+        min_step_m: shortest frame-to-frame displacement whose heading counts, metres.
+        max_yaw_rate_rad_s: the yaw rate is clipped to ± this, rad/s.
+        frame_rate_hz: frame rate of the observations, Hz.
+
+    Returns:
+        ``(anchor, velocity, yaw_rate)``: anchors (B, 2) metres at the last frame, velocities
+        (B, 2) metres per frame there, yaw rates (B,) rad per frame (float64).
+
+    Raises:
+        BevappsError: ``past_xz_m`` of another shape or with infinite values.
+    """
     p = _check_past(past_xz_m, 1)
     b, t, _ = p.shape
     dt = 1.0 / frame_rate_hz
@@ -210,6 +276,23 @@ def constant_turn_rate(
     (Speed and start point chosen on the training and validation windows only: with the
     least-squares chord speed, ADE@3s was 1.121 / 0.984 / 1.425 m on real training, real
     validation and synthetic validation windows, with the end speed 0.912 / 1.020 / 1.068 m.)
+
+    Args:
+        past_xz_m: (B, T_obs, 2) or (T_obs, 2) float observed centres ``(x, z)``, metres,
+            NaN where a frame has no observation.
+        steps: number of future frames to predict (a positive int), at the input frame rate.
+        min_speed_mps: slowest fitted speed that gets a turn rate, m/s.
+        min_step_m: shortest frame-to-frame displacement whose heading counts, metres.
+        max_yaw_rate_rad_s: the yaw rate is clipped to ± this, rad/s.
+        frame_rate_hz: frame rate of the observations, Hz.
+
+    Returns:
+        (B, steps, 2) float64 future centres, metres ((steps, 2) for a (T_obs, 2) input); NaN
+        rows for a target without observations.
+
+    Raises:
+        BevappsError: ``past_xz_m`` of another shape or with infinite values, or ``steps`` not
+            a positive integer.
     """
     single = np.ndim(past_xz_m) == 2
     p = _check_past(past_xz_m, steps)
@@ -255,7 +338,26 @@ def _kalman_filter(config: KalmanBaselineConfig) -> KalmanFilter:
 def kalman_constant_velocity(
     past_xz_m: np.ndarray, steps: int = 30, config: KalmanBaselineConfig | None = None
 ) -> np.ndarray:
-    """Constant-velocity Kalman filter: (B, T_obs, 2) → (B, steps, 2) metres ((T_obs, 2) → (steps, 2))."""
+    """Constant-velocity Kalman filter: (B, T_obs, 2) → (B, steps, 2) metres ((T_obs, 2) → (steps, 2)).
+
+    filterpy's filter, state ``[x, vx, z, vz]``, started at rest at the first finite
+    observation, filtered over the later frames (NaN frames: predict only), then predicted
+    forward ``steps`` frames.
+
+    Args:
+        past_xz_m: (B, T_obs, 2) or (T_obs, 2) float observed centres ``(x, z)``, metres,
+            NaN where a frame has no observation.
+        steps: number of future frames to predict (a positive int), at the input frame rate.
+        config: the noise and frame rate (:class:`KalmanBaselineConfig`); ``None`` = defaults.
+
+    Returns:
+        (B, steps, 2) float64 future centres, metres; NaN rows for a target without
+        observations.
+
+    Raises:
+        BevappsError: ``past_xz_m`` of another shape or with infinite values, or ``steps`` not
+            a positive integer.
+    """
     config = config or KalmanBaselineConfig()
     single = np.ndim(past_xz_m) == 2
     p = _check_past(past_xz_m, steps)
@@ -292,7 +394,21 @@ whole observed second) is the strongest constant-velocity yardstick and the fore
 
 
 def run_baseline(name: str, past_xz_m: np.ndarray, steps: int = 30) -> np.ndarray:
-    """A baseline by name (``BASELINES``); an unknown name lists the valid ones."""
+    """A baseline by name (:data:`BASELINES`), with its default settings.
+
+    Args:
+        name: ``"cv-least-squares"``, ``"constant-velocity"``, ``"kalman-cv"`` or ``"ctrv"``.
+        past_xz_m: (B, T_obs, 2) or (T_obs, 2) float observed centres ``(x, z)``, metres,
+            NaN where a frame has no observation.
+        steps: number of future frames to predict (a positive int), at the input frame rate.
+
+    Returns:
+        (B, steps, 2) float64 future centres, metres ((steps, 2) for a (T_obs, 2) input).
+
+    Raises:
+        BevappsError: an unknown name (the message lists the valid ones), or the baseline's
+            own input errors.
+    """
     if name not in BASELINES:
         raise BevappsError(f"unknown baseline {name!r}; valid: {', '.join(BASELINES)}")
     return BASELINES[name](past_xz_m, steps)

@@ -43,12 +43,32 @@ class ConvLSTMCell(nn.Module):
             self.gates.bias[hidden_channels:2 * hidden_channels] += forget_bias
 
     def zero_state(self, x: Tensor) -> LSTMState:
+        """The all-zero state that starts a sequence, on ``x``'s device and dtype.
+
+        Args:
+            x: (B, C, H, W) an input of the sequence (only its batch size, grid and dtype are used).
+
+        Returns:
+            ``(h, c)``: two zero tensors, each (B, hidden_channels, H, W).
+        """
         b, _, h, w = x.shape
         z = x.new_zeros((b, self.hidden_channels, h, w))
         return z, z.clone()
 
     def forward(self, x: Tensor, state: LSTMState | None = None) -> tuple[Tensor, LSTMState]:
-        """x: (B, in, H, W); state: (h, c) each (B, hidden, H, W) or None → (h, (h, c))."""
+        """One time step.
+
+        Args:
+            x: (B, in_channels, H, W) float input.
+            state: ``(h, c)``, each (B, hidden_channels, H, W), or ``None`` (zeros: a new sequence).
+
+        Returns:
+            ``(h, (h, c))``: the new hidden state (B, hidden_channels, H, W) and the state to carry.
+
+        Raises:
+            BevappsError: ``x`` not (B, in_channels, H, W), or a state whose batch size or grid
+                does not fit ``x``.
+        """
         if x.ndim != 4 or x.shape[1] != self.in_channels:
             raise BevappsError(f"ConvLSTMCell expects x of shape (B, {self.in_channels}, H, W), "
                                f"got {tuple(x.shape)}")
@@ -66,7 +86,18 @@ class ConvLSTMCell(nn.Module):
         return h, (h, c)
 
     def unroll(self, xs: Tensor, state: LSTMState | None = None) -> tuple[Tensor, LSTMState]:
-        """xs: (B, T, in, H, W) → hs (B, T, hidden, H, W) and the final state."""
+        """Run a whole sequence; exactly the step-by-step result of :meth:`forward`.
+
+        Args:
+            xs: (B, T, in_channels, H, W) float inputs, T time steps.
+            state: ``(h, c)``, each (B, hidden_channels, H, W), to continue from, or ``None`` (zeros).
+
+        Returns:
+            ``(hs, state)``: hidden states (B, T, hidden_channels, H, W) and the final ``(h, c)``.
+
+        Raises:
+            BevappsError: ``xs`` not 5-dimensional, or the errors of :meth:`forward`.
+        """
         if xs.ndim != 5:
             raise BevappsError(f"ConvLSTMCell.unroll expects (B, T, C, H, W), got {tuple(xs.shape)}")
         hs = []
