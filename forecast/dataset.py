@@ -109,7 +109,25 @@ class ForecastSample:
 def build_sample(
     scene: SceneSequence, spec: WindowSpec, config: AdapterConfig | None = None
 ) -> ForecastSample:
-    """Render ``spec`` of ``scene`` into tensors (see :class:`ForecastSample`)."""
+    """Render ``spec`` of ``scene`` into tensors (see :class:`ForecastSample`).
+
+    The observed frames (and, with ``context = "per-frame"``, the future frames' context) are
+    rendered into INFER channels; with ``ego_compensation`` every frame is warped into the
+    camera frame of the last observed frame, and the target's centres with it.
+
+    Args:
+        scene: the sequence's layouts, grid and (for ego compensation) poses.
+        spec: the window (of ``scene``): frames, target id and centres.
+        config: the adapter settings; ``None`` = :class:`AdapterConfig` defaults.
+
+    Returns:
+        The :class:`ForecastSample`: inputs (H, 5, M, M), future_heatmaps (F, M, M), centres in
+        metres, on the adapter's output grid.
+
+    Raises:
+        BevappsError: ``spec`` of another sequence, a window ending beyond the sequence's last
+            frame, or ego compensation on for a sequence without poses.
+    """
     config = config or AdapterConfig()
     if spec.sequence != scene.name:
         raise BevappsError(f"window of sequence {spec.sequence} given with sequence {scene.name}")
@@ -203,10 +221,21 @@ class ForecastWindows(Dataset):
 
 
 def collate_samples(samples: list[ForecastSample]) -> dict[str, object]:
-    """Stack samples into a batch: tensors ``inputs (B, H, 5, M, M)``, ``future_heatmaps
-    (B, F, M, M)``, ``history_xz_m (B, H, 2)``, ``future_xz_m (B, F, 2)``, ``future_in_grid
-    (B, F)``, ``predicted (B, H + F)``, ``future_context (B, F, 4, M, M)`` (only when every
-    sample has it), plus lists ``sequence``, ``track_id``, ``start_frame``."""
+    """Stack samples into a batch (the ``collate_fn`` of a ``DataLoader``).
+
+    Args:
+        samples: the samples, all on one grid.
+
+    Returns:
+        A dict of tensors ``inputs (B, H, 5, M, M)`` float32, ``future_heatmaps (B, F, M, M)``
+        float32, ``history_xz_m (B, H, 2)`` and ``future_xz_m (B, F, 2)`` metres,
+        ``future_in_grid (B, F)`` bool, ``predicted (B, H + F)``, ``future_context
+        (B, F, 4, M, M)`` (only when every sample has it), plus lists ``sequence``,
+        ``track_id``, ``start_frame``.
+
+    Raises:
+        BevappsError: an empty list, or samples on different grids.
+    """
     if not samples:
         raise BevappsError("collate_samples: empty batch")
     grids = {s.grid for s in samples}

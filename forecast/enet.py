@@ -57,7 +57,21 @@ _BLOCK_RE = re.compile(r"(regular)|(dilated)(\d+)|(asymmetric)(\d+)")
 
 
 def parse_block(name: str) -> tuple[str, int]:
-    """``"regular"`` → ``("regular", 1)``; ``"dilated4"`` → ``("dilated", 4)``; ``"asymmetric5"`` → ``("asymmetric", 5)``."""
+    """Parse a block name of a config.
+
+    ``"regular"`` → ``("regular", 1)``; ``"dilated4"`` → ``("dilated", 4)``; ``"asymmetric5"`` →
+    ``("asymmetric", 5)``.
+
+    Args:
+        name: ``"regular"``, ``"dilatedD"`` (dilation D ≥ 1) or ``"asymmetricK"`` (odd kernel K ≥ 3).
+
+    Returns:
+        ``(kind, parameter)``: the kind of :data:`BLOCK_KINDS` and its dilation or kernel size
+        (1 for ``"regular"``).
+
+    Raises:
+        BevappsError: an unknown name, a dilation below 1, or an even or too small kernel.
+    """
     m = _BLOCK_RE.fullmatch(name) if isinstance(name, str) else None
     if m is None:
         raise BevappsError(f"unknown ENet block {name!r}; valid: 'regular', 'dilatedD' (D >= 1, e.g. "
@@ -129,6 +143,14 @@ class InitialBlock(nn.Module):
         self.act = nn.PReLU(out_channels)
 
     def forward(self, x: Tensor) -> Tensor:
+        """``[conv3×3/2(x), maxpool2×2(x)]``, BN, PReLU.
+
+        Args:
+            x: (B, C_in, H, W) float input, H and W even.
+
+        Returns:
+            (B, out_channels, H/2, W/2) float features.
+        """
         return self.act(self.bn(torch.cat([self.conv(x), F.max_pool2d(x, 2)], dim=1)))
 
 
@@ -152,6 +174,14 @@ class Bottleneck(nn.Module):
         self.act = nn.PReLU(channels)
 
     def forward(self, x: Tensor) -> Tensor:
+        """Projection → main convolution → expansion → dropout, added to ``x``, PReLU.
+
+        Args:
+            x: (B, channels, H, W) float features.
+
+        Returns:
+            (B, channels, H, W) float features (same shape).
+        """
         return self.act(x + _dropout(self.dropout, self.expand(self.main(self.project(x)))))
 
 
@@ -170,6 +200,15 @@ class DownsamplingBottleneck(nn.Module):
         self.act = nn.PReLU(out_channels)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Halve the resolution; the shortcut is a max-pool, zero-padded to ``out_channels``.
+
+        Args:
+            x: (B, in_channels, H, W) float features, H and W even.
+
+        Returns:
+            ``(y, indices)``: features (B, out_channels, H/2, W/2) and the max-pool indices
+            (B, in_channels, H/2, W/2) for :class:`UpsamplingBottleneck`.
+        """
         shortcut, indices = F.max_pool2d(x, 2, return_indices=True)
         if self.pad_channels:
             shortcut = F.pad(shortcut, (0, 0, 0, 0, 0, self.pad_channels))
@@ -197,6 +236,16 @@ class UpsamplingBottleneck(nn.Module):
     def forward(self, x: Tensor, indices: Tensor) -> Tensor:
         # max_unpool2d's default output size with kernel 2 and stride 2 is (2H, 2W): no
         # output_size argument (its checks cost more than the unpooling on these small maps)
+        """Double the resolution, max-unpooling the shortcut with the encoder's indices.
+
+        Args:
+            x: (B, in_channels, H, W) float features.
+            indices: (B, out_channels, H, W) max-pool indices of the matching
+                :class:`DownsamplingBottleneck` (its ``in_channels`` = this ``out_channels``).
+
+        Returns:
+            (B, out_channels, 2H, 2W) float features.
+        """
         shortcut = F.max_unpool2d(self.shortcut(x), indices, 2)
         return self.act(shortcut + _dropout(self.dropout, self.expand(self.main(self.project(x)))))
 
@@ -226,6 +275,19 @@ class ENetEncoder(nn.Module):
         self.stage2 = nn.Sequential(*[Bottleneck(w2, b, **kw) for b in config.stage2_blocks])
 
     def forward(self, x: Tensor) -> EncoderOutput:
+        """Initial block, stage 1 and stage 2.
+
+        Args:
+            x: (B, in_channels, N, N) float input, sides multiples of 8 (need not be square).
+
+        Returns:
+            The :class:`EncoderOutput`: features (B, w2, N/8, N/8), skips at N/2 and N/4, and the
+            pooling indices of both stages.
+
+        Raises:
+            BevappsError: ``x`` not 4-dimensional with ``in_channels`` channels and sides that are
+                multiples of 8.
+        """
         if x.ndim != 4 or x.shape[1] != self.config.in_channels or x.shape[2] % 8 or x.shape[3] % 8:
             raise BevappsError(f"ENet expects (B, {self.config.in_channels}, H, W) with H, W multiples of 8, "
                                f"got {tuple(x.shape)}")
@@ -250,7 +312,19 @@ class ENetDecoder(nn.Module):
         self.head = nn.ConvTranspose2d(w0, config.out_channels, 2, stride=2)
 
     def forward(self, features: Tensor, skips: tuple[Tensor, Tensor], indices: tuple[Tensor, Tensor]) -> Tensor:
-        """→ (B, out_channels, N, N) raw scores."""
+        """Unpool N/8 → N/4 (+ skip 1) → N/2 (+ skip 0), then a transposed convolution to N.
+
+        Args:
+            features: (B, w2, N/8, N/8) bottleneck features (``EncoderOutput.features``, or a
+                recurrent state of the same shape).
+            skips: ``((B, w0, N/2, N/2), (B, w1, N/4, N/4))`` skip features, added after each
+                unpooling.
+            indices: ``((B, w0, N/4, N/4), (B, w1, N/8, N/8))`` pooling indices of encoder stages 1
+                and 2 (``EncoderOutput.indices``).
+
+        Returns:
+            (B, out_channels, N, N) float raw scores (logits).
+        """
         y = self.stage1(self.up1(features, indices[1]) + skips[1])
         y = self.stage0(self.up0(y, indices[0]) + skips[0])
         return self.head(y)
@@ -266,5 +340,16 @@ class ENet(nn.Module):
         self.decoder = ENetDecoder(self.config)
 
     def forward(self, x: Tensor) -> Tensor:
+        """Encoder then decoder on one frame.
+
+        Args:
+            x: (B, in_channels, N, N) float input, sides multiples of 8.
+
+        Returns:
+            (B, out_channels, N, N) float raw scores (logits).
+
+        Raises:
+            BevappsError: ``x`` of the wrong channels or sides (see :meth:`ENetEncoder.forward`).
+        """
         e = self.encoder(x)
         return self.decoder(e.features, e.skips, e.indices)
