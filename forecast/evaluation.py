@@ -65,7 +65,18 @@ class WindowPredictions:
 
 
 def window_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int = 0) -> DataLoader:
-    """A single-process loader of ``dataset`` batched by :func:`forecast.dataset.collate_samples`."""
+    """A single-process loader of ``dataset`` batched by :func:`forecast.dataset.collate_samples`.
+
+    Args:
+        dataset: a dataset of :class:`~forecast.dataset.ForecastSample` (e.g.
+            :class:`~forecast.dataset.ForecastWindows`).
+        batch_size: windows per batch.
+        shuffle: whether to shuffle the windows each epoch.
+        seed: seed of the loader's own ``torch.Generator`` (the shuffle order).
+
+    Returns:
+        A ``DataLoader`` with ``num_workers=0`` yielding the dicts of ``collate_samples``.
+    """
     g = torch.Generator().manual_seed(seed)
     return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, collate_fn=collate_samples, generator=g,
                       num_workers=0)
@@ -81,8 +92,28 @@ def predict_windows(
     top_k: int = 5,
     progress: bool = False,
 ) -> WindowPredictions:
-    """Roll the model out (autoregressively, as at test time) and run both baselines on
-    every window of ``dataset``."""
+    """Roll the model out and run every baseline on every window of ``dataset``.
+
+    The model is preconditioned on the observed frames and rolled out autoregressively, as at
+    test time (evaluation mode, no gradients; the training mode is restored afterwards); every
+    method of :data:`forecast.baselines.BASELINES` runs on the same observed centres.
+
+    Args:
+        model: the forecaster, on the windows' grid.
+        dataset: the windows (:class:`~forecast.dataset.ForecastSample` items).
+        adapter: the adapter settings the windows were rendered with (heatmap sigma, context).
+        batch_size: windows per batch.
+        top_k: number of heatmap peaks for the top-k errors and candidate trajectories.
+        progress: show a tqdm bar.
+
+    Returns:
+        The :class:`WindowPredictions` of all windows: trajectories (W, F, 2) metres, top-k
+        errors (W, F) metres, candidates (W, top_k, F, 2) metres, mean KL loss.
+
+    Raises:
+        BevappsError: an empty dataset, or windows on another grid than the model's
+            (:func:`forecast.losses.check_batch_grid`).
+    """
     was_training = model.training
     model.eval()
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("model", "true", "topk", "in_grid", "hist", "bok",
@@ -132,10 +163,24 @@ def evaluate_methods(
     windows: np.ndarray | None = None,
     best_of_k: bool = True,
 ) -> dict[str, list[HorizonMetrics]]:
-    """The metric rows of the model (top-1 and, with ``best_of_k``, its best of k candidate
-    trajectories) and every baseline (optionally on a subset of windows).
+    """The metric rows of the model and of every baseline, optionally on a subset of windows.
 
-    Horizons longer than the windows' future are dropped (with none left: the whole future).
+    The model gets a top-1 row and, with ``best_of_k``, a row of its best of k candidate
+    trajectories. Horizons longer than the windows' future are dropped (with none left: the
+    whole future).
+
+    Args:
+        p: the predictions of :func:`predict_windows`.
+        horizons_s: horizons, seconds.
+        frame_rate_hz: frame rate of the windows, Hz.
+        miss_threshold_m: a prediction further than this from the truth at a horizon is a
+            miss, metres.
+        windows: (W,) bool mask or int indices of the windows to score; ``None`` = all.
+        best_of_k: add the ``"convlstm-enet best-of-k"`` row (when ``p`` has candidates).
+
+    Returns:
+        ``{method: [HorizonMetrics per horizon]}``: ``"convlstm-enet"``, optionally its
+        best-of-k row, then every baseline by name.
     """
     sel = slice(None) if windows is None else windows
     steps = p.true_xz_m.shape[1]
@@ -156,8 +201,25 @@ def evaluate_methods(
 def validation_scores(model: ConvLSTMENet, val_sets: Mapping[str, Dataset], adapter: AdapterConfig,
                       batch_size: int, frame_rate_hz: float, progress: bool = False
                       ) -> tuple[float, dict[str, list[float]], float]:
-    """Roll out every validation set: (score, per set [ADE, FDE, ratio of ADE to the
-    strongest baseline's on that set] at the last horizon, mean loss). score: the mean ratio."""
+    """Roll out every validation set; the trainer's selection criterion.
+
+    Args:
+        model: the forecaster.
+        val_sets: validation datasets by name.
+        adapter: the adapter settings the windows were rendered with.
+        batch_size: windows per batch.
+        frame_rate_hz: frame rate of the windows, Hz.
+        progress: show tqdm bars.
+
+    Returns:
+        ``(score, per_set, loss)``: ``per_set`` maps each name to ``[ADE m, FDE m, ratio]`` at
+        the last horizon, ratio = the model's ADE over the strongest baseline's on that set
+        (NaN when that is 0); ``score`` is the mean ratio (lower is better); ``loss`` the mean
+        of the sets' mean KL losses.
+
+    Raises:
+        BevappsError: a set without windows, or on another grid (see :func:`predict_windows`).
+    """
     per, ratios, losses = {}, [], []
     for name, data in val_sets.items():
         pred = predict_windows(model, data, adapter, batch_size=batch_size, progress=progress)
@@ -172,12 +234,28 @@ def validation_scores(model: ConvLSTMENet, val_sets: Mapping[str, Dataset], adap
 
 
 def format_validation(per: Mapping[str, list[float]]) -> str:
-    """Per validation set: ADE, FDE and the ratio to the strongest baseline, one line."""
+    """Per validation set: ADE, FDE and the ratio to the strongest baseline, on one line.
+
+    Args:
+        per: the ``per_set`` of :func:`validation_scores`: name → ``[ADE m, FDE m, ratio]``.
+
+    Returns:
+        ``"name: ADE a FDE f m (r× best baseline); …"``.
+    """
     return "; ".join(f"{k}: ADE {v[0]:.3f} FDE {v[1]:.3f} m ({v[2]:.3f}× best baseline)" for k, v in per.items())
 
 
 def progress_bar(iterable: Any, desc: str, enabled: bool) -> Any:
-    """``iterable`` wrapped in a tqdm bar when ``enabled``."""
+    """``iterable`` wrapped in a tqdm bar when ``enabled``.
+
+    Args:
+        iterable: what to iterate over.
+        desc: the bar's label.
+        enabled: whether to show a bar (tqdm is imported only then).
+
+    Returns:
+        ``iterable`` itself, or the tqdm wrapper around it.
+    """
     if not enabled:
         return iterable
     from tqdm import tqdm

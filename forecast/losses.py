@@ -18,9 +18,16 @@ __all__ = ["check_batch_grid", "future_targets", "heatmap_kl_loss", "in_grid", "
 def heatmap_kl_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     """Mean KL(target ‖ softmax(logits)) over valid maps.
 
-    logits, target: (..., N, N) (target ≥ 0, normalised here to sum to 1); valid: (...)
-    bool. Maps with (near) zero target mass are skipped too. Returns a scalar (0 without
-    any valid map).
+    The target is clamped at 0 and normalised here to sum to 1; maps with (near) zero target
+    mass are skipped too.
+
+    Args:
+        logits: (..., N, N) float raw scores of the predicted maps.
+        target: (..., N, N) float target maps, ≥ 0 (need not be normalised).
+        valid: (...) bool which maps count.
+
+    Returns:
+        A scalar tensor (0, still attached to ``logits``, without any valid map).
     """
     q = target.flatten(-2).clamp_min(0)
     mass = q.sum(-1)
@@ -35,10 +42,22 @@ def heatmap_kl_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
 
 def soft_position_loss(model: ConvLSTMENet, logits: Tensor, offsets_xz_m: Tensor, true_xz_m: Tensor,
                        valid: Tensor) -> Tensor:
-    """Mean distance, metres, between the soft-argmax (expectation) of each predicted map
-    (logits (B, S, N, N) on frames with offsets (B, S, 2)) and the true centre (B, S, 2),
-    over the ``valid`` (B, S) maps: ADE itself, differentiable (integral regression), so the
-    heatmaps' expectation is trained to be where the target goes, not only their shape."""
+    """Mean distance, metres, between the soft-argmax of each predicted map and the true centre.
+
+    ADE itself, differentiable (integral regression), so the heatmaps' expectation is trained
+    to be where the target goes, not only their shape.
+
+    Args:
+        model: the forecaster (its head grid and heatmap function).
+        logits: (B, S, N, N) float raw scores of the predicted maps.
+        offsets_xz_m: (B, S, 2) float offsets of the maps' frames, metres (zeros for the grid
+            frame).
+        true_xz_m: (B, S, 2) float true centres, metres (NaN allowed where not ``valid``).
+        valid: (B, S) bool which maps count.
+
+    Returns:
+        A scalar tensor, metres (0, still attached to ``logits``, without any valid map).
+    """
     if not bool(valid.any()):
         return logits.sum() * 0.0
     pos = heatmap_positions(model.heatmap(logits), model.head_grid, "soft-argmax") + offsets_xz_m
@@ -48,9 +67,23 @@ def soft_position_loss(model: ConvLSTMENet, logits: Tensor, offsets_xz_m: Tensor
 
 def future_targets(model: ConvLSTMENet, adapter: AdapterConfig, batch: Mapping[str, Any],
                    offsets: Tensor) -> tuple[Tensor, Tensor]:
-    """The true future heatmaps on the frames the model predicts on, and which are valid:
-    the adapter's maps on the grid for ``frame = "grid"``; for ``"cv"`` Gaussians (the
-    adapter's sigma) of the true centres on each step's constant-velocity frame."""
+    """The true future heatmaps on the frames the model predicts on, and which are valid.
+
+    For ``frame = "grid"`` the adapter's maps of the batch; for ``"cv"`` Gaussians (the
+    adapter's sigma) of the true centres on each step's constant-velocity frame.
+
+    Args:
+        model: the forecaster.
+        adapter: the adapter settings (``sigma_m``, metres).
+        batch: a batch of :func:`forecast.dataset.collate_samples` (``future_heatmaps``,
+            ``future_in_grid``, ``future_xz_m``).
+        offsets: (B, F, 2) float offsets of the predicted frames, metres
+            (:meth:`ConvLSTMENet.output_offsets`).
+
+    Returns:
+        ``(maps, valid)``: target maps (B, F, N, N) float and (B, F) bool (on the grid and
+        finite).
+    """
     if not model.moving_frame:
         return batch["future_heatmaps"], batch["future_in_grid"]
     xz = batch["future_xz_m"].to(offsets.dtype)
@@ -60,12 +93,31 @@ def future_targets(model: ConvLSTMENet, adapter: AdapterConfig, batch: Mapping[s
 
 
 def in_grid(model: ConvLSTMENet, xz_m: Tensor) -> Tensor:
-    """Whether points (..., 2) metres lie on the model's input grid (...,) bool."""
+    """Whether points lie on the model's input grid.
+
+    Args:
+        model: the forecaster.
+        xz_m: (..., 2) float points ``(x, z)``, metres.
+
+    Returns:
+        (...) bool tensor (on the CPU).
+    """
     return torch.from_numpy(model.grid.contains(xz_m.detach().cpu().numpy()))
 
 
 def check_batch_grid(model: ConvLSTMENet, batch: Mapping[str, Any]) -> None:
-    """Raises BevappsError unless the batch's windows are on the model's grid."""
+    """Check that the batch's windows are on the model's grid.
+
+    Args:
+        model: the forecaster.
+        batch: a batch of :func:`forecast.dataset.collate_samples` (``inputs (B, H, 5, N, N)``).
+
+    Returns:
+        ``None``.
+
+    Raises:
+        BevappsError: the windows' grid side N differs from the model's ``grid_size``.
+    """
     n = batch["inputs"].shape[-1]
     if n != model.config.grid_size:
         raise BevappsError(f"the windows are on a {n}² grid, the model on {model.config.grid_size}² "
