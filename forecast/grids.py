@@ -76,7 +76,17 @@ class InferGrid:
         return self.size * self.res_m
 
     def metres_to_continuous(self, xz_m: np.ndarray) -> np.ndarray:
-        """xz_m (..., 2) ``(x, z)`` metres → (..., 2) float64 continuous ``(row, col)``."""
+        """Ground points → continuous cell coordinates ``(ego_row − z / res_m, ego_col + x / res_m)``.
+
+        Args:
+            xz_m: (..., 2) float points ``(x, z)``, metres, camera frame.
+
+        Returns:
+            (..., 2) float64 continuous ``(row, col)``.
+
+        Raises:
+            BevappsError: the last axis is not of size 2.
+        """
         xz = np.asarray(xz_m, dtype=np.float64)
         if xz.shape[-1:] != (2,):
             raise BevappsError(f"xz_m must have shape (..., 2), got {xz.shape}")
@@ -85,7 +95,17 @@ class InferGrid:
         )
 
     def continuous_to_metres(self, rc: np.ndarray) -> np.ndarray:
-        """Inverse of :meth:`metres_to_continuous`: (..., 2) ``(row, col)`` → (..., 2) ``(x, z)`` m."""
+        """Inverse of :meth:`metres_to_continuous`.
+
+        Args:
+            rc: (..., 2) float continuous ``(row, col)`` cell coordinates.
+
+        Returns:
+            (..., 2) float64 points ``(x, z)``, metres.
+
+        Raises:
+            BevappsError: the last axis is not of size 2.
+        """
         rc = np.asarray(rc, dtype=np.float64)
         if rc.shape[-1:] != (2,):
             raise BevappsError(f"rc must have shape (..., 2), got {rc.shape}")
@@ -94,19 +114,51 @@ class InferGrid:
         )
 
     def metres_to_cells(self, xz_m: np.ndarray) -> np.ndarray:
-        """(..., 2) metres → (..., 2) int64 ``(row, col)`` (may lie off the grid; see :meth:`contains`)."""
+        """Ground points → the integer cells they fall in (may lie off the grid; see :meth:`contains`).
+
+        Args:
+            xz_m: (..., 2) float points ``(x, z)``, metres.
+
+        Returns:
+            (..., 2) int64 ``(row, col)``.
+
+        Raises:
+            BevappsError: the last axis is not of size 2.
+        """
         return np.floor(self.metres_to_continuous(xz_m)).astype(np.int64)
 
     def cells_to_metres(self, rc: np.ndarray) -> np.ndarray:
-        """Centres of integer cells (..., 2) ``(row, col)`` → (..., 2) ``(x, z)`` metres."""
+        """Centres of integer cells → ground points.
+
+        Args:
+            rc: (..., 2) int ``(row, col)`` cells.
+
+        Returns:
+            (..., 2) float64 ``(x, z)`` of the cell centres, metres.
+        """
         return self.continuous_to_metres(np.asarray(rc, dtype=np.float64) + 0.5)
 
     def cells_in_bounds(self, rc: np.ndarray) -> np.ndarray:
+        """Whether integer cells lie on the grid.
+
+        Args:
+            rc: (..., 2) int ``(row, col)`` cells.
+
+        Returns:
+            (...) bool: ``0 ≤ row, col < size``.
+        """
         rc = np.asarray(rc)
         return np.all((rc >= 0) & (rc < self.size), axis=-1)
 
     def contains(self, xz_m: np.ndarray) -> np.ndarray:
-        """(..., 2) metres → (...,) bool: the point falls on a cell of this grid."""
+        """Whether ground points fall on a cell of this grid.
+
+        Args:
+            xz_m: (..., 2) float points ``(x, z)``, metres.
+
+        Returns:
+            (...) bool.
+        """
         return self.cells_in_bounds(self.metres_to_cells(xz_m))
 
     def cell_centres_m(self) -> np.ndarray:
@@ -116,12 +168,32 @@ class InferGrid:
 
     @classmethod
     def like(cls, grid: BevGrid) -> "InferGrid":
-        """The :class:`InferGrid` equal to a :class:`BevGrid` (same cells, same metres)."""
+        """The :class:`InferGrid` equal to a :class:`BevGrid` (same cells, same metres).
+
+        Args:
+            grid: the native grid (ego at the bottom centre: ``ego_row = size``, ``ego_col = size / 2``).
+
+        Returns:
+            The equivalent :class:`InferGrid`.
+        """
         return cls(size=grid.size, res_m=grid.res_m, ego_row=float(grid.size), ego_col=grid.size / 2)
 
 
 def output_grid(mode: str, grid: BevGrid, infer_grid: InferGrid | None = None) -> BevGrid | InferGrid:
-    """The grid channels are rendered on: ``"native"`` → ``grid``; ``"infer"`` → INFER's grid."""
+    """The grid channels are rendered on.
+
+    Args:
+        mode: ``"native"`` or ``"infer"`` (:data:`GRID_MODES`).
+        grid: the native grid of the layouts.
+        infer_grid: the INFER grid to use for ``"infer"``; ``None`` = :class:`InferGrid` defaults
+            (256², 0.5 m).
+
+    Returns:
+        ``grid`` for ``"native"``; ``infer_grid`` (or the default INFER grid) for ``"infer"``.
+
+    Raises:
+        BevappsError: an unknown mode (the message lists the valid ones).
+    """
     if mode == "native":
         return grid
     if mode == "infer":
@@ -132,9 +204,16 @@ def output_grid(mode: str, grid: BevGrid, infer_grid: InferGrid | None = None) -
 def transform_points_xz(T: np.ndarray, xz_m: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
     """Ground points through rigid camera transforms.
 
-    T: (..., 4, 4) ``dst_T_src``; xz_m: (..., P, 2) ground points ``(x, z)`` in the source
-    camera frame (taken at ``y = camera_height_m``, the road) → (..., P, 2) in the
-    destination frame (the height change is dropped: points stay on the ground plane).
+    The points are taken on the road (``y = camera_height_m``); the height change is dropped,
+    so they stay on the ground plane.
+
+    Args:
+        T: (..., 4, 4) float rigid ``dst_T_src``, translation in metres.
+        xz_m: (..., P, 2) float ground points ``(x, z)`` in the source camera frame, metres.
+        camera_height_m: camera height above the road, metres.
+
+    Returns:
+        (..., P, 2) float64 points ``(x, z)`` in the destination frame, metres.
     """
     A = ground_affine(T, camera_height_m)
     xz = np.asarray(xz_m, dtype=np.float64)
@@ -142,9 +221,20 @@ def transform_points_xz(T: np.ndarray, xz_m: np.ndarray, camera_height_m: float 
 
 
 def ground_transforms(frame0_T_cam: np.ndarray, frames: np.ndarray, ref_frame: int) -> np.ndarray:
-    """(len(frames), 4, 4) ``ref_T_k``: camera frame ``k`` → camera frame ``ref_frame``.
+    """Transforms from each camera frame ``k`` of ``frames`` to camera frame ``ref_frame``.
 
-    frame0_T_cam: (T, 4, 4) poses (``p_frame0 = P_k · p_k``), as :meth:`KittiTracking.poses` gives.
+    Args:
+        frame0_T_cam: (T, 4, 4) float poses (``p_frame0 = P_k · p_k``), metres, as
+            :meth:`KittiTracking.poses` gives.
+        frames: (K,) int frame indices.
+        ref_frame: index of the reference frame.
+
+    Returns:
+        (K, 4, 4) float64 ``ref_T_k``.
+
+    Raises:
+        BevappsError: ``frame0_T_cam`` not (T, 4, 4), or a frame (or ``ref_frame``) negative
+            or beyond the last pose.
     """
     poses = np.asarray(frame0_T_cam, dtype=np.float64)
     frames = np.asarray(frames, dtype=np.int64)
@@ -157,8 +247,17 @@ def ground_transforms(frame0_T_cam: np.ndarray, frames: np.ndarray, ref_frame: i
 
 
 def ground_affine(T: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
-    """(..., 4, 4) rigid ``dst_T_src`` → (..., 3, 3) affine map of ground points ``(x, z, 1)``
-    (taken at ``y = camera_height_m``; the height change is dropped)."""
+    """Rigid camera transforms → affine maps of ground points ``(x, z, 1)``.
+
+    The points are taken on the road (``y = camera_height_m``); the height change is dropped.
+
+    Args:
+        T: (..., 4, 4) float rigid ``dst_T_src``, translation in metres.
+        camera_height_m: camera height above the road, metres.
+
+    Returns:
+        (..., 3, 3) float64 affine maps (last row ``(0, 0, 1)``), translation in metres.
+    """
     T = np.asarray(T, dtype=np.float64)
     A = np.zeros(T.shape[:-2] + (3, 3))
     A[..., :2, :2] = T[..., [0, 2], :][..., :, [0, 2]]
@@ -184,13 +283,26 @@ def resample(
 ) -> np.ndarray:
     """Resample images from grid ``src`` onto grid ``dst``, optionally moving them rigidly.
 
-    images: (B, C, N, N) (or (B, N, N)) on ``src``; dst_T_src: optional (B, 4, 4) rigid
-    transforms from each image's camera frame to the destination camera frame (ego
-    motion), None = same frame → (B, C, M, M) (or (B, M, M)) float32 on ``dst``. Each
-    destination cell centre is mapped into the source image and sampled (``"bilinear"``
+    Each destination cell centre is mapped into the source image and sampled (``"bilinear"``
     between source cell centres, or ``"nearest"``); what falls outside the source grid is 0
     (the semantics of ``torch.nn.functional.grid_sample`` with ``align_corners=False`` and
     zero padding; it is what runs). Vectorised over the batch.
+
+    Args:
+        images: (B, C, N, N) or (B, N, N) float images on ``src`` (N = ``src.size``).
+        src: the images' grid.
+        dst: the output grid (side M).
+        dst_T_src: (B, 4, 4) float rigid transforms from each image's camera frame to the
+            destination camera frame (ego motion), metres; ``None`` = same frame.
+        mode: ``"bilinear"`` or ``"nearest"``.
+        camera_height_m: camera height above the road, metres.
+
+    Returns:
+        (B, C, M, M) (or (B, M, M)) float32 images on ``dst``.
+
+    Raises:
+        BevappsError: images of another shape than ``src``'s, an unknown mode, or
+            ``dst_T_src`` not finite of shape (B, 4, 4).
     """
     x = np.ascontiguousarray(images, dtype=np.float32)
     squeeze = x.ndim == 3
