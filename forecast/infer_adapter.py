@@ -94,17 +94,34 @@ class AdapterConfig:
             raise BevappsError(f"adapter camera_height_m must be finite, got {self.camera_height_m!r}")
 
     def output_grid(self, grid: BevGrid) -> BevGrid | InferGrid:
-        """The grid channels are rendered on, for layouts on ``grid``."""
+        """The grid channels are rendered on, for layouts on ``grid``.
+
+        Args:
+            grid: the layouts' native grid.
+
+        Returns:
+            ``grid`` for ``grid = "native"``; INFER's 256² grid at 0.5 m with the ego at
+            ``(infer_ego_row, infer_ego_col)`` for ``"infer"``.
+        """
         return output_grid(self.grid, grid, InferGrid(256, 0.5, self.infer_ego_row, self.infer_ego_col))
 
 
 def gaussian_heatmaps(centre_xz_m: np.ndarray, grid: BevGrid | InferGrid, sigma_m: float) -> np.ndarray:
     """Gaussian heatmaps, peak 1 at each centre.
 
-    centre_xz_m: (..., 2) metres → (..., M, M) float32 with
-    ``exp(−d² / 2σ²)``, d = distance from each cell centre to the centre, metres. A
-    centre off the grid gives the tail of its Gaussian (zeros far away). Non-finite
-    centres are an error.
+    Each cell holds ``exp(−d² / 2σ²)``, d = distance from the cell centre to the centre,
+    metres. A centre off the grid gives the tail of its Gaussian (zeros far away).
+
+    Args:
+        centre_xz_m: (..., 2) float centres ``(x, z)``, metres, all finite.
+        grid: the grid of the maps (side M).
+        sigma_m: the Gaussian's standard deviation σ, metres.
+
+    Returns:
+        (..., M, M) float32 heatmaps.
+
+    Raises:
+        BevappsError: ``centre_xz_m`` not (..., 2), or with non-finite values.
     """
     c = np.asarray(centre_xz_m, dtype=np.float64)
     if c.shape[-1:] != (2,):
@@ -135,15 +152,31 @@ def render_channels(
 ) -> np.ndarray:
     """INFER's five channels for B targets over T frames, vectorised.
 
-    road, vehicle: (T, N, N) float32 in [0, 1] on ``grid``; label_image: (T, N, N) int32
-    instance labels (0 = none); target_label: (B, T) int, the label of each target's blob
-    in each frame (0 = its blob is missing, e.g. occluded: the target channel is then drawn
-    at ``target_xz_m`` and nothing is removed from the vehicles channel); target_xz_m:
-    (B, T, 2) target centres in each frame's own camera frame, metres; ref_T_frame:
-    optional (T, 4, 4) transforms from each frame's camera frame to the reference frame
-    (ego compensation); lane, obstacles: optional (T, N, N); target_box: optional
-    ``(size_lw_m (B, T, 2), yaw_rad (B, T))`` used by ``target = "mask"`` when a blob is
-    missing → (B, T, 5, M, M) float32 on ``config.output_grid(grid)``.
+    Args:
+        road: (T, N, N) float32 road layout in [0, 1] on ``grid``.
+        vehicle: (T, N, N) float32 vehicle occupancy in [0, 1] on ``grid``.
+        label_image: (T, N, N) int32 instance labels (0 = none).
+        target_label: (B, T) int label of each target's blob in each frame (0 = its blob is
+            missing, e.g. occluded: the target channel is then drawn at ``target_xz_m`` and
+            nothing is removed from the vehicles channel).
+        target_xz_m: (B, T, 2) float target centres in each frame's own camera frame, metres.
+        grid: the layouts' grid (side N).
+        config: the adapter settings (output grid, target mode, σ, camera height).
+        ref_T_frame: (T, 4, 4) float transforms from each frame's camera frame to the
+            reference frame (ego compensation), metres; ``None`` = none.
+        lane: (T, N, N) float lane channel; ``None`` = zeros.
+        obstacles: (T, N, N) float obstacle channel; ``None`` = zeros.
+        target_box: ``(size_lw_m (B, T, 2) metres, yaw_rad (B, T) radians)``, used by
+            ``target = "mask"`` to draw a target whose blob is missing.
+
+    Returns:
+        (B, T, 5, M, M) float32 in [0, 1] on ``config.output_grid(grid)``, channels in
+        :data:`CHANNELS` order.
+
+    Raises:
+        BevappsError: layouts not (T, N, N), ``target_label`` / ``target_xz_m`` not (B, T) /
+            (B, T, 2), ``ref_T_frame`` not (T, 4, 4), or ``target = "mask"`` with a missing
+            blob and no ``target_box``.
     """
     t, n = road.shape[0], grid.size
     for name, a in (("road", road), ("vehicle", vehicle), ("label_image", label_image)):
@@ -209,10 +242,19 @@ def render_channels(
 
 
 def minmax_normalise(x: torch.Tensor, where: str = "") -> torch.Tensor:
-    """Per-sample min–max normalisation of (B, 1, M, M) (or (B, M, M)) score maps to [0, 1].
+    """Per-sample min–max normalisation of score maps to [0, 1].
 
-    A constant map becomes all zeros (INFER's code would divide by zero); a map with NaN
-    or infinite values is an error naming ``where`` (e.g. the sequence, frame and id).
+    A constant map becomes all zeros (INFER's code would divide by zero).
+
+    Args:
+        x: (B, 1, M, M) or (B, M, M) float score maps.
+        where: words naming the map in errors (e.g. the sequence, frame and id).
+
+    Returns:
+        A tensor of ``x``'s shape with values in [0, 1].
+
+    Raises:
+        BevappsError: a map with NaN or infinite values (naming ``where``).
     """
     flat = x.reshape(x.shape[0], -1)
     lo = flat.min(dim=1).values
@@ -236,12 +278,24 @@ def rollout_input(
 ) -> torch.Tensor:
     """The network input of one roll-out step.
 
-    prev_out: (B, 1, M, M) the previous output score map (raw); last_observed: (B, 5, M, M)
-    the channels of the last observed frame; context_now: (B, 4, M, M) the context
-    channels (lane, obstacles, road, vehicles) of the frame being predicted, required for
-    ``context = "per-frame"`` and ignored for ``"frozen"`` → (B, 5, M, M): channel 0 =
-    the fed-back output (min–max normalised when ``config.minmax_feedback``), channels
-    1–4 = context.
+    Channel 0 is the fed-back output (min–max normalised when ``config.minmax_feedback``),
+    channels 1–4 the context: the last observed frame's (``context = "frozen"``) or
+    ``context_now`` (``"per-frame"``).
+
+    Args:
+        prev_out: (B, 1, M, M) float previous output score map (raw).
+        last_observed: (B, 5, M, M) float channels of the last observed frame.
+        config: the adapter settings (``context``, ``minmax_feedback``).
+        context_now: (B, 4, M, M) float context channels (lane, obstacles, road, vehicles) of
+            the frame being predicted; required for ``"per-frame"``, ignored for ``"frozen"``.
+        where: words naming the window in errors (sequence, frame, id).
+
+    Returns:
+        (B, 5, M, M) tensor in the context's dtype.
+
+    Raises:
+        BevappsError: inputs of other shapes, a non-finite fed-back map, or ``"per-frame"``
+            without ``context_now``.
     """
     if prev_out.ndim != 4 or prev_out.shape[1] != 1 or last_observed.shape[1:2] != (5,):
         raise BevappsError(
@@ -325,12 +379,27 @@ class InferAdapter:
     ) -> FrameChannels:
         """Channels of one frame for the given track ids.
 
-        layout: the frame's layout (road, vehicle); detections: the tracker's output for the
-        same frame (``track_id`` filled in, ``label_image`` on the same grid); track_ids: (B,)
-        targets; predicted_xz_m: ``{track_id: (2,) centre}`` for targets whose blob vanished
-        this frame (occlusion: the tracker's predicted position); a target neither detected
-        nor predicted is an error naming the sequence, frame and id. ref_T_frame: optional
-        (4, 4) transform of this frame into a reference camera frame.
+        Args:
+            layout: the frame's layout (road, vehicle) on the adapter's grid.
+            detections: the tracker's output for the same frame (``track_id`` filled in,
+                ``label_image`` on the same grid).
+            track_ids: (B,) int ids of the targets.
+            predicted_xz_m: ``{track_id: (2,) centre (x, z) metres}`` for targets whose blob
+                vanished this frame (occlusion: the tracker's predicted position).
+            ref_T_frame: (4, 4) float transform of this frame into a reference camera frame,
+                metres; ``None`` = this frame's own.
+            lane: (N, N) float lane channel; ``None`` = zeros.
+            obstacles: (N, N) float obstacle channel; ``None`` = zeros.
+            sequence: the sequence name, for error messages.
+
+        Returns:
+            The :class:`FrameChannels`: channels (B, 5, M, M) float32 on :attr:`output_grid`,
+            centres (B, 2) metres (in the reference frame when ``ref_T_frame`` is given).
+
+        Raises:
+            BevappsError: layout or detections on another grid, of another frame, a target neither
+                detected nor predicted (naming the sequence, frame and id), or the errors of
+                :func:`render_channels`.
         """
         if layout.grid != self.grid or detections.grid != self.grid:
             raise BevappsError(
