@@ -103,12 +103,37 @@ class InferNet(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def zero_state(self, x: Tensor) -> InferState:
+        """The all-zero state that starts a sequence, on ``x``'s device and dtype.
+
+        Args:
+            x: (B, in_channels, S, S) an input of the sequence (only its batch size, side and dtype
+                are used).
+
+        Returns:
+            ``(h, c, h1, c1, h2, c2)``: zeros of (B, 64, S/8, S/8) twice, (B, 16, S/2, S/2) twice,
+            (B, 32, S/4, S/4) twice.
+        """
         b, _, s, _ = x.shape
         z = lambda ch, k: x.new_zeros((b, ch, s // k, s // k))  # noqa: E731
         return (z(64, 8), z(64, 8), z(16, 2), z(16, 2), z(32, 4), z(32, 4))
 
     def step(self, x: Tensor, state: InferState | None = None) -> tuple[Tensor, InferState]:
-        """One frame: x (B, 5, S, S), state or None → (out (B, 1, S, S), new state)."""
+        """One frame.
+
+        Args:
+            x: (B, in_channels, S, S) float32 input channels in [0, 1], S divisible by 8 (256 for
+                official weights).
+            state: ``(h, c, h1, c1, h2, c2)`` of the previous frame (see :meth:`zero_state` for the
+                shapes), or ``None`` at a sequence start (zeros).
+
+        Returns:
+            ``(out, state)``: the raw score map (B, 1, S, S) and the new state (``h1``, ``h2``
+            rectified when ``rectify_skip_state``).
+
+        Raises:
+            BevappsError: ``x`` not (B, in_channels, S, S) with S divisible by 8, a state of other
+                than six tensors, or one that does not fit ``x``.
+        """
         if x.ndim != 4 or x.shape[1] != self.in_channels or x.shape[2] != x.shape[3] or x.shape[2] % 8:
             raise BevappsError(
                 f"InferNet.step expects x of shape (B, {self.in_channels}, S, S) with S divisible "
@@ -139,12 +164,37 @@ class InferNet(nn.Module):
         return out, (h, c, h1, c1, h2, c2)
 
     def forward(self, x: Tensor, state: InferState | None = None) -> tuple[Tensor, InferState]:
+        """Same as :meth:`step`.
+
+        Args:
+            x: (B, in_channels, S, S) float32 input channels in [0, 1], S divisible by 8.
+            state: ``(h, c, h1, c1, h2, c2)`` or ``None`` (zeros).
+
+        Returns:
+            ``(out (B, 1, S, S) raw scores, new state)``.
+
+        Raises:
+            BevappsError: see :meth:`step`.
+        """
         return self.step(x, state)
 
     @classmethod
     def from_official(cls, path: str | os.PathLike, rectify_skip_state: bool = True) -> "InferNet":
-        """An official INFER checkpoint (``checkpoint.tar`` / ``checkpoint_future.tar``) → eval-mode
-        CPU model; missing, unknown or mis-shaped keys are an error listing them."""
+        """Load an official INFER checkpoint (``checkpoint.tar`` / ``checkpoint_future.tar``).
+
+        Args:
+            path: the checkpoint file.
+            rectify_skip_state: reproduce the official rectified skip states (needed for the
+                official outputs).
+
+        Returns:
+            An eval-mode CPU :class:`InferNet` with the checkpoint's float32 weights.
+
+        Raises:
+            InputFormatError: the file is unreadable or not INFER's format (see
+                :func:`load_official_checkpoint`), or its state dict has missing, unknown or
+                mis-shaped keys (the message lists them).
+        """
         net = cls(rectify_skip_state=rectify_skip_state)
         ckpt = load_official_checkpoint(path)
         net.load_state_dict(_checked_state(net, ckpt["model_state_dict"], path))
@@ -157,8 +207,18 @@ def load_official_checkpoint(path: str | os.PathLike) -> dict:
     The files were written by PyTorch 0.4 on GPUs (pre-zip container, ``cuda:0``
     storages, numpy float64 losses): loaded with ``map_location="cpu"`` and
     ``weights_only=True`` plus an allowlist of exactly the numpy scalar/dtype globals.
-    Returns the dict (``epoch``, ``model_state_dict``, ``optimizer_state_dict``,
-    ``train_loss``, ``valid_loss``).
+
+    Args:
+        path: the checkpoint file.
+
+    Returns:
+        The dict (``epoch``, ``model_state_dict``, ``optimizer_state_dict``, ``train_loss``,
+        ``valid_loss``).
+
+    Raises:
+        InputFormatError: naming the file, if it is missing or not a regular file, not a
+            torch file (truncated, corrupt), holds pickled objects outside the allowlist, or is
+            not a dict with ``model_state_dict``.
     """
     path = Path(path)
     check_input_file(path, "INFER checkpoint", max_bytes=None)
@@ -221,10 +281,22 @@ def save_official_checkpoint(
     optimizer: torch.optim.Optimizer | None = None,
     legacy_format: bool = False,
 ) -> Path:
-    """Write ``net`` in INFER's checkpoint format (the dict its ``train.py`` saves).
+    """Write ``net`` in INFER's checkpoint format (the dict its ``train.py`` saves), atomically.
 
-    legacy_format: the pre-zip container of PyTorch < 1.6, as the official files are.
-    Losses are stored as numpy float64, as the official files have them.
+    Losses are stored as numpy float64, as the official files have them. The parent folder
+    is created; the file is written to a temporary name and renamed.
+
+    Args:
+        path: the file to write.
+        net: the network whose ``state_dict`` is saved.
+        epoch: the ``epoch`` entry.
+        train_loss: the ``train_loss`` entry.
+        valid_loss: the ``valid_loss`` entry.
+        optimizer: its ``state_dict`` is saved too; ``None`` = an empty dict.
+        legacy_format: the pre-zip container of PyTorch < 1.6, as the official files are.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
