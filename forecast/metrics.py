@@ -51,7 +51,19 @@ __all__ = [
 
 
 def horizon_steps(horizons_s: tuple[float, ...], frame_rate_hz: float, max_steps: int) -> list[int]:
-    """Horizons in seconds → numbers of future frames; each must fit in ``max_steps``."""
+    """Horizons in seconds → numbers of future frames.
+
+    Args:
+        horizons_s: horizons, seconds.
+        frame_rate_hz: frame rate, Hz.
+        max_steps: the most future frames available.
+
+    Returns:
+        One int per horizon: ``h · frame_rate_hz`` frames.
+
+    Raises:
+        BevappsError: a horizon that is not a whole number of frames in ``1 … max_steps``.
+    """
     steps = []
     for h in horizons_s:
         k = int(round(h * frame_rate_hz))
@@ -63,7 +75,18 @@ def horizon_steps(horizons_s: tuple[float, ...], frame_rate_hz: float, max_steps
 
 
 def displacement_errors(pred_xz_m: np.ndarray, true_xz_m: np.ndarray) -> np.ndarray:
-    """L2 errors: (W, T, 2), (W, T, 2) → (W, T) metres (NaN where either is NaN)."""
+    """L2 errors per window and future frame.
+
+    Args:
+        pred_xz_m: (W, T, 2) float predicted centres, metres.
+        true_xz_m: (W, T, 2) float true centres, metres (NaN = not scored).
+
+    Returns:
+        (W, T) float64 errors, metres (NaN where either is NaN).
+
+    Raises:
+        BevappsError: the two are not both (W, T, 2).
+    """
     p, t = np.asarray(pred_xz_m, np.float64), np.asarray(true_xz_m, np.float64)
     if p.shape != t.shape or p.shape[-1:] != (2,) or p.ndim != 3:
         raise BevappsError(f"predicted and true trajectories must both be (W, T, 2); got {p.shape}, {t.shape}")
@@ -73,10 +96,21 @@ def displacement_errors(pred_xz_m: np.ndarray, true_xz_m: np.ndarray) -> np.ndar
 def heatmap_peaks(heatmaps: np.ndarray, grid: BevGrid, k: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` highest local maxima of each map.
 
-    heatmaps: (..., N, N) → ``(peaks_xz_m (..., k, 2), valid (..., k))``: cell centres of
-    the peaks in decreasing order of value. A peak is a cell with a positive value not
-    exceeded in its 3 × 3 neighbourhood (cells of a plateau all count); a map with fewer
-    than ``k`` peaks has its extra slots marked invalid.
+    A peak is a cell with a positive value not exceeded in its 3 × 3 neighbourhood (cells of
+    a plateau all count); a map with fewer than ``k`` peaks has its extra slots marked
+    invalid.
+
+    Args:
+        heatmaps: (..., N, N) float maps on ``grid``.
+        grid: the maps' grid (cell centres in metres).
+        k: number of peaks per map (≥ 1).
+
+    Returns:
+        ``(peaks_xz_m, valid)``: (..., k, 2) float64 cell centres of the peaks, metres, in
+        decreasing order of value, and (..., k) bool.
+
+    Raises:
+        BevappsError: maps not ending in the grid's shape, or ``k < 1``.
     """
     h = np.asarray(heatmaps, dtype=np.float32)
     n = grid.size
@@ -102,7 +136,22 @@ def heatmap_peaks(heatmaps: np.ndarray, grid: BevGrid, k: int = 5) -> tuple[np.n
 
 
 def topk_peak_errors(heatmaps: np.ndarray, true_xz_m: np.ndarray, grid: BevGrid, k: int = 5) -> np.ndarray:
-    """Best-of-top-``k`` peak errors: heatmaps (W, T, N, N), truth (W, T, 2) → (W, T) metres."""
+    """Best-of-top-``k`` peak errors (INFER's top-k metric per frame).
+
+    Args:
+        heatmaps: (W, T, N, N) float maps on ``grid``.
+        true_xz_m: (W, T, 2) float true centres on the maps' frames, metres (NaN = not scored).
+        grid: the maps' grid.
+        k: number of peaks per map.
+
+    Returns:
+        (W, T) float64 distance from the truth to the nearest valid peak, metres (inf for a
+        map without peaks, NaN where the truth is NaN).
+
+    Raises:
+        BevappsError: ``true_xz_m`` not of the heatmaps' leading shape, or the errors of
+            :func:`heatmap_peaks`.
+    """
     peaks, valid = heatmap_peaks(heatmaps, grid, k)
     t = np.asarray(true_xz_m, np.float64)
     if t.shape != peaks.shape[:-2] + (2,):
@@ -139,10 +188,25 @@ def summarise_errors(
     miss_threshold_m: float = 2.0,
     topk_errors_m: np.ndarray | None = None,
 ) -> list[HorizonMetrics]:
-    """Per-window errors (W, T) (and optional best-of-top-k errors (W, T)) → one row per horizon.
+    """Per-window errors → one metric row per horizon.
 
     Frames with NaN error are skipped in ADE; a window whose frame ``h·rate`` is NaN is not
     counted in FDE / miss rate at ``h``.
+
+    Args:
+        errors_m: (W, T) float errors, metres (:func:`displacement_errors`).
+        horizons_s: horizons, seconds (each a whole number of frames).
+        frame_rate_hz: frame rate of the windows, Hz.
+        miss_threshold_m: a window whose FDE at a horizon exceeds this is a miss, metres.
+        topk_errors_m: (W, T) float best-of-top-k peak errors, metres
+            (:func:`topk_peak_errors`); ``None`` = no INFER top-k column.
+
+    Returns:
+        One :class:`HorizonMetrics` per horizon (ADE, FDE in metres; miss rate in [0, 1]).
+
+    Raises:
+        BevappsError: ``errors_m`` not 2-dimensional, ``topk_errors_m`` of another shape, or a
+            horizon that does not fit (:func:`horizon_steps`).
     """
     e = np.asarray(errors_m, np.float64)
     if e.ndim != 2:
@@ -166,7 +230,16 @@ def summarise_errors(
 
 
 def format_metric_table(results: dict[str, list[HorizonMetrics]], miss_threshold_m: float = 2.0, top_k: int = 5) -> str:
-    """One table: a row per method and horizon."""
+    """One text table: a row per method and horizon.
+
+    Args:
+        results: ``{method: [HorizonMetrics per horizon]}``.
+        miss_threshold_m: the miss threshold, metres, for the column header.
+        top_k: the k of the INFER top-k column, for its header.
+
+    Returns:
+        The table, lines joined by newlines (``n/a`` for missing or non-finite values).
+    """
 
     def num(v: float | None) -> str:
         return "n/a" if v is None or not np.isfinite(v) else f"{v:.3f}"
@@ -182,8 +255,19 @@ def format_metric_table(results: dict[str, list[HorizonMetrics]], miss_threshold
 
 
 def format_ratio_line(results: dict[str, list[HorizonMetrics]], model: str = "convlstm-enet") -> str:
-    """The model's ADE and FDE per horizon divided by the strongest baseline's (the lowest
-    ADE at the last horizon among the rows without heatmaps, i.e. not the model's)."""
+    """The model's ADE and FDE per horizon divided by the strongest baseline's.
+
+    The strongest baseline is the row without the model's name prefix that has the lowest
+    ADE at the last horizon.
+
+    Args:
+        results: ``{method: [HorizonMetrics per horizon]}``.
+        model: the model's row name (rows starting with it are not baselines).
+
+    Returns:
+        ``"model / strongest baseline (name): 1s ADE r× FDE r×, …"``, or ``""`` when the model
+        or every baseline is absent.
+    """
     base = {k: v for k, v in results.items() if not k.startswith(model)}
     if model not in results or not base:
         return ""
@@ -194,7 +278,15 @@ def format_ratio_line(results: dict[str, list[HorizonMetrics]], model: str = "co
 
 
 def metrics_json(results: dict[str, list[HorizonMetrics]], **meta: Any) -> str:
-    """The table as JSON: ``{"meta": {...}, "methods": {name: [row, …]}}``."""
+    """The table as JSON: ``{"meta": {...}, "methods": {name: [row, …]}}``.
+
+    Args:
+        results: ``{method: [HorizonMetrics per horizon]}``.
+        meta: JSON-serialisable facts stored under ``"meta"`` (checkpoint, windows, …).
+
+    Returns:
+        The JSON text, indented, ending in a newline.
+    """
     return json.dumps({"meta": meta, "methods": {k: [r.to_dict() for r in v] for k, v in results.items()}},
                       indent=2) + "\n"
 
@@ -205,12 +297,21 @@ def best_of_k_trajectories(
 ) -> np.ndarray:
     """k candidate trajectories per window from a multi-modal last heatmap.
 
-    trajectory_xz_m (W, F, 2): the top-1 roll-out; last_heatmaps (W, N, N): its last map,
-    on the frame offset by last_offsets_xz_m (W, 2). Candidate 0 is the top-1 trajectory;
-    candidate j ≥ 1 ends at the j-th highest peak of the last map (:func:`heatmap_peaks`,
-    the top-1's own end excluded when that peak is within one cell of it) and deviates from
-    the top-1 trajectory linearly in time (0 at the last observed frame). Windows with fewer
-    peaks repeat the top-1 trajectory. Returns (W, k, F, 2) metres."""
+    Candidate 0 is the top-1 trajectory; candidate j ≥ 1 ends at the j-th highest peak of
+    the last map (:func:`heatmap_peaks`, the top-1's own end excluded when that peak is
+    within 1.5 cells of it) and deviates from the top-1 trajectory linearly in time (0 at
+    the last observed frame). Windows with fewer peaks repeat the top-1 trajectory.
+
+    Args:
+        trajectory_xz_m: (W, F, 2) float top-1 roll-out, metres.
+        last_heatmaps: (W, N, N) float its last map, on ``grid``.
+        last_offsets_xz_m: (W, 2) float offset of the last map's frame, metres.
+        grid: the maps' grid.
+        k: number of candidates.
+
+    Returns:
+        (W, k, F, 2) float64 candidate trajectories, metres.
+    """
     traj = np.asarray(trajectory_xz_m, np.float64)
     w, f, _ = traj.shape
     out = np.repeat(traj[:, None], k, axis=1)
@@ -234,8 +335,22 @@ def summarise_best_of_k(
     frame_rate_hz: float = 10.0,
     miss_threshold_m: float = 2.0,
 ) -> list[HorizonMetrics]:
-    """Errors (W, k, F) of k candidates → one row per horizon: minADE, minFDE (each the
-    minimum over the candidates, taken separately) and the miss rate of minFDE."""
+    """Errors of k candidates → one row per horizon: minADE, minFDE and the miss rate of minFDE.
+
+    minADE and minFDE are each the minimum over the candidates, taken separately.
+
+    Args:
+        errors_m: (W, k, F) float errors of each candidate, metres.
+        horizons_s: horizons, seconds (each a whole number of frames).
+        frame_rate_hz: frame rate of the windows, Hz.
+        miss_threshold_m: a window whose FDE at a horizon exceeds this is a miss, metres.
+
+    Returns:
+        One :class:`HorizonMetrics` per horizon (``infer_topk_m`` None).
+
+    Raises:
+        BevappsError: ``errors_m`` not 3-dimensional, or a horizon that does not fit.
+    """
     e = np.asarray(errors_m, np.float64)
     if e.ndim != 3:
         raise BevappsError(f"errors_m must be (W, k, F), got {e.shape}")
@@ -255,13 +370,27 @@ def turning_windows(
     history_xz_m: np.ndarray, future_xz_m: np.ndarray, *, min_angle_deg: float = 15.0,
     min_speed_mps: float = 1.7, frames: int = 3, frame_rate_hz: float = 10.0,
 ) -> np.ndarray:
-    """Which windows turn: (W, T, 2) observed and (W, F, 2) true future centres (one camera
-    frame) → (W,) bool.
+    """Which windows turn.
 
     The heading at the last observed frame is the direction of its displacement over the
     last ``frames`` observed frames, the heading at the end of the future that over the
     last ``frames`` future frames; both need a speed above ``min_speed_mps`` over those
-    frames, and a window turns where they differ by at least ``min_angle_deg``."""
+    frames, and a window turns where they differ by at least ``min_angle_deg``.
+
+    Args:
+        history_xz_m: (W, T, 2) float observed centres, metres (one camera frame).
+        future_xz_m: (W, F, 2) float true future centres, metres (same frame).
+        min_angle_deg: the smallest heading change of a turn, degrees.
+        min_speed_mps: the slowest speed whose heading counts, m/s.
+        frames: frames over which each heading is taken.
+        frame_rate_hz: frame rate, Hz.
+
+    Returns:
+        (W,) bool.
+
+    Raises:
+        BevappsError: inputs not (W, T, 2) and (W, F, 2) with T, F > ``frames``.
+    """
     h = np.asarray(history_xz_m, np.float64)
     f = np.asarray(future_xz_m, np.float64)
     if h.ndim != 3 or f.ndim != 3 or h.shape[0] != f.shape[0] or min(h.shape[1], f.shape[1]) <= frames:
