@@ -164,10 +164,26 @@ class ConvLSTMENet(nn.Module):
         self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None,
         offset_xz_m: Tensor | None = None,
     ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
-        """x: (B, C, N, N) frame t → scores (B, N, N) of the target at t + 1, new LSTM states.
+        """One step on frame t: scores of the target's position at t + 1 and the new LSTM states.
 
-        ``frame = "cv"``: ``offset_xz_m`` (B, 2) is frame t's offset (see :meth:`frame_offsets`);
-        x is on the input grid and is translated onto that frame, the scores are on frame t + 1's."""
+        With ``frame = "cv"`` the input (on the input grid) is translated onto frame t (offset
+        ``offset_xz_m``, see :meth:`frame_offsets`); the scores are then on frame t + 1's.
+        (N = ``grid_size``; scores and heatmaps are on :attr:`head_grid`, N × N, or
+        (N/p)² with ``head = "pooled"``, p = ``input_pool``.)
+
+        Args:
+            x: (B, C, N, N) float input channels of frame t (INFER's order), on the input grid.
+            lstm: the three ConvLSTM states ``(skip0, skip1, bottleneck)``, each ``(h, c)``, of the
+                previous step, or ``None`` (zeros: a new sequence).
+            offset_xz_m: (B, 2) float offset of frame t, metres; required for ``frame = "cv"``,
+                unused otherwise.
+
+        Returns:
+            ``(scores, lstm)``: raw scores (B, N, N) and the new states.
+
+        Raises:
+            BevappsError: ``frame = "cv"`` without ``offset_xz_m``, or the encoder's shape errors.
+        """
         if not self.moving_frame:
             return self.core_step(self.prepare(x), lstm)
         if offset_xz_m is None:
@@ -179,9 +195,24 @@ class ConvLSTMENet(nn.Module):
         lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None,
         head_input: HeadInput | None = None, frame_index: int = 0,
     ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
-        """One roll-out step of a ``frame = "cv"`` model: target (B, 1, N, N) already on frame t
-        (the fed-back heatmap), context (B, 4, N, N) on the input grid, offset (B, 2) of frame
-        t → scores (B, N, N) on frame t + 1, new LSTM states."""
+        """One roll-out step of a ``frame = "cv"`` model, the target channel already on frame t.
+        (N = ``grid_size``; scores and heatmaps are on :attr:`head_grid`, N × N, or
+        (N/p)² with ``head = "pooled"``, p = ``input_pool``.)
+
+        Args:
+            target: (B, 1, N, N) (or, for a pooled head, (B, 1, N/p, N/p)) float fed-back heatmap
+                (or teacher map), already on frame t.
+            context: (B, 4, N, N) float context channels on the input grid; translated onto frame t.
+            offset_xz_m: (B, 2) float offset of frame t, metres.
+            lstm: the three ConvLSTM states ``(skip0, skip1, bottleneck)``, each ``(h, c)``, of the
+                previous step, or ``None`` (zeros: a new sequence).
+            head_input: what the offset head reads besides the states (``None``: the prior stays at
+                the frame centre).
+            frame_index: frames after the last observed one of the frame the scores are for.
+
+        Returns:
+            ``(scores, lstm)``: raw scores (B, N, N) on frame t + 1 and the new states.
+        """
         if self.pooled_head:  # the fed-back map is on the pooled grid already
             tgt = torch.threshold(target, TINY_BELOW, 0.0) if target.shape[-1] != self.config.grid_size \
                 else self.prepare(target)
@@ -193,18 +224,49 @@ class ConvLSTMENet(nn.Module):
     # -- the constant-velocity frame ----------------------------------------------------------------
 
     def shift(self, prepared: Tensor, offset_xz_m: Tensor) -> Tensor:
+        """Translate prepared maps onto a moving frame (:func:`forecast.moving_frame.shift_maps`).
+
+        Args:
+            prepared: (B, C, n, n) float maps on the input grid's square (any resolution).
+            offset_xz_m: (B, 2) float offsets of the frames, metres.
+
+        Returns:
+            (B, C, n, n) float maps whose cell at point ``q`` holds the input at ``q + offset``
+            (zeros beyond the grid).
+        """
         return shift_maps(prepared, offset_xz_m, self.config.grid_range_m)
 
     def channel_centres(self, maps: Tensor) -> Tensor:
-        """Centroids of non-negative maps (the target channel): (..., N, N) → (..., 2) metres."""
+        """Centroids of non-negative maps (the target channel), on the input grid.
+
+        Args:
+            maps: (..., N, N) float maps (negative values are clamped to 0).
+
+        Returns:
+            (..., 2) float soft-argmax positions ``(x, z)``, metres.
+        """
         return heatmap_positions(maps.clamp_min(0), self.grid, "soft-argmax")
 
     def frame_motion(self, frames: Tensor, history_xz_m: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Observed frames (B, T, C, N, N) → the frame's anchor (B, 2) and motion
-        (:func:`forecast.moving_frame.fit_frame_motion`) from the target's observed centres
-        ``history_xz_m`` (B, T, 2) when given (the tracker's, in the frames' camera frame),
-        else from the target channel's centroids (biased where a heatmap is cut by the
-        grid's edge). Zero velocity with one frame."""
+        """The moving frame's anchor and motion from the observed frames.
+
+        From the target's observed centres ``history_xz_m`` when given (the tracker's, in the
+        frames' camera frame), else from the target channel's centroids (biased where a heatmap
+        is cut by the grid's edge); :func:`forecast.moving_frame.fit_frame_motion`. Zero velocity
+        with one frame.
+
+        Args:
+            frames: (B, T, C, N, N) float observed frames (only channel 0 is read, and only
+                without ``history_xz_m``).
+            history_xz_m: (B, T, 2) float finite observed centres, metres, or ``None``.
+
+        Returns:
+            ``(anchor_xz_m (B, 2) metres, velocity_xz_m)``: velocity (B, 2) metres per frame, or
+            (B, 3) with the yaw rate (rad per frame) for ``frame_velocity = "ctrv"``.
+
+        Raises:
+            BevappsError: ``history_xz_m`` not finite or not of shape (B, T, 2).
+        """
         if history_xz_m is not None:
             pos = torch.as_tensor(history_xz_m, device=frames.device).to(frames.dtype)
             if pos.shape != (*frames.shape[:2], 2) or not bool(torch.isfinite(pos).all()):
@@ -215,14 +277,31 @@ class ConvLSTMENet(nn.Module):
         return fit_frame_motion(pos, self.config)
 
     def frame_offsets(self, anchor_xz_m: Tensor, velocity_xz_m: Tensor, index: Tensor | list[int]) -> Tensor:
-        """Offsets (B, K, 2) metres of the frames ``index`` (K,) frames after the last observed
-        one (:func:`forecast.moving_frame.frame_offsets`; the frame centre is the centre of
-        cell (N/2, N/2) of the head grid)."""
+        """Offsets of the frames ``index`` frames after the last observed one.
+
+        :func:`forecast.moving_frame.frame_offsets`; the frame centre is the centre of cell
+        (N/2, N/2) of the head grid.
+
+        Args:
+            anchor_xz_m: (B, 2) float anchor, metres (:meth:`frame_motion`).
+            velocity_xz_m: (B, 2) float velocity, metres per frame, or (B, 3) with the yaw rate.
+            index: (K,) int frame indices (negative: observed frames, 0: the last observed one).
+
+        Returns:
+            (B, K, 2) float offsets, metres: a point ``q`` of frame k is ``q + offset`` on the grid.
+        """
         return frame_offsets(anchor_xz_m, velocity_xz_m, index, self._grid_centre)
 
     def output_offsets(self, state: RolloutState, steps: int) -> Tensor:
-        """Offsets (B, steps, 2) of the maps :meth:`continue_rollout` returns from ``state``
-        (zeros for ``frame = "grid"``)."""
+        """Offsets of the maps :meth:`continue_rollout` returns from ``state``.
+
+        Args:
+            state: the roll-out state (its anchor, velocity and ``frame_index``).
+            steps: number of maps.
+
+        Returns:
+            (B, steps, 2) float offsets, metres (zeros for ``frame = "grid"``).
+        """
         b = state.logits.shape[0]
         if not self.moving_frame or state.anchor_xz_m is None or state.velocity_xz_m is None:
             return state.logits.new_zeros(b, steps, 2)
@@ -230,23 +309,42 @@ class ConvLSTMENet(nn.Module):
                                   list(range(state.frame_index, state.frame_index + steps)))
 
     def target_heatmaps(self, xz_m: Tensor, offsets_xz_m: Tensor, sigma_m: float) -> tuple[Tensor, Tensor]:
-        """The adapter's Gaussian maps (:func:`~forecast.infer_adapter.gaussian_heatmaps`, peak 1)
-        of points (..., 2) on their frames (offsets (..., 2)) → (maps (..., N, N), on-frame
-        (...,) bool): training targets and teacher-forcing inputs on the frames the network
-        predicts on."""
+        """The adapter's Gaussian maps of points on their frames, on the head grid.
+
+        :func:`~forecast.infer_adapter.gaussian_heatmaps` (peak 1) of ``xz_m − offsets_xz_m``:
+        training targets and teacher-forcing inputs on the frames the network predicts on.
+
+        Args:
+            xz_m: (..., 2) float points ``(x, z)``, metres, finite.
+            offsets_xz_m: (..., 2) float offsets of their frames, metres.
+            sigma_m: the Gaussian's standard deviation, metres.
+
+        Returns:
+            ``(maps, on_frame)``: (..., n, n) float32 maps and (...) bool (the point falls on its
+            frame), on ``offsets_xz_m``'s device.
+
+        Raises:
+            BevappsError: non-finite points (:func:`gaussian_heatmaps`).
+        """
         q = (xz_m - offsets_xz_m).detach().cpu().numpy()
         grid = self.head_grid
         maps = torch.from_numpy(gaussian_heatmaps(q, grid, sigma_m)).to(offsets_xz_m.device)
         return maps, torch.from_numpy(grid.contains(q)).to(offsets_xz_m.device)
 
     def prepare(self, x: Tensor, nonnegative: bool = False) -> Tensor:
-        """(B, C, N, N) inputs → what the encoder reads (B, C, N/p, N/p): subnormals zeroed,
-        ``input_pool``-pooled (:meth:`precondition_prepared` takes such frames; a training
-        cache stores them).
+        """Inputs → what the encoder reads: subnormals zeroed, ``input_pool``-pooled.
 
+        :meth:`precondition_prepared` takes such frames; a training cache stores them.
         Element- and plane-wise, so channels (or frames) may be prepared separately or together
         with the same result; the roll-out prepares the frozen context channels only once.
-        nonnegative: the caller knows ``x >= 0`` (the fed-back heatmap), so ``|x| = x``."""
+
+        Args:
+            x: (B, C, N, N) float inputs.
+            nonnegative: the caller knows ``x >= 0`` (the fed-back heatmap), so ``|x| = x``.
+
+        Returns:
+            (B, C, N/p, N/p) float, p = ``input_pool``.
+        """
         # Gaussian tails and fed-back softmax maps hold float32 subnormals, which make CPU
         # convolutions many times slower; they carry no information, so they become zeros.
         pool = self.config.input_pool
@@ -267,9 +365,22 @@ class ConvLSTMENet(nn.Module):
         self, x: Tensor, lstm: tuple[LSTMState, LSTMState, LSTMState] | None = None,
         head_input: HeadInput | None = None, frame_index: int = 0,
     ) -> tuple[Tensor, tuple[LSTMState, LSTMState, LSTMState]]:
-        """Prepared inputs (B, C, N/p, N/p) → scores (B, N, N), new LSTM states. For the offset
-        head: ``head_input`` and ``frame_index`` (the frame the scores are for), what it reads
-        besides the states (without ``head_input`` the prior stays at the frame centre)."""
+        """Prepared inputs → scores and new LSTM states (encoder, the three ConvLSTMs, decoder).
+        (N = ``grid_size``; scores and heatmaps are on :attr:`head_grid`, N × N, or
+        (N/p)² with ``head = "pooled"``, p = ``input_pool``.)
+
+        Args:
+            x: (B, C, N/p, N/p) float prepared inputs (:meth:`prepare`), already on the step's frame.
+            lstm: the three ConvLSTM states ``(skip0, skip1, bottleneck)``, each ``(h, c)``, of the
+                previous step, or ``None`` (zeros: a new sequence).
+            head_input: what the offset head reads besides the states (``None``: the prior stays at
+                the frame centre).
+            frame_index: frames after the last observed one of the frame the scores are for (the
+                offset head's input).
+
+        Returns:
+            ``(scores, lstm)``: raw scores (B, N, N) and the new states.
+        """
         s_skip0, s_skip1, s_bott = lstm if lstm is not None else (None, None, None)
         e = self.encoder(x)
         h0, s_skip0 = self.lstm_skip0(e.skips[0], s_skip0)
@@ -293,11 +404,25 @@ class ConvLSTMENet(nn.Module):
         return logits[:, 0]
 
     def heatmap(self, logits: Tensor) -> Tensor:
-        """Scores (..., N, N) → spatial-softmax probabilities (..., N, N)."""
+        """Scores → spatial-softmax probabilities (each map sums to 1).
+
+        Args:
+            logits: (..., n, n) float raw scores.
+
+        Returns:
+            (..., n, n) float probabilities.
+        """
         return torch.softmax(logits.flatten(-2), dim=-1).view_as(logits)
 
     def positions(self, heatmaps: Tensor) -> Tensor:
-        """(..., N, N) probabilities → (..., 2) metres, by ``config.position``."""
+        """Heatmaps → positions, by ``config.position`` (:func:`~forecast.moving_frame.heatmap_positions`).
+
+        Args:
+            heatmaps: (..., n, n) float probabilities on :attr:`head_grid`.
+
+        Returns:
+            (..., 2) float positions ``(x, z)`` on the maps' frames, metres.
+        """
         return heatmap_positions(heatmaps, self.head_grid, self.config.position, self.config.soft_argmax_radius_cells)
 
     # -- checked inputs ------------------------------------------------------------------------------
@@ -324,9 +449,20 @@ class ConvLSTMENet(nn.Module):
 
     def observe(self, frames: Tensor, lstm: tuple | None = None,
                 history_xz_m: Tensor | None = None) -> tuple[Tensor, tuple]:
-        """Teacher-forced run: frames (B, T, C, N, N) → scores (B, T, N, N) (step t predicts t + 1;
-        ``frame = "cv"``: on frame t + 1 of the frames :meth:`frame_motion` of ``frames`` defines,
-        the last observed frame being index 0)."""
+        """Teacher-forced run over given frames (step t predicts t + 1).
+
+        With ``frame = "cv"`` each step's scores are on frame t + 1 of the frames
+        :meth:`frame_motion` of ``frames`` defines, the last observed frame being index 0.
+
+        Args:
+            frames: (B, T, C, N, N) float input frames.
+            lstm: the three ConvLSTM states to continue from, or ``None`` (zeros).
+            history_xz_m: (B, T, 2) float observed centres, metres, for the moving frame; ``None``
+                = from the target channel.
+
+        Returns:
+            ``(scores (B, T, N, N), lstm)``: raw scores of every step and the final states.
+        """
         out = []
         t_all = frames.shape[1]
         offs = None
@@ -342,8 +478,27 @@ class ConvLSTMENet(nn.Module):
         future_context: Tensor | None = None, teacher_heatmaps: Tensor | None = None,
         teacher_mask: Tensor | None = None, detach_feedback: bool = False,
     ) -> tuple[Tensor, RolloutState]:
-        """Scores (B, steps, N, N) of the next ``steps`` frames and the state after them:
-        :func:`forecast.rollout.continue_rollout` of this model (its arguments)."""
+        """Scores of the next ``steps`` frames and the state after them.
+
+        :func:`forecast.rollout.continue_rollout` of this model; see there for the arguments'
+        meaning.
+
+        Args:
+            state: the state to continue (:meth:`precondition`).
+            steps: number of frames (≥ 1).
+            adapter: roll-out input settings; ``None`` = :class:`AdapterConfig` defaults.
+            future_context: (B, S, 4, N, N) float context of the future frames (S ≥ steps − 1),
+                for ``context = "per-frame"``.
+            teacher_heatmaps: (B, S, N, N) float true future heatmaps (training).
+            teacher_mask: (B, S) bool where the teacher map replaces the fed-back one (training).
+            detach_feedback: stop gradients through the fed-back heatmaps.
+
+        Returns:
+            ``(scores (B, steps, N, N), state)``.
+
+        Raises:
+            BevappsError: see :func:`forecast.rollout.continue_rollout`.
+        """
         return continue_rollout(self, state, steps, adapter=adapter, future_context=future_context,
                                 teacher_heatmaps=teacher_heatmaps, teacher_mask=teacher_mask,
                                 detach_feedback=detach_feedback)
@@ -351,13 +506,20 @@ class ConvLSTMENet(nn.Module):
     # -- the public API -------------------------------------------------------------------------------
 
     def precondition(self, frames: Tensor, history_xz_m: Tensor | None = None) -> RolloutState:
-        """Run the observed frames (10 for 1 s at 10 Hz): (T, 5, N, N) or (B, T, 5, N, N).
+        """Run the observed frames (10 for 1 s at 10 Hz); returns and keeps the state for :meth:`rollout`.
 
-        history_xz_m: (T, 2) or (B, T, 2) the target's observed centres in the frames' camera
-        frame (``frame = "cv"``: the constant-velocity frame is taken from them; default: from
-        the target channel, see :meth:`frame_motion`).
+        Args:
+            frames: (T, 5, N, N) or (B, T, 5, N, N) float observed frames on the input grid, finite.
+            history_xz_m: (T, 2) or (B, T, 2) float the target's observed centres in the frames'
+                camera frame, metres (``frame = "cv"``: the constant-velocity frame is taken from
+                them; default: from the target channel, see :meth:`frame_motion`).
 
-        Returns (and keeps, for :meth:`rollout`) the state after the last observed frame.
+        Returns:
+            The :class:`RolloutState` after the last observed frame.
+
+        Raises:
+            BevappsError: frames of another shape, not floating point or not finite, or
+                ``history_xz_m`` not finite (B, T, 2).
         """
         x, batched = self._frames(frames, "frames")
         b, t = x.shape[:2]
@@ -436,11 +598,26 @@ class ConvLSTMENet(nn.Module):
         adapter: AdapterConfig | None = None,
         future_context: Tensor | None = None,
     ) -> Forecast:
-        """Roll out ``steps`` frames from :meth:`precondition`'s state (or ``state``), feeding
-        back each prediction as the next target channel (see :meth:`continue_rollout`).
+        """Roll out ``steps`` frames from :meth:`precondition`'s state (or ``state``).
 
-        future_context: for ``adapter.context = "per-frame"``, the future frames' context
-        channels, (S, 4, N, N) or (B, S, 4, N, N) with S >= steps − 1.
+        Each prediction is fed back as the next target channel (see :meth:`continue_rollout`).
+
+        Args:
+            steps: number of future frames (≥ 1).
+            state: the state to continue; ``None`` = the one the last :meth:`precondition` kept.
+            adapter: roll-out input settings; ``None`` = :class:`AdapterConfig` defaults (frozen
+                context).
+            future_context: for ``adapter.context = "per-frame"``, the future frames' context
+                channels, (S, 4, N, N) or (B, S, 4, N, N) with S >= steps − 1.
+
+        Returns:
+            The :class:`Forecast`: heatmaps (T, n, n) / (B, T, n, n), trajectory (T, 2) /
+            (B, T, 2) metres on the input grid's frame, offsets (T, 2) / (B, T, 2) metres (without
+            the batch dimension when the frames had none).
+
+        Raises:
+            BevappsError: no state, ``future_context`` of another shape, ``steps < 1``, or
+                non-finite scores.
         """
         state = state if state is not None else self._state
         if state is None:
@@ -473,7 +650,21 @@ class ConvLSTMENet(nn.Module):
     @torch.inference_mode()
     def forecast(self, frames: Tensor, steps: int = 30, *, adapter: AdapterConfig | None = None,
                  future_context: Tensor | None = None, history_xz_m: Tensor | None = None) -> Forecast:
-        """:meth:`precondition` then :meth:`rollout`, without gradients."""
+        """:meth:`precondition` then :meth:`rollout`, without gradients (inference mode).
+
+        Args:
+            frames: (T, 5, N, N) or (B, T, 5, N, N) float observed frames.
+            steps: number of future frames.
+            adapter: roll-out input settings; ``None`` = defaults.
+            future_context: (S, 4, N, N) or (B, S, 4, N, N) future context, for ``"per-frame"``.
+            history_xz_m: (T, 2) or (B, T, 2) float observed centres, metres.
+
+        Returns:
+            The :class:`Forecast` (see :meth:`rollout`).
+
+        Raises:
+            BevappsError: see :meth:`precondition` and :meth:`rollout`.
+        """
         state = self.precondition(frames, history_xz_m)
         return self.rollout(steps, state=state, adapter=adapter, future_context=future_context)
 
@@ -488,25 +679,73 @@ class ConvLSTMENet(nn.Module):
         return model_checkpoint(self)
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
-        """Write config + state dict (+ ``extra`` plain data or tensors) to one file, atomically."""
+        """Write config + state dict (+ ``extra``) to one file, atomically.
+
+        Args:
+            path: the output file.
+            extra: more entries (plain data or tensors) stored in the checkpoint.
+
+        Returns:
+            ``path`` as a :class:`~pathlib.Path`.
+
+        Raises:
+            BevappsError: a fused inference copy, or a path that cannot be written (a folder, a
+                link, a special file).
+        """
         return save_torch_atomic(self.checkpoint(), path, extra)
 
     @classmethod
     def from_checkpoint(
         cls, payload: Mapping[str, Any], path: str | PathLike | None = None, *, grid: BevGrid | None = None
     ) -> "ConvLSTMENet":
-        """:func:`forecast.model_io.model_from_checkpoint` for this class."""
+        """:func:`forecast.model_io.model_from_checkpoint` for this class.
+
+        Args:
+            payload: the checkpoint dict (:meth:`checkpoint`).
+            path: the file it came from, for error messages.
+            grid: the data's grid; the checkpoint's must equal it.
+
+        Returns:
+            The model (training mode, on the CPU).
+
+        Raises:
+            InputFormatError: see :func:`forecast.model_io.model_from_checkpoint`.
+        """
         return model_from_checkpoint(cls, payload, path, grid=grid)
 
     @classmethod
     def load(cls, path: str | PathLike, *, device: str | torch.device = "cpu",
              grid: BevGrid | None = None) -> "ConvLSTMENet":
-        """Load a checkpoint written by :meth:`save`; eval mode. ``grid``: the data's grid, checked."""
+        """Load a checkpoint written by :meth:`save` (``weights_only=True``); eval mode.
+
+        Args:
+            path: the checkpoint file.
+            device: where to put the model.
+            grid: the data's grid; the checkpoint's must equal it.
+
+        Returns:
+            The model, in eval mode on ``device``.
+
+        Raises:
+            InputFormatError: naming the file, if it is missing, unreadable, not a forecaster
+                checkpoint, on another grid, or has missing / extra / mis-shaped keys.
+        """
         return cls.from_checkpoint(load_weights_file(path), path, grid=grid).to(device).eval()
 
     @classmethod
     def pretrained(cls, *, device: str | torch.device = "cpu", grid: BevGrid | None = None) -> "ConvLSTMENet":
-        """The packaged default model (:data:`DEFAULT_WEIGHTS`; its model card: forecast/weights/MODEL_CARD.md)."""
+        """The packaged default model (:data:`DEFAULT_WEIGHTS`; its model card: forecast/weights/MODEL_CARD.md).
+
+        Args:
+            device: where to put the model.
+            grid: the data's grid; the packaged model's must equal it.
+
+        Returns:
+            The model, in eval mode on ``device``.
+
+        Raises:
+            InputFormatError: see :meth:`load`.
+        """
         return cls.load(DEFAULT_WEIGHTS, device=device, grid=grid)
 
 
