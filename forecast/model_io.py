@@ -33,10 +33,18 @@ CHECKPOINT_VERSION = 1
 
 
 def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
-    """An eval-mode copy of ``model`` for inference with every batch norm that follows a
-    convolution folded into it (the same function up to float rounding, about 18 fewer
-    kernels per step of the default model); it cannot be trained or saved
-    (``is_fused`` is True)."""
+    """An eval-mode copy of ``model`` for inference, batch norms folded into their convolutions.
+
+    Every batch norm that follows a convolution is folded into it (the same function up to
+    float rounding, about 18 fewer kernels per step of the default model); the copy has no
+    gradients and cannot be trained or saved (``is_fused`` is True).
+
+    Args:
+        model: the forecaster (left unchanged).
+
+    Returns:
+        The fused copy, on ``model``'s device.
+    """
     from torch.nn.utils.fusion import fuse_conv_bn_eval
 
     copy = type(model)(model.config).to(model.device)
@@ -66,6 +74,12 @@ def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
 def model_checkpoint(model: ConvLSTMENet) -> dict[str, Any]:
     """The one-file checkpoint payload of ``model``: format tag, config and CPU state dict.
 
+    Args:
+        model: the forecaster.
+
+    Returns:
+        The dict to ``torch.save`` (``format``, ``format_version``, ``config``, ``state_dict``).
+
     Raises:
         BevappsError: ``model`` is a fused inference copy.
     """
@@ -77,6 +91,15 @@ def model_checkpoint(model: ConvLSTMENet) -> dict[str, Any]:
 def model_from_checkpoint(cls: type[ConvLSTMENet], payload: Mapping[str, Any], path: str | PathLike | None = None,
                           *, grid: BevGrid | None = None) -> ConvLSTMENet:
     """A model of class ``cls`` from a checkpoint payload (what :func:`model_checkpoint` makes).
+
+    Args:
+        cls: the model class (:class:`~forecast.model.ConvLSTMENet`).
+        payload: the checkpoint dict.
+        path: the file it came from, for error messages.
+        grid: the data's grid; the checkpoint's must equal it (``None``: not checked).
+
+    Returns:
+        The model with the checkpoint's weights (training mode, CPU).
 
     Raises:
         InputFormatError: another format or version, no config or state dict, another grid

@@ -23,11 +23,19 @@ __all__ = ["fit_frame_motion", "frame_offsets", "heatmap_positions", "least_squa
 
 
 def shift_maps(maps: Tensor, offsets_xz_m: Tensor, range_m: float) -> Tensor:
-    """Translated copies of maps: maps (B, C, n, n) on a square grid of side ``range_m``
-    metres (any resolution), offsets (B, 2) metres → (B, C, n, n) whose cell at point ``q``
-    holds the bilinear sample of the input at ``q + offset`` (zeros beyond the grid).
+    """Translated copies of maps (bilinear, zeros beyond the grid).
 
-    Rows run from far (large z) to near, columns from left to right, as :class:`BevGrid`."""
+    Rows run from far (large z) to near, columns from left to right, as :class:`BevGrid`.
+
+    Args:
+        maps: (B, C, n, n) float maps on a square grid of side ``range_m`` (any resolution).
+        offsets_xz_m: (B, 2) float offsets ``(x, z)``, metres.
+        range_m: side of the grid, metres.
+
+    Returns:
+        (B, C, n, n) maps whose cell at point ``q`` holds the bilinear sample of the input at
+        ``q + offset``.
+    """
     b = maps.shape[0]
     theta = torch.zeros(b, 2, 3, dtype=maps.dtype, device=maps.device)
     theta[:, 0, 0] = 1.0
@@ -38,8 +46,15 @@ def shift_maps(maps: Tensor, offsets_xz_m: Tensor, range_m: float) -> Tensor:
     return F.grid_sample(maps, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 def least_squares_line_torch(pos_xz_m: Tensor) -> tuple[Tensor, Tensor]:
-    """(B, T, 2) finite centres → the least-squares line's point at the last frame (B, 2) and
-    its velocity (B, 2) metres per frame (:func:`forecast.baselines.least_squares_line`)."""
+    """The least-squares line through observed centres (:func:`forecast.baselines.least_squares_line`, in torch).
+
+    Args:
+        pos_xz_m: (B, T, 2) float finite centres, metres.
+
+    Returns:
+        ``(point, velocity)``: the line's point at the last frame (B, 2) metres and its velocity
+        (B, 2) metres per frame (zero for T = 1).
+    """
     t = pos_xz_m.shape[1]
     if t < 2:
         return pos_xz_m[:, -1], torch.zeros_like(pos_xz_m[:, -1])
@@ -52,12 +67,24 @@ def least_squares_line_torch(pos_xz_m: Tensor) -> tuple[Tensor, Tensor]:
 def heatmap_positions(
     probabilities: Tensor, grid: BevGrid, method: str = "local-soft-argmax", radius_cells: int = 3
 ) -> Tensor:
-    """Positions from heatmaps: (..., N, N) probabilities → (..., 2) ``(x, z)`` metres.
+    """Positions from heatmaps.
 
     ``"argmax"``: centre of the most probable cell. ``"soft-argmax"``: expectation of the
     cell centres under the (renormalised) map. ``"local-soft-argmax"``: the expectation
     over the cells within ``radius_cells`` (Chebyshev) of the argmax, robust to a second
     mode far away.
+
+    Args:
+        probabilities: (..., N, N) float non-negative maps on ``grid``.
+        grid: the maps' grid (cell centres in metres).
+        method: ``"argmax"``, ``"soft-argmax"`` or ``"local-soft-argmax"``.
+        radius_cells: the window radius of ``"local-soft-argmax"``, cells.
+
+    Returns:
+        (..., 2) positions ``(x, z)``, metres, in the maps' dtype.
+
+    Raises:
+        BevappsError: an unknown method, or maps not ending in the grid's shape.
     """
     if method not in POSITION_ESTIMATORS:
         raise BevappsError(f"unknown position method {method!r}; valid: {', '.join(POSITION_ESTIMATORS)}")
@@ -106,10 +133,22 @@ def fit_frame_motion(pos_xz_m: Tensor, config: ForecastModelConfig) -> tuple[Ten
 
 def frame_offsets(anchor_xz_m: Tensor, velocity_xz_m: Tensor, index: Tensor | list[int],
                   centre_xz_m: Tensor) -> Tensor:
-    """Offsets (B, K, 2) metres of the frames ``index`` (K,) frames after the last observed
-    one (negative: observed frames): the extrapolated point ``anchor + index · velocity`` (or
-    the point on the constant-turn-rate arc, for a (B, 3) ``velocity_xz_m``) minus the frame
-    centre ``centre_xz_m`` (2,), so that a point ``q`` of the frame is ``q + offset`` on the grid."""
+    """Offsets of the frames ``index`` frames after the last observed one (negative: observed frames).
+
+    The extrapolated point ``anchor + index · velocity`` (or the point on the
+    constant-turn-rate arc, for a (B, 3) ``velocity_xz_m``) minus the frame centre, so that a
+    point ``q`` of the frame is ``q + offset`` on the grid.
+
+    Args:
+        anchor_xz_m: (B, 2) float anchor at the last observed frame, metres.
+        velocity_xz_m: (B, 2) float velocity, metres per frame, or (B, 3) ``(vx, vz, yaw
+            rate)`` in metres per frame and rad per frame.
+        index: (K,) frame indices.
+        centre_xz_m: (2,) float the frame centre, metres.
+
+    Returns:
+        (B, K, 2) float offsets, metres, in ``anchor_xz_m``'s dtype.
+    """
     idx = torch.as_tensor(index, dtype=anchor_xz_m.dtype, device=anchor_xz_m.device)
     centre = centre_xz_m.to(idx.dtype)
     if velocity_xz_m.shape[-1] == 3:  # "ctrv": (vx, vz, yaw rate) → points on the arc

@@ -112,16 +112,36 @@ def continue_rollout(
     teacher_mask: Tensor | None = None,
     detach_feedback: bool = False,
 ) -> tuple[Tensor, RolloutState]:
-    """Scores of the next ``steps`` frames (B, steps, N, N), the first being the prediction
-    ``state`` already holds; then the state after the last step.
+    """Scores of the next ``steps`` frames, the first being the prediction ``state`` already holds;
+    then the state after the last step.
 
     Each step's input is :func:`~forecast.infer_adapter.rollout_input` of the previous
-    heatmap under ``adapter`` (default :class:`AdapterConfig`: frozen context, min–max
-    feedback). future_context: (B, S, 4, N, N) context channels of the future frames
-    (S >= steps − 1; frame 0 = the first predicted frame), needed for
-    ``adapter.context = "per-frame"``. Training only: where ``teacher_mask (B, S)`` is
-    True the target channel is ``teacher_heatmaps (B, S, N, N)`` (the true future
-    heatmaps) instead of the fed-back prediction (scheduled teacher forcing).
+    heatmap under ``adapter``. Training only: where ``teacher_mask`` is True the target
+    channel is ``teacher_heatmaps`` (the true future heatmaps) instead of the fed-back
+    prediction (scheduled teacher forcing). Frozen context without teacher forcing runs
+    :func:`frozen_rollout`.
+
+    Args:
+        model: the forecaster.
+        state: the state to continue (:meth:`ConvLSTMENet.precondition`).
+        steps: number of frames (≥ 1).
+        adapter: roll-out input settings; ``None`` = :class:`AdapterConfig` (frozen context,
+            min–max feedback).
+        future_context: (B, S, 4, N, N) float context channels of the future frames
+            (S >= steps − 1; frame 0 = the first predicted frame), needed for
+            ``adapter.context = "per-frame"``.
+        teacher_heatmaps: (B, S, n, n) float true future heatmaps on the predicted frames.
+        teacher_mask: (B, S) bool where the teacher map replaces the fed-back one.
+        detach_feedback: stop gradients through the fed-back heatmaps.
+
+    Returns:
+        ``(scores, state)``: raw scores (B, steps, n, n) and the state after the last step
+        (``frame_index`` advanced by ``steps − 1``).
+
+    Raises:
+        BevappsError: ``steps < 1``, ``future_context`` / ``teacher_heatmaps`` of the wrong
+            shape, ``"per-frame"`` without ``future_context``, only one of ``teacher_heatmaps``
+            and ``teacher_mask``, or a non-finite fed-back map.
     """
     adapter = adapter or AdapterConfig()
     if steps < 1:
@@ -177,14 +197,28 @@ def continue_rollout(
 def frozen_rollout(
     model: ConvLSTMENet, state: RolloutState, steps: int, adapter: AdapterConfig, detach_feedback: bool = False
 ) -> tuple[Tensor, Tensor, RolloutState]:
-    """The roll-out with frozen context and no teacher forcing (every test-time roll-out):
-    scores (B, steps, N, N), their heatmaps (B, steps, N, N) and the state after it.
+    """The roll-out with frozen context and no teacher forcing (every test-time roll-out).
 
     The same computation as the general loop of :func:`continue_rollout`, whose input
     each step is ``rollout_input`` (fed-back target channel + the last observed frame's
     context), without recomputing what does not change: the frozen context channels are
     prepared (subnormals zeroed, pooled) once, and each step prepares only the fed-back
-    target channel; the heatmaps the feedback needed are kept, not recomputed."""
+    target channel; the heatmaps the feedback needed are kept, not recomputed.
+
+    Args:
+        model: the forecaster.
+        state: the state to continue.
+        steps: number of frames (≥ 1).
+        adapter: roll-out input settings (``minmax_feedback``).
+        detach_feedback: stop gradients through the fed-back heatmaps.
+
+    Returns:
+        ``(scores, heatmaps, state)``: raw scores (B, steps, n, n), their spatial-softmax
+        heatmaps (B, steps, n, n) and the state after the last step.
+
+    Raises:
+        BevappsError: non-finite scores at the end of the roll-out.
+    """
     # the context channels as the encoder reads them: pre-conditioning prepared them already
     ctx = state.prepared_last[:, 1:] if state.prepared_last is not None else model.prepare(state.last_observed[:, 1:])
     ctx_steps = None
