@@ -182,7 +182,18 @@ class ForecastModelConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], path: str | PathLike | None = None) -> "ForecastModelConfig":
-        """Checkpoint config → config; unknown keys and bad values name the file."""
+        """Checkpoint config → config (lists become tuples); unknown keys and bad values name the file.
+
+        Args:
+            d: the checkpoint's ``config`` entry (:meth:`to_dict`).
+            path: the checkpoint file, for error messages.
+
+        Returns:
+            The validated :class:`ForecastModelConfig`.
+
+        Raises:
+            InputFormatError: unknown keys (listing the valid ones) or a value the config rejects.
+        """
         valid = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(valid))
         if unknown:

@@ -129,9 +129,21 @@ class OffsetHead(nn.Module):
         nn.init.zeros_(self.layers[2].bias)
 
     def prepare(self, head_input: HeadInput, frame_rate_hz: float = 10.0, frames: int = 64) -> HeadInput:
-        """What does not change during a roll-out, computed once: the hidden layer's part from
-        the kinematics and context (B, H), the time basis ``scale · (t, t², t³)`` and the
-        rotation from (along, across) to (x, z) of frames 0 … ``frames`` − 1."""
+        """What does not change during a roll-out, computed once.
+
+        The hidden layer's part from the kinematics and context, the time basis
+        ``scale_m · (t, t², t³)`` (t seconds after the last observed frame) and the rotation from
+        (along, across) to (x, z) of frames 0 … ``frames`` − 1.
+
+        Args:
+            head_input: the roll-out's :class:`HeadInput` (:func:`kinematic_features`).
+            frame_rate_hz: frames per second (the time of frame k is ``k / frame_rate_hz``).
+            frames: number of frames the basis and rotations cover.
+
+        Returns:
+            A copy of ``head_input`` with ``static_hidden`` (B, H), ``basis`` (frames, 3) metres and
+            ``rotations`` (B, frames, 2, 2) filled in.
+        """
         lin = self.layers[0]
         kin = head_input.kinematics.to(lin.weight.dtype)
         ctx = head_input.context if head_input.context is not None else kin.new_zeros(kin.shape[0], CONTEXT_FEATURES)
@@ -148,9 +160,19 @@ class OffsetHead(nn.Module):
 
     def forward(self, h_bottleneck: Tensor, h_skip: Tensor, head_input: HeadInput, frame_index: int,
                 frame_rate_hz: float = 10.0) -> Tensor:
-        """h_bottleneck (B, Cb, n, n), h_skip (B, Cs, m, m), the roll-out's :class:`HeadInput`
-        (best through :meth:`prepare`) and the index (frames after the last observed one) of
-        the frame being predicted → its deviation from the frame centre (B, 2) metres (x, z)."""
+        """The deviation of the prior's centre from the frame centre for one predicted frame.
+
+        Args:
+            h_bottleneck: (B, Cb, n, n) float hidden state of the bottleneck ConvLSTM.
+            h_skip: (B, Cs, m, m) float hidden state of the N/4 skip ConvLSTM.
+            head_input: the roll-out's :class:`HeadInput`, best through :meth:`prepare` (prepared
+                here when it is not, or does not cover ``frame_index``).
+            frame_index: frames after the last observed one of the frame being predicted.
+            frame_rate_hz: frames per second.
+
+        Returns:
+            (B, 2) float deviation ``(x, z)``, metres.
+        """
         hi = head_input
         if hi.static_hidden is None or hi.basis is None or hi.rotations is None or frame_index >= hi.basis.shape[0]:
             hi = self.prepare(head_input, frame_rate_hz, max(64, frame_index + 1))

@@ -96,7 +96,19 @@ class ForecastTrainConfig:
 
 
 def teacher_forcing_probability(config: ForecastTrainConfig, epoch_progress: float) -> float:
-    """``p`` after ``epoch_progress`` epochs (fractional): linear from start to end, then end."""
+    """The teacher-forcing probability ``p`` after ``epoch_progress`` epochs.
+
+    Linear from ``teacher_forcing_start`` to ``teacher_forcing_end`` over
+    ``teacher_forcing_decay_epochs``, then ``teacher_forcing_end`` (at once when the decay is
+    0 epochs or fewer).
+
+    Args:
+        config: the training config.
+        epoch_progress: epochs done, fractional.
+
+    Returns:
+        ``p`` in [0, 1] (the config's range).
+    """
     if config.teacher_forcing_decay_epochs <= 0:
         return config.teacher_forcing_end
     a = min(1.0, max(0.0, epoch_progress / config.teacher_forcing_decay_epochs))
