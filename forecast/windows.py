@@ -155,6 +155,21 @@ class SceneSequence:
 
         Frame t of both lists must be frame t of the sequence; the grids must agree.
         Detections with ``track_id < 0`` are context only (vehicles channel), not targets.
+
+        Args:
+            name: the sequence name (errors and windows name it).
+            layouts: T per-frame layouts (road, vehicle (N, N) float32 in [0, 1]).
+            detections: T per-frame detections on the same grid (label image, centres metres,
+                sizes metres, yaw radians, track ids).
+            frame0_T_cam: (T, 4, 4) float poses for ego compensation, metres; ``None`` = none.
+            obs_type: the class given to every observation (``"Car"``).
+
+        Returns:
+            The :class:`SceneSequence`.
+
+        Raises:
+            BevappsError: lists of different lengths, no frames, a grid mismatch (naming the
+                frame), or the container's own checks (shapes, ranges, finite centres and poses).
         """
         if len(layouts) != len(detections):
             raise BevappsError(
@@ -310,7 +325,19 @@ def _spec(scene: SceneSequence, track_id: int, d: dict, a: int, config: WindowCo
 
 
 def find_windows(scene: SceneSequence, config: WindowConfig | None = None) -> list[WindowSpec]:
-    """Every window of every target track of ``scene`` (see the module docstring for the rule)."""
+    """Every window of every target track of ``scene`` (see the module docstring for the rule).
+
+    Args:
+        scene: the sequence.
+        config: window length, history, stride, gap and target-class settings; ``None`` =
+            :class:`WindowConfig` defaults.
+
+    Returns:
+        The :class:`WindowSpec` of each window, track by track.
+
+    Raises:
+        BevappsError: a track id that appears twice in one frame.
+    """
     config = config or WindowConfig()
     is_target = np.isin(scene.obs_type, list(config.target_classes))
     out: list[WindowSpec] = []
@@ -330,7 +357,21 @@ def find_windows(scene: SceneSequence, config: WindowConfig | None = None) -> li
 def window_for(
     scene: SceneSequence, track_id: int, start_frame: int, config: WindowConfig | None = None
 ) -> WindowSpec:
-    """The window of ``track_id`` starting at ``start_frame``; errors name the sequence, frame and id."""
+    """The window of ``track_id`` starting at ``start_frame``; errors name the sequence, frame and id.
+
+    Args:
+        scene: the sequence.
+        track_id: the target's track id.
+        start_frame: the window's first frame index.
+        config: window settings; ``None`` = :class:`WindowConfig` defaults.
+
+    Returns:
+        The :class:`WindowSpec` (``config.length`` frames).
+
+    Raises:
+        BevappsError: the id does not occur, the window runs past the sequence's end, or the
+            target is missing (beyond ``max_gap_frames``) in one of its frames.
+    """
     config = config or WindowConfig()
     d = _dense_track(scene, track_id, config.max_gap_frames)
     if d is None:
