@@ -81,8 +81,18 @@ __all__ = [
 
 
 def mirror_batch(batch: Mapping[str, Any], flip: Tensor) -> dict[str, Any]:
-    """Lateral mirror (x → −x) of the windows where ``flip (B,)`` is True: columns of every
-    map reversed, x of every centre negated. Returns a new dict; the input is untouched."""
+    """Lateral mirror (x → −x) of the windows where ``flip`` is True.
+
+    Columns of every map (``inputs``, ``future_heatmaps``, ``future_context``) reversed, x of
+    every centre (``history_xz_m``, ``future_xz_m``) negated.
+
+    Args:
+        batch: a batch of :func:`forecast.dataset.collate_samples`.
+        flip: (B,) bool which windows to mirror.
+
+    Returns:
+        A new dict (the input is untouched; the same dict's entries when nothing flips).
+    """
     out = dict(batch)
     if not bool(flip.any()):
         return out
@@ -119,7 +129,14 @@ class EpochRecord:
 
 
 def last_path(out: str | PathLike) -> Path:
-    """Where the resumable state of a run writing ``out`` lives: ``NAME.last.pt`` beside it."""
+    """Where the resumable state of a run writing ``out`` lives: ``NAME.last.pt`` beside it.
+
+    Args:
+        out: the run's best-checkpoint path.
+
+    Returns:
+        ``out`` with the stem ``NAME.last`` (suffix kept, ``.pt`` when it has none).
+    """
     out = Path(out)
     return out.with_name(out.stem + ".last" + (out.suffix or ".pt"))
 
@@ -218,6 +235,24 @@ class ForecastTrainer:
     # -- one iteration ----------------------------------------------------------------------------------------
 
     def train_step(self, batch: Mapping[str, Any], p_teacher: float) -> float:
+        """One optimiser step on one batch; returns its loss.
+
+        The batch is mirrored at random (``mirror_probability``), the observed frames are run
+        teacher-forced, the future rolled out with scheduled teacher forcing; the loss is the
+        weighted heatmap KL, plus the soft-argmax position loss and the observed frames' KL when
+        their weights are positive; gradients are clipped to ``grad_clip_norm``.
+
+        Args:
+            batch: a batch of :func:`forecast.dataset.collate_samples` (inputs (B, H, 5, N, N),
+                future heatmaps (B, F, N, N), centres metres).
+            p_teacher: probability that a step's target channel is the true heatmap, in [0, 1].
+
+        Returns:
+            The batch's total loss (a float).
+
+        Raises:
+            BevappsError: windows on another grid than the model's.
+        """
         c, model = self.config, self.model
         check_batch_grid(model, batch)
         b = batch["inputs"].shape[0]
@@ -341,6 +376,27 @@ def train_forecaster(
     extra: Mapping[str, Any] | None = None,
     log: Callable[[str], None] = print,
 ) -> list[EpochRecord]:
-    """Train and keep the best checkpoint at ``out`` (see :class:`ForecastTrainer`)."""
+    """Train and keep the best checkpoint at ``out`` (see :class:`ForecastTrainer`).
+
+    Args:
+        model_config: the model's ``[model]`` config.
+        config: the ``[train]`` settings (epochs, learning rate, seeds, loss weights, time limit).
+        adapter: the adapter settings the windows were rendered with.
+        train_set: the training windows.
+        val_set: one validation dataset, or several by name (the selection score is their mean
+            ratio to the strongest baseline, :func:`forecast.evaluation.validation_scores`).
+        out: the best checkpoint's path (the resumable state goes to :func:`last_path`).
+        resume: a ``.last.pt`` file to continue from.
+        extra: more entries stored in every checkpoint.
+        log: where progress lines go.
+
+    Returns:
+        The :class:`EpochRecord` of each validation.
+
+    Raises:
+        BevappsError: no training or no validation windows.
+        InputFormatError: an ``init_checkpoint`` or ``resume`` file that is unreadable, of
+            another model config, or not a resumable training state.
+    """
     return ForecastTrainer(model_config, config, adapter, train_set, val_set, out, resume=resume, extra=extra,
                            log=log).fit()

@@ -129,7 +129,18 @@ def build_cache(model: ConvLSTMENet, dataset: Any, batch: int = 16,
 
 
 def save_cache(cache: WindowCache, path: str | PathLike) -> Path:
-    """Write a cache to one file atomically (tensors and plain lists only)."""
+    """Write a cache to one file atomically (tensors and plain lists only).
+
+    Args:
+        cache: the windows (:func:`build_cache`).
+        path: the output file.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        BevappsError: a path that is a folder, a link or a special file, or cannot be written.
+    """
     payload = {"format": CACHE_FORMAT, "prepared": cache.prepared, "history_xz_m": cache.history_xz_m,
                "future_xz_m": cache.future_xz_m, "sequence": list(cache.sequence)}
     return save_torch_atomic(payload, path)
@@ -138,8 +149,15 @@ def save_cache(cache: WindowCache, path: str | PathLike) -> Path:
 def load_cache(path: str | PathLike) -> WindowCache:
     """Read a cache written by :func:`save_cache` (``weights_only=True``).
 
+    Args:
+        path: the cache file.
+
+    Returns:
+        The :class:`WindowCache`.
+
     Raises:
-        InputFormatError: not a cache file, or its entries disagree.
+        InputFormatError: naming the file, if it is missing or unreadable, not a cache file,
+            or its entries are missing or disagree.
     """
     payload = load_weights_file(path)
     if payload.get("format") != CACHE_FORMAT:
@@ -154,9 +172,17 @@ def load_cache(path: str | PathLike) -> WindowCache:
 
 def mirror_cache_batch(prepared: Tensor, history_xz_m: Tensor, future_xz_m: Tensor,
                        flip: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The lateral mirror (x → −x, columns flipped) of the windows where ``flip`` (B,) is True.
+    """The lateral mirror (x → −x, columns flipped) of the windows where ``flip`` is True.
 
-    prepared (B, T, C, n, n), history (B, T, 2), future (B, F, 2) → the same shapes."""
+    Args:
+        prepared: (B, T, C, n, n) float prepared observed frames.
+        history_xz_m: (B, T, 2) float observed centres, metres.
+        future_xz_m: (B, F, 2) float true future centres, metres.
+        flip: (B,) bool which windows to mirror.
+
+    Returns:
+        ``(prepared, history_xz_m, future_xz_m)`` of the same shapes (new tensors).
+    """
     f5 = flip.view(-1, 1, 1, 1, 1)
     prepared = torch.where(f5, prepared.flip(-1), prepared)
     sign = torch.where(flip, -1.0, 1.0).view(-1, 1)
@@ -166,10 +192,24 @@ def mirror_cache_batch(prepared: Tensor, history_xz_m: Tensor, future_xz_m: Tens
 
 def rollout_positions(model: ConvLSTMENet, prepared: Tensor, history_xz_m: Tensor, steps: int,
                       adapter: AdapterConfig) -> Tensor:
-    """The test-time forecast of cached windows: pre-condition, roll out ``steps`` frames with
-    frozen context feeding back the model's own heatmaps, read positions.
+    """The test-time forecast of cached windows.
 
-    prepared (B, T, 5, n, n) float, history (B, T, 2) → trajectories (B, steps, 2) metres."""
+    Pre-condition, roll out ``steps`` frames with frozen context feeding back the model's own
+    heatmaps (gradients not through the feedback), read positions.
+
+    Args:
+        model: the forecaster.
+        prepared: (B, T, 5, n, n) float prepared observed frames (float16 is converted).
+        history_xz_m: (B, T, 2) float observed centres, metres.
+        steps: number of future frames.
+        adapter: roll-out input settings.
+
+    Returns:
+        (B, steps, 2) float trajectories ``(x, z)``, metres, in the last observed camera frame.
+
+    Raises:
+        BevappsError: ``frame = "cv"`` model without centres, or a non-finite roll-out.
+    """
     state = model.precondition_prepared(prepared.float(), history_xz_m)
     logits, _ = model.continue_rollout(state, steps, adapter=adapter, detach_feedback=True)
     return model.positions(model.heatmap(logits)) + model.output_offsets(state, steps)
@@ -222,12 +262,20 @@ class CachedTrainConfig:
 
 def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter: AdapterConfig,
                     frame_rate_hz: float = 10.0, batch: int = 32) -> tuple[float, dict[str, list[float]]]:
-    """The trainer's selection criterion on cached validation windows.
+    """The trainer's selection criterion on cached validation windows (no gradients).
+
+    Args:
+        model: the forecaster (its training mode is restored afterwards).
+        val: validation caches by name.
+        adapter: roll-out input settings.
+        frame_rate_hz: frame rate of the windows, Hz.
+        batch: windows rolled out together.
 
     Returns:
-        (score, per set [model ADE, FDE, strongest baseline's ADE, ratio] over the whole
-        future, 3 s for the default windows): score is the mean over the sets of the model's
-        ADE divided by the strongest baseline's (:data:`forecast.baselines.BASELINES`) on the same windows.
+        ``(score, per_set)``: ``per_set`` maps each name to ``[model ADE m, FDE m, strongest
+        baseline's ADE m, ratio]`` over the whole future (3 s for the default windows);
+        ``score`` is the mean over the sets of the model's ADE divided by the strongest
+        baseline's (:data:`forecast.baselines.BASELINES`) on the same windows.
     """
     was = model.training
     model.eval()
