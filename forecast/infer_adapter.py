@@ -386,10 +386,9 @@ class InferAdapter:
             track_ids: (B,) int ids of the targets.
             predicted_xz_m: ``{track_id: (2,) centre (x, z) metres}`` for targets whose blob
                 vanished this frame (occlusion: the tracker's predicted position).
-            ref_T_frame: (4, 4) float transform of this frame into a reference camera frame,
-                metres; ``None`` = this frame's own.
+            ref_T_frame: (4, 4) float transform of this frame into a reference camera frame, metres.
             lane: (N, N) float lane channel; ``None`` = zeros.
-            obstacles: (N, N) float obstacle channel; ``None`` = zeros.
+        obstacles: (N, N) float obstacle channel; ``None`` = zeros.
             sequence: the sequence name, for error messages.
 
         Returns:
@@ -397,9 +396,8 @@ class InferAdapter:
             centres (B, 2) metres (in the reference frame when ``ref_T_frame`` is given).
 
         Raises:
-            BevappsError: layout or detections on another grid, of another frame, a target neither
-                detected nor predicted (naming the sequence, frame and id), or the errors of
-                :func:`render_channels`.
+            BevappsError: layout or detections on another grid or of another frame, or a target
+                neither detected nor predicted (naming the sequence, frame and id).
         """
         if layout.grid != self.grid or detections.grid != self.grid:
             raise BevappsError(

@@ -734,7 +734,9 @@ class ConvLSTMENet(nn.Module):
 
     @classmethod
     def pretrained(cls, *, device: str | torch.device = "cpu", grid: BevGrid | None = None) -> "ConvLSTMENet":
-        """The packaged default model (:data:`DEFAULT_WEIGHTS`; its model card: forecast/weights/MODEL_CARD.md).
+        """The packaged default model (:data:`DEFAULT_WEIGHTS`).
+
+        Its model card: forecast/weights/MODEL_CARD.md.
 
         Args:
             device: where to put the model.

@@ -46,7 +46,9 @@ def shift_maps(maps: Tensor, offsets_xz_m: Tensor, range_m: float) -> Tensor:
     return F.grid_sample(maps, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 def least_squares_line_torch(pos_xz_m: Tensor) -> tuple[Tensor, Tensor]:
-    """The least-squares line through observed centres (:func:`forecast.baselines.least_squares_line`, in torch).
+    """The least-squares line through observed centres, in torch.
+
+    :func:`forecast.baselines.least_squares_line` for finite centres.
 
     Args:
         pos_xz_m: (B, T, 2) float finite centres, metres.

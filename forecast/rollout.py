@@ -112,36 +112,24 @@ def continue_rollout(
     teacher_mask: Tensor | None = None,
     detach_feedback: bool = False,
 ) -> tuple[Tensor, RolloutState]:
-    """Scores of the next ``steps`` frames, the first being the prediction ``state`` already holds;
-    then the state after the last step.
-
-    Each step's input is :func:`~forecast.infer_adapter.rollout_input` of the previous
-    heatmap under ``adapter``. Training only: where ``teacher_mask`` is True the target
-    channel is ``teacher_heatmaps`` (the true future heatmaps) instead of the fed-back
-    prediction (scheduled teacher forcing). Frozen context without teacher forcing runs
-    :func:`frozen_rollout`.
+    """Scores of the next ``steps`` frames (the first: the prediction ``state`` holds), then the state.
 
     Args:
         model: the forecaster.
         state: the state to continue (:meth:`ConvLSTMENet.precondition`).
-        steps: number of frames (≥ 1).
-        adapter: roll-out input settings; ``None`` = :class:`AdapterConfig` (frozen context,
-            min–max feedback).
-        future_context: (B, S, 4, N, N) float context channels of the future frames
-            (S >= steps − 1; frame 0 = the first predicted frame), needed for
-            ``adapter.context = "per-frame"``.
-        teacher_heatmaps: (B, S, n, n) float true future heatmaps on the predicted frames.
-        teacher_mask: (B, S) bool where the teacher map replaces the fed-back one.
+        steps: number of frames (≥ 1); each step's input is :func:`rollout_input` of the last heatmap.
+        adapter: roll-out input settings; ``None`` = :class:`AdapterConfig` (frozen, min–max feedback).
+        future_context: (B, S, 4, N, N) float future frames' context (S >= steps − 1), for ``"per-frame"``.
+        teacher_heatmaps: (B, S, n, n) float true future heatmaps on the predicted frames (training).
+        teacher_mask: (B, S) bool where the true map replaces the fed-back one (teacher forcing).
         detach_feedback: stop gradients through the fed-back heatmaps.
 
     Returns:
-        ``(scores, state)``: raw scores (B, steps, n, n) and the state after the last step
-        (``frame_index`` advanced by ``steps − 1``).
+        ``(scores (B, steps, n, n), state)``, ``state.frame_index`` advanced by ``steps − 1``.
 
     Raises:
-        BevappsError: ``steps < 1``, ``future_context`` / ``teacher_heatmaps`` of the wrong
-            shape, ``"per-frame"`` without ``future_context``, only one of ``teacher_heatmaps``
-            and ``teacher_mask``, or a non-finite fed-back map.
+        BevappsError: ``steps < 1``, a mis-shaped input, ``"per-frame"`` without ``future_context``,
+            one teacher input without the other, or a non-finite fed-back map.
     """
     adapter = adapter or AdapterConfig()
     if steps < 1:
