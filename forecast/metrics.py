@@ -145,8 +145,8 @@ def topk_peak_errors(heatmaps: np.ndarray, true_xz_m: np.ndarray, grid: BevGrid,
         k: number of peaks per map.
 
     Returns:
-        (W, T) float64 distance from the truth to the nearest valid peak, metres (inf for a
-        map without peaks, NaN where the truth is NaN).
+        (W, T) float64 distance from the truth to the nearest valid peak, metres (NaN where
+        the truth is NaN or the map has no peak).
 
     Raises:
         BevappsError: ``true_xz_m`` not of the heatmaps' leading shape, or the errors of
