@@ -39,8 +39,9 @@ MAX_FUNCTION_LINES = 80
 
 #: Files over MAX_FILE_LINES, and why.
 LONG_FILES = {
-    "forecast/model.py": "the ConvLSTM-ENet module and its step functions (515 lines): roll-out, frames, "
-                         "checkpoints and config already live in their own modules",
+    "forecast/model.py": "the ConvLSTM-ENet module and its step functions: about 500 lines of code, the "
+                         "rest its Args/Returns docstrings; roll-out, frames, checkpoints and config "
+                         "already live in their own modules",
 }
 #: Functions over MAX_FUNCTION_LINES ("file:name"), and why.
 LONG_FUNCTIONS = {
