@@ -247,12 +247,7 @@ def ground_transforms(frame0_T_cam: np.ndarray, frames: np.ndarray, ref_frame: i
     return np.linalg.inv(poses[ref_frame])[None] @ poses[frames]
 
 
-<<<<<<< HEAD
 def ground_affine(T: np.ndarray, camera_height_m: float = KITTI_CAMERA_HEIGHT_M) -> np.ndarray:
-    """(..., 4, 4) rigid ``dst_T_src`` → (..., 3, 3) affine map of ground points ``(x, z, 1)``
-    (taken at ``y = camera_height_m``; the height change is dropped)."""
-=======
-def ground_affine(T: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
     """Rigid camera transforms → affine maps of ground points ``(x, z, 1)``.
 
     The points are taken on the road (``y = camera_height_m``); the height change is dropped.
@@ -264,7 +259,6 @@ def ground_affine(T: np.ndarray, camera_height_m: float = 1.65) -> np.ndarray:
     Returns:
         (..., 3, 3) float64 affine maps (last row ``(0, 0, 1)``), translation in metres.
     """
->>>>>>> docC
     T = np.asarray(T, dtype=np.float64)
     A = np.zeros(T.shape[:-2] + (3, 3))
     A[..., :2, :2] = T[..., [0, 2], :][..., :, [0, 2]]

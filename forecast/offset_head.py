@@ -129,13 +129,7 @@ class OffsetHead(nn.Module):
         nn.init.zeros_(self.layers[2].weight)  # the untrained model is exactly its prior
         nn.init.zeros_(self.layers[2].bias)
 
-<<<<<<< HEAD
     def prepare(self, head_input: HeadInput, frame_rate_hz: float = KITTI_FRAME_RATE_HZ, frames: int = 64) -> HeadInput:
-        """What does not change during a roll-out, computed once: the hidden layer's part from
-        the kinematics and context (B, H), the time basis ``scale · (t, t², t³)`` and the
-        rotation from (along, across) to (x, z) of frames 0 … ``frames`` − 1."""
-=======
-    def prepare(self, head_input: HeadInput, frame_rate_hz: float = 10.0, frames: int = 64) -> HeadInput:
         """What does not change during a roll-out, computed once.
 
         The hidden layer's part from the kinematics and context, the time basis
@@ -151,7 +145,6 @@ class OffsetHead(nn.Module):
             A copy of ``head_input`` with ``static_hidden`` (B, H), ``basis`` (frames, 3) metres and
             ``rotations`` (B, frames, 2, 2) filled in.
         """
->>>>>>> docC
         lin = self.layers[0]
         kin = head_input.kinematics.to(lin.weight.dtype)
         ctx = head_input.context if head_input.context is not None else kin.new_zeros(kin.shape[0], CONTEXT_FEATURES)
@@ -167,13 +160,7 @@ class OffsetHead(nn.Module):
         return dataclasses.replace(head_input, static_hidden=static, basis=basis, rotations=rot)
 
     def forward(self, h_bottleneck: Tensor, h_skip: Tensor, head_input: HeadInput, frame_index: int,
-<<<<<<< HEAD
                 frame_rate_hz: float = KITTI_FRAME_RATE_HZ) -> Tensor:
-        """h_bottleneck (B, Cb, n, n), h_skip (B, Cs, m, m), the roll-out's :class:`HeadInput`
-        (best through :meth:`prepare`) and the index (frames after the last observed one) of
-        the frame being predicted → its deviation from the frame centre (B, 2) metres (x, z)."""
-=======
-                frame_rate_hz: float = 10.0) -> Tensor:
         """The deviation of the prior's centre from the frame centre for one predicted frame.
 
         Args:
@@ -187,7 +174,6 @@ class OffsetHead(nn.Module):
         Returns:
             (B, 2) float deviation ``(x, z)``, metres.
         """
->>>>>>> docC
         hi = head_input
         if hi.static_hidden is None or hi.basis is None or hi.rotations is None or frame_index >= hi.basis.shape[0]:
             hi = self.prepare(head_input, frame_rate_hz, max(64, frame_index + 1))

@@ -263,11 +263,7 @@ class CachedTrainConfig:
 
 
 def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter: AdapterConfig,
-<<<<<<< HEAD
                     frame_rate_hz: float = KITTI_FRAME_RATE_HZ, batch: int = 32) -> tuple[float, dict[str, list[float]]]:
-    """The trainer's selection criterion on cached validation windows.
-=======
-                    frame_rate_hz: float = 10.0, batch: int = 32) -> tuple[float, dict[str, list[float]]]:
     """The trainer's selection criterion on cached validation windows (no gradients).
 
     Args:
@@ -276,7 +272,6 @@ def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter
         adapter: roll-out input settings.
         frame_rate_hz: frame rate of the windows, Hz.
         batch: windows rolled out together.
->>>>>>> docC
 
     Returns:
         ``(score, per_set)``: ``per_set`` maps each name to ``[model ADE m, FDE m, strongest
