@@ -63,10 +63,27 @@ def bench_forecast(
     steps: int = 30,
     model=None,
 ) -> list[ForecastBenchRow]:
-    """ms per call of the forecaster's pre-conditioning (``history_frames``, 1 s) + roll-out
-    (``steps``, 3 s) for each batch size in ``targets``, on CPU with ``threads`` torch
-    threads and on CUDA when available (``devices`` default: cpu, plus cuda if present).
-    The packaged model unless ``model`` is given; one warm-up call per row first."""
+    """Time the forecaster's pre-conditioning and roll-out for each batch size in ``targets``.
+
+    One call pre-conditions on ``history_frames`` frames (1 s) and rolls out ``steps`` steps
+    (3 s), on synthetic adapter inputs; on CPU with ``threads`` torch threads, and on CUDA when
+    available. One warm-up call per row first; the torch thread count is restored afterwards.
+
+    Args:
+        targets: batch sizes (targets per call) to time, one row each per device.
+        repeat: timed calls per row (>= 1); the row keeps the best and the median.
+        threads: torch CPU threads during the benchmark.
+        devices: torch devices (``"cpu"``, ``"cuda"`` …); default cpu, plus cuda if present.
+        history_frames: frames of history each call pre-conditions on.
+        steps: roll-out steps per call (0.1 s each).
+        model: a ``ConvLSTMENet`` to time; default the packaged pretrained one.
+
+    Returns:
+        One :class:`ForecastBenchRow` per (device, batch size), ms per call wall clock.
+
+    Raises:
+        ValueError: ``repeat`` < 1.
+    """
     import torch
 
     from forecast.model import ConvLSTMENet
@@ -107,6 +124,15 @@ def bench_forecast(
 
 
 def format_forecast_rows(rows: list[ForecastBenchRow]) -> str:
+    """The rows of :func:`bench_forecast` as a plain-text table, one line per row under a header.
+
+    Args:
+        rows: the timings to print.
+
+    Returns:
+        The table (device, targets, threads, ms/call best and median, targets/s, notes), no
+        trailing newline.
+    """
     lines = [f"{'device':8s} {'targets':>7s} {'threads':>7s} {'ms/call':>9s} {'median':>9s} {'targets/s':>10s}  notes"]
     for r in rows:
         lines.append(f"{r.device:8s} {r.targets:7d} {r.threads or '-':>7} {r.ms_per_call:9.1f} "
@@ -141,8 +167,25 @@ class OnlineForecastRow:
 
 def bench_forecast_online(dataset: KittiTracking, seq: str, source: str = "labels", method: str = "model",
                           every: int = 1, threads: int = 1, checkpoint=None, repeat: int = 1) -> OnlineForecastRow:
-    """Run :func:`bevapps.forecast_run.forecast_sequence` on ``seq`` (nothing written), best
-    of ``repeat`` runs by wall time; see :class:`OnlineForecastRow`."""
+    """Time :func:`bevapps.forecast_run.forecast_sequence` on ``seq`` (nothing written).
+
+    Best of ``repeat`` runs by wall time; see :class:`OnlineForecastRow` for the figures. The
+    torch thread count is restored afterwards.
+
+    Args:
+        dataset: the KITTI-format tracking dataset holding ``seq``.
+        seq: sequence id (``"0003"``).
+        source: where the layouts come from (``"labels"`` …, as ``bevapps forecast --source``).
+        method: forecaster name for :func:`~bevapps.forecast_run.make_forecaster` (``"model"`` …).
+        every: forecast every ``every``-th frame (>= 1).
+        threads: torch CPU threads during the runs.
+        checkpoint: forecaster checkpoint path; None for the packaged weights.
+        repeat: runs to take the best of (values < 1 count as 1).
+
+    Returns:
+        The :class:`OnlineForecastRow` of the fastest run (frames/s, frames/CPU-s, ms per
+        forecaster call, 1-minute load averages before and after).
+    """
     import torch
 
     from bevapps.forecast_run import ForecastRunConfig, forecast_sequence, make_forecaster
@@ -171,6 +214,15 @@ def bench_forecast_online(dataset: KittiTracking, seq: str, source: str = "label
 
 
 def format_online_row(r: OnlineForecastRow) -> str:
+    """One line of text for an :class:`OnlineForecastRow`.
+
+    Args:
+        r: the row from :func:`bench_forecast_online`.
+
+    Returns:
+        ``"online <seq> (<source>, <method>, --every N, T thread(s)): …"`` with frames, forecasts,
+        calls, ms/call, frames/s wall, frames/CPU-s and the load averages.
+    """
     return (f"online {r.sequence} ({r.source}, {r.method}, --every {r.every}, {r.threads} thread(s)): "
             f"{r.frames} frames, {r.forecasts} forecasts in {r.model_calls} calls, {r.ms_per_call:.1f} ms/call; "
             f"{r.frames_per_s:.1f} frames/s wall, {r.frames_per_cpu_s:.1f} frames/CPU-s "

@@ -53,12 +53,28 @@ def _moving_cars_scene(grid: BevGrid, vehicles: int, frames: int, seed: int) -> 
 
 def bench_logging(frames: int = 300, grid: BevGrid | None = None, *, vehicles: int = 5, forecasts: int = 1,
                   seed: int = 0, path: str | Path | None = None) -> dict[str, float]:
-    """Frames/s of logging a typical frame to an ``.rrd`` file: layout (road + vehicles),
-    ``vehicles`` detections and tracks with 20-frame trails, ``forecasts`` 30-step forecast
-    (+ truth) and two scalars per frame. The scene is built before the clock starts; the
-    time includes closing (flush and rename). Returns frames, vehicles, seconds (wall),
-    log_seconds (before closing), frames_per_s, ms_per_frame, cpu_seconds (process CPU
-    time, Rerun's writer threads included), frames_per_cpu_s, file_bytes, bytes_per_frame."""
+    """Frames per second of logging a typical frame to an ``.rrd`` file.
+
+    Each frame logs the layout (road + vehicles), ``vehicles`` detections and tracks with
+    20-frame trails, ``forecasts`` 30-step forecasts (+ truth) and two scalars. The scene is
+    built before the clock starts; the time includes closing (flush and rename).
+
+    Args:
+        frames: frames to log (>= 1), 0.1 s apart.
+        grid: the BEV grid of the scene; default ``BevGrid()``.
+        vehicles: cars in the scene.
+        forecasts: forecasts logged per frame (at most one per car).
+        seed: seed of the scene's random cars.
+        path: where to write the ``.rrd``; default a temporary file, deleted afterwards.
+
+    Returns:
+        ``frames``, ``vehicles``, ``seconds`` (wall), ``log_seconds`` (before closing),
+        ``frames_per_s``, ``ms_per_frame``, ``cpu_seconds`` (process CPU time, Rerun's writer
+        threads included), ``frames_per_cpu_s``, ``file_bytes``, ``bytes_per_frame``; all floats.
+
+    Raises:
+        BevappsError: ``frames`` < 1.
+    """
     grid = grid or BevGrid()
     if frames < 1:
         raise BevappsError(f"frames must be >= 1, got {frames}")
@@ -98,8 +114,21 @@ def bench_logging(frames: int = 300, grid: BevGrid | None = None, *, vehicles: i
 
 def bench_logging_overhead(dataset: KittiTracking, seqs: list[str], source: str = "detections",
                            repeat: int = 2) -> dict[str, float]:
-    """Wall time of the tracking pipeline (rasterise + blobs + tracking + writing results in
-    memory) on ``seqs`` with and without logging to an ``.rrd``, and the replay's size."""
+    """Wall time of the tracking pipeline on ``seqs`` with and without logging to an ``.rrd``.
+
+    The pipeline is rasterise + blobs + tracking (``default`` preset) + writing results in
+    memory; each variant keeps the best of ``repeat`` runs.
+
+    Args:
+        dataset: the KITTI-format tracking dataset holding ``seqs``.
+        seqs: sequence ids (``"0003"``), run one after another in one recording.
+        source: raster source, as ``bevapps track --source`` (``"detections"`` …).
+        repeat: runs per variant (>= 1).
+
+    Returns:
+        ``frames``, ``pipeline_s``, ``pipeline_with_rrd_s`` (seconds), ``overhead_fraction``
+        (``(logged - plain) / plain``) and ``rrd_bytes_per_frame``.
+    """
     from bevapps.tracking_run import RUN_PRESETS, track_sequence
 
     config = RUN_PRESETS["default"]

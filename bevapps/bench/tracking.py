@@ -79,7 +79,20 @@ def bench_tracking(
 
     The variants take turns, one sequence at a time (round-robin), and each keeps its best
     time per sequence: on a busy machine every variant then sees the same conditions, and
-    the ratios between rows (see :func:`tracking_ratio`) are meaningful."""
+    the ratios between rows (see :func:`tracking_ratio`) are meaningful.
+
+    Args:
+        dataset: the KITTI-format tracking dataset holding ``seqs``.
+        seqs: sequence ids (``"0003"``).
+        source: raster source, as ``bevapps track --source`` (``"labels"`` …), rasterised with
+            ``min_score=0``.
+        repeat: rounds over all variants and sequences.
+        grid: the BEV grid; default ``BevGrid()``.
+
+    Returns:
+        One :class:`BenchRow` per variant (blobs only ×2, greedy IoU, Hungarian IoU, default
+        preset), frames/s wall clock and per process CPU second, summed over ``seqs``.
+    """
     grid = grid or BevGrid()
     raster_cfg = RasterConfig(min_score=0.0)
     rasters = [rasterise_sequence(dataset, s, source, grid, raster_cfg).vehicle for s in seqs]
@@ -121,13 +134,32 @@ DEFAULT_PRESET = "blobs + Hungarian IoU + Kalman + ego motion (default preset)"
 
 
 def tracking_ratio(rows: list[BenchRow]) -> tuple[float, float]:
-    """(wall, CPU) frames/s of the default preset as a fraction of blob extraction alone."""
+    """(wall, CPU) frames/s of the default preset as a fraction of blob extraction alone.
+
+    Args:
+        rows: the rows of :func:`bench_tracking` (must hold the blobs-only and default-preset
+            rows).
+
+    Returns:
+        ``(wall ratio, CPU ratio)``, each default-preset rate / blobs-only rate.
+
+    Raises:
+        KeyError: ``rows`` lack the blobs-only or the default-preset row.
+    """
     by = {r.what: r for r in rows}
     blobs, default = by[BLOBS_ONLY], by[DEFAULT_PRESET]
     return default.frames_per_s / blobs.frames_per_s, default.frames_per_cpu_s / blobs.frames_per_cpu_s
 
 
 def format_rows(rows: list[BenchRow]) -> str:
+    """The rows of :func:`bench_tracking` as a plain-text table under a header.
+
+    Args:
+        rows: the rows to print (at least one).
+
+    Returns:
+        The table (stage, what, frames, frames/s, frames/CPU-s), no trailing newline.
+    """
     width = max(len(r.what) for r in rows)
     lines = [f"{'stage':10s} {'what':{width}s} {'frames':>7s} {'frames/s':>9s} {'frames/CPU-s':>12s}"]
     for r in rows:
