@@ -108,9 +108,33 @@ def run_camera_chain(
 ) -> CameraChainResult:
     """Render scene 0 of ``seed`` (``frames`` frames) into ``out`` and run the chain on it.
 
-    model: a road+vehicle :class:`layout.MonoLayout` whose grid is the forecaster's.
-    track_config tracks (and forecasts) the network's layouts (default: the ``monolayout`` run
-    preset); oracle_config tracks the rasterised labels beside them (default: ``default``).
+    Synthesise → MonoLayout on the camera images → tracking of the predicted vehicle
+    occupancy → forecasting with the predicted road; the layouts are scored against the scene's
+    BEV ground truth and the tracks against its labels, beside the oracle (the same tracker on
+    the rasterised labels). The forecasts are written under ``out/forecasts``.
+
+    Args:
+        out: the folder of the synthetic scene (replaced, with its ``forecasts/``).
+        model: a road+vehicle :class:`layout.MonoLayout` whose grid is the forecaster's.
+        forecaster: the forecaster for :func:`~bevapps.forecast_run.forecast_sequence`.
+        seed: seed of the synthetic scene.
+        frames: frames to render (0.1 s apart).
+        track_config: tracks (and forecasts) the network's layouts; default the ``monolayout``
+            run preset.
+        oracle_config: tracks the rasterised labels beside them; default the ``default`` preset.
+        run: forecast-run settings; None for the defaults of ``forecast_sequence``.
+        recorder: where to log the camera images, ground-truth boxes, layouts, tracks and
+            forecasts; default a :class:`~bevapps.viz.NullRecorder`.
+        frame_offset: added to the frame numbers logged (several runs in one recording).
+        progress: show progress bars on stderr.
+
+    Returns:
+        The :class:`CameraChainResult`: layout scores per kind, tracking and oracle MOT rows,
+        the forecast run, and wall seconds per stage.
+
+    Raises:
+        BevappsError: ``model`` is not a road+vehicle layout model, or a stage fails on its
+            input.
     """
     track_config = track_config or RUN_PRESETS["monolayout"]
     oracle_config = oracle_config or RUN_PRESETS["default"]

@@ -58,9 +58,24 @@ def _version() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command. Every failure ends in one line on stderr, never a traceback: bad input,
-    bad paths and exhausted resources exit with status 2, an interrupt (also while starting up)
-    with 130. ``BEVAPPS_TRACEBACK=1`` re-raises instead (for debugging)."""
+    """Run one command.
+
+    Every failure ends in one line on stderr, never a traceback: bad input, bad paths and
+    exhausted resources exit with status 2, an interrupt (also while starting up) with 130.
+    ``BEVAPPS_TRACEBACK=1`` re-raises instead (for debugging).
+
+    Args:
+        argv: the command line without the program name; None for ``sys.argv[1:]``.
+
+    Returns:
+        The exit status: the command's (0 when it returns None), 2 for a user error, 130 for
+        an interrupt.
+
+    Raises:
+        SystemExit: from ``--help``/``--version`` (0) or a bad argument (2).
+        Exception: any error that is not a user error (a bug), or every error with
+            ``BEVAPPS_TRACEBACK`` set.
+    """
     name = "bevapps"
     try:
         parser = build_parser()
@@ -87,7 +102,18 @@ def _user_error(exc: BaseException) -> bool:
 
 
 def error_line(exc: BaseException) -> str:
-    """One line saying what went wrong, naming the file where the error knows it."""
+    """One line saying what went wrong, naming the file where the error knows it.
+
+    Args:
+        exc: the error (``BevappsError``, ``OSError``, ``UnicodeDecodeError``, ``MemoryError``
+            or anything else).
+
+    Returns:
+        The message with every run of whitespace collapsed to one space: the message of a
+        ``BevappsError``; ``"<file>[ -> <file2>]: <reason>"`` for an ``OSError``; the encoding
+        and the first bad byte for a decode error; ``"out of memory …"``; else
+        ``"<Type>: <message>"``.
+    """
     from bevcore.errors import BevappsError
 
     if isinstance(exc, BevappsError):

@@ -45,13 +45,31 @@ VEHICLE_TYPES = VEHICLE_CLASSES  # Car, Van, Truck: each can be scored; the othe
 
 
 def check_gate(gate_m: float) -> float:
-    """The match gate must be a positive, finite number of metres."""
+    """The match gate must be a positive, finite number of metres.
+
+    Args:
+        gate_m: the centre-distance gate, metres (``int`` or ``float``, not ``bool``).
+
+    Returns:
+        ``gate_m`` as a ``float``.
+
+    Raises:
+        BevappsError: ``gate_m`` is not a number, not finite, or <= 0.
+    """
     if isinstance(gate_m, bool) or not isinstance(gate_m, (int, float)) or not math.isfinite(gate_m) or gate_m <= 0:
         raise BevappsError(f"gate_m must be a positive finite distance in metres, got {gate_m!r}")
     return float(gate_m)
 
 
 def in_roi(xz_m: np.ndarray) -> np.ndarray:
+    """Which ``(x, z)`` points lie in the scored region, x ∈ [−20, 20], z ∈ [0, 40] m (inclusive).
+
+    Args:
+        xz_m: (K, 2) float positions ``(x, z)`` in the camera frame, metres.
+
+    Returns:
+        (K,) bool, True inside the region.
+    """
     x, z = xz_m[:, 0], xz_m[:, 1]
     return (x >= ROI_X_M[0]) & (x <= ROI_X_M[1]) & (z >= ROI_Z_M[0]) & (z <= ROI_Z_M[1])
 
@@ -82,9 +100,25 @@ def accumulate_sequence(
 ) -> MotAccumulator:
     """Score one sequence's results for one vehicle class with the protocol above.
 
-    Both must lie in frames ``0 … num_frames−1`` (read them with the sequence's length, see
-    :func:`read_results_dir`, to have the offending line named); ``gate_m`` must be a positive
-    finite distance."""
+    Args:
+        labels: the sequence's ground truth (all types, ``DontCare`` included).
+        results: the predictions, as KITTI tracking objects with track ids.
+        num_frames: the sequence's length; both ``labels`` and ``results`` must lie in frames
+            ``0 … num_frames−1`` (read them with the sequence's length, see
+            :func:`read_results_dir`, to have the offending line named).
+        calib: the sequence's calibration, to drop predictions in ``DontCare`` image regions;
+            None to skip that rule.
+        gate_m: match gate on the BEV centre distance, metres (positive, finite).
+        vehicle_class: the class scored, one of ``Car``, ``Van``, ``Truck``; the other two are
+            ignored objects.
+
+    Returns:
+        The sequence's :class:`~tracking.metrics.MotAccumulator` (per-frame events).
+
+    Raises:
+        BevappsError: a bad ``gate_m``, an unknown ``vehicle_class``, or a frame of ``labels``
+            or ``results`` outside ``0 … num_frames−1``.
+    """
     check_gate(gate_m)
     _check_class(vehicle_class)
     for name, objs in (("ground truth", labels), ("results", results)):
@@ -111,11 +145,22 @@ def accumulate_sequence(
 
 def class_confusion(dataset: KittiTracking, results: dict[str, KittiObjects],
                     gate_m: float = 2.0) -> dict[str, dict[str, int]]:
-    """Boxes by labelled class × predicted type: per frame, an optimal assignment of the
-    predictions to the labelled vehicles (Car, Van, Truck; both in the region), centres
-    within ``gate_m``. ``{label: {type: count}}``; the label ``"none"`` counts the
-    predictions that match no vehicle, the type ``"none"`` the vehicles no prediction
-    matches."""
+    """Boxes by labelled class × predicted type, over the sequences of ``results``.
+
+    Per frame, an optimal assignment of the predictions to the labelled vehicles (Car, Van,
+    Truck; both in the region), centres within ``gate_m``. Predictions in frames past the
+    sequence's length are dropped.
+
+    Args:
+        dataset: the dataset whose labels are the ground truth.
+        results: ``{seq: objects}`` predictions per sequence id.
+        gate_m: match gate on the BEV centre distance, metres.
+
+    Returns:
+        ``{label: {type: count}}`` over Car, Van, Truck and ``"none"``: the label ``"none"``
+        counts the predictions that match no vehicle, the type ``"none"`` the vehicles no
+        prediction matches (and predictions of a non-vehicle type).
+    """
     rows = list(VEHICLE_TYPES) + ["none"]
     out = {r: dict.fromkeys(rows, 0) for r in rows}
     for seq, objs in results.items():
@@ -145,7 +190,14 @@ def _type_column(typ: str) -> str:
 
 
 def format_confusion(confusion: dict[str, dict[str, int]]) -> str:
-    """The table of :func:`class_confusion`: rows = labelled class, columns = predicted type."""
+    """The table of :func:`class_confusion`: rows = labelled class, columns = predicted type.
+
+    Args:
+        confusion: ``{label: {type: count}}`` as :func:`class_confusion` returns it (not empty).
+
+    Returns:
+        The fixed-width table under a ``label \ type`` header, no trailing newline.
+    """
     cols = list(next(iter(confusion.values())))
     corner = "label \\ type"
     lines = [f"{corner:>12s} " + " ".join(f"{c:>7s}" for c in cols)]
@@ -161,10 +213,24 @@ def evaluate_sequences(
     accumulators: dict[str, MotAccumulator] | None = None,
     vehicle_class: str = "Car",
 ) -> dict[str, dict[str, float]]:
-    """Score results per sequence (``{seq: objects}``) against the dataset's labels for one
-    vehicle class; per sequence and ``"overall"`` rows of :func:`tracking.metrics.summarise`.
-    Pass a dict as ``accumulators`` to get each sequence's :class:`MotAccumulator` back
-    (per-frame events)."""
+    """Score results per sequence against the dataset's labels for one vehicle class.
+
+    Args:
+        dataset: the dataset whose labels, lengths and calibrations score the results.
+        results: ``{seq: objects}`` predictions per sequence id.
+        gate_m: match gate on the BEV centre distance, metres (positive, finite).
+        accumulators: a dict to receive each sequence's :class:`MotAccumulator` (per-frame
+            events), keyed by sequence id; None to not return them.
+        vehicle_class: the class scored, one of ``Car``, ``Van``, ``Truck``.
+
+    Returns:
+        Per sequence and ``"overall"``, the rows of :func:`tracking.metrics.summarise` (MOTA,
+        MOTP_m, IDF1, IDSW, FP, FN, GT, errors in metres …).
+
+    Raises:
+        BevappsError: a bad ``gate_m``, an unknown ``vehicle_class``, or results outside a
+            sequence's frames (see :func:`accumulate_sequence`).
+    """
     check_gate(gate_m)
     _check_class(vehicle_class)
     accs = {
@@ -179,10 +245,24 @@ def evaluate_sequences(
 
 def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None,
                      dataset: KittiTracking | None = None) -> dict[str, KittiObjects]:
-    """``DIR/NNNN.txt`` KITTI tracking results → ``{seq: objects}``; every requested
-    sequence must have a file (an empty file means no predictions). With ``dataset``, every
-    frame must lie inside the sequence's length as ``track`` takes it
-    (:meth:`KittiTracking.length`), else the error names the line."""
+    """Read ``DIR/NNNN.txt`` KITTI tracking results into ``{seq: objects}``.
+
+    Every requested sequence must have a file (an empty file means no predictions).
+
+    Args:
+        results_dir: the folder of ``NNNN.txt`` files.
+        seqs: the sequence ids to read; None for every ``NNNN.txt`` found.
+        dataset: when given, every frame must lie inside the sequence's length as ``track``
+            takes it (:meth:`KittiTracking.length`), else the error names the line.
+
+    Returns:
+        ``{seq: objects}`` in the order of ``seqs`` (sorted when found).
+
+    Raises:
+        InputFormatError: the folder does not exist, holds no results files (``seqs`` None), a
+            requested sequence has no file, or a file has a bad line (or a frame outside the
+            sequence with ``dataset``).
+    """
     results_dir = Path(results_dir)
     if not results_dir.is_dir():
         raise InputFormatError("results folder not found", results_dir)
@@ -215,7 +295,18 @@ TABLE_COLUMNS = (
 
 
 def format_table(metrics: dict[str, dict[str, float]]) -> str:
-    """A fixed-width text table of :func:`evaluate_sequences`' rows (sequences, then overall)."""
+    """A fixed-width text table of :func:`evaluate_sequences`' rows (sequences, then overall).
+
+    Args:
+        metrics: ``{name: row}``; each row must hold the keys of ``TABLE_COLUMNS`` (MOTA,
+            MOTP_m, IDF1, IDSW, FP, FN, GT, mean_err_z_m, mean_err_x_m, mean_l2_m).
+
+    Returns:
+        One line per row under a header (NaN printed as ``nan``), no trailing newline.
+
+    Raises:
+        KeyError: a row lacks one of the columns.
+    """
     header = f"{'seq':>8s} " + " ".join(f"{title:>9s}" for _, title, _ in TABLE_COLUMNS)
     lines = [header]
     for name, row in metrics.items():

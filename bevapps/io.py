@@ -19,8 +19,21 @@ RASTER_FORMAT_VERSION = 1
 
 def save_npz_atomic(path: str | os.PathLike, compress: bool = True, within: str | os.PathLike | None = None,
                     **arrays: np.ndarray) -> Path:
-    """``np.savez(_compressed)`` through a temporary file and a rename
-    (:func:`bevcore.files.atomic_write`; ``within``: the output root, no links below it)."""
+    """``np.savez(_compressed)`` through a temporary file and a rename (:func:`bevcore.files.atomic_write`).
+
+    Args:
+        path: the ``.npz`` file to write (replaced whole, or left as it was on failure).
+        compress: ``np.savez_compressed`` if True, else ``np.savez``.
+        within: the output root: no links allowed below it; None for no such check.
+        **arrays: the arrays to store, by name.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        BevappsError: as :func:`~bevcore.files.atomic_write` (the output is a folder, link or
+            special file, or its folder cannot be written in).
+    """
     with atomic_write(path, "wb", within=within) as f:
         (np.savez_compressed if compress else np.savez)(f, **arrays)
     return Path(path)
@@ -30,7 +43,22 @@ def save_sequence_raster(path: str | os.PathLike, raster: SequenceRaster, frames
                          within: str | os.PathLike | None = None) -> Path:
     """One ``.npz`` with ``vehicle (T, N, N)``, ``label_image (T, N, N)`` and the objects.
 
-    ``label_image`` value k+1 refers to row k of the ``object_*`` arrays.
+    ``label_image`` value k+1 refers to row k of the ``object_*`` arrays. Also stored:
+    ``format_version``, ``sequence``, ``source``, ``grid_size`` (cells), ``grid_range_m``
+    (metres) and ``frame`` (T,).
+
+    Args:
+        path: the ``.npz`` file to write, atomically.
+        raster: the rasterised sequence.
+        frames: the frames to store (``vehicle``, ``label_image`` and ``frame``); None for all.
+            The ``object_*`` arrays are stored whole.
+        within: the output root for :func:`save_npz_atomic`.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        BevappsError: as :func:`save_npz_atomic`.
     """
     sl = frames or slice(None)
     o = raster.objects
@@ -56,7 +84,20 @@ def save_sequence_raster(path: str | os.PathLike, raster: SequenceRaster, frames
 
 
 def load_sequence_raster(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read a file written by :func:`save_sequence_raster` (arrays by name, plus ``grid``)."""
+    """Read a file written by :func:`save_sequence_raster`.
+
+    Args:
+        path: the ``.npz`` file.
+
+    Returns:
+        The arrays by name (``vehicle`` (T, N, N), ``label_image`` (T, N, N), ``object_*`` …),
+        plus ``grid``: the :class:`~layout.grid.BevGrid` of ``grid_size`` and ``grid_range_m``.
+
+    Raises:
+        InputFormatError: the file is missing, is not a readable ``.npz``, lacks
+            ``format_version``, ``grid_size``, ``grid_range_m``, ``vehicle`` or
+            ``label_image``, or has another format version.
+    """
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as f:
