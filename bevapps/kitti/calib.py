@@ -59,7 +59,18 @@ class Calibration:
         return _to_homogeneous(self.R0_rect) @ _to_homogeneous(self.Tr_velo_to_cam)
 
     def project_to_image(self, xyz_m: np.ndarray, camera: int = 2) -> np.ndarray:
-        """Pixel coordinates of rectified-camera points: (..., 3) → (..., 2) via ``P{camera}``."""
+        """Pixel coordinates of rectified-camera points, via the projection matrix ``P{camera}``.
+
+        Args:
+            xyz_m: (..., 3) float points in the rectified camera frame, metres (z > 0 in front).
+            camera: which projection matrix, 0 … 3 (2 = the left colour camera).
+
+        Returns:
+            (..., 2) float64 ``(u, v)`` pixel coordinates.
+
+        Raises:
+            AttributeError: ``camera`` names no ``P{camera}`` field.
+        """
         P = getattr(self, f"P{camera}")
         xyz = np.asarray(xyz_m, dtype=np.float64)
         h = xyz @ P[:, :3].T + P[:, 3]

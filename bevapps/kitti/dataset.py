@@ -70,39 +70,151 @@ class KittiTracking:
         return seq
 
     def label_path(self, seq: str) -> Path:
+        """The ground-truth label file, ``<base>/label_02/NNNN.txt``.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            The path (it need not exist).
+
+        Raises:
+            BevappsError: ``seq`` is not a sequence number.
+        """
         return self.base / "label_02" / f"{normalise_sequence(seq)}.txt"
 
     def calib_path(self, seq: str) -> Path:
+        """The calibration file, ``<base>/calib/NNNN.txt``.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            The path (it need not exist).
+
+        Raises:
+            BevappsError: ``seq`` is not a sequence number.
+        """
         return self.base / "calib" / f"{normalise_sequence(seq)}.txt"
 
     def detections_path(self, seq: str) -> Path:
+        """The detections file, ``<base>/detections/<detections>/NNNN.txt`` (AB3DMOT format).
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            The path (it need not exist).
+
+        Raises:
+            BevappsError: ``seq`` is not a sequence number.
+        """
         return self.base / "detections" / self.detections / f"{normalise_sequence(seq)}.txt"
 
     def pose_path(self, seq: str) -> Path:
+        """The ORB-SLAM3 ego-pose file, ``<base>/ego_pose_orbslam3/NNNN.txt``.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            The path (it need not exist).
+
+        Raises:
+            BevappsError: ``seq`` is not a sequence number.
+        """
         return self.base / "ego_pose_orbslam3" / f"{normalise_sequence(seq)}.txt"
 
     def oxts_path(self, seq: str) -> Path:
+        """The OXTS (GPS/IMU) file, ``<base>/oxts/NNNN.txt``.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            The path (it need not exist).
+
+        Raises:
+            BevappsError: ``seq`` is not a sequence number.
+        """
         return self.base / "oxts" / f"{normalise_sequence(seq)}.txt"
 
     def image_dir(self, seq: str) -> Path:
+        """The folder of the left colour camera's images, ``<base>/image_02/NNNN``.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            The path (it need not exist).
+
+        Raises:
+            BevappsError: ``seq`` is not a sequence number.
+        """
         return self.base / "image_02" / normalise_sequence(seq)
 
     def image_paths(self, seq: str) -> list[Path]:
+        """The sequence's ``*.png`` camera images, sorted by name (frame order).
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            The image paths; empty when :meth:`image_dir` is not a folder.
+
+        Raises:
+            BevappsError: ``seq`` is not a sequence number.
+        """
         d = self.image_dir(seq)
         return sorted(d.glob("*.png")) if d.is_dir() else []
 
     def labels(self, seq: str) -> KittiObjects:
-        """The sequence's ground truth; frames outside its length (when known) are errors."""
+        """The sequence's ground truth; frames outside its length (when known) are errors.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+
+        Returns:
+            Every labelled object of the sequence, ``DontCare`` included.
+
+        Raises:
+            InputFormatError: the sequence has no calibration file, or the label file is missing
+                or has a bad line (or a frame past :meth:`known_length`).
+            BevappsError: ``seq`` is not a sequence number.
+        """
         seq = self._require(seq)
         return read_labels(self.label_path(seq), *self.known_length(seq))
 
     def detections_of(self, seq: str) -> KittiObjects:
-        """The sequence's detections; frames outside its length (when known) are errors."""
+        """The sequence's detections; frames outside its length (when known) are errors.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+
+        Returns:
+            The detections of ``detections/<detections>/NNNN.txt`` (AB3DMOT format, with scores).
+
+        Raises:
+            InputFormatError: the sequence has no calibration file, or the detections file is
+                missing or has a bad line (or a frame past :meth:`known_length`).
+            BevappsError: ``seq`` is not a sequence number.
+        """
         seq = self._require(seq)
         return read_detections_ab3dmot(self.detections_path(seq), *self.known_length(seq))
 
     def objects(self, seq: str, source: str) -> KittiObjects:
-        """Objects of ``source`` (``"labels"`` or ``"detections"``)."""
+        """Objects of ``source`` (``"labels"`` or ``"detections"``).
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+            source: ``"labels"`` (:meth:`labels`) or ``"detections"`` (:meth:`detections_of`).
+
+        Returns:
+            The sequence's objects of that source.
+
+        Raises:
+            BevappsError: an unknown ``source``; else as :meth:`labels` / :meth:`detections_of`.
+        """
         if source == "labels":
             return self.labels(seq)
         if source == "detections":
@@ -110,10 +222,37 @@ class KittiTracking:
         raise BevappsError(f"unknown source {source!r}; valid sources: {', '.join(SOURCES)}")
 
     def calibration(self, seq: str) -> Calibration:
+        """The sequence's camera calibration.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+
+        Returns:
+            The :class:`Calibration` read from :meth:`calib_path`.
+
+        Raises:
+            InputFormatError: the sequence has no calibration file, or it cannot be parsed.
+            BevappsError: ``seq`` is not a sequence number.
+        """
         return read_calibration(self.calib_path(self._require(seq)))
 
     def poses(self, seq: str) -> np.ndarray | None:
-        """(T, 4, 4) ``frame0_T_cam`` from ORB-SLAM3 poses or OXTS; ``None`` if neither exists."""
+        """(T, 4, 4) ``frame0_T_cam`` from ORB-SLAM3 poses or OXTS; ``None`` if neither exists.
+
+        ORB-SLAM3 poses are preferred; OXTS is converted to camera poses with the sequence's
+        calibration. Anything at either path (a folder, FIFO or dangling link too) is read, so a
+        bad entry is an error rather than skipped.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+
+        Returns:
+            (T, 4, 4) float64 rigid transforms, translation in metres; or None.
+
+        Raises:
+            InputFormatError: the sequence is unknown, or the pose/OXTS file cannot be read.
+            BevappsError: ``seq`` is not a sequence number.
+        """
         seq = self._require(seq)
         if os.path.lexists(self.pose_path(seq)):  # a folder, FIFO or dangling link there is an error
             return read_orbslam_poses(self.pose_path(seq))
@@ -122,9 +261,23 @@ class KittiTracking:
         return None
 
     def known_length(self, seq: str) -> tuple[int | None, str | None]:
-        """``(frames, where that number comes from)`` from the images, OXTS or poses, or
-        ``(None, None)`` when the root has none of them for ``seq``. Every command takes a
-        sequence's length from here (through :meth:`num_frames`)."""
+        """``(frames, where that number comes from)`` from the images, OXTS or poses.
+
+        Every command takes a sequence's length from here (through :meth:`num_frames`). The
+        images count first, then the non-empty lines of the OXTS file, then of the pose file.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+
+        Returns:
+            ``(frames, description)``, or ``(None, None)`` when the root has none of them for
+            ``seq``.
+
+        Raises:
+            InputFormatError: the sequence has no calibration file, or the OXTS/pose file there
+                cannot be read.
+            BevappsError: ``seq`` is not a sequence number.
+        """
         seq = self._require(seq)
         images = self.image_paths(seq)
         if images:
@@ -139,12 +292,35 @@ class KittiTracking:
         """Sequence length from images, OXTS or poses (label files skip empty frames).
 
         Falls back to the last labelled frame + 1, with a warning, when none is present.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+
+        Returns:
+            The number of frames.
+
+        Raises:
+            InputFormatError: as :meth:`length`.
         """
         return self.length(seq, stacklevel=3)[0]
 
     def length(self, seq: str, stacklevel: int = 2) -> tuple[int, str]:
-        """``(frames, where that number comes from)``: :meth:`known_length`, else the last
-        labelled frame + 1 (with a warning)."""
+        """``(frames, where that number comes from)``: :meth:`known_length`, else the last labelled frame + 1.
+
+        The fallback emits a ``UserWarning`` (it misses trailing empty frames).
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …).
+            stacklevel: the ``stacklevel`` of that warning (which caller it names).
+
+        Returns:
+            ``(frames, description of the source)``.
+
+        Raises:
+            InputFormatError: the sequence is unknown, or has no images, OXTS, poses or labels to
+                tell its length.
+            BevappsError: ``seq`` is not a sequence number.
+        """
         seq = self._require(seq)
         n, source = self.known_length(seq)
         if n is not None:

@@ -96,6 +96,14 @@ class KittiObjects:
 
     @classmethod
     def concatenate(cls, parts: list["KittiObjects"]) -> "KittiObjects":
+        """All objects of ``parts``, in order, as one :class:`KittiObjects`.
+
+        Args:
+            parts: the batches to join (field by field).
+
+        Returns:
+            Their concatenation; :meth:`empty` when ``parts`` is empty.
+        """
         if not parts:
             return cls.empty()
         return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})
@@ -115,13 +123,39 @@ class KittiObjects:
         return bool(len(self)) and not np.isnan(self.score).all()
 
     def of_types(self, types: tuple[str, ...] | list[str]) -> "KittiObjects":
+        """The objects whose ``type`` is one of ``types``, in their order.
+
+        Args:
+            types: KITTI type names (``"Car"``, ``"Van"`` …), matched exactly.
+
+        Returns:
+            The selected objects (possibly none).
+        """
         return self[np.isin(self.type, list(types))]
 
     def at_frame(self, frame: int) -> "KittiObjects":
+        """The objects of one frame, in their order.
+
+        Args:
+            frame: the frame index (0-based).
+
+        Returns:
+            The objects with ``self.frame == frame`` (possibly none).
+        """
         return self[self.frame == frame]
 
     def split_by_frame(self, num_frames: int) -> list["KittiObjects"]:
-        """One ``KittiObjects`` per frame ``0 … num_frames−1`` (empty where a frame has none)."""
+        """One ``KittiObjects`` per frame ``0 … num_frames−1`` (empty where a frame has none).
+
+        Objects keep their order within a frame (stable sort); objects with a frame outside
+        ``0 … num_frames−1`` are in no part.
+
+        Args:
+            num_frames: the sequence's length.
+
+        Returns:
+            A list of ``num_frames`` batches, item t the objects of frame t.
+        """
         order = np.argsort(self.frame, kind="stable")
         sorted_objs = self[order]
         bounds = np.searchsorted(sorted_objs.frame, np.arange(num_frames + 1))

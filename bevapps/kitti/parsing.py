@@ -50,8 +50,23 @@ POSE_ORTHONORMAL_TOL = 1e-3
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ASCII ``text`` to ``path`` through a temporary file in the same folder and a rename
-    (:func:`bevcore.files.atomic_write_text`)."""
+    """Write ASCII ``text`` to ``path`` through a temporary file in the same folder and a rename.
+
+    See :func:`bevcore.files.atomic_write_text`: ``path`` is the complete old file or the
+    complete new one, never half of one.
+
+    Args:
+        path: the output file.
+        text: the content; ASCII only.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        BevappsError: as :func:`bevcore.files.atomic_write` (the output is a folder, link or
+            special file, or its folder cannot be written in).
+        UnicodeEncodeError: ``text`` is not ASCII (the old file is kept).
+    """
     return _atomic_write_text(path, text, encoding="ascii")
 
 
@@ -138,5 +153,12 @@ def numeric_columns(
 
 
 def format_values(values: np.ndarray) -> str:
-    """Numbers as numbers: ``(1.5, -2, 3)``, not ``(np.float64(1.5), …)``."""
+    """Numbers as numbers: ``(1.5, -2, 3)``, not ``(np.float64(1.5), …)``.
+
+    Args:
+        values: any array of numbers (flattened), for error messages.
+
+    Returns:
+        ``"(v0, v1, …)"``, each value printed with ``{:g}``.
+    """
     return "(" + ", ".join(f"{float(v):g}" for v in np.ravel(values)) + ")"
