@@ -57,7 +57,17 @@ class RasterConfig:
 
 
 def score_to_occupancy(score: np.ndarray, config: RasterConfig) -> np.ndarray:
-    """Raw detector score → occupancy in (0.5, 1]; NaN (no score, ground truth) → 1."""
+    """Raw detector score → occupancy in (0.5, 1]; NaN (no score, ground truth) → 1.
+
+    ``0.5 + 0.5 · sigmoid((s − score_centre) / score_scale)``, kept strictly above 0.5.
+
+    Args:
+        score: (K,) raw detector scores (any real; NaN = no score).
+        config: gives ``score_centre`` and ``score_scale``.
+
+    Returns:
+        (K,) float64 occupancy values in (0.5, 1].
+    """
     s = np.asarray(score, dtype=np.float64)
     z = np.clip((s - config.score_centre) / config.score_scale, -50, 50)
     value = 0.5 + 0.5 / (1.0 + np.exp(-z))
@@ -65,14 +75,33 @@ def score_to_occupancy(score: np.ndarray, config: RasterConfig) -> np.ndarray:
 
 
 def select_objects(objects: KittiObjects, config: RasterConfig) -> KittiObjects:
-    """Objects of the configured classes whose score (if any) reaches ``min_score``."""
+    """Objects of the configured classes whose score (if any) reaches ``min_score``.
+
+    Args:
+        objects: a sequence's or frame's objects.
+        config: gives ``classes`` and ``min_score``; objects without a score (NaN) always pass
+            the score test.
+
+    Returns:
+        The kept objects, in their order.
+    """
     keep = np.isin(objects.type, list(config.classes))
     keep &= np.isnan(objects.score) | (objects.score >= config.min_score)
     return objects[keep]
 
 
 def rasterise_frame(objects: KittiObjects, grid: BevGrid, config: RasterConfig):
-    """Occupancy of one frame's (already selected) objects; label k+1 = ``objects[k]``."""
+    """Occupancy of one frame's (already selected) objects; label k+1 = ``objects[k]``.
+
+    Args:
+        objects: the frame's objects (K of them), e.g. from :func:`select_objects`.
+        grid: the BEV grid (N × N cells).
+        config: gives the rasterisation ``mode`` and the score → occupancy mapping.
+
+    Returns:
+        A :class:`layout.raster.Raster`: ``occupancy`` (N, N) float32 in [0, 1] (each box
+        filled with :func:`score_to_occupancy` of its score), ``label_image`` (N, N) int32.
+    """
     return rasterise_boxes(
         objects.centre_xz_m,
         objects.size_lw_m,
@@ -109,7 +138,16 @@ MAX_RASTER_BYTES = 8 << 30
 
 
 def check_raster_memory(num_frames: int, grid: BevGrid, what: str) -> None:
-    """Refuse a (T, N, N) occupancy + label stack larger than :data:`MAX_RASTER_BYTES`."""
+    """Refuse a (T, N, N) occupancy + label stack larger than :data:`MAX_RASTER_BYTES`.
+
+    Args:
+        num_frames: T, the frames to rasterise.
+        grid: the BEV grid (N × N cells); 8 bytes per cell and frame (float32 + int32).
+        what: what is rasterised, for the message (``"sequence 0003"``).
+
+    Raises:
+        BevappsError: the stack would need more than :data:`MAX_RASTER_BYTES` (8 GiB).
+    """
     need = int(num_frames) * grid.size * grid.size * 8
     if need > MAX_RASTER_BYTES:
         raise BevappsError(f"{what}: {num_frames} frames of {grid.size}×{grid.size} cells need "
@@ -125,7 +163,25 @@ def rasterise_sequence(
     config: RasterConfig | None = None,
     progress: bool = False,
 ) -> SequenceRaster:
-    """Rasterise every frame ``0 … T−1`` of a sequence (frames without objects are empty)."""
+    """Rasterise every frame ``0 … T−1`` of a sequence (frames without objects are empty).
+
+    Args:
+        dataset: the KITTI-format tracking dataset; T is its :meth:`~KittiTracking.num_frames`.
+        seq: the sequence (``7``, ``"0007"`` …).
+        source: ``"labels"`` or ``"detections"``.
+        grid: the BEV grid; default ``BevGrid()``.
+        config: which objects and how; default ``RasterConfig()``.
+        progress: show a progress bar on stderr.
+
+    Returns:
+        The :class:`SequenceRaster`: ``vehicle`` (T, N, N) float32 occupancy, ``label_image``
+        (T, N, N) int32 (k+1 = row k of its ``objects``, the selected objects sorted by frame).
+
+    Raises:
+        BevappsError: a bad ``seq`` or ``source``, objects past the last frame, or a stack over
+            :data:`MAX_RASTER_BYTES`.
+        InputFormatError: the sequence's files are missing or malformed.
+    """
     grid = grid or BevGrid()
     config = config or RasterConfig()
     seq = normalise_sequence(seq)
