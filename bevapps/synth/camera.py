@@ -41,7 +41,17 @@ Z_NEAR_M = 0.1  # near clipping plane of the renderer, metres
 
 
 def calibration_text(image_scale: float = 1.0) -> str:
-    """KITTI calibration file text; P0…P3 rows 0–1 scaled for an image scaled by ``image_scale``."""
+    """KITTI calibration file text of sequences 0000–0013, for an image scaled by ``image_scale``.
+
+    Rows 0–1 of P0…P3 (focal lengths, principal point) are multiplied by ``image_scale``; the
+    other matrices are as KITTI's.
+
+    Args:
+        image_scale: image size / KITTI's 1242 × 375 px.
+
+    Returns:
+        ``"<key>: v0 … v11"`` lines (``%.12e``), newline-terminated.
+    """
     lines = []
     for key, values in KITTI_CALIB_0000.items():
         v = np.array(values, dtype=np.float64)
@@ -63,7 +73,14 @@ class PinholeCamera:
 
     @classmethod
     def kitti(cls, image_scale: float = 1.0) -> "PinholeCamera":
-        """KITTI's ``image_02`` camera (sequences 0000–0013), the image scaled by ``image_scale``."""
+        """KITTI's ``image_02`` camera (sequences 0000–0013), the image scaled by ``image_scale``.
+
+        Args:
+            image_scale: image size / KITTI's 1242 × 375 px.
+
+        Returns:
+            The camera: ``P2`` with rows 0–1 scaled, and the rounded image size in px (at least 8).
+        """
         P = np.array(KITTI_CALIB_0000["P2"], dtype=np.float64).reshape(3, 4)
         P[:2] *= image_scale
         w, h = KITTI_IMAGE_SIZE_PX
@@ -75,7 +92,14 @@ class PinholeCamera:
         return -np.linalg.solve(self.P[:, :3], self.P[:, 3])
 
     def project(self, xyz_m: np.ndarray) -> np.ndarray:
-        """(..., 3) camera points → (..., 2) pixels (u, v)."""
+        """Camera points → pixels.
+
+        Args:
+            xyz_m: (..., 3) points in the rectified camera frame, metres (z > 0 in front).
+
+        Returns:
+            (..., 2) float64 pixel coordinates ``(u, v)``.
+        """
         h = np.asarray(xyz_m, dtype=np.float64) @ self.P[:, :3].T + self.P[:, 3]
         return h[..., :2] / h[..., 2:3]
 
@@ -83,7 +107,13 @@ class PinholeCamera:
 def box_corners_cam(location_xyz_m: np.ndarray, size_hwl_m: np.ndarray, rotation_y_rad: np.ndarray) -> np.ndarray:
     """KITTI boxes → (K, 8, 3) corners: 0–3 bottom, 4–7 top, in the order of ``BOX_FACES``.
 
-    location: (K, 3) bottom centre; size: (K, 3) h, w, l; rotation_y: (K,).
+    Args:
+        location_xyz_m: (K, 3) bottom centres in the rectified camera frame, metres (y down).
+        size_hwl_m: (K, 3) height, width, length, metres.
+        rotation_y_rad: (K,) KITTI ``rotation_y`` (yaw about the camera's y axis), radians.
+
+    Returns:
+        (K, 8, 3) float64 corners, metres; the top corners at y − h.
     """
     loc = np.asarray(location_xyz_m, dtype=np.float64).reshape(-1, 3)
     size = np.asarray(size_hwl_m, dtype=np.float64).reshape(-1, 3)
@@ -109,7 +139,15 @@ BOX_FACES = (
 
 
 def clip_near(poly: np.ndarray, z_near: float = Z_NEAR_M) -> np.ndarray:
-    """Sutherland–Hodgman clip of a 3-D polygon (n, 3) to z ≥ z_near."""
+    """Sutherland–Hodgman clip of a 3-D polygon to the half-space z ≥ ``z_near``.
+
+    Args:
+        poly: (n, 3) polygon vertices in the camera frame, metres, in order.
+        z_near: the near plane, metres.
+
+    Returns:
+        (m, 3) the clipped polygon (m = 0 when it lies wholly in front of the near plane).
+    """
     out = []
     n = len(poly)
     for i in range(n):

@@ -178,7 +178,18 @@ class SynthConfig:
 
 
 def load_synth_config(path: str | Path | None) -> SynthConfig:
-    """Read ``path`` (TOML) into a :class:`SynthConfig`; ``None`` gives the defaults."""
+    """Read ``path`` (TOML) into a :class:`SynthConfig`; ``None`` gives the defaults.
+
+    Args:
+        path: the TOML file (keys as the fields of :class:`SynthConfig`), or None.
+
+    Returns:
+        The configuration.
+
+    Raises:
+        InputFormatError: naming the file, if it is missing, unreadable, not valid TOML, or has
+            an unknown key, a value of the wrong type or a value :class:`SynthConfig` refuses.
+    """
     if path is None:
         return SynthConfig()
     data = load_toml(path)

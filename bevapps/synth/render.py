@@ -69,7 +69,14 @@ class FrameRender:
 class SceneRenderer:
     """Renders the frames of one :class:`~bevapps.synth.world.SceneTrajectory`.
 
-    ``rng`` draws the scene's appearance (palette, sun, haze, exposure, textures) once.
+    ``rng`` draws the scene's appearance (palette, sun, haze, exposure, textures) once, when
+    the renderer is built.
+
+    Args:
+        scene: the simulated scene (camera poses and vehicles per frame).
+        config: image scale, ground raster extent and resolution, fog, exposure …
+        rng: the random generator of the scene's appearance.
+        camera: the camera; default :meth:`PinholeCamera.kitti` at ``config.image_scale``.
     """
 
     def __init__(self, scene: SceneTrajectory, config: RenderConfig, rng: np.random.Generator,
@@ -222,7 +229,18 @@ class SceneRenderer:
         return np.stack([u, v], axis=-1)
 
     def ground_classes(self, frame: int) -> np.ndarray:
-        """(Hr, Wr) uint8 class raster of the ground in front of the camera at ``frame``."""
+        """(Hr, Wr) uint8 class raster of the ground in front of the camera at ``frame``.
+
+        Classes 0 ground, 1 sidewalk, 2 road, 3 marking. The raster spans ``ground_half_width_m``
+        either side of the camera (columns, left to right) and ``ground_far_m`` ahead (rows, far
+        at the top), ``ground_res_m`` metres per pixel.
+
+        Args:
+            frame: the frame index into the scene.
+
+        Returns:
+            (Hr, Wr) uint8, Hr = ceil(ground_far_m / res), Wr = ceil(2 · ground_half_width_m / res).
+        """
         T = self.scene.world_T_cam[frame]
         g = np.zeros((self.raster_h, self.raster_w), np.uint8)
         S = 8  # sub-pixel bits = 3
@@ -252,7 +270,15 @@ class SceneRenderer:
         return g
 
     def frame_objects_cam(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """Vehicles of ``frame`` in the camera frame: bottom centres (K, 3) and rotation_y (K,)."""
+        """Vehicles of ``frame`` in the camera frame.
+
+        Args:
+            frame: the frame index into the scene.
+
+        Returns:
+            ``(location, rotation_y)``: (K, 3) bottom centres ``(x, camera height, z)``, metres
+            (the ground is flat), and (K,) KITTI ``rotation_y`` in [−π, π), radians.
+        """
         sc = self.scene
         T = sc.world_T_cam[frame]
         R, t = T[[0, 2]][:, [0, 2]], T[[0, 2], 3]
@@ -263,7 +289,17 @@ class SceneRenderer:
         return loc, ry
 
     def render(self, frame: int, colour: bool = True) -> FrameRender:
-        """Render ``frame``; with ``colour=False`` only the id buffer and annotations are made."""
+        """Render ``frame``; with ``colour=False`` only the id buffer and annotations are made.
+
+        Args:
+            frame: the frame index into the scene.
+            colour: also render the RGB image (the slow part).
+
+        Returns:
+            The :class:`FrameRender`: ``rgb`` (H, W, 3) uint8 or None, ``ids`` (H, W) uint16, the
+            ground class raster, and per vehicle (K) the 2-D box (px), truncation, visible and
+            projected pixel areas and whether some part is in front of the camera.
+        """
         cam, cfg, sc = self.camera, self.cfg, self.scene
         W, H = cam.width_px, cam.height_px
         T = sc.world_T_cam[frame]

@@ -52,7 +52,20 @@ class TrafficStatistics:
 
 
 def sequence_track_speeds(objects: KittiObjects, frame0_T_cam: np.ndarray | None) -> dict[int, float]:
-    """Median world-frame ground speed of each track with ≥ 2 consecutive boxes, m/s."""
+    """Median world-frame ground speed of each track with ≥ 2 consecutive boxes, m/s.
+
+    Box positions are moved into frame 0 with the ego poses, then differenced over
+    consecutive frames of the same track (10 Hz).
+
+    Args:
+        objects: one sequence's labelled boxes, with track ids.
+        frame0_T_cam: (T, 4, 4) ``frame0_T_cam`` ego poses, metres; None to difference the
+            camera-frame positions (a standing ego).
+
+    Returns:
+        ``{track_id: median speed, m/s}``; tracks never labelled in two consecutive frames are
+        left out.
+    """
     out: dict[int, float] = {}
     if not len(objects):
         return out
@@ -75,7 +88,23 @@ def dataset_statistics(
     classes: tuple[str, ...] = ("Car",),
     moving_threshold_mps: float = 1.5,
 ) -> TrafficStatistics:
-    """Statistics of ``classes`` over ``sequences`` (default: all) of ``dataset``."""
+    """Statistics of ``classes`` over ``sequences`` of ``dataset`` (see the module docstring).
+
+    Only boxes with a track id >= 0 count.
+
+    Args:
+        dataset: a KITTI-format tracking dataset (real or synthetic).
+        sequences: the sequence ids; None for all of :meth:`KittiTracking.sequences`.
+        classes: the KITTI types counted (``("Car",)``).
+        moving_threshold_mps: a track whose median speed exceeds this is moving, m/s.
+
+    Returns:
+        The :class:`TrafficStatistics` (counts, shares in [0, 1], lengths in frames, speeds in
+        m/s; 0 where there is nothing to measure).
+
+    Raises:
+        InputFormatError: a sequence's labels, poses or length cannot be read.
+    """
     seqs = sequences if sequences is not None else dataset.sequences()
     frames = boxes = in_roi = 0
     lengths: list[int] = []

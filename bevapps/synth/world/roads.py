@@ -69,6 +69,18 @@ class Junction:
     offset_s: float
 
     def green(self, group: int, time_s: float) -> bool:
+        """Whether a signal group has green at ``time_s``.
+
+        Group 0 (the main road) is green for ``[0, green_s − 3)`` of each cycle, the cross road
+        for ``[green_s, cycle_s − 3)``, the phase shifted by ``offset_s``; the rest is all-red.
+
+        Args:
+            group: 0 for the main road, anything else for the cross road.
+            time_s: scene time, seconds.
+
+        Returns:
+            True on green.
+        """
         phase = (time_s + self.offset_s) % self.cycle_s
         if group == 0:
             return phase < self.green_s - ALL_RED_S
