@@ -83,14 +83,43 @@ def _scene_rngs(seed: int, scene: int) -> tuple[np.random.Generator, np.random.G
 
 
 def generate_scene(seed: int, scene: int, num_frames: int, config: SynthConfig) -> tuple[SceneTrajectory, SceneRenderer]:
-    """Simulate scene ``scene`` of ``seed`` and set up its renderer (deterministic)."""
+    """Simulate scene ``scene`` of ``seed`` and set up its renderer (deterministic).
+
+    The world and the appearance have their own generators, seeded ``[seed, scene, 0]`` and
+    ``[seed, scene, 1]``.
+
+    Args:
+        seed: the dataset's seed (>= 0).
+        scene: the scene index (its sequence name is ``f"{scene:04d}"``).
+        num_frames: frames to simulate (0.1 s apart).
+        config: gives the world and render settings.
+
+    Returns:
+        ``(trajectory, renderer)``: the simulated :class:`SceneTrajectory` and a
+        :class:`SceneRenderer` for it.
+    """
     world_rng, render_rng = _scene_rngs(seed, scene)
     traj = simulate_scene(world_rng, config.world, num_frames)
     return traj, SceneRenderer(traj, config.render, render_rng)
 
 
 def frame_labels(renderer: SceneRenderer, render: FrameRender, frame: int) -> KittiObjects:
-    """The labelled vehicles of ``frame``: visible enough, near enough; KITTI fields filled in."""
+    """The labelled vehicles of ``frame``: visible enough, near enough; KITTI fields filled in.
+
+    A vehicle is labelled when some part is in front of the camera, its 2-D box is on screen,
+    at least ``min_visible_px`` (× image_scale²) pixels of it are visible and its centre is
+    within ``max_label_distance_m``. ``occluded`` is 0/1/2 for a visible share of ≥ 0.8 /
+    ≥ 0.4 / less; ``truncated`` 0/1/2 for a truncation below 0.15 / 0.5 / above.
+
+    Args:
+        renderer: the scene's renderer (gives the scene and the render config).
+        render: ``renderer.render(frame)``.
+        frame: the frame index.
+
+    Returns:
+        The frame's labels (K rows): boxes in px, sizes and locations in metres, angles in
+        radians, ``score`` NaN.
+    """
     sc, cfg = renderer.scene, renderer.cfg
     loc, ry = renderer.frame_objects_cam(frame)
     dist = np.hypot(loc[:, 0], loc[:, 2])
@@ -120,7 +149,14 @@ def frame_labels(renderer: SceneRenderer, render: FrameRender, frame: int) -> Ki
 
 
 def format_labels(objects: KittiObjects) -> str:
-    """KITTI ``label_02`` lines (17 fields, no score), sorted by frame then track id."""
+    """KITTI ``label_02`` lines (17 fields, no score), sorted by frame then track id.
+
+    Args:
+        objects: the labels to write (``truncated`` is rounded to an integer).
+
+    Returns:
+        One newline-terminated line per object (``""`` when there are none).
+    """
     o = objects[np.lexsort((objects.track_id, objects.frame))]
     return "".join(
         "%d %d %s %d %d %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f %.6f\n"
@@ -131,6 +167,14 @@ def format_labels(objects: KittiObjects) -> str:
 
 
 def format_poses(frame0_T_cam: np.ndarray) -> str:
+    """ORB-SLAM3-style pose lines: the top 3 × 4 of each pose, row-major, ``%.9f``.
+
+    Args:
+        frame0_T_cam: (T, 4, 4) camera poses in frame 0's camera frame, metres.
+
+    Returns:
+        T newline-terminated lines of 12 numbers.
+    """
     return "".join(" ".join(f"{v:.9f}" for v in T[:3, :].reshape(-1)) + "\n" for T in frame0_T_cam)
 
 
@@ -145,9 +189,21 @@ def _ground_cells(renderer: SceneRenderer, classes: np.ndarray, grid: BevGrid) -
 
 
 def bev_static_layouts(renderer: SceneRenderer, render: FrameRender, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
-    """(lane, obstacles) (N, N) bool layouts of one frame on ``grid``: cells a lane marking
-    touches (the 0.08 m raster's markings dilated by half a grid cell before sampling, so
-    thin lines do not alias away) and kerbed sidewalk cells."""
+    """(lane, obstacles) (N, N) bool layouts of one frame on ``grid``.
+
+    ``lane``: cells a lane marking touches (the ground raster's markings dilated by half a
+    grid cell before sampling, so thin lines do not alias away); ``obstacles``: kerbed
+    sidewalk cells. The ground raster is sampled at the cell centres (nearest; outside it
+    counts as ground).
+
+    Args:
+        renderer: the scene's renderer (gives the ground raster's extent and resolution).
+        render: the frame's :class:`FrameRender` (its ``ground_class`` raster).
+        grid: the BEV grid (N × N cells).
+
+    Returns:
+        ``(lane, obstacles)``, each (N, N) bool.
+    """
     g = render.ground_class
     half = max(1, int(round(grid.res_m / 2 / renderer.cfg.ground_res_m)))
     marks = cv2.dilate((g == 3).astype(np.uint8), np.ones((2 * half + 1, 2 * half + 1), np.uint8))
@@ -157,7 +213,21 @@ def bev_static_layouts(renderer: SceneRenderer, render: FrameRender, grid: BevGr
 
 
 def bev_layouts(renderer: SceneRenderer, render: FrameRender, objects: KittiObjects, grid: BevGrid):
-    """(road, vehicle, visible) (N, N) bool layouts of one frame on ``grid``."""
+    """(road, vehicle, visible) (N, N) bool layouts of one frame on ``grid``.
+
+    ``road``: road and marking cells of the ground raster; ``vehicle``: the labelled Car, Van
+    and Truck footprints (occupancy > 0.5); ``visible``: cells whose ground point projects into
+    the image onto no vehicle pixel, never under a vehicle.
+
+    Args:
+        renderer: the scene's renderer (camera, camera height, ground raster).
+        render: the frame's :class:`FrameRender` (``ground_class`` and ``ids``).
+        objects: the frame's labels (:func:`frame_labels`).
+        grid: the BEV grid (N × N cells).
+
+    Returns:
+        ``(road, vehicle, visible)``, each (N, N) bool.
+    """
     xz = grid.cell_centres_m()
     cls = _ground_cells(renderer, render.ground_class, grid)
     road = cls >= 2
@@ -258,8 +328,29 @@ def write_dataset(
 ) -> SynthSummary:
     """Generate ``num_scenes`` scenes of ``num_frames`` frames each into ``out`` (see the module docstring).
 
-    also_replace: entry names besides the dataset's own that an earlier ``out`` may hold and that
-    are replaced with it (a caller's outputs written inside the dataset folder)."""
+    Everything is built in a temporary folder beside ``out`` and renamed into place; an
+    earlier dataset of ``bevapps synth`` at ``out`` is replaced only once the new one is
+    complete. A link at ``out`` is kept and what it points at is replaced.
+
+    Args:
+        out: the dataset folder: new, empty, or an earlier ``bevapps synth`` dataset.
+        num_scenes: scenes (sequences ``0000`` …), 1 … 10000.
+        num_frames: frames per scene (>= 1), 0.1 s apart.
+        seed: the dataset's seed (>= 0); the same seed and config give the same dataset.
+        config: world, render and output settings; default ``SynthConfig()``.
+        progress: show a progress bar on stderr.
+        on_scene: called as ``on_scene(scene, trajectory, labels)`` after each scene is written.
+        also_replace: entry names besides the dataset's own that an earlier ``out`` may hold and
+            that are replaced with it (a caller's outputs written inside the dataset folder).
+
+    Returns:
+        The :class:`SynthSummary` of what was written, ``out`` set to the final folder.
+
+    Raises:
+        BevappsError: a bad ``num_scenes``, ``num_frames`` or ``seed``; ``out`` is not a folder,
+            or holds anything but an earlier ``bevapps synth`` dataset (and ``also_replace``);
+            or its parent folder cannot be written in.
+    """
     config = config or SynthConfig()
     for name, value, lo in (("num_scenes", num_scenes, 1), ("num_frames", num_frames, 1)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
