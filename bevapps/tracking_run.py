@@ -83,8 +83,15 @@ RUN_PRESETS["monolayout"] = dataclasses.replace(
 
 
 def default_preset(source: str) -> str:
-    """The run preset a source starts from when none is named: ``monolayout`` for the layout
-    network's occupancies, ``default`` for rasterised labels and detections."""
+    """The run preset a source starts from when none is named.
+
+    Args:
+        source: the layout source (``"labels"``, ``"detections"``, ``"monolayout"``).
+
+    Returns:
+        ``"monolayout"`` for the layout network's occupancies, ``"default"`` for anything else
+        (rasterised labels and detections).
+    """
     return "monolayout" if source == "monolayout" else "default"
 
 
@@ -99,10 +106,23 @@ def _plain(value):
 
 def load_track_config(path: str | Path | None = None, preset: str | None = None,
                       fallback: str = "default") -> TrackRunConfig:
-    """The run configuration: a preset (``preset`` argument, else the file's top-level
-    ``preset`` key, else ``fallback``) with the file's tables laid over it.
+    """The run configuration: a preset with the file's tables laid over it.
 
-    Unknown presets, sections and keys are errors naming the file and the valid names.
+    The preset is the ``preset`` argument, else the file's top-level ``preset`` key, else
+    ``fallback``. A missing ``raster.min_score`` means no threshold (−inf).
+
+    Args:
+        path: a TOML file of ``[tracker]``, ``[raster]`` … tables and top-level keys of
+            :class:`TrackRunConfig`; None for the preset alone.
+        preset: a name in :data:`RUN_PRESETS` (``paper``, ``default``, ``monolayout``).
+        fallback: the preset when neither ``preset`` nor the file names one.
+
+    Returns:
+        The validated :class:`TrackRunConfig`.
+
+    Raises:
+        InputFormatError: an unknown preset, section or key, a bad value, or a file that is
+            missing or not valid TOML (naming the file and the valid names).
     """
     data = load_toml(path) if path is not None else {}
     data = dict(data)
@@ -127,8 +147,14 @@ class TrackRunResult:
 
 
 def ego_motions(poses: np.ndarray | None) -> list[np.ndarray | None] | None:
-    """:func:`ego_motion` of every frame at once: (T, 4, 4) ``frame0_T_cam`` poses → a list of
-    T (4, 4) ``cur_T_prev`` (None at frame 0), one stacked computation; None without poses."""
+    """:func:`ego_motion` of every frame at once, in one stacked computation.
+
+    Args:
+        poses: (T, 4, 4) ``frame0_T_cam`` rigid poses, metres; or None.
+
+    Returns:
+        A list of T (4, 4) float64 ``cur_T_prev`` (None at frame 0); None without poses.
+    """
     if poses is None:
         return None
     poses = np.asarray(poses, np.float64)
@@ -143,7 +169,16 @@ def ego_motions(poses: np.ndarray | None) -> list[np.ndarray | None] | None:
 
 
 def ego_motion(poses: np.ndarray | None, t: int) -> np.ndarray | None:
-    """(4, 4) ``cur_T_prev`` from (T, 4, 4) ``frame0_T_cam`` poses, or None."""
+    """The ego motion into frame ``t``: ``cur_T_prev`` from ``frame0_T_cam`` poses.
+
+    Args:
+        poses: (T, 4, 4) ``frame0_T_cam`` rigid poses, metres; or None.
+        t: the current frame.
+
+    Returns:
+        (4, 4) float64 ``cur_T_prev`` (frame t−1's camera frame → frame t's), or None without
+        poses, at frame 0, or for ``t`` >= T.
+    """
     if poses is None or t == 0 or t >= len(poses):
         return None
     R, p = poses[t][:3, :3], poses[t][:3, 3]
@@ -162,12 +197,27 @@ def track_raster(
     frame_offset: int = 0,
     road: np.ndarray | None = None,
 ) -> tuple[BlobTracker, float, list[int]]:
-    """Run the tracker over (T, N, N) occupancy. One odd frame never stops the sequence:
-    a frame that fails validation is skipped with a warning (the tracks coast over it).
+    """Run the tracker over (T, N, N) occupancy.
 
-    recorder: a :class:`bevapps.viz.Recorder` to log each frame's layout, blobs and tracks
-    (with trails in the current camera frame) to, at timeline frame ``frame_offset + t``;
-    logging is outside the timed section. road: optional (T, N, N) road occupancy to log.
+    One odd frame never stops the sequence: a frame that fails validation is skipped with a
+    warning (the tracks coast over it). With poses and ``tracker.ego_motion``, each frame's
+    tracks are moved by the ego motion first.
+
+    Args:
+        raster_vehicle: (T, N, N) float vehicle occupancy in [0, 1] on ``grid``.
+        grid: the BEV grid (N × N cells).
+        config: the run configuration (its ``tracker``).
+        poses: (T', 4, 4) ``frame0_T_cam`` poses, metres; None for no ego-motion compensation.
+        progress: a progress-bar label (bar on stderr), or None for no bar.
+        recorder: a :class:`bevapps.viz.Recorder` to log each frame's layout, blobs, tracks
+            (with trails in the current camera frame) and two scalars to, at timeline frame
+            ``frame_offset + t``; logging is outside the timed section.
+        frame_offset: added to the frame numbers logged.
+        road: optional (T, N, N) road occupancy to log (else an empty road).
+
+    Returns:
+        ``(tracker, seconds, skipped)``: the tracker after the last frame, the wall seconds of
+        blobs + association, and the indices of the skipped frames.
     """
     recorder = recorder or NullRecorder()
     tracker = BlobTracker(config.tracker, grid)
@@ -202,8 +252,22 @@ def track_raster(
 
 def track_trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None, t: int,
                  length: int = 20) -> dict[int, np.ndarray]:
-    """The last ``length`` observed centres of each reported track, in frame t's camera
-    frame (observations are stored in their own frame's; the poses move them)."""
+    """The last ``length`` observed centres of each reported track, in frame t's camera frame.
+
+    Observations are stored in their own frame's camera frame; the poses move them into
+    frame t's (at the tracker's camera height). Without poses covering them they are
+    returned as stored.
+
+    Args:
+        tracker: the tracker after frame ``t``.
+        ids: (K,) int track ids reported at frame ``t``.
+        poses: (T, 4, 4) ``frame0_T_cam`` poses, metres; or None.
+        t: the current frame.
+        length: observations per trail, at most.
+
+    Returns:
+        ``{track_id: (L, 2) float64 (x, z) centres, metres}``, L <= ``length``, oldest first.
+    """
     wanted = set(ids.tolist())
     trails = {}
     for track in tracker.tracks:
@@ -221,13 +285,25 @@ def track_trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None
 
 
 def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:
-    """Confirmed tracks → KITTI tracking results: type = the track's vehicle class (the
-    majority of its blobs' footprint classes; ``Car`` for every track without classes),
-    image fields −1, alpha −10, score = the track's mean blob score. Boxes whose blob
-    scores below the tracker's ``sigma_report`` are left out, and with
-    ``final_confirmation`` the tracks whose mean score ends below ``sigma_h``. With edge
-    completion, the centres of blobs cut by the grid's border are completed with the track's
-    own size where it was also seen whole (:func:`tracking.history.refine_edge_centres`)."""
+    """Confirmed tracks → KITTI tracking results.
+
+    Type = the track's vehicle class (the majority of its blobs' footprint classes; ``Car``
+    for every track without classes), image fields −1, alpha −10, score = the track's mean
+    blob score, ``h`` = ``box_height_m``, ``y`` = the tracker's ``camera_height_m``. Boxes whose
+    blob scores below the tracker's ``sigma_report`` are left out, and with
+    ``final_confirmation`` the tracks whose mean score ends below ``sigma_h``; without
+    ``backfill`` only boxes from the confirmation on. With edge completion, the centres of
+    blobs cut by the grid's border are completed with the track's own size where it was also
+    seen whole (:func:`tracking.history.refine_edge_centres`).
+
+    Args:
+        tracker: the tracker after the sequence's last frame.
+        config: the run configuration (``backfill``, ``final_confirmation``, ``box_height_m``,
+            the tracker's thresholds).
+
+    Returns:
+        One row per reported box: locations and sizes in metres, yaw in radians.
+    """
     h = tracker.history()
     centre = (refine_edge_centres(h) if config.tracker.blobs.edge_completion
               else h.centre_xz_m)
@@ -259,9 +335,25 @@ TRACK_SOURCES = ("labels", "detections", "monolayout")
 
 def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int = 8,
                         progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Run a :class:`layout.MonoLayout` over ``image_02`` of ``seq``: (T, N, N) road and
-    vehicle occupancy on the model's grid (a kind the model lacks is all zeros). A frame
-    whose image cannot be read is empty, with a warning, so one bad file never stops a run."""
+    """Run a :class:`layout.MonoLayout` over ``image_02`` of ``seq``.
+
+    A frame whose image cannot be read is empty, with a warning, so one bad file never stops a
+    run (a failing batch is retried image by image).
+
+    Args:
+        dataset: the dataset holding the sequence's images.
+        seq: the sequence (``7``, ``"0007"`` …).
+        model: the layout network (``predict``, ``grid``).
+        batch_size: images per forward pass.
+        progress: show a progress bar on stderr.
+
+    Returns:
+        ``(road, vehicle)``, each (T, N, N) float32 occupancy in [0, 1] on the model's grid
+        (a kind the model lacks is all zeros); T = the number of images.
+
+    Raises:
+        InputFormatError: the sequence has no ``image_02`` frames.
+    """
     paths = dataset.image_paths(seq)
     if not paths:
         raise InputFormatError(f"sequence {seq}: no image_02 frames for --source monolayout", dataset.image_dir(seq))
@@ -305,10 +397,30 @@ def track_sequence(
 ) -> TrackRunResult:
     """Rasterise ``source`` of sequence ``seq`` and track it; returns KITTI results.
 
-    noise: degrade the occupancy first with the layout-noise model (:mod:`layout.noise`),
-    drawn from ``numpy.random.default_rng([noise_seed, int(seq)])``.
-    ``source="monolayout"`` runs ``model`` (a :class:`layout.MonoLayout`) on the sequence's
-    images instead of rasterising boxes; the grid is then the model's.
+    Args:
+        dataset: the KITTI-format tracking dataset.
+        seq: the sequence (``7``, ``"0007"`` …).
+        source: ``"labels"``, ``"detections"`` or ``"monolayout"`` (runs ``model`` on the
+            sequence's images instead of rasterising boxes; the grid is then the model's).
+        config: the run configuration; default ``TrackRunConfig()``.
+        grid: the BEV grid for rasterised sources; default ``BevGrid()``.
+        progress: show progress bars on stderr.
+        raster: an already rasterised sequence to track (rasterised sources only).
+        noise: degrade the occupancy first with the layout-noise model (:mod:`layout.noise`),
+            drawn from ``numpy.random.default_rng([noise_seed, int(seq)])``.
+        noise_seed: the seed of that noise.
+        recorder: where to log the run (see :func:`track_raster`).
+        frame_offset: added to the frame numbers logged.
+        model: a :class:`layout.MonoLayout`, for ``source="monolayout"``.
+
+    Returns:
+        The :class:`TrackRunResult`: the KITTI results, the frame count, the tracking seconds
+        and the skipped frames.
+
+    Raises:
+        BevappsError: an unknown ``source``; ``monolayout`` without ``model`` or with
+            ``noise``; or a rasterisation error (see :func:`rasterise_sequence`).
+        InputFormatError: the sequence's files are missing or malformed.
     """
     config = config or TrackRunConfig()
     seq = normalise_sequence(seq)
