@@ -10,9 +10,21 @@ __all__ = ["default_blueprint"]
 
 
 def default_blueprint(grid: BevGrid | None = None):
-    """The default layout of the viewer: the BEV view (layout, detections, tracks,
-    forecasts, truth) on the left; the camera view, the metrics time series and the text
-    log stacked on the right; the time panel on the ``frame`` timeline."""
+    """The default layout of the viewer.
+
+    The BEV view (layout, detections, tracks, forecasts, truth; not the camera) on the left;
+    the camera view, the metrics time series and the text log stacked on the right; the time
+    panel on the ``frame`` timeline.
+
+    Args:
+        grid: the BEV grid; its size in cells sets the BEV view's bounds. Default ``BevGrid()``.
+
+    Returns:
+        An ``rerun.blueprint.Blueprint``.
+
+    Raises:
+        BevappsError: the Rerun SDK is not installed.
+    """
     import_rerun("default_blueprint")
     import rerun.blueprint as rrb
 

@@ -74,8 +74,16 @@ TRUTH_RGB = (60, 220, 90)
 
 
 def track_colours(track_id: np.ndarray) -> np.ndarray:
-    """Stable colours of track ids: (K,) int → (K, 3) uint8 RGB, the same id always the same
-    colour (golden-ratio hue steps, so neighbouring ids differ clearly)."""
+    """Stable colours of track ids: the same id always the same colour.
+
+    Golden-ratio hue steps, so neighbouring ids differ clearly (saturation 0.8, value 0.95).
+
+    Args:
+        track_id: (K,) integer track ids (any shape, flattened).
+
+    Returns:
+        (K, 3) uint8 RGB.
+    """
     ids = np.asarray(track_id, dtype=np.int64).reshape(-1)
     h = (ids * 0.6180339887498949 + 0.11) % 1.0
     s, v = 0.80, 0.95
@@ -91,20 +99,49 @@ def track_colours(track_id: np.ndarray) -> np.ndarray:
 
 
 def to_view(grid: BevGrid, xz_m: np.ndarray) -> np.ndarray:
-    """(…, 2) ``(x, z)`` metres → (…, 2) float32 ``(col, row)`` view coordinates."""
+    """Metres to view coordinates (grid cells: x = column, y = row).
+
+    Args:
+        grid: the BEV grid.
+        xz_m: (…, 2) positions ``(x, z)`` in the camera frame, metres.
+
+    Returns:
+        (…, 2) float32 continuous ``(col, row)`` cell coordinates.
+    """
     return grid.metres_to_continuous(xz_m)[..., ::-1].astype(np.float32)
 
 
 def outlines(grid: BevGrid, centre_xz_m: np.ndarray, size_lw_m: np.ndarray,
               yaw_rad: np.ndarray) -> np.ndarray:
-    """Closed footprint outlines in view coordinates: (K, 5, 2) float32."""
+    """Closed footprint outlines in view coordinates (the first corner repeated at the end).
+
+    Args:
+        grid: the BEV grid.
+        centre_xz_m: (K, 2) footprint centres ``(x, z)``, metres.
+        size_lw_m: (K, 2) length and width, metres.
+        yaw_rad: (K,) KITTI ``rotation_y``, radians.
+
+    Returns:
+        (K, 5, 2) float32 ``(col, row)`` corners.
+    """
     corners = box_corners_xz_m(centre_xz_m, size_lw_m, yaw_rad)  # (K, 4, 2)
     closed = np.concatenate([corners, corners[:, :1]], axis=1)
     return to_view(grid, closed)
 
 
 def check_xz(name: str, a: Any) -> np.ndarray:
-    """``a`` as a (T, 2) float64 array of finite ``(x, z)`` metres (else :class:`BevappsError`)."""
+    """``a`` as a (T, 2) float64 array of finite ``(x, z)`` metres.
+
+    Args:
+        name: the argument, for the message.
+        a: anything ``np.asarray`` turns into floats.
+
+    Returns:
+        (T, 2) float64.
+
+    Raises:
+        BevappsError: another shape, or a non-finite value.
+    """
     arr = check_shape(name, np.asarray(a, dtype=np.float64), ("T", 2), detail="of (x, z) metres")
     if not np.isfinite(arr).all():
         raise BevappsError(f"{name} contains non-finite values")
@@ -112,12 +149,35 @@ def check_xz(name: str, a: Any) -> np.ndarray:
 
 
 def check_grid_image(name: str, a: Any, grid: BevGrid) -> np.ndarray:
-    """``a`` must be a numpy array of ``grid.shape`` (else :class:`BevappsError`); returns it."""
+    """``a`` must be a numpy array of ``grid.shape``; returns it.
+
+    Args:
+        name: the argument, for the message.
+        a: the image to check (any dtype).
+        grid: the BEV grid (N × N cells).
+
+    Returns:
+        ``a``, unchanged: (N, N).
+
+    Raises:
+        BevappsError: ``a`` is not a numpy array of shape (N, N).
+    """
     return check_shape(name, a, grid.shape, detail=f"for {grid}")
 
 
 def check_entity_name(kind: str, name: str) -> str:
-    """``name`` must be a relative entity path of letters, digits, ``_-./`` (else :class:`BevappsError`)."""
+    """``name`` must be a relative entity path of letters, digits, ``_-./``.
+
+    Args:
+        kind: what the name is, for the message (``"scalar name"``).
+        name: the path: non-empty, no leading or trailing ``/``, no ``//``.
+
+    Returns:
+        ``name``, unchanged.
+
+    Raises:
+        BevappsError: ``name`` is not such a string.
+    """
     if not isinstance(name, str) or not name or not all(ch.isalnum() or ch in "_-./" for ch in name) \
             or name.startswith("/") or name.endswith("/") or "//" in name:
         raise BevappsError(f"{kind} must be a non-empty path of letters, digits, '_', '-', '.' and '/', "

@@ -11,7 +11,13 @@ __all__ = ["add_viz_args"]
 
 
 def add_viz_args(parser: argparse.ArgumentParser) -> None:
-    """Add ``--rrd FILE``, ``--spawn`` and ``--serve`` to a command's parser (no rerun import)."""
+    """Add ``--rrd FILE``, ``--spawn`` and ``--serve`` to a command's parser (no rerun import).
+
+    They go into an argument group "logging (Rerun)"; :meth:`Recorder.from_args` reads them.
+
+    Args:
+        parser: the command's parser, changed in place.
+    """
     g = parser.add_argument_group("logging (Rerun)")
     g.add_argument("--rrd", type=Path, default=None, metavar="FILE",
                    help="save a replay of the run to FILE.rrd (written atomically when the run ends; "

@@ -72,9 +72,24 @@ def _index_values(batch, name: str) -> np.ndarray:
 
 
 def summarise_rrd(path: str | Path) -> RrdSummary:
-    """Entities, timelines and frame count of the first recording of an ``.rrd`` file,
-    read with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41). Raises :class:`InputFormatError`
-    naming the file when it is missing or not a recording."""
+    """Entities, timelines and frame count of the first recording of an ``.rrd`` file.
+
+    Read with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41); recording properties (``/__…``)
+    are left out.
+
+    Args:
+        path: the ``.rrd`` file (a regular file).
+
+    Returns:
+        The :class:`RrdSummary`: size in bytes, application and recording ids, entities (rows,
+        components, static, frames), timeline ranges (``time`` in seconds), frame count and
+        whether a blueprint is included.
+
+    Raises:
+        InputFormatError: naming the file, when it is missing, not a regular file, not a
+            readable ``.rrd`` or holds no recording.
+        BevappsError: the Rerun SDK is not installed.
+    """
     reader, recordings, blueprints = _open_reader(path)
     entities: dict[str, EntitySummary] = {}
     ranges: dict[str, tuple[float, float]] = {}
@@ -110,7 +125,15 @@ def summarise_rrd(path: str | Path) -> RrdSummary:
 
 
 def format_summary(summary: RrdSummary) -> str:
-    """A plain-text table of :func:`summarise_rrd`'s result."""
+    """A plain-text report of :func:`summarise_rrd`'s result.
+
+    Args:
+        summary: the summary to print.
+
+    Returns:
+        Size (MB), ids, frames and KB per frame, the timelines, and one line per entity (rows,
+        frames or static, archetypes); no trailing newline.
+    """
     s = summary
     lines = [
         f"{s.path}: {s.size_bytes / 1e6:.2f} MB, application {s.application_id!r}, "
@@ -132,10 +155,25 @@ def format_summary(summary: RrdSummary) -> str:
 
 
 def read_component(path: str | Path, entity: str, component: str) -> dict[int, Any]:
-    """Values of one component of one entity per frame, e.g.
-    ``read_component("run.rrd", "world/tracks", "Points2D:positions")`` → ``{frame: value}``
-    (numeric lists as numpy arrays; the last row wins when a frame was logged twice;
-    static data under key -1)."""
+    """Values of one component of one entity per frame, in the first recording of ``path``.
+
+    E.g. ``read_component("run.rrd", "world/tracks", "Points2D:positions")`` →
+    ``{frame: value}``.
+
+    Args:
+        path: the ``.rrd`` file.
+        entity: the entity path, with or without the leading ``/``.
+        component: the column name, ``"<Archetype>:<field>"``.
+
+    Returns:
+        ``{frame: value}`` sorted by frame: numeric lists as float64 numpy arrays, ragged or
+        other values as read; the last row wins when a frame was logged twice; static data
+        under key -1. Empty when the entity or component is absent.
+
+    Raises:
+        InputFormatError: as :func:`summarise_rrd`.
+        BevappsError: the Rerun SDK is not installed.
+    """
     reader, recordings, _ = _open_reader(path)
     want = "/" + entity.strip("/")
     out: dict[int, Any] = {}

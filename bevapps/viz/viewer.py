@@ -73,8 +73,15 @@ def can_spawn() -> bool:
 
 
 def spawn_viewer(timeout_s: float = 15.0) -> int | None:
-    """Start a detached native viewer listening on 127.0.0.1 (a free port) and wait until it
-    accepts connections; its port, or None (with a note on stderr) when it did not start."""
+    """Start a detached native viewer listening on 127.0.0.1 (a free port) and wait until it accepts connections.
+
+    Args:
+        timeout_s: how long to wait for the viewer to accept a connection, seconds.
+
+    Returns:
+        Its TCP port; or None when there is no ``rerun`` binary, or (with a note on stderr)
+        when it did not start in time.
+    """
     binary = rerun_binary()
     if binary is None:
         return None
@@ -97,7 +104,14 @@ def spawn_viewer(timeout_s: float = 15.0) -> int | None:
 
 
 def port_free(port: int) -> bool:
-    """Whether TCP ``port`` on 127.0.0.1 can be bound now."""
+    """Whether TCP ``port`` on 127.0.0.1 can be bound now.
+
+    Args:
+        port: the TCP port, 1 … 65535.
+
+    Returns:
+        True when a bind succeeded (the probe socket is closed again).
+    """
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         try:
             s.bind((LOCALHOST, port))
@@ -135,9 +149,16 @@ class ServePlan:
         return f"http://{self.bind_ip}:{self.web_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
 
     def web_command(self, binary: str, source: str | None = None) -> list[str]:
-        """The ``rerun`` command line hosting the web viewer of ``source`` (default: the
-        gRPC server of :attr:`grpc_url`; or an ``.rrd`` path, then that binary also hosts
-        the gRPC server on :attr:`grpc_port`)."""
+        """The ``rerun`` command line hosting the web viewer of ``source``.
+
+        Args:
+            binary: the ``rerun`` executable (:func:`rerun_binary`).
+            source: None for the gRPC server of :attr:`grpc_url`; or an ``.rrd`` path, then that
+                binary also hosts the gRPC server on :attr:`grpc_port`.
+
+        Returns:
+            The argument list for ``subprocess.Popen``.
+        """
         cmd = [binary, "--serve-web", "--bind", self.bind_ip, "--web-viewer-port", str(self.web_port)]
         if source is None:
             return [*cmd, self.grpc_url]
@@ -145,8 +166,18 @@ class ServePlan:
 
 
 def plan_serve(web_port: int | None = None, grpc_port: int | None = None) -> ServePlan:
-    """Ports for ``--serve`` on 127.0.0.1: the given ones, else the defaults (9090 web,
-    9876 gRPC) when free, else free ones chosen by the OS. Binds nothing beyond a probe."""
+    """Ports for ``--serve`` on 127.0.0.1. Binds nothing beyond a probe.
+
+    Args:
+        web_port: the web viewer's port; None for 9090 when free, else one the OS picks.
+        grpc_port: the gRPC server's port; None for 9876 when free, else one the OS picks.
+
+    Returns:
+        The :class:`ServePlan`.
+
+    Raises:
+        BevappsError: a given port outside 1 … 65535, or both ports the same.
+    """
 
     def pick(port: int | None, default: int, what: str) -> int:
         if port is not None:
@@ -163,7 +194,17 @@ def plan_serve(web_port: int | None = None, grpc_port: int | None = None) -> Ser
 
 
 def import_rerun(what: str):
-    """``import rerun`` (the pinned version; another one warns); ``what`` names the caller in the error."""
+    """``import rerun``: the pinned version; another one warns.
+
+    Args:
+        what: names the caller in the error (``"--rrd/--spawn/--serve"``).
+
+    Returns:
+        The ``rerun`` module.
+
+    Raises:
+        BevappsError: the Rerun SDK is not installed.
+    """
     try:
         import rerun as rr
     except ImportError as exc:  # pragma: no cover - depends on the environment
