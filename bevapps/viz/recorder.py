@@ -458,14 +458,33 @@ class Recorder(NullRecorder):
 
 
 def check_rrd_path(path: Path) -> None:
-    """``path`` must end in ``.rrd`` and be writable as an output file (else :class:`BevappsError`)."""
+    """``path`` must end in ``.rrd`` and be writable as an output file.
+
+    Args:
+        path: the ``--rrd`` file.
+
+    Raises:
+        BevappsError: another suffix; a folder, link or special file at ``path``; or a folder
+            that cannot be created or written in.
+    """
     if path.suffix != ".rrd":
         raise BevappsError(f"--rrd {path}: expected a file name ending in .rrd")
     check_output_file(path, "--rrd")  # not a folder, a link or a special file; its folder writable
 
 
 def prepare_rrd(path: Path) -> tuple[Path, Path]:
-    """Check ``path`` can be written and create the temporary file next to it."""
+    """Check ``path`` can be written and create the temporary file next to it.
+
+    Args:
+        path: the ``--rrd`` file.
+
+    Returns:
+        ``(path, temporary file)``, both resolved; the temporary file is
+        ``.<name>.<random>.partial`` in ``path``'s folder.
+
+    Raises:
+        BevappsError: as :func:`check_rrd_path`, or the temporary file cannot be created.
+    """
     check_rrd_path(path)
     try:
         tmp = temp_file_beside(path, suffix=".partial")
