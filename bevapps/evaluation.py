@@ -196,7 +196,7 @@ def format_confusion(confusion: dict[str, dict[str, int]]) -> str:
         confusion: ``{label: {type: count}}`` as :func:`class_confusion` returns it (not empty).
 
     Returns:
-        The fixed-width table under a ``label \ type`` header, no trailing newline.
+        The fixed-width table under a ``label \\ type`` header, no trailing newline.
     """
     cols = list(next(iter(confusion.values())))
     corner = "label \\ type"
