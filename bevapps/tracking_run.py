@@ -140,6 +140,13 @@ def load_track_config(path: str | Path | None = None, preset: str | None = None,
 
 @dataclass(frozen=True, eq=False)
 class TrackRunResult:
+    """What :func:`track_sequence` returns.
+
+    results: the KITTI tracking results (:func:`tracks_to_kitti`); num_frames: the sequence's
+    length; track_seconds: wall seconds of blobs + association, excluding I/O and
+    rasterisation; skipped_frames: frames that failed validation and were skipped.
+    """
+
     results: KittiObjects
     num_frames: int
     track_seconds: float  # blobs + association, excluding I/O and rasterisation

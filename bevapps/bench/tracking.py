@@ -29,6 +29,13 @@ __all__ = ["BenchRow", "bench_tracking", "format_rows", "pin_to_one_core", "trac
 
 @dataclass(frozen=True)
 class BenchRow:
+    """One tracking-stage timing of :func:`bench_tracking`.
+
+    stage: ``"tracking"``; what: the variant timed; frames: frames summed over the
+    sequences; frames_per_s: wall clock; frames_per_cpu_s: per second of process CPU time (the
+    rate to compare on a busy machine); notes: sequences, source and grid size.
+    """
+
     stage: str
     what: str
     frames: int

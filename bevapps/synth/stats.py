@@ -26,6 +26,14 @@ __all__ = ["TrafficStatistics", "dataset_statistics", "sequence_track_speeds"]
 
 @dataclass(frozen=True)
 class TrafficStatistics:
+    """Traffic statistics of a dataset (see the module docstring for how each is computed).
+
+    Counts: sequences, frames, boxes, tracks. cars_per_frame: boxes / frames; roi_share: share
+    of boxes in the 40 m region, in [0, 1]; track lengths in frames (median, mean);
+    moving_track_share: share of tracks whose median speed exceeds the threshold, in [0, 1];
+    moving speeds (median, 90th percentile) and the mean ego speed, m/s.
+    """
+
     sequences: int
     frames: int
     boxes: int

@@ -73,7 +73,7 @@ def can_spawn() -> bool:
 
 
 def spawn_viewer(timeout_s: float = 15.0) -> int | None:
-    """Start a detached native viewer listening on 127.0.0.1 (a free port) and wait until it accepts connections.
+    """Start a detached native viewer on 127.0.0.1 (a free port); wait until it accepts connections.
 
     Args:
         timeout_s: how long to wait for the viewer to accept a connection, seconds.
