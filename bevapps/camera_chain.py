@@ -108,10 +108,9 @@ def run_camera_chain(
 ) -> CameraChainResult:
     """Render scene 0 of ``seed`` (``frames`` frames) into ``out`` and run the chain on it.
 
-    Synthesise → MonoLayout on the camera images → tracking of the predicted vehicle
-    occupancy → forecasting with the predicted road; the layouts are scored against the scene's
-    BEV ground truth and the tracks against its labels, beside the oracle (the same tracker on
-    the rasterised labels). The forecasts are written under ``out/forecasts``.
+    MonoLayout on the camera images → tracking → forecasting with the predicted road, written
+    under ``out/forecasts``; layouts are scored against the scene's BEV ground truth, tracks
+    against its labels beside the oracle (the same tracker on the rasterised labels).
 
     Args:
         out: the folder of the synthetic scene (replaced, with its ``forecasts/``).
