@@ -95,6 +95,10 @@ def bench_layout(
     sizes; gpu: None = when CUDA is available; threads: CPU threads (torch.set_num_threads)
     for the CPU runs, None = torch's default. ``min_seconds`` keeps timing (up to 50 ×
     ``iterations`` calls) until that much time has passed.
+
+    Raises:
+        BevappsError: a batch size or ``iterations`` < 1, ``warmup`` < 0, an unknown dtype, a
+            bad size, or ``gpu=True`` without CUDA.
     """
     kinds_t = parse_kinds(kinds)
     batch_sizes = [batch_size] if isinstance(batch_size, int) else list(batch_size)
@@ -154,7 +158,15 @@ def bench_layout(
 
 
 def format_bench(results: Sequence[BenchResult]) -> str:
-    """A plain-text table of results, one line each."""
+    """A plain-text table of results, one line each under a header and a rule.
+
+    Args:
+        results: the rows of :func:`bench_layout`.
+
+    Returns:
+        The table (network, device, dtype, compiled, size, batch, images/s, ms/batch, CPU
+        ms/batch, threads), no trailing newline.
+    """
     head = f"{'network':<26} {'device':<7} {'dtype':<5} {'compiled':<8} {'size':>5} {'batch':>5} " \
            f"{'images/s':>9} {'ms/batch':>9} {'CPU ms/batch':>12} {'threads':>7}"
     lines = [head, "-" * len(head)]

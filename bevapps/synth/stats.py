@@ -26,6 +26,14 @@ __all__ = ["TrafficStatistics", "dataset_statistics", "sequence_track_speeds"]
 
 @dataclass(frozen=True)
 class TrafficStatistics:
+    """Traffic statistics of a dataset (see the module docstring for how each is computed).
+
+    Counts: sequences, frames, boxes, tracks. cars_per_frame: boxes / frames; roi_share: share
+    of boxes in the 40 m region, in [0, 1]; track lengths in frames (median, mean);
+    moving_track_share: share of tracks whose median speed exceeds the threshold, in [0, 1];
+    moving speeds (median, 90th percentile) and the mean ego speed, m/s.
+    """
+
     sequences: int
     frames: int
     boxes: int
@@ -52,7 +60,20 @@ class TrafficStatistics:
 
 
 def sequence_track_speeds(objects: KittiObjects, frame0_T_cam: np.ndarray | None) -> dict[int, float]:
-    """Median world-frame ground speed of each track with ≥ 2 consecutive boxes, m/s."""
+    """Median world-frame ground speed of each track with ≥ 2 consecutive boxes, m/s.
+
+    Box positions are moved into frame 0 with the ego poses, then differenced over
+    consecutive frames of the same track (10 Hz).
+
+    Args:
+        objects: one sequence's labelled boxes, with track ids.
+        frame0_T_cam: (T, 4, 4) ``frame0_T_cam`` ego poses, metres; None to difference the
+            camera-frame positions (a standing ego).
+
+    Returns:
+        ``{track_id: median speed, m/s}``; tracks never labelled in two consecutive frames are
+        left out.
+    """
     out: dict[int, float] = {}
     if not len(objects):
         return out
@@ -75,7 +96,23 @@ def dataset_statistics(
     classes: tuple[str, ...] = ("Car",),
     moving_threshold_mps: float = 1.5,
 ) -> TrafficStatistics:
-    """Statistics of ``classes`` over ``sequences`` (default: all) of ``dataset``."""
+    """Statistics of ``classes`` over ``sequences`` of ``dataset`` (see the module docstring).
+
+    Only boxes with a track id >= 0 count.
+
+    Args:
+        dataset: a KITTI-format tracking dataset (real or synthetic).
+        sequences: the sequence ids; None for all of :meth:`KittiTracking.sequences`.
+        classes: the KITTI types counted (``("Car",)``).
+        moving_threshold_mps: a track whose median speed exceeds this is moving, m/s.
+
+    Returns:
+        The :class:`TrafficStatistics` (counts, shares in [0, 1], lengths in frames, speeds in
+        m/s; 0 where there is nothing to measure).
+
+    Raises:
+        InputFormatError: a sequence's labels, poses or length cannot be read.
+    """
     seqs = sequences if sequences is not None else dataset.sequences()
     frames = boxes = in_roi = 0
     lengths: list[int] = []
