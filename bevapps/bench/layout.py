@@ -89,32 +89,16 @@ def bench_layout(
     gpu_compile: bool = True,
     threads: int | None = None,
 ) -> list[BenchResult]:
-    """Time MonoLayout and its ResNet-18 trunk at each input size.
+    """Time MonoLayout and its trunk → a list of :class:`BenchResult`.
 
-    CPU fp32 always; on CUDA (when used) each of ``gpu_dtypes`` and, with ``gpu_compile``, one
-    ``torch.compile`` run. Weights are random (seeded); subnormal floats are flushed to zero and
-    the torch thread count is restored afterwards.
-
-    Args:
-        sizes_px: square input sides, px (multiples of 128).
-        batch_size: one batch size or several (each >= 1).
-        kinds: the MonoLayout decoders (``"vehicle"``, ``"road+vehicle"`` … as ``parse_kinds``).
-        warmup: untimed calls before timing (>= 0).
-        iterations: timed calls (>= 1).
-        min_seconds: keep timing until this many seconds have passed (up to 50 × ``iterations``
-            calls).
-        gpu: time on CUDA too; None = when CUDA is available.
-        gpu_dtypes: CUDA dtypes among ``"fp32"``, ``"fp16"``, ``"bf16"``.
-        gpu_compile: add a compiled CUDA run (fp16 if among ``gpu_dtypes``, else fp32).
-        threads: torch CPU threads (``torch.set_num_threads``); None = torch's default.
-
-    Returns:
-        One :class:`BenchResult` per (size, device/dtype run, batch size, network), the full
-        model and the trunk.
+    sizes_px: square input sides (multiples of 128); batch_size: one or several batch
+    sizes; gpu: None = when CUDA is available; threads: CPU threads (torch.set_num_threads)
+    for the CPU runs, None = torch's default. ``min_seconds`` keeps timing (up to 50 ×
+    ``iterations`` calls) until that much time has passed.
 
     Raises:
         BevappsError: a batch size or ``iterations`` < 1, ``warmup`` < 0, an unknown dtype, a
-            size that is not a valid input size, or ``gpu=True`` without CUDA.
+            bad size, or ``gpu=True`` without CUDA.
     """
     kinds_t = parse_kinds(kinds)
     batch_sizes = [batch_size] if isinstance(batch_size, int) else list(batch_size)
