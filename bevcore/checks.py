@@ -21,7 +21,14 @@ Shape = Sequence[int | str]
 
 
 def format_shape(shape: Shape) -> str:
-    """``(3, 4)`` → ``"(3, 4)"``, ``("K", 2)`` → ``"(K, 2)"``, ``(5,)`` → ``"(5,)"`` (as Python writes tuples)."""
+    """``(3, 4)`` → ``"(3, 4)"``, ``("K", 2)`` → ``"(K, 2)"``, ``(5,)`` → ``"(5,)"`` (as Python writes tuples).
+
+    Args:
+        shape: one entry per dimension, an ``int`` size or a ``str`` name.
+
+    Returns:
+        The entries, parenthesised and comma-separated, with a trailing comma for one entry.
+    """
     parts = [str(d) for d in shape]
     return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
 

@@ -17,7 +17,14 @@ _NUMPY_SCALAR = re.compile(r"\bnp\.(?:float|int|uint|complex|bool|str|bytes)\w*\
 
 
 def plain_numbers(text: str) -> str:
-    """``"got np.float64(-1.5)"`` → ``"got -1.5"`` (numpy scalar reprs as plain values)."""
+    """``"got np.float64(-1.5)"`` → ``"got -1.5"`` (numpy scalar reprs as plain values).
+
+    Args:
+        text: a message that may hold numpy scalar reprs (``np.float64(...)``, ``np.int64(...)`` …).
+
+    Returns:
+        ``text`` with each such repr replaced by the value inside its parentheses.
+    """
     return _NUMPY_SCALAR.sub(r"\1", text)
 
 

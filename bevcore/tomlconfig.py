@@ -167,8 +167,19 @@ def dataclass_from_dict(cls: type[T], data: dict[str, Any], path: Path | None = 
 
 
 def refuse_nan(config: Any, prefix: str = "") -> None:
-    """Raise naming the first float field of a (nested) dataclass that is NaN: a NaN threshold
-    compares false with everything, so it silently disables whatever it guards."""
+    """Raise naming the first float field of a (nested) dataclass that is NaN.
+
+    A NaN threshold compares false with everything, so it silently disables whatever it guards.
+
+    Args:
+        config: a dataclass instance; dataclass fields are searched recursively.
+        prefix: written before the field name in the message (``"tracker."``); the recursion
+            adds ``"{field}."`` per level.
+
+    Raises:
+        InputFormatError: ``"{prefix}{field} must be a number, got nan"`` for the first float
+            field that is NaN.
+    """
     for f in dataclasses.fields(config):
         v = getattr(config, f.name)
         if dataclasses.is_dataclass(v) and not isinstance(v, type):

@@ -24,7 +24,15 @@ MAX_TEXT_BYTES = 1 << 30
 
 
 def describe_mode(mode: int) -> str:
-    """What a file of ``st_mode`` ``mode`` is, for messages (``"a folder"``, ``"a FIFO (named pipe)"`` …)."""
+    """What a file of ``st_mode`` ``mode`` is, for messages (``"a folder"``, ``"a FIFO (named pipe)"`` …).
+
+    Args:
+        mode: an ``os.stat_result.st_mode``.
+
+    Returns:
+        ``"a folder"``, ``"a FIFO (named pipe)"``, ``"a character device"``, ``"a block device"``,
+        ``"a socket"``, or ``"not a regular file"`` for anything else.
+    """
     if stat.S_ISDIR(mode):
         return "a folder"
     if stat.S_ISFIFO(mode):
@@ -43,7 +51,15 @@ def _size(n: int) -> str:
 
 
 def os_reason(exc: OSError) -> str:
-    """The reason of an ``OSError``, in lower case, for messages (``"not found"``, ``"permission denied"`` …)."""
+    """The reason of an ``OSError``, in lower case, for messages (``"not found"``, ``"permission denied"`` …).
+
+    Args:
+        exc: the error an ``open``, ``stat`` … raised.
+
+    Returns:
+        ``"symbolic link loop"`` for ``ELOOP``, ``"not found"`` for ``ENOENT``, otherwise
+        ``exc.strerror`` (or ``str(exc)``) in lower case.
+    """
     if exc.errno == errno.ELOOP:
         return "symbolic link loop"
     if exc.errno == errno.ENOENT:
