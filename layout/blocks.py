@@ -36,6 +36,14 @@ class ReflectConv3x3(nn.Module):
         self.conv = nn.Conv2d(in_channels, out_channels, kernel_size=3)
 
     def forward(self, x: Tensor) -> Tensor:
+        """Reflection-pad by one pixel, then convolve.
+
+        Args:
+            x: (B, C_in, H, W) float features.
+
+        Returns:
+            (B, C_out, H, W) float features.
+        """
         return self.conv(self.pad(x))
 
 
@@ -52,13 +60,33 @@ class MonoLayoutEncoder(nn.Module):
         self.pool = nn.MaxPool2d(2)
 
     def forward(self, x: Tensor) -> Tensor:
+        """Normalise, run the ResNet-18 trunk, then two convolution + 2× max-pool steps.
+
+        Args:
+            x: (B, 3, H, W) float RGB images in [0, 1] (normalised here with ``INPUT_MEAN`` /
+                ``INPUT_STD``); H and W multiples of 128.
+
+        Returns:
+            (B, 128, H / 128, W / 128) float features.
+        """
         x = (x - INPUT_MEAN) / INPUT_STD
         x = self.trunk.forward_features(x)
         x = self.pool(self.conv1(x))
         return self.pool(self.conv2(x))
 
     def load_trunk(self, state: Mapping[str, object], path: str | PathLike | None = None) -> list[str]:
-        """Initialise the ResNet-18 trunk from a torchvision ``resnet18`` state dict (e.g. ImageNet)."""
+        """Initialise the ResNet-18 trunk from a torchvision ``resnet18`` state dict (e.g. ImageNet).
+
+        Args:
+            state: a torchvision ``resnet18`` state dict (name → tensor); its ``fc.*`` entries are unused.
+            path: the file it came from, for messages (None: none).
+
+        Returns:
+            The sorted names of the keys that were not used.
+
+        Raises:
+            InputFormatError: naming ``path`` if a trunk key is missing, mis-shaped or not a tensor.
+        """
         return load_resnet_state_dict(self.trunk, state, path)
 
 
@@ -77,6 +105,14 @@ class DecoderStage(nn.Module):
         self.bn2 = nn.BatchNorm2d(out_channels)
 
     def forward(self, x: Tensor) -> Tensor:
+        """conv3×3 + BN + ReLU, nearest 2× up-sample, conv3×3 + BN.
+
+        Args:
+            x: (B, C_in, h, w) float features.
+
+        Returns:
+            (B, C_out, 2h, 2w) float features (no activation after the last BN).
+        """
         x = self.relu(self.bn1(self.conv1(x)))
         x = F.interpolate(x, scale_factor=2, mode="nearest")
         return self.bn2(self.conv2(x))
@@ -94,12 +130,27 @@ class LayoutDecoder(nn.Module):
         self.head = ReflectConv3x3(self.channels[-1], num_classes)
 
     def forward(self, x: Tensor) -> Tensor:
+        """Five :class:`DecoderStage` (each 2× up-sampling), then the 3×3 head.
+
+        Args:
+            x: (B, in_channels, h, w) float features (the encoder's output).
+
+        Returns:
+            (B, num_classes, 32h, 32w) float layout logits (class 1: occupied).
+        """
         for stage in self.stages:
             x = stage(x)
         return self.head(x)
 
     def fused(self, dtype: torch.dtype | None = None) -> "FusedDecoder":
-        """The inference form of this decoder (eval-mode batch norm): see :class:`layout.fused.FusedDecoder`."""
+        """The inference form of this decoder (eval-mode batch norm): see :class:`layout.fused.FusedDecoder`.
+
+        Args:
+            dtype: the floating type of the fused weights (None: that of this decoder's).
+
+        Returns:
+            A new :class:`~layout.fused.FusedDecoder` built from this decoder's current weights.
+        """
         from layout.fused import FusedDecoder
 
         return FusedDecoder(self, dtype)
@@ -127,4 +178,13 @@ class PatchDiscriminator(nn.Module):
         )  # fmt: skip
 
     def forward(self, x: Tensor) -> Tensor:
+        """Score each patch of a layout as real or fake.
+
+        Args:
+            x: (B, in_channels, S, S) float layout probabilities (channels: free, occupied); S a
+                multiple of 16.
+
+        Returns:
+            (B, 1, S / 16, S / 16) float real-vs-fake *logits* (no sigmoid).
+        """
         return self.main(x)

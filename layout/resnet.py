@@ -26,12 +26,30 @@ NormLayer = Callable[[int], nn.Module]
 
 
 def conv3x3(in_channels: int, out_channels: int, stride: int = 1) -> nn.Conv2d:
-    """3×3 convolution, zero padding 1, no bias (followed by a norm layer)."""
+    """3×3 convolution, zero padding 1, no bias (followed by a norm layer).
+
+    Args:
+        in_channels: input channels.
+        out_channels: output channels.
+        stride: the stride, in px; 2 halves H and W.
+
+    Returns:
+        A new ``nn.Conv2d``: (B, in_channels, H, W) → (B, out_channels, H / stride, W / stride).
+    """
     return nn.Conv2d(in_channels, out_channels, kernel_size=3, stride=stride, padding=1, bias=False)
 
 
 def conv1x1(in_channels: int, out_channels: int, stride: int = 1) -> nn.Conv2d:
-    """1×1 convolution, no bias: the projection of a down-sampling shortcut."""
+    """1×1 convolution, no bias: the projection of a down-sampling shortcut.
+
+    Args:
+        in_channels: input channels.
+        out_channels: output channels.
+        stride: the stride, in px; 2 halves H and W.
+
+    Returns:
+        A new ``nn.Conv2d``: (B, in_channels, H, W) → (B, out_channels, H / stride, W / stride).
+    """
     return nn.Conv2d(in_channels, out_channels, kernel_size=1, stride=stride, bias=False)
 
 
@@ -61,6 +79,14 @@ class BasicBlock(nn.Module):
         self.stride = stride
 
     def forward(self, x: Tensor) -> Tensor:
+        """conv3×3 + BN + ReLU, conv3×3 + BN, add the (projected) shortcut, ReLU.
+
+        Args:
+            x: (B, in_channels, H, W) float features.
+
+        Returns:
+            (B, channels, H / stride, W / stride) float features.
+        """
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
@@ -124,12 +150,29 @@ class ResNet(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward_features(self, x: Tensor) -> Tensor:
-        """x: (B, 3, H, W) → (B, 512, H / 32, W / 32) (``layer4`` output)."""
+        """The trunk up to ``layer4``.
+
+        Args:
+            x: (B, 3, H, W) float32 images, already normalised.
+
+        Returns:
+            (B, 512, H / 32, W / 32) float ``layer4`` features.
+        """
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         return self.layer4(self.layer3(self.layer2(self.layer1(x))))
 
     def forward(self, x: Tensor) -> Tensor:
-        """x: (B, 3, H, W) → (B, num_classes) logits."""
+        """The classifier: trunk, global average pool, ``fc``.
+
+        Args:
+            x: (B, 3, H, W) float32 images, already normalised.
+
+        Returns:
+            (B, num_classes) float logits.
+
+        Raises:
+            RuntimeError: if this ResNet was built with ``num_classes=None`` (no ``fc``).
+        """
         if not hasattr(self, "fc"):
             raise RuntimeError("this ResNet was built without a classifier (num_classes=None); "
                                "use forward_features")
@@ -143,7 +186,12 @@ def _resnet(layers: tuple[int, int, int, int], **kwargs) -> ResNet:
 def resnet18(*, num_classes: int | None = 1000, norm_layer: NormLayer = nn.BatchNorm2d) -> ResNet:
     """ResNet-18 (randomly initialised), torchvision's state-dict layout.
 
-    ``num_classes=None`` gives the trunk without ``avgpool``/``fc``.
+    Args:
+        num_classes: size of ``fc``; ``None`` gives the trunk without ``avgpool``/``fc``.
+        norm_layer: a callable ``channels → module`` (torchvision's ``norm_layer`` hook).
+
+    Returns:
+        A new :class:`ResNet` with ``(2, 2, 2, 2)`` :class:`BasicBlock` stages.
     """
     return _resnet((2, 2, 2, 2), num_classes=num_classes, norm_layer=norm_layer)
 
@@ -153,7 +201,19 @@ def load_resnet_state_dict(
 ) -> list[str]:
     """Load a torchvision ``resnet18`` state dict into ``model``; returns the unused keys.
 
-    For a trunk (``num_classes=None``) the ``fc.*`` entries are unused and dropped.
+    For a trunk (``num_classes=None``) the ``fc.*`` entries are unused and dropped; old model-zoo
+    files without ``num_batches_tracked`` buffers load with those set to zero.
+
+    Args:
+        model: the network to load into (in place).
+        state: the state dict (name → tensor).
+        path: the file it came from, for messages (None: none).
+
+    Returns:
+        The sorted names of the keys in ``state`` that ``model`` has no place for.
+
+    Raises:
+        InputFormatError: naming ``path`` and listing every missing, mis-shaped or non-tensor key.
     """
     filtered, unused = check_state_dict(model, state, path, what="ResNet state dict")
     model.load_state_dict(filtered, strict=True)
