@@ -85,8 +85,15 @@ class BevGrid:
     def metres_to_continuous(self, xz_m: np.ndarray) -> np.ndarray:
         """Continuous cell coordinates of points.
 
-        xz_m: (..., 2) lateral x and forward z, metres → (..., 2) float64 ``(row, col)``
-        where cell ``(r, c)`` spans ``[r, r+1) × [c, c+1)``.
+        Args:
+            xz_m: (..., 2) lateral x and forward z, metres (array-like).
+
+        Returns:
+            (..., 2) float64 ``(row, col)`` in cells, where cell ``(r, c)`` spans
+            ``[r, r+1) × [c, c+1)``.
+
+        Raises:
+            BevappsError: if the last dimension of ``xz_m`` is not 2.
         """
         xz = np.asarray(xz_m, dtype=np.float64)
         if xz.shape[-1:] != (2,):
@@ -97,11 +104,21 @@ class BevGrid:
         return rc
 
     def metres_to_cells(self, xz_m: np.ndarray) -> np.ndarray:
-        """Integer cell indices of points: xz_m (..., 2) → (..., 2) int64 ``(row, col)``.
+        """Integer cell indices of points.
 
         Points outside the grid give indices outside ``[0, N)``; see :meth:`contains`.
         Coordinates must be finite and within :data:`MAX_METRES` (the int64 cast would
         silently wrap otherwise).
+
+        Args:
+            xz_m: (..., 2) lateral x and forward z, metres (array-like).
+
+        Returns:
+            (..., 2) int64 ``(row, col)`` cell indices (the floor of :meth:`metres_to_continuous`).
+
+        Raises:
+            BevappsError: if the last dimension is not 2, or a coordinate is not finite or lies
+                beyond :data:`MAX_METRES`.
         """
         rc = self.metres_to_continuous(xz_m)
         if not (np.abs(rc) <= MAX_METRES / self.res_m).all():
@@ -110,7 +127,17 @@ class BevGrid:
         return np.floor(rc).astype(np.int64)
 
     def continuous_to_metres(self, rc: np.ndarray) -> np.ndarray:
-        """Inverse of :meth:`metres_to_continuous`: (..., 2) ``(row, col)`` → (..., 2) ``(x, z)`` m."""
+        """Inverse of :meth:`metres_to_continuous`.
+
+        Args:
+            rc: (..., 2) float ``(row, col)`` continuous cell coordinates, cells (array-like).
+
+        Returns:
+            (..., 2) float64 ``(x, z)``, metres.
+
+        Raises:
+            BevappsError: if the last dimension of ``rc`` is not 2.
+        """
         rc = np.asarray(rc, dtype=np.float64)
         if rc.shape[-1:] != (2,):
             raise BevappsError(f"rc must have shape (..., 2), got {rc.shape}")
@@ -120,19 +147,46 @@ class BevGrid:
         return xz
 
     def cells_to_metres(self, rc: np.ndarray) -> np.ndarray:
-        """Centres of cells: rc (..., 2) integer ``(row, col)`` → (..., 2) ``(x, z)`` metres."""
+        """Centres of cells.
+
+        Args:
+            rc: (..., 2) integer ``(row, col)`` cell indices (array-like).
+
+        Returns:
+            (..., 2) float64 ``(x, z)`` of the cell centres, metres.
+
+        Raises:
+            BevappsError: if the last dimension of ``rc`` is not 2.
+        """
         return self.continuous_to_metres(np.asarray(rc, dtype=np.float64) + 0.5)
 
     def contains(self, xz_m: np.ndarray) -> np.ndarray:
-        """Which points fall on the grid: xz_m (..., 2) → (...,) bool.
+        """Which points fall on the grid.
 
         With the row convention this is ``x ∈ [−R/2, R/2)`` and ``z ∈ (0, R]``: a point at
         z = 0 (the camera's depth) lies just below the last row.
+
+        Args:
+            xz_m: (..., 2) lateral x and forward z, metres (array-like).
+
+        Returns:
+            (...,) bool, true where the point's cell is on the grid.
+
+        Raises:
+            BevappsError: as :meth:`metres_to_cells` (last dimension not 2, non-finite or too
+                large coordinates).
         """
         return self.cells_in_bounds(self.metres_to_cells(xz_m))
 
     def cells_in_bounds(self, rc: np.ndarray) -> np.ndarray:
-        """Which integer ``(row, col)`` indices lie on the grid: (..., 2) → (...,) bool."""
+        """Which integer ``(row, col)`` indices lie on the grid.
+
+        Args:
+            rc: (..., 2) integer ``(row, col)`` cell indices (array-like).
+
+        Returns:
+            (...,) bool, true where both indices are in ``[0, N)``.
+        """
         rc = np.asarray(rc)
         return np.all((rc >= 0) & (rc < self.size), axis=-1)
 

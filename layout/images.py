@@ -17,9 +17,23 @@ ImageSource = Union[str, PathLike, np.ndarray]
 
 
 def to_8bit(img: Image.Image, path: str | PathLike | None = None) -> Image.Image:
-    """An image of more than 8 bits per channel as 8-bit grey, scaled (65535 → 255), not clipped
-    as Pillow's ``convert`` would (a 16-bit PNG would come out nearly white). 32-bit float images
-    and integer images outside 0 … 65535 are refused. Other images are returned as they are."""
+    """An image of more than 8 bits per channel as 8-bit grey, scaled, not clipped.
+
+    Pillow's ``convert`` would clip (a 16-bit PNG would come out nearly white); here values are
+    divided by 257 and rounded (65535 → 255). Other images are returned as they are.
+
+    Args:
+        img: an opened Pillow image.
+        path: the file it came from, for messages (None: none).
+
+    Returns:
+        A new mode ``"L"`` image for 16-bit (``I;16*``) and 32-bit integer (``I``) images, else
+        ``img`` itself.
+
+    Raises:
+        InputFormatError: naming ``path`` for 32-bit float (``F``) images and for 32-bit integer
+            images with values outside 0 … 65535.
+    """
     if img.mode.startswith("I;16"):
         a = np.asarray(img, dtype=np.uint16)
     elif img.mode == "I":
@@ -37,9 +51,22 @@ def to_8bit(img: Image.Image, path: str | PathLike | None = None) -> Image.Image
 def load_image(source: ImageSource, width_px: int, height_px: int) -> np.ndarray:
     """Pre-process one image exactly like the official test script.
 
-    source: an image file path, or an ``(H, W, 3)`` RGB / ``(H, W)`` grey / ``(H, W, 4)``
-    RGBA uint8 array → ``(3, height_px, width_px)`` float32 in [0, 1]: Pillow, converted to
-    RGB (16-bit files scaled to 8 bits first, see :func:`to_8bit`), resized with LANCZOS to ``width_px × height_px`` (aspect not kept), divided by 255.
+    Pillow, converted to RGB (16-bit files scaled to 8 bits first, see :func:`to_8bit`), resized
+    with LANCZOS to ``width_px × height_px`` (aspect not kept), divided by 255.
+
+    Args:
+        source: an image file path, or an ``(H, W, 3)`` RGB / ``(H, W)`` or ``(H, W, 1)`` grey /
+            ``(H, W, 4)`` RGBA uint8 array.
+        width_px: output width, px.
+        height_px: output height, px.
+
+    Returns:
+        (3, height_px, width_px) float32 RGB in [0, 1].
+
+    Raises:
+        BevappsError: if ``source`` is neither a path nor a numpy array, or an array is not uint8,
+            has another shape, or is empty.
+        InputFormatError: naming the file if it does not exist or cannot be decoded.
     """
     if isinstance(source, np.ndarray):
         a = source

@@ -18,7 +18,18 @@ INPUT_MULTIPLE_PX = 128
 
 
 def parse_kinds(kind: str | Sequence[str] | None) -> tuple[str, ...] | None:
-    """``"road"`` / ``"vehicle"`` / ``"road+vehicle"`` / a sequence → sorted unique tuple."""
+    """``"road"`` / ``"vehicle"`` / ``"road+vehicle"`` / a sequence → sorted unique tuple.
+
+    Args:
+        kind: layout kind names, one string joined with ``+`` or ``,``, or a sequence of names;
+            surrounding blanks are ignored.
+
+    Returns:
+        The distinct kinds in :data:`KINDS` order (``("road", "vehicle")``), or None for None.
+
+    Raises:
+        BevappsError: if a name is not in :data:`KINDS` or no name is given.
+    """
     if kind is None:
         return None
     names = kind.replace(",", "+").split("+") if isinstance(kind, str) else list(kind)
@@ -31,7 +42,18 @@ def parse_kinds(kind: str | Sequence[str] | None) -> tuple[str, ...] | None:
 
 
 def check_input_size(height_px: int, width_px: int, what: str = "input size") -> None:
-    """Raise unless both sides are positive multiples of 128 px."""
+    """Raise unless both sides are positive multiples of 128 px.
+
+    Args:
+        height_px: input image height, px.
+        width_px: input image width, px.
+        what: what the size belongs to, for the message.
+
+    Raises:
+        BevappsError: ``"{what}: {height|width} must be a positive multiple of 128 px …"`` if a
+            side is not an integer (``bool`` included), not positive or not a multiple of
+            :data:`INPUT_MULTIPLE_PX`.
+    """
     for name, v in (("height", height_px), ("width", width_px)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0 or v % INPUT_MULTIPLE_PX:
             raise BevappsError(
@@ -72,6 +94,18 @@ class MonoLayoutConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], path: str | PathLike | None = None) -> "MonoLayoutConfig":
+        """Build a config from a dict, e.g. the ``config`` of a checkpoint or model file.
+
+        Args:
+            d: field name → value (``kinds`` as a list is accepted).
+            path: the file it came from, for messages (None: none).
+
+        Returns:
+            A validated :class:`MonoLayoutConfig`.
+
+        Raises:
+            InputFormatError: naming ``path`` if ``d`` has an unknown key or a value is invalid.
+        """
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
