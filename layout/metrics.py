@@ -37,7 +37,18 @@ __all__ = ["ClassScores", "LayoutScorer", "evaluate_layouts", "frame_iou", "fram
 
 
 def occupied(grid_values: np.ndarray, name: str = "grid") -> np.ndarray:
-    """(N, N) bool, or probabilities → (N, N) bool ``> 0.5``."""
+    """Which cells are occupied: boolean grids as they are, numbers ``> 0.5``.
+
+    Args:
+        grid_values: (N, N) bool, or numeric occupancy probabilities in [0, 1] (array-like).
+        name: how messages name the grid.
+
+    Returns:
+        (N, N) bool (``grid_values`` itself when it is already bool).
+
+    Raises:
+        BevappsError: if the grid is not 2-D, or neither boolean nor numeric.
+    """
     a = np.asarray(grid_values)
     if a.ndim != 2:
         raise BevappsError(f"{name} must be a 2-D grid, got shape {a.shape}")
@@ -56,9 +67,20 @@ def _pair(pred: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def frame_iou(pred: np.ndarray, truth: np.ndarray, *, empty_frames_score_one: bool = False) -> float:
-    """IoU of one frame's occupied cells: (N, N) × (N, N) → float.
+    """IoU of one frame's occupied cells.
 
     Both empty: 1.0 with ``empty_frames_score_one`` (official), else NaN (undefined).
+
+    Args:
+        pred: (N, N) predicted grid, bool or probabilities (see :func:`occupied`).
+        truth: (N, N) true grid, bool or probabilities.
+        empty_frames_score_one: the official rule for empty frames.
+
+    Returns:
+        The IoU in [0, 1], or NaN.
+
+    Raises:
+        BevappsError: if a grid is not a 2-D boolean or numeric array, or the shapes differ.
     """
     p, t = _pair(pred, truth)
     union = int(np.count_nonzero(p | t))
@@ -68,10 +90,21 @@ def frame_iou(pred: np.ndarray, truth: np.ndarray, *, empty_frames_score_one: bo
 
 
 def frame_precision(pred: np.ndarray, truth: np.ndarray, *, empty_frames_score_one: bool = False) -> float:
-    """Precision of one frame's occupied cells: (N, N) × (N, N) → float.
+    """Precision of one frame's occupied cells.
 
     Official rules (``empty_frames_score_one``): truth empty → 1.0 unless all cells are
     predicted occupied (→ 0.0); prediction empty → 0.0. Clean: prediction empty → NaN.
+
+    Args:
+        pred: (N, N) predicted grid, bool or probabilities (see :func:`occupied`).
+        truth: (N, N) true grid, bool or probabilities.
+        empty_frames_score_one: the official rules for empty frames.
+
+    Returns:
+        The precision in [0, 1], or NaN.
+
+    Raises:
+        BevappsError: if a grid is not a 2-D boolean or numeric array, or the shapes differ.
     """
     p, t = _pair(pred, truth)
     n_pred = int(np.count_nonzero(p))
@@ -128,7 +161,18 @@ class LayoutScorer:
         self._occ_frames = 0
 
     def update(self, pred: np.ndarray, truth: np.ndarray, visible: np.ndarray | None = None) -> None:
-        """pred, truth: (N, N) bool or probabilities; visible: (N, N) bool, True = visible."""
+        """Add one frame.
+
+        Args:
+            pred: (N, N) predicted grid, bool or probabilities (see :func:`occupied`).
+            truth: (N, N) true grid, bool or probabilities.
+            visible: (N, N) bool visibility mask, True = visible from the camera; None: this frame
+                does not count towards ``iou_occluded``.
+
+        Raises:
+            BevappsError: if a grid is not a 2-D boolean or numeric array, the shapes differ, or
+                ``visible`` is not an (N, N) bool array.
+        """
         p, t = _pair(pred, truth)
         iou = frame_iou(p, t, empty_frames_score_one=self.empty_frames_score_one)
         precision = frame_precision(p, t, empty_frames_score_one=self.empty_frames_score_one)
@@ -182,8 +226,19 @@ def evaluate_layouts(
 ) -> dict[str, ClassScores]:
     """Score predicted layouts against true ones, frame by frame, for each kind.
 
-    predictions, truths: equally long sequences of :class:`Layout`; visibility: optional
-    per-frame (N, N) bool masks (True = visible) → {kind: ClassScores}.
+    Args:
+        predictions: the predicted :class:`Layout` of each frame.
+        truths: the true :class:`Layout` of each frame, as many as ``predictions``.
+        kinds: the kinds to score, from ``("road", "vehicle")``.
+        visibility: one (N, N) bool mask per frame (True = visible), or None per frame or overall.
+        empty_frames_score_one: the official rules for frames with nothing to score.
+
+    Returns:
+        {kind: :class:`ClassScores`}.
+
+    Raises:
+        BevappsError: for an unknown kind, sequences of different lengths, or a grid (or mask)
+            that :meth:`LayoutScorer.update` refuses.
     """
     bad = [k for k in kinds if k not in ("road", "vehicle")]
     if bad:

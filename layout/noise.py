@@ -81,6 +81,17 @@ NOISE_LEVELS: dict[str, NoiseConfig] = {
 
 
 def noise_level(name: str) -> NoiseConfig:
+    """The calibrated :class:`NoiseConfig` named ``name``.
+
+    Args:
+        name: a key of :data:`NOISE_LEVELS` (``"none"``, ``"iou50"``, ``"iou30"``).
+
+    Returns:
+        The level's :class:`NoiseConfig`.
+
+    Raises:
+        BevappsError: if ``name`` is not a known level, listing the valid ones.
+    """
     try:
         return NOISE_LEVELS[name]
     except KeyError:
@@ -94,7 +105,23 @@ def degrade_occupancy(
     config: NoiseConfig,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """Degraded copy of (T, N, N) float32 occupancy given its (T, N, N) int32 instance labels."""
+    """Degraded copy of an occupancy sequence given its instance labels (steps in the module docstring).
+
+    Args:
+        vehicle: (T, N, N) float32 vehicle occupancy probabilities in [0, 1], N = ``grid.size``.
+        label_image: (T, N, N) int32 instance labels of ``vehicle``'s cells (0: none, k ≥ 1:
+            one vehicle instance), as :func:`layout.raster.rasterise_boxes` writes them.
+        grid: the BEV grid of the occupancy (its ``res_m`` turns the metre settings into cells).
+        config: the noise to apply.
+        rng: the generator every random draw comes from (seeded by the caller).
+
+    Returns:
+        (T, N, N) float32 degraded occupancy in [0, 1], a new array.
+
+    Raises:
+        BevappsError: if ``vehicle`` is not (T, N, N) float32 for ``grid``, or ``label_image``
+            has another shape.
+    """
     vehicle = np.asarray(vehicle)
     if vehicle.ndim != 3 or vehicle.shape[1:] != grid.shape or vehicle.dtype != np.float32:
         raise BevappsError(f"vehicle must be (T, {grid.size}, {grid.size}) float32, got {vehicle.shape} {vehicle.dtype}")
@@ -139,8 +166,17 @@ def degrade_occupancy(
 
 
 def vehicle_iou(pred: np.ndarray, truth: np.ndarray, threshold: float = 0.5) -> tuple[float, float]:
-    """Vehicle IoU of (T, N, N) occupancies at ``threshold``: (dataset-level Σ∩ / Σ∪,
-    mean of per-frame IoUs over frames where either is non-empty)."""
+    """Vehicle IoU of occupancy sequences, pooled and per frame.
+
+    Args:
+        pred: (T, N, N) predicted occupancy probabilities.
+        truth: (T, N, N) true occupancy probabilities.
+        threshold: a cell is occupied where its value is above this.
+
+    Returns:
+        ``(pooled, per_frame)``: the dataset-level Σ∩ / Σ∪, and the mean of per-frame IoUs over
+        the frames where either grid is non-empty; each 1.0 where nothing is occupied at all.
+    """
     p, g = pred > threshold, truth > threshold
     inter = np.logical_and(p, g).sum(axis=(1, 2)).astype(np.float64)
     union = np.logical_or(p, g).sum(axis=(1, 2)).astype(np.float64)

@@ -38,7 +38,16 @@ class Raster:
 
 
 def box_corners_xz_m(centre_xz_m: np.ndarray, size_lw_m: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
-    """Footprint corners: centre (K, 2), size (K, 2) length/width, yaw (K,) → (K, 4, 2) ``(x, z)``."""
+    """Footprint corners of ground-plane boxes, in convex order.
+
+    Args:
+        centre_xz_m: (K, 2) box centres ``(x, z)``, metres (reshaped to (-1, 2)).
+        size_lw_m: (K, 2) length and width, metres.
+        yaw_rad: (K,) heading, KITTI ``rotation_y``, radians.
+
+    Returns:
+        (K, 4, 2) float64 corner ``(x, z)``, metres.
+    """
     centre = np.asarray(centre_xz_m, dtype=np.float64).reshape(-1, 2)
     size = np.asarray(size_lw_m, dtype=np.float64).reshape(-1, 2)
     yaw = np.asarray(yaw_rad, dtype=np.float64).reshape(-1)
@@ -80,10 +89,26 @@ def rasterise_boxes(
 ) -> Raster:
     """Rasterise K ground-plane boxes onto ``grid``.
 
-    centre_xz_m: (K, 2); size_lw_m: (K, 2) length, width; yaw_rad: (K,) KITTI rotation_y;
-    values: (K,) occupancy value of each box (default 1). Where boxes overlap the
-    occupancy is the largest value and the label the box nearest to the camera. Boxes
-    partly or wholly off the grid are clipped.
+    Where boxes overlap the occupancy is the largest value and the label the box nearest to the
+    camera. Boxes partly or wholly off the grid are clipped. ``"subcell"`` fills the cells whose
+    centre lies inside a footprint; ``"monolayout_compat"`` repeats the official
+    ``generate_supervision.py`` arithmetic.
+
+    Args:
+        centre_xz_m: (K, 2) box centres ``(x, z)``, metres.
+        size_lw_m: (K, 2) length and width, metres, non-negative.
+        yaw_rad: (K,) KITTI ``rotation_y``, radians.
+        grid: the BEV grid to draw on.
+        values: (K,) occupancy value of each box in [0, 1] (None: 1 for every box).
+        mode: one of :data:`RASTER_MODES`.
+
+    Returns:
+        A :class:`Raster`: (N, N) float32 occupancy and (N, N) int32 label image
+        (0 = none, k+1 = box k).
+
+    Raises:
+        BevappsError: for an unknown ``mode``, mismatched shapes, non-finite values, coordinates
+            or sizes beyond :data:`~layout.grid.MAX_METRES`, negative sizes, or values outside [0, 1].
     """
     if mode not in RASTER_MODES:
         raise BevappsError(f"unknown rasterisation mode {mode!r}; valid modes: {', '.join(RASTER_MODES)}")

@@ -70,6 +70,19 @@ class Layout:
 
     @classmethod
     def empty(cls, grid: BevGrid | None = None, frame: int = 0, time_s: float = 0.0) -> "Layout":
+        """A layout with nothing on it (road and vehicle all zero).
+
+        Args:
+            grid: the BEV grid (None: the default :class:`BevGrid`).
+            frame: the frame index in its sequence.
+            time_s: the timestamp, seconds.
+
+        Returns:
+            A new :class:`Layout` with (N, N) float32 zero grids.
+
+        Raises:
+            BevappsError: if ``frame`` is not a non-negative integer or ``time_s`` is not finite.
+        """
         grid = grid or BevGrid()
         z = np.zeros(grid.shape, np.float32)
         return cls(road=z, vehicle=z.copy(), grid=grid, frame=frame, time_s=time_s)
