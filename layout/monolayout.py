@@ -140,12 +140,29 @@ class MonoLayout(nn.Module):
     # -- forward ------------------------------------------------------------------------------
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
-        """x: (B, 3, H, W) in [0, 1] → {kind: (B, 2, H/4, W/4)} logits."""
+        """Encoder, then each kind's decoder (unchecked; :meth:`logits` checks the input).
+
+        Args:
+            x: (B, 3, H, W) float RGB in [0, 1]; H and W multiples of 128 px.
+
+        Returns:
+            {kind: (B, 2, H/4, W/4) float raw decoder logits} (channel 1: occupied).
+        """
         features = self.encoder(x)
         return {kind: decoder(features) for kind, decoder in self.decoders.items()}
 
     def logits(self, x: Tensor) -> dict[str, Tensor]:
-        """x: (B, 3, H, W) float in [0, 1] at the model's input size → {kind: (B, 2, H/4, W/4)}."""
+        """Checked forward pass, through the fused decoders after :meth:`optimise_for_inference`.
+
+        Args:
+            x: (B, 3, H, W) float RGB in [0, 1], at the model's input size, on its device and in its dtype.
+
+        Returns:
+            {kind: (B, 2, H/4, W/4) float raw decoder logits} (channel 1: occupied).
+
+        Raises:
+            BevappsError: unless ``x`` is a (B, 3, H, W) tensor whose sides are positive multiples of 128 px.
+        """
         if not isinstance(x, Tensor) or x.ndim != 4 or x.shape[1] != 3:
             shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise BevappsError(f"MonoLayout.logits expects a (B, 3, H, W) tensor, got {shape}")
@@ -158,10 +175,17 @@ class MonoLayout(nn.Module):
     ) -> "MonoLayout":
         """Eval mode; optionally move, cast (fp16 on CUDA only; bf16) and ``torch.compile``. Returns self.
 
-        fuse: run the decoders as :class:`layout.fused.FusedDecoder` (batch norm folded, sub-pixel
-        up-sampling) and the whole network in channels-last memory format: the same layouts,
-        to float rounding, faster. It snapshots the weights: call this again after changing
-        them; :meth:`train` drops it.
+        Args:
+            device: where to move the model (None: where it is).
+            dtype: ``torch.float32``, ``float16`` (CUDA only) or ``bfloat16`` (None: keep the current one).
+            compile: run :meth:`logits` through ``torch.compile``.
+            fuse: run the decoders as :class:`layout.fused.FusedDecoder` (batch norm folded, sub-pixel
+                up-sampling) and the whole network in channels-last memory format: the same layouts,
+                to float rounding, faster. It snapshots the weights: call this again after changing
+                them; :meth:`train` drops it.
+
+        Raises:
+            BevappsError: for another ``dtype``, or ``float16`` on a device that is not CUDA.
         """
         device = torch.device(device) if device is not None else self.device
         if dtype is not None:
@@ -183,7 +207,11 @@ class MonoLayout(nn.Module):
         return {kind: decoder(features).contiguous() for kind, decoder in self._fused.items()}
 
     def train(self, mode: bool = True) -> "MonoLayout":
-        """As :meth:`nn.Module.train`; training mode drops the fused inference decoders."""
+        """As :meth:`nn.Module.train` (returns self); training mode drops the fused inference decoders.
+
+        Args:
+            mode: True: training mode (drops the fused decoders and compiled forward); False: eval mode.
+        """
         if mode:
             self._fused = None
             self._logits_fn = self.forward
@@ -203,6 +231,20 @@ class MonoLayout(nn.Module):
         A single image gives one :class:`Layout`, a list gives a list. Frame ``i`` of the
         list gets ``frame = frames[i]`` (default ``i``) and ``time_s = frame / frame_rate_hz``.
         Runs in eval mode on the model's device and dtype; softmax in float32.
+
+        Args:
+            images: one image or a sequence: paths or uint8 arrays (see :func:`~layout.images.load_image`).
+            batch_size: images per forward pass, ≥ 1.
+            frames: the non-negative frame index of each image (None: 0, 1, 2 …).
+            frame_rate_hz: frames per second, for ``time_s`` (KITTI: 10 Hz).
+
+        Returns:
+            :class:`Layout` (s) of (N, N) float32 occupancy probabilities on :attr:`grid`, N = input side / 4.
+
+        Raises:
+            BevappsError: for a bad frame index, frame rate or ``batch_size``, ``frames`` and ``images`` of
+                different lengths, a non-square model, or an image array that ``load_image`` refuses.
+            InputFormatError: naming the file, for an image file that is missing or unreadable.
         """
         single = isinstance(images, (str, PathLike, np.ndarray))
         items = [images] if single else list(images)
@@ -251,13 +293,21 @@ class MonoLayout(nn.Module):
     ) -> "MonoLayout":
         """Load an official MonoLayout weights folder; returns the model in eval mode.
 
-        ``folder`` holds ``encoder.pth`` (with integer ``height``/``width``) and either
-        ``decoder.pth`` (one kind: pass ``kind="road"`` or ``"vehicle"``, the file does not
-        say which) or ``static_decoder.pth`` / ``dynamic_decoder.pth`` (road+vehicle; ``kind``
-        None loads both, or pick one). Unused keys of old checkpoints are dropped (logged, and
-        listed per file in ``model.ignored_keys``); missing or mis-shaped keys raise
-        :class:`InputFormatError` naming the file and the official key names
-        (:func:`layout.official.load_official_folder`).
+        ``folder`` holds ``encoder.pth`` (with integer ``height``/``width``) and either ``decoder.pth`` (one
+        kind: pass ``kind="road"`` or ``"vehicle"``, the file does not say which) or ``static_decoder.pth`` /
+        ``dynamic_decoder.pth`` (road+vehicle; ``kind`` None loads both, or pick one). Unused keys of old
+        checkpoints are dropped (logged, and listed per file in ``model.ignored_keys``).
+
+        Args:
+            folder: the official weights folder.
+            kind: ``"road"``, ``"vehicle"``, ``"road+vehicle"`` or a sequence (None: all the folder holds).
+            device: where to put the model.
+            range_m: side of the square the layouts cover, metres (40 in the official data).
+
+        Raises:
+            BevappsError: for an unknown ``kind``.
+            InputFormatError: naming the file and the official key names, for a missing folder or file, a
+                missing ``height`` / ``width``, or bad keys (see :func:`~layout.official.load_official_folder`).
         """
         return load_official_folder(cls, folder, kind, range_m=range_m).to(device).eval()
 
@@ -266,7 +316,11 @@ class MonoLayout(nn.Module):
         return official_state_dicts(self)
 
     def save_official(self, folder: str | PathLike) -> list[Path]:
-        """Write the official folder layout (readable by the official test.py); returns the files."""
+        """Write the official folder layout (readable by the official test.py); returns the files.
+
+        Args:
+            folder: the output folder (created if missing); files of the same names are overwritten.
+        """
         return save_official(self, folder)
 
     # -- our checkpoints ------------------------------------------------------------------------
@@ -276,19 +330,45 @@ class MonoLayout(nn.Module):
         return checkpoint_payload(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, self.config.to_dict(), self)
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
-        """Write config + state dict (+ ``extra`` plain data or tensors) to one file, atomically."""
+        """Write config + state dict (+ ``extra`` plain data or tensors) to one file atomically; returns its path.
+
+        Args:
+            path: the checkpoint file to write.
+            extra: further top-level entries of the payload (plain data or tensors; None: none).
+
+        Raises:
+            BevappsError: if ``path`` is a folder, a link or a special file, or cannot be written.
+        """
         return save_torch_atomic(self.checkpoint(), path, extra)
 
     def save_compact(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
         """Like :meth:`save`, with the weights stored as int8 and a per-output-channel scale
         (:func:`bevcore.checkpoints.quantise_state_dict`): a quarter of the size, for shipping.
-        :meth:`load` reads both kinds of file and returns a float32 model."""
+        :meth:`load` reads both kinds of file and returns a float32 model.
+
+        Args:
+            path: the checkpoint file to write.
+            extra: as :meth:`save`.
+
+        Raises:
+            BevappsError: as :meth:`save`.
+        """
         payload = self.checkpoint()
         payload["state_dict"] = quantise_state_dict(payload["state_dict"])
         return save_torch_atomic(payload, path, extra)
 
     @classmethod
     def from_checkpoint(cls, payload: Mapping[str, Any], path: str | PathLike) -> "MonoLayout":
+        """A new model (training mode, CPU, float32) from a loaded checkpoint payload (plain or compact int8).
+
+        Args:
+            payload: what :meth:`checkpoint` produced, as read back from a file.
+            path: the file it came from, for messages.
+
+        Raises:
+            InputFormatError: naming ``path`` for another format tag or ``format_version``, no ``config`` /
+                ``state_dict``, a bad config, a corrupt compact state dict, or missing or mis-shaped keys.
+        """
         if payload.get("format") != CHECKPOINT_FORMAT:
             raise InputFormatError(f"not a bevapps MonoLayout checkpoint (format tag {payload.get('format')!r}, "
                                    f"expected {CHECKPOINT_FORMAT!r}); official weight folders load with "
@@ -313,7 +393,14 @@ class MonoLayout(nn.Module):
     def pretrained(cls, *, device: str | torch.device = "cpu") -> "MonoLayout":
         """The road+vehicle model shipped with the package (512 px input, 128 × 128 layouts),
         trained on ``bevapps synth`` renders, not on KITTI photographs: see
-        ``layout/weights/MODEL_CARD.md`` for its data, recipe and scores. Eval mode."""
+        ``layout/weights/MODEL_CARD.md`` for its data, recipe and scores. Eval mode.
+
+        Args:
+            device: where to put the model.
+
+        Raises:
+            BevappsError: if the packaged weights file is missing; InputFormatError as :meth:`load`.
+        """
         path = default_weights_path()
         if not path.is_file():
             raise BevappsError(f"the packaged layout weights are missing ({path}); reinstall bevapps")
@@ -321,14 +408,33 @@ class MonoLayout(nn.Module):
 
     @classmethod
     def load(cls, path: str | PathLike, *, device: str | torch.device = "cpu") -> "MonoLayout":
-        """Load one of our checkpoints (see :meth:`save`); returns the model in eval mode."""
+        """Load one of our checkpoints (see :meth:`save`); returns the model in eval mode.
+
+        Args:
+            path: a file written by :meth:`save` or :meth:`save_compact`.
+            device: where to put the model.
+
+        Raises:
+            InputFormatError: naming the file if it is missing, unreadable, holds pickled code, or is not a
+                bevapps MonoLayout checkpoint (see :meth:`from_checkpoint`).
+        """
         return cls.from_checkpoint(load_weights_file(path), path).to(device).eval()
 
     @classmethod
     def from_weights(
         cls, weights: str | PathLike, kind: str | Sequence[str] | None = None, *, device: str | torch.device = "cpu"
     ) -> "MonoLayout":
-        """An official folder (→ :meth:`from_official`) or one of our checkpoint files (→ :meth:`load`)."""
+        """An official folder (→ :meth:`from_official`) or one of our checkpoint files (→ :meth:`load`).
+
+        Args:
+            weights: an official weights folder or a checkpoint file.
+            kind: the kinds wanted (None: all the weights hold); a checkpoint must predict at least these.
+            device: where to put the model.
+
+        Raises:
+            BevappsError: for an unknown ``kind``.
+            InputFormatError: as :meth:`from_official` / :meth:`load`, or if a checkpoint lacks a wanted kind.
+        """
         path = Path(weights)
         if path.is_dir():
             return cls.from_official(path, kind, device=device)
@@ -356,15 +462,39 @@ def _monolayout(kinds: tuple[str, ...], input_size_px: int | tuple[int, int], ra
 
 
 def monolayout_vehicle(input_size_px: int | tuple[int, int] = 512, range_m: float = 40.0) -> MonoLayout:
-    """Vehicle-occupancy MonoLayout ("dynamic"); ``input_size_px`` = side or (height, width)."""
+    """Vehicle-occupancy MonoLayout ("dynamic"); ``input_size_px`` = side or (height, width).
+
+    Args:
+        input_size_px: input side, or ``(height, width)``, px (multiples of 128).
+        range_m: side of the square the layouts cover, metres.
+
+    Raises:
+        BevappsError: if a side is not a positive multiple of 128 px or ``range_m`` is not positive.
+    """
     return _monolayout(("vehicle",), input_size_px, range_m)
 
 
 def monolayout_road(input_size_px: int | tuple[int, int] = 512, range_m: float = 40.0) -> MonoLayout:
-    """Road-layout MonoLayout ("static")."""
+    """Road-layout MonoLayout ("static").
+
+    Args:
+        input_size_px: input side, or ``(height, width)``, px (multiples of 128).
+        range_m: side of the square the layouts cover, metres.
+
+    Raises:
+        BevappsError: if a side is not a positive multiple of 128 px or ``range_m`` is not positive.
+    """
     return _monolayout(("road",), input_size_px, range_m)
 
 
 def monolayout_road_vehicle(input_size_px: int | tuple[int, int] = 512, range_m: float = 40.0) -> MonoLayout:
-    """Road and vehicle decoders on one shared encoder."""
+    """Road and vehicle decoders on one shared encoder.
+
+    Args:
+        input_size_px: input side, or ``(height, width)``, px (multiples of 128).
+        range_m: side of the square the layouts cover, metres.
+
+    Raises:
+        BevappsError: if a side is not a positive multiple of 128 px or ``range_m`` is not positive.
+    """
     return _monolayout(("road", "vehicle"), input_size_px, range_m)

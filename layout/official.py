@@ -88,7 +88,18 @@ def _integer_entry(state: dict[str, Any], key: str, path: Path) -> int:
 
 
 def load_official_discriminator(path: str | PathLike) -> PatchDiscriminator:
-    """A :class:`PatchDiscriminator` from an official ``discriminator.pth`` (``main.*`` keys)."""
+    """A :class:`PatchDiscriminator` from an official ``discriminator.pth`` (``main.*`` keys).
+
+    Args:
+        path: the official ``discriminator.pth`` file.
+
+    Returns:
+        A new :class:`PatchDiscriminator` (training mode, CPU) holding the file's weights.
+
+    Raises:
+        InputFormatError: naming the file if it cannot be loaded safely (see
+            :func:`bevcore.checkpoints.load_weights_file`), or has missing or mis-shaped keys.
+    """
     disc = PatchDiscriminator()
     load_checked(disc, load_weights_file(path), path, "discriminator")
     return disc
@@ -165,7 +176,16 @@ def load_official_folder(build: Callable[[MonoLayoutConfig], MonoLayout], folder
 
 
 def official_state_dicts(model: MonoLayout) -> dict[str, dict[str, Any]]:
-    """{file name: state dict} of ``model`` in the official layout (``encoder.pth`` with height/width …)."""
+    """{file name: state dict} of ``model`` in the official layout (``encoder.pth`` with height/width …).
+
+    Args:
+        model: the network to convert.
+
+    Returns:
+        ``{"encoder.pth": …, "decoder.pth": …}`` for a one-kind model, or ``encoder.pth`` with
+        ``static_decoder.pth`` / ``dynamic_decoder.pth`` for road+vehicle; keys renamed to the
+        official ones, ``encoder.pth`` also holding the integer ``height`` / ``width`` input size, px.
+    """
     encoder = _renamed(model.encoder.state_dict(), _to_official_encoder_key)
     encoder["height"] = model.config.input_height_px
     encoder["width"] = model.config.input_width_px
@@ -177,7 +197,16 @@ def official_state_dicts(model: MonoLayout) -> dict[str, dict[str, Any]]:
 
 
 def save_official(model: MonoLayout, folder: str | PathLike) -> list[Path]:
-    """Write ``model`` in the official folder layout (readable by the official test.py); returns the files."""
+    """Write ``model`` in the official folder layout (readable by the official test.py); returns the files.
+
+    Args:
+        model: the network to write.
+        folder: the output folder (created with its parents if missing); files of the same names
+            in it are overwritten.
+
+    Returns:
+        The paths written, one per entry of :func:`official_state_dicts` (tensors moved to CPU).
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     written = []
