@@ -44,7 +44,16 @@ LAYOUT_EXTENSIONS = (".png", ".npz")
 
 
 def find_file(folder: Path, stem: str, extensions: Sequence[str]) -> Path | None:
-    """``folder/stem + ext`` for the first of ``extensions`` that is a file, else None."""
+    """``folder/stem + ext`` for the first of ``extensions`` that is a file, else None.
+
+    Args:
+        folder: the folder to look in.
+        stem: the file name without extension (an image ID).
+        extensions: the extensions to try, in order, with their dot (``".png"``).
+
+    Returns:
+        The first existing file, or None.
+    """
     for ext in extensions:
         p = folder / f"{stem}{ext}"
         if p.is_file():
@@ -63,7 +72,19 @@ def read_layout_file(path: str | PathLike, size: int | None = None, key: str | N
     """A layout PNG / NPZ → (size, size) bool (occupied; PNG ≥ 128, NPZ > 0.5), nearest-resized.
 
     NPZ: the array under ``key``, else ``occupancy``, else the file's only array; (N, N) or
-    one frame (1, N, N).
+    one frame (1, N, N). PNG: 16-bit files are scaled to 8 bits first (:func:`~layout.images.to_8bit`).
+
+    Args:
+        path: a ``.npz`` file, or an image (any other extension, read with Pillow as grey).
+        size: the side to resize to, cells, nearest-neighbour (None: keep the file's).
+        key: the NPZ array to read first (None: ``occupancy``).
+
+    Returns:
+        (size, size) bool, True = occupied.
+
+    Raises:
+        InputFormatError: naming the file if it cannot be read, an NPZ has no such array, or the grid
+            is not square (and, for NPZ, not 2-D numeric or boolean).
     """
     path = Path(path)
     try:
@@ -108,7 +129,24 @@ def _read_ids(path: Path) -> list[str]:
 
 
 def dataset_split_ids(data: DataSection, split: str) -> list[str]:
-    """IDs of ``split`` ("train" | "val" | "all") of the dataset at ``data.root``."""
+    """IDs of ``split`` ("train" | "val" | "all") of the dataset at ``data.root``.
+
+    "all" is every image stem of ``data.image_dir``, sorted. "train" / "val" read ``data.train_list`` /
+    ``data.val_list`` when that file exists, else split the sorted IDs: the last
+    ``round(len · val_fraction)`` (at least 1, at most all but one) are validation.
+
+    Args:
+        data: the ``[data]`` section of the training config.
+        split: ``"train"``, ``"val"`` or ``"all"``.
+
+    Returns:
+        The image IDs (file stems).
+
+    Raises:
+        BevappsError: for an unknown ``split``.
+        InputFormatError: if the image folder is missing or holds no image, an ID list has a line that
+            is not a file stem, or fewer than 2 images are to be split without a list.
+    """
     if split not in ("train", "val", "all"):
         raise BevappsError(f"unknown split {split!r}; valid: train, val, all")
     root = Path(data.root)
@@ -133,7 +171,17 @@ def dataset_split_ids(data: DataSection, split: str) -> list[str]:
 
 
 def colour_jitter(img: Image.Image, rng: np.random.Generator, t: TrainSection) -> Image.Image:
-    """Brightness, contrast, saturation and hue in random order (torchvision ColorJitter's PIL path)."""
+    """Brightness, contrast, saturation and hue in random order (torchvision ColorJitter's PIL path).
+
+    Args:
+        img: an RGB image.
+        rng: the generator of the factors and the order.
+        t: the ``[train]`` section: ``brightness`` / ``contrast`` / ``saturation`` give factors drawn
+            from ``[max(0, 1 − a), 1 + a]``, ``hue`` a shift in ``[−h, h]`` of the hue circle; 0 skips one.
+
+    Returns:
+        The jittered RGB image (a new one, or ``img`` when every amount is 0).
+    """
     def factor(amount: float) -> float:
         return float(rng.uniform(max(0.0, 1 - amount), 1 + amount))
 
@@ -215,6 +263,11 @@ class LayoutDataset(Dataset):
             raise BevappsError(f"empty split in {self.root}")
 
     def set_epoch(self, epoch: int) -> None:
+        """Set the epoch that seeds the augmentation generators (with the seed and item index).
+
+        Args:
+            epoch: the epoch number.
+        """
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
@@ -277,7 +330,16 @@ class RealLayoutBank:
         return len(self.layouts)
 
     def sample(self, n: int, rng: np.random.Generator, flip_probability: float = 0.5) -> Tensor:
-        """n random layouts (randomly flipped) → (n, 2, S, S) float32 one-hot."""
+        """n random layouts (randomly flipped) → (n, 2, S, S) float32 one-hot.
+
+        Args:
+            n: how many to draw (with replacement).
+            rng: the generator of the picks and flips.
+            flip_probability: the chance each one is mirrored left–right.
+
+        Returns:
+            (n, 2, S, S) float32 one-hot (channel 1: occupied).
+        """
         picked = self.layouts[rng.integers(0, len(self.layouts), size=n)].copy()
         flips = rng.random(n) < flip_probability
         picked[flips] = picked[flips][:, :, ::-1]
@@ -285,12 +347,26 @@ class RealLayoutBank:
 
 
 def one_hot_layout(target: Tensor) -> Tensor:
-    """(B, S, S) int64 class map → (B, 2, S, S) float32 one-hot."""
+    """(B, S, S) int64 class map → (B, 2, S, S) float32 one-hot.
+
+    Args:
+        target: (B, S, S) int64 class map, 0 = free, 1 = occupied.
+
+    Returns:
+        (B, 2, S, S) float32 one-hot.
+    """
     return F.one_hot(target, 2).permute(0, 3, 1, 2).float()
 
 
 def collate_items(items: list[dict[str, Any]]) -> dict[str, Any]:
-    """A batch of :class:`LayoutDataset` items: tensors stacked along a new first axis, the rest as lists."""
+    """A batch of :class:`LayoutDataset` items: tensors stacked along a new first axis, the rest as lists.
+
+    Args:
+        items: the items (dicts with the same keys), at least one.
+
+    Returns:
+        {key: (B, …) stacked tensor, or a list of B values}.
+    """
     out: dict[str, Any] = {}
     for key in items[0]:
         values = [it[key] for it in items]
