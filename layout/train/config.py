@@ -138,7 +138,19 @@ class LayoutTrainConfig:
         return out
 
     def with_overrides(self, overrides: Mapping[str, Mapping[str, Any]]) -> "LayoutTrainConfig":
-        """A copy with ``{section: {key: value}}`` replaced (None values are skipped)."""
+        """A copy with ``{section: {key: value}}`` replaced (None values are skipped).
+
+        Args:
+            overrides: ``{"model" | "data" | "train": {key: value}}``, e.g. from command-line options;
+                a tuple field may be given as one ``"road+vehicle"`` string.
+
+        Returns:
+            A new, validated :class:`LayoutTrainConfig`.
+
+        Raises:
+            InputFormatError: for an unknown section or key, or a value of the wrong type.
+            BevappsError: if a value is out of range (see ``__post_init__``).
+        """
         return _config_from_dict(merge_tables(self.to_dict(), overrides, skip_none=True), None)
 
 
@@ -181,7 +193,20 @@ def _config_from_dict(d: Mapping[str, Any], path: str | PathLike | None) -> Layo
 def load_train_config(
     path: str | PathLike | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None
 ) -> LayoutTrainConfig:
-    """Read ``configs/layout.toml`` (unknown sections/keys are errors); apply ``overrides``."""
+    """Read ``configs/layout.toml`` (unknown sections/keys are errors); apply ``overrides``.
+
+    Args:
+        path: the TOML file (None: the defaults alone).
+        overrides: ``{section: {key: value}}`` applied after the file (see :meth:`LayoutTrainConfig.with_overrides`).
+
+    Returns:
+        The validated :class:`LayoutTrainConfig`.
+
+    Raises:
+        InputFormatError: naming the file if it is missing, unreadable or not TOML, or has an unknown
+            section or key, a value of the wrong type or out of range.
+        BevappsError: for an out-of-range value when ``path`` is None or it comes from ``overrides``.
+    """
     d = load_toml(path, "config file") if path is not None else {}
     cfg = _config_from_dict(d, path)
     return cfg.with_overrides(overrides) if overrides else cfg

@@ -13,7 +13,17 @@ __all__ = ["Distributed", "init_distributed", "resolve_device"]
 
 
 def resolve_device(name: str) -> torch.device:
-    """``"auto"`` (CUDA if available, else CPU) or a torch device name, checked to exist."""
+    """``"auto"`` (CUDA if available, else CPU) or a torch device name, checked to exist.
+
+    Args:
+        name: ``"auto"``, or a torch device name (``"cpu"``, ``"cuda"``, ``"cuda:1"`` …).
+
+    Returns:
+        The device.
+
+    Raises:
+        BevappsError: if ``name`` is no torch device name, or names CUDA where CUDA is not available.
+    """
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -43,7 +53,21 @@ class Distributed:
 
 
 def init_distributed(device_name: str) -> tuple[Distributed, torch.device]:
-    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; single-process otherwise."""
+    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; single-process otherwise.
+
+    Under torchrun this initialises the process group (NCCL on CUDA, else Gloo) if needed and, on
+    CUDA, selects the GPU ``LOCAL_RANK``.
+
+    Args:
+        device_name: as :func:`resolve_device`; under torchrun only ``"auto"`` / ``"cuda"`` use CUDA
+            (one GPU per local rank), anything else runs on CPU.
+
+    Returns:
+        ``(distributed, device)``: this process's :class:`Distributed` and its device.
+
+    Raises:
+        BevappsError: single-process, as :func:`resolve_device`.
+    """
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return Distributed(), resolve_device(device_name)

@@ -17,7 +17,16 @@ __all__ = ["evaluate_on_dataset", "progress_bar"]
 
 
 def progress_bar(iterable: Any, desc: str, enabled: bool) -> Any:
-    """``iterable`` wrapped in a tqdm bar when ``enabled``, else unchanged."""
+    """``iterable`` wrapped in a tqdm bar when ``enabled``, else unchanged.
+
+    Args:
+        iterable: what to iterate over.
+        desc: the bar's label.
+        enabled: show the bar (tqdm is imported only then).
+
+    Returns:
+        The tqdm-wrapped iterable, or ``iterable`` itself.
+    """
     if not enabled:
         return iterable
     from tqdm import tqdm
@@ -37,10 +46,25 @@ def evaluate_on_dataset(
 ) -> dict[str, dict[str, ClassScores]]:
     """Run ``model`` over a dataset → {kind: {"clean": ClassScores, "official": ClassScores}}.
 
-    kinds: which of the model's kinds to score (default all). "official" applies the
-    official evaluation's empty-frame rules (``empty_frames_score_one``). Cells count as
-    occupied where the softmax's channel 1 > 0.5 (the official argmax). Visibility masks,
-    where the dataset has them, give the occluded-region IoU.
+    "official" applies the official evaluation's empty-frame rules (``empty_frames_score_one``).
+    Cells count as occupied where the softmax's channel 1 > 0.5 (the official argmax). Visibility
+    masks, where the dataset has them, give the occluded-region IoU. Runs in eval mode; the
+    model's previous mode is restored.
+
+    Args:
+        model: the network (already on ``device``).
+        dataset: the split to score; its items' (S, S) layouts must match the model's.
+        kinds: which of the model's kinds to score (None: all).
+        batch_size: images per forward pass.
+        device: where the images are sent (None: the model's device).
+        progress: show a tqdm bar.
+
+    Returns:
+        {kind: {"clean": :class:`ClassScores`, "official": :class:`ClassScores`}}.
+
+    Raises:
+        BevappsError: if the model does not predict a kind, the dataset was opened without it, or
+            the layout sizes differ.
     """
     kinds = tuple(model.kinds if kinds is None else kinds)
     not_predicted = [k for k in kinds if k not in model.kinds]

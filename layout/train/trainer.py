@@ -240,6 +240,14 @@ class LayoutTrainer:
 
         Starts after ``skip_batches`` batches; stops early when the run's time limit passes,
         leaving the number of batches done in ``self.batches_done`` (the whole epoch otherwise).
+
+        Args:
+            epoch: the 0-based epoch (seeds augmentation and discriminator samples; adversarial from
+                ``train.adversarial_start_epoch`` on).
+            skip_batches: batches of this epoch already done (a resumed run).
+
+        Returns:
+            Means over this call's batches; the first includes ``jaccard_weight`` × soft Jaccard, if set.
         """
         t = self.config.train
         adversarial = epoch >= t.adversarial_start_epoch and t.adversarial_weight > 0
@@ -398,5 +406,20 @@ def _format_record(r: EpochRecord, epochs: int) -> str:
 def train_layout(
     config: LayoutTrainConfig, *, resume: str | PathLike | None = None, log: Callable[[str], None] = print
 ) -> list[EpochRecord]:
-    """Train as configured (see :class:`LayoutTrainer`); returns the epoch history."""
+    """Train as configured (see :class:`LayoutTrainer`); returns the epoch history.
+
+    Args:
+        config: the training job.
+        resume: a ``last.pt`` of an earlier run to continue (None: start afresh).
+        log: where progress lines go (only rank 0's are written).
+
+    Returns:
+        One :class:`EpochRecord` per completed epoch, those of a resumed run's history included.
+
+    Raises:
+        BevappsError: if ``[data] root`` is empty, the training split is smaller than one batch per
+            process, or the device is not available.
+        InputFormatError: for missing or unreadable data, weights or checkpoint files, or a ``resume``
+            checkpoint that is not resumable or does not match ``config``.
+    """
     return LayoutTrainer(config, resume=resume, log=log).fit()
