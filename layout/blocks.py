@@ -28,6 +28,10 @@ class ReflectConv3x3(nn.Module):
     """Reflection-padded 3×3 convolution with bias: (B, C_in, H, W) → (B, C_out, H, W).
 
     Parameter names ``conv.weight`` / ``conv.bias`` as in the official ``Conv3x3``.
+
+    Args:
+        in_channels: C_in.
+        out_channels: C_out.
     """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
@@ -94,6 +98,10 @@ class DecoderStage(nn.Module):
     """conv3×3+BN+ReLU, nearest 2× up-sample, conv3×3+BN: (B, C_in, h, w) → (B, C_out, 2h, 2w).
 
     No activation after the second BN (as in the official decoder).
+
+    Args:
+        in_channels: C_in.
+        out_channels: C_out.
     """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
@@ -119,7 +127,14 @@ class DecoderStage(nn.Module):
 
 
 class LayoutDecoder(nn.Module):
-    """Features (B, 128, h, w) → layout logits (B, 2, 32h, 32w)."""
+    """Features (B, 128, h, w) → layout logits (B, 2, 32h, 32w).
+
+    Five :class:`DecoderStage` of :attr:`channels` widths, then a :class:`ReflectConv3x3` head.
+
+    Args:
+        in_channels: channels of the features (the encoder's 128).
+        num_classes: output channels (2: free, occupied).
+    """
 
     channels = (256, 128, 64, 32, 16)
 
@@ -161,6 +176,9 @@ class PatchDiscriminator(nn.Module):
 
     ``main`` keeps the official indices (0 conv, 2/5/8 conv, 3/6/9 BN, 11 conv) without
     the official trailing sigmoid; use it with ``BCEWithLogitsLoss``.
+
+    Args:
+        in_channels: channels of the layouts (2: free, occupied).
     """
 
     def __init__(self, in_channels: int = 2) -> None:

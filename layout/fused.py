@@ -48,11 +48,18 @@ def _folded(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor]:
 
 
 class FusedDecoder:
-    """An eval-mode :class:`LayoutDecoder` for inference: batch norms folded into the
-    convolutions and each "up-sample, convolve" pair done as one sub-pixel convolution at the
-    lower resolution (the same function, to float rounding; fewer and larger kernels), in
-    channels-last memory format. Built by :meth:`LayoutDecoder.fused`; a snapshot of the
-    weights at that moment."""
+    """An eval-mode :class:`LayoutDecoder` for inference.
+
+    Batch norms are folded into the convolutions and each "up-sample, convolve" pair is done as
+    one sub-pixel convolution at the lower resolution (the same function, to float rounding;
+    fewer and larger kernels), in channels-last memory format. Built by
+    :meth:`LayoutDecoder.fused`; a snapshot of the weights at that moment. Calling it maps
+    (B, 128, h, w) features to (B, 2, 32h, 32w) logits, as the decoder does.
+
+    Args:
+        decoder: the decoder to fold (its batch-norm running statistics are used).
+        dtype: the floating type of the folded weights (None: each keeps the decoder's).
+    """
 
     def __init__(self, decoder: LayoutDecoder, dtype: torch.dtype | None = None) -> None:
         fmt = torch.channels_last

@@ -57,6 +57,14 @@ class BasicBlock(nn.Module):
     """Two 3×3 convolutions with a residual shortcut.
 
     x: (B, in_channels, H, W) → (B, channels, H / stride, W / stride).
+
+    Args:
+        in_channels: input channels.
+        channels: output channels (``expansion`` is 1).
+        stride: the first convolution's stride, px.
+        downsample: the shortcut's projection (None: identity; needed when the stride or the
+            channels change).
+        norm_layer: a callable ``channels → module``.
     """
 
     expansion = 1
