@@ -44,6 +44,11 @@ class InputFormatError(BevappsError):
     """A file (or argument) does not have the expected content.
 
     The message names the file and, where known, the 1-based line number.
+
+    Args:
+        message: what is wrong.
+        path: the file, written before the message as ``"{path}: "`` (None: none); kept as ``self.path``.
+        line: the 1-based line number, written as ``"{path}:{line}: "`` (None: none); kept as ``self.line``.
     """
 
     def __init__(self, message: str, path: str | PathLike | None = None, line: int | None = None):

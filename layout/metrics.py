@@ -119,10 +119,17 @@ def frame_precision(pred: np.ndarray, truth: np.ndarray, *, empty_frames_score_o
 class ClassScores:
     """Scores of one class over a set of frames (NaN where undefined).
 
-    iou / precision: per-frame means (official averaging); iou_pooled / precision_pooled /
-    recall_pooled: from intersections and unions summed over frames; iou_occluded: pooled
-    IoU on the cells not visible (needs visibility masks); frames: frames seen;
-    frames_iou / frames_precision: frames that entered the per-frame means.
+    Args:
+        iou: per-frame mean IoU (official averaging).
+        precision: per-frame mean precision.
+        iou_pooled: IoU from intersections and unions summed over frames.
+        precision_pooled: Σ∩ / Σ predicted cells.
+        recall_pooled: Σ∩ / Σ true cells.
+        iou_occluded: pooled IoU on the cells not visible (needs visibility masks).
+        frames: frames seen.
+        frames_iou: frames that entered the per-frame IoU mean.
+        frames_precision: frames that entered the per-frame precision mean.
+        empty_frames_score_one: whether the official empty-frame rules were applied.
     """
 
     iou: float
@@ -146,7 +153,11 @@ def _ratio(num: int, den: int) -> float:
 
 
 class LayoutScorer:
-    """Accumulates one class's scores frame by frame: ``update(pred, truth[, visible])``, ``result()``."""
+    """Accumulates one class's scores frame by frame: ``update(pred, truth[, visible])``, ``result()``.
+
+    Args:
+        empty_frames_score_one: apply the official empty-frame rules (see the module docstring).
+    """
 
     def __init__(self, *, empty_frames_score_one: bool = False) -> None:
         self.empty_frames_score_one = bool(empty_frames_score_one)

@@ -66,9 +66,15 @@ def check_input_size(height_px: int, width_px: int, what: str = "input size") ->
 class MonoLayoutConfig:
     """What a MonoLayout network is: its layout kinds, input size and BEV extent.
 
-    kinds: subset of ``("road", "vehicle")`` sharing one encoder; input_height_px /
-    input_width_px: the size images are resized to (multiples of 128); range_m: side of
-    the square covered by the layout (40 m in the official data).
+    Args:
+        kinds: subset of ``("road", "vehicle")`` sharing one encoder (any form :func:`parse_kinds` takes).
+        input_height_px: the height images are resized to, px (a multiple of 128).
+        input_width_px: the width images are resized to, px (a multiple of 128).
+        range_m: side of the square covered by the layout, metres (40 m in the official data).
+
+    Raises:
+        BevappsError: for an unknown kind, a side that is not a positive multiple of 128 px, or a
+            ``range_m`` that is not positive and finite.
     """
 
     kinds: tuple[str, ...] = ("vehicle",)

@@ -34,6 +34,23 @@ __all__ = ["NOISE_LEVELS", "NoiseConfig", "degrade_occupancy", "noise_level", "v
 
 @dataclass(frozen=True)
 class NoiseConfig:
+    """One level of the layout-noise model (the steps in the module docstring).
+
+    Args:
+        missed_frame_rate: probability in [0, 1] that a frame comes out empty.
+        missed_vehicle_rate: probability in [0, 1] that each vehicle instance vanishes.
+        shift_sigma_m: standard deviation of each instance's offset per axis, metres (rounded to cells).
+        false_blobs_per_frame: mean of the Poisson number of false vehicle-sized blobs per frame.
+        shape_noise: standard deviation of the smooth random field added on and around vehicles.
+        shape_corr_m: correlation length (Gaussian sigma) of that field, metres, > 0.
+        blur_sigma_m: sigma of the final Gaussian blur, metres (0: none).
+        vehicle_length_m: length of a false blob before its random 0.6–1.1 scale, metres, > 0.
+        vehicle_width_m: width of a false blob before that scale, metres, > 0.
+
+    Raises:
+        BevappsError: if a rate is outside [0, 1], a sigma, rate or noise amount is negative, or a
+            length is not positive.
+    """
     missed_frame_rate: float = 0.0
     missed_vehicle_rate: float = 0.0
     shift_sigma_m: float = 0.0

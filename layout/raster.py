@@ -31,7 +31,12 @@ RASTER_MODES = ("subcell", "monolayout_compat")
 
 @dataclass(frozen=True, eq=False)
 class Raster:
-    """occupancy: (N, N) float32 in [0, 1]; label_image: (N, N) int32, 0 = none, k+1 = box k."""
+    """The rasterised boxes of :func:`rasterise_boxes`.
+
+    Args:
+        occupancy: (N, N) float32 in [0, 1].
+        label_image: (N, N) int32, 0 = none, k+1 = box k.
+    """
 
     occupancy: np.ndarray
     label_image: np.ndarray

@@ -45,11 +45,18 @@ def check_occupancy(name: str, grid_values: np.ndarray, grid: BevGrid) -> np.nda
 
 @dataclass(frozen=True, eq=False)
 class Layout:
-    """BEV layout of one frame.
+    """BEV layout of one frame; a cell counts as occupied at > 0.5.
 
-    road: (N, N) float32 probabilities of road; vehicle: (N, N) float32 probabilities of
-    vehicle occupancy; a cell counts as occupied at > 0.5. ``frame`` is the frame index
-    in its sequence and ``time_s`` its timestamp, seconds.
+    Args:
+        road: (N, N) float32 probabilities of road, in [0, 1].
+        vehicle: (N, N) float32 probabilities of vehicle occupancy, in [0, 1].
+        grid: the BEV grid of both (N = ``grid.size``).
+        frame: the frame index in its sequence, ≥ 0.
+        time_s: its timestamp, seconds, finite.
+
+    Raises:
+        BevappsError: naming the field, if ``grid`` is not a :class:`BevGrid`, a grid is not a finite
+            (N, N) float32 array in [0, 1], ``frame`` is not a non-negative integer or ``time_s`` not finite.
     """
 
     road: np.ndarray
