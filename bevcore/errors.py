@@ -48,7 +48,8 @@ class InputFormatError(BevappsError):
     Args:
         message: what is wrong.
         path: the file, written before the message as ``"{path}: "`` (None: none); kept as ``self.path``.
-        line: the 1-based line number, written as ``"{path}:{line}: "`` (None: none); kept as ``self.line``.
+        line: the 1-based line number, written as ``"{path}:{line}: "`` (None: none; written only with a
+            ``path``); kept as ``self.line``.
     """
 
     def __init__(self, message: str, path: str | PathLike | None = None, line: int | None = None):

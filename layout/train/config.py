@@ -30,7 +30,14 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ModelSection:
-    """[model]: kinds trained on one shared encoder, input size (multiples of 128), BEV extent."""
+    """[model]: kinds trained on one shared encoder, input size (multiples of 128), BEV extent.
+
+    Args:
+        kinds: layout kinds, from ``("road", "vehicle")``.
+        input_height_px: input image height, px (a multiple of 128).
+        input_width_px: input image width, px (a multiple of 128).
+        range_m: side of the square the layouts cover, metres.
+    """
 
     kinds: tuple[str, ...] = ("vehicle",)
     input_height_px: int = 512
@@ -102,7 +109,18 @@ BEST_METRICS = ("iou_pooled", "iou")
 
 @dataclass(frozen=True)
 class LayoutTrainConfig:
-    """The whole training job: ``[model]``, ``[data]``, ``[train]`` of ``configs/layout.toml``."""
+    """The whole training job: ``[model]``, ``[data]``, ``[train]`` of ``configs/layout.toml``.
+
+    Args:
+        model: the ``[model]`` section.
+        data: the ``[data]`` section.
+        train: the ``[train]`` section.
+
+    Raises:
+        BevappsError: naming the key, if a value is out of range (kinds or input size of the model,
+            epochs, batch size < 2, probabilities, ``val_fraction``, schedule, precision, best metric,
+            negative steps, threads, time limit, weight decay, learning rate or Jaccard weight).
+    """
 
     model: ModelSection = field(default_factory=ModelSection)
     data: DataSection = field(default_factory=DataSection)

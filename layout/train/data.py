@@ -220,6 +220,20 @@ class LayoutDataset(Dataset):
     ``(seed, epoch, index)`` (call :meth:`set_epoch`) draws the flip and jitter, so runs
     are reproducible with any number of workers. ``cache_images`` keeps each resized image
     in memory (uint8, H·W·3 bytes per image) after its first use.
+
+    Args:
+        data: the ``[data]`` section: the dataset's root and folders.
+        ids: the image IDs (file stems) of the split.
+        model: the network's config: kinds, input size and layout side S.
+        augment: the ``[train]`` section whose flip / jitter settings to apply (None: no augmentation).
+        seed: the augmentation seed.
+        with_visibility: add ``"visible"``, (S, S) bool (all True where the file is missing), and
+            ``"has_visible"`` to each item.
+        cache_images: keep the resized images in memory.
+
+    Raises:
+        BevappsError: for non-square layouts or an empty split.
+        InputFormatError: naming the expected file, if an ID has no image or no layout of a kind.
     """
 
     def __init__(
@@ -315,7 +329,17 @@ class LayoutDataset(Dataset):
 
 
 class RealLayoutBank:
-    """Real layouts for the discriminator: every PNG/NPZ of a folder, as (M, S, S) bool."""
+    """Real layouts for the discriminator: every PNG/NPZ of a folder, as (M, S, S) bool.
+
+    Args:
+        folder: the folder of layout files (read with :func:`read_layout_file`).
+        size: the layout side S, cells (files are nearest-resized to it).
+        key: the NPZ array to read (None: ``occupancy`` or the only one).
+
+    Raises:
+        InputFormatError: if the folder is missing, holds no ``.png`` / ``.npz`` file, or a file
+            cannot be read.
+    """
 
     def __init__(self, folder: str | PathLike, size: int, key: str | None = None) -> None:
         folder = Path(folder)

@@ -37,7 +37,13 @@ def resolve_device(name: str) -> torch.device:
 
 @dataclass
 class Distributed:
-    """This process's place in a torchrun job (rank 0 of 1 without one)."""
+    """This process's place in a torchrun job (rank 0 of 1 without one).
+
+    Args:
+        rank: this process's global rank (``RANK``).
+        world_size: the number of processes (``WORLD_SIZE``).
+        local_rank: the rank on this machine (``LOCAL_RANK``), the CUDA device index.
+    """
 
     rank: int = 0
     world_size: int = 1

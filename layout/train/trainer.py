@@ -38,10 +38,15 @@ __all__ = ["EpochRecord", "LayoutTrainer", "train_layout"]
 class EpochRecord:
     """One epoch: mean training losses and validation scores per kind.
 
-    loss: mean weighted cross-entropy (summed over kinds); loss_adversarial: mean
-    generator term (0 before the adversarial start); loss_discriminator: mean D loss;
-    val: {kind: {"iou": clean per-frame mean, "iou_pooled": …, "iou_official": official
-    rules, "precision": …, "precision_official": …}}; seconds: wall time.
+    Args:
+        epoch: the 1-based epoch number.
+        loss: mean weighted cross-entropy (summed over kinds; plus the weighted soft Jaccard
+            where ``jaccard_weight`` > 0).
+        loss_adversarial: mean generator term (0 before the adversarial start).
+        loss_discriminator: mean D loss.
+        val: {kind: {"iou": clean per-frame mean, "iou_pooled": …, "iou_official": official
+            rules, "precision": …, "precision_official": …}}.
+        seconds: wall time, seconds.
     """
 
     epoch: int
@@ -62,6 +67,17 @@ class LayoutTrainer:
     ``out_dir/last.pt`` (resumable) and ``out_dir/best.pt``; ``LayoutTrainer(cfg,
     resume="…/last.pt")`` continues a run. Under ``torchrun`` it uses
     DistributedDataParallel (one process per GPU, or gloo on CPU).
+
+    Args:
+        config: the training job.
+        resume: a ``last.pt`` to continue from (None: start afresh).
+        log: where progress lines go (only rank 0's are written).
+
+    Raises:
+        BevappsError: if ``[data] root`` is empty, the training split is smaller than one batch per
+            process, or the device is not available.
+        InputFormatError: for missing or unreadable data, weights or checkpoint files, or a ``resume``
+            checkpoint that is not resumable or does not match ``config``.
     """
 
     def __init__(
