@@ -51,7 +51,22 @@ class ModelSection:
 
 @dataclass(frozen=True)
 class DataSection:
-    """[data]: where the dataset is (the layout on disk: docs/layout.md, "Training data on disk")."""
+    """[data]: where the dataset is (the layout on disk: docs/layout.md, "Training data on disk").
+
+    Args:
+        root: the dataset folder ("" is refused by the trainer).
+        image_dir: the camera images, relative to ``root``.
+        road_dir: the road layouts, relative to ``root``.
+        vehicle_dir: the vehicle layouts, relative to ``root``.
+        visible_dir: the optional visibility masks, relative to ``root``.
+        train_list: the training ID list, relative to ``root`` (used if it exists).
+        val_list: the validation ID list, relative to ``root`` (used if it exists).
+        val_fraction: in (0, 1): the share of the sorted IDs that is validation without the lists.
+        real_road_dir: folder of real road layouts for the discriminator, as given (not under
+            ``root``); "": the batch's own ground truth.
+        real_vehicle_dir: the same for vehicle layouts.
+        val_root: another dataset whose IDs are all validation ("": split ``root``).
+    """
 
     root: str = ""
     image_dir: str = "images"
@@ -68,7 +83,40 @@ class DataSection:
 
 @dataclass(frozen=True)
 class TrainSection:
-    """[train]: optimisation, augmentation, checkpoints. Defaults are the official recipe's."""
+    """[train]: optimisation, augmentation, checkpoints. Defaults are the official recipe's.
+
+    Args:
+        epochs: epochs to train, ≥ 1.
+        batch_size: images per step and process, ≥ 2 (batch norm on the 1×1 bottleneck).
+        lr: learning rate of the network (Adam, or AdamW with ``weight_decay``).
+        lr_discriminator: learning rate of the discriminators (Adam).
+        road_weight: cross-entropy weight of the occupied class of road layouts.
+        vehicle_weight: the same for vehicle layouts.
+        adversarial_weight: weight of the generator's adversarial term (0: no discriminator training).
+        jaccard_weight: weight of the soft-Jaccard term (0: none).
+        adversarial_start_epoch: 0-based epoch from which the adversarial terms are used.
+        flip_probability: chance in [0, 1] of a horizontal flip of image and layouts together.
+        jitter_probability: chance in [0, 1] of a colour jitter.
+        brightness: colour-jitter brightness amount (factor in [1 − a, 1 + a]).
+        contrast: colour-jitter contrast amount.
+        saturation: colour-jitter saturation amount.
+        hue: colour-jitter hue shift, a fraction of the hue circle.
+        seed: seeds the weights, the data order, augmentations and discriminator samples.
+        num_workers: DataLoader worker processes.
+        device: ``"auto"`` or a torch device name (see :func:`~layout.train.distributed.resolve_device`).
+        out_dir: the folder of ``last.pt`` and ``best.pt``.
+        pretrained_trunk: a torchvision ``resnet18`` state-dict file for the trunk ("": none).
+        init_weights: an official folder or our checkpoint to start from ("": random).
+        progress: show tqdm bars (rank 0).
+        lr_schedule: ``"constant"`` or ``"cosine"`` (per step, to 1 % of ``lr`` over ``epochs``).
+        warmup_steps: optimiser steps of linear warm-up, ≥ 0.
+        weight_decay: > 0 uses AdamW with this decay.
+        precision: ``"fp32"`` or ``"bf16"`` (autocast with channels-last tensors).
+        time_limit_min: stop after this many minutes, even inside an epoch (0: none).
+        cache_images: keep every resized image in memory after its first use.
+        best_metric: what ``best.pt`` maximises (mean over kinds): ``"iou_pooled"`` or ``"iou"``.
+        threads: CPU threads (0: torch's default).
+    """
 
     epochs: int = 100
     batch_size: int = 16
