@@ -94,13 +94,14 @@ CHECKPOINT_VERSION = 1
 class MonoLayout(nn.Module):
     """MonoLayout: one shared encoder, one decoder per layout kind.
 
-    ``model(x)`` / ``model.logits(x)``: x (B, 3, H, W) float32 in [0, 1], H and W multiples
-    of 128 → ``{kind: (B, 2, H/4, W/4)}`` raw decoder logits. ``model.predict(images)`` →
-    :class:`Layout` (s) whose occupancies are the softmax's channel 1; kinds the model does
-    not predict are all-zero grids.
+    ``model(x)`` / ``model.logits(x)``: x (B, 3, H, W) float32 in [0, 1], H and W multiples of 128 →
+    ``{kind: (B, 2, H/4, W/4)}`` raw decoder logits. ``model.predict(images)`` → :class:`Layout` (s)
+    whose occupancies are the softmax's channel 1; kinds the model does not predict are all-zero grids.
 
-    Build with :func:`monolayout_vehicle` / :func:`monolayout_road` /
-    :func:`monolayout_road_vehicle`, :meth:`from_official` or :meth:`load`.
+    Build with the factories (:func:`monolayout_vehicle` …), :meth:`from_official` or :meth:`load`.
+
+    Args:
+        config: the network's kinds, input size and BEV extent (None: the default, vehicle at 512 px).
     """
 
     def __init__(self, config: MonoLayoutConfig | None = None) -> None:
@@ -391,9 +392,9 @@ class MonoLayout(nn.Module):
 
     @classmethod
     def pretrained(cls, *, device: str | torch.device = "cpu") -> "MonoLayout":
-        """The road+vehicle model shipped with the package (512 px input, 128 × 128 layouts),
-        trained on ``bevapps synth`` renders, not on KITTI photographs: see
-        ``layout/weights/MODEL_CARD.md`` for its data, recipe and scores. Eval mode.
+        """The road+vehicle model shipped with the package (512 px input, 128 × 128 layouts), trained
+        on ``bevapps synth`` renders, not on KITTI photographs: see ``layout/weights/MODEL_CARD.md``
+        for its data, recipe and scores. Eval mode.
 
         Args:
             device: where to put the model.
@@ -415,8 +416,7 @@ class MonoLayout(nn.Module):
             device: where to put the model.
 
         Raises:
-            InputFormatError: naming the file if it is missing, unreadable, holds pickled code, or is not a
-                bevapps MonoLayout checkpoint (see :meth:`from_checkpoint`).
+            InputFormatError: naming the file if it is missing, unreadable, holds pickled code or is not ours.
         """
         return cls.from_checkpoint(load_weights_file(path), path).to(device).eval()
 
