@@ -18,7 +18,18 @@ INPUT_MULTIPLE_PX = 128
 
 
 def parse_kinds(kind: str | Sequence[str] | None) -> tuple[str, ...] | None:
-    """``"road"`` / ``"vehicle"`` / ``"road+vehicle"`` / a sequence → sorted unique tuple."""
+    """``"road"`` / ``"vehicle"`` / ``"road+vehicle"`` / a sequence → sorted unique tuple.
+
+    Args:
+        kind: layout kind names, one string joined with ``+`` or ``,``, or a sequence of names;
+            surrounding blanks are ignored.
+
+    Returns:
+        The distinct kinds in :data:`KINDS` order (``("road", "vehicle")``), or None for None.
+
+    Raises:
+        BevappsError: if a name is not in :data:`KINDS` or no name is given.
+    """
     if kind is None:
         return None
     names = kind.replace(",", "+").split("+") if isinstance(kind, str) else list(kind)
@@ -31,7 +42,18 @@ def parse_kinds(kind: str | Sequence[str] | None) -> tuple[str, ...] | None:
 
 
 def check_input_size(height_px: int, width_px: int, what: str = "input size") -> None:
-    """Raise unless both sides are positive multiples of 128 px."""
+    """Raise unless both sides are positive multiples of 128 px.
+
+    Args:
+        height_px: input image height, px.
+        width_px: input image width, px.
+        what: what the size belongs to, for the message.
+
+    Raises:
+        BevappsError: ``"{what}: {height|width} must be a positive multiple of 128 px …"`` if a
+            side is not an integer (``bool`` included), not positive or not a multiple of
+            :data:`INPUT_MULTIPLE_PX`.
+    """
     for name, v in (("height", height_px), ("width", width_px)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0 or v % INPUT_MULTIPLE_PX:
             raise BevappsError(
@@ -44,9 +66,15 @@ def check_input_size(height_px: int, width_px: int, what: str = "input size") ->
 class MonoLayoutConfig:
     """What a MonoLayout network is: its layout kinds, input size and BEV extent.
 
-    kinds: subset of ``("road", "vehicle")`` sharing one encoder; input_height_px /
-    input_width_px: the size images are resized to (multiples of 128); range_m: side of
-    the square covered by the layout (40 m in the official data).
+    Args:
+        kinds: subset of ``("road", "vehicle")`` sharing one encoder (any form :func:`parse_kinds` takes).
+        input_height_px: the height images are resized to, px (a multiple of 128).
+        input_width_px: the width images are resized to, px (a multiple of 128).
+        range_m: side of the square covered by the layout, metres (40 m in the official data).
+
+    Raises:
+        BevappsError: for an unknown kind, a side that is not a positive multiple of 128 px, or a
+            ``range_m`` that is not positive and finite.
     """
 
     kinds: tuple[str, ...] = ("vehicle",)
@@ -72,6 +100,18 @@ class MonoLayoutConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], path: str | PathLike | None = None) -> "MonoLayoutConfig":
+        """Build a config from a dict, e.g. the ``config`` of a checkpoint or model file.
+
+        Args:
+            d: field name → value (``kinds`` as a list is accepted).
+            path: the file it came from, for messages (None: none).
+
+        Returns:
+            A validated :class:`MonoLayoutConfig`.
+
+        Raises:
+            InputFormatError: naming ``path`` if ``d`` has an unknown key or a value is invalid.
+        """
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:

@@ -45,11 +45,18 @@ def check_occupancy(name: str, grid_values: np.ndarray, grid: BevGrid) -> np.nda
 
 @dataclass(frozen=True, eq=False)
 class Layout:
-    """BEV layout of one frame.
+    """BEV layout of one frame; a cell counts as occupied at > 0.5.
 
-    road: (N, N) float32 probabilities of road; vehicle: (N, N) float32 probabilities of
-    vehicle occupancy; a cell counts as occupied at > 0.5. ``frame`` is the frame index
-    in its sequence and ``time_s`` its timestamp, seconds.
+    Args:
+        road: (N, N) float32 probabilities of road, in [0, 1].
+        vehicle: (N, N) float32 probabilities of vehicle occupancy, in [0, 1].
+        grid: the BEV grid of both (N = ``grid.size``).
+        frame: the frame index in its sequence, ≥ 0.
+        time_s: its timestamp, seconds, finite.
+
+    Raises:
+        BevappsError: naming the field, if ``grid`` is not a :class:`BevGrid`, a grid is not a finite
+            (N, N) float32 array in [0, 1], ``frame`` is not a non-negative integer or ``time_s`` not finite.
     """
 
     road: np.ndarray
@@ -70,6 +77,19 @@ class Layout:
 
     @classmethod
     def empty(cls, grid: BevGrid | None = None, frame: int = 0, time_s: float = 0.0) -> "Layout":
+        """A layout with nothing on it (road and vehicle all zero).
+
+        Args:
+            grid: the BEV grid (None: the default :class:`BevGrid`).
+            frame: the frame index in its sequence.
+            time_s: the timestamp, seconds.
+
+        Returns:
+            A new :class:`Layout` with (N, N) float32 zero grids.
+
+        Raises:
+            BevappsError: if ``frame`` is not a non-negative integer or ``time_s`` is not finite.
+        """
         grid = grid or BevGrid()
         z = np.zeros(grid.shape, np.float32)
         return cls(road=z, vehicle=z.copy(), grid=grid, frame=frame, time_s=time_s)

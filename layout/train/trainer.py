@@ -38,10 +38,15 @@ __all__ = ["EpochRecord", "LayoutTrainer", "train_layout"]
 class EpochRecord:
     """One epoch: mean training losses and validation scores per kind.
 
-    loss: mean weighted cross-entropy (summed over kinds); loss_adversarial: mean
-    generator term (0 before the adversarial start); loss_discriminator: mean D loss;
-    val: {kind: {"iou": clean per-frame mean, "iou_pooled": …, "iou_official": official
-    rules, "precision": …, "precision_official": …}}; seconds: wall time.
+    Args:
+        epoch: the 1-based epoch number.
+        loss: mean weighted cross-entropy (summed over kinds; plus the weighted soft Jaccard
+            where ``jaccard_weight`` > 0).
+        loss_adversarial: mean generator term (0 before the adversarial start).
+        loss_discriminator: mean D loss.
+        val: {kind: {"iou": clean per-frame mean, "iou_pooled": …, "iou_official": official
+            rules, "precision": …, "precision_official": …}}.
+        seconds: wall time, seconds.
     """
 
     epoch: int
@@ -62,6 +67,17 @@ class LayoutTrainer:
     ``out_dir/last.pt`` (resumable) and ``out_dir/best.pt``; ``LayoutTrainer(cfg,
     resume="…/last.pt")`` continues a run. Under ``torchrun`` it uses
     DistributedDataParallel (one process per GPU, or gloo on CPU).
+
+    Args:
+        config: the training job.
+        resume: a ``last.pt`` to continue from (None: start afresh).
+        log: where progress lines go (only rank 0's are written).
+
+    Raises:
+        BevappsError: if ``[data] root`` is empty, the training split is smaller than one batch per
+            process, or the device is not available.
+        InputFormatError: for missing or unreadable data, weights or checkpoint files, or a ``resume``
+            checkpoint that is not resumable or does not match ``config``.
     """
 
     def __init__(
@@ -240,6 +256,14 @@ class LayoutTrainer:
 
         Starts after ``skip_batches`` batches; stops early when the run's time limit passes,
         leaving the number of batches done in ``self.batches_done`` (the whole epoch otherwise).
+
+        Args:
+            epoch: the 0-based epoch (seeds augmentation and discriminator samples; adversarial from
+                ``train.adversarial_start_epoch`` on).
+            skip_batches: batches of this epoch already done (a resumed run).
+
+        Returns:
+            Means over this call's batches; the first includes ``jaccard_weight`` × soft Jaccard, if set.
         """
         t = self.config.train
         adversarial = epoch >= t.adversarial_start_epoch and t.adversarial_weight > 0
@@ -398,5 +422,20 @@ def _format_record(r: EpochRecord, epochs: int) -> str:
 def train_layout(
     config: LayoutTrainConfig, *, resume: str | PathLike | None = None, log: Callable[[str], None] = print
 ) -> list[EpochRecord]:
-    """Train as configured (see :class:`LayoutTrainer`); returns the epoch history."""
+    """Train as configured (see :class:`LayoutTrainer`); returns the epoch history.
+
+    Args:
+        config: the training job.
+        resume: a ``last.pt`` of an earlier run to continue (None: start afresh).
+        log: where progress lines go (only rank 0's are written).
+
+    Returns:
+        One :class:`EpochRecord` per completed epoch, those of a resumed run's history included.
+
+    Raises:
+        BevappsError: if ``[data] root`` is empty, the training split is smaller than one batch per
+            process, or the device is not available.
+        InputFormatError: for missing or unreadable data, weights or checkpoint files, or a ``resume``
+            checkpoint that is not resumable or does not match ``config``.
+    """
     return LayoutTrainer(config, resume=resume, log=log).fit()
