@@ -39,6 +39,8 @@ MAX_FUNCTION_LINES = 80
 
 #: Files over MAX_FILE_LINES, and why.
 LONG_FILES = {
+    "bevapps/viz/recorder.py": "one Recorder (and its no-op twin) whose log_* methods share the stream's "
+                               "state: under 500 lines of code, the rest their Args/Returns docstrings",
     "forecast/model.py": "the ConvLSTM-ENet module and its step functions: about 500 lines of code, the "
                          "rest its Args/Returns docstrings; roll-out, frames, checkpoints and config "
                          "already live in their own modules",

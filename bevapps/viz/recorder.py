@@ -74,40 +74,90 @@ class NullRecorder:
         self.close()
 
     def close(self, *, discard: bool = False) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.close`; ignored.
+        """
         return None
 
     def log_layout(self, frame: int, time_s: float, road: np.ndarray, vehicle: np.ndarray,
                    grid: BevGrid, *, as_probability: bool = False) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_layout`; ignored.
+        """
         return None
 
     def log_image(self, frame: int, time_s: float, image: np.ndarray, *,
                   jpeg_quality: int | None = 80) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_image`; ignored.
+        """
         return None
 
     def log_detections(self, frame: int, time_s: float, dets: "Detections") -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_detections`; ignored.
+        """
         return None
 
     def log_truth_boxes(self, frame: int, time_s: float, centre_xz_m: np.ndarray, size_lw_m: np.ndarray,
                         yaw_rad: np.ndarray, grid: BevGrid) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_truth_boxes`; ignored.
+        """
         return None
 
     def log_tracks(self, frame: int, time_s: float, tracked_dets: "Detections",
                    trails: Mapping[int, np.ndarray] | None = None) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_tracks`; ignored.
+        """
         return None
 
     def log_forecast(self, frame: int, time_s: float, target_id: int, trajectory_xz_m: np.ndarray,
                      heatmap: np.ndarray | None = None, truth_xz_m: np.ndarray | None = None,
                      *, grid: BevGrid | None = None) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_forecast`; ignored.
+        """
         return None
 
     def clear_forecast(self, frame: int, time_s: float, target_id: int) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.clear_forecast`; ignored.
+        """
         return None
 
     def log_scalar(self, name: str, frame: int, time_s: float, value: float) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_scalar`; ignored.
+        """
         return None
 
     def log_text(self, msg: str, level: str = "INFO", *, frame: int | None = None,
                  time_s: float | None = None) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.log_text`; ignored.
+        """
         return None
 
 
@@ -130,6 +180,23 @@ class Recorder(NullRecorder):
 
     Grid positions: every method taking metres converts them with the grid of the data
     (``Detections.grid``, the ``grid`` argument, else the recorder's ``grid``).
+
+    Args:
+        rrd: the ``.rrd`` to write (through a temporary file beside it), or None.
+        spawn_port: the port of a viewer started by :meth:`open` to stream to, or None.
+        serve: host the web viewer on 127.0.0.1 (gRPC server + the ``rerun`` binary).
+        app_id: the recording's application id (non-empty).
+        grid: the BEV grid of data logged without one, and of the blueprint; default
+            ``BevGrid()``.
+        recording_id: the recording id; None for a new random one.
+        web_port: the web viewer's port with ``serve`` (see :func:`plan_serve`).
+        grpc_port: the gRPC server's port with ``serve``.
+        keep_serving: after a normal :meth:`close`, keep serving until Ctrl-C.
+        blueprint: send the default viewer layout (:func:`default_blueprint`).
+
+    Raises:
+        BevappsError: an empty ``app_id``, an unwritable ``rrd``, no Rerun SDK, ``serve``
+            without the ``rerun`` binary, or bad ports.
     """
 
     enabled = True
@@ -198,14 +265,30 @@ class Recorder(NullRecorder):
              app_id: str = "bevapps", grid: BevGrid | None = None, recording_id: str | None = None,
              web_port: int | None = None, grpc_port: int | None = None,
              keep_serving: bool = True) -> "Recorder | NullRecorder":
-        """A :class:`Recorder` with the asked-for sinks, or a :class:`NullRecorder` when none
-        is asked for (then rerun is not even imported).
+        """A :class:`Recorder` with the asked-for sinks, or a :class:`NullRecorder` when none is asked.
 
-        rrd: replay file (``.rrd``; its folder is created); spawn: live native viewer when a
-        display exists (otherwise a note on stderr); serve: web viewer on 127.0.0.1 at
-        ``web_port`` (default 9090 or a free port) fed by a gRPC server on ``grpc_port``;
-        keep_serving: after a normal :meth:`close`, keep serving until Ctrl-C.
-        Raises :class:`BevappsError` for an unwritable ``rrd`` before anything is logged.
+        With no sink (or ``spawn`` alone and no display or viewer binary, then with a note on
+        stderr) rerun is not even imported.
+
+        Args:
+            rrd: replay file (``.rrd``; its folder is created), or None.
+            spawn: live native viewer when a display and the ``rerun`` binary exist.
+            serve: web viewer on 127.0.0.1 at ``web_port`` fed by a gRPC server on ``grpc_port``.
+            app_id: the recording's application id (non-empty).
+            grid: the BEV grid of data logged without one, and of the blueprint; default
+                ``BevGrid()``.
+            recording_id: the recording id; None for a new random one.
+            web_port: the web viewer's port; None for 9090 when free, else a free one.
+            grpc_port: the gRPC server's port; None for 9876 when free, else a free one.
+            keep_serving: after a normal :meth:`close`, keep serving until Ctrl-C.
+
+        Returns:
+            The recorder (use it as a context manager, or call :meth:`close`).
+
+        Raises:
+            BevappsError: an ``rrd`` that does not end in ``.rrd`` or cannot be written (before
+                anything is logged), no Rerun SDK, ``serve`` without the ``rerun`` binary, bad ports,
+                or an empty ``app_id``.
         """
         if spawn and not viewer.can_spawn():
             note = " (the --rrd replay is still written)" if rrd is not None else ""
@@ -226,7 +309,19 @@ class Recorder(NullRecorder):
     @classmethod
     def from_args(cls, args: argparse.Namespace, app_id: str, *,
                   grid: BevGrid | None = None) -> "Recorder | NullRecorder":
-        """:meth:`open` from the options of :func:`add_viz_args` (missing ones count as off)."""
+        """:meth:`open` from the options of :func:`add_viz_args` (missing ones count as off).
+
+        Args:
+            args: the parsed command line (``rrd``, ``spawn``, ``serve``).
+            app_id: the recording's application id.
+            grid: as :meth:`open`.
+
+        Returns:
+            As :meth:`open`.
+
+        Raises:
+            BevappsError: as :meth:`open`.
+        """
         return cls.open(getattr(args, "rrd", None), bool(getattr(args, "spawn", False)),
                         bool(getattr(args, "serve", False)), app_id=app_id, grid=grid)
 
@@ -242,9 +337,13 @@ class Recorder(NullRecorder):
     def close(self, *, discard: bool = False) -> None:
         """Flush everything and finish the sinks; idempotent.
 
-        The ``.rrd`` is finalised (footer written) and renamed onto :attr:`rrd_path`, or
-        deleted with ``discard=True``. With ``--serve`` (and ``keep_serving``) a normal close
-        then keeps the web viewer up until Ctrl-C.
+        The ``.rrd`` is finalised (footer written) and renamed onto :attr:`rrd_path`, or deleted
+        with ``discard=True``. With ``--serve`` (and ``keep_serving``) a normal close then keeps
+        the web viewer up until Ctrl-C. A lost live viewer is reported on stderr; the file is
+        still written.
+
+        Args:
+            discard: delete the temporary ``.rrd`` instead (a previous ``rrd`` stays as it was).
         """
         if self._closed:
             return
@@ -310,9 +409,24 @@ class Recorder(NullRecorder):
 
     def log_layout(self, frame: int, time_s: float, road: np.ndarray, vehicle: np.ndarray,
                    grid: BevGrid, *, as_probability: bool = False) -> None:
-        """road, vehicle: (N, N) occupancy probabilities of ``grid``. Logged as uint8 class
-        images (occupied at > 0.5, the project's rule) under the static AnnotationContext of
-        ``world/bev``; with ``as_probability`` as uint8 grey images (probability × 255)."""
+        """One frame's layout at ``world/bev/road`` and ``world/bev/vehicles``.
+
+        Logged as uint8 class images (occupied at > 0.5, the project's rule) under the static
+        AnnotationContext of ``world/bev``; a class image equal to the last one logged is not
+        logged again. With ``as_probability``, uint8 grey images (probability × 255) instead.
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            road: (N, N) float road occupancy probabilities in [0, 1] of ``grid``.
+            vehicle: (N, N) float vehicle occupancy probabilities in [0, 1] of ``grid``.
+            grid: the BEV grid (N × N cells).
+            as_probability: log grey probability images rather than class images.
+
+        Raises:
+            BevappsError: ``road`` or ``vehicle`` not of ``grid.shape``, ``frame`` < 0 or ``time_s``
+                not finite.
+        """
         rr = self._rr
         road = check_grid_image("road", road, grid)
         vehicle = check_grid_image("vehicle", vehicle, grid)
@@ -332,8 +446,18 @@ class Recorder(NullRecorder):
 
     def log_image(self, frame: int, time_s: float, image: np.ndarray, *,
                   jpeg_quality: int | None = 80) -> None:
-        """image: (H, W, 3) RGB or (H, W) grey uint8 camera frame, at ``world/camera/image``;
-        JPEG-encoded (OpenCV) unless ``jpeg_quality`` is None."""
+        """A camera frame at ``world/camera/image``, JPEG-encoded (OpenCV) unless ``jpeg_quality`` is None.
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            image: (H, W, 3) RGB or (H, W) grey uint8 image.
+            jpeg_quality: JPEG quality 0 … 100; None logs the raw pixels.
+
+        Raises:
+            BevappsError: ``image`` not uint8 (H, W, 3) or (H, W), JPEG encoding failed, ``frame``
+                < 0 or ``time_s`` not finite.
+        """
         rr = self._rr
         img = np.asarray(image)
         if img.dtype != np.uint8 or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
@@ -352,8 +476,19 @@ class Recorder(NullRecorder):
         self._rec.log(CAMERA, rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
 
     def log_detections(self, frame: int, time_s: float, dets: "Detections") -> None:
-        """dets: one frame's blobs (``tracking.types.Detections``), as closed footprint
-        outlines at ``world/bev/detections`` (an empty batch when there are none)."""
+        """One frame's blobs as closed footprint outlines at ``world/bev/detections``.
+
+        An empty batch is logged when there are none (it clears the last frame's).
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            dets: the frame's ``tracking.types.Detections`` (centres, sizes in metres, yaw in
+                radians, on ``dets.grid``).
+
+        Raises:
+            BevappsError: ``frame`` < 0 or ``time_s`` not finite.
+        """
         rr = self._rr
         self._set_time(frame, time_s)
         strips = outlines(dets.grid, dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad)
@@ -361,9 +496,22 @@ class Recorder(NullRecorder):
 
     def log_truth_boxes(self, frame: int, time_s: float, centre_xz_m: np.ndarray, size_lw_m: np.ndarray,
                         yaw_rad: np.ndarray, grid: BevGrid) -> None:
-        """Ground-truth footprints of one frame — centre_xz_m (K, 2), size_lw_m (K, 2) metres,
-        yaw_rad (K,) KITTI ``rotation_y`` — as green closed outlines at ``world/truth/boxes``
-        (an empty batch when K = 0)."""
+        """Ground-truth footprints of one frame as green closed outlines at ``world/truth/boxes``.
+
+        An empty batch is logged when K = 0.
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            centre_xz_m: (K, 2) footprint centres ``(x, z)``, metres.
+            size_lw_m: (K, 2) length and width, metres.
+            yaw_rad: (K,) KITTI ``rotation_y``, radians.
+            grid: the BEV grid to draw on.
+
+        Raises:
+            BevappsError: ``centre_xz_m`` or ``size_lw_m`` not (K, 2) and finite, different K among
+                the three, ``frame`` < 0 or ``time_s`` not finite.
+        """
         rr = self._rr
         centre = check_xz("centre_xz_m", centre_xz_m)
         size = check_xz("size_lw_m", size_lw_m)
@@ -376,10 +524,21 @@ class Recorder(NullRecorder):
 
     def log_tracks(self, frame: int, time_s: float, tracked_dets: "Detections",
                    trails: Mapping[int, np.ndarray] | None = None) -> None:
-        """tracked_dets: the tracker's output (``Detections`` with ``track_id``), as footprint
-        outlines labelled with the id and centres at ``world/tracks``; trails: track id →
-        (T, 2) past centres ``(x, z)`` m, one strip each at ``world/tracks/trails`` (strips
-        of fewer than 2 points are skipped). One colour per id, stable over the run."""
+        """The tracker's output at ``world/tracks``: footprint outlines labelled with the id, and centres.
+
+        One colour per id, stable over the run (:func:`~bevapps.viz.entities.track_colours`).
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            tracked_dets: ``Detections`` with ``track_id`` (metres, radians, on their grid).
+            trails: track id → (T, 2) past centres ``(x, z)``, metres, one strip each at
+                ``world/tracks/trails`` (strips of fewer than 2 points are skipped); None logs no
+                trails.
+
+        Raises:
+            BevappsError: a trail not (T, 2) finite, ``frame`` < 0 or ``time_s`` not finite.
+        """
         rr = self._rr
         grid = tracked_dets.grid
         self._set_time(frame, time_s)
@@ -400,10 +559,22 @@ class Recorder(NullRecorder):
     def log_forecast(self, frame: int, time_s: float, target_id: int, trajectory_xz_m: np.ndarray,
                      heatmap: np.ndarray | None = None, truth_xz_m: np.ndarray | None = None,
                      *, grid: BevGrid | None = None) -> None:
-        """trajectory_xz_m: (T, 2) predicted future centres of track ``target_id`` →
-        ``world/forecast/<id>`` (line strip + points); heatmap: optional (N, N) heat of one
-        step (any range, min-max normalised) → ``world/forecast/<id>/heatmap``; truth_xz_m:
-        optional (T', 2) ground-truth future → ``world/truth/<id>``."""
+        """A forecast of track ``target_id`` at ``world/forecast/<id>`` (line strip + points).
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            target_id: the track id (the entity's last path part).
+            trajectory_xz_m: (T, 2) predicted future centres ``(x, z)``, metres.
+            heatmap: optional (N, N) heat of one step (any range, min-max normalised, finite) →
+                ``world/forecast/<id>/heatmap``.
+            truth_xz_m: optional (T', 2) ground-truth future ``(x, z)``, metres →
+                ``world/truth/<id>``.
+            grid: the BEV grid; default the recorder's.
+
+        Raises:
+            BevappsError: a bad shape, non-finite values, ``frame`` < 0 or ``time_s`` not finite.
+        """
         rr = self._rr
         grid = grid or self.grid
         tid = int(target_id)
@@ -429,23 +600,51 @@ class Recorder(NullRecorder):
                           rr.Points2D(truth, colors=TRUTH_RGB, radii=0.35))
 
     def clear_forecast(self, frame: int, time_s: float, target_id: int) -> None:
-        """Remove the forecast and truth of ``target_id`` from this frame on (e.g. when the
-        target is lost)."""
+        """Remove the forecast and truth of ``target_id`` from this frame on (e.g. the target is lost).
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            target_id: the track id.
+
+        Raises:
+            BevappsError: ``frame`` < 0 or ``time_s`` not finite.
+        """
         rr = self._rr
         self._set_time(frame, time_s)
         self._rec.log(f"{FORECAST}/{int(target_id)}", rr.Clear(recursive=True))
         self._rec.log(f"{TRUTH}/{int(target_id)}", rr.Clear(recursive=True))
 
     def log_scalar(self, name: str, frame: int, time_s: float, value: float) -> None:
-        """One value of the series ``metrics/<name>`` (e.g. ``live_tracks``, ``ade_m``)."""
+        """One value of the series ``metrics/<name>`` (e.g. ``live_tracks``, ``ade_m``).
+
+        Args:
+            name: the series, a relative entity path (letters, digits, ``_-./``).
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+            value: the value (converted to ``float``), in the series' units.
+
+        Raises:
+            BevappsError: a bad ``name``, ``frame`` < 0 or ``time_s`` not finite.
+        """
         name = check_entity_name("scalar name", name)
         self._set_time(frame, time_s)
         self._rec.log(f"{METRICS}/{name}", self._rr.Scalars(float(value)))
 
     def log_text(self, msg: str, level: str = "INFO", *, frame: int | None = None,
                  time_s: float | None = None) -> None:
-        """A message at ``log`` (level TRACE/DEBUG/INFO/WARN/ERROR/CRITICAL), at the given
-        ``frame``/``time_s`` (both or neither), else at the last frame logged."""
+        """A message at ``log``, at ``frame``/``time_s`` (both or neither), else at the last frame logged.
+
+        Args:
+            msg: the text.
+            level: TRACE, DEBUG, INFO, WARN, ERROR or CRITICAL (any case).
+            frame: the ``frame`` timeline value (>= 0), or None.
+            time_s: the ``time`` timeline value, seconds, or None.
+
+        Raises:
+            BevappsError: an unknown level, only one of ``frame`` and ``time_s``, ``frame`` < 0 or
+                ``time_s`` not finite.
+        """
         lvl = str(level).upper()
         if lvl not in TEXT_LEVELS:
             raise BevappsError(f"log level must be one of {', '.join(TEXT_LEVELS)}, got {level!r}")
