@@ -11,6 +11,16 @@
 * :func:`make_windows`: the windows of several sequences as a ``torch`` dataset.
 * :func:`export_infer`: INFER's folder tree (per-frame PNG channels and the
   ``sequence vehicleId startFrame endFrame numFrames`` CSV) for INFER's own training code.
+
+  Tree (``NNNN`` sequence, ``FFFFFF`` frame, ``VVVVVV`` track id, all zero-padded)::
+
+      lane/NNNN/FFFFFF.png  obstacles/NNNN/FFFFFF.png  road/NNNN/FFFFFF.png
+      targetGT/NNNN/FFFFFF/VVVVVV.png      target heatmap (Gaussian, σ = adapter.sigma_m)
+      target/NNNN/FFFFFF/VVVVVV.png        the same heatmap (INFER's own "target" came from
+                                           its detector; here there is one estimate)
+      non-gaussian/NNNN/FFFFFF/VVVVVV.png  the target's blob mask
+      vehicles/NNNN/FFFFFF/VVVVVV.png      other vehicles (the target's blob removed)
+      windows.csv                          sequence vehicleId startFrame endFrame numFrames
 """
 
 from __future__ import annotations
@@ -57,8 +67,20 @@ INFER_FOLDERS = {
 
 
 def load_forecast_data_config(path: str | os.PathLike | None) -> tuple[AdapterConfig, WindowConfig]:
-    """``[adapter]`` and ``[windows]`` of a forecast config file (other sections are left to
-    their own readers); None → the defaults. Unknown keys in these two tables are errors."""
+    """``[adapter]`` and ``[windows]`` of a forecast config file.
+
+    Other sections are left to their own readers.
+
+    Args:
+        path: the TOML file, or None for the defaults.
+
+    Returns:
+        ``(adapter, windows)``: the :class:`AdapterConfig` and :class:`WindowConfig`.
+
+    Raises:
+        InputFormatError: the file cannot be read or is not TOML, or a key in these two tables
+            is unknown or has the wrong type (naming the file and ``adapter.KEY`` / ``windows.KEY``).
+    """
     if path is None:
         return AdapterConfig(), WindowConfig()
     data = load_toml(path)
@@ -91,15 +113,27 @@ def scene_from_kitti(
     road: np.ndarray | str | None = "auto",
     poses: bool = True,
 ) -> SceneSequence:
-    """One KITTI sequence as a :class:`SceneSequence`.
+    """One KITTI sequence as a :class:`SceneSequence` (lane, obstacles: :func:`read_bev_layer`).
 
-    source: ``"labels"`` (ground-truth tracks) or ``"results"`` (``results_dir/NNNN.txt``,
-    KITTI tracking results such as ``bevapps track`` writes). raster: which classes are
-    rasterised into the vehicles channel (default Car, Van, Truck). road: (T, N, N)
-    float32 road layouts; ``"auto"`` (default) reads ``ROOT/bev/road/NNNN_FFFFFF.png``
-    (255 = road, the layout ground truth ``bevapps synth`` writes) when the root has them
-    for this sequence, else zeros (real KITTI here: no images, no road); None = zeros.
-    poses: load the ego poses when the root has them (needed for ego compensation).
+    Args:
+        dataset: the KITTI tracking root.
+        seq: the sequence (``"0"`` or ``"0000"``).
+        source: ``"labels"`` (ground-truth tracks) or ``"results"`` (``results_dir/NNNN.txt``,
+            KITTI tracking results such as ``bevapps track`` writes).
+        results_dir: the folder of results files, for ``source="results"``.
+        grid: the BEV grid (N × N cells); None = ``BevGrid()``.
+        raster: which classes are rasterised into the vehicles channel (default Car, Van, Truck).
+        road: (T, N, N) float32 road layouts in [0, 1]; ``"auto"`` (default) reads
+            ``ROOT/bev/road/NNNN_FFFFFF.png`` (255 = road, as ``bevapps synth`` writes) when the
+            root has them for this sequence, else zeros (real KITTI here: no images); None = zeros.
+        poses: load the ego poses when the root has them (needed for ego compensation).
+
+    Returns:
+        The scene's T frames: (T, N, N) rasters; observations in metres and radians, per frame.
+
+    Raises:
+        BevappsError: unknown ``source``, ``"results"`` without ``results_dir``, a bad ``road``.
+        InputFormatError: a missing or malformed results file or BEV layout (naming the file).
     """
     grid = grid or BevGrid()
     raster = raster or RasterConfig()
@@ -155,16 +189,44 @@ BEV_LAYERS = ("road", "lane", "obstacles")
 
 
 def read_bev_road(root: str | os.PathLike, seq: str, num_frames: int, grid: BevGrid) -> np.ndarray | None:
-    """Road layouts ``ROOT/bev/road/NNNN_FFFFFF.png`` (see :func:`read_bev_layer`)."""
+    """Road layouts ``ROOT/bev/road/NNNN_FFFFFF.png`` (see :func:`read_bev_layer`).
+
+    Args:
+        root: the KITTI tracking root.
+        seq: the sequence, four digits (``"0000"``).
+        num_frames: T, the frames 0 … T−1 to read.
+        grid: the BEV grid the images must match (N × N).
+
+    Returns:
+        (T, N, N) float32 in [0, 1] (grey value / 255), or None when the root has none for ``seq``.
+
+    Raises:
+        InputFormatError: some frames are missing, or an image is not N × N (naming the file).
+    """
     return read_bev_layer(root, seq, num_frames, grid, "road")
 
 
 def read_bev_layer(root: str | os.PathLike, seq: str, num_frames: int, grid: BevGrid,
                    kind: str = "road") -> np.ndarray | None:
-    """Layouts ``ROOT/bev/KIND/NNNN_FFFFFF.png`` (kind: ``road``, ``lane`` or ``obstacles``,
-    as ``bevapps synth`` writes them) of frames 0 … T−1 as (T, N, N) float32 (grey value /
-    255), or None when the root has none for ``seq``. Some frames missing, or images of
-    another size than ``grid``, are errors naming the file."""
+    """Layouts ``ROOT/bev/KIND/NNNN_FFFFFF.png`` of frames 0 … T−1, as ``bevapps synth`` writes them.
+
+    The root counts as having layouts for ``seq`` when the folder holds the first or the
+    last frame's image.
+
+    Args:
+        root: the KITTI tracking root.
+        seq: the sequence, four digits (``"0000"``).
+        num_frames: T, the frames 0 … T−1 to read.
+        grid: the BEV grid the images must match (N × N).
+        kind: ``"road"``, ``"lane"`` or ``"obstacles"``.
+
+    Returns:
+        (T, N, N) float32 in [0, 1] (grey value / 255), or None when the root has none for ``seq``.
+
+    Raises:
+        BevappsError: ``kind`` is unknown.
+        InputFormatError: some frames are missing, or an image is not N × N (naming the file).
+    """
     if kind not in BEV_LAYERS:
         raise BevappsError(f"unknown BEV layer {kind!r}; valid: {', '.join(BEV_LAYERS)}")
     folder = Path(root) / "bev" / kind
@@ -197,7 +259,26 @@ def make_windows(
     grid: BevGrid | None = None,
     raster: RasterConfig | None = None,
 ) -> ForecastWindows:
-    """Windows of every sequence in ``seqs`` (training and evaluation alike)."""
+    """Windows of every sequence in ``seqs`` (training and evaluation alike).
+
+    Args:
+        dataset: the KITTI tracking root.
+        seqs: the sequences (``"0"`` or ``"0000"``).
+        adapter: how windows become channels; None = the defaults. Ego poses are loaded only
+            when ``adapter.ego_compensation`` is set.
+        windows: window length and selection; None = the defaults.
+        source: ``"labels"`` or ``"results"`` (see :func:`scene_from_kitti`).
+        results_dir: the folder of ``NNNN.txt`` results files, for ``source="results"``.
+        grid: the BEV grid the scenes are rasterised on; None = ``BevGrid()``.
+        raster: which classes are rasterised into the vehicles channel; None = the default.
+
+    Returns:
+        The windows of all sequences as a ``torch`` dataset.
+
+    Raises:
+        BevappsError: as :func:`scene_from_kitti` (bad source or inputs).
+        InputFormatError: as :func:`scene_from_kitti` (missing or malformed files).
+    """
     adapter = adapter or AdapterConfig()
     scenes = [
         scene_from_kitti(dataset, s, source, results_dir, grid, raster, poses=adapter.ego_compensation)
@@ -229,8 +310,15 @@ def _save_png_atomic(path: Path, image: np.ndarray, within: Path | None = None) 
 
 
 def infer_csv_rows(windows: list[WindowSpec]) -> str:
-    """INFER's CSV rows ``sequence vehicleId startFrame endFrame numFrames`` (space-separated,
-    no header; the sequence as an integer, as INFER's files have it)."""
+    """INFER's CSV rows ``sequence vehicleId startFrame endFrame numFrames``.
+
+    Args:
+        windows: the windows, one row each (``endFrame`` = the window's last frame).
+
+    Returns:
+        The rows, space-separated, each ending in a newline, no header; the sequence as an
+        integer, as INFER's files have it.
+    """
     return "".join(
         f"{int(w.sequence)} {w.track_id} {w.start_frame} {int(w.frames[-1])} {len(w.frames)}\n"
         for w in windows
@@ -248,21 +336,23 @@ def export_infer(
     csv_name: str = "windows.csv",
     progress: bool = False,
 ) -> ExportSummary:
-    """Write INFER's training layout for the windows of ``seqs`` under ``out_dir``.
-
-    Tree (``NNNN`` sequence, ``FFFFFF`` frame, ``VVVVVV`` track id, all zero-padded)::
-
-        lane/NNNN/FFFFFF.png  obstacles/NNNN/FFFFFF.png  road/NNNN/FFFFFF.png
-        targetGT/NNNN/FFFFFF/VVVVVV.png      target heatmap (Gaussian, σ = adapter.sigma_m)
-        target/NNNN/FFFFFF/VVVVVV.png        the same heatmap (INFER's own "target" came from
-                                             its detector; here there is one estimate)
-        non-gaussian/NNNN/FFFFFF/VVVVVV.png  the target's blob mask
-        vehicles/NNNN/FFFFFF/VVVVVV.png      other vehicles (the target's blob removed)
-        windows.csv                          sequence vehicleId startFrame endFrame numFrames
+    """Write INFER's training layout (see the module docstring) for ``seqs`` under ``out_dir``.
 
     Images are 8-bit grey, 256² at 0.5 m (the adapter's ``"infer"`` grid, whatever
     ``adapter.grid`` says), each frame in its own camera frame (INFER's format has no ego
     compensation), value ``round(255 v)``. Only frames inside some window are written.
+
+    Args:
+        dataset, seqs, source, results_dir, windows: as :func:`make_windows`.
+        out_dir: the root written under (each file atomically, no symbolic link followed).
+        adapter: ``sigma_m`` (metres) etc.; None = defaults (grid, target, ego compensation: above).
+        csv_name: the CSV's file name under ``out_dir``; progress: show a progress bar.
+
+    Returns:
+        An :class:`ExportSummary` (windows, per-frame and per-vehicle PNGs written, seconds).
+
+    Raises:
+        BevappsError, InputFormatError: as :func:`scene_from_kitti`, or an unwritable output.
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
