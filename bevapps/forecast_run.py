@@ -172,6 +172,25 @@ class OnlineForecaster:
         return bool(self.adapter.ego_compensation and self.poses is not None)
 
     def update(self, t: int, vehicle: np.ndarray, road: np.ndarray | None = None) -> tuple[list[dict], Detections]:
+        """Track frame ``t`` and forecast its qualifying targets (at every ``run.every``-th frame).
+
+        A frame whose occupancy the blob extractor refuses is skipped with a warning (counted
+        in ``skipped_frames``) and tracked as empty.
+
+        Args:
+            t: the frame index (0, 1, … in order; poses up to ``t`` only are read).
+            vehicle: (N, N) float32 vehicle occupancy in [0, 1] of frame ``t`` on ``grid``.
+            road: (N, N) float32 road layout of frame ``t``, or None for zeros.
+
+        Returns:
+            ``(records, tracked)``: the forecasts made at ``t`` (JSON-ready dicts ``frame``,
+            ``track_id``, ``centre_xz_m``, ``future_xz_m`` (``steps`` × [x, z] metres in the
+            camera frame of ``t``); empty between forecast frames) and the tracker's output.
+
+        Raises:
+            BevappsError: the forecaster returned another shape than (B, steps, 2) or
+                non-finite positions.
+        """
         h = self.run.history_frames
         try:
             dets = extract_blobs(vehicle, self.grid, self.track_config.tracker.blobs, frame=t)
@@ -401,14 +420,34 @@ def forecast_sequence(
     model: Any = None,
     layouts: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> ForecastRunResult:
-    """Track and forecast ``source`` of ``seq`` online (see the module doc); writes
-    ``out_dir/NNNN.jsonl`` when ``out_dir`` is given.
+    """Track and forecast ``source`` of ``seq`` online (see the module doc).
 
     ``"labels"`` / ``"detections"``: rasterised boxes, with the road of the root's
     ``bev/road`` layouts where it has them. ``"monolayout"``: ``model`` (a
     :class:`layout.MonoLayout`) on the sequence's images gives both the vehicle occupancy and
-    the road channel, as MonoLayout's forecasting application does; ``layouts`` = (road,
-    vehicle) (T, N, N) already predicted skips running it again.
+    the road channel, as MonoLayout's forecasting application does.
+
+    Args:
+        dataset: the KITTI tracking root (ego poses from it where it has them).
+        seq: the sequence (``"0"`` or ``"0000"``).
+        source: ``"labels"``, ``"detections"`` or ``"monolayout"`` (:data:`FORECAST_SOURCES`).
+        forecaster: the model or a baseline (:func:`make_forecaster`).
+        out_dir: writes ``out_dir/NNNN.jsonl`` when given.
+        track_config: the tracking preset; None = ``"monolayout"``'s or ``"default"``'s.
+        run: history, steps and cadence; None = the defaults.
+        grid: the BEV grid; None = the forecaster's, else ``BevGrid()``.
+        recorder: logs the run (see :func:`forecast_raster`); None = nothing logged.
+        frame_offset: the recorder's timeline frame of the sequence's frame 0.
+        progress: show a progress bar (also for the layout model).
+        model: the layout model, for ``"monolayout"``.
+        layouts: ``(road, vehicle)``, each (T, N, N) float32, already predicted: skips the model.
+
+    Returns:
+        The :class:`ForecastRunResult` (forecasts, counts, seconds, the JSONL path).
+
+    Raises:
+        BevappsError: unknown ``source``, ``"monolayout"`` without a model, or its grid differs.
+        InputFormatError: fewer poses than frames (naming the poses file), or unreadable inputs.
     """
     from bevapps.forecast_data import read_bev_road
     from bevapps.tracking_run import layouts_from_images
