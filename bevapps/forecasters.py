@@ -53,7 +53,18 @@ class BaselineForecaster:
 
     def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
                 want_heatmap: bool = False) -> ForecastBatch:
-        """past_xz_m: (B, H, 2) → (B, steps, 2)."""
+        """The baseline's forecast of every target's future centre.
+
+        Args:
+            channels: ignored (a baseline needs no channels); None is fine.
+            past_xz_m: (B, H, 2) float64, each target's H past centres (x, z), metres, in the
+                reference camera frame, oldest first.
+            steps: the number of future steps (10 Hz).
+            want_heatmap: ignored (a baseline has no heatmap).
+
+        Returns:
+            A :class:`ForecastBatch` of (B, steps, 2) float64 metres; no heatmap.
+        """
         return ForecastBatch(np.asarray(self._fn(past_xz_m, steps), np.float64))
 
 
@@ -76,6 +87,21 @@ class ModelForecaster:
 
     def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
                 want_heatmap: bool = False) -> ForecastBatch:
+        """The model's forecast of every target of a frame, in one batched call.
+
+        Args:
+            channels: (B, H, 5, N, N) float32, the adapter's channels of each target's H frames.
+            past_xz_m: (B, H, 2) float64, each target's H past centres (x, z), metres, in the
+                reference camera frame, oldest first.
+            steps: the number of future steps (10 Hz).
+            want_heatmap: also return each roll-out's per-cell maximum over the steps.
+
+        Returns:
+            A :class:`ForecastBatch`: (B, steps, 2) float64 metres and, if asked, (B, N, N) heatmaps.
+
+        Raises:
+            BevappsError: ``channels`` is None.
+        """
         import torch
 
         if channels is None:
@@ -89,7 +115,19 @@ class ModelForecaster:
 
 
 def checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:
-    """The adapter config and history length a checkpoint was trained with."""
+    """The adapter config and history length a checkpoint was trained with.
+
+    Args:
+        payload: the checkpoint's mapping (tables ``adapter`` and ``windows``).
+        path: the checkpoint file, for messages.
+
+    Returns:
+        ``(adapter, history_frames)``: an :class:`~forecast.infer_adapter.AdapterConfig` and the
+        observed frames per window (default 10 when the checkpoint does not say).
+
+    Raises:
+        InputFormatError: a table is not a mapping, or an adapter key is unknown or mistyped.
+    """
     from bevcore.tomlconfig import dataclass_from_dict
     from forecast.infer_adapter import AdapterConfig
 
@@ -106,8 +144,22 @@ def checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:
 
 def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None = None,
                     device: str = "cpu") -> ModelForecaster | BaselineForecaster:
-    """A forecaster by name (:data:`FORECAST_METHODS`). ``"model"`` loads ``checkpoint``
-    (default: the packaged weights) with the adapter config it was trained with."""
+    """A forecaster by name (:data:`FORECAST_METHODS`).
+
+    Args:
+        method: ``"model"`` or a baseline's name.
+        checkpoint: the ``"model"``'s weights file (default: the packaged weights), loaded with
+            the adapter config it was trained with, its batch norms folded; only for ``"model"``.
+        device: the torch device the model runs on (``"cpu"``, ``"cuda"``).
+
+    Returns:
+        A :class:`ModelForecaster` or a :class:`BaselineForecaster`.
+
+    Raises:
+        BevappsError: an unknown ``method``, a ``checkpoint`` for a baseline, or an adapter
+            that is not on the native grid.
+        InputFormatError: the checkpoint is missing, unreadable, refused or does not match.
+    """
     if method not in FORECAST_METHODS:
         raise BevappsError(f"unknown forecast method {method!r}; valid: {', '.join(FORECAST_METHODS)}")
     if method != "model":
