@@ -68,7 +68,15 @@ class FootprintClasses:
 
 
 def truck_shaped(size_lw_m: np.ndarray, config: FootprintClasses) -> np.ndarray:
-    """size_lw_m: (K, 2) length, width → (K,) bool: the footprint is one truck's."""
+    """Which footprints are one truck's: long enough, and wide enough but not too wide.
+
+    Args:
+        size_lw_m: (K, 2) float footprints, (length, width) in metres.
+        config: the thresholds (``truck_min_length_m``, ``truck_min_width_m``, ``truck_max_width_m``).
+
+    Returns:
+        (K,) bool, True where the footprint is one truck's.
+    """
     length, width = size_lw_m[:, 0], size_lw_m[:, 1]
     return (length >= config.truck_min_length_m) & (width >= config.truck_min_width_m) & (
         width <= config.truck_max_width_m)
@@ -93,7 +101,17 @@ def classify_footprints(size_lw_m: np.ndarray, config: FootprintClasses) -> np.n
 
 
 def class_ids(names) -> np.ndarray:
-    """Class names (``Car``, ``Van``, ``Truck``) → (K,) int64 indices; other names are an error."""
+    """Class names → indices into :data:`VEHICLE_CLASSES`.
+
+    Args:
+        names: (K,) class names (``Car``, ``Van``, ``Truck``), any sequence of strings.
+
+    Returns:
+        (K,) int64 indices.
+
+    Raises:
+        BevappsError: a name is not a vehicle class (naming the unknown ones and the valid ones).
+    """
     names = np.asarray(names)
     out = np.full(len(names), -1, np.int64)
     for i, name in enumerate(VEHICLE_CLASSES):
@@ -112,9 +130,7 @@ def fit_footprint_classes(size_lw_m: np.ndarray, class_id: np.ndarray, weight: n
                           step_m: float = 0.05, width_margin_m: float = 0.3) -> FootprintClasses:
     """Thresholds that classify footprints of known class best (weighted accuracy).
 
-    size_lw_m: (K, 2) footprints (e.g. the blobs of rasterised labels); class_id: (K,)
-    indices into :data:`VEHICLE_CLASSES`; weight: (K,) (e.g. 1 / boxes of its track, so
-    that every vehicle counts once), default 1. A grid search with ``step_m``:
+    A grid search with ``step_m``:
 
     1. the van rule (``van_min_length_m``, ``van_min_width_m``) on cars against vans and
        trucks;
@@ -126,6 +142,21 @@ def fit_footprint_classes(size_lw_m: np.ndarray, class_id: np.ndarray, weight: n
 
     Where several thresholds score the same, the smallest wins: a threshold then sits just
     above the largest footprint of the smaller class ("longer than any van").
+
+    Args:
+        size_lw_m: (K, 2) footprints (length, width) in metres (e.g. the blobs of rasterised labels).
+        class_id: (K,) int indices into :data:`VEHICLE_CLASSES`.
+        weight: (K,) float weights (e.g. 1 / boxes of its track, so that every vehicle counts
+            once); None = 1 each.
+        step_m: the search grid's step, metres.
+        width_margin_m: added to the widest truck for ``truck_max_width_m``, metres.
+
+    Returns:
+        The fitted :class:`FootprintClasses` (metres, rounded to 0.1 mm).
+
+    Raises:
+        BevappsError: the three arrays differ in length or are empty, ``class_id`` holds other
+            indices or lacks cars or trucks, or the fitted thresholds are not positive.
     """
     size_lw_m = np.asarray(size_lw_m, np.float64).reshape(-1, 2)
     class_id = np.asarray(class_id, np.int64)
