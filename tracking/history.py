@@ -108,12 +108,27 @@ class TrackLog:
         self._synced = 0
 
     def record(self, frame: int, uid: np.ndarray, dets) -> None:
-        """One frame: uid (K,) int64, the track serial of each of the ``dets`` (0 = none)."""
+        """Record one frame's detections and the track each was given.
+
+        Args:
+            frame: the frame index.
+            uid: (K,) int64, the track serial of each of the ``dets`` (0 = none).
+            dets: the frame's K :class:`~tracking.types.Detections` (centres and sizes in
+                metres, yaw in radians, scores, edge shift and extent in metres are kept).
+        """
         self._frames.append((frame, uid, dets.centre_xz_m, dets.size_lw_m, dets.yaw_rad, dets.score,
                              dets.edge_shift_m, dets.edge_extent_m))
 
     def end(self, uid: int, track_id: int, confirmed_at: int, class_id: int, mean_score: float) -> None:
-        """A confirmed track ended (its final id, confirmation frame, class and mean score)."""
+        """Record that a confirmed track ended.
+
+        Args:
+            uid: the track's internal serial (≥ 1).
+            track_id: its final (reported) id.
+            confirmed_at: the frame it was confirmed at.
+            class_id: its class, an index into :data:`~tracking.classes.VEHICLE_CLASSES`.
+            mean_score: its detections' mean score.
+        """
         self._ended[uid] = (track_id, confirmed_at, class_id, mean_score)
 
     def history(self, live_uid: np.ndarray, live_info: np.ndarray) -> TrackHistory:
