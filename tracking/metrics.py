@@ -161,8 +161,15 @@ class MotAccumulator:
             self._pred[(frame, i)] = p
 
     def frame_counts(self, num_frames: int) -> dict[str, np.ndarray]:
-        """Per-frame event counts, (num_frames,) int each: ``matches`` (switches included),
-        ``false_positives``, ``misses``, ``switches``."""
+        """Per-frame event counts of the accumulated frames.
+
+        Args:
+            num_frames: T, the frames 0 … T−1 counted (events of later frames are dropped).
+
+        Returns:
+            ``matches`` (switches included), ``false_positives``, ``misses``, ``switches``:
+            each a (T,) int64 array of counts per frame.
+        """
         ev = self.acc.mot_events
         frames = np.asarray(ev.index.get_level_values(0), np.int64)
         out = {}
