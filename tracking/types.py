@@ -101,7 +101,15 @@ class Detections:
 
     @classmethod
     def empty(cls, grid: BevGrid | None = None, frame: int = 0) -> "Detections":
-        """No instances on ``grid`` (default ``BevGrid()``) at ``frame``."""
+        """No instances on ``grid`` at ``frame``.
+
+        Args:
+            grid: the BEV grid (N × N); None = ``BevGrid()``.
+            frame: the frame index.
+
+        Returns:
+            Detections with K = 0 and an all-zero (N, N) int32 label image.
+        """
         grid = grid or BevGrid()
         return cls(
             centre_xz_m=np.zeros((0, 2)),
@@ -206,7 +214,16 @@ class Detections:
 
     def prime_instance_cells(self, cells: np.ndarray, starts: np.ndarray, counts: np.ndarray | None = None) -> None:
         """Hand over :meth:`instance_cells` (and the cells per instance) when the producer
-        already has them."""
+        already has them.
+
+        Args:
+            cells: (P, 2) int64 ``(row, col)`` of the label image's cells, sorted by instance.
+            starts: (K,) int64, where instance k's cells start in ``cells``.
+            counts: (K,) int64 cells per instance; None = from the differences of ``starts``.
+
+        Raises:
+            BevappsError: ``starts`` does not have one entry per instance, or ``cells`` is not (P, 2).
+        """
         if len(starts) != len(self) or cells.ndim != 2 or cells.shape[1] != 2:
             raise BevappsError("prime_instance_cells: cells do not match the label image")
         if counts is None:
