@@ -76,6 +76,40 @@ def _time(fn: Callable[[], object], device: torch.device, warmup: int, iteration
     return n, time.perf_counter() - start, time.process_time() - cpu_start
 
 
+def _bench_size(size: int, kinds_t: tuple[str, ...], name: str, batch_sizes: list[int], use_gpu: bool,
+                gpu_dtypes: Sequence[str], gpu_compile: bool, warmup: int, iterations: int,
+                min_seconds: float) -> list[BenchResult]:
+    """The runs of :func:`bench_layout` at one input size (arguments validated there)."""
+    results: list[BenchResult] = []
+    torch.manual_seed(0)
+    model = MonoLayout(MonoLayoutConfig(kinds=kinds_t, input_height_px=size, input_width_px=size)).eval()
+    runs = [(torch.device("cpu"), "fp32", False)]
+    if use_gpu:
+        runs += [(torch.device("cuda"), d, False) for d in gpu_dtypes]
+        if gpu_compile:
+            runs.append((torch.device("cuda"), "fp16" if "fp16" in gpu_dtypes else "fp32", True))
+    for device, dtype_name, compiled in runs:
+        dtype = _DTYPES[dtype_name]
+        model.optimise_for_inference(device=device, dtype=dtype, compile=compiled)
+        trunk = model.encoder.trunk
+
+        def trunk_fn(x: Tensor) -> Tensor:  # the trunk as the full model runs it (channels-last)
+            x = ((x - INPUT_MEAN) / INPUT_STD).contiguous(memory_format=torch.channels_last)
+            return trunk.forward_features(x)
+
+        trunk_run = torch.compile(trunk_fn) if compiled else trunk_fn
+        for bs in batch_sizes:
+            x = torch.rand(bs, 3, size, size, device=device).to(dtype)
+            for label, fn in ((name, model.logits), ("resnet18-trunk", trunk_run)):
+                with torch.inference_mode():
+                    n, seconds, cpu_seconds = _time(functools.partial(fn, x), device, warmup, iterations,
+                                                    min_seconds)
+                results.append(BenchResult(label, str(device), dtype_name, compiled, size, bs, n,
+                                           n * bs / seconds, 1000 * seconds / n, 1000 * cpu_seconds / n,
+                                           torch.get_num_threads()))
+    return results
+
+
 def bench_layout(
     sizes_px: Sequence[int] = (512,),
     *,
@@ -91,13 +125,28 @@ def bench_layout(
 ) -> list[BenchResult]:
     """Time MonoLayout and its trunk → a list of :class:`BenchResult`.
 
-    sizes_px: square input sides (multiples of 128); batch_size: one or several batch
-    sizes; gpu: None = when CUDA is available; threads: CPU threads (torch.set_num_threads)
-    for the CPU runs, None = torch's default. ``min_seconds`` keeps timing (up to 50 ×
-    ``iterations`` calls) until that much time has passed.
+    Random weights (seeded), subnormal floats flushed to zero while it runs; torch's thread
+    count is restored afterwards.
+
+    Args:
+        sizes_px: square input sides, pixels (multiples of 128).
+        batch_size: one or several batch sizes (images per call).
+        kinds: the MonoLayout decoders (``"road"``, ``"vehicle"``, ``"road+vehicle"`` or a sequence).
+        warmup: untimed calls before each timing.
+        iterations: timed calls, at least.
+        min_seconds: keeps timing (up to 50 × ``iterations`` calls) until that much wall-clock
+            time, seconds, has passed.
+        gpu: time on CUDA too; None = when CUDA is available.
+        gpu_dtypes: the CUDA precisions (``"fp32"``, ``"fp16"``, ``"bf16"``).
+        gpu_compile: also time fp16 (fp32 without fp16) with ``torch.compile`` on CUDA.
+        threads: CPU threads (``torch.set_num_threads``), None = torch's default.
+
+    Returns:
+        One :class:`BenchResult` per size, device/dtype run, batch size and network (the
+        MonoLayout, then its trunk).
 
     Raises:
-        BevappsError: a batch size or ``iterations`` < 1, ``warmup`` < 0, an unknown dtype, a
+        BevappsError: a batch size or ``iterations`` < 1, ``warmup`` < 0, an unknown dtype or kind, a
             bad size, or ``gpu=True`` without CUDA.
     """
     kinds_t = parse_kinds(kinds)
@@ -123,33 +172,8 @@ def bench_layout(
     results: list[BenchResult] = []
     try:
         for size in sizes_px:
-            torch.manual_seed(0)
-            model = MonoLayout(MonoLayoutConfig(kinds=kinds_t, input_height_px=size, input_width_px=size)).eval()
-            runs = [(torch.device("cpu"), "fp32", False)]
-            if use_gpu:
-                runs += [(torch.device("cuda"), d, False) for d in gpu_dtypes]
-                if gpu_compile:
-                    runs.append((torch.device("cuda"), "fp16" if "fp16" in gpu_dtypes else "fp32", True))
-            for device, dtype_name, compiled in runs:
-                dtype = _DTYPES[dtype_name]
-                model.optimise_for_inference(device=device, dtype=dtype, compile=compiled)
-                trunk = model.encoder.trunk
-
-                def trunk_fn(x: Tensor) -> Tensor:  # the trunk as the full model runs it (channels-last)
-                    x = ((x - INPUT_MEAN) / INPUT_STD).contiguous(memory_format=torch.channels_last)
-                    return trunk.forward_features(x)
-
-                trunk_run = torch.compile(trunk_fn) if compiled else trunk_fn
-                for bs in batch_sizes:
-                    x = torch.rand(bs, 3, size, size, device=device).to(dtype)
-                    for label, fn in ((name, model.logits), ("resnet18-trunk", trunk_run)):
-                        with torch.inference_mode():
-                            n, seconds, cpu_seconds = _time(functools.partial(fn, x), device, warmup, iterations,
-                                                            min_seconds)
-                        results.append(BenchResult(label, str(device), dtype_name, compiled, size, bs, n,
-                                                   n * bs / seconds, 1000 * seconds / n, 1000 * cpu_seconds / n,
-                                                   torch.get_num_threads()))
-            del model
+            results += _bench_size(size, kinds_t, name, batch_sizes, use_gpu, gpu_dtypes, gpu_compile,
+                                   warmup, iterations, min_seconds)
     finally:
         torch.set_num_threads(old_threads)
         if flush:
