@@ -338,10 +338,22 @@ def forecast_raster(
     progress: str | None = None,
     on_frame: Callable[[int, list[dict]], None] | None = None,
 ) -> ForecastRunResult:
-    """Track and forecast (T, N, N) occupancy online; write ``out_path`` (JSONL) if given.
+    """Track and forecast (T, N, N) occupancy online, frame by frame, as a live system would.
 
-    recorder: log layouts, blobs, tracks (with trails) and each forecast (``clear_forecast``
-    for targets that lost theirs) at timeline frame ``frame_offset + t``.
+    Args:
+        vehicle: (T, N, N) vehicle occupancy in [0, 1] on ``grid``; road: (T, N, N) or None.
+        grid, forecaster, sequence: the BEV grid, the forecaster, the sequence name in records.
+        poses: (T, 4, 4) ``frame0_T_cam`` ego poses (ego compensation) or None.
+        track_config, run: tracking and forecasting settings (defaults: ``default`` preset, every frame).
+        out_path: write the forecasts there as JSONL (atomically, at the end) if given.
+        recorder: log layouts, blobs, tracks (with trails) and forecasts at ``frame_offset + t``.
+        progress: a progress-bar label, or None; on_frame: called as ``on_frame(t, records)``.
+
+    Returns:
+        The :class:`ForecastRunResult`: every forecast record, timings and skip counts.
+
+    Raises:
+        BevappsError: ``vehicle`` is not (T, N, N) on ``grid``.
     """
     vehicle = np.asarray(vehicle)
     if vehicle.ndim != 3 or vehicle.shape[1:] != grid.shape:

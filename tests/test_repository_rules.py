@@ -47,6 +47,8 @@ LONG_FILES = {
 }
 #: Functions over MAX_FUNCTION_LINES ("file:name"), and why.
 LONG_FUNCTIONS = {
+    "bevapps/forecast_run.py:forecast_raster": "the online loop (track, forecast, write, log each frame in "
+                                               "order) reads best in one piece; 80 lines of code and its docstring",
     "forecast/train_cached.py:train_cached": "one training loop: set-up, iterations, validation and "
                                              "best-checkpoint bookkeeping read best in one place",
     "forecast/infer_adapter.py:render_channels": "temporary: forecast/ is being split by other work",
