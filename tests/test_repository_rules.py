@@ -8,10 +8,10 @@
 * Every package's ``__init__`` states its public API (``__all__``), and every name listed exists.
 * A file named in a comment or docstring of the source (``docs/layout.md``, ``MODEL_CARD.md``)
   exists in the repository.
+* Every public function and method with parameters (outside ``bevapps/commands/``, whose
+  ``--help`` documents them) has a Google-style docstring with an ``Args:`` section.
 
-The exceptions under ``forecast/``, ``tracking/`` and ``bevapps/forecast_run.py`` are temporary:
-those files are being split and rewritten by other work, which converts them to the shared homes
-of :mod:`bevcore`. Remove an entry when its file complies; a stale entry fails too.
+Remove an exception entry when its file complies; a stale entry fails too.
 """
 
 from __future__ import annotations
@@ -200,6 +200,30 @@ def test_comments_cite_only_files_that_exist():
                 if not known and not (REPO / Path(path).parent / cited).is_file():
                     missing.append(f"{path}:{line} cites {cited}")
     assert not missing, "comments name files that are not in the repository:\n" + "\n".join(missing)
+
+
+def _undocumented(path: str) -> list[str]:
+    """Public functions and methods of ``path`` with parameters whose docstring has no ``Args:``."""
+    missing: list[str] = []
+
+    def visit(nodes, prefix: str) -> None:
+        for node in nodes:
+            if isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
+                visit(node.body, f"{prefix}{node.name}.")
+            elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and not node.name.startswith("_"):
+                params = [a.arg for a in node.args.posonlyargs + node.args.args + node.args.kwonlyargs
+                          if a.arg not in ("self", "cls")]
+                if params and "Args:" not in (ast.get_docstring(node) or ""):
+                    missing.append(f"{path}:{prefix}{node.name}")
+
+    visit(_tree(path).body, "")
+    return missing
+
+
+def test_public_functions_document_their_arguments():
+    files = [f for f in _source_files() if not f.startswith("bevapps/commands/")]
+    missing = [name for f in files for name in _undocumented(f)]
+    assert not missing, f"public functions without an Args: section in their docstring: {missing}"
 
 
 def test_the_rules_see_the_repository():
