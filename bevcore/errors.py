@@ -17,7 +17,14 @@ _NUMPY_SCALAR = re.compile(r"\bnp\.(?:float|int|uint|complex|bool|str|bytes)\w*\
 
 
 def plain_numbers(text: str) -> str:
-    """``"got np.float64(-1.5)"`` → ``"got -1.5"`` (numpy scalar reprs as plain values)."""
+    """``"got np.float64(-1.5)"`` → ``"got -1.5"`` (numpy scalar reprs as plain values).
+
+    Args:
+        text: a message that may hold numpy scalar reprs (``np.float64(...)``, ``np.int64(...)`` …).
+
+    Returns:
+        ``text`` with each such repr replaced by the value inside its parentheses.
+    """
     return _NUMPY_SCALAR.sub(r"\1", text)
 
 
@@ -37,6 +44,12 @@ class InputFormatError(BevappsError):
     """A file (or argument) does not have the expected content.
 
     The message names the file and, where known, the 1-based line number.
+
+    Args:
+        message: what is wrong.
+        path: the file, written before the message as ``"{path}: "`` (None: none); kept as ``self.path``.
+        line: the 1-based line number, written as ``"{path}:{line}: "`` (None: none; written only with a
+            ``path``); kept as ``self.line``.
     """
 
     def __init__(self, message: str, path: str | PathLike | None = None, line: int | None = None):

@@ -33,10 +33,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from bevcore.checks import check_shape
+from bevcore.constants import KITTI_FRAME_DT_S
+from bevcore.errors import BevappsError
 from forecast.grids import InferGrid, ground_transforms, transform_points_xz
 from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps, render_channels
 from forecast.windows import SceneSequence, WindowConfig, WindowSpec, find_windows, window_for
-from layout.errors import BevappsError
 from layout.grid import BevGrid
 
 __all__ = [
@@ -78,22 +80,17 @@ class ForecastSample:
     grid: BevGrid | InferGrid
     ego_compensated: bool
     future_context: np.ndarray | None = None
-    time_step_s: float = 0.1
+    time_step_s: float = KITTI_FRAME_DT_S
 
     def __post_init__(self) -> None:
         h, f, m = len(self.history_xz_m), len(self.future_xz_m), self.grid.size
         where = (
             f"sequence {self.sequence} frame {self.frames[0] if len(self.frames) else '?'} id {self.track_id}"
         )
-        if self.inputs.shape != (h, 5, m, m) or self.future_heatmaps.shape != (f, m, m):
-            raise BevappsError(
-                f"{where}: inputs must be ({h}, 5, {m}, {m}) and future_heatmaps ({f}, {m}, {m}); "
-                f"got {self.inputs.shape}, {self.future_heatmaps.shape}"
-            )
-        if self.future_context is not None and self.future_context.shape != (f, 4, m, m):
-            raise BevappsError(
-                f"{where}: future_context must be ({f}, 4, {m}, {m}), got {self.future_context.shape}"
-            )
+        check_shape(f"{where}: inputs", self.inputs, (h, 5, m, m))
+        check_shape(f"{where}: future_heatmaps", self.future_heatmaps, (f, m, m))
+        if self.future_context is not None:
+            check_shape(f"{where}: future_context", self.future_context, (f, 4, m, m))
         for name in ("inputs", "future_heatmaps", "history_xz_m", "future_xz_m", "future_context"):
             a = getattr(self, name)
             if a is not None and not np.isfinite(a).all():
@@ -109,7 +106,25 @@ class ForecastSample:
 def build_sample(
     scene: SceneSequence, spec: WindowSpec, config: AdapterConfig | None = None
 ) -> ForecastSample:
-    """Render ``spec`` of ``scene`` into tensors (see :class:`ForecastSample`)."""
+    """Render ``spec`` of ``scene`` into tensors (see :class:`ForecastSample`).
+
+    The observed frames (and, with ``context = "per-frame"``, the future frames' context) are
+    rendered into INFER channels; with ``ego_compensation`` every frame is warped into the
+    camera frame of the last observed frame, and the target's centres with it.
+
+    Args:
+        scene: the sequence's layouts, grid and (for ego compensation) poses.
+        spec: the window (of ``scene``): frames, target id and centres.
+        config: the adapter settings; ``None`` = :class:`AdapterConfig` defaults.
+
+    Returns:
+        The :class:`ForecastSample`: inputs (H, 5, M, M), future_heatmaps (F, M, M), centres in
+        metres, on the adapter's output grid.
+
+    Raises:
+        BevappsError: ``spec`` of another sequence, a window ending beyond the sequence's last
+            frame, or ego compensation on for a sequence without poses.
+    """
     config = config or AdapterConfig()
     if spec.sequence != scene.name:
         raise BevappsError(f"window of sequence {spec.sequence} given with sequence {scene.name}")
@@ -203,10 +218,21 @@ class ForecastWindows(Dataset):
 
 
 def collate_samples(samples: list[ForecastSample]) -> dict[str, object]:
-    """Stack samples into a batch: tensors ``inputs (B, H, 5, M, M)``, ``future_heatmaps
-    (B, F, M, M)``, ``history_xz_m (B, H, 2)``, ``future_xz_m (B, F, 2)``, ``future_in_grid
-    (B, F)``, ``predicted (B, H + F)``, ``future_context (B, F, 4, M, M)`` (only when every
-    sample has it), plus lists ``sequence``, ``track_id``, ``start_frame``."""
+    """Stack samples into a batch (the ``collate_fn`` of a ``DataLoader``).
+
+    Args:
+        samples: the samples, all on one grid.
+
+    Returns:
+        A dict of tensors ``inputs (B, H, 5, M, M)`` float32, ``future_heatmaps (B, F, M, M)``
+        float32, ``history_xz_m (B, H, 2)`` and ``future_xz_m (B, F, 2)`` metres,
+        ``future_in_grid (B, F)`` bool, ``predicted (B, H + F)``, ``future_context
+        (B, F, 4, M, M)`` (only when every sample has it), plus lists ``sequence``,
+        ``track_id``, ``start_frame``.
+
+    Raises:
+        BevappsError: an empty list, or samples on different grids.
+    """
     if not samples:
         raise BevappsError("collate_samples: empty batch")
     grids = {s.grid for s in samples}

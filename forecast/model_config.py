@@ -14,9 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError, InputFormatError
 from forecast.enet import ENetConfig, parse_block
 from forecast.infer_adapter import CHANNELS
-from layout.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 
 __all__ = [
@@ -97,7 +98,7 @@ class ForecastModelConfig:
     input_pool: int = 2
     position: str = "soft-argmax"
     soft_argmax_radius_cells: int = 3
-    frame_rate_hz: float = 10.0
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ
     frame: str = "cv"
     frame_velocity_frames: int = 3
     prior_sigma_m: float = 2.0
@@ -182,7 +183,18 @@ class ForecastModelConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], path: str | PathLike | None = None) -> "ForecastModelConfig":
-        """Checkpoint config → config; unknown keys and bad values name the file."""
+        """Checkpoint config → config (lists become tuples); unknown keys and bad values name the file.
+
+        Args:
+            d: the checkpoint's ``config`` entry (:meth:`to_dict`).
+            path: the checkpoint file, for error messages.
+
+        Returns:
+            The validated :class:`ForecastModelConfig`.
+
+        Raises:
+            InputFormatError: unknown keys (listing the valid ones) or a value the config rejects.
+        """
         valid = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(valid))
         if unknown:

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -40,18 +40,20 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.checkpoints import load_weights_file, save_torch_atomic
+from bevcore.errors import BevappsError, InputFormatError
 from forecast.baselines import BASELINES
 from forecast.infer_adapter import AdapterConfig
 from forecast.metrics import displacement_errors, summarise_errors
 from forecast.model import ConvLSTMENet
-from layout.checkpoint import save_torch_atomic
-from layout.errors import BevappsError, InputFormatError
-from layout.monolayout import load_weights_file
+from forecast.model_config import ForecastModelConfig
 
 __all__ = [
     "CACHE_FORMAT",
     "CachedTrainConfig",
     "WindowCache",
+    "residual_start_model",
     "build_cache",
     "load_cache",
     "mirror_cache_batch",
@@ -129,7 +131,18 @@ def build_cache(model: ConvLSTMENet, dataset: Any, batch: int = 16,
 
 
 def save_cache(cache: WindowCache, path: str | PathLike) -> Path:
-    """Write a cache to one file atomically (tensors and plain lists only)."""
+    """Write a cache to one file atomically (tensors and plain lists only).
+
+    Args:
+        cache: the windows (:func:`build_cache`).
+        path: the output file.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        BevappsError: a path that is a folder, a link or a special file, or cannot be written.
+    """
     payload = {"format": CACHE_FORMAT, "prepared": cache.prepared, "history_xz_m": cache.history_xz_m,
                "future_xz_m": cache.future_xz_m, "sequence": list(cache.sequence)}
     return save_torch_atomic(payload, path)
@@ -138,8 +151,15 @@ def save_cache(cache: WindowCache, path: str | PathLike) -> Path:
 def load_cache(path: str | PathLike) -> WindowCache:
     """Read a cache written by :func:`save_cache` (``weights_only=True``).
 
+    Args:
+        path: the cache file.
+
+    Returns:
+        The :class:`WindowCache`.
+
     Raises:
-        InputFormatError: not a cache file, or its entries disagree.
+        InputFormatError: naming the file, if it is missing or unreadable, not a cache file,
+            or its entries are missing or disagree.
     """
     payload = load_weights_file(path)
     if payload.get("format") != CACHE_FORMAT:
@@ -154,9 +174,17 @@ def load_cache(path: str | PathLike) -> WindowCache:
 
 def mirror_cache_batch(prepared: Tensor, history_xz_m: Tensor, future_xz_m: Tensor,
                        flip: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The lateral mirror (x → −x, columns flipped) of the windows where ``flip`` (B,) is True.
+    """The lateral mirror (x → −x, columns flipped) of the windows where ``flip`` is True.
 
-    prepared (B, T, C, n, n), history (B, T, 2), future (B, F, 2) → the same shapes."""
+    Args:
+        prepared: (B, T, C, n, n) float prepared observed frames.
+        history_xz_m: (B, T, 2) float observed centres, metres.
+        future_xz_m: (B, F, 2) float true future centres, metres.
+        flip: (B,) bool which windows to mirror.
+
+    Returns:
+        ``(prepared, history_xz_m, future_xz_m)`` of the same shapes (new tensors).
+    """
     f5 = flip.view(-1, 1, 1, 1, 1)
     prepared = torch.where(f5, prepared.flip(-1), prepared)
     sign = torch.where(flip, -1.0, 1.0).view(-1, 1)
@@ -166,10 +194,24 @@ def mirror_cache_batch(prepared: Tensor, history_xz_m: Tensor, future_xz_m: Tens
 
 def rollout_positions(model: ConvLSTMENet, prepared: Tensor, history_xz_m: Tensor, steps: int,
                       adapter: AdapterConfig) -> Tensor:
-    """The test-time forecast of cached windows: pre-condition, roll out ``steps`` frames with
-    frozen context feeding back the model's own heatmaps, read positions.
+    """The test-time forecast of cached windows.
 
-    prepared (B, T, 5, n, n) float, history (B, T, 2) → trajectories (B, steps, 2) metres."""
+    Pre-condition, roll out ``steps`` frames with frozen context feeding back the model's own
+    heatmaps (gradients not through the feedback), read positions.
+
+    Args:
+        model: the forecaster.
+        prepared: (B, T, 5, n, n) float prepared observed frames (float16 is converted).
+        history_xz_m: (B, T, 2) float observed centres, metres.
+        steps: number of future frames.
+        adapter: roll-out input settings.
+
+    Returns:
+        (B, steps, 2) float trajectories ``(x, z)``, metres, in the last observed camera frame.
+
+    Raises:
+        BevappsError: ``frame = "cv"`` model without centres, or a non-finite roll-out.
+    """
     state = model.precondition_prepared(prepared.float(), history_xz_m)
     logits, _ = model.continue_rollout(state, steps, adapter=adapter, detach_feedback=True)
     return model.positions(model.heatmap(logits)) + model.output_offsets(state, steps)
@@ -221,13 +263,21 @@ class CachedTrainConfig:
 
 
 def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter: AdapterConfig,
-                    frame_rate_hz: float = 10.0, batch: int = 32) -> tuple[float, dict[str, list[float]]]:
-    """The trainer's selection criterion on cached validation windows.
+                    frame_rate_hz: float = KITTI_FRAME_RATE_HZ, batch: int = 32) -> tuple[float, dict[str, list[float]]]:
+    """The trainer's selection criterion on cached validation windows (no gradients).
+
+    Args:
+        model: the forecaster (its training mode is restored afterwards).
+        val: validation caches by name.
+        adapter: roll-out input settings.
+        frame_rate_hz: frame rate of the windows, Hz.
+        batch: windows rolled out together.
 
     Returns:
-        (score, per set [model ADE, FDE, strongest baseline's ADE, ratio] over the whole
-        future, 3 s for the default windows): score is the mean over the sets of the model's
-        ADE divided by the strongest baseline's (:data:`forecast.baselines.BASELINES`) on the same windows.
+        ``(score, per_set)``: ``per_set`` maps each name to ``[model ADE m, FDE m, strongest
+        baseline's ADE m, ratio]`` over the whole future (3 s for the default windows);
+        ``score`` is the mean over the sets of the model's ADE divided by the strongest
+        baseline's (:data:`forecast.baselines.BASELINES`) on the same windows.
     """
     was = model.training
     model.eval()
@@ -247,6 +297,53 @@ def selection_score(model: ConvLSTMENet, val: Mapping[str, WindowCache], adapter
             ratios.append(m.ade_m / best)
     model.train(was)
     return float(np.mean(ratios)), per
+
+
+def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | None = None, seed: int = 0,
+                         freeze_scores: bool = False) -> ConvLSTMENet:
+    """The model :func:`train_cached` starts from: ``config`` (with its ``offset_head``) holding
+    the weights of ``init``, or of the CTRV prior.
+
+    The CTRV prior is ``config`` without the offset head built under torch seed 0: with
+    ``frame_velocity = "ctrv"`` and ``prior_sigma_m > 0`` its output layer is zero and it forecasts
+    exactly the ctrv baseline (the previous packaged model, bit for bit). The offset head's own
+    weights are drawn under ``seed`` (its output layer is zero too: the start forecasts as its
+    prior); a head in ``init`` is kept.
+
+    Args:
+        config: the model to train (``offset_head`` > 0 for a residual read-out).
+        init: a checkpoint to start from instead of the prior (fine-tuning); None: the prior.
+        seed: torch seed of the weights ``init`` (or the prior) does not give.
+        freeze_scores: keep the decoder fixed (no gradient): its zero output layer leaves the
+            heatmap the prior at the learned centre, so only the read-out moves the forecast.
+
+    Returns:
+        The model, in training mode.
+
+    Raises:
+        InputFormatError: ``init`` is no forecaster checkpoint, or its weights do not fit
+            ``config`` (keys this model lacks, another shape, or missing keys besides the offset head).
+    """
+    if init is not None:
+        start = ConvLSTMENet.load(init)
+    else:
+        torch.manual_seed(0)
+        start = ConvLSTMENet(replace(config, offset_head=0))
+    torch.manual_seed(seed)
+    model = ConvLSTMENet(config)
+    try:
+        result = model.load_state_dict(start.state_dict(), strict=False)
+    except RuntimeError as exc:  # a shape differs
+        raise InputFormatError(f"--init weights do not fit the model: {' '.join(str(exc).split())[:300]}",
+                               init) from None
+    missing = [k for k in result.missing_keys if not k.startswith("offset_head.")]
+    if result.unexpected_keys or missing:
+        raise InputFormatError(f"--init weights do not fit the model: keys it lacks {missing[:5]}, keys the model "
+                               f"lacks {result.unexpected_keys[:5]}", init)
+    if freeze_scores:
+        for p in model.decoder.parameters():
+            p.requires_grad_(False)
+    return model.train()
 
 
 def _draw_order(sizes: list[int], weights: list[float], rng: np.random.Generator) -> np.ndarray:

@@ -8,10 +8,10 @@
 * Every package's ``__init__`` states its public API (``__all__``), and every name listed exists.
 * A file named in a comment or docstring of the source (``docs/layout.md``, ``MODEL_CARD.md``)
   exists in the repository.
+* Every public function and method with parameters (outside ``bevapps/commands/``, whose
+  ``--help`` documents them) has a Google-style docstring with an ``Args:`` section.
 
-The exceptions under ``forecast/``, ``tracking/`` and ``bevapps/forecast_run.py`` are temporary:
-those files are being split and rewritten by other work, which converts them to the shared homes
-of :mod:`bevcore`. Remove an entry when its file complies; a stale entry fails too.
+Remove an exception entry when its file complies; a stale entry fails too.
 """
 
 from __future__ import annotations
@@ -39,11 +39,16 @@ MAX_FUNCTION_LINES = 80
 
 #: Files over MAX_FILE_LINES, and why.
 LONG_FILES = {
-    "forecast/model.py": "the ConvLSTM-ENet module and its step functions (515 lines): roll-out, frames, "
-                         "checkpoints and config already live in their own modules",
+    "bevapps/viz/recorder.py": "one Recorder (and its no-op twin) whose log_* methods share the stream's "
+                               "state: under 500 lines of code, the rest their Args/Returns docstrings",
+    "forecast/model.py": "the ConvLSTM-ENet module and its step functions: about 500 lines of code, the "
+                         "rest its Args/Returns docstrings; roll-out, frames, checkpoints and config "
+                         "already live in their own modules",
 }
 #: Functions over MAX_FUNCTION_LINES ("file:name"), and why.
 LONG_FUNCTIONS = {
+    "bevapps/forecast_run.py:forecast_raster": "the online loop (track, forecast, write, log each frame in "
+                                               "order) reads best in one piece; 80 lines of code and its docstring",
     "forecast/train_cached.py:train_cached": "one training loop: set-up, iterations, validation and "
                                              "best-checkpoint bookkeeping read best in one place",
     "forecast/infer_adapter.py:render_channels": "temporary: forecast/ is being split by other work",
@@ -195,6 +200,30 @@ def test_comments_cite_only_files_that_exist():
                 if not known and not (REPO / Path(path).parent / cited).is_file():
                     missing.append(f"{path}:{line} cites {cited}")
     assert not missing, "comments name files that are not in the repository:\n" + "\n".join(missing)
+
+
+def _undocumented(path: str) -> list[str]:
+    """Public functions and methods of ``path`` with parameters whose docstring has no ``Args:``."""
+    missing: list[str] = []
+
+    def visit(nodes, prefix: str) -> None:
+        for node in nodes:
+            if isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
+                visit(node.body, f"{prefix}{node.name}.")
+            elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and not node.name.startswith("_"):
+                params = [a.arg for a in node.args.posonlyargs + node.args.args + node.args.kwonlyargs
+                          if a.arg not in ("self", "cls")]
+                if params and "Args:" not in (ast.get_docstring(node) or ""):
+                    missing.append(f"{path}:{prefix}{node.name}")
+
+    visit(_tree(path).body, "")
+    return missing
+
+
+def test_public_functions_document_their_arguments():
+    files = [f for f in _source_files() if not f.startswith("bevapps/commands/")]
+    missing = [name for f in files for name in _undocumented(f)]
+    assert not missing, f"public functions without an Args: section in their docstring: {missing}"
 
 
 def test_the_rules_see_the_repository():

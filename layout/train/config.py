@@ -30,7 +30,14 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ModelSection:
-    """[model]: kinds trained on one shared encoder, input size (multiples of 128), BEV extent."""
+    """[model]: kinds trained on one shared encoder, input size (multiples of 128), BEV extent.
+
+    Args:
+        kinds: layout kinds, from ``("road", "vehicle")``.
+        input_height_px: input image height, px (a multiple of 128).
+        input_width_px: input image width, px (a multiple of 128).
+        range_m: side of the square the layouts cover, metres.
+    """
 
     kinds: tuple[str, ...] = ("vehicle",)
     input_height_px: int = 512
@@ -44,7 +51,22 @@ class ModelSection:
 
 @dataclass(frozen=True)
 class DataSection:
-    """[data]: where the dataset is (the layout on disk: docs/layout.md, "Training data on disk")."""
+    """[data]: where the dataset is (the layout on disk: docs/layout.md, "Training data on disk").
+
+    Args:
+        root: the dataset folder ("" is refused by the trainer).
+        image_dir: the camera images, relative to ``root``.
+        road_dir: the road layouts, relative to ``root``.
+        vehicle_dir: the vehicle layouts, relative to ``root``.
+        visible_dir: the optional visibility masks, relative to ``root``.
+        train_list: the training ID list, relative to ``root`` (used if it exists).
+        val_list: the validation ID list, relative to ``root`` (used if it exists).
+        val_fraction: in (0, 1): the share of the sorted IDs that is validation without the lists.
+        real_road_dir: folder of real road layouts for the discriminator, as given (not under
+            ``root``); "": the batch's own ground truth.
+        real_vehicle_dir: the same for vehicle layouts.
+        val_root: another dataset whose IDs are all validation ("": split ``root``).
+    """
 
     root: str = ""
     image_dir: str = "images"
@@ -61,7 +83,40 @@ class DataSection:
 
 @dataclass(frozen=True)
 class TrainSection:
-    """[train]: optimisation, augmentation, checkpoints. Defaults are the official recipe's."""
+    """[train]: optimisation, augmentation, checkpoints. Defaults are the official recipe's.
+
+    Args:
+        epochs: epochs to train, ≥ 1.
+        batch_size: images per step and process, ≥ 2 (batch norm on the 1×1 bottleneck).
+        lr: learning rate of the network (Adam, or AdamW with ``weight_decay``).
+        lr_discriminator: learning rate of the discriminators (Adam).
+        road_weight: cross-entropy weight of the occupied class of road layouts.
+        vehicle_weight: the same for vehicle layouts.
+        adversarial_weight: weight of the generator's adversarial term (0: no discriminator training).
+        jaccard_weight: weight of the soft-Jaccard term (0: none).
+        adversarial_start_epoch: 0-based epoch from which the adversarial terms are used.
+        flip_probability: chance in [0, 1] of a horizontal flip of image and layouts together.
+        jitter_probability: chance in [0, 1] of a colour jitter.
+        brightness: colour-jitter brightness amount (factor in [1 − a, 1 + a]).
+        contrast: colour-jitter contrast amount.
+        saturation: colour-jitter saturation amount.
+        hue: colour-jitter hue shift, a fraction of the hue circle.
+        seed: seeds the weights, the data order, augmentations and discriminator samples.
+        num_workers: DataLoader worker processes.
+        device: ``"auto"`` or a torch device name (see :func:`~layout.train.distributed.resolve_device`).
+        out_dir: the folder of ``last.pt`` and ``best.pt``.
+        pretrained_trunk: a torchvision ``resnet18`` state-dict file for the trunk ("": none).
+        init_weights: an official folder or our checkpoint to start from ("": random).
+        progress: show tqdm bars (rank 0).
+        lr_schedule: ``"constant"`` or ``"cosine"`` (per step, to 1 % of ``lr`` over ``epochs``).
+        warmup_steps: optimiser steps of linear warm-up, ≥ 0.
+        weight_decay: > 0 uses AdamW with this decay.
+        precision: ``"fp32"`` or ``"bf16"`` (autocast with channels-last tensors).
+        time_limit_min: stop after this many minutes, even inside an epoch (0: none).
+        cache_images: keep every resized image in memory after its first use.
+        best_metric: what ``best.pt`` maximises (mean over kinds): ``"iou_pooled"`` or ``"iou"``.
+        threads: CPU threads (0: torch's default).
+    """
 
     epochs: int = 100
     batch_size: int = 16
@@ -102,7 +157,18 @@ BEST_METRICS = ("iou_pooled", "iou")
 
 @dataclass(frozen=True)
 class LayoutTrainConfig:
-    """The whole training job: ``[model]``, ``[data]``, ``[train]`` of ``configs/layout.toml``."""
+    """The whole training job: ``[model]``, ``[data]``, ``[train]`` of ``configs/layout.toml``.
+
+    Args:
+        model: the ``[model]`` section.
+        data: the ``[data]`` section.
+        train: the ``[train]`` section.
+
+    Raises:
+        BevappsError: naming the key, if a value is out of range (kinds or input size of the model,
+            epochs, batch size < 2, probabilities, ``val_fraction``, schedule, precision, best metric,
+            negative steps, threads, time limit, weight decay, learning rate or Jaccard weight).
+    """
 
     model: ModelSection = field(default_factory=ModelSection)
     data: DataSection = field(default_factory=DataSection)
@@ -138,7 +204,19 @@ class LayoutTrainConfig:
         return out
 
     def with_overrides(self, overrides: Mapping[str, Mapping[str, Any]]) -> "LayoutTrainConfig":
-        """A copy with ``{section: {key: value}}`` replaced (None values are skipped)."""
+        """A copy with ``{section: {key: value}}`` replaced (None values are skipped).
+
+        Args:
+            overrides: ``{"model" | "data" | "train": {key: value}}``, e.g. from command-line options;
+                a tuple field may be given as one ``"road+vehicle"`` string.
+
+        Returns:
+            A new, validated :class:`LayoutTrainConfig`.
+
+        Raises:
+            InputFormatError: for an unknown section or key, or a value of the wrong type.
+            BevappsError: if a value is out of range (see ``__post_init__``).
+        """
         return _config_from_dict(merge_tables(self.to_dict(), overrides, skip_none=True), None)
 
 
@@ -181,7 +259,20 @@ def _config_from_dict(d: Mapping[str, Any], path: str | PathLike | None) -> Layo
 def load_train_config(
     path: str | PathLike | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None
 ) -> LayoutTrainConfig:
-    """Read ``configs/layout.toml`` (unknown sections/keys are errors); apply ``overrides``."""
+    """Read ``configs/layout.toml`` (unknown sections/keys are errors); apply ``overrides``.
+
+    Args:
+        path: the TOML file (None: the defaults alone).
+        overrides: ``{section: {key: value}}`` applied after the file (see :meth:`LayoutTrainConfig.with_overrides`).
+
+    Returns:
+        The validated :class:`LayoutTrainConfig`.
+
+    Raises:
+        InputFormatError: naming the file if it is missing, unreadable or not TOML, or has an unknown
+            section or key, a value of the wrong type or out of range.
+        BevappsError: for an out-of-range value when ``path`` is None or it comes from ``overrides``.
+    """
     d = load_toml(path, "config file") if path is not None else {}
     cfg = _config_from_dict(d, path)
     return cfg.with_overrides(overrides) if overrides else cfg
