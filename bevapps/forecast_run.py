@@ -1,36 +1,12 @@
 """Online forecasting: KITTI sequence → occupancy → tracks → adapter → forecaster → JSONL.
 
-:func:`forecast_sequence` (what ``bevapps forecast`` runs) rasterises one sequence, tracks
-it frame by frame with the tracking preset, and at every ``every``-th frame forecasts 3 s
-(30 steps at 10 Hz) for every confirmed track reported in that frame that has at least
-1 s (``history_frames`` = 10 frames) of history. Everything is causal: the forecast made
-at frame ``t`` uses frames ``t − 9 … t`` only.
-
-* **History rule.** A target qualifies at frame ``t`` when the tracker reports it
-  (confirmed and matched at ``t``) and its first observation is at ``t − 9`` or earlier.
-  Frames inside the window where the tracker coasted the track (no blob matched, at most
-  ``max_age`` frames) are bridged by linear interpolation between the neighbouring
-  observations, as :mod:`forecast.dataset` bridges gaps. Targets with less history are
-  skipped and counted (:attr:`ForecastRunResult.skipped_short`), never an error.
-* **Frames.** Every position written is in the camera frame of ``t``, the last observed
-  frame (x right, z forward, metres, on the ground). With ego poses in the root (ORB-SLAM3
-  or OXTS), the 10 observed frames are ego-compensated into frame ``t`` before they reach
-  the forecaster (the adapter's ``ego_compensation``), so the forecast is the target's
-  own motion as seen from where the ego is at ``t``. **Without poses** no compensation is
-  possible: each history frame stays in its own camera frame (as if the ego stood
-  still), so the forecast extrapolates the motion *relative to the ego* — correct only
-  while the ego keeps its own velocity — and the tracker runs without ego-motion warping.
-  A note says so when that happens (:attr:`ForecastRunResult.ego_compensated`).
-* **Methods** (:data:`FORECAST_METHODS`): ``"model"`` (the ConvLSTM-ENet on the adapter's
-  channels, all targets of a frame in one batched call), ``"constant-velocity"`` and
-  ``"kalman-cv"`` (the baselines of :mod:`forecast.baselines` on the same compensated
-  10 past centres).
-
-Output: ``OUT/NNNN.jsonl``, one object per forecast, in frame then track-id order::
-
-    {"frame": 123, "track_id": 7, "centre_xz_m": [x, z], "future_xz_m": [[x, z], ... 30 pairs]}
-
-written through a temporary file in the same folder and a rename.
+:func:`forecast_sequence` (what ``bevapps forecast`` runs) rasterises one sequence (or runs
+the layout network on its images), tracks it frame by frame, and at every ``every``-th frame
+forecasts 3 s for every confirmed track with at least 1 s of history, causally: the forecast
+made at frame ``t`` uses frames ``t − 9 … t`` only, ego-compensated into frame ``t`` when the
+root has poses. The history rule, the frames, the methods and the JSONL output
+(``OUT/NNNN.jsonl``, one object per forecast, written through a temporary file and a rename)
+are described in docs/forecasting.md ("Forecasting command").
 """
 
 from __future__ import annotations

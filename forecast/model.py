@@ -1,20 +1,10 @@
 """ConvLSTM-ENet forecaster: pre-condition on 1 s of adapter frames, roll out 3 s.
 
-The network (MonoLayout's forecasting appendix, after INFER): an ENet encoder
-(:mod:`forecast.enet`), a ConvLSTM on the bottleneck features and one ConvLSTM on each
-skip connection (``N/2`` and ``N/4``), and ENet's max-unpooling decoder, which adds the
-recurrent skip states. One step maps the adapter's channels of frame ``t``
-(``x (B, C, N, N)``, INFER's order: target heatmap, lane, obstacles, road, other vehicles)
-to scores of the target's position at frame ``t + 1`` (``(B, N, N)``).
-
-Heatmaps are the spatial softmax of those scores (each map sums to 1 over the grid).
-The roll-out input of every step is made by the adapter's
-:func:`forecast.infer_adapter.rollout_input`: the previous heatmap, min–max normalised
-to [0, 1], replaces the target channel, and the context channels are frozen at the last
-observed frame (``context = "frozen"``, the default: the only choice available online) or
-taken from given future frames (``"per-frame"``, INFER's evaluation setting), as the
-:class:`~forecast.infer_adapter.AdapterConfig` says. No ground truth of a future frame is
-ever read during a roll-out (only in training, under an explicit teacher-forcing mask).
+An ENet encoder (:mod:`forecast.enet`), ConvLSTMs on the bottleneck and on the ``N/2`` and
+``N/4`` skip connections, and ENet's max-unpooling decoder; one step maps the adapter's
+channels of frame ``t`` ``(B, C, N, N)`` to scores of the target's position at ``t + 1``
+``(B, N, N)``, and the roll-out feeds its own heatmaps back. The network, the moving frame,
+the read-outs and the residual head are described in docs/forecasting.md ("The model").
 
 Usage::
 
@@ -23,24 +13,9 @@ Usage::
     out = model.rollout(steps=30)       # out.heatmaps (T, N, N) / (B, T, N, N)
     out.trajectory_xz_m                 # (T, 2) / (B, T, 2), metres, camera frame
 
-With ``frame = "cv"`` (the default) every step runs on a copy of the grid translated so
-that its centre follows the target's constant-velocity extrapolation: observed frames and
-the frozen context are resampled onto it, the fed-back heatmap already lies on it, and the
-network predicts the deviation from constant velocity (a Gaussian log-prior at the centre
-and a zero-initialised output layer make the untrained model exactly constant velocity).
-``out.heatmaps`` are then on those frames (``out.offsets_xz_m``; ``out.grid_heatmaps()``
-resamples them onto the input grid); trajectories are always on the input grid's frame.
-
-Positions come from the heatmaps by ``"argmax"`` (cell centre of the peak),
-``"soft-argmax"`` (expectation over the whole grid; default, the quantity the position
-loss trains) or ``"local-soft-argmax"`` (expectation within ``soft_argmax_radius_cells``
-of the peak), always through :class:`layout.grid.BevGrid`.
-
-Where the parts live: the ``[model]`` config in :mod:`forecast.model_config`, the
-moving-frame geometry and position read-outs in :mod:`forecast.moving_frame`, the roll-out
-loop and its state in :mod:`forecast.rollout`, the residual read-out in
-:mod:`forecast.offset_head`, checkpoint I/O and the fused inference copy in
-:mod:`forecast.model_io`; this module is the network and its public API.
+Where the parts live: config :mod:`forecast.model_config`, moving frame and read-outs
+:mod:`forecast.moving_frame`, roll-out :mod:`forecast.rollout`, residual read-out
+:mod:`forecast.offset_head`, checkpoints and the fused copy :mod:`forecast.model_io`.
 """
 
 from __future__ import annotations

@@ -1,36 +1,10 @@
-"""Training of the ConvLSTM-ENet forecaster on adapter windows (its evaluation: :mod:`forecast.evaluation`,
-its losses: :mod:`forecast.losses`, its ``[train]`` config: :mod:`forecast.train_config`).
+"""Training of the ConvLSTM-ENet forecaster on adapter windows (``bevapps train-forecast``).
 
-Inputs are :class:`forecast.dataset.ForecastWindows` (one per split, split **by
-sequence**); the command layer (``bevapps train-forecast``) builds them from KITTI.
-
-**Loss.** Every step's scores are a distribution over the grid (spatial softmax), and the
-target is the adapter's Gaussian heatmap of the true centre, normalised to sum to 1; the
-loss is the KL divergence between the two (cross-entropy minus the target's entropy, so a
-perfect prediction scores 0), averaged over the predicted frames whose true centre lies
-on the grid. Why not INFER's per-cell MSE: with one small Gaussian in 16 384 cells the MSE
-is dominated by background cells, its trivial minimum (all zeros) is close to optimal, and
-its gradient towards the right place is tiny; the KL of a spatial softmax has no such
-collapse, is scale-free (so min–max feedback sees the same map shape as the observed
-channel), gives multi-modal heatmaps for INFER's top-5 metric, and its soft-argmax is the
-expected position. The 30 roll-out steps carry the loss; the 9 next-frame predictions made
-while pre-conditioning add ``history_loss_weight`` × theirs (cheap extra supervision).
-
-**Teacher forcing, scheduled** (Bengio et al. 2015): at roll-out step k the target channel
-is the true heatmap with probability ``p`` and the model's own fed-back heatmap
-otherwise, drawn per window and step; ``p`` decays linearly per iteration from
-``teacher_forcing_start`` to ``teacher_forcing_end`` over ``teacher_forcing_decay_epochs``
-epochs, after which training is fully autoregressive, as at test time. Context channels
-follow the adapter (frozen by default).
-
-**Optimisation.** Adam, gradient-norm clipping, seeded (torch and numpy; shuffling per
-epoch from the seed), lateral mirror of the whole window with probability
-``mirror_probability`` (columns flipped, x → −x: physically valid in KITTI's camera frame,
-the grid being symmetric about x = 0). After each epoch the model rolls out the
-validation windows autoregressively; the checkpoint with the lowest validation ADE at
-the last horizon is kept at ``out``; ``out``'s ``.last.pt`` sibling holds everything to
-resume (optimizer, epoch, history, RNG state). ``time_limit_min`` stops cleanly (validate,
-save) when the wall-clock budget is spent.
+Inputs are :class:`forecast.dataset.ForecastWindows`, one per split, split by sequence. The
+loss (spatial-softmax KL plus a soft-argmax position term), scheduled teacher forcing, the
+optimiser, mirroring, checkpoint selection and resuming are described in
+docs/forecasting.md ("Training"). Its config: :mod:`forecast.train_config`; its losses:
+:mod:`forecast.losses`; its evaluation: :mod:`forecast.evaluation`.
 """
 
 from __future__ import annotations

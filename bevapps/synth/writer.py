@@ -1,31 +1,10 @@
 """Write synthetic scenes as a KITTI tracking dataset plus BEV layout-training ground truth.
 
-Layout of ``OUT`` (sequence ``NNNN`` = scene index, frame ``FFFFFF``)::
-
-    OUT/
-      calib/NNNN.txt               KITTI calibration (sequence 0000's, P0–P3 scaled to the image)
-      label_02/NNNN.txt            ground-truth boxes, KITTI label_02 format (17 fields, Car/Van/Truck)
-      ego_pose_orbslam3/NNNN.txt   exact ego poses, frame0_T_cam, KITTI odometry format
-                                   (the folder name the readers look in; here they are not estimates)
-      image_02/NNNN/FFFFFF.png     camera renders (unless images are off)
-      bev/images/NNNN_FFFFFF.png   the same renders (hard links where the file system allows)
-      bev/road/NNNN_FFFFFF.png     road layout, BEV grid, 255 = road
-      bev/vehicle/NNNN_FFFFFF.png  vehicle layout (the labels' Car/Van/Truck boxes rasterised)
-      bev/visible/NNNN_FFFFFF.png  255 where the ground at the cell centre is seen by the camera
-      bev/lane/NNNN_FFFFFF.png     255 where a lane marking (lines, dashes, stop lines) touches the cell
-      bev/obstacles/NNNN_FFFFFF.png  255 on kerbed sidewalks (the static, non-drivable ground beside the
-                                   road); parked cars are vehicles, in bev/vehicle and the labels
-      bev/train.txt, bev/val.txt   IDs by scene: the last ``val_scenes`` scenes are held out
-      synth.json                   configuration, seed and per-scene summary
-
-An existing ``OUT`` must be empty or an earlier synthetic dataset, which is replaced: only when
-its ``synth.json`` says ``bevapps.synth`` wrote it and it holds nothing else than the entries
-above. The new dataset is built in a hidden folder beside ``OUT`` and swapped in at the end, so
-an error or an interrupt leaves the earlier dataset whole (and the hidden folder removed); the
-earlier tree is then deleted without following symbolic links inside it.
-
 ``OUT`` works as ``--kitti-root`` for the KITTI readers and ``OUT/bev`` as the dataset root of
-:mod:`layout.train` (``bevapps train-layout --data OUT/bev``). Every file is written through a
+``bevapps train-layout``. The folder tree is in docs/synthetic.md ("What is written"). An
+existing ``OUT`` must be empty or an earlier synthetic dataset (its ``synth.json`` says so),
+which is replaced only at the end: the new one is built in a hidden folder beside it and
+swapped in, so an error leaves the earlier dataset whole. Every file is written through a
 temporary file and a rename; the same seed and configuration give byte-identical files.
 """
 
