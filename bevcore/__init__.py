@@ -9,6 +9,7 @@ It imports no other package of the project (the import order is ``bevcore`` ← 
 * :mod:`bevcore.tomlconfig` — TOML files → frozen dataclasses, table merging.
 * :mod:`bevcore.checks` — array shape and dtype validation (numpy).
 * :mod:`bevcore.constants` — dataset constants (KITTI camera height, frame rate).
+* :mod:`bevcore.lazy` — lazy package attributes (``import layout`` does not import torch).
 """
 
 from bevcore.errors import BevappsError, InputFormatError

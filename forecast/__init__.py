@@ -19,6 +19,8 @@ exported lazily so that ``import forecast`` stays cheap, each from the module na
   (the heatmap trainer), :mod:`forecast.train_cached` (cached windows, position loss).
 """
 
+from bevcore.lazy import lazy_getattr
+
 _LAZY = {
     # INFER-style adapter and windows (docs/forecasting.md)
     "AdapterConfig": "forecast.infer_adapter",
@@ -63,11 +65,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'forecast' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())

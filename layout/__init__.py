@@ -1,5 +1,6 @@
 """BEV layouts: the grid, the Layout container, box rasterisation and the MonoLayout network."""
 
+from bevcore.lazy import lazy_getattr
 from bevcore.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
 from layout.types import Layout
@@ -10,11 +11,4 @@ __all__ = ["BevGrid", "BevappsError", "InputFormatError", "Layout", "MonoLayout"
 _LAZY = {"MonoLayout": "layout.monolayout"}
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'layout' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())

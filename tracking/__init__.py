@@ -5,6 +5,8 @@ or from the module named in ``_LAZY``; see docs/tracking.md. Names are exported 
 that ``import tracking`` stays cheap (motmetrics is imported only for the metrics).
 """
 
+from bevcore.lazy import lazy_getattr
+
 _LAZY = {
     # the per-frame container
     "Detections": "tracking.types",
@@ -39,11 +41,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'tracking' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())

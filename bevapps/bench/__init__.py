@@ -8,6 +8,8 @@ Figures, machine and date: docs/benchmarks.md.
 Names are exported lazily, so that ``import bevapps.bench`` imports neither torch nor OpenCV.
 """
 
+from bevcore.lazy import lazy_getattr
+
 _LAZY = {
     "BenchRow": "bevapps.bench.tracking",
     "bench_tracking": "bevapps.bench.tracking",
@@ -30,11 +32,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'bevapps.bench' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())

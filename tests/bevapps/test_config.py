@@ -47,3 +47,21 @@ def test_load_toml_errors(tmp_path):
 def test_validation_error_is_reported_with_file(tmp_path):
     with pytest.raises(InputFormatError, match="valid modes"):
         dataclass_from_dict(RasterConfig, {"mode": "fancy"}, tmp_path / "r.toml")
+
+
+def test_lazy_getattr_imports_on_first_use_and_names_the_package():
+    import types
+
+    from bevcore.lazy import lazy_getattr
+
+    namespace: dict = {}
+    getattr_ = lazy_getattr("pkg", {"sqrt": "math"}, namespace)
+    import math
+
+    assert getattr_("sqrt") is math.sqrt
+    assert namespace == {"sqrt": math.sqrt}  # stored: the next access does not come back
+    with pytest.raises(AttributeError, match="module 'pkg' has no attribute 'cos'"):
+        getattr_("cos")
+    module = types.ModuleType("pkg")
+    module.__getattr__ = lazy_getattr("pkg", {"pi": "math"}, vars(module))
+    assert module.pi == math.pi and "pi" in vars(module)
