@@ -33,6 +33,7 @@ from bevcore.checkpoints import (
 )
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
+from layout.flip_average import occupancy_probabilities
 from layout.blocks import (
     INPUT_MEAN,
     INPUT_STD,
@@ -114,6 +115,7 @@ class MonoLayout(nn.Module):
         #: {weight file name: unused keys it held} after :meth:`from_official` (old
         #: checkpoints carry e.g. ``fc_mu.*``, ``conv_mu.*``); empty otherwise.
         self.ignored_keys: dict[str, list[str]] = {}
+        self.flip_average = False  #: predict() averages with the mirror image's layout (not saved)
 
     # -- properties ---------------------------------------------------------------------------
 
@@ -231,7 +233,7 @@ class MonoLayout(nn.Module):
 
         A single image gives one :class:`Layout`, a list gives a list. Frame ``i`` of the
         list gets ``frame = frames[i]`` (default ``i``) and ``time_s = frame / frame_rate_hz``.
-        Runs in eval mode on the model's device and dtype; softmax in float32.
+        Eval mode, on the model's device and dtype; softmax in float32 (``flip_average``: layout.flip_average).
 
         Args:
             images: one image or a sequence: paths or uint8 arrays (see :func:`~layout.images.load_image`).
@@ -269,8 +271,7 @@ class MonoLayout(nn.Module):
                 x = np.stack([load_image(im, self.config.input_width_px, self.config.input_height_px)
                               for im in chunk])
                 x_t = torch.from_numpy(x).to(device=self.device, dtype=self.dtype)
-                probs = {kind: torch.softmax(v.float(), dim=1)[:, 1].cpu().numpy()
-                         for kind, v in self.logits(x_t).items()}
+                probs = occupancy_probabilities(self, x_t, self.flip_average)
                 for j in range(len(chunk)):
                     frame = frames[start + j]
                     grids = {kind: np.ascontiguousarray(p[j], dtype=np.float32) for kind, p in probs.items()}
@@ -446,7 +447,6 @@ class MonoLayout(nn.Module):
 
 
 # -- named factories ---------------------------------------------------------------------------------
-
 
 DEFAULT_WEIGHTS_NAME = "monolayout_synth_road_vehicle_512.pt"
 

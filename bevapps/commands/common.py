@@ -180,9 +180,17 @@ WEIGHTS_HELP = ("official MonoLayout weights folder or bevapps checkpoint (.pt);
                 "road+vehicle model trained on synthetic renders (layout/weights/MODEL_CARD.md)")
 
 
-def load_layout_model(weights: Path | None, kind: str | None = None, device: str = "cpu"):
+FLIP_AVERAGE_HELP = ("average each layout with that of the mirrored image (test-time flip, twice the layout "
+                     "network's time; layout.flip_average); default: on for the packaged model, which was "
+                     "trained on mirrored images too, off for --weights")
+
+
+def load_layout_model(weights: Path | None, kind: str | None = None, device: str = "cpu",
+                      flip_average: bool | None = None):
     """The MonoLayout of ``--weights``, or the packaged one (:meth:`layout.MonoLayout.pretrained`),
-    in eval mode with the fused inference decoders (:meth:`layout.MonoLayout.optimise_for_inference`)."""
+    in eval mode with the fused inference decoders (:meth:`layout.MonoLayout.optimise_for_inference`),
+    averaging with the mirror image's layouts if ``flip_average`` (``--flip-average``; None: for the
+    packaged model only, which was trained on mirrored images)."""
     from layout import MonoLayout
     from layout.monolayout import parse_kinds
 
@@ -193,4 +201,5 @@ def load_layout_model(weights: Path | None, kind: str | None = None, device: str
             raise BevappsError(f"the packaged model predicts {'+'.join(model.kinds)}, not {'+'.join(missing)}")
     else:
         model = MonoLayout.from_weights(weights, kind, device=device)
+    model.flip_average = weights is None if flip_average is None else flip_average
     return model.optimise_for_inference()

@@ -131,6 +131,7 @@ def _camera(args, grid, config, recorder, offset: int) -> None:
 
     _torch_threads(args.threads)
     model = MonoLayout.pretrained().optimise_for_inference()
+    model.flip_average = True  # as `bevapps track --source monolayout` runs the packaged model
     if model.grid != grid:
         raise BevappsError(f"the packaged layout model's grid {model.grid} is not the demo's {grid}")
     out = args.out / "camera"

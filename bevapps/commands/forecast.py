@@ -9,7 +9,7 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import THREADS, WEIGHTS_HELP, add_kitti_args, check_outputs, count, load_layout_model, \
+from bevapps.commands.common import FLIP_AVERAGE_HELP, THREADS, WEIGHTS_HELP, add_kitti_args, check_outputs, count, load_layout_model, \
     open_dataset, torch_device
 from bevcore.files import check_output_names
 from bevapps.viz import Recorder, add_viz_args
@@ -37,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "monolayout (the layout network on image_02 frames: its vehicle layout is tracked and its "
                    "road layout fills the road channel)")
     p.add_argument("--weights", type=Path, default=None, help="for --source monolayout: " + WEIGHTS_HELP)
+    p.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None, help=FLIP_AVERAGE_HELP)
     p.add_argument("--method", choices=FORECAST_METHODS, default="model",
                    help="model (ConvLSTM-ENet, default) or a baseline on the same compensated history: "
                    "cv-least-squares (velocity fitted over the observed second), constant-velocity (last "
@@ -63,8 +64,8 @@ def run(args: argparse.Namespace) -> int:
         raise BevappsError(f"--threads must be >= 1, got {args.threads}")
     if args.checkpoint is not None and args.method != "model":
         raise BevappsError(f"--checkpoint is only used with --method model, not --method {args.method}")
-    if args.weights is not None and args.source != "monolayout":
-        raise BevappsError("--weights is only used with --source monolayout")
+    if (args.weights is not None or args.flip_average is not None) and args.source != "monolayout":
+        raise BevappsError("--weights and --flip-average are only used with --source monolayout")
     dataset, seqs = open_dataset(args)
     check_outputs(args, out="dir")
     check_output_names(args.out, [(f"{seq}.jsonl", f"sequence {seq}") for seq in seqs], "--out")
@@ -76,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
     torch.set_flush_denormal(True)
     device = torch_device(args.device)
     forecaster = make_forecaster(args.method, args.checkpoint, device)
-    model = load_layout_model(args.weights, "road+vehicle", device) if args.source == "monolayout" else None
+    model = None
+    if args.source == "monolayout":
+        model = load_layout_model(args.weights, "road+vehicle", device, args.flip_average)
     run_cfg = ForecastRunConfig(history_frames=forecaster.history_frames, every=args.every)
     total_frames, total_s, t0 = 0, 0.0, time.perf_counter()
     with Recorder.from_args(args, "bevapps_forecast") as recorder:

@@ -18,6 +18,7 @@ import numpy as np
 
 from bevapps.commands.common import (
     BATCH_SIZE,
+    FLIP_AVERAGE_HELP,
     RATE_HZ,
     REPEATS,
     SEED,
@@ -46,6 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "float32 probabilities, plus frame, time_s, grid_size, range_m) and one PNG preview each.")
     p.add_argument("--images", required=True, type=Path, help="an image file or a folder of images")
     p.add_argument("--weights", type=Path, default=None, help=WEIGHTS_HELP)
+    p.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None, help=FLIP_AVERAGE_HELP)
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (needed for a decoder.pth folder)")
     p.add_argument("--batch-size", type=BATCH_SIZE, default=8)
@@ -100,6 +102,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--weights", type=Path, help=WEIGHTS_HELP)
     src.add_argument("--predictions", type=Path, help="folder of ID.npz layouts (as `bevapps layout` writes)")
     e.add_argument("--kind", default=None, help="road, vehicle or road+vehicle (default: the model's kinds)")
+    e.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None, help=FLIP_AVERAGE_HELP)
     e.add_argument("--split", default="val", choices=["train", "val", "all"])
     e.add_argument("--config", type=Path, default=None, help="TOML config whose [data] names the sub-folders")
     e.add_argument("--batch-size", type=BATCH_SIZE, default=8)
@@ -153,7 +156,7 @@ def run_layout(args: argparse.Namespace) -> int:
     device = torch_device(args.device)
     if args.half and device.type != "cuda":
         raise BevappsError(f"--half needs a CUDA device (float16 convolutions are not supported on {device.type})")
-    model = load_layout_model(args.weights, args.kind, device=device)
+    model = load_layout_model(args.weights, args.kind, device=device, flip_average=args.flip_average)
     model.optimise_for_inference(dtype=torch.float16 if args.half else None, compile=args.compile)
     n = 0
     with Recorder.from_args(args, "bevapps_layout", grid=model.grid) as recorder:
@@ -231,7 +234,8 @@ def run_eval_layout(args: argparse.Namespace) -> int:
     data = dataclasses.replace(data, root=args.data)
     ids = dataset_split_ids(data, args.split)
     if args.predictions is None:
-        model = load_layout_model(args.weights, args.kind, device=torch_device(args.device))
+        model = load_layout_model(args.weights, args.kind, device=torch_device(args.device),
+                                  flip_average=args.flip_average)
         kinds = parse_kinds(args.kind) or model.kinds
         dataset = LayoutDataset(data, ids, dataclasses.replace(model.config, kinds=kinds), with_visibility=True)
         scores = evaluate_on_dataset(model, dataset, kinds=kinds, batch_size=args.batch_size, progress=True)

@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import SEED, WEIGHTS_HELP, add_kitti_args, check_outputs, load_layout_model, \
+from bevapps.commands.common import FLIP_AVERAGE_HELP, SEED, WEIGHTS_HELP, add_kitti_args, check_outputs, load_layout_model, \
     open_dataset, torch_device
 from bevcore.files import check_output_names
 from bevapps.kitti import write_results
@@ -31,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="labels (rasterised ground truth, the oracle layout), detections (rasterised PointRCNN "
                    "detections) or monolayout (the layout network on image_02 frames)")
     p.add_argument("--weights", type=Path, default=None, help="for --source monolayout: " + WEIGHTS_HELP)
+    p.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None, help=FLIP_AVERAGE_HELP)
     p.add_argument("--device", default="cpu", help="for --source monolayout: torch device (default cpu)")
     p.add_argument("--config", type=Path, default=None,
                    help="TOML file laid over the preset (see configs/tracking.toml); unknown keys are errors")
@@ -54,9 +55,10 @@ def run(args: argparse.Namespace) -> int:
     check_output_names(args.out, [(f"{seq}.txt", f"sequence {seq}") for seq in seqs], "--out")
     args.model = None
     if args.source == "monolayout":
-        args.model = load_layout_model(args.weights, "vehicle", device=torch_device(args.device))
-    elif args.weights is not None:
-        raise BevappsError("--weights is only used with --source monolayout")
+        args.model = load_layout_model(args.weights, "vehicle", device=torch_device(args.device),
+                                       flip_average=args.flip_average)
+    elif args.weights is not None or args.flip_average is not None:
+        raise BevappsError("--weights and --flip-average are only used with --source monolayout")
     total_frames, track_s, t0 = 0, 0.0, time.perf_counter()
     with Recorder.from_args(args, "bevapps_track") as recorder:
         for seq in seqs:

@@ -9,6 +9,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from bevcore.errors import BevappsError
+from layout.flip_average import occupancy_probabilities
 from layout.metrics import ClassScores, LayoutScorer
 from layout.monolayout import MonoLayout
 from layout.train.data import LayoutDataset, collate_items
@@ -49,7 +50,8 @@ def evaluate_on_dataset(
     "official" applies the official evaluation's empty-frame rules (``empty_frames_score_one``).
     Cells count as occupied where the softmax's channel 1 > 0.5 (the official argmax). Visibility
     masks, where the dataset has them, give the occluded-region IoU. Runs in eval mode; the
-    model's previous mode is restored.
+    model's previous mode is restored. With ``model.flip_average`` set, the probabilities are the
+    mean with the mirror image's (:mod:`layout.flip_average`).
 
     Args:
         model: the network (already on ``device``).
@@ -83,9 +85,10 @@ def evaluate_on_dataset(
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_items)
     try:
         for batch in progress_bar(loader, "eval", progress):
-            logits = model(batch["image"].to(device=device, dtype=model.dtype))
+            probs = occupancy_probabilities(model, batch["image"].to(device=device, dtype=model.dtype),
+                                            model.flip_average)
             for k in kinds:
-                pred = (torch.softmax(logits[k].float(), 1)[:, 1] > 0.5).cpu().numpy()
+                pred = probs[k] > 0.5
                 true = batch[k].numpy().astype(bool)
                 for j in range(len(pred)):
                     vis = None
