@@ -41,6 +41,9 @@ class TrackerConfig:
     density in m²/s³, position noise standard deviation in m). camera_height_m: height of
     the camera above the road, for ego-motion warping. distance_gate_m: a second stage of
     each pass matches what IoU left by predicted-centre distance up to this (0 = off).
+    reidentify: a confirmed track that ended is kept at its predicted ground position, and
+    a new track confirmed within the gate of that prediction takes its id
+    (:mod:`tracking.reid`; needs the Kalman filter).
     """
 
     association: str = "hungarian-iou"
@@ -58,6 +61,7 @@ class TrackerConfig:
     measurement_noise_m: float = 0.15
     camera_height_m: float = 1.65
     distance_gate_m: float = 0.0
+    reidentify: bool = False
     blobs: BlobConfig = field(default_factory=BlobConfig)
 
     def __post_init__(self) -> None:
@@ -72,6 +76,8 @@ class TrackerConfig:
                 raise BevappsError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.min_hits < 1 or self.max_age < 0:
             raise BevappsError(f"need min_hits >= 1 and max_age >= 0, got {self.min_hits}, {self.max_age}")
+        if self.reidentify and self.motion != "kalman":
+            raise BevappsError("reidentify needs motion = \"kalman\" (the lost tracks' velocity and covariance)")
         if self.distance_gate_m < 0:
             raise BevappsError(f"distance_gate_m must be >= 0, got {self.distance_gate_m}")
         if self.frame_rate_hz <= 0 or self.process_noise <= 0 or self.measurement_noise_m <= 0:
@@ -93,6 +99,7 @@ PRESETS: dict[str, TrackerConfig] = {
         motion="kalman",
         ego_motion=True,
         distance_gate_m=2.5,
+        reidentify=True,
         blobs=BlobConfig(split="size-prior", edge_completion=True, score="peak", vehicle_class="footprint",
                          footprint="moments"),
     ),

@@ -106,6 +106,7 @@ class TrackLog:
         self._ended: dict[int, tuple[int, int, int, float]] = {}  # uid → (id, confirmed at, class, mean score)
         self._views: dict[int, Track] = {}
         self._synced = 0
+        self._continued: dict[int, int] = {}  # uid of a lost track → uid of the track that re-identified it
 
     def record(self, frame: int, uid: np.ndarray, dets) -> None:
         """Record one frame's detections and the track each was given.
@@ -131,6 +132,15 @@ class TrackLog:
         """
         self._ended[uid] = (track_id, confirmed_at, class_id, mean_score)
 
+    def continued(self, old_uid: int, new_uid: int) -> None:
+        """Record that a track re-identified a lost one (it has taken the lost track's id).
+
+        Args:
+            old_uid: the lost track's serial.
+            new_uid: the serial of the track that continues it.
+        """
+        self._continued[old_uid] = new_uid
+
     def history(self, live_uid: np.ndarray, live_info: np.ndarray) -> TrackHistory:
         """Every observation of the ended confirmed tracks and of the live confirmed ones.
 
@@ -148,6 +158,14 @@ class TrackLog:
             return TrackHistory.empty()
         order = np.argsort(uid_table)
         uid_table, info = uid_table[order], info[order]
+        if self._continued:  # a re-identified vehicle: every piece gets its last piece's class (its whole life's)
+            row = {u: i for i, u in enumerate(uid_table.tolist())}
+            for old in self._continued:
+                last = old
+                while last in self._continued:
+                    last = self._continued[last]
+                if old in row and last in row:
+                    info[row[old], 2] = info[row[last], 2]
         log = self._frames
         frames = np.concatenate([np.full(len(r[1]), r[0], np.int64) for r in log])
         uid = np.concatenate([r[1] for r in log])

@@ -13,7 +13,9 @@ The live tracks are held as stacked arrays (one row per track: Kalman state and
 covariance, centre, counters, class votes; one array of all mask cells with their owner),
 so that a frame costs a fixed number of array operations whatever the number of tracks.
 :attr:`BlobTracker.tracks` and :meth:`BlobTracker.confirmed_tracks` give per-track
-:class:`Track` views, built on demand from the per-frame history.
+:class:`Track` views, built on demand from the per-frame history. With ``reidentify``, the
+confirmed tracks that end go to :class:`tracking.reid.LostTracks`, and a track confirmed
+where one of them is predicted takes its id (and its class votes).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from tracking.classes import VEHICLE_CLASSES
 from tracking.config import MOTION_MODELS, PRESETS, TrackerConfig, preset
 from tracking.history import Track, TrackHistory, TrackLog, TrackState
 from tracking.kalman import ConstantVelocityModel
+from tracking.reid import LostTracks
 from tracking.types import Detections
 
 __all__ = ["MOTION_MODELS", "PRESETS", "BlobTracker", "Track", "TrackHistory", "TrackState", "TrackerConfig", "preset"]
@@ -107,6 +110,7 @@ class BlobTracker:
         self._increment_row[:, _HITS:_SEEN] = self._increment
         self._classes = cfg.blobs.vehicle_class != "none"
         self._no_track = np.zeros((1, 3), np.int64)  # the row that owner −1 (no track) picks
+        self._lost = LostTracks(self._dt, self.grid) if cfg.reidentify else None  # ended confirmed tracks (tracking.reid)
         self.reset()
 
     def reset(self) -> None:
@@ -122,6 +126,8 @@ class BlobTracker:
         self._next_id = 1
         self._log = TrackLog()  # every frame's blobs and their tracks; the views and history
         self._last_frame: int | None = None  # update() refuses frames out of order
+        if self._lost is not None:
+            self._lost.reset()
 
     # -- public API -------------------------------------------------------------------
 
@@ -143,19 +149,14 @@ class BlobTracker:
             BevappsError: not :class:`Detections`, another grid, a frame not after the
                 previous one, or a ``cur_T_prev`` that is not a finite (4, 4) matrix.
         """
-        if not isinstance(detections, Detections):
-            raise BevappsError(f"update() expects Detections, got {type(detections).__name__}")
-        if detections.grid is not self.grid and detections.grid != self.grid:
-            raise BevappsError(f"detections are on {detections.grid}, the tracker on {self.grid}")
-        if self._last_frame is not None and detections.frame <= self._last_frame:
-            raise BevappsError(f"update(): frame {detections.frame} after frame {self._last_frame}: frames must be "
-                               "given in increasing order (call reset() between sequences)")
-        self._last_frame = int(detections.frame)
+        self._check_input(detections)
         cfg = self.config
         dets = detections
         if cfg.sigma_l > 0 and (detections.score < cfg.sigma_l).any():
             dets = detections[detections.score >= cfg.sigma_l]
         warp = self._warp(cur_T_prev) if cfg.ego_motion and cur_T_prev is not None else None
+        if self._lost is not None:
+            self._lost.advance(warp)
         num_tracks, num_dets = len(self._kf), len(dets)
         if num_tracks == 0 and num_dets == 0:
             return dets
@@ -213,7 +214,8 @@ class BlobTracker:
         return [views[u] for u in self._I[:, _UID].tolist()]
 
     def confirmed_tracks(self) -> list[Track]:
-        """Every track confirmed so far (ended and live), in order of their ids."""
+        """Every track confirmed so far (ended and live), in order of their ids; a vehicle
+        that was re-identified (``reidentify``) has one view per piece, with the same id."""
         out = [v for v in self._views().values() if v.track_id > 0]
         return sorted(out, key=lambda t: t.track_id)
 
@@ -244,6 +246,17 @@ class BlobTracker:
         return self._log.history(self._I[live, _UID], info)
 
     # -- one frame, in steps ----------------------------------------------------------
+
+    def _check_input(self, detections) -> None:
+        """update()'s argument: Detections on this grid, after the previous frame."""
+        if not isinstance(detections, Detections):
+            raise BevappsError(f"update() expects Detections, got {type(detections).__name__}")
+        if detections.grid is not self.grid and detections.grid != self.grid:
+            raise BevappsError(f"detections are on {detections.grid}, the tracker on {self.grid}")
+        if self._last_frame is not None and detections.frame <= self._last_frame:
+            raise BevappsError(f"update(): frame {detections.frame} after frame {self._last_frame}: frames must be "
+                               "given in increasing order (call reset() between sequences)")
+        self._last_frame = int(detections.frame)
 
     def _warp(self, cur_T_prev) -> tuple[float, ...]:
         """The ego motion on the ground plane as Python floats (r00, r01, r10, r11, ox, oz):
@@ -407,22 +420,47 @@ class BlobTracker:
         self._cells, self._owner, self._area = cells, cell_owner, area
 
     def _confirm(self, frame: int) -> None:
-        """Give ids to the tentative tracks that now qualify (in row order)."""
+        """Give ids to the tentative tracks that now qualify (in row order); with
+        re-identification, one that lies where a lost track is predicted takes its id."""
         cfg = self.config
         seen, hits, score = self._kf.T.take(_CONFIRM_COLUMNS, 0)  # contiguous copies of the columns
         ok = (seen == self._step) & (hits >= cfg.min_hits)
         ok &= score >= cfg.sigma_h * hits
         ok &= self._I[:, _TID] == 0
         rows = ok.nonzero()[0]
+        if len(rows) and self._lost is not None and len(self._lost):
+            rows = self._reidentify(rows)
         if len(rows):
             self._I[rows, _TID] = np.arange(self._next_id, self._next_id + len(rows))
             self._I[rows, _CONFIRMED_AT] = frame
             self._next_id += len(rows)
             self._tentative -= len(rows)
 
+    def _reidentify(self, rows: np.ndarray) -> np.ndarray:
+        """The lost tracks that the tentative ``rows`` continue give them their ids and
+        class votes (tracking.reid; each piece keeps its own mean score, for the final
+        confirmation); returns the rows left to number."""
+        kf = self._kf
+        classes = kf[rows, _VOTES].argmax(axis=1)
+        new, lost_rows, lost_ints = self._lost.claim(kf[rows, 0:4], kf[rows, 4:7], classes)
+        if len(new) == 0:
+            return rows
+        taken = rows[new]
+        kf[taken, _VOTES] += lost_rows[:, _VOTES]  # one vehicle: its class from its whole life
+        self._I[taken, _TID] = lost_ints[:, _TID]
+        self._I[taken, _CONFIRMED_AT] = lost_ints[:, _CONFIRMED_AT]
+        for old, cur in zip(lost_ints[:, _UID].tolist(), self._I[taken, _UID].tolist()):
+            self._log.continued(old, cur)
+        self._tentative -= len(taken)
+        return np.delete(rows, new)
+
     def _prune(self) -> None:
         kf, I = self._kf, self._I
         dead = kf[:, _SEEN] < self._step - self.config.max_age
+        if self._lost is not None:
+            lost = (dead & (I[:, _TID] > 0)).nonzero()[0]
+            if len(lost):
+                self._lost.add(kf[lost], I[lost], kf[lost, _VOTES].argmax(axis=1))
         for r in dead.nonzero()[0].tolist():
             if I[r, _TID] > 0:
                 self._log.end(int(I[r, _UID]), int(I[r, _TID]), int(I[r, _CONFIRMED_AT]), int(kf[r, _VOTES].argmax()),
