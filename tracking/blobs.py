@@ -6,6 +6,7 @@ optional split of blobs that merge several touching vehicles (the paper's failur
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -20,6 +21,7 @@ from tracking.types import Detections
 __all__ = ["FOOTPRINT_METHODS", "SPLIT_METHODS", "BlobConfig", "extract_blobs"]
 
 _any = np.logical_or.reduce
+_FEW_BLOBS = 16  # up to this many blobs, per-blob arithmetic in plain floats beats array calls
 
 SPLIT_METHODS = ("none", "size-prior")
 SCORE_METHODS = ("mean", "peak")
@@ -227,7 +229,32 @@ def _moment_sums(occ: np.ndarray, rows: np.ndarray, cols: np.ndarray, starts: np
 
 def _moment_footprints(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
     """Length, width (m) and yaw (KITTI rotation_y, in (−π/2, π/2]) of the rectangle with
-    each blob's second moments. sums: (K, 6) per-blob sums of (occupancy, r, c, r², c², rc)."""
+    each blob's second moments. sums: (K, 6) per-blob sums of (occupancy, r, c, r², c², rc).
+
+    A frame's few blobs are done in plain floats (the same operations, in the same order, as
+    the array version below, which takes over above :data:`_FEW_BLOBS` blobs: a dozen array
+    operations cost more than the loop for a handful of blobs; libm's ``atan2`` and
+    ``hypot`` may differ from numpy's in the last bit)."""
+    if len(cells) > _FEW_BLOBS:
+        return _moment_footprints_arrays(sums, cells, grid)
+    res, size, yaw = grid.res_m, [], []
+    for (_, sr, sc, srr, scc, src), n in zip(sums.tolist(), cells.tolist()):
+        mr, mc = sr / n, sc / n
+        vrr = srr / n - mr * mr
+        vcc = scc / n - mc * mc
+        two_vrc = 2.0 * (src / n - mr * mc)
+        diff = vcc - vrr
+        half_gap = 0.5 * math.hypot(diff, two_vrc)
+        mean = 0.5 * (vrr + vcc)
+        length = (mean + half_gap) * 12.0 + 1.0
+        width = (mean - half_gap) * 12.0 + 1.0
+        size.append((math.sqrt(length if length > 1.0 else 1.0) * res, math.sqrt(width if width > 1.0 else 1.0) * res))
+        yaw.append(0.5 * math.atan2(two_vrc, diff))
+    return np.array(size).reshape(-1, 2), np.array(yaw)
+
+
+def _moment_footprints_arrays(sums: np.ndarray, cells: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_moment_footprints` on arrays, for many blobs."""
     m = sums[:, 1:] / cells[:, None]  # means of r, c, r², c², rc
     mr, mc = m[:, 0], m[:, 1]
     vrr = m[:, 2] - mr * mr

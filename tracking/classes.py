@@ -67,6 +67,9 @@ class FootprintClasses:
                                f"({self.truck_min_width_m})")
 
 
+_FEW = 16  # up to this many footprints, a loop in plain floats is cheaper than array calls
+
+
 def truck_shaped(size_lw_m: np.ndarray, config: FootprintClasses) -> np.ndarray:
     """Which footprints are one truck's: long enough, and wide enough but not too wide.
 
@@ -93,6 +96,11 @@ def classify_footprints(size_lw_m: np.ndarray, config: FootprintClasses) -> np.n
         (K,) int64 indices into :data:`VEHICLE_CLASSES` (0 ``Car``, 1 ``Van``, 2 ``Truck``).
     """
     size_lw_m = np.asarray(size_lw_m, dtype=np.float64).reshape(-1, 2)
+    if len(size_lw_m) <= _FEW:  # a frame's few blobs: plain floats, the same comparisons
+        vl, vw = config.van_min_length_m, config.van_min_width_m
+        tl, tw, tx = config.truck_min_length_m, config.truck_min_width_m, config.truck_max_width_m
+        return np.array([(ln >= vl or wd >= vw) + (ln >= tl and tw <= wd <= tx) for ln, wd in size_lw_m.tolist()],
+                        np.int64)
     length, width = size_lw_m[:, 0], size_lw_m[:, 1]
     out = (length >= config.van_min_length_m) | (width >= config.van_min_width_m)  # a van at least
     truck = (length >= config.truck_min_length_m) & (width >= config.truck_min_width_m)

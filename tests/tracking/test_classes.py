@@ -112,3 +112,33 @@ def test_bad_thresholds_names_and_class_ids():
     d = extract_blobs(_boxes((0.0, 20.0, 4.2, 1.7, 0.0)), GRID, CLASSIFY)
     with pytest.raises(BevappsError, match="class_id"):
         d.with_track_ids(np.array([1]), np.array([3]))
+
+
+def test_the_few_blob_paths_in_plain_floats_equal_the_array_paths():
+    """Footprints and classes of up to 16 blobs are computed in Python floats; the array
+    code does many. The same formulas: equal up to the last bit of libm's ``atan2`` and
+    ``hypot`` (numpy's own may round the other way), classes identical (seeded random
+    moments and sizes, including sizes on the thresholds)."""
+    from tracking.blobs import _FEW_BLOBS, _moment_footprints, _moment_footprints_arrays
+
+    rng = np.random.default_rng(13)
+    grid = BevGrid()
+    for _ in range(200):
+        k = int(rng.integers(1, _FEW_BLOBS + 1))
+        cells = rng.integers(1, 400, k)
+        r, c = rng.uniform(0, 127, k), rng.uniform(0, 127, k)
+        spread = rng.uniform(0, 60, (k, 3))
+        sums = np.stack([rng.uniform(0, 1, k) * cells, r * cells, c * cells, (r * r + spread[:, 0]) * cells,
+                         (c * c + spread[:, 1]) * cells, (r * c + spread[:, 2] * rng.uniform(-0.5, 0.5, k)) * cells],
+                        axis=1)
+        few, many = _moment_footprints(sums, cells, grid), _moment_footprints_arrays(sums, cells, grid)
+        for a, b in zip(few, many):
+            assert a.shape == b.shape
+            np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-15)
+    t = FootprintClasses()
+    edges = [t.van_min_length_m, t.van_min_width_m, t.truck_min_length_m, t.truck_min_width_m, t.truck_max_width_m]
+    sizes = np.concatenate([rng.uniform(1, 12, (300, 2)), np.array([[e, w] for e in edges for w in edges])])
+    sizes[:, 1] = np.minimum(sizes[:, 1], 4.0)
+    by_array = classify_footprints(sizes, t)  # more than 16: the array path
+    by_floats = np.concatenate([classify_footprints(sizes[i:i + 10], t) for i in range(0, len(sizes), 10)])
+    assert len(sizes) > 16 and np.array_equal(by_array, by_floats) and by_floats.dtype == np.int64
