@@ -333,9 +333,10 @@ def _split_merged(rows, cols, lab, starts, cells, grid: BevGrid, config: BlobCon
     need cutting (more than one piece, not truck-shaped) are looked at one by one.
     Returns None when no blob is cut, else the new label image and the cells sorted by the
     new labels (the same tuple as :func:`_cells_by_blob` gives, after the label image)."""
-    big = cells > config.split_min_area_m2 / grid.cell_area_m2
-    if not _any(big):
+    min_cells = config.split_min_area_m2 / grid.cell_area_m2
+    if max(cells.tolist()) <= min_cells:  # (most frames: no blob to cut; one call instead of two)
         return None
+    big = cells > min_cells
     if size_lw_m is not None:
         pieces = (np.maximum(1, np.rint(size_lw_m[:, 0] / config.vehicle_length_m))
                   * np.maximum(1, np.rint(size_lw_m[:, 1] / config.vehicle_width_m)))

@@ -45,13 +45,17 @@ __all__ = ["CHI2_2DOF_99", "LostTracks"]
 #: χ² quantile of 2 degrees of freedom at 0.99: the squared Mahalanobis gate (ground plane).
 CHI2_2DOF_99 = 9.21034037197618
 
-# the rows of the table (one column per lost track, so that each row is contiguous): the
-# ground position at time 0 on the track's straight line (position − velocity × time of the
-# loss, so that the prediction at time T is x0 + v T) and the ground velocity (0 for a
-# parked car), the position variance terms (a, and 2b, c as they grow the gate: 0 for a
-# parked car), the velocity variance, the time of the loss (s), the footprint class
+# a lost track, as kept: its ground position at time 0 on its straight line (position −
+# velocity × time of the loss, so that the prediction at time T is x0 + v T) and its ground
+# velocity (0 for a parked car), the position variance terms (a, and 2b, c as they grow the
+# gate: 0 for a parked car), its velocity variance, the time of the loss (s), its class
 _X0, _Z0, _VX, _VZ, _A, _B2, _C, _VAR_V, _TIME, _CLASS = range(10)
-_FIELDS = 10
+# rule 1 for all lost tracks at once: |x0 + vT − g|² − χ² (a + 2bΔt + cΔt²) is a polynomial in
+# (T, g) whose coefficients depend on the lost track only, so one matrix product over a
+# (lost, 8) table of them against (1, T, T², gx, gz, T gx, T gz, |g|²) per new track gives
+# every lost track's gate test (the exact test is redone in floats for the few that pass)
+_NUM_COEF = 8
+_SLACK_M2 = 1e-6  # the product's rounding (~1e-9 m² here) must never drop a pair the exact test keeps
 
 
 class LostTracks:
@@ -73,11 +77,11 @@ class LostTracks:
         self._warps: list[tuple[float, ...] | None] = []  # the warp into step s is _warps[s − 1]
         self._pose = (1.0, 0.0, 0.0, 1.0, 0.0, 0.0)  # cur_T_ground at _pose_step: (a00, a01, a10, a11, c0, c1)
         self._pose_step = 0
-        self._table = np.zeros((_FIELDS, 8))
-        self._rows: list[np.ndarray] = []  # per table row: the tracker's row (counters, votes)
-        self._ints: list[np.ndarray] = []  # per table row: the tracker's (uid, id, confirmed at)
-        self._used = 0  # table rows written (claimed ones are kept, with a = −inf)
-        self._live = 0
+        self._coef = np.zeros((8, _NUM_COEF))  # rule 1's polynomial per lost track (rows beyond _used unused)
+        self._lost: list[tuple[float, ...]] = []  # per lost track: the values named above
+        self._rows: list[np.ndarray] = []  # per lost track: the tracker's row (counters, votes)
+        self._ints: list[np.ndarray] = []  # per lost track: the tracker's (uid, id, confirmed at)
+        self._live = 0  # lost tracks not claimed yet (a claimed one's polynomial is +inf)
 
     def __len__(self) -> int:
         return self._live
@@ -116,25 +120,27 @@ class LostTracks:
 
         Args:
             rows: (L, ≥ 7) float the tracker's rows, ``[x, z, vx, vz, a, b, c, …]`` in the
-                current camera frame (m, m/s, m², m²/s, m²/s²); kept whole (their class
-                votes go to the track that re-identifies them).
-            ints: (L, 3) int64 ``(uid, track id, confirmed at)`` of each.
+                current camera frame (m, m/s, m², m²/s, m²/s²); kept whole and not copied
+                (:meth:`claim` hands them back): pass an array that is not modified later.
+            ints: (L, 3) int64 ``(uid, track id, confirmed at)`` of each (kept as well).
             classes: (L,) int64 footprint class of each.
         """
         time_s = len(self._warps) * self.dt_s
-        for row, i, cls in zip(rows, ints, classes.tolist()):
-            x, z, vx, vz, a, b, c = row[:7].tolist()
+        chi2 = CHI2_2DOF_99
+        for k, (row, cls) in enumerate(zip(rows[:, :7].tolist(), classes.tolist())):
+            x, z, vx, vz, a, b, c = row
             gx, gz, gvx, gvz = self._to_ground(x, z, vx, vz)
-            parked = gvx * gvx + gvz * gvz <= CHI2_2DOF_99 * c
-            if parked:
-                gvx = gvz = 0.0
-            if self._used == self._table.shape[1]:
-                self._table = np.concatenate([self._table, np.zeros_like(self._table)], axis=1)
-            self._table[:, self._used] = (gx - gvx * time_s, gz - gvz * time_s, gvx, gvz, a, 0.0 if parked else 2 * b,
-                                          0.0 if parked else c, c, time_s, cls)
-            self._rows.append(row.copy())
-            self._ints.append(i.copy())
-            self._used += 1
+            parked = gvx * gvx + gvz * gvz <= chi2 * c
+            gvx, gvz, b2, cg = (0.0, 0.0, 0.0, 0.0) if parked else (gvx, gvz, 2 * b, c)
+            x0, z0, tl = gx - gvx * time_s, gz - gvz * time_s, time_s
+            if len(self._lost) == len(self._coef):
+                self._coef = np.concatenate([self._coef, np.zeros_like(self._coef)])
+            self._coef[len(self._lost)] = (
+                x0 * x0 + z0 * z0 - chi2 * (a - b2 * tl + cg * tl * tl), 2 * (x0 * gvx + z0 * gvz) - chi2 * (b2 - 2 * cg * tl),
+                gvx * gvx + gvz * gvz - chi2 * cg, -2 * x0, -2 * z0, -2 * gvx, -2 * gvz, 1.0)
+            self._lost.append((x0, z0, gvx, gvz, a, b2, cg, c, tl, cls))
+            self._rows.append(rows[k])
+            self._ints.append(ints[k])
             self._live += 1
 
     def claim(self, state: np.ndarray, cov: np.ndarray, classes: np.ndarray):
@@ -156,57 +162,57 @@ class LostTracks:
         """
         if self._live == 0 or len(state) == 0:
             return _NONE
-        pairs = []
         time_s = len(self._warps) * self.dt_s
-        x0, z0, vx, vz, a, b2, c, _, t_loss, _ = self._table[:, :self._used]  # contiguous rows
-        dt = time_s - t_loss
-        var = c * dt  # a + 2bΔt + cΔt², in place
-        var += b2
-        var *= dt
-        var += a
-        px, pz = vx * time_s, vz * time_s
-        px += x0
-        pz += z0
-        for n, ((x, z, vx_new, vz_new), (a_new, _, c_new), cls) in enumerate(zip(state.tolist(), cov.tolist(),
-                                                                                 classes.tolist())):
-            gx, gz, gvx, gvz = self._to_ground(x, z, vx_new, vz_new)
-            ex, ez = px - gx, pz - gz
-            ex *= ex
-            ez *= ez
-            ex += ez
-            for j in np.flatnonzero(ex <= CHI2_2DOF_99 * (var + a_new)).tolist():
-                if self._compatible(j, time_s, gvx, gvz, c_new, cls):
-                    pairs.append((n, j, float(ex[j]) / (float(var[j]) + a_new)))
+        new = []  # per new track: ground position and velocity, variances, class
+        for (x, z, vx, vz), (a_new, _, c_new), cls in zip(state.tolist(), cov.tolist(), classes.tolist()):
+            new.append((*self._to_ground(x, z, vx, vz), a_new, c_new, cls))
+        t = time_s
+        features = np.array([(1.0, t, t * t, gx, gz, t * gx, t * gz, gx * gx + gz * gz) for gx, gz, *_ in new]).T
+        bound = np.array([CHI2_2DOF_99 * n[4] + _SLACK_M2 for n in new])
+        j_cand, n_cand = np.nonzero(np.dot(self._coef[:len(self._lost)], features) <= bound)
+        pairs = []
+        for j, n in zip(j_cand.tolist(), n_cand.tolist()):
+            cost = self._compatible(self._lost[j], time_s, new[n])
+            if cost is not None:
+                pairs.append((n, j, cost))
         if not pairs:
             return _NONE
         n_idx, j_idx, cost = np.array(pairs).T
         n_idx, j_idx = n_idx.astype(np.int64), j_idx.astype(np.int64)
         if len(set(n_idx.tolist())) < len(pairs) or len(set(j_idx.tolist())) < len(pairs):  # competing claims
-            big = np.full((len(state), self._used), np.inf)
-            big[n_idx, j_idx] = cost
-            sub_n, sub_j = np.unique(n_idx), np.unique(j_idx)
-            r, c = linear_sum_assignment(np.where(np.isfinite(big[np.ix_(sub_n, sub_j)]),
-                                                  big[np.ix_(sub_n, sub_j)], 1e12))
-            ok = np.isfinite(big[sub_n[r], sub_j[c]])
+            sub_n, n_pos = np.unique(n_idx, return_inverse=True)
+            sub_j, j_pos = np.unique(j_idx, return_inverse=True)
+            big = np.full((len(sub_n), len(sub_j)), 1e12)
+            big[n_pos, j_pos] = cost
+            r, c = linear_sum_assignment(big)
+            ok = big[r, c] < 1e12
             n_idx, j_idx = sub_n[r][ok], sub_j[c][ok]
-        self._table[_A, j_idx] = -np.inf  # claimed: never within a gate again
+        self._coef[j_idx, 0] = np.inf  # claimed: never within a gate again
         self._live -= len(j_idx)
         return n_idx, np.stack([self._rows[j] for j in j_idx.tolist()]), np.stack([self._ints[j] for j in j_idx.tolist()])
 
-    def _compatible(self, j: int, time_s: float, gvx: float, gvz: float, c_new: float, cls: int) -> bool:
-        """Rules 2–4 for lost track ``j`` at ``time_s`` and a new track (its ground velocity,
-        velocity variance and class)."""
-        t = self._table[:, j].tolist()
-        if int(t[_CLASS]) != cls:
-            return False
-        dvx, dvz = gvx - t[_VX], gvz - t[_VZ]
-        if dvx * dvx + dvz * dvz > CHI2_2DOF_99 * (t[_VAR_V] + c_new):
-            return False
+    def _compatible(self, lost: tuple, time_s: float, new: tuple) -> float | None:
+        """Rules 1–4 exactly, in floats, for one lost track and one new track (ground
+        position and velocity, position and velocity variance, class): the squared
+        Mahalanobis distance of the centres when they hold, else None."""
+        x0, z0, vx, vz, a, b2, c, var_v, t_loss, cls = lost
+        gx, gz, gvx, gvz, a_new, c_new, cls_new = new
+        if cls != cls_new:
+            return None
+        dt = time_s - t_loss
+        px, pz = x0 + vx * time_s, z0 + vz * time_s
+        ex, ez = px - gx, pz - gz
+        var = a + dt * (b2 + c * dt) + a_new
+        d2 = ex * ex + ez * ez
+        if d2 > CHI2_2DOF_99 * var:
+            return None
+        dvx, dvz = gvx - vx, gvz - vz
+        if dvx * dvx + dvz * dvz > CHI2_2DOF_99 * (var_v + c_new):
+            return None
         a00, a01, a10, a11, c0, c1 = self._pose
-        px, pz = t[_X0] + t[_VX] * time_s, t[_Z0] + t[_VZ] * time_s
         x, z = a00 * px + a01 * pz + c0, a10 * px + a11 * pz + c1
         x_min, x_max, z_min, z_max = self._bounds
-        return x_min <= x < x_max and z_min < z <= z_max
+        return d2 / var if x_min <= x < x_max and z_min < z <= z_max else None
 
 
 _NONE = (np.zeros(0, np.int64), None, None)

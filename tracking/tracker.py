@@ -174,15 +174,16 @@ class BlobTracker:
             new = np.arange(num_dets) if cfg.sigma_high <= 0 else (dets.score >= cfg.sigma_high).nonzero()[0]
 
         # update the matched tracks (the others coast), start new ones, rebuild the masks
+        owned = len(d_idx) + len(new) == num_dets  # every blob has a track
         owner_of_det = np.empty(num_dets, np.int64)  # the track (row) of each blob, −1 = none
-        owner_of_det.fill(-1)
+        if not owned:
+            owner_of_det.fill(-1)
         if len(t_idx):
             owner_of_det[d_idx] = t_idx
             self._observe(t_idx, d_idx, dets)
         if len(new):
             owner_of_det[new] = np.arange(num_tracks, num_tracks + len(new))
             self._start(dets, new)
-        owned = len(d_idx) + len(new) == num_dets  # every blob has a track
         self._rebuild_masks(dets, owner_of_det, owned, num_tracks - len(t_idx), t_idx)
         if self._tentative:
             self._confirm(dets.frame)
@@ -423,12 +424,15 @@ class BlobTracker:
         """Give ids to the tentative tracks that now qualify (in row order); with
         re-identification, one that lies where a lost track is predicted takes its id."""
         cfg = self.config
-        seen, hits, score = self._kf.T.take(_CONFIRM_COLUMNS, 0)  # contiguous copies of the columns
-        ok = (seen == self._step) & (hits >= cfg.min_hits)
-        ok &= score >= cfg.sigma_h * hits
-        ok &= self._I[:, _TID] == 0
-        rows = ok.nonzero()[0]
-        if len(rows) and self._lost is not None and len(self._lost):
+        step, min_hits, sigma_h = self._step, cfg.min_hits, cfg.sigma_h
+        tentative = (self._I[:, _TID] == 0).nonzero()[0]  # a few rows: their counters in plain floats
+        counters = self._kf.take(tentative, 0).take(_CONFIRM_COLUMNS, 1).tolist()
+        rows = [r for r, (seen, hits, score) in zip(tentative.tolist(), counters)
+                if seen == step and hits >= min_hits and score >= sigma_h * hits]
+        if not rows:
+            return
+        rows = np.array(rows, np.int64)
+        if self._lost is not None and len(self._lost):
             rows = self._reidentify(rows)
         if len(rows):
             self._I[rows, _TID] = np.arange(self._next_id, self._next_id + len(rows))
@@ -441,8 +445,8 @@ class BlobTracker:
         class votes (tracking.reid; each piece keeps its own mean score, for the final
         confirmation); returns the rows left to number."""
         kf = self._kf
-        classes = kf[rows, _VOTES].argmax(axis=1)
-        new, lost_rows, lost_ints = self._lost.claim(kf[rows, 0:4], kf[rows, 4:7], classes)
+        sub = kf.take(rows, 0)
+        new, lost_rows, lost_ints = self._lost.claim(sub[:, 0:4], sub[:, 4:7], sub[:, _VOTES].argmax(axis=1))
         if len(new) == 0:
             return rows
         taken = rows[new]
@@ -457,16 +461,17 @@ class BlobTracker:
     def _prune(self) -> None:
         kf, I = self._kf, self._I
         dead = kf[:, _SEEN] < self._step - self.config.max_age
-        if self._lost is not None:
-            lost = (dead & (I[:, _TID] > 0)).nonzero()[0]
-            if len(lost):
-                self._lost.add(kf[lost], I[lost], kf[lost, _VOTES].argmax(axis=1))
+        ended, classes = [], []  # the confirmed tracks that end, and their classes
         for r in dead.nonzero()[0].tolist():
             if I[r, _TID] > 0:
-                self._log.end(int(I[r, _UID]), int(I[r, _TID]), int(I[r, _CONFIRMED_AT]), int(kf[r, _VOTES].argmax()),
+                classes.append(int(kf[r, _VOTES].argmax()))
+                self._log.end(int(I[r, _UID]), int(I[r, _TID]), int(I[r, _CONFIRMED_AT]), classes[-1],
                               float(kf[r, _SCORE] / kf[r, _HITS]))
+                ended.append(r)
             else:
                 self._tentative -= 1
+        if ended and self._lost is not None:
+            self._lost.add(kf.take(ended, 0), I.take(ended, 0), np.array(classes))
         keep = ~dead
         remap = np.cumsum(keep) - 1
         cell_keep = keep[self._owner]
