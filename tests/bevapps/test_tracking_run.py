@@ -74,9 +74,9 @@ def test_noise_levels_reach_their_iou(sample):
 HELD_OUT = ["0001", "0006", "0008", "0010"]
 GOLDEN_SHARED = [
     ("labels", "paper", (0.9546, 0.9671, 0.078), (0.9562, 0.9590, 0.081)),
-    ("labels", "default", (0.9950, 0.9902, 0.065), (0.9972, 0.9853, 0.069)),
+    ("labels", "default", (0.9952, 0.9976, 0.065), (0.9975, 0.9987, 0.069)),
     ("detections", "paper", (0.8368, 0.8810, 0.142), (0.8263, 0.8688, 0.149)),
-    ("detections", "default", (0.9114, 0.9405, 0.137), (0.9161, 0.9280, 0.144)),
+    ("detections", "default", (0.9113, 0.9504, 0.137), (0.9152, 0.9446, 0.144)),
 ]
 
 
@@ -90,14 +90,14 @@ def test_golden_shared_table(shared_root, source, preset, overall, held_out):
     for seqs, (mota, idf1, l2) in ((dataset.sequences(), overall), (HELD_OUT, held_out)):
         m = evaluate_sequences(dataset, {s: results[s] for s in seqs})["overall"]
         assert (m["MOTA"], m["IDF1"], m["mean_l2_m"]) == pytest.approx((mota, idf1, l2), abs=0.002)
-    if preset == "default":  # the targets that the default preset meets
+    if preset == "default":  # the accuracy targets, all met
         m = evaluate_sequences(dataset, results)["overall"]
         h = evaluate_sequences(dataset, {s: results[s] for s in HELD_OUT})["overall"]
         if source == "labels":
             assert m["MOTA"] >= 0.99 and m["IDF1"] >= 0.99 and m["mean_l2_m"] <= 0.07
-            assert h["MOTA"] >= 0.99 and h["mean_l2_m"] <= 0.07
+            assert h["MOTA"] >= 0.99 and h["IDF1"] >= 0.99 and h["mean_l2_m"] <= 0.07
         else:
-            assert m["MOTA"] >= 0.91 and m["IDF1"] >= 0.94 and h["MOTA"] >= 0.91
+            assert m["MOTA"] >= 0.91 and m["IDF1"] >= 0.94 and h["MOTA"] >= 0.91 and h["IDF1"] >= 0.94
 
 
 def test_config_file_and_presets(tmp_path):
@@ -127,10 +127,10 @@ def test_network_layouts_start_from_the_monolayout_preset(tmp_path):
     net = load_track_config(fallback="monolayout")
     assert net == RUN_PRESETS["monolayout"]
     assert load_track_config(REPO / "configs" / "tracking_monolayout.toml") == net  # the file writes it out
-    assert net.tracker.blobs.threshold == 0.8 and net.tracker.sigma_h == 0.9
-    # only those two differ from the default preset
+    assert net.tracker.blobs.threshold == 0.8 and net.tracker.sigma_h == 0.9 and not net.tracker.reidentify
+    # only those three differ from the default preset
     base = RUN_PRESETS["default"]
-    assert dataclasses.replace(net.tracker, sigma_h=base.tracker.sigma_h,
+    assert dataclasses.replace(net.tracker, sigma_h=base.tracker.sigma_h, reidentify=base.tracker.reidentify,
                                blobs=dataclasses.replace(net.tracker.blobs, threshold=base.tracker.blobs.threshold)) \
         == base.tracker
     # a named preset, or the file's own, wins over the fallback
