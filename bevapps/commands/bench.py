@@ -77,7 +77,7 @@ def run_tracking(args: argparse.Namespace) -> int:
     print(f"tracking benchmark on {dataset.root} ({note})")
     print(format_rows(rows))
     wall, cpu = tracking_ratio(rows)
-    print(f"default preset / blobs only: {100 * wall:.0f} % (wall), {100 * cpu:.0f} % (CPU)")
+    print(f"default preset / blobs only: {100 * wall:.1f} % (wall), {100 * cpu:.1f} % (CPU)")
     if args.json is not None:
         atomic_write_text(args.json, json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
     return 0
