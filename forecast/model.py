@@ -20,6 +20,7 @@ Where the parts live: config :mod:`forecast.model_config`, moving frame and read
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from os import PathLike
 from pathlib import Path
@@ -51,7 +52,8 @@ from forecast.moving_frame import (
 )
 from bevcore.checkpoints import load_weights_file, save_torch_atomic
 from bevcore.errors import BevappsError
-from forecast.offset_head import HeadInput, OffsetHead, gaussian_log_prior, kinematic_features
+from forecast.offset_head import ROAD_VIEW_SCALE, HeadInput, OffsetHead, gaussian_log_prior, kinematic_features
+from forecast.road_view import road_view, road_view_size
 from forecast.rollout import Forecast, RolloutState, continue_rollout, frozen_rollout
 from layout.grid import BevGrid
 
@@ -105,7 +107,8 @@ class ConvLSTMENet(nn.Module):
         self.register_buffer("_prior", prior, persistent=False)
         self.offset_head: OffsetHead | None = None
         if c.offset_head:
-            self.offset_head = OffsetHead(w2, w1, c.offset_head, c.offset_scale_m)
+            self.offset_head = OffsetHead(w2, w1, c.offset_head, c.offset_scale_m,
+                                          road_dim=road_view_size() if c.offset_road_view else 0)
             self.register_buffer("_centres", torch.as_tensor(grid.cell_centres_m(), dtype=torch.float32),
                                  persistent=False)
 
@@ -544,6 +547,10 @@ class ConvLSTMENet(nn.Module):
                 head_input = kinematic_features(torch.as_tensor(history_xz_m).to(anchor), velocity,
                                                 self.config.frame_rate_hz, anchor,
                                                 (10 * prepared_last[:, 1:].float().mean((-2, -1))).clamp(max=1.0))
+                if self.config.offset_road_view:  # the layout ahead of the target, in its heading frame
+                    view = road_view(prepared_last[:, 1:].float(), anchor.float(), head_input.heading_rad,
+                                     self.config.grid_range_m)
+                    head_input = dataclasses.replace(head_input, road=ROAD_VIEW_SCALE * view.flatten(1))
                 head_input = self.offset_head.prepare(head_input, self.config.frame_rate_hz)
             offs = self.frame_offsets(anchor, velocity, list(range(1 - t, 1)))
             prepared = self.shift(prepared, offs.flatten(0, 1))

@@ -84,6 +84,9 @@ class ForecastModelConfig:
     coefficients the head reads from the recurrent states and the observed track),
     ``offset_scale_m`` metres per unit of the head's output; the head's last layer starts
     at zero, so the untrained model is still exactly its prior.
+    offset_road_view: the offset head also reads the context channels of the last observed
+    frame sampled on a heading-aligned pattern ahead of the target
+    (:func:`forecast.road_view.road_view`; False: the checkpoints before it, channel means only).
     """
 
     grid_size: int = 128
@@ -106,6 +109,7 @@ class ForecastModelConfig:
     head: str = "grid"
     offset_head: int = 0
     offset_scale_m: float = 0.1
+    offset_road_view: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(self.widths))
@@ -146,6 +150,9 @@ class ForecastModelConfig:
         if self.offset_head and (self.frame != "cv" or self.head != "pooled" or not self.prior_sigma_m > 0):
             raise BevappsError("model.offset_head needs frame = 'cv', head = 'pooled' and prior_sigma_m > 0 "
                                "(it moves the prior's centre)")
+        if not isinstance(self.offset_road_view, bool) or (self.offset_road_view and not self.offset_head):
+            raise BevappsError(f"model.offset_road_view must be true or false, and true only with offset_head > 0; "
+                               f"got {self.offset_road_view!r} (offset_head {self.offset_head})")
         if not self.offset_scale_m > 0:
             raise BevappsError(f"model.offset_scale_m must be > 0, got {self.offset_scale_m}")
         for b in (*self.stage1_blocks, *self.stage2_blocks):

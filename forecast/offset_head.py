@@ -32,12 +32,15 @@ from torch import Tensor, nn
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError
 
-__all__ = ["CONTEXT_FEATURES", "KINEMATIC_FEATURES", "POLYNOMIAL_DEGREE", "HeadInput", "OffsetHead", "gaussian_log_prior", "kinematic_features"]
+__all__ = ["CONTEXT_FEATURES", "KINEMATIC_FEATURES", "POLYNOMIAL_DEGREE", "ROAD_VIEW_SCALE", "HeadInput", "OffsetHead", "gaussian_log_prior", "kinematic_features"]
 
 
 POLYNOMIAL_DEGREE = 3  # the deviation along and across the heading: c1 t + c2 t² + c3 t³
 KINEMATIC_FEATURES = 23  # 9 velocities × (along, across) + speed + yaw rate + last offset (2) + 1
 CONTEXT_FEATURES = 4  # the mean of each context channel (lane, obstacles, road, vehicles) of the last observed frame
+# the road view's features enter the head scaled down: 360 of them beside 27 kinematic and context ones of order 1
+# (an Adam step of the same size on every weight would otherwise move the hidden layer mostly by the road view)
+ROAD_VIEW_SCALE = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,12 +51,15 @@ class HeadInput:
     motion at the last observed frame; yaw_rate_rad: (B,) per frame (0 for straight frames);
     context: (B, 4) the mean of each context channel of the last observed frame (which
     layout channels a source fills: real KITTI here has no road, lane or obstacles, the
-    synthetic scenes do; their traffic moves differently)."""
+    synthetic scenes do; their traffic moves differently); road: (B, R) the context channels
+    sampled ahead of the target in its heading frame (:func:`forecast.road_view.road_view`,
+    flattened, times :data:`ROAD_VIEW_SCALE`), for a head built with ``road_dim = R``."""
 
     kinematics: Tensor
     heading_rad: Tensor
     yaw_rate_rad: Tensor
     context: Tensor | None = None
+    road: Tensor | None = None
     # filled by OffsetHead.prepare, once per roll-out: the hidden layer's part from the inputs above
     # (B, H), the time basis (K, 3) and the rotations (B, K, 2, 2) of frames 0 … K − 1
     static_hidden: Tensor | None = None
@@ -115,14 +121,20 @@ class OffsetHead(nn.Module):
         hidden: width of the hidden layer.
         scale_m: metres per unit of the output layer.
         kinematic_dim: size of :func:`kinematic_features`' vector.
+        road_dim: size of :attr:`HeadInput.road` (0: no road view, the heads before it).
+
+    The hidden layer's columns are, in order: the states, the kinematics, the context means,
+    the road view (``road_dim`` of them) and the time of the step.
     """
 
     def __init__(self, bottleneck_channels: int, skip_channels: int, hidden: int, scale_m: float,
-                 kinematic_dim: int = KINEMATIC_FEATURES) -> None:
+                 kinematic_dim: int = KINEMATIC_FEATURES, road_dim: int = 0) -> None:
         super().__init__()
         self.scale_m = float(scale_m)
+        self.road_dim = int(road_dim)
         self.layers = nn.Sequential(
-            nn.Linear(bottleneck_channels + skip_channels + kinematic_dim + CONTEXT_FEATURES + 1, hidden),
+            nn.Linear(bottleneck_channels + skip_channels + kinematic_dim + CONTEXT_FEATURES + self.road_dim + 1,
+                      hidden),
             nn.ReLU(),
             nn.Linear(hidden, 2 * POLYNOMIAL_DEGREE),
         )
@@ -144,12 +156,22 @@ class OffsetHead(nn.Module):
         Returns:
             A copy of ``head_input`` with ``static_hidden`` (B, H), ``basis`` (frames, 3) metres and
             ``rotations`` (B, frames, 2, 2) filled in.
+
+        Raises:
+            BevappsError: a head with a road view given no (or another size of) ``head_input.road``.
         """
         lin = self.layers[0]
         kin = head_input.kinematics.to(lin.weight.dtype)
         ctx = head_input.context if head_input.context is not None else kin.new_zeros(kin.shape[0], CONTEXT_FEATURES)
-        k0 = lin.in_features - kin.shape[1] - CONTEXT_FEATURES - 1  # the states' columns come first
-        static = torch.addmm(lin.bias, torch.cat([kin, ctx.to(kin.dtype)], 1), lin.weight[:, k0:-1].t())
+        parts = [kin, ctx.to(kin.dtype)]
+        if self.road_dim:
+            road = head_input.road
+            if road is None or road.shape != (kin.shape[0], self.road_dim):
+                raise BevappsError(f"this offset head reads a road view of {self.road_dim} features per target, got "
+                                   f"{None if road is None else tuple(road.shape)}")
+            parts.append(road.to(kin.dtype))
+        k0 = lin.in_features - kin.shape[1] - CONTEXT_FEATURES - self.road_dim - 1  # the states' columns come first
+        static = torch.addmm(lin.bias, torch.cat(parts, 1), lin.weight[:, k0:-1].t())
         t = torch.arange(frames, dtype=kin.dtype, device=kin.device) / frame_rate_hz
         basis = torch.stack([t**p for p in range(1, POLYNOMIAL_DEGREE + 1)], -1) * self.scale_m  # (K, 3)
         th = head_input.heading_rad.to(kin.dtype)[:, None] + head_input.yaw_rate_rad.to(kin.dtype)[:, None] * \

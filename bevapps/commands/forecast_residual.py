@@ -89,6 +89,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="validate (and keep the best) every this many steps (default 50)")
     t.add_argument("--seed", type=SEED, default=0, help="drawing, mirroring and new weights (default 0)")
     t.add_argument("--threads", type=THREADS, default=1, help="torch CPU threads (default 1)")
+    t.add_argument("--road-view", action="store_true",
+                   help="the offset head also reads the layout ahead of the target in its heading frame "
+                        "([model] offset_road_view; an --init head without it starts with zero road columns)")
     t.add_argument("--freeze-scores", action="store_true",
                    help="keep the decoder (its zero output layer) fixed: only the offset head moves the forecast")
     t.set_defaults(handler=run_train_forecast_residual)
@@ -210,7 +213,7 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
                            "--synth-weight 0 to train on real windows only")
     adapter, windows, model_config, _ = load_forecast_configs(Path(args.cache) / CACHE_CONFIG)
     model_config = dataclasses.replace(model_config, offset_head=args.offset_head,
-                                       offset_scale_m=args.offset_scale_m)
+                                       offset_scale_m=args.offset_scale_m, offset_road_view=args.road_view)
     model = residual_start_model(model_config, init=args.init, seed=args.seed, freeze_scores=args.freeze_scores)
     cache = Path(args.cache)
     parts = {"real": (load_cache(cache / splits["real_train"]["file"]), args.real_weight)}
@@ -244,7 +247,7 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
 
         log(f"bevapps train-forecast-residual: {', '.join(f'{k} {len(c)} windows × {w}' for k, (c, w) in parts.items())}"
             f"; val {', '.join(f'{k} {len(c)}' for k, c in val.items())}; init {args.init or 'the CTRV prior'}; "
-            f"offset head {args.offset_head}, scale {args.offset_scale_m} m; decoder frozen {args.freeze_scores}; "
+            f"offset head {args.offset_head}, scale {args.offset_scale_m} m, road view {args.road_view}; decoder frozen {args.freeze_scores}; "
             f"cache {cache}; {config}")
         train_cached(model, parts, val, adapter, config, out, extra={"windows": dataclasses.asdict(windows)}, log=log)
     return 0

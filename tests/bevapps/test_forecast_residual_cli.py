@@ -83,6 +83,22 @@ def test_train_forecast_residual_writes_a_loadable_checkpoint(cache_dir, tmp_pat
     assert "[train_cached]" in out.with_suffix(".toml").read_text()
 
 
+def test_train_forecast_residual_road_view_starts_from_a_plain_head(cache_dir, tmp_path):
+    """--road-view --init a checkpoint without it: the start (iteration 0) scores as that checkpoint."""
+    plain, wide = tmp_path / "plain.pt", tmp_path / "wide.pt"
+    common = ["--cache", str(cache_dir), "--val-every-iterations", "1", "--batch-size", "4", "--offset-head", "8",
+              "--freeze-scores"]
+    assert main(["train-forecast-residual", *common, "--out", str(plain), "--iterations", "1"]) == 0
+    assert main(["train-forecast-residual", *common, "--out", str(wide), "--iterations", "1", "--init", str(plain),
+                 "--road-view"]) == 0
+    model = ConvLSTMENet.load(wide)
+    assert model.config.offset_road_view and model.config.offset_head == 8
+    start = torch.load(wide, weights_only=True)["history"][0]
+    best_plain = [r for r in torch.load(plain, weights_only=True)["history"] if r["best"]][-1]
+    assert start["iteration"] == 0 and start["score"] == pytest.approx(best_plain["score"], abs=1e-6)
+    assert "road view True" in wide.with_suffix(".log").read_text()
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--out", "m.ckpt"], "--out m.ckpt: expected a file name ending in .pt"),
     (["--init", "nope.pt"], "--init nope.pt: no such file"),
