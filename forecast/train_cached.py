@@ -330,7 +330,7 @@ def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | 
         start = ConvLSTMENet.load(init)
     else:
         torch.manual_seed(0)
-        start = ConvLSTMENet(replace(config, offset_head=0))
+        start = ConvLSTMENet(replace(config, offset_head=0, offset_road_view=False))
     torch.manual_seed(seed)
     model = ConvLSTMENet(config)
     weights = _widen_head(start.state_dict(), model.state_dict())

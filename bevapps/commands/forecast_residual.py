@@ -92,6 +92,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--road-view", action="store_true",
                    help="the offset head also reads the layout ahead of the target in its heading frame "
                         "([model] offset_road_view; an --init head without it starts with zero road columns)")
+    t.add_argument("--head-fit-epochs", type=count(0, 100_000, "epochs"), default=0,
+                   help="first fit the offset head alone for this many epochs on one recorded roll-out of every "
+                        "window (forecast.head_fit; the epoch kept by the validation criterion on the recorded "
+                        "states), then train end to end from it (default 0: no head fit)")
     t.add_argument("--freeze-scores", action="store_true",
                    help="keep the decoder (its zero output layer) fixed: only the offset head moves the forecast")
     t.set_defaults(handler=run_train_forecast_residual)
@@ -249,5 +253,21 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
             f"; val {', '.join(f'{k} {len(c)}' for k, c in val.items())}; init {args.init or 'the CTRV prior'}; "
             f"offset head {args.offset_head}, scale {args.offset_scale_m} m, road view {args.road_view}; decoder frozen {args.freeze_scores}; "
             f"cache {cache}; {config}")
-        train_cached(model, parts, val, adapter, config, out, extra={"windows": dataclasses.asdict(windows)}, log=log)
+        extra: dict = {"windows": dataclasses.asdict(windows)}
+        if args.head_fit_epochs:
+            extra["head_fit"] = _fit_head(model, parts, val, adapter, args, log)
+        train_cached(model, parts, val, adapter, config, out, extra=extra, log=log)
     return 0
+
+
+def _fit_head(model, parts: dict, val: dict, adapter, args: argparse.Namespace, log) -> list[dict]:
+    """--head-fit-epochs: record every window's roll-out once, fit the offset head on it (forecast.head_fit)."""
+    from forecast.head_fit import fit_offset_head, record_head_inputs
+
+    t0 = time.monotonic()
+    train = {k: (record_head_inputs(model, c, adapter), w) for k, (c, w) in parts.items()}
+    records = {k: record_head_inputs(model, c, adapter) for k, c in val.items()}
+    log(f"head fit: recorded {sum(len(r) for r, _ in train.values())} training and "
+        f"{sum(len(r) for r in records.values())} validation roll-outs in {time.monotonic() - t0:.0f} s")
+    return fit_offset_head(model, train, records, epochs=args.head_fit_epochs, lr=args.lr, batch_size=64,
+                           huber_delta_m=args.huber_delta_m, seed=args.seed, log=log)

@@ -99,6 +99,17 @@ def test_train_forecast_residual_road_view_starts_from_a_plain_head(cache_dir, t
     assert "road view True" in wide.with_suffix(".log").read_text()
 
 
+def test_train_forecast_residual_head_fit_records_its_epochs(cache_dir, tmp_path):
+    out = tmp_path / "fit.pt"
+    assert main(["train-forecast-residual", "--cache", str(cache_dir), "--out", str(out), "--iterations", "1",
+                 "--val-every-iterations", "1", "--batch-size", "4", "--offset-head", "8", "--freeze-scores",
+                 "--head-fit-epochs", "2", "--road-view"]) == 0
+    payload = torch.load(out, weights_only=True)
+    assert [r["epoch"] for r in payload["head_fit"]] == [0, 1, 2]
+    assert set(payload["head_fit"][0]["val"]) == {"real"}
+    assert "head fit: recorded" in out.with_suffix(".log").read_text()
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--out", "m.ckpt"], "--out m.ckpt: expected a file name ending in .pt"),
     (["--init", "nope.pt"], "--init nope.pt: no such file"),
