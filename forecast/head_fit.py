@@ -131,11 +131,7 @@ def head_deviations(head: OffsetHead, states: Tensor, head_input: HeadInput, fra
         (B, K, 2) deviations ``(x, z)``, metres.
     """
     hi = head.prepare(head_input, frame_rate_hz, int(frame_index.max()) + 1)
-    lin = head.layers[0]
-    n = states.shape[-1]
-    bias = hi.static_hidden[:, None] + (frame_index.to(states.dtype) / 30.0)[None, :, None] * lin.weight[:, -1]
-    h = torch.relu(bias + states @ lin.weight[:, :n].t())
-    coeff = head.layers[2](h).unflatten(-1, (2, -1))  # (B, K, 2, degree)
+    coeff = head.coefficients(states, hi, frame_index.to(states.dtype) / 30.0)  # (B, K, 2, degree)
     out = (coeff * hi.basis[frame_index][None, :, None]).sum(-1)  # (B, K, 2) along, across
     return (hi.rotations[:, frame_index] @ out[..., None])[..., 0]
 
@@ -166,7 +162,8 @@ def fit_offset_head(model: ConvLSTMENet, train: Mapping[str, tuple[HeadRecord, f
     (an approximation: see the module docstring); the head before the fit counts as epoch 0.
 
     Args:
-        model: the forecaster (its offset head is replaced by the best fitted one, in place).
+        model: the forecaster (its offset head is replaced by the best fitted one, in place;
+            with a road head, only the road head is fitted).
         train: name → (record, draw weight per epoch).
         val: name → validation record.
         epochs: passes over the drawn windows (≥ 1).
@@ -188,7 +185,9 @@ def fit_offset_head(model: ConvLSTMENet, train: Mapping[str, tuple[HeadRecord, f
                            f"epochs >= 1 (got {epochs})")
     rate = model.config.frame_rate_hz
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(head.parameters(), lr=lr)
+    # with a road head only it is fitted: the first head (and real KITTI's forecasts) stay as they are
+    params = head.road_layers if head.road_layers is not None else head
+    opt = torch.optim.Adam(params.parameters(), lr=lr)
     score, per = _approx_score(head, val, rate)
     history = [{"epoch": 0, "seconds": 0.0, "train_loss": math.nan, "score": score, "val": per}]
     best, best_state, t0 = score, copy.deepcopy(head.state_dict()), time.monotonic()

@@ -65,6 +65,7 @@ class HeadInput:
     static_hidden: Tensor | None = None
     basis: Tensor | None = None
     rotations: Tensor | None = None
+    road_gate: Tensor | None = None  # (B,) 1 where the road head applies (a source with a layout), else 0
 
 
 def kinematic_features(history_xz_m: Tensor, velocity_xz_m: Tensor, frame_rate_hz: float,
@@ -115,16 +116,24 @@ class OffsetHead(nn.Module):
     (the constant-turn-rate heading ``heading + yaw_rate · index``) and rotated back to
     (x, z), so that what is learned does not depend on the direction of travel.
 
+    With ``road_dim > 0`` (``[model] offset_road_view``) a second MLP of the same shape, the
+    **road head** (``road_layers``), reads the same inputs plus the road view
+    (:attr:`HeadInput.road`) and adds its polynomial coefficients to the first one's, but only
+    for targets whose source fills a layout channel (lane, obstacles or road: the mean of one
+    of them above zero). Real KITTI here has none, so there the head forecasts exactly as
+    without the road head; its output layer starts at zero, so a road head added to a
+    trained head (``--init``) starts as that head.
+
     Args:
         bottleneck_channels: channels of the bottleneck ConvLSTM's hidden state.
         skip_channels: channels of the N/4 skip ConvLSTM's hidden state.
-        hidden: width of the hidden layer.
+        hidden: width of each hidden layer.
         scale_m: metres per unit of the output layer.
         kinematic_dim: size of :func:`kinematic_features`' vector.
-        road_dim: size of :attr:`HeadInput.road` (0: no road view, the heads before it).
+        road_dim: size of :attr:`HeadInput.road` (0: no road head, the heads before it).
 
-    The hidden layer's columns are, in order: the states, the kinematics, the context means,
-    the road view (``road_dim`` of them) and the time of the step.
+    The hidden layers' columns are, in order: the states, the kinematics, the context means,
+    (the road head only) the road view, and the time of the step.
     """
 
     def __init__(self, bottleneck_channels: int, skip_channels: int, hidden: int, scale_m: float,
@@ -132,21 +141,16 @@ class OffsetHead(nn.Module):
         super().__init__()
         self.scale_m = float(scale_m)
         self.road_dim = int(road_dim)
-        self.layers = nn.Sequential(
-            nn.Linear(bottleneck_channels + skip_channels + kinematic_dim + CONTEXT_FEATURES + self.road_dim + 1,
-                      hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, 2 * POLYNOMIAL_DEGREE),
-        )
-        nn.init.zeros_(self.layers[2].weight)  # the untrained model is exactly its prior
-        nn.init.zeros_(self.layers[2].bias)
+        base = bottleneck_channels + skip_channels + kinematic_dim + CONTEXT_FEATURES + 1
+        self.layers = _mlp(base, hidden)
+        self.road_layers = _mlp(base + self.road_dim, hidden) if self.road_dim else None
 
     def prepare(self, head_input: HeadInput, frame_rate_hz: float = KITTI_FRAME_RATE_HZ, frames: int = 64) -> HeadInput:
         """What does not change during a roll-out, computed once.
 
-        The hidden layer's part from the kinematics and context, the time basis
-        ``scale_m · (t, t², t³)`` (t seconds after the last observed frame) and the rotation from
-        (along, across) to (x, z) of frames 0 … ``frames`` − 1.
+        The hidden layers' part from the kinematics, context (and road view), the road head's
+        gate, the time basis ``scale_m · (t, t², t³)`` (t seconds after the last observed
+        frame) and the rotation from (along, across) to (x, z) of frames 0 … ``frames`` − 1.
 
         Args:
             head_input: the roll-out's :class:`HeadInput` (:func:`kinematic_features`).
@@ -154,8 +158,9 @@ class OffsetHead(nn.Module):
             frames: number of frames the basis and rotations cover.
 
         Returns:
-            A copy of ``head_input`` with ``static_hidden`` (B, H), ``basis`` (frames, 3) metres and
-            ``rotations`` (B, frames, 2, 2) filled in.
+            A copy of ``head_input`` with ``static_hidden`` (B, H) (with a road head: (B, 2H), the
+            road head's part after the first's and its gate in ``road_gate`` (B,)), ``basis``
+            (frames, 3) metres and ``rotations`` (B, frames, 2, 2) filled in.
 
         Raises:
             BevappsError: a head with a road view given no (or another size of) ``head_input.road``.
@@ -163,15 +168,19 @@ class OffsetHead(nn.Module):
         lin = self.layers[0]
         kin = head_input.kinematics.to(lin.weight.dtype)
         ctx = head_input.context if head_input.context is not None else kin.new_zeros(kin.shape[0], CONTEXT_FEATURES)
-        parts = [kin, ctx.to(kin.dtype)]
-        if self.road_dim:
+        ctx = ctx.to(kin.dtype)
+        k0 = lin.in_features - kin.shape[1] - CONTEXT_FEATURES - 1  # the states' columns come first
+        static = torch.addmm(lin.bias, torch.cat([kin, ctx], 1), lin.weight[:, k0:-1].t())
+        gate = None
+        if self.road_layers is not None:
             road = head_input.road
             if road is None or road.shape != (kin.shape[0], self.road_dim):
                 raise BevappsError(f"this offset head reads a road view of {self.road_dim} features per target, got "
                                    f"{None if road is None else tuple(road.shape)}")
-            parts.append(road.to(kin.dtype))
-        k0 = lin.in_features - kin.shape[1] - CONTEXT_FEATURES - self.road_dim - 1  # the states' columns come first
-        static = torch.addmm(lin.bias, torch.cat(parts, 1), lin.weight[:, k0:-1].t())
+            rl = self.road_layers[0]
+            static = torch.cat([static, torch.addmm(rl.bias, torch.cat([kin, ctx, road.to(kin.dtype)], 1),
+                                                    rl.weight[:, k0:-1].t())], 1)
+            gate = (ctx[:, :3].sum(1) > 0).to(kin.dtype)  # lane, obstacles, road: a source with a layout
         t = torch.arange(frames, dtype=kin.dtype, device=kin.device) / frame_rate_hz
         basis = torch.stack([t**p for p in range(1, POLYNOMIAL_DEGREE + 1)], -1) * self.scale_m  # (K, 3)
         th = head_input.heading_rad.to(kin.dtype)[:, None] + head_input.yaw_rate_rad.to(kin.dtype)[:, None] * \
@@ -179,7 +188,29 @@ class OffsetHead(nn.Module):
         c, s = torch.cos(th), torch.sin(th)
         # along e1 = (cos, sin), across e2 = (sin, −cos): (x, z) = R (along, across)
         rot = torch.stack([torch.stack([c, s], -1), torch.stack([s, -c], -1)], -2)  # (B, K, 2, 2)
-        return dataclasses.replace(head_input, static_hidden=static, basis=basis, rotations=rot)
+        return dataclasses.replace(head_input, static_hidden=static, basis=basis, rotations=rot, road_gate=gate)
+
+    def coefficients(self, states: Tensor, head_input: HeadInput, time_fraction: Tensor | float) -> Tensor:
+        """The polynomial's coefficients along and across the heading.
+
+        Args:
+            states: (B, S) or (B, K, S) spatial means of the two hidden states (K steps at once).
+            head_input: the roll-out's prepared :class:`HeadInput` (:meth:`prepare`).
+            time_fraction: the step's frame index / 30, a number or (K,) for (B, K, S) states.
+
+        Returns:
+            (B, [K,] 2, 3) coefficients (units of ``scale_m`` metres).
+        """
+        hi, n = head_input, states.shape[-1]
+        tf = torch.as_tensor(time_fraction, dtype=states.dtype, device=states.device)
+        static = hi.static_hidden if states.ndim == 2 else hi.static_hidden[:, None]
+        tf = tf if states.ndim == 2 else tf.view(1, -1, 1)
+        coeff = _mlp_out(self.layers, states, static[..., :self.layers[0].out_features], tf, n)
+        if self.road_layers is not None:
+            gate = hi.road_gate if states.ndim == 2 else hi.road_gate[:, None]
+            road = _mlp_out(self.road_layers, states, static[..., self.layers[0].out_features:], tf, n)
+            coeff = coeff + gate[..., None] * road
+        return coeff.unflatten(-1, (2, POLYNOMIAL_DEGREE))
 
     def forward(self, h_bottleneck: Tensor, h_skip: Tensor, head_input: HeadInput, frame_index: int,
                 frame_rate_hz: float = KITTI_FRAME_RATE_HZ) -> Tensor:
@@ -199,14 +230,26 @@ class OffsetHead(nn.Module):
         hi = head_input
         if hi.static_hidden is None or hi.basis is None or hi.rotations is None or frame_index >= hi.basis.shape[0]:
             hi = self.prepare(head_input, frame_rate_hz, max(64, frame_index + 1))
-        lin = self.layers[0]
         states = torch.cat([h_bottleneck.mean((-2, -1)), h_skip.mean((-2, -1))], 1)
-        n = states.shape[1]
-        bias = hi.static_hidden + (frame_index / 30.0) * lin.weight[:, -1]
-        h = torch.relu(torch.addmm(bias, states, lin.weight[:, :n].t()))
-        coeff = self.layers[2](h).view(-1, 2, POLYNOMIAL_DEGREE)
+        coeff = self.coefficients(states, hi, frame_index / 30.0)
         out = coeff @ hi.basis[frame_index]  # (B, 2) along, across, metres
         return (hi.rotations[:, frame_index] @ out[:, :, None])[:, :, 0]
+
+
+def _mlp(inputs: int, hidden: int) -> nn.Sequential:
+    """Linear → ReLU → Linear to the 2 × 3 coefficients, the last layer zero (the untrained head adds nothing)."""
+    layers = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, 2 * POLYNOMIAL_DEGREE))
+    nn.init.zeros_(layers[2].weight)
+    nn.init.zeros_(layers[2].bias)
+    return layers
+
+
+def _mlp_out(layers: nn.Sequential, states: Tensor, static: Tensor, time_fraction: Tensor, n: int) -> Tensor:
+    """One MLP's output from the states (…, n), its prepared static part and the time column."""
+    w = layers[0].weight
+    bias = static + time_fraction * w[:, -1]
+    h = torch.addmm(bias, states, w[:, :n].t()) if states.ndim == 2 else bias + states @ w[:, :n].t()
+    return layers[2](torch.relu(h))
 
 
 def gaussian_log_prior(centres_xz_m: Tensor, mean_xz_m: Tensor, sigma_m: float) -> Tensor:

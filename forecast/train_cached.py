@@ -313,8 +313,8 @@ def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | 
     Args:
         config: the model to train (``offset_head`` > 0 for a residual read-out).
         init: a checkpoint to start from instead of the prior (fine-tuning); None: the prior. A
-            head without the road view in ``init`` starts a road-view head
-            (``offset_road_view``) with its road columns zero: the start forecasts as ``init``.
+            head without the road head in ``init`` gets a new one (``offset_road_view``), whose
+            zero output layer leaves the start forecasting as ``init``.
         seed: torch seed of the weights ``init`` (or the prior) does not give.
         freeze_scores: keep the decoder fixed (no gradient): its zero output layer leaves the
             heatmap the prior at the learned centre, so only the read-out moves the forecast.
@@ -333,7 +333,7 @@ def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | 
         start = ConvLSTMENet(replace(config, offset_head=0, offset_road_view=False))
     torch.manual_seed(seed)
     model = ConvLSTMENet(config)
-    weights = _widen_head(start.state_dict(), model.state_dict())
+    weights = start.state_dict()
     try:
         result = model.load_state_dict(weights, strict=False)
     except RuntimeError as exc:  # a shape differs
@@ -347,23 +347,6 @@ def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | 
         for p in model.decoder.parameters():
             p.requires_grad_(False)
     return model.train()
-
-
-def _widen_head(start: dict[str, Tensor], target: dict[str, Tensor]) -> dict[str, Tensor]:
-    """``start``'s weights, its offset head's hidden layer widened to ``target``'s road columns
-    (zeros) where ``start`` has a head without the road view; otherwise ``start`` unchanged."""
-    key = "offset_head.layers.0.weight"
-    if key not in start or key not in target or start[key].shape == target[key].shape:
-        return start
-    old, new = start[key], target[key]
-    extra = new.shape[1] - old.shape[1]
-    if old.shape[0] != new.shape[0] or extra <= 0:
-        return start  # another head: load_state_dict names the mismatch
-    widened = torch.zeros_like(new)
-    # columns: states, kinematics, context (the old head's all but its last) | road view | time
-    widened[:, :old.shape[1] - 1] = old[:, :-1]
-    widened[:, -1] = old[:, -1]
-    return {**start, key: widened}
 
 
 def _draw_order(sizes: list[int], weights: list[float], rng: np.random.Generator) -> np.ndarray:

@@ -23,8 +23,10 @@ def sample(rng: np.random.Generator, n: int) -> list[np.ndarray]:
 def test_recorded_states_reproduce_the_roll_out_and_the_fit_learns_an_acceleration():
     rng = np.random.default_rng(1)
     torch.manual_seed(0)
-    model = ConvLSTMENet(dataclasses.replace(MODEL, offset_road_view=True)).eval()
+    model = ConvLSTMENet(MODEL).eval()
     torch.nn.init.normal_(model.offset_head.layers[2].weight, std=0.05)  # a non-zero head
+    for p in model.decoder.parameters():
+        p.requires_grad_(False)
     train, val = cache_of(sample(rng, 24), model), cache_of(sample(rng, 8), model)
     rec = record_head_inputs(model, val, ADAPTER)
     assert rec.states.shape[:2] == (8, 30) and rec.frame_index.tolist() == list(range(1, 31))
@@ -49,6 +51,21 @@ def _approx(model: ConvLSTMENet, rec) -> float:
     with torch.no_grad():
         dev = head_deviations(model.offset_head, rec.states, rec.head_input, rec.frame_index, 10.0)
     return float((rec.centres_xz_m + dev - rec.future_xz_m).norm(dim=-1).mean()) / rec.baseline_ade_m
+
+
+def test_with_a_road_head_only_the_road_head_is_fitted():
+    rng = np.random.default_rng(2)
+    torch.manual_seed(0)
+    model = ConvLSTMENet(dataclasses.replace(MODEL, offset_road_view=True)).eval()
+    cache = cache_of(sample(rng, 6), model)
+    cache.prepared[:, :, 3, :, 16:] = 1.0  # a road on the right: the road head applies
+    first = {k: v.clone() for k, v in model.offset_head.layers.state_dict().items()}
+    road = {k: v.clone() for k, v in model.offset_head.road_layers.state_dict().items()}
+    rec = record_head_inputs(model, cache, ADAPTER)
+    fit_offset_head(model, {"train": (rec, 1.0)}, {"val": rec}, epochs=5, lr=3e-3, batch_size=4, log=lambda _: None)
+    for k, v in model.offset_head.layers.state_dict().items():
+        torch.testing.assert_close(v, first[k])
+    assert any(not torch.equal(v, road[k]) for k, v in model.offset_head.road_layers.state_dict().items())
 
 
 def test_head_fit_refusals():

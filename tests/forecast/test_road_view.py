@@ -110,26 +110,26 @@ def windows(n: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.from_numpy(frames), torch.from_numpy(hist)
 
 
-def test_a_road_view_head_widened_from_one_without_starts_as_it_and_reads_the_road(tmp_path):
+def test_a_road_head_added_to_a_trained_head_starts_as_it_and_reads_the_road_only_with_a_layout(tmp_path):
     torch.manual_seed(0)
     plain = ConvLSTMENet(MODEL).eval()
     torch.nn.init.normal_(plain.offset_head.layers[2].weight, std=0.5)  # a trained-looking head
     plain.save(tmp_path / "plain.pt")
     wide = residual_start_model(dataclasses.replace(MODEL, offset_road_view=True), init=tmp_path / "plain.pt").eval()
-    assert wide.offset_head.layers[0].in_features == plain.offset_head.layers[0].in_features + road_view_size()
+    assert wide.offset_head.road_layers[0].in_features == plain.offset_head.layers[0].in_features + road_view_size()
     frames, hist = windows()
     prepared = plain.prepare(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
+    no_layout = prepared.clone()
+    no_layout[:, :, 1:4] = 0  # no lane, obstacles or road: real KITTI here
     adapter = AdapterConfig(sigma_m=1.5, ego_compensation=False)
     with torch.no_grad():
         a = rollout_positions(plain, prepared, hist, 8, adapter)
-        b = rollout_positions(wide, prepared, hist, 8, adapter)
-        torch.testing.assert_close(a, b)  # the road columns start at zero
-        torch.nn.init.normal_(wide.offset_head.layers[0].weight, std=0.5)
+        torch.testing.assert_close(rollout_positions(wide, prepared, hist, 8, adapter), a)  # its output layer is zero
+        torch.nn.init.normal_(wide.offset_head.road_layers[2].weight, std=0.5)
         c = rollout_positions(wide, prepared, hist, 8, adapter)
-        prepared_no_road = prepared.clone()
-        prepared_no_road[:, :, 3] = 0
-        d = rollout_positions(wide, prepared_no_road, hist, 8, adapter)
-    assert float((c - d).abs().max()) > 1e-3  # now the road moves the forecast
+        torch.testing.assert_close(rollout_positions(wide, no_layout, hist, 8, adapter),
+                                   rollout_positions(plain, no_layout, hist, 8, adapter))  # the gate is shut
+    assert float((c - a).abs().max()) > 1e-3  # with a layout the road head moves the forecast
     wide.save(tmp_path / "wide.pt")
     again = ConvLSTMENet.load(tmp_path / "wide.pt")  # weights_only load
     assert again.config.offset_road_view
