@@ -36,7 +36,7 @@ from forecast.model import ConvLSTMENet
 from forecast.offset_head import HeadInput, OffsetHead
 from forecast.train_cached import WindowCache
 
-__all__ = ["HeadRecord", "fit_offset_head", "head_deviations", "record_head_inputs"]
+__all__ = ["HeadRecord", "fit_offset_head", "head_deviations", "record_head_inputs", "select_records"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,6 +136,12 @@ def head_deviations(head: OffsetHead, states: Tensor, head_input: HeadInput, fra
     return (hi.rotations[:, frame_index] @ out[..., None])[..., 0]
 
 
+def select_records(rec: HeadRecord, idx: Tensor) -> HeadRecord:
+    """The windows ``idx`` (K,) int of a record (the strongest baseline's ADE kept from the whole)."""
+    states, hi, centres, fut = _subset(rec, idx)
+    return HeadRecord(states, hi, rec.frame_index, centres, fut, rec.baseline_ade_m)
+
+
 def _subset(rec: HeadRecord, idx: Tensor) -> tuple[Tensor, HeadInput, Tensor, Tensor]:
     hi = rec.head_input
     sub = HeadInput(hi.kinematics[idx], hi.heading_rad[idx], hi.yaw_rate_rad[idx],
@@ -194,7 +200,7 @@ def fit_offset_head(model: ConvLSTMENet, train: Mapping[str, tuple[HeadRecord, f
     log(f"head fit: epoch 0: approximate val score {score:.4f} ({', '.join(f'{k} {v:.3f}' for k, v in per.items())})")
     for epoch in range(1, epochs + 1):
         order = torch.cat([torch.stack([torch.full((len(r),), p), torch.arange(len(r))], 1).repeat(
-            max(1, int(round(w))), 1) for p, (r, w) in enumerate(train.values())])
+            int(round(w)), 1) for p, (r, w) in enumerate(train.values())])
         order = order[torch.randperm(len(order), generator=gen)]
         total, count = 0.0, 0
         recs = [r for r, _ in train.values()]

@@ -96,6 +96,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="first fit the offset head alone for this many epochs on one recorded roll-out of every "
                         "window (forecast.head_fit; the epoch kept by the validation criterion on the recorded "
                         "states), then train end to end from it (default 0: no head fit)")
+    t.add_argument("--head-fit-turn-weight", type=number(1, 1000, why="draws per turning window and epoch"),
+                   default=1.0, help="with --head-fit-epochs: draw the turning windows (forecast.metrics."
+                                     "turning_windows) this many times per epoch (default 1)")
     t.add_argument("--freeze-scores", action="store_true",
                    help="keep the decoder (its zero output layer) fixed: only the offset head moves the forecast")
     t.set_defaults(handler=run_train_forecast_residual)
@@ -261,13 +264,29 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
 
 
 def _fit_head(model, parts: dict, val: dict, adapter, args: argparse.Namespace, log) -> list[dict]:
-    """--head-fit-epochs: record every window's roll-out once, fit the offset head on it (forecast.head_fit)."""
-    from forecast.head_fit import fit_offset_head, record_head_inputs
+    """--head-fit-epochs: record every window's roll-out once (and its lateral mirror's), fit the
+    offset head on them (forecast.head_fit); turning windows drawn --head-fit-turn-weight times."""
+    import torch
+
+    from forecast.head_fit import fit_offset_head, record_head_inputs, select_records
+    from forecast.metrics import turning_windows
+    from forecast.train_cached import WindowCache, mirror_cache_batch
 
     t0 = time.monotonic()
-    train = {k: (record_head_inputs(model, c, adapter), w) for k, (c, w) in parts.items()}
+    train = {}
+    for k, (c, w) in parts.items():
+        flipped = WindowCache(*mirror_cache_batch(c.prepared, c.history_xz_m, c.future_xz_m,
+                                                  torch.ones(len(c), dtype=torch.bool)), list(c.sequence))
+        for name, cache in ((k, c), (f"{k} mirrored", flipped)):
+            rec = record_head_inputs(model, cache, adapter)
+            train[name] = (rec, w)
+            turning = torch.from_numpy(turning_windows(cache.history_xz_m.numpy(), cache.future_xz_m.numpy()))
+            if args.head_fit_turn_weight > 1 and bool(turning.any()):
+                train[f"{name} turning"] = (select_records(rec, torch.nonzero(turning)[:, 0]),
+                                            args.head_fit_turn_weight - 1)
     records = {k: record_head_inputs(model, c, adapter) for k, c in val.items()}
-    log(f"head fit: recorded {sum(len(r) for r, _ in train.values())} training and "
-        f"{sum(len(r) for r in records.values())} validation roll-outs in {time.monotonic() - t0:.0f} s")
+    log(f"head fit: recorded {sum(len(r) for r, _ in train.values())} training draws and "
+        f"{sum(len(r) for r in records.values())} validation roll-outs in {time.monotonic() - t0:.0f} s "
+        f"({', '.join(f'{k} {len(r)} × {w:g}' for k, (r, w) in train.items())})")
     return fit_offset_head(model, train, records, epochs=args.head_fit_epochs, lr=args.lr, batch_size=64,
                            huber_delta_m=args.huber_delta_m, seed=args.seed, log=log)
