@@ -142,3 +142,15 @@ def test_road_view_config_errors():
         ForecastModelConfig(offset_road_view=True)  # no offset head
     with pytest.raises(BevappsError, match="offset_road_view"):
         dataclasses.replace(MODEL, offset_road_view=1)
+
+
+def test_a_checkpoint_from_before_the_road_head_loads_as_it_was(tmp_path):
+    torch.manual_seed(0)
+    model = ConvLSTMENet(MODEL)
+    model.save(tmp_path / "new.pt")
+    payload = torch.load(tmp_path / "new.pt", weights_only=True)
+    del payload["config"]["offset_road_view"]  # written before the option existed
+    torch.save(payload, tmp_path / "old.pt")
+    old = ConvLSTMENet.load(tmp_path / "old.pt")
+    assert not old.config.offset_road_view and old.offset_head.road_layers is None
+    assert old.state_dict().keys() == model.state_dict().keys()
