@@ -17,9 +17,11 @@ def test_packaged_weights_load_and_forecast_a_straight_drive():
     model = ConvLSTMENet.pretrained()
     c = model.config
     assert (c.frame, c.frame_velocity, c.head, c.input_pool, c.offset_head) == ("cv", "ctrv", "pooled", 4, 64)
+    assert c.offset_road_view
     assert not model.training
-    # the residual read-out is trained (not the zero it starts at)
+    # the residual read-out and its road head are trained (not the zero they start at)
     assert float(model.offset_head.layers[2].weight.detach().abs().max()) > 1e-3
+    assert float(model.offset_head.road_layers[2].weight.detach().abs().max()) > 1e-3
     # a car 12 m ahead driving straight away at 8 m/s, nothing else in the scene
     grid = BevGrid(c.grid_size, c.grid_range_m)
     k = np.arange(40.0)
@@ -37,14 +39,17 @@ def test_packaged_weights_load_and_forecast_a_straight_drive():
 
 def test_packaged_weights_record_their_selection():
     """The checkpoint keeps the validation records of the run that selected it: the kept
-    weights score best by the criterion, below the starting point (the CTRV prior's 1.0512)."""
+    weights score best by the criterion, below the CTRV prior's 1.0512 and the previous
+    packaged model's 0.9049 (the start of the head fit, its epoch 0)."""
     from bevcore.checkpoints import load_weights_file
 
     payload = load_weights_file(DEFAULT_WEIGHTS)
     history = payload["history"]
     best = [r for r in history if r["best"]]
     assert best and best[-1]["score"] == min(r["score"] for r in history)
-    assert best[-1]["score"] < 1.0512
+    assert best[-1]["score"] < 0.9049 < 1.0512
+    fit = payload["head_fit"]
+    assert fit[0]["epoch"] == 0 and abs(fit[0]["score"] - 0.9049) < 1e-4
     assert set(best[-1]["val"]) == {"real", "synth"}
     cfg = payload["train_config"]
     assert set(cfg["val_sequences"]).isdisjoint(cfg["train_sequences"])
