@@ -137,7 +137,15 @@ def head_deviations(head: OffsetHead, states: Tensor, head_input: HeadInput, fra
 
 
 def select_records(rec: HeadRecord, idx: Tensor) -> HeadRecord:
-    """The windows ``idx`` (K,) int of a record (the strongest baseline's ADE kept from the whole)."""
+    """Some windows of a record (the strongest baseline's ADE kept from the whole).
+
+    Args:
+        rec: the record.
+        idx: (K,) int indices of the windows kept.
+
+    Returns:
+        The :class:`HeadRecord` of those K windows.
+    """
     states, hi, centres, fut = _subset(rec, idx)
     return HeadRecord(states, hi, rec.frame_index, centres, fut, rec.baseline_ade_m)
 
