@@ -312,7 +312,9 @@ def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | 
 
     Args:
         config: the model to train (``offset_head`` > 0 for a residual read-out).
-        init: a checkpoint to start from instead of the prior (fine-tuning); None: the prior.
+        init: a checkpoint to start from instead of the prior (fine-tuning); None: the prior. A
+            head without the road head in ``init`` gets a new one (``offset_road_view``), whose
+            zero output layer leaves the start forecasting as ``init``.
         seed: torch seed of the weights ``init`` (or the prior) does not give.
         freeze_scores: keep the decoder fixed (no gradient): its zero output layer leaves the
             heatmap the prior at the learned centre, so only the read-out moves the forecast.
@@ -328,11 +330,12 @@ def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | 
         start = ConvLSTMENet.load(init)
     else:
         torch.manual_seed(0)
-        start = ConvLSTMENet(replace(config, offset_head=0))
+        start = ConvLSTMENet(replace(config, offset_head=0, offset_road_view=False))
     torch.manual_seed(seed)
     model = ConvLSTMENet(config)
+    weights = start.state_dict()
     try:
-        result = model.load_state_dict(start.state_dict(), strict=False)
+        result = model.load_state_dict(weights, strict=False)
     except RuntimeError as exc:  # a shape differs
         raise InputFormatError(f"--init weights do not fit the model: {' '.join(str(exc).split())[:300]}",
                                init) from None

@@ -89,6 +89,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="validate (and keep the best) every this many steps (default 50)")
     t.add_argument("--seed", type=SEED, default=0, help="drawing, mirroring and new weights (default 0)")
     t.add_argument("--threads", type=THREADS, default=1, help="torch CPU threads (default 1)")
+    t.add_argument("--road-view", action="store_true",
+                   help="the offset head also reads the layout ahead of the target in its heading frame "
+                        "([model] offset_road_view; an --init head without it starts with zero road columns)")
+    t.add_argument("--head-fit-epochs", type=count(0, 100_000, "epochs"), default=0,
+                   help="first fit the offset head alone for this many epochs on one recorded roll-out of every "
+                        "window (forecast.head_fit; the epoch kept by the validation criterion on the recorded "
+                        "states), then train end to end from it (default 0: no head fit)")
+    t.add_argument("--head-fit-turn-weight", type=number(1, 1000, why="draws per turning window and epoch"),
+                   default=1.0, help="with --head-fit-epochs: draw the turning windows (forecast.metrics."
+                                     "turning_windows) this many times per epoch (default 1)")
     t.add_argument("--freeze-scores", action="store_true",
                    help="keep the decoder (its zero output layer) fixed: only the offset head moves the forecast")
     t.set_defaults(handler=run_train_forecast_residual)
@@ -210,7 +220,7 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
                            "--synth-weight 0 to train on real windows only")
     adapter, windows, model_config, _ = load_forecast_configs(Path(args.cache) / CACHE_CONFIG)
     model_config = dataclasses.replace(model_config, offset_head=args.offset_head,
-                                       offset_scale_m=args.offset_scale_m)
+                                       offset_scale_m=args.offset_scale_m, offset_road_view=args.road_view)
     model = residual_start_model(model_config, init=args.init, seed=args.seed, freeze_scores=args.freeze_scores)
     cache = Path(args.cache)
     parts = {"real": (load_cache(cache / splits["real_train"]["file"]), args.real_weight)}
@@ -244,7 +254,39 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
 
         log(f"bevapps train-forecast-residual: {', '.join(f'{k} {len(c)} windows × {w}' for k, (c, w) in parts.items())}"
             f"; val {', '.join(f'{k} {len(c)}' for k, c in val.items())}; init {args.init or 'the CTRV prior'}; "
-            f"offset head {args.offset_head}, scale {args.offset_scale_m} m; decoder frozen {args.freeze_scores}; "
+            f"offset head {args.offset_head}, scale {args.offset_scale_m} m, road view {args.road_view}; decoder frozen {args.freeze_scores}; "
             f"cache {cache}; {config}")
-        train_cached(model, parts, val, adapter, config, out, extra={"windows": dataclasses.asdict(windows)}, log=log)
+        extra: dict = {"windows": dataclasses.asdict(windows)}
+        if args.head_fit_epochs:
+            extra["head_fit"] = _fit_head(model, parts, val, adapter, args, log)
+        train_cached(model, parts, val, adapter, config, out, extra=extra, log=log)
     return 0
+
+
+def _fit_head(model, parts: dict, val: dict, adapter, args: argparse.Namespace, log) -> list[dict]:
+    """--head-fit-epochs: record every window's roll-out once (and its lateral mirror's), fit the
+    offset head on them (forecast.head_fit); turning windows drawn --head-fit-turn-weight times."""
+    import torch
+
+    from forecast.head_fit import fit_offset_head, record_head_inputs, select_records
+    from forecast.metrics import turning_windows
+    from forecast.train_cached import WindowCache, mirror_cache_batch
+
+    t0 = time.monotonic()
+    train = {}
+    for k, (c, w) in parts.items():
+        flipped = WindowCache(*mirror_cache_batch(c.prepared, c.history_xz_m, c.future_xz_m,
+                                                  torch.ones(len(c), dtype=torch.bool)), list(c.sequence))
+        for name, cache in ((k, c), (f"{k} mirrored", flipped)):
+            rec = record_head_inputs(model, cache, adapter)
+            train[name] = (rec, w)
+            turning = torch.from_numpy(turning_windows(cache.history_xz_m.numpy(), cache.future_xz_m.numpy()))
+            if args.head_fit_turn_weight > 1 and bool(turning.any()):
+                train[f"{name} turning"] = (select_records(rec, torch.nonzero(turning)[:, 0]),
+                                            args.head_fit_turn_weight - 1)
+    records = {k: record_head_inputs(model, c, adapter) for k, c in val.items()}
+    log(f"head fit: recorded {sum(len(r) for r, _ in train.values())} training draws and "
+        f"{sum(len(r) for r in records.values())} validation roll-outs in {time.monotonic() - t0:.0f} s "
+        f"({', '.join(f'{k} {len(r)} × {w:g}' for k, (r, w) in train.items())})")
+    return fit_offset_head(model, train, records, epochs=args.head_fit_epochs, lr=args.lr, batch_size=64,
+                           huber_delta_m=args.huber_delta_m, seed=args.seed, log=log)
