@@ -330,6 +330,36 @@ class ENetDecoder(nn.Module):
         return self.head(y)
 
 
+class ZeroScoresDecoder(nn.Module):
+    """What an :class:`ENetDecoder` whose output layer is all zeros computes: zero scores, without the work.
+
+    A residual forecaster trained with ``--freeze-scores`` keeps its decoder's output layer at
+    zero (weights and bias), so its scores are exactly zero whatever the features; the inference
+    copy (:func:`forecast.model_io.fused_copy`) swaps such a decoder for this.
+
+    Args:
+        out_channels: the replaced decoder's output channels.
+    """
+
+    def __init__(self, out_channels: int) -> None:
+        super().__init__()
+        self.out_channels = out_channels
+
+    def forward(self, features: Tensor, skips: tuple[Tensor, Tensor], indices: tuple[Tensor, Tensor]) -> Tensor:
+        """Zero scores at twice the resolution of skip 0, as :meth:`ENetDecoder.forward` returns them.
+
+        Args:
+            features: the bottleneck features (unused; fixes dtype and device).
+            skips: ``((B, w0, N/2, N/2), (B, w1, N/4, N/4))`` skip features (skip 0 gives the size).
+            indices: the pooling indices (unused).
+
+        Returns:
+            (B, out_channels, N, N) zeros, in the features' dtype, on their device.
+        """
+        b, _, h, w = skips[0].shape
+        return features.new_zeros(b, self.out_channels, 2 * h, 2 * w)
+
+
 class ENet(nn.Module):
     """Single-frame ENet with additive skips: (B, C_in, N, N) → (B, C_out, N, N) scores."""
 

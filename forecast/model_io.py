@@ -17,6 +17,7 @@ from torch import nn
 
 from bevcore.checkpoints import check_state_dict, checkpoint_payload
 from bevcore.errors import BevappsError, InputFormatError
+from forecast.enet import ZeroScoresDecoder
 from forecast.model_config import ForecastModelConfig
 from layout.grid import BevGrid
 
@@ -35,8 +36,10 @@ def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
     """An eval-mode copy of ``model`` for inference, batch norms folded into their convolutions.
 
     Every batch norm that follows a convolution is folded into it (the same function up to
-    float rounding, about 18 fewer kernels per step of the default model); the copy has no
-    gradients and cannot be trained or saved (``is_fused`` is True).
+    float rounding, about 18 fewer kernels per step of the default model), and a decoder whose
+    output layer is all zeros (a residual model trained with ``--freeze-scores``) is replaced by
+    :class:`~forecast.enet.ZeroScoresDecoder`, the exact zeros it computes, without its work. The
+    copy has no gradients and cannot be trained or saved (``is_fused`` is True).
 
     Args:
         model: the forecaster (left unchanged).
@@ -64,6 +67,9 @@ def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
         if len(out) < len(layers):  # replace the Sequential in its parent by the folded one
             parent_name, _, attr = name.rpartition(".")
             setattr(copy.get_submodule(parent_name), attr, nn.Sequential(*out))
+    head = copy.decoder.head
+    if not head.weight.any() and (head.bias is None or not head.bias.any()):  # frozen zero scores
+        copy.decoder = ZeroScoresDecoder(head.out_channels)
     for p in copy.parameters():
         p.requires_grad_(False)
     copy.is_fused = True

@@ -422,6 +422,23 @@ def test_fused_copy_forecasts_the_same_and_cannot_be_saved(tmp_path):
         f.save(tmp_path / "fused.pt")
 
 
+@pytest.mark.parametrize("head", ["pooled", "grid"])
+def test_fused_copy_skips_a_decoder_whose_output_layer_is_zero(head):
+    m = tiny_model(frame="cv", input_pool=2, head=head, frame_velocity="ctrv")
+    past, _ = circle_history(4)
+    hist = torch.tensor(past[None], dtype=torch.float32).repeat(2, 1, 1)
+    assert type(m.fused().decoder).__name__ == "ENetDecoder"  # scores that are not zero: kept
+    with torch.no_grad():
+        m.decoder.head.weight.zero_()
+        m.decoder.head.bias.zero_()
+        f = m.fused()
+        a, b = m.forecast(frames(2, 4), 8, history_xz_m=hist), f.forecast(frames(2, 4), 8, history_xz_m=hist)
+    assert type(f.decoder).__name__ == "ZeroScoresDecoder"
+    assert type(m.decoder).__name__ == "ENetDecoder"  # the original is left as it was
+    np.testing.assert_allclose(a.trajectory_xz_m.numpy(), b.trajectory_xz_m.numpy(), atol=1e-5)
+    np.testing.assert_allclose(a.heatmaps.numpy(), b.heatmaps.numpy(), atol=1e-6)
+
+
 def test_non_finite_scores_during_the_rollout_are_an_error():
     m = tiny_model(frame="cv", input_pool=2, head="pooled")
     with torch.no_grad():
