@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import THREADS, bundled_kitti_root, check_outputs
+from bevapps.commands.common import THREADS, bundled_kitti_root, check_outputs, load_layout_model
 from bevapps.viz import Recorder, add_viz_args
 from bevcore.errors import BevappsError
 
@@ -127,11 +127,9 @@ def _camera(args, grid, config, recorder, offset: int) -> None:
     from bevapps.evaluation import format_table
     from bevapps.forecast_run import ForecastRunConfig, make_forecaster
     from bevapps.tracking_run import RUN_PRESETS
-    from layout import MonoLayout
 
     _torch_threads(args.threads)
-    model = MonoLayout.pretrained().optimise_for_inference()
-    model.flip_average = True  # as `bevapps track --source monolayout` runs the packaged model
+    model = load_layout_model(None, "road+vehicle")  # the packaged model, as `bevapps track` runs it
     if model.grid != grid:
         raise BevappsError(f"the packaged layout model's grid {model.grid} is not the demo's {grid}")
     out = args.out / "camera"
