@@ -82,6 +82,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--train-list", default=None,
                    help="training IDs, one per line, relative to the dataset root ([data] train_list)")
     t.add_argument("--val-data", default=None, help="validation dataset root, all of its IDs ([data] val_root)")
+    t.add_argument("--extra-train-data", action="append", default=None, metavar="ROOT",
+                   help="another dataset root whose IDs are all training (repeatable; [data] extra_train_roots)")
     t.add_argument("--precision", default=None, choices=["fp32", "bf16"],
                    help="bf16 = autocast with channels-last tensors ([train] precision)")
     t.add_argument("--time-limit-min", type=number(0, 525_600, lo_open=True, why="minutes; a year at most"),
@@ -194,7 +196,8 @@ def run_train_layout(args: argparse.Namespace) -> int:
         model.update(input_height_px=args.input_size, input_width_px=args.input_size)
     overrides = {
         "model": model,
-        "data": {"root": args.data, "val_root": args.val_data, "train_list": args.train_list},
+        "data": {"root": args.data, "val_root": args.val_data, "train_list": args.train_list,
+                 "extra_train_roots": args.extra_train_data},
         "train": {"out_dir": args.out, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
                   "seed": args.seed, "device": args.device, "num_workers": args.num_workers,
                   "pretrained_trunk": args.pretrained_trunk, "init_weights": args.init_weights,

@@ -66,6 +66,8 @@ class DataSection:
             ``root``); "": the batch's own ground truth.
         real_vehicle_dir: the same for vehicle layouts.
         val_root: another dataset whose IDs are all validation ("": split ``root``).
+        extra_train_roots: more datasets (same sub-folder names) whose IDs are all training, after
+            those of ``root`` (e.g. ``bevapps synth`` runs of other seeds).
     """
 
     root: str = ""
@@ -79,6 +81,7 @@ class DataSection:
     real_road_dir: str = ""
     real_vehicle_dir: str = ""
     val_root: str = ""
+    extra_train_roots: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

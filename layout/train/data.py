@@ -249,7 +249,8 @@ class LayoutDataset(Dataset):
     ) -> None:
         self.data, self.model_config, self.augment, self.seed = data, model, augment, seed
         self.cache_images = cache_images
-        self._cache: dict[int, np.ndarray] = {}
+        self._cache: np.ndarray | None = None  # (N, H, W, 3) uint8, allocated at the first cached image
+        self._cached: np.ndarray = np.zeros(0, dtype=bool)
         self.root = Path(data.root)
         self.layout_size = model.layout_hw[0]
         if model.layout_hw[0] != model.layout_hw[1]:
@@ -276,6 +277,19 @@ class LayoutDataset(Dataset):
         if not self.items:
             raise BevappsError(f"empty split in {self.root}")
 
+    def add_items(self, other: "LayoutDataset") -> None:
+        """Append the pairs of another dataset (its files; this dataset's augmentation and cache).
+
+        Args:
+            other: a dataset of the same kinds and input size, e.g. another root's.
+
+        Raises:
+            BevappsError: if its kinds or layout size differ.
+        """
+        if other.model_config.kinds != self.model_config.kinds or other.layout_size != self.layout_size:
+            raise BevappsError(f"{other.root}: kinds / layout size differ from those of {self.root}")
+        self.items.extend(other.items)
+
     def set_epoch(self, epoch: int) -> None:
         """Set the epoch that seeds the augmentation generators (with the seed and item index).
 
@@ -289,15 +303,26 @@ class LayoutDataset(Dataset):
 
     def _rgb(self, index: int) -> np.ndarray:
         """(H, W, 3) uint8 image of item ``index`` at the model's input size (cached if asked)."""
-        cached = self._cache.get(index)
-        if cached is not None:
-            return cached
+        if self._cache is not None and self._cached[index]:
+            return self._cache[index]
         cfg = self.model_config
         rgb = (load_image(self.items[index]["image"], cfg.input_width_px, cfg.input_height_px)
                .transpose(1, 2, 0) * 255).round().astype(np.uint8)
         if self.cache_images:
+            # One block for all images, not one array each: separate 0.8 MB arrays kept between the
+            # decoder's freed temporaries held the heap at about 4x their size (1 200 images of 512 px:
+            # 3.9 GB resident against 1.2 GB in one block; out of memory at 11 760 images, 24 GB).
+            if self._cache is None or len(self._cache) != len(self.items):
+                self._cache = np.empty((len(self.items), *rgb.shape), dtype=np.uint8)
+                self._cached = np.zeros(len(self.items), dtype=bool)
             self._cache[index] = rgb
+            self._cached[index] = True
         return rgb
+
+    @property
+    def cached_images(self) -> int:
+        """How many images :attr:`cache_images` holds in memory so far."""
+        return int(self._cached.sum())
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         item = self.items[index]

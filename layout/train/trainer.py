@@ -124,6 +124,9 @@ class LayoutTrainer:
 
         self.train_set = LayoutDataset(d, dataset_split_ids(d, "train"), self.model_config, augment=t, seed=t.seed,
                                        cache_images=t.cache_images)
+        for extra_root in d.extra_train_roots:  # more training scenes (other seeds): all of their IDs
+            extra = replace(d, root=extra_root)
+            self.train_set.add_items(LayoutDataset(extra, dataset_split_ids(extra, "all"), self.model_config))
         if d.val_root:  # validation scenes from a dataset of their own (other seeds): all of its IDs
             val_data = replace(d, root=d.val_root)
             self.val_set = LayoutDataset(val_data, dataset_split_ids(val_data, "all"), self.model_config,

@@ -53,6 +53,12 @@ def test_shipped_config_holds_the_defaults():
     assert (t.lr, t.batch_size, t.road_weight, t.vehicle_weight, t.adversarial_weight) == (1e-5, 16, 5.0, 15.0, 0.01)
 
 
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "configs").glob("layout_synth*.toml")))
+def test_packaged_model_stage_configs_load(name):
+    cfg = load_train_config(REPO / "configs" / name)  # the recipe of layout/weights/MODEL_CARD.md
+    assert cfg.model.kinds == ("road", "vehicle") and cfg.train.out_dir.startswith("out/layout_s")
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [
@@ -113,6 +119,17 @@ def test_splits(synthetic, tmp_path):
     assert dataset_split_ids(unlisted, "val") == [f"{i:06d}" for i in range(9, 12)]
     with pytest.raises(InputFormatError, match="image folder not found"):
         dataset_split_ids(DataSection(root=str(tmp_path)), "train")
+
+
+def test_image_cache_returns_the_decoded_images(synthetic):
+    ids = ["000000", "000001", "000002"]
+    plain = LayoutDataset(DataSection(root=str(synthetic)), ids, MODEL_128)
+    cached = LayoutDataset(DataSection(root=str(synthetic)), ids, MODEL_128, cache_images=True)
+    assert cached.cached_images == 0
+    for _ in range(2):  # decoded and stored, then read back from the cache block
+        for i in (2, 0):
+            assert torch.equal(cached[i]["image"], plain[i]["image"])
+    assert cached.cached_images == 2 and plain.cached_images == 0
 
 
 def test_items_and_missing_layouts(synthetic, tmp_path):
@@ -269,7 +286,7 @@ def test_bf16_training_runs_channels_last(synthetic, tmp_path):
     trainer = LayoutTrainer(cfg, log=lambda _m: None)
     assert trainer.model.encoder.trunk.conv1.weight.is_contiguous(memory_format=torch.channels_last)
     history = trainer.fit()
-    assert np.isfinite(history[0].loss) and len(trainer.train_set._cache) == len(trainer.train_set)
+    assert np.isfinite(history[0].loss) and trainer.train_set.cached_images == len(trainer.train_set)
 
 
 def test_separate_validation_root(synthetic, tmp_path, write_layout_dataset):
@@ -279,6 +296,20 @@ def test_separate_validation_root(synthetic, tmp_path, write_layout_dataset):
     trainer = LayoutTrainer(cfg, log=lambda _m: None)
     assert [it["id"] for it in trainer.val_set.items] == ["000000", "000001", "000002"]
     assert len(trainer.train_set) == 8  # the training root's own train.txt
+
+
+def test_extra_training_roots_add_all_their_ids(synthetic, tmp_path, write_layout_dataset):
+    other = write_layout_dataset(tmp_path / "more", 3, image_size_px=128, seed=6)
+    cfg = load_train_config(None, {"model": {"kinds": ["road"], "input_height_px": 128, "input_width_px": 128},
+                                   "data": {"root": str(synthetic), "extra_train_roots": [str(other)]},
+                                   "train": {"batch_size": 4, "out_dir": str(tmp_path / "o"), "progress": False}})
+    trainer = LayoutTrainer(cfg, log=lambda _m: None)
+    items = trainer.train_set.items
+    assert len(items) == 8 + 3 and len(trainer.val_set) == 4  # the root's own split, then every extra ID
+    assert [Path(it["image"]).parent.parent for it in items[8:]] == [other] * 3
+    assert trainer.steps_per_epoch == 2
+    image = trainer.train_set[10]["image"]
+    assert image.shape == (3, 128, 128)
 
 
 @pytest.mark.parametrize(("key", "value", "message"), [
