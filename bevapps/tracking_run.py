@@ -76,7 +76,8 @@ RUN_PRESETS: dict[str, TrackRunConfig] = {
 #: softer than rasterised boxes: cells count as occupied above 0.8 and a track is confirmed when its
 #: blobs' peak occupancy averages 0.9. Chosen on the network's validation scenes (bevapps synth seed
 #: 2000, layout/weights/MODEL_CARD.md), never on its test scenes. Without the default preset's
-#: re-identification of lost tracks: on the validation scenes it changes nothing (shipped weights: MOTA 0.683 both ways).
+#: re-identification of lost tracks: on the validation scenes it changed nothing (MOTA 0.683 with the
+#: shipped weights either way).
 RUN_PRESETS["monolayout"] = dataclasses.replace(
     RUN_PRESETS["default"],
     tracker=dataclasses.replace(PRESETS["default"], sigma_h=0.9, reidentify=False,
