@@ -154,9 +154,9 @@ def run_camera_chain(
     layout_scores = _score_layouts(out, road, vehicle)
 
     t0 = time.perf_counter()
-    poses = dataset.poses(SEQUENCE) if track_config.tracker.ego_motion else None
-    tracker, _, _ = track_raster(vehicle, grid, track_config, poses)
-    tracking = evaluate_sequences(dataset, {SEQUENCE: tracks_to_kitti(tracker, track_config)})
+    poses = dataset.poses(SEQUENCE)
+    tracker, _, _ = track_raster(vehicle, grid, track_config, poses if track_config.tracker.ego_motion else None)
+    tracking = evaluate_sequences(dataset, {SEQUENCE: tracks_to_kitti(tracker, track_config, poses)})
     oracle_run = track_sequence(dataset, SEQUENCE, "labels", oracle_config, grid)
     oracle = evaluate_sequences(dataset, {SEQUENCE: oracle_run.results})
     seconds["tracking"] = time.perf_counter() - t0

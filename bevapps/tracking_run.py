@@ -19,8 +19,8 @@ from bevcore.errors import BevappsError, InputFormatError
 from bevcore.tomlconfig import dataclass_from_dict, load_toml, merge_tables, refuse_nan
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
-from tracking import (PRESETS, VEHICLE_CLASSES, BlobTracker, Detections, TrackerConfig, extract_blobs,
-                      refine_edge_centres)
+from tracking import (PRESETS, VEHICLE_CLASSES, BlobTracker, Detections, SmoothingConfig, TrackerConfig,
+                      extract_blobs, refine_edge_centres, smooth_centres)
 
 __all__ = [
     "RUN_PRESETS",
@@ -48,7 +48,9 @@ class TrackRunConfig:
     write a track only when its mean blob score over its whole life still reaches the
     tracker's ``sigma_h`` (the confirmation test, redone once the track is known; low-score
     blobs matched after the confirmation can pull a track below it). box_height_m: the
-    ``h`` written for every box (occupancy has no height).
+    ``h`` written for every box (occupancy has no height). smoothing: smooth each written
+    track's centres over its whole life in the world frame (offline, see
+    :mod:`tracking.smoothing`); off by default, on in the ``monolayout`` preset.
     """
 
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -56,6 +58,7 @@ class TrackRunConfig:
     backfill: bool = True
     final_confirmation: bool = False
     box_height_m: float = 1.5
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
 
     def __post_init__(self) -> None:
         if not self.box_height_m > 0:
@@ -77,11 +80,13 @@ RUN_PRESETS: dict[str, TrackRunConfig] = {
 #: blobs' peak occupancy averages 0.9. Chosen on the network's validation scenes (bevapps synth seed
 #: 2000, layout/weights/MODEL_CARD.md), never on its test scenes. Without the default preset's
 #: re-identification of lost tracks: on the validation scenes it changed nothing (MOTA 0.683 with the
-#: shipped weights either way).
+#: stage-8 weights either way). The written tracks are smoothed (:mod:`tracking.smoothing`): on the
+#: validation scenes the mean L2 went 0.464 → 0.420 m with the shipped (stage-10) weights.
 RUN_PRESETS["monolayout"] = dataclasses.replace(
     RUN_PRESETS["default"],
     tracker=dataclasses.replace(PRESETS["default"], sigma_h=0.9, reidentify=False,
-                                blobs=dataclasses.replace(PRESETS["default"].blobs, threshold=0.8)))
+                                blobs=dataclasses.replace(PRESETS["default"].blobs, threshold=0.8)),
+    smoothing=SmoothingConfig(enabled=True, process_noise=2.0, measurement_noise_m=0.4))
 
 
 def default_preset(source: str) -> str:
@@ -293,7 +298,7 @@ def track_trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None
     return trails
 
 
-def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObjects:
+def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig, poses: np.ndarray | None = None) -> KittiObjects:
     """Confirmed tracks → KITTI tracking results.
 
     Type = the track's vehicle class (the majority of its blobs' footprint classes; ``Car``
@@ -303,12 +308,16 @@ def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObject
     ``final_confirmation`` the tracks whose mean score ends below ``sigma_h``; without
     ``backfill`` only boxes from the confirmation on. With edge completion, the centres of
     blobs cut by the grid's border are completed with the track's own size where it was also
-    seen whole (:func:`tracking.history.refine_edge_centres`).
+    seen whole (:func:`tracking.history.refine_edge_centres`). With ``smoothing.enabled``, each
+    track's centres are then smoothed over all its blobs (:func:`tracking.smooth_centres`), in
+    the world frame of ``poses``.
 
     Args:
         tracker: the tracker after the sequence's last frame.
         config: the run configuration (``backfill``, ``final_confirmation``, ``box_height_m``,
-            the tracker's thresholds).
+            ``smoothing``, the tracker's thresholds).
+        poses: (T, 4, 4) ``frame0_T_cam`` poses of the sequence, metres, for the smoothing; None
+            to smooth in the camera frame (the tracker's own assumption without ego motion).
 
     Returns:
         One row per reported box: locations and sizes in metres, yaw in radians.
@@ -316,6 +325,9 @@ def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig) -> KittiObject
     h = tracker.history()
     centre = (refine_edge_centres(h) if config.tracker.blobs.edge_completion
               else h.centre_xz_m)
+    if config.smoothing.enabled:
+        centre = smooth_centres(h.frame, h.track_id, centre, config.smoothing, config.tracker.frame_rate_hz,
+                                poses, config.tracker.camera_height_m)
     keep = np.ones(len(h), bool) if config.backfill else h.frame >= h.confirmed_at
     if config.final_confirmation:
         keep &= h.mean_score >= config.tracker.sigma_h
@@ -460,4 +472,9 @@ def track_sequence(
         vehicle, grid, config, poses, progress=f"track {seq} ({source})" if progress else None,
         recorder=recorder, frame_offset=frame_offset, road=road,
     )
-    return TrackRunResult(tracks_to_kitti(tracker, config), num_frames, elapsed, skipped)
+    if poses is None and config.smoothing.enabled:
+        poses = dataset.poses(seq)  # the smoother's world frame, even where the tracker runs without
+        if poses is None:
+            warnings.warn(f"sequence {seq}: no ego poses; the written tracks are smoothed in the camera frame",
+                          stacklevel=2)
+    return TrackRunResult(tracks_to_kitti(tracker, config, poses), num_frames, elapsed, skipped)

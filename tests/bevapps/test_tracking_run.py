@@ -114,6 +114,8 @@ def test_config_file_and_presets(tmp_path):
         ("[tracker.blobs]\nthreshold = 'high'\n", "must be a number"),
         ('preset = "fast"\n', "unknown preset"),
         ("[tracker]\nassociation = 'sort'\n", "unknown association"),
+        ("[smoothing]\nenabled = true\nmeasurement_noise_m = 0\n", "must be positive"),
+        ("[smoothing]\nenabeld = true\n", "unknown key.*smoothing.enabeld"),
     ):
         f.write_text(text)
         with pytest.raises(InputFormatError, match=message) as err:
@@ -192,6 +194,44 @@ def test_eval_track_scores_a_class_the_devkit_way(tmp_path, sample_root, capsys)
     with pytest.raises(SystemExit):
         main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--classes", "Bus"])
     assert "invalid choice: 'Bus'" in capsys.readouterr().err
+
+
+def test_smoothing_of_written_tracks_follows_the_world_frame():
+    """A parked car passed by a camera that drives 1 m per frame while it turns: noisy blobs
+    (seeded) around its true footprint, whose camera-frame path curves. With the monolayout
+    preset's smoothing and the poses, the written centres lie far closer to the truth than the
+    blobs', and closer than smoothing in the camera frame (no poses); the rows stay the same."""
+    from bevapps.tracking_run import tracks_to_kitti
+    from layout.raster import rasterise_boxes
+    from tracking.blobs import extract_blobs
+    from tracking.tracker import BlobTracker
+
+    rng = np.random.default_rng(5)
+    grid, n = BevGrid(), 14
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    heading = 0.04 * np.arange(n)  # frame0_T_cam: turning right by 0.04 rad per frame ...
+    poses[:, 0, 0] = poses[:, 2, 2] = np.cos(heading)
+    poses[:, 0, 2], poses[:, 2, 0] = np.sin(heading), -np.sin(heading)
+    poses[1:, 0, 3] = np.cumsum(np.sin(heading[:-1]))  # ... and 1 m forward
+    poses[1:, 2, 3] = np.cumsum(np.cos(heading[:-1]))
+    parked = np.array([6.0, 1.65, 30.0])  # world (frame 0) position of the car, on the road
+    truth = np.einsum("nji,nj->ni", poses[:, :3, :3], parked - poses[:, :3, 3])[:, [0, 2]]
+    on = RUN_PRESETS["monolayout"]
+    assert on.smoothing.enabled and not RUN_PRESETS["default"].smoothing.enabled
+    off = dataclasses.replace(on, smoothing=dataclasses.replace(on.smoothing, enabled=False))
+    tracker = BlobTracker(on.tracker, grid)
+    for t in range(n):
+        centre = truth[t:t + 1] + rng.normal(0, 0.35, (1, 2))
+        occ = rasterise_boxes(centre, np.array([[4.2, 1.8]]), np.array([-heading[t]]), grid,
+                              values=np.ones(1)).occupancy
+        cur_T_prev = None if t == 0 else np.linalg.inv(poses[t]) @ poses[t - 1]
+        tracker.update(extract_blobs(occ, grid, on.tracker.blobs, frame=t), cur_T_prev)
+    raw, smoothed = tracks_to_kitti(tracker, off, poses), tracks_to_kitti(tracker, on, poses)
+    np.testing.assert_array_equal(raw.frame, smoothed.frame)
+    assert len(raw) == n
+    err = lambda r: np.linalg.norm(r.centre_xz_m - truth[r.frame], axis=1).mean()  # noqa: E731
+    assert err(smoothed) < 0.5 * err(raw)
+    assert err(smoothed) < 0.6 * err(tracks_to_kitti(tracker, on, None))
 
 
 def test_final_confirmation_drops_tracks_that_end_below_sigma_h():
