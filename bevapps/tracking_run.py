@@ -20,7 +20,7 @@ from bevcore.tomlconfig import dataclass_from_dict, load_toml, merge_tables, ref
 from layout.grid import BevGrid
 from layout.noise import NoiseConfig, degrade_occupancy
 from tracking import (PRESETS, VEHICLE_CLASSES, BlobTracker, Detections, SmoothingConfig, TrackerConfig,
-                      extract_blobs, refine_edge_centres, smooth_centres)
+                      extract_blobs, ground_to_world, refine_edge_centres, smooth_centres, world_to_ground)
 
 __all__ = [
     "RUN_PRESETS",
@@ -290,10 +290,7 @@ def track_trails(tracker: BlobTracker, ids: np.ndarray, poses: np.ndarray | None
         frames = np.asarray(track.frames[-length:], np.int64)
         xz = np.asarray(track.centres_xz_m[-length:], np.float64)
         if poses is not None and len(poses) > t and frames.max() < len(poses):
-            h = tracker.config.camera_height_m
-            p = np.stack([xz[:, 0], np.full(len(xz), h), xz[:, 1], np.ones(len(xz))], axis=1)
-            cur_T_k = np.linalg.inv(poses[t])[None] @ poses[frames]  # (n, 4, 4)
-            xz = np.einsum("nij,nj->ni", cur_T_k, p)[:, [0, 2]]
+            xz = world_to_ground(ground_to_world(xz, poses[frames], tracker.config.camera_height_m), poses[t])
         trails[track.track_id] = xz
     return trails
 

@@ -31,6 +31,8 @@ _LAZY = {
     "TrackState": "tracking.history",
     "refine_edge_centres": "tracking.history",
     "ConstantVelocityModel": "tracking.kalman",
+    "ground_to_world": "tracking.kalman",
+    "world_to_ground": "tracking.kalman",
     "SmoothingConfig": "tracking.smoothing",
     "smooth_centres": "tracking.smoothing",
     # metrics on the ground plane

@@ -21,7 +21,7 @@ import numpy as np
 
 from bevcore.errors import BevappsError
 
-__all__ = ["ConstantVelocityModel", "ground_rotation"]
+__all__ = ["ConstantVelocityModel", "ground_rotation", "ground_to_world", "world_to_ground"]
 
 
 def ground_rotation(cur_T_prev: np.ndarray, camera_height_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -40,6 +40,36 @@ def ground_rotation(cur_T_prev: np.ndarray, camera_height_m: float) -> tuple[np.
     """
     R, t = cur_T_prev[:3, :3], cur_T_prev[:3, 3]
     return R[np.ix_([0, 2], [0, 2])], R[[0, 2], 1] * camera_height_m + t[[0, 2]]
+
+
+def ground_to_world(centre_xz_m: np.ndarray, world_T_cam: np.ndarray, camera_height_m: float) -> np.ndarray:
+    """World points of ground points ``(x, camera_height_m, z)`` of a camera frame.
+
+    Args:
+        centre_xz_m: (N, 2) float ``(x, z)`` on the road in the camera frame, metres.
+        world_T_cam: (N, 4, 4) rigid poses, one per point, or one (4, 4) pose for all; metres.
+        camera_height_m: the camera's height above the road, metres (the points' ``y``).
+
+    Returns:
+        (N, 3) float64 world points, metres.
+    """
+    xz = np.asarray(centre_xz_m, np.float64)
+    cam = np.stack([xz[:, 0], np.full(len(xz), camera_height_m), xz[:, 1]], axis=1)
+    return np.einsum("...ij,...j->...i", world_T_cam[..., :3, :3], cam) + world_T_cam[..., :3, 3]
+
+
+def world_to_ground(world: np.ndarray, world_T_cam: np.ndarray) -> np.ndarray:
+    """Camera-frame ``(x, z)`` of world points: the inverse of :func:`ground_to_world` on x and z.
+
+    Args:
+        world: (N, 3) float world points, metres.
+        world_T_cam: (N, 4, 4) rigid poses, one per point, or one (4, 4) pose for all; metres.
+
+    Returns:
+        (N, 2) float64 ``(x, z)`` in the camera frame(s), metres.
+    """
+    cam = np.einsum("...ji,...j->...i", world_T_cam[..., :3, :3], world - world_T_cam[..., :3, 3])  # R^T (w - t)
+    return cam[:, [0, 2]]
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from bevcore.errors import BevappsError
-from tracking.kalman import ConstantVelocityModel
+from tracking.kalman import ConstantVelocityModel, ground_to_world, world_to_ground
 
 __all__ = ["SmoothingConfig", "smooth_centres"]
 
@@ -59,18 +59,6 @@ class SmoothingConfig:
         """
         return ConstantVelocityModel(dt_s=1.0 / frame_rate_hz, process_noise=self.process_noise,
                                      measurement_noise_m=self.measurement_noise_m)
-
-
-def _to_world(centre_xz_m: np.ndarray, poses: np.ndarray, camera_height_m: float) -> np.ndarray:
-    """(N, 3) world points of ground points ``(x, camera_height_m, z)`` seen through (N, 4, 4) poses."""
-    cam = np.column_stack([centre_xz_m[:, 0], np.full(len(centre_xz_m), camera_height_m), centre_xz_m[:, 1]])
-    return np.einsum("nij,nj->ni", poses[:, :3, :3], cam) + poses[:, :3, 3]
-
-
-def _to_camera(world: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """(N, 2) camera-frame ``(x, z)`` of (N, 3) world points through (N, 4, 4) rigid poses."""
-    cam = np.einsum("nji,nj->ni", poses[:, :3, :3], world - poses[:, :3, 3])  # R^T (w - t)
-    return cam[:, [0, 2]]
 
 
 def _smooth_one(frames: np.ndarray, xz: np.ndarray, model: ConstantVelocityModel) -> np.ndarray:
@@ -128,7 +116,7 @@ def smooth_centres(
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) <= frame.max() or frame.min() < 0:
             raise BevappsError(f"smooth_centres: poses of shape {poses.shape} do not cover frames "
                                f"{frame.min()}…{frame.max()}")
-        world = _to_world(centre, poses[frame], camera_height_m)
+        world = ground_to_world(centre, poses[frame], camera_height_m)
         points = world[:, [0, 2]]
     else:
         points = centre
@@ -148,5 +136,5 @@ def smooth_centres(
         else:
             w = world[rows].copy()
             w[:, 0], w[:, 2] = smoothed[:, 0], smoothed[:, 1]
-            out[rows] = _to_camera(w, poses[frame[rows]])
+            out[rows] = world_to_ground(w, poses[frame[rows]])
     return out

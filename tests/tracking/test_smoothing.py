@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bevcore.errors import BevappsError
-from tracking import SmoothingConfig, smooth_centres
+from tracking import SmoothingConfig, ground_to_world, smooth_centres, world_to_ground
 
 CONFIG = SmoothingConfig(enabled=True, process_noise=2.0, measurement_noise_m=0.4)
 
@@ -89,15 +89,14 @@ def test_a_track_that_starts_late_is_smoothed_as_the_same_track_from_frame_0():
 def test_ground_points_go_to_the_world_at_the_camera_height():
     """A camera pitched down by 0.1 rad, 2 m up a slope: the ground point (x, 1.65, z) of its frame
     lands at R (x, 1.65, z) + t, worked by hand, and comes back to (x, z)."""
-    from tracking.smoothing import _to_camera, _to_world
-
     c, s = np.cos(0.1), np.sin(0.1)
     pose = np.eye(4)
     pose[:3, :3] = [[1, 0, 0], [0, c, -s], [0, s, c]]
     pose[:3, 3] = [0.5, -2.0, 7.0]
-    world = _to_world(np.array([[3.0, 20.0]]), pose[None], 1.65)
+    world = ground_to_world(np.array([[3.0, 20.0]]), pose[None], 1.65)
     np.testing.assert_allclose(world[0], [3.5, -2.0 + 1.65 * c - 20 * s, 7.0 + 1.65 * s + 20 * c])
-    np.testing.assert_allclose(_to_camera(world, pose[None]), [[3.0, 20.0]])
+    np.testing.assert_allclose(world_to_ground(world, pose[None]), [[3.0, 20.0]])
+    np.testing.assert_allclose(world_to_ground(world, pose), [[3.0, 20.0]])  # one pose for all points
 
 
 def test_bad_inputs_are_refused_with_what_was_expected():
