@@ -81,7 +81,7 @@ RUN_PRESETS: dict[str, TrackRunConfig] = {
 #: 2000, layout/weights/MODEL_CARD.md), never on its test scenes. Without the default preset's
 #: re-identification of lost tracks: on the validation scenes it changed nothing (MOTA 0.683 with the
 #: stage-8 weights either way). The written tracks are smoothed (:mod:`tracking.smoothing`): on the
-#: validation scenes the mean L2 went 0.464 → 0.420 m with the shipped (stage-10) weights.
+#: validation scenes the mean L2 went 0.449 → 0.407 m with the shipped (stage-12) weights.
 RUN_PRESETS["monolayout"] = dataclasses.replace(
     RUN_PRESETS["default"],
     tracker=dataclasses.replace(PRESETS["default"], sigma_h=0.9, reidentify=False,

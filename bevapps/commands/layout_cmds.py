@@ -111,6 +111,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--device", default="cpu")
     e.add_argument("--json", type=Path, default=None, help="also write the scores as JSON")
     e.set_defaults(handler=run_eval_layout)
+    _register_export(subparsers)
+
+
+def _register_export(subparsers: argparse._SubParsersAction) -> None:
+    x = subparsers.add_parser(
+        "export-layout", help="write a MonoLayout checkpoint: one file, or the weight average of several",
+        description="Load bevapps MonoLayout checkpoints of one configuration and write their uniform "
+                    "weight average (weights and batch-norm statistics; one file: that model) without "
+                    "the training state; --int8 writes the packaged file's format.")
+    x.add_argument("weights", nargs="+", type=Path, help="checkpoint files (.pt, e.g. train-layout's best.pt)")
+    x.add_argument("--out", required=True, type=Path, help="the checkpoint file to write")
+    x.add_argument("--int8", action="store_true",
+                   help="store the weights as int8 with a per-output-channel scale (MonoLayout.save_compact)")
+    x.set_defaults(handler=run_export_layout)
 
 
 def register_bench_target(targets: argparse._SubParsersAction) -> None:
@@ -215,6 +229,16 @@ def run_train_layout(args: argparse.Namespace) -> int:
 
 
 # -- bevapps eval-layout ---------------------------------------------------------------------------------
+
+
+def run_export_layout(args: argparse.Namespace) -> int:
+    from layout.averaging import average_checkpoints
+
+    model = average_checkpoints(args.weights)
+    path = model.save_compact(args.out) if args.int8 else model.save(args.out)
+    what = "the average of " + ", ".join(map(str, args.weights)) if len(args.weights) > 1 else str(args.weights[0])
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB{', int8' if args.int8 else ''}): {what}")
+    return 0
 
 
 def _num(v: float | None) -> str:
