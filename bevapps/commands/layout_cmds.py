@@ -228,7 +228,7 @@ def run_train_layout(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- bevapps eval-layout ---------------------------------------------------------------------------------
+# -- bevapps export-layout -------------------------------------------------------------------------------
 
 
 def run_export_layout(args: argparse.Namespace) -> int:
@@ -239,6 +239,9 @@ def run_export_layout(args: argparse.Namespace) -> int:
     what = "the average of " + ", ".join(map(str, args.weights)) if len(args.weights) > 1 else str(args.weights[0])
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB{', int8' if args.int8 else ''}): {what}")
     return 0
+
+
+# -- bevapps eval-layout ---------------------------------------------------------------------------------
 
 
 def _num(v: float | None) -> str:
