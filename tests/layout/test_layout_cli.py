@@ -27,7 +27,7 @@ def test_help_lists_the_layout_commands(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     out = capsys.readouterr().out
-    for name in ("layout", "train-layout", "eval-layout", "bench"):
+    for name in ("layout", "train-layout", "eval-layout", "export-layout", "bench"):
         assert name in out
 
 
