@@ -53,7 +53,7 @@ __all__ = [
     "load_forecast_data_config",
     "make_windows",
     "read_bev_layer",
-    "read_bev_road",
+    "read_bev_layers",
     "scene_from_kitti",
 ]
 
@@ -157,15 +157,14 @@ def scene_from_kitti(
     cells = np.bincount(r.label_image.ravel(), minlength=len(o) + 1)[1:]
     label = np.where(cells > 0, np.arange(1, len(o) + 1), 0).astype(np.int64)
     t = r.num_frames
+    if isinstance(road, str) and road != "auto":
+        raise BevappsError(f"road must be an array, 'auto' or None, got {road!r}")
+    # lane markings and static obstacles where the root has them (bevapps synth), else zeros
+    root_road, lane, obstacles = read_bev_layers(dataset.root, seq, t, grid)
     if isinstance(road, str):
-        if road != "auto":
-            raise BevappsError(f"road must be an array, 'auto' or None, got {road!r}")
-        road = read_bev_road(dataset.root, seq, t, grid)
+        road = root_road
     if road is None:
         road = np.zeros((t, *grid.shape), np.float32)
-    # lane markings and static obstacles where the root has them (bevapps synth), else zeros
-    lane = read_bev_layer(dataset.root, seq, t, grid, "lane")
-    obstacles = read_bev_layer(dataset.root, seq, t, grid, "obstacles")
     return SceneSequence(
         lane=lane,
         obstacles=obstacles,
@@ -188,22 +187,22 @@ def scene_from_kitti(
 BEV_LAYERS = ("road", "lane", "obstacles")
 
 
-def read_bev_road(root: str | os.PathLike, seq: str, num_frames: int, grid: BevGrid) -> np.ndarray | None:
-    """Road layouts ``ROOT/bev/road/NNNN_FFFFFF.png`` (see :func:`read_bev_layer`).
+def read_bev_layers(root: str | os.PathLike, seq: str, num_frames: int,
+                    grid: BevGrid) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """The road, lane and obstacle layouts of ``seq`` (:func:`read_bev_layer`), each None where
+    the root has none: what the forecasting windows and the online forecaster both read.
 
     Args:
-        root: the KITTI tracking root.
-        seq: the sequence, four digits (``"0000"``).
-        num_frames: T, the frames 0 … T−1 to read.
-        grid: the BEV grid the images must match (N × N).
+        root, seq, num_frames, grid: as :func:`read_bev_layer`.
 
     Returns:
-        (T, N, N) float32 in [0, 1] (grey value / 255), or None when the root has none for ``seq``.
+        ``(road, lane, obstacles)``, each (T, N, N) float32 in [0, 1] or None.
 
     Raises:
-        InputFormatError: some frames are missing, or an image is not N × N (naming the file).
+        InputFormatError: as :func:`read_bev_layer`.
     """
-    return read_bev_layer(root, seq, num_frames, grid, "road")
+    road, lane, obstacles = (read_bev_layer(root, seq, num_frames, grid, kind) for kind in BEV_LAYERS)
+    return road, lane, obstacles
 
 
 def read_bev_layer(root: str | os.PathLike, seq: str, num_frames: int, grid: BevGrid,

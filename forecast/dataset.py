@@ -37,7 +37,7 @@ from bevcore.checks import check_shape
 from bevcore.constants import KITTI_FRAME_DT_S
 from bevcore.errors import BevappsError
 from forecast.grids import InferGrid, ground_transforms, transform_points_xz
-from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps, render_channels
+from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps, observed_inputs
 from forecast.windows import SceneSequence, WindowConfig, WindowSpec, find_windows, window_for
 from layout.grid import BevGrid
 
@@ -145,7 +145,8 @@ def build_sample(
         T = ground_transforms(scene.frame0_T_cam, frames, ref)
     render = frames if config.context == "per-frame" else frames[:h]
     r = len(render)
-    ch = render_channels(
+    # the inputs exactly as the online forecaster makes them (bevapps.forecast_run)
+    channels, past = observed_inputs(
         scene.road[render],
         scene.vehicle[render],
         scene.label_image[render],
@@ -157,14 +158,15 @@ def build_sample(
         None if scene.lane is None else scene.lane[render],
         None if scene.obstacles is None else scene.obstacles[render],
         (spec.size_lw_m[None, :r], spec.yaw_rad[None, :r]),
-    )[0]
-    xz = (
-        spec.centre_xz_m
-        if T is None
-        else transform_points_xz(T, spec.centre_xz_m[:, None], config.camera_height_m)[:, 0]
     )
+    ch = channels[0]
+    future_xz = (
+        spec.centre_xz_m[h:]
+        if T is None
+        else transform_points_xz(T[h:], spec.centre_xz_m[h:, None], config.camera_height_m)[:, 0]
+    )
+    xz = np.concatenate([past[0, :h], future_xz])
     out_grid = config.output_grid(scene.grid)
-    future_xz = xz[h:]
     return ForecastSample(
         sequence=scene.name,
         track_id=spec.track_id,

@@ -49,6 +49,7 @@ __all__ = [
     "InferAdapter",
     "gaussian_heatmaps",
     "minmax_normalise",
+    "observed_inputs",
     "render_channels",
     "rollout_input",
 ]
@@ -241,6 +242,54 @@ def render_channels(
         out[:, :, 0] = moved[:, :, 1]
     np.clip(out, 0.0, 1.0, out=out)
     return out
+
+
+def observed_inputs(
+    road: np.ndarray,
+    vehicle: np.ndarray,
+    label_image: np.ndarray,
+    target_label: np.ndarray,
+    target_xz_m: np.ndarray,
+    grid: BevGrid,
+    config: AdapterConfig,
+    ref_T_frame: np.ndarray | None = None,
+    lane: np.ndarray | None = None,
+    obstacles: np.ndarray | None = None,
+    target_box: tuple[np.ndarray, np.ndarray] | None = None,
+    *,
+    render: bool = True,
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """The forecaster's inputs for B targets observed over the same T frames.
+
+    The one place where they are made: the forecasting windows of training and
+    ``eval-forecast`` (:func:`forecast.dataset.build_sample`) and the online forecaster of
+    ``bevapps forecast`` and the demo (:class:`bevapps.forecast_run.OnlineForecaster`) both
+    call it, so that the same layouts and target histories give the same model inputs.
+
+    Args:
+        road, vehicle, label_image, target_label, target_xz_m, grid, config, ref_T_frame, lane,
+            obstacles, target_box: as :func:`render_channels` (layouts (T, N, N); the targets'
+            labels (B, T), centres (B, T, 2) metres in each frame's own camera frame).
+        render: False: no channels (None), only the centres (a baseline needs no channels).
+
+    Returns:
+        ``(channels, past_xz_m)``: (B, T, 5, M, M) float32 channels (:func:`render_channels`) and
+        (B, T, 2) float64 target centres in the reference camera frame, metres (moved with
+        ``ref_T_frame`` on the ground plane at ``config.camera_height_m``; as given without);
+        channels None where ``render`` is False.
+
+    Raises:
+        BevappsError: as :func:`render_channels`.
+    """
+    channels = None
+    if render:
+        channels = render_channels(road, vehicle, label_image, target_label, target_xz_m, grid, config,
+                                   ref_T_frame, lane, obstacles, target_box)
+    xz = np.asarray(target_xz_m, np.float64)
+    if ref_T_frame is None:
+        return channels, xz
+    past = transform_points_xz(ref_T_frame, xz.transpose(1, 0, 2), config.camera_height_m).transpose(1, 0, 2)
+    return channels, past
 
 
 def minmax_normalise(x: torch.Tensor, where: str = "") -> torch.Tensor:

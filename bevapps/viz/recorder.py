@@ -143,6 +143,14 @@ class NullRecorder:
         """
         return None
 
+    def clear_forecasts(self, frame: int, time_s: float) -> None:
+        """Nothing is logged.
+
+        Args:
+            as :meth:`Recorder.clear_forecasts`; ignored.
+        """
+        return None
+
     def log_scalar(self, name: str, frame: int, time_s: float, value: float) -> None:
         """Nothing is logged.
 
@@ -219,6 +227,7 @@ class Recorder(NullRecorder):
         self._interrupted = False
         self._time: tuple[int, float] | None = None
         self._last_class_image: dict[str, np.ndarray] = {}  # entity → last logged class image
+        self._forecast_ids: set[int] = set()  # targets whose forecast is shown (logged, not cleared)
 
         if rrd is not None:  # fail before any work starts
             self.rrd_path, self._tmp = prepare_rrd(Path(rrd))
@@ -582,6 +591,7 @@ class Recorder(NullRecorder):
         self._set_time(frame, time_s)
         self._rec.log(f"{FORECAST}/{tid}", rr.LineStrips2D([traj], colors=FORECAST_RGB, radii=0.15),
                       rr.Points2D(traj, colors=FORECAST_RGB, radii=0.35))
+        self._forecast_ids.add(tid)
         if heatmap is not None:
             h = np.asarray(check_grid_image("heatmap", heatmap, grid), np.float32)
             if not np.isfinite(h).all():
@@ -614,6 +624,23 @@ class Recorder(NullRecorder):
         self._set_time(frame, time_s)
         self._rec.log(f"{FORECAST}/{int(target_id)}", rr.Clear(recursive=True))
         self._rec.log(f"{TRUTH}/{int(target_id)}", rr.Clear(recursive=True))
+        self._forecast_ids.discard(int(target_id))
+
+    def clear_forecasts(self, frame: int, time_s: float) -> None:
+        """Remove every forecast still shown from this frame on: a new sequence starts here.
+
+        Called at a sequence's first frame, so that a replay of several sequences never shows
+        the last one's forecasts and never gets a frame past the last sequence's end.
+
+        Args:
+            frame: the ``frame`` timeline value (>= 0).
+            time_s: the ``time`` timeline value, seconds (finite).
+
+        Raises:
+            BevappsError: ``frame`` < 0 or ``time_s`` not finite.
+        """
+        for tid in sorted(self._forecast_ids):
+            self.clear_forecast(frame, time_s, tid)
 
     def log_scalar(self, name: str, frame: int, time_s: float, value: float) -> None:
         """One value of the series ``metrics/<name>`` (e.g. ``live_tracks``, ``ade_m``).

@@ -210,6 +210,28 @@ def test_rrd_holds_the_forecasts(sample_root, tmp_path):
     assert read_component(rrd, "world/tracks", "Points2D:positions")  # tracks are logged too
 
 
+def test_a_replay_of_two_sequences_clears_forecasts_within_their_frames(tmp_path):
+    """Track A is forecast up to the last frame of each sequence: its forecast goes at the
+    second sequence's first frame, and nothing is logged past the second one's end (the
+    replay has exactly 2 × 40 frames, whatever is alive at the end)."""
+    pytest.importorskip("rerun")
+    from bevapps.viz import Recorder, read_component, summarise_rrd
+
+    grid = BevGrid()
+    occ = _straight_scene(grid)
+    rrd = tmp_path / "two.rrd"
+    with Recorder.open(rrd, grid=grid) as rec:
+        for offset in (0, 40):
+            res = forecast_raster(occ, grid, BaselineForecaster("constant-velocity"), recorder=rec,
+                                  frame_offset=offset)
+            assert res.forecasts[-1]["frame"] == 39  # alive and forecast at the sequence's end
+    assert summarise_rrd(rrd).frames == 80
+    cleared = read_component(rrd, "world/forecast/1", "Clear:is_recursive")
+    assert sorted(cleared) == [40]
+    logged = read_component(rrd, "world/forecast/1", "Points2D:positions")
+    assert min(logged) == 9 and 40 + 9 in logged and max(logged) == 79
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [

@@ -127,19 +127,30 @@ def test_train_config_errors(kwargs, message):
 
 
 def test_tiny_overfit_on_one_straight_line():
-    """On the fixed grid the network has to learn the motion itself."""
+    """On the fixed grid the network has to learn the motion itself.
+
+    The argmax positions move in whole 1.25 m cells and the path to them differs between CPU
+    kernels (AVX-512, AVX2, default: measured 12 steps give 0.68-2.2 m), so the run trains in
+    blocks of 6 steps until it is below one cell, for at most 60 steps (every kernel set got
+    there by step 18-42); an untrained or non-learning model stays near 10 m."""
     sample = straight_sample(history=5, future=5)
     model = dataclasses.replace(MODEL, frame="grid")
     config = train_config(lr=1e-2, position_loss_weight=0.0)  # the heatmap KL alone
     trainer = ForecastTrainer(model, config, ADAPTER, [sample], [sample], "unused.pt", log=lambda _: None)
     batch = collate_samples([sample, sample])
     before = predict_windows(trainer.model, [sample], ADAPTER)
-    for _ in range(12):
-        trainer.train_step(batch, p_teacher=0.0)  # fully autoregressive: roll-out error is what is learned
-    after = predict_windows(trainer.model, [sample], ADAPTER)
     err_before = np.linalg.norm(before.model_xz_m - before.true_xz_m, axis=-1).mean()
-    err_after = np.linalg.norm(after.model_xz_m - after.true_xz_m, axis=-1).mean()
-    assert err_after < 1.0, (err_before, err_after)  # < one 1.25 m cell on average over the roll-out
+    errors = []
+    for _ in range(10):
+        for _ in range(6):
+            trainer.train_step(batch, p_teacher=0.0)  # fully autoregressive: roll-out error is what is learned
+        after = predict_windows(trainer.model, [sample], ADAPTER)
+        errors.append(float(np.linalg.norm(after.model_xz_m - after.true_xz_m, axis=-1).mean()))
+        if errors[-1] < 1.0:
+            break
+    err_after = errors[-1]
+    assert err_before > 3.0, err_before  # the untrained model is far off: the test can fail
+    assert err_after < 1.0, (err_before, errors)  # < one 1.25 m cell on average over the roll-out
     assert err_after < 0.25 * err_before
     assert after.loss < before.loss
     # the baselines ran on the same windows: constant velocity is exact on a straight line
