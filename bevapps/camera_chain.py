@@ -105,6 +105,7 @@ def run_camera_chain(
     recorder: NullRecorder | None = None,
     frame_offset: int = 0,
     progress: bool = False,
+    workers: int = 1,
 ) -> CameraChainResult:
     """Render scene 0 of ``seed`` (``frames`` frames) into ``out`` and run the chain on it.
 
@@ -118,14 +119,13 @@ def run_camera_chain(
         forecaster: the forecaster for :func:`~bevapps.forecast_run.forecast_sequence`.
         seed: seed of the synthetic scene.
         frames: frames to render (0.1 s apart).
-        track_config: tracks (and forecasts) the network's layouts; default the ``monolayout``
-            run preset.
-        oracle_config: tracks the rasterised labels beside them; default the ``default`` preset.
+        track_config: tracks (and forecasts) the network's layouts (default preset ``monolayout``).
+        oracle_config: tracks the rasterised labels beside them (default preset ``default``).
         run: forecast-run settings; None for the defaults of ``forecast_sequence``.
         recorder: where to log the camera images, ground-truth boxes, layouts, tracks and
             forecasts; default a :class:`~bevapps.viz.NullRecorder`.
         frame_offset: added to the frame numbers logged (several runs in one recording).
-        progress: show progress bars on stderr.
+        progress, workers: progress bars on stderr; processes for the layout network (one thread each).
 
     Returns:
         The :class:`CameraChainResult`: layout scores per kind, tracking and oracle MOT rows,
@@ -149,7 +149,7 @@ def run_camera_chain(
     grid = model.grid
 
     t0 = time.perf_counter()
-    road, vehicle = layouts_from_images(dataset, SEQUENCE, model, progress=progress)
+    road, vehicle = layouts_from_images(dataset, SEQUENCE, model, progress=progress, workers=workers)
     seconds["layout"] = time.perf_counter() - t0
     layout_scores = _score_layouts(out, road, vehicle)
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -65,7 +65,8 @@ class OnlineEvalConfig:
     10 Hz); gate_m: the farthest a forecast's centre may lie from its ground-truth vehicle's
     at frame t, metres; stationary_mps: below this speed over the observed second a window is
     stationary, m/s; frame_rate_hz: the sequences' frame rate; horizons_s: the metric
-    horizons, seconds; vehicle_types: the KITTI types a forecast can be tied to."""
+    horizons, seconds; vehicle_types: the KITTI types a forecast can be tied to; every: forecast
+    at frames 0, K, 2K, … (1: every frame, the default; the demo forecasts once a second)."""
 
     history_frames: int = 10
     future_frames: int = 30
@@ -74,8 +75,11 @@ class OnlineEvalConfig:
     frame_rate_hz: float = KITTI_FRAME_RATE_HZ
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0)
     vehicle_types: tuple[str, ...] = VEHICLE_CLASSES
+    every: int = 1
 
     def __post_init__(self) -> None:
+        if isinstance(self.every, bool) or not isinstance(self.every, (int, np.integer)) or self.every < 1:
+            raise BevappsError(f"every must be a positive integer, got {self.every!r}")
         for name in ("history_frames", "future_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 2:
@@ -224,10 +228,16 @@ def _common(name: str, values: dict[str, Any]) -> Any:
 
 
 def _run_methods(dataset: KittiTracking, seq: str, source: str, forecasters: dict[str, Any], track_config: Any,
-                 run: ForecastRunConfig, layouts: Any, progress: bool, seconds: dict[str, float]) -> dict[str, Any]:
-    """``{method: ForecastRunResult}`` of one sequence; adds each run's time to ``seconds``."""
+                 run: ForecastRunConfig, layouts: Any, progress: bool, seconds: dict[str, float],
+                 given: Mapping[str, Any]) -> dict[str, Any]:
+    """``{method: ForecastRunResult}`` of one sequence (``given`` ones as they are); adds each
+    run's time to ``seconds``."""
     out = {}
     for name, forecaster in forecasters.items():
+        if name in given:
+            out[name] = given[name]
+            seconds[name] = seconds.get(name, 0.0) + given[name].seconds
+            continue
         t0 = time.perf_counter()
         out[name] = forecast_sequence(dataset, seq, source, forecaster, track_config=track_config, run=run,
                                       layouts=layouts, progress=progress)
@@ -301,6 +311,7 @@ def evaluate_online(
     layout_model: Any = None,
     config: OnlineEvalConfig | None = None,
     progress: bool = False,
+    given: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> OnlineEvalResult:
     """Run every forecaster online on ``seqs`` and score them on the same ground-truth windows.
 
@@ -316,6 +327,8 @@ def evaluate_online(
             sequence and given to every method.
         config: windows, gate and kinds (:class:`OnlineEvalConfig`); None = the defaults.
         progress: progress bars (sequences, and each run's frames).
+        given: ``{sequence: {method: ForecastRunResult}}`` runs already made (e.g. the demo's own,
+            logged ones), with this ``source``, preset and ``config.every``: used instead of a new run.
 
     Returns:
         The :class:`OnlineEvalResult`: per-window truth, every method's forecasts, kinds and counts.
@@ -340,7 +353,8 @@ def evaluate_online(
             raise BevappsError("source 'monolayout' needs a layout model (layout_model)")
         if layout_model.grid != grid:
             raise BevappsError(f"the layout model's grid {layout_model.grid} differs from the forecasters' {grid}")
-    run = ForecastRunConfig(history_frames=cfg.history_frames, steps=cfg.future_frames, every=1)
+    run = ForecastRunConfig(history_frames=cfg.history_frames, steps=cfg.future_frames, every=cfg.every)
+    given = {normalise_sequence(k): v for k, v in (given or {}).items()}
     names = tuple(forecasters)
     acc = _Windows(names)
     seconds: dict[str, float] = {}
@@ -348,7 +362,8 @@ def evaluate_online(
     for seq in tqdm(seqs, desc="eval-forecast --online", unit="seq", disable=not progress or None):
         layouts = layouts_from_images(dataset, seq, layout_model, progress=progress) if source == "monolayout" \
             else None
-        runs = _run_methods(dataset, seq, source, forecasters, track_config, run, layouts, progress, seconds)
+        runs = _run_methods(dataset, seq, source, forecasters, track_config, run, layouts, progress, seconds,
+                            given.get(seq, {}))
         ego[seq] = _common(f"ego compensation on {seq}", {m: r.ego_compensated for m, r in runs.items()})
         gt_ids, gt_xz = _ground_truth(dataset, seq, next(iter(runs.values())).num_frames, cfg.vehicle_types)
         acc.add_sequence(seq, runs, gt_ids, gt_xz, dataset.poses(seq) if ego[seq] else None, cfg, grid, cam_h)
@@ -423,7 +438,8 @@ def format_online_report(result: OnlineEvalResult, miss_threshold_m: float = 2.0
     no_pose = [s for s, e in result.ego_compensated.items() if not e]
     kinds = ", ".join(f"{k} {int((result.kind == k).sum())}" for k in KINDS)
     lines = [
-        f"online forecasts ({result.source}, every frame) of sequences {', '.join(result.sequences)} by "
+        f"online forecasts ({result.source}, {'every frame' if cfg.every == 1 else f'every {cfg.every} frames'}) "
+        f"of sequences {', '.join(result.sequences)} by "
         f"{', '.join(result.methods)} on the same tracker output; truth: labelled {'/'.join(cfg.vehicle_types)} "
         f"centres tied at frame t (optimal assignment, gate {cfg.gate_m:g} m)",
         "forecasts (untied): " + ", ".join(f"{m} {result.forecasts[m]} ({result.unmatched[m]})"

@@ -74,10 +74,14 @@ class ModelForecaster:
     needs_channels = True
     name = "model"
 
-    def __init__(self, model: Any, adapter: Any, history_frames: int = 10) -> None:
+    def __init__(self, model: Any, adapter: Any, history_frames: int = 10, conditioning: Any = None) -> None:
+        from forecast.conditioning import HistoryConditioning
+
         self.model = model.eval()
         self.adapter = adapter
         self.history_frames = history_frames
+        #: what is done with a tracker's history around the network (forecast.conditioning)
+        self.conditioning = HistoryConditioning() if conditioning is None else conditioning
         if adapter.grid != "native":
             raise BevappsError(f"the forecaster runs on the adapter's native grid; adapter grid = {adapter.grid!r}")
 
@@ -87,7 +91,8 @@ class ModelForecaster:
 
     def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
                 want_heatmap: bool = False) -> ForecastBatch:
-        """The model's forecast of every target of a frame, in one batched call.
+        """The model's forecast of every target of a frame, in one batched call, with the history
+        conditioning of :attr:`conditioning` (:func:`forecast.conditioning.conditioned_forecast`).
 
         Args:
             channels: (B, H, 5, N, N) float32, the adapter's channels of each target's H frames.
@@ -104,14 +109,22 @@ class ModelForecaster:
         """
         import torch
 
+        from forecast.conditioning import conditioned_forecast
+
         if channels is None:
             raise BevappsError("the model forecaster needs the adapter's channels")
-        with torch.inference_mode():
+        heat: list[np.ndarray] = []
+
+        def network(history: np.ndarray) -> np.ndarray:
             out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter,
-                                      history_xz_m=torch.from_numpy(np.ascontiguousarray(past_xz_m)))
-            traj = out.trajectory_xz_m.cpu().numpy().astype(np.float64)
-            heat = out.grid_heatmaps().amax(dim=1).cpu().numpy() if want_heatmap else None
-        return ForecastBatch(traj, heat)
+                                      history_xz_m=torch.from_numpy(np.ascontiguousarray(history)))
+            if want_heatmap:
+                heat.append(out.grid_heatmaps().amax(dim=1).cpu().numpy())
+            return out.trajectory_xz_m.cpu().numpy().astype(np.float64)
+
+        with torch.inference_mode():
+            traj = conditioned_forecast(past_xz_m, steps, network, self.conditioning, self.model.config.frame_rate_hz)
+        return ForecastBatch(traj, heat[0] if heat else None)
 
 
 def checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:

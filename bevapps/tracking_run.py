@@ -352,8 +352,8 @@ TRACK_SOURCES = ("labels", "detections", "monolayout")
 
 
 def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int = 8,
-                        progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Run a :class:`layout.MonoLayout` over ``image_02`` of ``seq``.
+                        progress: bool = False, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Run a :class:`layout.MonoLayout` over ``image_02`` of ``seq`` (:func:`bevapps.layout_workers.predict_layouts`).
 
     A frame whose image cannot be read is empty, with a warning, so one bad file never stops a
     run (a failing batch is retried image by image).
@@ -364,6 +364,7 @@ def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int
         model: the layout network (``predict``, ``grid``).
         batch_size: images per forward pass.
         progress: show a progress bar on stderr.
+        workers: processes of one torch thread each (1: this one); the layouts are the same.
 
     Returns:
         ``(road, vehicle)``, each (T, N, N) float32 occupancy in [0, 1] on the model's grid
@@ -372,31 +373,14 @@ def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int
     Raises:
         InputFormatError: the sequence has no ``image_02`` frames.
     """
+    from bevapps.layout_workers import predict_layouts
+
     paths = dataset.image_paths(seq)
     if not paths:
         raise InputFormatError(f"sequence {seq}: no image_02 frames for --source monolayout", dataset.image_dir(seq))
-    grid = model.grid
-    road = np.zeros((len(paths), *grid.shape), np.float32)
-    vehicle = np.zeros_like(road)
-    starts = range(0, len(paths), batch_size)
-    if progress:
-        starts = tqdm(starts, desc=f"layout {seq}", unit="batch", leave=False, disable=None)
-    for a in starts:
-        chunk = list(range(a, min(a + batch_size, len(paths))))
-        try:
-            layouts = model.predict([paths[i] for i in chunk], batch_size=batch_size, frames=chunk)
-        except BevappsError:  # find the bad file(s), keep the rest
-            layouts = []
-            for i in chunk:
-                try:
-                    layouts.append(model.predict(paths[i], frames=None))
-                except BevappsError as exc:
-                    warnings.warn(f"{paths[i]}: skipped ({exc})", stacklevel=2)
-                    layouts.append(None)
-        for i, lay in zip(chunk, layouts):
-            if lay is not None:
-                road[i], vehicle[i] = lay.road, lay.vehicle
-    return road, vehicle
+    with tqdm(total=len(paths), desc=f"layout {seq}", unit="image", leave=False,
+              disable=None if progress else True) as bar:
+        return predict_layouts(model, paths, batch_size, workers, on_batch=bar.update)
 
 
 def track_sequence(

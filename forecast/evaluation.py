@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from forecast.baselines import BASELINES
+from forecast.conditioning import HistoryConditioning, conditioned_forecast
 from forecast.dataset import collate_samples
 from forecast.infer_adapter import AdapterConfig
 from forecast.losses import check_batch_grid, future_targets, heatmap_kl_loss
@@ -92,6 +93,7 @@ def predict_windows(
     batch_size: int = 16,
     top_k: int = 5,
     progress: bool = False,
+    conditioning: HistoryConditioning | None = None,
 ) -> WindowPredictions:
     """Roll the model out and run every baseline on every window of ``dataset``.
 
@@ -106,6 +108,9 @@ def predict_windows(
         batch_size: windows per batch.
         top_k: number of heatmap peaks for the top-k errors and candidate trajectories.
         progress: show a tqdm bar.
+        conditioning: the model's history conditioning (:mod:`forecast.conditioning`), as the
+            online forecaster applies it (``eval-forecast``: the packaged one); None: the network
+            on the centres as observed (training's validation).
 
     Returns:
         The :class:`WindowPredictions` of all windows: trajectories (W, F, 2) metres, top-k
@@ -124,18 +129,24 @@ def predict_windows(
     for batch in progress_bar(window_loader(dataset, batch_size, False), "eval", progress):
         check_batch_grid(model, batch)
         steps = batch["future_xz_m"].shape[1]
-        state = model.precondition(batch["inputs"], batch["history_xz_m"])
-        logits, _ = model.continue_rollout(state, steps, adapter=adapter, future_context=batch.get("future_context"))
-        heat = model.heatmap(logits)
+        hist = batch["history_xz_m"].numpy()
+        run: dict[str, Any] = {}
+
+        def network(history: np.ndarray) -> np.ndarray:
+            state = model.precondition(batch["inputs"], torch.as_tensor(history, dtype=batch["history_xz_m"].dtype))
+            logits, _ = model.continue_rollout(state, steps, adapter=adapter, future_context=batch.get("future_context"))
+            run.update(logits=logits, heat=model.heatmap(logits), offsets=model.output_offsets(state, steps))
+            return (model.positions(run["heat"]) + run["offsets"]).cpu().numpy().astype(np.float64)
+
+        traj = network(hist) if conditioning is None else \
+            conditioned_forecast(hist, steps, network, conditioning, model.config.frame_rate_hz)
+        logits, heat, offsets = run["logits"], run["heat"], run["offsets"]
         b = heat.shape[0]
-        offsets = model.output_offsets(state, steps)
         target, valid = future_targets(model, adapter, batch, offsets)
         losses += float(heatmap_kl_loss(logits, target, valid)) * b
         n += b
         true = batch["future_xz_m"].numpy()
-        hist = batch["history_xz_m"].numpy()
         off = offsets.cpu().numpy().astype(np.float64)
-        traj = (model.positions(heat) + offsets).cpu().numpy().astype(np.float64)
         parts["model"].append(traj)
         heat_np = heat.cpu().numpy()
         # a peak q of a map on its frame is the point q + offset: compare q with truth − offset

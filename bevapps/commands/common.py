@@ -136,6 +136,8 @@ def count(lo: int = 1, hi: int | Callable[[], int] | None = None, why: str = "")
 #: ``--threads``: no more than the cores this process may use (more only compete for them; a huge
 #: value makes torch start that many threads and run out of memory).
 THREADS = count(1, cpu_cores, "the CPU cores this process may use (more threads only compete for them)")
+#: ``--workers``: processes of one thread each, no more than the cores this process may use
+WORKERS = count(1, cpu_cores, "the CPU cores this process may use (more processes only compete for them)")
 #: ``--batch-size`` of the networks
 BATCH_SIZE = count(1, 4096, "a larger batch does not fit in memory at the networks' input sizes")
 #: ``--grid-size``: see :data:`layout.grid.MAX_GRID_SIZE`

@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from bevapps.commands.common import THREADS, bundled_kitti_root, check_outputs, load_layout_model
+from bevapps.commands.common import THREADS, WORKERS, bundled_kitti_root, check_outputs, cpu_cores, load_layout_model
 from bevapps.viz import Recorder, add_viz_args
 from bevcore.errors import BevappsError
 
@@ -33,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=THREADS, default=1,
                    help="torch CPU threads for the networks (default 1: more threads on a busy machine were "
                    "many times slower)")
+    p.add_argument("--workers", type=WORKERS, default=None,
+                   help="processes for the layout network of the camera chain, one torch thread each (default: "
+                   "2 where this process may use 2 cores or more, else 1; the layouts are the same)")
     p.add_argument("--no-camera", action="store_true", help="skip the synthetic camera-image chain")
     p.set_defaults(handler=run)
 
@@ -93,24 +96,35 @@ def _forecasting(args, dataset, grid, config, recorder) -> int:
     offset = 0
     print(f"forecasting 3 s ahead every {FORECAST_EVERY} frames on the tracked detections "
           f"(ConvLSTM-ENet, packaged weights) → {args.out / 'forecasts'}")
+    runs = {}
     for seq in dataset.sequences():
         result = forecast_sequence(dataset, seq, "detections", forecaster, out_dir=args.out / "forecasts",
                                    track_config=config, run=ForecastRunConfig(every=FORECAST_EVERY), grid=grid,
                                    recorder=recorder, frame_offset=offset, progress=True)
+        runs[seq] = {"model": result}
         offset += result.num_frames
         print(f"  {seq}: {len(result.forecasts)} forecasts of {result.targets} vehicles, "
               f"{1000 * result.forecast_seconds / max(result.model_calls, 1):.0f} ms per batched model call")
     from bevapps.commands.train_forecast import seen_sequences
+    from bevapps.forecast_online_eval import (ONLINE_BASELINES, OnlineEvalConfig, evaluate_online,
+                                              format_online_report)
 
+    # the headline: the forecasts just made (and the baselines on the same tracks), against the labels
+    print("\nthese forecasts, as users get them (tracked detections → forecaster), against the labelled vehicles:")
+    online = evaluate_online(dataset, dataset.sequences(), "detections",
+                             {"model": forecaster, **{b: make_forecaster(b) for b in ONLINE_BASELINES}},
+                             track_config=config, config=OnlineEvalConfig(every=FORECAST_EVERY), given=runs)
+    print(format_online_report(online))
     seen = [s for s in dataset.sequences() if s in seen_sequences()]
-    print("\nforecasting windows of the ground-truth tracks (1 s observed + 3 s future): model vs baselines; "
+    print("\nupper bound: forecasting windows of the ground-truth tracks (1 s observed + 3 s future), model vs "
+          "baselines; "
           + (f"NOTE: sequence(s) {', '.join(seen)} were used to train or select the packaged model (training "
              "data, not a test)" if seen else "none of these sequences was used to train or select the packaged "
              "model (they are in its test split)"))
     run_eval_forecast(argparse.Namespace(
         kitti_root=dataset.root, seq=dataset.sequences(), checkpoint=None, config=None, batch_size=16, top_k=5,
         miss_threshold_m=2.0, threads=max(1, args.threads), json=args.out / "forecast_metrics.json",
-        no_progress=False))
+        no_progress=False, online=None, preset=None))
     print()
     return offset
 
@@ -139,7 +153,8 @@ def _camera(args, grid, config, recorder, offset: int) -> None:
     result = run_camera_chain(out, model, make_forecaster("model"), seed=CAMERA_SEED, frames=CAMERA_FRAMES,
                               track_config=RUN_PRESETS["monolayout"], oracle_config=config,
                               run=ForecastRunConfig(every=FORECAST_EVERY),
-                              recorder=recorder, frame_offset=offset, progress=True)
+                              recorder=recorder, frame_offset=offset, progress=True,
+                              workers=args.workers or min(2, cpu_cores()))
     secs = ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
     print(f"  {result.num_frames} frames ({secs}); {len(result.forecast.forecasts)} forecasts of "
           f"{result.forecast.targets} vehicles")

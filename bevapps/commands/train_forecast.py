@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, check_outputs, count, number
+from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES as ONLINE_SOURCES, default_preset
 from bevcore.errors import BevappsError
 from bevcore.files import atomic_write_text, check_output_file
 
@@ -61,11 +62,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "the last displacement (constant-velocity), a constant-velocity Kalman filter and a "
                     "constant-turn-rate model (ctrv), on all windows, on the windows whose whole future stays on "
                     "the grid and on the turning windows; each table ends with the model's ratio to the "
-                    "strongest baseline.")
+                    "strongest baseline. With --online SOURCE: the forecasts users get from bevapps forecast, "
+                    "scored against the labelled vehicles they track.")
     e.add_argument("--kitti-root", type=Path, default=None, help="KITTI tracking root (default: the bundled sample)")
     e.add_argument("--seq", action="append", default=None, metavar="NNNN",
                    help="sequence to evaluate; repeat (default: the checkpoint's validation sequences, or every "
-                   "sequence of a root without them)")
+                   "sequence of a root without them; with --online every sequence of the root)")
     e.add_argument("--all-sequences", action="store_true",
                    help="evaluate every sequence of the root (e.g. a bevapps synth root of test scenes)")
     e.add_argument("--checkpoint", type=Path, default=None,
@@ -78,6 +80,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--miss-threshold-m", type=number(0, 1000, lo_open=True, why="metres"), default=2.0)
     e.add_argument("--threads", type=THREADS, default=1)
     e.add_argument("--json", type=Path, default=None, help="also write the tables as JSON")
+    e.add_argument("--online", choices=ONLINE_SOURCES, default=None,
+                   help="score the online path instead (bevapps forecast --source SOURCE, a forecast at every "
+                   "frame): the model and the ctrv, cv-least-squares and constant-velocity baselines on the same "
+                   "tracks, each forecast tied to a labelled Car/Van/Truck within 2 m at its frame, on the windows "
+                   "(sequence, frame, vehicle) every method forecast, the vehicle labelled and on the grid over "
+                   "its 1 s + 3 s; tables on all, stationary, straight and turning windows (default sequences: "
+                   "every sequence of the root; monolayout runs the packaged layout network on image_02)")
+    e.add_argument("--preset", choices=list(RUN_PRESETS), default=None,
+                   help="tracking preset of --online (default: 'monolayout' for monolayout, else 'default')")
+    e.add_argument("--raw-history", action="store_true",
+                   help="the network on the centres as observed: no fitted history, no stationary gate "
+                   "(forecast.conditioning; on by default, as bevapps forecast runs the model)")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(handler=run_eval_forecast)
 
@@ -252,6 +266,20 @@ def seen_sequences(checkpoint: Path | None = None) -> set[str]:
 
 
 
+def conditioning(args: argparse.Namespace) -> Any:
+    """The model's history conditioning for ``--raw-history`` (off) or by default (the packaged one)."""
+    from forecast.conditioning import RAW, HistoryConditioning
+
+    return RAW if getattr(args, "raw_history", False) else HistoryConditioning()
+
+
+def describe(c: Any) -> str:
+    """One phrase for a :class:`forecast.conditioning.HistoryConditioning`."""
+    fit = "as observed" if c.fit_order is None else f"fitted (order-{c.fit_order} least squares)"
+    gate = f", stationary below {c.stationary_mps:g} m/s" if c.stationary_mps > 0 else ""
+    return fit + gate
+
+
 def run_eval_forecast(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
@@ -267,6 +295,10 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     from forecast.evaluation import evaluate_methods, predict_windows
     from bevcore.checkpoints import load_weights_file
 
+    if args.online is not None:
+        return run_eval_forecast_online(args)
+    if args.preset is not None:
+        raise BevappsError("--preset is only used with --online")
     check_outputs(args)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -296,7 +328,7 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
         raise BevappsError(f"no forecasting windows in sequence(s) {', '.join(seqs)}")
     t0 = time.monotonic()
     pred = predict_windows(model, data, adapter, batch_size=args.batch_size, top_k=args.top_k,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, conditioning=conditioning(args))
     seconds = time.monotonic() - t0
     kw = {"frame_rate_hz": model.config.frame_rate_hz, "miss_threshold_m": args.miss_threshold_m}
     in_grid = pred.future_in_grid.all(axis=1)
@@ -310,7 +342,8 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     print(f"checkpoint {ckpt}; sequences {', '.join(seqs)}; {len(data)} windows "
           f"({windows.history_frames} observed + {windows.future_frames} future frames, stride "
           f"{windows.stride_frames}); context {adapter.context}; ego compensation {adapter.ego_compensation}; "
-          f"positions {model.config.position}; rolled out in {seconds:.1f} s")
+          f"positions {model.config.position}; history {describe(conditioning(args))}; rolled out in "
+          f"{seconds:.1f} s")
     print(f"turning windows (heading change >= 15 deg over the 3 s, 3-frame headings above 1.7 m/s): "
           f"{int(turning.sum())} of {len(data)} ({turning.mean():.1%})")
     for name, table in tables.items():
@@ -323,4 +356,44 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
                 "turning_windows": int(turning.sum())}
         atomic_write_text(args.json, json.dumps({name: json.loads(metrics_json(t, **meta))
                                                  for name, t in tables.items()}, indent=2) + "\n")
+    return 0
+
+
+def run_eval_forecast_online(args: argparse.Namespace) -> int:
+    """``eval-forecast --online SOURCE``: :func:`bevapps.forecast_online_eval.evaluate_online`."""
+    import torch
+
+    from bevapps.commands.common import bundled_kitti_root, load_layout_model, unique_sequences
+    from bevapps.forecast_online_eval import evaluate_online, format_online_report, online_forecasters, online_json
+    from bevapps.kitti import KittiTracking
+    from forecast.model import DEFAULT_WEIGHTS
+
+    if args.config is not None:
+        raise BevappsError("--config is not used with --online: the model runs with its checkpoint's adapter config")
+    if args.all_sequences and args.seq:
+        raise BevappsError("--all-sequences and --seq exclude each other")
+    check_outputs(args)
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+    seqs = checked_sequences(dataset, unique_sequences(args.seq) if args.seq else dataset.sequences(), "sequence(s)")
+    preset = args.preset or default_preset(args.online)
+    forecasters = online_forecasters(args.checkpoint)
+    forecasters["model"].conditioning = conditioning(args)
+    layout_model = load_layout_model(None, "road+vehicle") if args.online == "monolayout" else None
+    result = evaluate_online(dataset, seqs, args.online, forecasters, track_config=RUN_PRESETS[preset],
+                             layout_model=layout_model, progress=not args.no_progress)
+    if result.num_windows == 0:
+        raise BevappsError(f"no window in sequence(s) {', '.join(seqs)} that every method forecast with its vehicle "
+                           f"labelled and on the grid over the 40 frames ({result.dropped_missing} unlabelled in "
+                           f"some frame, {result.dropped_off_grid} off the grid, {result.dropped_not_common} not "
+                           "forecast by every method)")
+    ckpt = args.checkpoint if args.checkpoint is not None else DEFAULT_WEIGHTS
+    seen = [s for s in seqs if s in seen_sequences(args.checkpoint)]
+    print(f"checkpoint {ckpt}; root {dataset.base}; tracking preset {preset}"
+          + (f"; note: {', '.join(seen)} trained or selected the checkpoint" if seen else ""))
+    print(format_online_report(result, args.miss_threshold_m))
+    if args.json is not None:
+        atomic_write_text(args.json, online_json(result, args.miss_threshold_m, checkpoint=str(ckpt),
+                                                 root=str(dataset.base), preset=preset))
     return 0

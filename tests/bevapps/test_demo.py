@@ -20,6 +20,9 @@ def test_demo_runs_the_chain_and_writes_a_replay(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "tracking labels (default preset)" in text and "tracking detections (default preset)" in text
     assert "convlstm-enet" in text and "constant-velocity" in text and "demo finished" in text
+    # the online table of the demo's own forecasts (tracked detections), beside the ground-truth-track one
+    assert "these forecasts, as users get them" in text and "every 10 frames" in text
+    assert text.index("as users get them") < text.index("upper bound: forecasting windows of the ground-truth")
     for sub in ("tracks/labels/0000.txt", "tracks/detections/0006.txt", "forecasts/0000.jsonl",
                 "forecast_metrics.json", "raster/labels/0000.npz"):
         assert (out / sub).is_file(), sub

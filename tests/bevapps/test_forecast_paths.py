@@ -39,7 +39,8 @@ def test_ground_truth_tracks_through_the_online_path_give_the_eval_forecast_fore
 
     torch.manual_seed(0)
     dataset = KittiTracking(scene_root)
-    # eval-forecast: the checkpoint's adapter and windows, the unfused model, predict_windows
+    # eval-forecast: the checkpoint's adapter and windows, the unfused model, predict_windows with the
+    # packaged history conditioning
     payload = load_weights_file(DEFAULT_WEIGHTS)
     model = ConvLSTMENet.from_checkpoint(payload, DEFAULT_WEIGHTS).eval()
     adapter = dataclass_from_dict(AdapterConfig, dict(payload["adapter"]), DEFAULT_WEIGHTS, prefix="adapter.")
@@ -49,12 +50,12 @@ def test_ground_truth_tracks_through_the_online_path_give_the_eval_forecast_fore
     data = native_windows(dataset, ["0000"], adapter, windows, model.config)
     assert len(data) >= 3  # several windows, of more than one vehicle
     assert len({w.track_id for w in data.windows}) >= 2
-    offline = predict_windows(model, data, adapter, batch_size=8).model_xz_m
+    # the online path: the forecaster of `bevapps forecast` (batch norms folded), frame by frame
+    forecaster = make_forecaster("model")
+    offline = predict_windows(model, data, adapter, batch_size=8, conditioning=forecaster.conditioning).model_xz_m
     scene = data.scenes["0000"]
     assert scene.lane is not None and scene.obstacles is not None and scene.road.any()
 
-    # the online path: the forecaster of `bevapps forecast` (batch norms folded), frame by frame
-    forecaster = make_forecaster("model")
     online = OnlineForecaster(forecaster, forecaster.grid, poses=scene.frame0_T_cam, sequence="0000")
     assert online.ego_compensated
     h = windows.history_frames

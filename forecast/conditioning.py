@@ -1,0 +1,132 @@
+"""What the forecaster does with a tracker's history before and after the network.
+
+The packaged model was trained on ground-truth tracks, whose centres move smoothly from frame
+to frame. A tracker's centres do not: a blob's centre jitters by a few centimetres a frame (its
+footprint changes shape), and the model's heads, which read frame-to-frame velocities, turn
+that jitter into metres of error at 3 s (on unseen synthetic scenes, 5.5 m against the CTRV
+baseline's 1.2 m; docs/forecasting.md, "Online forecasting"). Two steps bring the tracker's
+history back to what the model knows, on both paths that run it (the online forecaster of
+``bevapps forecast`` and ``eval-forecast``'s windows):
+
+1. **the fitted history**: the observed centres are replaced by their least-squares
+   polynomial in time (order 2 by default: position, velocity and a constant acceleration
+   over the observed second, so a turn or a braking car keeps its curvature while the
+   frame-to-frame jitter goes);
+2. **the stationary gate**: a target whose least-squares speed over the observed second is
+   below ``stationary_mps`` is forecast by the least-squares constant-velocity line
+   (:func:`forecast.baselines.least_squares_velocity`) instead of the network: the learned
+   part never makes a standing vehicle worse than that prior.
+
+Both settings were chosen on validation scenes and sequences; the model card has the tables.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from bevcore.constants import KITTI_FRAME_RATE_HZ
+from bevcore.errors import BevappsError
+from forecast.baselines import least_squares_velocity
+
+__all__ = ["HistoryConditioning", "conditioned_forecast", "fitted_history", "least_squares_speed_mps"]
+
+
+@dataclass(frozen=True)
+class HistoryConditioning:
+    """fit_order: the order of the least-squares polynomial in time that replaces the observed
+    centres (None: the centres as observed); stationary_mps: below this least-squares speed
+    over the observed frames a target is forecast by the least-squares line, m/s (0: never)."""
+
+    fit_order: int | None = 2
+    stationary_mps: float = 1.5
+
+    def __post_init__(self) -> None:
+        o = self.fit_order
+        if o is not None and (isinstance(o, bool) or not isinstance(o, (int, np.integer)) or not 0 <= o <= 3):
+            raise BevappsError(f"HistoryConditioning.fit_order must be None or an integer in 0..3, got {o!r}")
+        v = self.stationary_mps
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+            raise BevappsError(f"HistoryConditioning.stationary_mps must be a finite number >= 0, got {v!r}")
+
+
+#: No conditioning: the network on the centres as observed (the trainers' and the old behaviour).
+RAW = HistoryConditioning(fit_order=None, stationary_mps=0.0)
+
+
+def _check(past_xz_m: np.ndarray) -> np.ndarray:
+    p = np.asarray(past_xz_m, np.float64)
+    if p.ndim != 3 or p.shape[-1] != 2 or p.shape[1] < 2 or not np.isfinite(p).all():
+        raise BevappsError(f"past_xz_m must be finite (B, H >= 2, 2) centres, got shape {p.shape}")
+    return p
+
+
+def fitted_history(past_xz_m: np.ndarray, order: int) -> np.ndarray:
+    """Each target's centres replaced by their least-squares polynomial of ``order`` in time.
+
+    Args:
+        past_xz_m: (B, H, 2) finite centres ``(x, z)``, metres, one per frame, oldest first.
+        order: the polynomial's order (0 … 3; at least H − 1 returns the centres as they are).
+
+    Returns:
+        (B, H, 2) float64 fitted centres, metres.
+
+    Raises:
+        BevappsError: ``past_xz_m`` not finite (B, H, 2) with H >= 2.
+    """
+    p = _check(past_xz_m)
+    h = p.shape[1]
+    if order >= h - 1:
+        return p.copy()
+    t = np.linspace(-1.0, 1.0, h)  # a well-conditioned basis
+    V = np.vander(t, order + 1)
+    projection = V @ np.linalg.pinv(V)  # (H, H), the same for every target
+    return np.einsum("hk,bkd->bhd", projection, p)
+
+
+def least_squares_speed_mps(past_xz_m: np.ndarray, frame_rate_hz: float = KITTI_FRAME_RATE_HZ) -> np.ndarray:
+    """(B,) speed of each target's least-squares line over its observed frames, m/s.
+
+    Raises:
+        BevappsError: ``past_xz_m`` not finite (B, H, 2) with H >= 2.
+    """
+    p = _check(past_xz_m)
+    line = least_squares_velocity(p, 2)
+    return np.linalg.norm(line[:, 1] - line[:, 0], axis=-1) * frame_rate_hz
+
+
+def conditioned_forecast(
+    past_xz_m: np.ndarray,
+    steps: int,
+    network: Callable[[np.ndarray], np.ndarray],
+    conditioning: HistoryConditioning,
+    frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
+) -> np.ndarray:
+    """The forecast of every target with the history fitted and the stationary gate (module doc).
+
+    Args:
+        past_xz_m: (B, H, 2) finite observed centres in the reference frame, metres, oldest first.
+        steps: future frames.
+        network: ``network(history)`` → (B, steps, 2) metres, given the (B, H, 2) history to use.
+        conditioning: the settings.
+        frame_rate_hz: the frames' rate, Hz.
+
+    Returns:
+        (B, steps, 2) float64 future centres, metres.
+
+    Raises:
+        BevappsError: ``past_xz_m`` not finite (B, H, 2), or ``network`` returned another shape.
+    """
+    p = _check(past_xz_m)
+    history = p if conditioning.fit_order is None else fitted_history(p, conditioning.fit_order)
+    out = np.asarray(network(history), np.float64)
+    if out.shape != (len(p), steps, 2):
+        raise BevappsError(f"the network returned {out.shape}, expected ({len(p)}, {steps}, 2)")
+    if conditioning.stationary_mps > 0:
+        standing = least_squares_speed_mps(p, frame_rate_hz) < conditioning.stationary_mps
+        if standing.any():
+            out = out.copy()
+            out[standing] = least_squares_velocity(p[standing], steps)
+    return out
