@@ -30,16 +30,12 @@ __all__ = ["ForecastRunConfig", "OnlineForecaster", "TargetHistory"]
 class ForecastRunConfig:
     """history_frames: observed frames a target needs (1 s at 10 Hz) and the forecaster
     pre-conditions on; steps: roll-out length (30 = 3 s); every: forecast at frames
-    0, K, 2K, …; decimals: rounding of the metres written (4 = 0.1 mm); smooth_history: the
-    tracked centres of the observed second go through a fixed-lag RTS smoother (that second's
-    observations only, in the ego-compensated frame, the tracking preset's ``[smoothing]``
-    noise) before they reach the forecaster."""
+    0, K, 2K, …; decimals: rounding of the metres written (4 = 0.1 mm)."""
 
     history_frames: int = 10
     steps: int = 30
     every: int = 1
     decimals: int = 4
-    smooth_history: bool = False
 
     def __post_init__(self) -> None:
         for name in ("history_frames", "steps", "every"):
@@ -100,7 +96,6 @@ class OnlineForecaster:
         self.last_heatmaps: dict[int, np.ndarray] = {}
         self.last_trajectories: dict[int, np.ndarray] = {}
         self.want_heatmaps = False
-        self._smoother: np.ndarray | None = None  # (H, H) window_smoother, made on first use
 
     @property
     def ego_compensated(self) -> bool:
@@ -189,27 +184,7 @@ class OnlineForecaster:
                 self.skipped_targets.add(tid)
                 continue
             out[tid] = self._history(track, frames)
-        if self.run.smooth_history and out:
-            out = self._smoothed(t, out)
         return out
-
-    def _smoothed(self, t: int, histories: dict[int, TargetHistory]) -> dict[int, TargetHistory]:
-        """``histories`` with their centres through :func:`tracking.smoothing.window_smoother`,
-        in the camera frame of ``t`` (ego-compensated) and back into each frame's own."""
-        from forecast.grids import ground_transforms, transform_points_xz
-        from tracking.smoothing import window_smoother
-
-        h = self.run.history_frames
-        if self._smoother is None:
-            self._smoother = window_smoother(h, self.track_config.smoothing, self.tracker.config.frame_rate_hz)
-        ids = sorted(histories)
-        xz = np.stack([histories[i].xz_m for i in ids]).transpose(1, 0, 2)  # (H, B, 2)
-        cam_h = self.adapter.camera_height_m
-        T = ground_transforms(self.poses, np.arange(t - h + 1, t + 1), t) if self.ego_compensated else None
-        ref = xz if T is None else transform_points_xz(T, xz, cam_h)
-        smooth = np.einsum("hk,kbd->hbd", self._smoother, ref)
-        own = smooth if T is None else transform_points_xz(np.linalg.inv(T), smooth, cam_h)
-        return {tid: replace(histories[tid], xz_m=own[:, i]) for i, tid in enumerate(ids)}
 
     def _history(self, track: Track, frames: np.ndarray) -> TargetHistory:
         """The track's centres (own camera frames), sizes, yaws and blob labels over ``frames``,

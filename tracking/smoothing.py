@@ -23,7 +23,7 @@ from filterpy.kalman import KalmanFilter
 from bevcore.errors import BevappsError
 from tracking.kalman import ConstantVelocityModel, ground_to_world, world_to_ground
 
-__all__ = ["SmoothingConfig", "smooth_centres", "window_smoother"]
+__all__ = ["SmoothingConfig", "smooth_centres"]
 
 # The diffuse start of every track (position m, speed m/s standard deviations): unlike the
 # online filter's at-rest start, it pulls neither the first centres nor the speed.
@@ -138,34 +138,3 @@ def smooth_centres(
             w[:, 0], w[:, 2] = smoothed[:, 0], smoothed[:, 1]
             out[rows] = world_to_ground(w, poses[frame[rows]])
     return out
-
-
-def window_smoother(frames: int, config: SmoothingConfig, frame_rate_hz: float = 10.0) -> np.ndarray:
-    """The RTS smoother of ``frames`` consecutive observations as one (frames, frames) matrix.
-
-    With every frame observed, the filter's gains do not depend on the observations, and the
-    smoothed positions are a linear function of them: ``smoothed = S @ observed`` per axis,
-    the same for every track. A causal use: the last second of a track, smoothed with the
-    observations of that second only (a fixed-lag smoother), as the online forecaster does.
-
-    Args:
-        frames: the observations' count H, >= 1.
-        config: the smoother's noise settings (``enabled`` is not looked at).
-        frame_rate_hz: the frame rate, Hz.
-
-    Returns:
-        (H, H) float64 ``S``; apply as ``np.einsum("hk,bkd->bhd", S, xz)`` to (B, H, 2) centres
-        in one frame of reference.
-
-    Raises:
-        BevappsError: ``frames`` < 1.
-    """
-    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
-        raise BevappsError(f"window_smoother: frames must be a positive integer, got {frames!r}")
-    model = config.model(frame_rate_hz)
-    span = np.arange(frames)
-    basis = np.eye(frames)
-    # each column: the smoothed track of a unit observation at one frame (the x axis; z is the same)
-    cols = [_smooth_one(span, np.stack([basis[k], np.zeros(frames)], axis=1), model)[:, 0] for k in range(frames)]
-    return np.stack(cols, axis=1)
-
