@@ -89,6 +89,13 @@ def fitted_history(past_xz_m: np.ndarray, order: int) -> np.ndarray:
 def least_squares_speed_mps(past_xz_m: np.ndarray, frame_rate_hz: float = KITTI_FRAME_RATE_HZ) -> np.ndarray:
     """(B,) speed of each target's least-squares line over its observed frames, m/s.
 
+    Args:
+        past_xz_m: (B, H, 2) finite centres ``(x, z)``, metres, one per frame, oldest first.
+        frame_rate_hz: the frames' rate, Hz.
+
+    Returns:
+        (B,) float64 speeds, m/s.
+
     Raises:
         BevappsError: ``past_xz_m`` not finite (B, H, 2) with H >= 2.
     """
