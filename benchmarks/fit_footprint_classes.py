@@ -10,8 +10,11 @@ on the other sequences (blobs, and vehicles by the majority of their blobs).
     python benchmarks/fit_footprint_classes.py --kitti-root ../shared/data/kitti_tracking \\
         --fit 0 2 3 4 5 7 9
 
-The thresholds of ``configs/tracking.toml`` came from this call (fitting sequences 0000,
-0002, 0003, 0004, 0005, 0007 and 0009; 0001, 0006, 0008 and 0010 held out).
+This accuracy fit gave the thresholds of earlier releases (fitting sequences 0000, 0002,
+0003, 0004, 0005, 0007 and 0009). Since issue 25 the defaults are label statistics instead
+(:func:`tracking.classes.thresholds_from_labels` over every label file of ``--kitti-root``,
+printed first as ``from labels``), so that a car is almost never typed Van; the confusions
+below are printed for both rules.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from bevapps.kitti import KittiTracking, normalise_sequence
 from bevapps.sources import RasterConfig, rasterise_sequence
 from layout.grid import BevGrid
 from tracking.blobs import extract_blobs
-from tracking.classes import VEHICLE_CLASSES, class_ids, classify_footprints, fit_footprint_classes
+from tracking.classes import (VEHICLE_CLASSES, class_ids, classify_footprints, fit_footprint_classes,
+                              thresholds_from_labels)
 from tracking.tracker import PRESETS
 
 
@@ -77,14 +81,19 @@ def main() -> None:
     held = [s for s in dataset.sequences() if s not in fit]
     size, cls, keys = single_vehicle_blobs(dataset, fit)
     per_vehicle = Counter(keys)
-    thresholds = fit_footprint_classes(size, cls, np.array([1.0 / per_vehicle[k] for k in keys]))
-    print(thresholds)
-    for name, seqs in (("fitting", fit), ("held-out", held)):
+    fitted = fit_footprint_classes(size, cls, np.array([1.0 / per_vehicle[k] for k in keys]))
+    labels = [dataset.labels(s) for s in dataset.sequences()]
+    from_labels = thresholds_from_labels(*(np.concatenate([o.size_lw_m[o.type == c] for o in labels])
+                                           for c in VEHICLE_CLASSES))
+    print(f"from labels: {from_labels}\nfitted: {fitted}")
+    for name, seqs, thresholds in (("fitting", fit, fitted), ("held-out", held, fitted), ("fitting", fit, from_labels),
+                                   ("held-out", held, from_labels)):
         if not seqs:
             continue
-        size, cls, keys = single_vehicle_blobs(dataset, seqs) if name == "held-out" else (size, cls, keys)
+        size, cls, keys = single_vehicle_blobs(dataset, seqs)
         pred = classify_footprints(size, thresholds)
-        print(f"\n{name} sequences {', '.join(seqs)}: blobs")
+        rule = "fitted" if thresholds is fitted else "from labels"
+        print(f"\n{name} sequences {', '.join(seqs)}, {rule}: blobs")
         print(confusion(cls, pred))
         votes: dict = {}
         for k, t, q in zip(keys, cls, pred):

@@ -11,7 +11,9 @@ unassigned one that is typed as another class, that lies on an ignored object (w
 the gate of its centre, or on its footprint grown by 0.3 m), or whose ground point
 projects into a ``DontCare`` image region (those have no 3D position). A prediction
 assigned to an object of the class counts whatever its type or region (a true positive,
-or an identity switch); see :func:`tracking.metrics.ignored_predictions`.
+or an identity switch); see :func:`tracking.metrics.ignored_predictions`. HOTA, DetA,
+AssA and LocA score the same kept predictions in BEV, similarity ``1 − d / Z`` with
+``Z`` = twice the gate (:mod:`tracking.hota`).
 """
 
 from __future__ import annotations
@@ -225,7 +227,7 @@ def evaluate_sequences(
 
     Returns:
         Per sequence and ``"overall"``, the rows of :func:`tracking.metrics.summarise` (MOTA,
-        MOTP_m, IDF1, IDSW, FP, FN, GT, errors in metres …).
+        MOTP_m, IDF1, HOTA, DetA, AssA, LocA, IDSW, FP, FN, GT, errors in metres …).
 
     Raises:
         BevappsError: a bad ``gate_m``, an unknown ``vehicle_class``, or results outside a
@@ -284,6 +286,10 @@ TABLE_COLUMNS = (
     ("MOTA", "MOTA", "{:.4f}"),
     ("MOTP_m", "MOTP[m]", "{:.3f}"),
     ("IDF1", "IDF1", "{:.4f}"),
+    ("HOTA", "HOTA", "{:.4f}"),
+    ("DetA", "DetA", "{:.4f}"),
+    ("AssA", "AssA", "{:.4f}"),
+    ("LocA", "LocA", "{:.4f}"),
     ("IDSW", "IDSW", "{:d}"),
     ("FP", "FP", "{:d}"),
     ("FN", "FN", "{:d}"),
@@ -299,7 +305,8 @@ def format_table(metrics: dict[str, dict[str, float]]) -> str:
 
     Args:
         metrics: ``{name: row}``; each row must hold the keys of ``TABLE_COLUMNS`` (MOTA,
-            MOTP_m, IDF1, IDSW, FP, FN, GT, mean_err_z_m, mean_err_x_m, mean_l2_m).
+            MOTP_m, IDF1, HOTA, DetA, AssA, LocA, IDSW, FP, FN, GT, mean_err_z_m, mean_err_x_m,
+            mean_l2_m).
 
     Returns:
         One line per row under a header (NaN printed as ``nan``), no trailing newline.

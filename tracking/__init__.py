@@ -40,6 +40,9 @@ _LAZY = {
     "MotAccumulator": "tracking.metrics",
     "ignored_predictions": "tracking.metrics",
     "summarise": "tracking.metrics",
+    "HotaAccumulator": "tracking.hota",
+    "HotaCounts": "tracking.hota",
+    "HotaResult": "tracking.hota",
 }
 
 __all__ = sorted(_LAZY)

@@ -1,18 +1,23 @@
 """Vehicle classes from a blob's footprint: ``Car``, ``Van`` or ``Truck``.
 
 An occupancy grid has no appearance, only shape, so the class is read off the footprint
-(length and width of the blob's rectangle) with three geometric rules:
+(length and width of the blob's rectangle). The rules follow the KITTI devkit's costs for
+the ``Car`` class: a Car typed ``Van`` is a miss, a Van typed ``Car`` costs nothing (``Van``
+is a distractor), so a blob is typed ``Van`` or ``Truck`` only where its footprint cannot be
+a car's:
 
-- **Truck**: longer than any van (``truck_min_length_m``), at least as wide as the widest
-  car (``truck_min_width_m``) and no wider than a truck (``truck_max_width_m``; wider
-  blobs are vehicles side by side);
-- **Van**: otherwise, longer than any car (``van_min_length_m``) or wider than any car
-  (``van_min_width_m``);
+- **Truck**: longer than nearly every van (``truck_min_length_m``), at least as wide as
+  ``truck_min_width_m`` and no wider than a truck (``truck_max_width_m``; wider blobs are
+  vehicles side by side);
+- **Van**: otherwise, longer (``van_min_length_m``) or wider (``van_min_width_m``) than
+  nearly every car;
 - **Car**: the rest.
 
-The default thresholds were fitted with :func:`fit_footprint_classes` on the blobs of the
-rasterised KITTI labels of the tuning sequences (see ``configs/tracking.toml``); the
-function is here so that anyone can refit them on their own labels.
+The default thresholds are label statistics, not tuned values
+(:func:`thresholds_from_labels`): a high quantile of the labelled boxes' length or width
+plus one grid cell (a whole blob's moment footprint lies within one cell of its box's
+size); see docs/tracking.md. :func:`fit_footprint_classes`, the accuracy fit of earlier
+releases, is kept for comparison.
 """
 
 from __future__ import annotations
@@ -29,7 +34,9 @@ __all__ = [
     "FootprintClasses",
     "class_ids",
     "classify_footprints",
+    "LABEL_QUANTILE",
     "fit_footprint_classes",
+    "thresholds_from_labels",
     "truck_shaped",
 ]
 
@@ -42,17 +49,21 @@ CAR, VAN, TRUCK = 0, 1, 2
 CLASS_METHODS = ("none", "footprint")
 
 
+#: The quantile (percent, per labelled box) of :func:`thresholds_from_labels`.
+LABEL_QUANTILE = 99.5
+
+
 @dataclass(frozen=True)
 class FootprintClasses:
     """Footprint thresholds (metres) between the vehicle classes; see the module docstring."""
 
-    # fitted on the moment footprints of single labelled vehicles on a 128² grid
-    # (benchmarks/fit_footprint_classes.py, sequences 0000, 0002–0005, 0007, 0009)
-    van_min_length_m: float = 5.0
-    van_min_width_m: float = 2.0
-    truck_min_length_m: float = 6.95
-    truck_min_width_m: float = 2.0
-    truck_max_width_m: float = 3.425
+    # thresholds_from_labels on the label_02 boxes of the shared sequences 0000-0010 (13728 Car,
+    # 1671 Van, 1044 Truck boxes; 99.5th percentiles plus one 0.3125 m cell; docs/tracking.md)
+    van_min_length_m: float = 5.408  # Car length 5.0955 m + a cell
+    van_min_width_m: float = 2.1917  # Car width 1.8792 m + a cell
+    truck_min_length_m: float = 7.1769  # Van length 6.8644 m + a cell
+    truck_min_width_m: float = 2.0607  # the narrowest trucks (0.5th percentile; Car width 1.8792 m + a cell: 2.1917)
+    truck_max_width_m: float = 3.3273  # Truck width 3.0148 m + a cell
 
     def __post_init__(self) -> None:
         values = (self.van_min_length_m, self.van_min_width_m, self.truck_min_length_m, self.truck_min_width_m,
@@ -65,6 +76,47 @@ class FootprintClasses:
         if self.truck_max_width_m < self.truck_min_width_m:
             raise BevappsError(f"truck_max_width_m ({self.truck_max_width_m}) must be >= truck_min_width_m "
                                f"({self.truck_min_width_m})")
+
+
+def thresholds_from_labels(car_lw_m: np.ndarray, van_lw_m: np.ndarray, truck_lw_m: np.ndarray,
+                           quantile: float = LABEL_QUANTILE, margin_m: float = 0.3125) -> FootprintClasses:
+    """Footprint thresholds from the sizes of labelled boxes, so that a car is almost never a van.
+
+    With ``q(·)`` the ``quantile``-th percentile over the boxes and ``margin_m`` the footprint's
+    measurement error (one grid cell: a whole blob's moment footprint lies within it of its
+    box's size for more than 99.5 % of KITTI's boxes on the 128² grid):
+
+    - ``van_min_length_m`` = q(car length) + margin, ``van_min_width_m`` = q(car width) + margin;
+    - ``truck_min_length_m`` = q(van length) + margin (at least ``van_min_length_m``);
+    - ``truck_min_width_m`` = the smaller of q(car width) + margin and the narrowest truck's
+      (100 − quantile)-th percentile width: two cars in a row are no truck, every truck is;
+    - ``truck_max_width_m`` = q(truck width) + margin (wider: vehicles side by side).
+
+    Args:
+        car_lw_m: (C, 2) labelled car sizes, (length, width) in metres, one row per box.
+        van_lw_m: (V, 2) labelled van sizes, metres.
+        truck_lw_m: (R, 2) labelled truck sizes, metres.
+        quantile: the percentile, in (50, 100].
+        margin_m: added to each quantile, metres (>= 0).
+
+    Returns:
+        The :class:`FootprintClasses` (metres, rounded to 0.1 mm).
+
+    Raises:
+        BevappsError: an empty class, a quantile outside (50, 100] or a negative margin.
+    """
+    sizes = [np.asarray(a, np.float64).reshape(-1, 2) for a in (car_lw_m, van_lw_m, truck_lw_m)]
+    if any(len(a) == 0 for a in sizes) or not 50 < quantile <= 100 or not margin_m >= 0:
+        raise BevappsError(f"thresholds_from_labels needs boxes of every class, a quantile in (50, 100] and a "
+                           f"margin >= 0, got {[len(a) for a in sizes]} boxes, {quantile}, {margin_m}")
+    car, van, truck = (np.percentile(a, quantile, axis=0) for a in sizes)
+    narrowest_truck = float(np.percentile(sizes[2][:, 1], 100 - quantile))
+    van_len, van_wid = car + margin_m
+    min_width = min(van_wid, narrowest_truck)
+    return FootprintClasses(van_min_length_m=round(float(van_len), 4), van_min_width_m=round(float(van_wid), 4),
+                            truck_min_length_m=round(float(max(van[0] + margin_m, van_len)), 4),
+                            truck_min_width_m=round(float(min_width), 4),
+                            truck_max_width_m=round(float(max(truck[1] + margin_m, min_width)), 4))
 
 
 _FEW = 16  # up to this many footprints, a loop in plain floats is cheaper than array calls

@@ -12,6 +12,9 @@ ignored when it is of another type than the class scored, lies in a ``DontCare``
 or lies on an ignored object (within the gate of its centre, or on its footprint); every
 other prediction is scored by motmetrics. A prediction on a labelled car inside a
 ``DontCare`` region is therefore a true positive, not dropped before matching.
+
+The same kept predictions feed HOTA (:mod:`tracking.hota`), with the similarity
+``1 − d / Z`` and ``Z = 2 · gate_m`` (4 m at the 2 m gate), so that alpha = 0.5 is the gate.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from bevcore.errors import BevappsError
+from tracking.hota import HotaAccumulator, combine_counts
 
 __all__ = ["FrameTruth", "MotAccumulator", "ignored_predictions", "summarise"]
 
@@ -112,6 +116,9 @@ def _on_ignored(pred_xz: np.ndarray, truth: FrameTruth, gate_m: float) -> np.nda
 class MotAccumulator:
     """Accumulate one sequence's frames; :meth:`errors` gives the per-axis errors of matches.
 
+    The predictions it keeps also go to ``hota``, a :class:`~tracking.hota.HotaAccumulator`
+    whose similarity reaches 0 at twice the gate.
+
     Args:
         gate_m: the largest centre distance of a match, m (positive).
 
@@ -124,6 +131,7 @@ class MotAccumulator:
             raise BevappsError(f"gate_m must be positive, got {gate_m}")
         self.gate_m = gate_m
         self.acc = mm.MOTAccumulator(auto_id=False)
+        self.hota = HotaAccumulator(2 * gate_m)
         self._gt: dict[tuple[int, int], np.ndarray] = {}
         self._pred: dict[tuple[int, int], np.ndarray] = {}
         self.num_ignored = 0
@@ -155,6 +163,7 @@ class MotAccumulator:
         d = _pairwise(truth.gt_xz_m, pred_xz)
         d = np.where(d <= self.gate_m, d, np.nan)
         self.acc.update(truth.gt_id.tolist(), pred_id.tolist(), d, frameid=frame)
+        self.hota.update(truth.gt_id, truth.gt_xz_m, pred_id, pred_xz)
         for i, g in zip(truth.gt_id.tolist(), truth.gt_xz_m):
             self._gt[(frame, i)] = g
         for i, p in zip(pred_id.tolist(), pred_xz):
@@ -195,13 +204,15 @@ def summarise(accumulators: dict[str, MotAccumulator]) -> dict[str, dict[str, fl
 
     Returns:
         ``{name: row}`` and ``"overall"``: MOTA, MOTP_m (mean matched distance, m), IDF1,
-        IDSW, FP, FN, GT, matches, and MonoLayout's mean absolute error in z and in x and
-        mean L2 over matched pairs (``mean_err_z_m``, ``mean_err_x_m``, ``mean_l2_m``, m).
+        HOTA, DetA, AssA, LocA (:mod:`tracking.hota`; overall from the sequences' summed
+        counts, as TrackEval combines them), IDSW, FP, FN, GT, matches, and MonoLayout's
+        mean absolute error in z and in x and mean L2 over matched pairs (``mean_err_z_m``, ``mean_err_x_m``, ``mean_l2_m``, m).
     """
     names = list(accumulators)
     mh = mm.metrics.create()
     summary = mh.compute_many([accumulators[n].acc for n in names], metrics=_METRICS, names=names,
                               generate_overall=len(names) > 1)
+    hota = {n: accumulators[n].hota.counts() for n in names}
     out: dict[str, dict[str, float]] = {}
     for row_name, row in summary.iterrows():
         key = "overall" if row_name == "OVERALL" else str(row_name)
@@ -213,6 +224,7 @@ def summarise(accumulators: dict[str, MotAccumulator]) -> dict[str, dict[str, fl
             "MOTA": float(row.mota),
             "MOTP_m": float(row.motp) if np.isfinite(row.motp) else float("nan"),
             "IDF1": float(row.idf1),
+            **(combine_counts(hota.values()) if key == "overall" else hota[key]).result().as_row(),
             "IDSW": int(row.num_switches),
             "FP": int(row.num_false_positives),
             "FN": int(row.num_misses),

@@ -1,7 +1,8 @@
 """Throughput benchmarks (figures, not tests), run by ``bevapps bench TARGET``.
 
 One module per target: :mod:`~bevapps.bench.tracking`, :mod:`~bevapps.bench.rerun_logging`,
-:mod:`~bevapps.bench.layout` and :mod:`~bevapps.bench.forecast`. Offline studies that are
+:mod:`~bevapps.bench.layout` and :mod:`~bevapps.bench.forecast`, and the tuning protocol
+(:mod:`~bevapps.bench.tuning`: cross-validated tracker constants, not throughput). Offline studies that are
 not throughput (fitting footprint classes, ridge baselines) are scripts in ``benchmarks/``.
 Figures, machine and date: docs/benchmarks.md.
 
@@ -27,6 +28,16 @@ _LAZY = {
     "bench_forecast_online": "bevapps.bench.forecast",
     "format_forecast_rows": "bevapps.bench.forecast",
     "format_online_row": "bevapps.bench.forecast",
+    "CV_CONSTANTS": "bevapps.bench.tuning",
+    "FoldRow": "bevapps.bench.tuning",
+    "SeqScore": "bevapps.bench.tuning",
+    "format_folds": "bevapps.bench.tuning",
+    "format_sensitivity": "bevapps.bench.tuning",
+    "leave_one_out": "bevapps.bench.tuning",
+    "pooled": "bevapps.bench.tuning",
+    "score_settings": "bevapps.bench.tuning",
+    "sensitivity": "bevapps.bench.tuning",
+    "setting_grid": "bevapps.bench.tuning",
 }
 
 __all__ = sorted(_LAZY)

@@ -64,7 +64,54 @@ def register(sub: argparse._SubParsersAction) -> None:
     fc.add_argument("--no-online", action="store_true", help="skip the online row")
     fc.set_defaults(handler=run_forecast)
 
+    tu = targets.add_parser("tuning", help="leave-one-sequence-out cross-validation of the tracker's constants",
+                            description="The tuning protocol of docs/tracking.md: the default preset's sigma_h "
+                            "(= sigma_high), min_hits and max_age, each at 0.75, 1 and 1.25 times its value (27 "
+                            "settings), run on every sequence (rasterised once); per held-out sequence the setting "
+                            "with the best pooled MOTA (then IDF1, then the default) on the others is scored on it. "
+                            "Class Car the devkit's way: only Car-typed tracks are scored. Prints the folds, their "
+                            "mean and pooled held-out MOTA/IDF1/HOTA, the sensitivity table (one constant at a time, "
+                            "all sequences) and the default's Car-typed against all-types MOTA.")
+    add_kitti_args(tu, source=False)
+    tu.add_argument("--source", choices=("labels", "detections"), action="append", default=None,
+                    help="source to cross-validate on; repeat for both (default labels and detections)")
+    tu.add_argument("--json", type=Path, default=None, help="also write the folds and sensitivity rows as JSON")
+    tu.set_defaults(handler=run_tuning)
+
     register_layout_target(targets)  # `bench layout` lives beside the layout commands
+
+
+def run_tuning(args: argparse.Namespace) -> int:
+    """``bench tuning``: the cross-validation and sensitivity tables, per source."""
+    from bevapps.bench import tuning
+    from bevapps.tracking_run import RUN_PRESETS
+
+    dataset, seqs = open_dataset(args)
+    check_outputs(args)
+    base = RUN_PRESETS["default"]
+    settings, base_setting = tuning.setting_grid(base)
+    out = {}
+    for source in args.source or ["labels", "detections"]:
+        table = tuning.score_settings(dataset, seqs, source, settings, base)
+        folds = tuning.leave_one_out(table, base_setting)
+        sens = tuning.sensitivity(table, base_setting)
+        every = tuning.score_settings(dataset, seqs, source, [base_setting], base, typed=False)[base_setting]
+        typed_p, all_p = tuning.pooled(list(table[base_setting].values())), tuning.pooled(list(every.values()))
+        print(f"\n{source}: leave-one-sequence-out over {len(seqs)} sequences, {len(settings)} settings "
+              f"(default {'/'.join(f'{v:g}' for v in base_setting)})")
+        print(tuning.format_folds(folds))
+        print(f"{source}: sensitivity, all sequences, one constant at a time (* the default)")
+        print(tuning.format_sensitivity(sens, base_setting))
+        print(f"{source}: default preset, class Car: Car-typed MOTA {typed_p['MOTA']:.4f} (IDF1 {typed_p['IDF1']:.4f}, "
+              f"HOTA {typed_p['HOTA']:.4f}), all types MOTA {all_p['MOTA']:.4f} (IDF1 {all_p['IDF1']:.4f})")
+        out[source] = {"folds": [{"seq": f.seq, "setting": list(f.setting), "train_MOTA": f.train_mota,
+                                  "held": tuning.pooled([f.held]), "held_default": tuning.pooled([f.held_base])}
+                                 for f in folds],
+                       "sensitivity": [{"constant": n, "value": v, **p} for n, v, p in sens],
+                       "default_car_typed": typed_p, "default_all_types": all_p}
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps(out, indent=2) + "\n")
+    return 0
 
 
 def run_tracking(args: argparse.Namespace) -> int:

@@ -17,13 +17,15 @@ from bevcore.errors import BevappsError
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "eval-track",
-        help="MOTA, MOTP, IDF1, ID switches and BEV errors of KITTI tracking results",
+        help="MOTA, MOTP, IDF1, HOTA (DetA, AssA, LocA), ID switches and BEV errors of KITTI tracking results",
         description="Protocol, for each class of --classes (default Car), in the KITTI devkit's order: ground "
         "truth = the objects of that class with x in [-20, 20] m and z in [0, 40] m; predictions outside the region "
         "are dropped; per frame, one optimal assignment (BEV centre distance, 2 m gate) of all predictions to the "
         "ground truth and the other vehicle classes first, then a prediction assigned to another class is neither "
         "TP nor FP, and so is an unassigned one of another type, on another class's object, or inside a DontCare "
-        "image box. Also prints the confusion of labelled class and predicted type.",
+        "image box. HOTA, DetA, AssA and LocA score the same predictions in BEV with the similarity 1 - d / Z, "
+        "Z = 2 x gate (4 m: alpha 0.5 is the 2 m gate); this is not the KITTI leaderboard's image-box HOTA. Also "
+        "prints the confusion of labelled class and predicted type.",
     )
     add_kitti_args(p, source=False)
     p.add_argument("--results", type=Path, required=True, help="folder of NNNN.txt results (e.g. from bevapps track)")

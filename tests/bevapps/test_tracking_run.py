@@ -156,9 +156,14 @@ def test_track_and_eval_track_commands(tmp_path, sample_root, capsys):
     metrics_file = tmp_path / "m.json"
     assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--json", str(metrics_file)]) == 0
     text = capsys.readouterr().out
-    assert "MOTA" in text and "0000" in text
+    header = next(line for line in text.splitlines() if "MOTA" in line).split()
+    assert header[:9] == ["seq", "MOTA", "MOTP[m]", "IDF1", "HOTA", "DetA", "AssA", "LocA", "IDSW"]
+    assert "0000" in text
     metrics = json.loads(metrics_file.read_text())
     assert metrics["0000"]["MOTA"] > 0.95
+    assert 0.9 < metrics["0000"]["HOTA"] <= 1 and 0.9 < metrics["0000"]["LocA"] <= 1
+    assert metrics["0000"]["HOTA"] == pytest.approx((metrics["0000"]["DetA"] * metrics["0000"]["AssA"]) ** 0.5,
+                                                    abs=0.01)  # HOTA = mean of √(DetA_α · AssA_α): close to √ of means
     # a sequence without results is a clear error naming the folder
     assert main(["eval-track", "--kitti-root", str(sample_root), "--results", str(out), "--seq", "6"]) == 2
     assert "no results for sequence(s) 0006" in capsys.readouterr().err

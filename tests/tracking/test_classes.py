@@ -10,7 +10,7 @@ from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 from tracking.blobs import BlobConfig, extract_blobs
 from tracking.classes import (VEHICLE_CLASSES, FootprintClasses, class_ids, classify_footprints,
-                              fit_footprint_classes, truck_shaped)
+                              fit_footprint_classes, thresholds_from_labels, truck_shaped)
 from tracking.types import Detections
 
 GRID = BevGrid()
@@ -24,11 +24,13 @@ def _boxes(*boxes):
 
 @pytest.mark.parametrize("length, width, expected", [
     (4.2, 1.7, "Car"),      # a typical car
-    (5.6, 1.9, "Van"),      # longer than any car
-    (4.8, 2.1, "Van"),      # wider than any car
-    (11.0, 2.6, "Truck"),   # longer than any van, truck-wide
+    (4.62, 2.04, "Car"),    # a van-sized car (issue 25: KITTI cars of 2.04 m x 4.62 m were typed Van)
+    (5.2, 1.9, "Car"),      # about KITTI's longest cars (5.24 m): a Car typed Van would be a miss
+    (5.9, 1.9, "Van"),      # longer than nearly every car
+    (4.8, 2.5, "Van"),      # wider than nearly every car
+    (11.0, 2.6, "Truck"),   # longer than nearly every van, truck-wide
     (9.0, 1.7, "Van"),      # long but car-narrow: not a truck (two cars in a row would be split)
-], ids=["car", "long-van", "wide-van", "truck", "long-narrow"])
+], ids=["car", "van-sized-car", "long-car", "long-van", "wide-van", "truck", "long-narrow"])
 def test_a_blob_gets_the_class_of_its_footprint(length, width, expected):
     # along z (rotation_y = −π/2) and rotated by 30°: the class does not depend on heading
     for yaw in (-np.pi / 2, np.pi / 6):
@@ -91,6 +93,25 @@ def test_fit_puts_thresholds_just_above_the_smaller_class():
     assert (classify_footprints(sizes, fit) == truth).mean() > 0.97
     with pytest.raises(BevappsError, match="cars and trucks"):
         fit_footprint_classes(cars, np.zeros(len(cars), np.int64))
+
+
+def test_thresholds_from_labels_are_a_quantile_plus_a_cell():
+    # hand-made labels: cars 3.0 ... 5.0 m long (201 boxes), so the 99.5th percentile is 4.99 m
+    cars = np.stack([np.linspace(3.0, 5.0, 201), np.linspace(1.5, 1.9, 201)], axis=1)
+    vans = np.stack([np.linspace(4.0, 6.0, 201), np.linspace(1.7, 2.3, 201)], axis=1)
+    trucks = np.stack([np.linspace(6.0, 12.0, 201), np.linspace(2.2, 3.0, 201)], axis=1)
+    t = thresholds_from_labels(cars, vans, trucks, quantile=99.5, margin_m=0.3)
+    assert t.van_min_length_m == pytest.approx(4.99 + 0.3)
+    assert t.van_min_width_m == pytest.approx(1.898 + 0.3)
+    assert t.truck_min_length_m == pytest.approx(5.99 + 0.3)
+    assert t.truck_min_width_m == pytest.approx(min(1.898 + 0.3, 2.204))  # the narrowest trucks: 0.5th percentile
+    assert t.truck_max_width_m == pytest.approx(2.996 + 0.3)
+    # the longest and widest labelled car stays a Car once measured within the margin
+    assert VEHICLE_CLASSES[classify_footprints(np.array([[4.99 + 0.29, 1.898 + 0.29]]), t)[0]] == "Car"
+    with pytest.raises(BevappsError, match="every class"):
+        thresholds_from_labels(cars, vans[:0], trucks)
+    with pytest.raises(BevappsError, match="quantile"):
+        thresholds_from_labels(cars, vans, trucks, quantile=40)
 
 
 def test_bad_thresholds_names_and_class_ids():
