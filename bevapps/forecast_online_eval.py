@@ -22,7 +22,6 @@ windows. Kinds come from the truth: ``stationary`` (speed over the observed seco
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -36,7 +35,7 @@ from bevapps.kitti import KittiTracking, normalise_sequence
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError
 from forecast.grids import ground_transforms, transform_points_xz
-from forecast.metrics import (HorizonMetrics, displacement_errors, format_metric_table, summarise_errors,
+from forecast.metrics import (HorizonMetrics, displacement_errors, summarise_errors,
                               turning_windows)
 from layout.grid import BevGrid
 from tracking.classes import VEHICLE_CLASSES
@@ -47,10 +46,7 @@ __all__ = [
     "OnlineEvalConfig",
     "OnlineEvalResult",
     "evaluate_online",
-    "format_online_report",
-    "model_ratios",
     "online_forecasters",
-    "online_json",
 ]
 
 #: The baselines ``eval-forecast --online`` runs beside the model (:data:`bevapps.forecasters.FORECAST_METHODS`).
@@ -97,8 +93,10 @@ class OnlineEvalResult:
     keys: W ``(sequence, frame t, gt id)``, ordered by sequence, frame, id; kind: (W,) str,
     one of :data:`KINDS`; gt_history_xz_m: (W, H, 2) the vehicle's true centres at
     ``t − H + 1 … t`` and gt_future_xz_m: (W, F, 2) at ``t + 1 … t + F``, metres in the
-    camera frame of ``t``; predictions_xz_m: ``{method: (W, F, 2)}`` metres, same frame;
-    track_ids: ``{method: (W,) int64}`` the track each forecast came from. Counts:
+    camera frame of ``t``; predictions_xz_m: ``{method: (W, F, 2)}`` metres, same frame (the
+    most likely future); track_ids: ``{method: (W,) int64}`` the track each forecast came from;
+    centres_xz_m: ``{method: (W, 2)}`` the tracked centre at ``t``; modes: ``{method: ((W, K, F,
+    2) trajectories, (W, K) probabilities)}`` (K = 1 for a method with one future). Counts:
     forecasts and unmatched (tied to no vehicle) ``{method: int}``; over the distinct
     ``(sequence, t, gt id)`` any method tied: dropped_missing (the vehicle unlabelled at a
     frame of ``t − H + 1 … t + F``, or those frames past the sequence), dropped_off_grid
@@ -117,6 +115,8 @@ class OnlineEvalResult:
     gt_future_xz_m: np.ndarray
     predictions_xz_m: dict[str, np.ndarray]
     track_ids: dict[str, np.ndarray]
+    centres_xz_m: dict[str, np.ndarray] = field(default_factory=dict)
+    modes: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     forecasts: dict[str, int] = field(default_factory=dict)
     unmatched: dict[str, int] = field(default_factory=dict)
     dropped_missing: int = 0
@@ -151,6 +151,38 @@ class OnlineEvalResult:
         return {m: summarise_errors(displacement_errors(self.predictions_xz_m[m][idx], truth),
                                     self.config.horizons_s, self.config.frame_rate_hz, miss_threshold_m)
                 for m in self.methods}
+
+    def mode_metrics(self, windows: np.ndarray | None = None,
+                     miss_threshold_m: float = 2.0) -> dict[str, dict[str, float]]:
+        """The K-mode figures at the last horizon of every method with more than one mode.
+
+        Args:
+            windows: (n,) int indices into the windows; None = all.
+            miss_threshold_m: a window whose best mode ends farther than this is a miss, metres.
+
+        Returns:
+            ``{method: {"k", "windows", "ade_m", "fde_m", "miss_rate", "min_ade_m", "min_fde_m",
+            "min_miss_rate", "brier_min_fde_m"}}``: the most likely future's ADE, FDE and miss
+            rate beside the best mode's (:func:`forecast.modes.mode_errors`, the Argoverse way),
+            and brier-minFDE (minFDE + (1 − p)²).
+        """
+        from forecast.modes import mode_errors
+
+        idx = np.arange(self.num_windows) if windows is None else np.asarray(windows, np.int64)
+        truth = self.gt_future_xz_m[idx]
+        out = {}
+        for m in self.methods:
+            paths, probs = self.modes.get(m, (np.zeros((0, 1)), np.zeros((0, 1))))
+            if paths.ndim != 4 or paths.shape[1] < 2 or not len(idx):
+                continue
+            e = mode_errors(paths[idx], probs[idx], truth)
+            top = np.linalg.norm(self.predictions_xz_m[m][idx] - truth, axis=-1)
+            out[m] = {"k": int(paths.shape[1]), "windows": int(len(idx)), "ade_m": float(top.mean()),
+                      "fde_m": float(top[:, -1].mean()), "miss_rate": float((top[:, -1] > miss_threshold_m).mean()),
+                      "min_ade_m": float(e["min_ade_m"].mean()), "min_fde_m": float(e["min_fde_m"].mean()),
+                      "min_miss_rate": float((e["min_fde_m"] > miss_threshold_m).mean()),
+                      "brier_min_fde_m": float((e["min_fde_m"] + (1 - e["p_best"]) ** 2).mean())}
+        return out
 
 
 def online_forecasters(checkpoint: Any = None, device: str = "cpu") -> dict[str, Any]:
@@ -254,6 +286,8 @@ class _Windows:
     truth: list[np.ndarray] = field(default_factory=list)
     pred: dict[str, list[np.ndarray]] = field(default_factory=dict)
     ids: dict[str, list[int]] = field(default_factory=dict)
+    centres: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    modes: dict[str, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     forecasts: dict[str, int] = field(default_factory=dict)
     unmatched: dict[str, int] = field(default_factory=dict)
     dropped: dict[str, int] = field(default_factory=lambda: {"missing": 0, "off-grid": 0, "not-common": 0})
@@ -276,8 +310,30 @@ class _Windows:
             self.keys.append((seq, int(t), int(gt_ids[row])))
             self.truth.append(xz)
             for m in self.methods:
-                self.pred.setdefault(m, []).append(np.asarray(ties[m][(t, row)]["future_xz_m"], np.float64))
-                self.ids.setdefault(m, []).append(int(ties[m][(t, row)]["track_id"]))
+                rec = ties[m][(t, row)]
+                self.pred.setdefault(m, []).append(np.asarray(rec["future_xz_m"], np.float64))
+                self.ids.setdefault(m, []).append(int(rec["track_id"]))
+                self.centres.setdefault(m, []).append(np.asarray(rec["centre_xz_m"], np.float64))
+                self.modes.setdefault(m, []).append(_record_modes(rec))
+
+
+def _record_modes(record: dict) -> tuple[np.ndarray, np.ndarray]:
+    """A record's ``((K, F, 2) trajectories, (K,) probabilities)``; one mode without ``"modes"``."""
+    modes = record.get("modes")
+    if not modes:
+        return np.asarray(record["future_xz_m"], np.float64)[None], np.ones(1)
+    return (np.asarray([m["future_xz_m"] for m in modes], np.float64),
+            np.asarray([m["p"] for m in modes], np.float64))
+
+
+def _stack_modes(modes: list[tuple[np.ndarray, np.ndarray]], f: int) -> tuple[np.ndarray, np.ndarray]:
+    """(W, K, F, 2) and (W, K) of one method's windows (K the most any has; fewer repeat mode 0 at p 0)."""
+    if not modes:
+        return np.zeros((0, 1, f, 2)), np.zeros((0, 1))
+    k = max(len(p) for _, p in modes)
+    paths = np.stack([np.concatenate([m, np.repeat(m[:1], k - len(m), 0)]) for m, _ in modes])
+    probs = np.stack([np.concatenate([p, np.zeros(k - len(p))]) for _, p in modes])
+    return paths, probs
 
 
 def _kinds(hist: np.ndarray, fut: np.ndarray, cfg: OnlineEvalConfig) -> np.ndarray:
@@ -373,117 +429,9 @@ def evaluate_online(
         source=source, sequences=tuple(seqs), methods=names, config=cfg, keys=acc.keys,
         kind=_kinds(truth[:, :h], truth[:, h:], cfg), gt_history_xz_m=truth[:, :h], gt_future_xz_m=truth[:, h:],
         predictions_xz_m={m: np.stack(acc.pred[m]) if acc.pred.get(m) else np.zeros((0, f, 2)) for m in names},
+        centres_xz_m={m: np.stack(acc.centres[m]) if acc.centres.get(m) else np.zeros((0, 2)) for m in names},
+        modes={m: _stack_modes(acc.modes.get(m, []), f) for m in names},
         track_ids={m: np.asarray(acc.ids.get(m, []), np.int64) for m in names},
         forecasts={m: acc.forecasts.get(m, 0) for m in names}, unmatched={m: acc.unmatched.get(m, 0) for m in names},
         dropped_missing=acc.dropped["missing"], dropped_off_grid=acc.dropped["off-grid"],
         dropped_not_common=acc.dropped["not-common"], ego_compensated=ego, seconds=seconds)
-
-
-# -- tables ---------------------------------------------------------------------------------------
-
-
-def model_ratios(table: dict[str, list[HorizonMetrics]], model: str = "model",
-                 baselines: tuple[str, ...] = ("ctrv", "cv-least-squares")) -> dict[str, Any]:
-    """The model's ADE and FDE per horizon divided by baselines'.
-
-    Args:
-        table: ``{method: [HorizonMetrics per horizon]}`` (:meth:`OnlineEvalResult.metrics`).
-        model: the model's method name; every other method is a baseline.
-        baselines: baselines always reported (where in ``table``), beside the best one.
-
-    Returns:
-        ``{"best": name or None, "vs": {baseline: [{"horizon_s", "ade", "fde"} per horizon]}}``:
-        ``best`` is the baseline with the lowest finite ADE at the last horizon; ratios are
-        None where undefined. Empty ``vs`` without the model or baselines.
-    """
-    base = [k for k in table if k != model]
-    if model not in table or not base:
-        return {"best": None, "vs": {}}
-    last = {k: table[k][-1].ade_m for k in base if np.isfinite(table[k][-1].ade_m)}
-    best = min(last, key=last.get) if last else None
-
-    def ratio(a: float, b: float) -> float | None:
-        return float(a / b) if np.isfinite(a) and np.isfinite(b) and b > 0 else None
-
-    names = ([best] if best else []) + [b for b in baselines if b in table and b != best]
-    return {"best": best, "vs": {b: [{"horizon_s": m.horizon_s, "ade": ratio(m.ade_m, r.ade_m),
-                                      "fde": ratio(m.fde_m, r.fde_m)} for m, r in zip(table[model], table[b])]
-                                 for b in names}}
-
-
-def _ratio_lines(ratios: dict[str, Any], model: str) -> list[str]:
-    def num(v: float | None) -> str:
-        return "n/a" if v is None else f"{v:.3f}x"
-
-    lines = []
-    for b, rows in ratios["vs"].items():
-        what = f"best baseline ({b})" if b == ratios["best"] else b
-        lines.append(f"{model} / {what}: " + ", ".join(f"{r['horizon_s']:g}s ADE {num(r['ade'])} FDE "
-                                                       f"{num(r['fde'])}" for r in rows))
-    return lines
-
-
-def format_online_report(result: OnlineEvalResult, miss_threshold_m: float = 2.0, model: str = "model") -> str:
-    """The printout of ``eval-forecast --online``: counts, then one table per subset.
-
-    Args:
-        result: what :func:`evaluate_online` gave.
-        miss_threshold_m: the miss threshold, metres.
-        model: the model's method name (its ratios to the baselines end each table).
-
-    Returns:
-        The text, lines joined by newlines.
-    """
-    cfg = result.config
-    no_pose = [s for s, e in result.ego_compensated.items() if not e]
-    kinds = ", ".join(f"{k} {int((result.kind == k).sum())}" for k in KINDS)
-    lines = [
-        f"online forecasts ({result.source}, {'every frame' if cfg.every == 1 else f'every {cfg.every} frames'}) "
-        f"of sequences {', '.join(result.sequences)} by "
-        f"{', '.join(result.methods)} on the same tracker output; truth: labelled {'/'.join(cfg.vehicle_types)} "
-        f"centres tied at frame t (optimal assignment, gate {cfg.gate_m:g} m)",
-        "forecasts (untied): " + ", ".join(f"{m} {result.forecasts[m]} ({result.unmatched[m]})"
-                                           for m in result.methods),
-        f"windows: {result.num_windows} scored ({kinds}); dropped {result.dropped_missing} (vehicle unlabelled in "
-        f"t-{cfg.history_frames - 1}..t+{cfg.future_frames}), {result.dropped_off_grid} (vehicle left the grid), "
-        f"{result.dropped_not_common} (not forecast by every method)",
-        "ego compensation: " + ("on (ego poses)" if not no_pose else
-                                f"none for {', '.join(no_pose)} (no ego poses: every position in its own "
-                                "camera frame)"),
-        "run time: " + ", ".join(f"{m} {s:.1f} s" for m, s in result.seconds.items()),
-    ]
-    for name, idx in result.subsets().items():
-        lines.append(f"\n[{name}: {len(idx)} windows]")
-        if not len(idx):
-            continue
-        table = result.metrics(idx, miss_threshold_m)
-        lines.append(format_metric_table(table, miss_threshold_m))
-        lines.extend(_ratio_lines(model_ratios(table, model), model))
-    return "\n".join(lines)
-
-
-def online_json(result: OnlineEvalResult, miss_threshold_m: float = 2.0, model: str = "model",
-                **meta: Any) -> str:
-    """The tables as JSON: ``{subset: {"meta": {...}, "methods": {name: [row, …]}, "ratios": {...}}}``.
-
-    Args:
-        result: what :func:`evaluate_online` gave.
-        miss_threshold_m: the miss threshold, metres.
-        model: the model's method name.
-        meta: more JSON-serialisable facts for every subset's ``"meta"`` (root, preset, …).
-
-    Returns:
-        The JSON text, indented, ending in a newline (an empty subset has no rows).
-    """
-    common = {**meta, "source": result.source, "sequences": list(result.sequences), "methods": list(result.methods),
-              "gate_m": result.config.gate_m, "miss_threshold_m": miss_threshold_m,
-              "scored_windows": result.num_windows, "forecasts": result.forecasts, "unmatched": result.unmatched,
-              "dropped_missing": result.dropped_missing, "dropped_off_grid": result.dropped_off_grid,
-              "dropped_not_common": result.dropped_not_common, "ego_compensated": result.ego_compensated}
-    out = {}
-    for name, idx in result.subsets().items():
-        table = result.metrics(idx, miss_threshold_m) if len(idx) else {}
-        out[name] = {"meta": {**common, "windows": int(len(idx))},
-                     "methods": {k: [r.to_dict() for r in v] for k, v in table.items()},
-                     "ratios": model_ratios(table, model)}
-    return json.dumps(out, indent=2) + "\n"

@@ -154,7 +154,6 @@ def forecast_raster(
                                f"{np.shape(layer)}")
     recorder = recorder or NullRecorder()
     online = OnlineForecaster(forecaster, grid, track_config, run, poses, sequence)
-    online.want_heatmaps = recorder.enabled and forecaster.needs_channels
     result = ForecastRunResult(sequence, len(vehicle), ego_compensated=online.ego_compensated)
     writer = _JsonlWriter(Path(out_path)) if out_path is not None else None
     rate_hz = online.track_config.tracker.frame_rate_hz
@@ -187,7 +186,7 @@ def forecast_raster(
                 for r in records:
                     tid = r["track_id"]
                     recorder.log_forecast(f, ts, tid, online.last_trajectories[tid],
-                                          heatmap=online.last_heatmaps.get(tid), grid=grid)
+                                          modes=online.last_modes.get(tid), grid=grid)
                     shown.add(tid)
                 gone = {tid for tid in shown if tid not in alive
                         or (forecast_now and tid not in online.last_trajectories)}

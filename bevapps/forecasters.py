@@ -27,11 +27,12 @@ FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv
 
 @dataclass(frozen=True, eq=False)
 class ForecastBatch:
-    """trajectory_xz_m: (B, steps, 2) metres in the reference camera frame; heatmap:
-    optional (B, N, N) summary of the roll-out (per-cell maximum over the steps)."""
+    """trajectory_xz_m: (B, steps, 2) the top forecast, metres in the reference camera frame;
+    modes: optional :class:`forecast.modes.Modes`, (B, K, steps, 2) trajectories (mode 0 the
+    top one) and (B, K) probabilities."""
 
     trajectory_xz_m: np.ndarray
-    heatmap: np.ndarray | None = None
+    modes: Any = None
 
 
 class BaselineForecaster:
@@ -51,8 +52,7 @@ class BaselineForecaster:
         self.adapter = AdapterConfig()
         self.history_frames = 10
 
-    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
-                want_heatmap: bool = False) -> ForecastBatch:
+    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int) -> ForecastBatch:
         """The baseline's forecast of every target's future centre.
 
         Args:
@@ -60,10 +60,9 @@ class BaselineForecaster:
             past_xz_m: (B, H, 2) float64, each target's H past centres (x, z), metres, in the
                 reference camera frame, oldest first.
             steps: the number of future steps (10 Hz).
-            want_heatmap: ignored (a baseline has no heatmap).
 
         Returns:
-            A :class:`ForecastBatch` of (B, steps, 2) float64 metres; no heatmap.
+            A :class:`ForecastBatch` of (B, steps, 2) float64 metres; no modes (one future).
         """
         return ForecastBatch(np.asarray(self._fn(past_xz_m, steps), np.float64))
 
@@ -74,14 +73,18 @@ class ModelForecaster:
     needs_channels = True
     name = "model"
 
-    def __init__(self, model: Any, adapter: Any, history_frames: int = 10, conditioning: Any = None) -> None:
+    def __init__(self, model: Any, adapter: Any, history_frames: int = 10, conditioning: Any = None,
+                 modes: Any = None) -> None:
         from forecast.conditioning import HistoryConditioning
+        from forecast.modes import ModeSpread
 
         self.model = model.eval()
         self.adapter = adapter
         self.history_frames = history_frames
         #: what is done with a tracker's history around the network (forecast.conditioning)
         self.conditioning = HistoryConditioning() if conditioning is None else conditioning
+        #: the error head that gives the K modes around the top forecast (forecast.modes)
+        self.modes = ModeSpread() if modes is None else modes
         if adapter.grid != "native":
             raise BevappsError(f"the forecaster runs on the adapter's native grid; adapter grid = {adapter.grid!r}")
 
@@ -89,20 +92,19 @@ class ModelForecaster:
     def grid(self) -> BevGrid:
         return self.model.grid
 
-    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int,
-                want_heatmap: bool = False) -> ForecastBatch:
+    def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int) -> ForecastBatch:
         """The model's forecast of every target of a frame, in one batched call, with the history
-        conditioning of :attr:`conditioning` (:func:`forecast.conditioning.conditioned_forecast`).
+        conditioning of :attr:`conditioning` (:func:`forecast.conditioning.conditioned_forecast`)
+        and the K modes of :attr:`modes` (:func:`forecast.modes.trajectory_modes`).
 
         Args:
             channels: (B, H, 5, N, N) float32, the adapter's channels of each target's H frames.
             past_xz_m: (B, H, 2) float64, each target's H past centres (x, z), metres, in the
                 reference camera frame, oldest first.
             steps: the number of future steps (10 Hz).
-            want_heatmap: also return each roll-out's per-cell maximum over the steps.
 
         Returns:
-            A :class:`ForecastBatch`: (B, steps, 2) float64 metres and, if asked, (B, N, N) heatmaps.
+            A :class:`ForecastBatch`: (B, steps, 2) float64 metres and the modes.
 
         Raises:
             BevappsError: ``channels`` is None.
@@ -110,21 +112,20 @@ class ModelForecaster:
         import torch
 
         from forecast.conditioning import conditioned_forecast
+        from forecast.modes import trajectory_modes
 
         if channels is None:
             raise BevappsError("the model forecaster needs the adapter's channels")
-        heat: list[np.ndarray] = []
 
         def network(history: np.ndarray) -> np.ndarray:
             out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter,
                                       history_xz_m=torch.from_numpy(np.ascontiguousarray(history)))
-            if want_heatmap:
-                heat.append(out.grid_heatmaps().amax(dim=1).cpu().numpy())
             return out.trajectory_xz_m.cpu().numpy().astype(np.float64)
 
+        rate = self.model.config.frame_rate_hz
         with torch.inference_mode():
-            traj = conditioned_forecast(past_xz_m, steps, network, self.conditioning, self.model.config.frame_rate_hz)
-        return ForecastBatch(traj, heat[0] if heat else None)
+            traj = conditioned_forecast(past_xz_m, steps, network, self.conditioning, rate)
+        return ForecastBatch(traj, trajectory_modes(traj, np.asarray(past_xz_m, np.float64)[:, -1], self.modes, rate))
 
 
 def checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:

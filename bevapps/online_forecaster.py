@@ -93,9 +93,9 @@ class OnlineForecaster:
         self.skipped_frames: list[int] = []
         self.model_calls = 0
         self.forecast_seconds = 0.0
-        self.last_heatmaps: dict[int, np.ndarray] = {}
         self.last_trajectories: dict[int, np.ndarray] = {}
-        self.want_heatmaps = False
+        #: track id → its last forecast's modes: ((K, steps, 2) metres, (K,) probabilities)
+        self.last_modes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def ego_compensated(self) -> bool:
@@ -117,7 +117,9 @@ class OnlineForecaster:
         Returns:
             ``(records, tracked)``: the forecasts made at ``t`` (JSON-ready dicts ``frame``,
             ``track_id``, ``centre_xz_m``, ``future_xz_m`` (``steps`` × [x, z] metres in the
-            camera frame of ``t``); empty between forecast frames) and the tracker's output.
+            camera frame of ``t``: the most likely future), ``modes`` (``[{"p", "future_xz_m"}, …]``,
+            most likely first, the first being ``future_xz_m``; one of p = 1 for a baseline);
+            empty between forecast frames) and the tracker's output.
 
         Raises:
             BevappsError: the forecaster returned another shape than (B, steps, 2) or
@@ -223,7 +225,7 @@ class OnlineForecaster:
 
         h, run = self.run.history_frames, self.run
         frames = np.arange(t - h + 1, t + 1)
-        self.last_heatmaps, self.last_trajectories = {}, {}
+        self.last_modes, self.last_trajectories = {}, {}
         if not histories:
             return []
         missing = [int(f) for f in frames if int(f) not in self._layers]
@@ -246,7 +248,7 @@ class OnlineForecaster:
             (np.stack([d.size_lw_m for d in hist]), np.stack([d.yaw_rad for d in hist])),
             render=self.forecaster.needs_channels)
         t0 = time.perf_counter()
-        out = self.forecaster.predict(channels, past, run.steps, want_heatmap=self.want_heatmaps)
+        out = self.forecaster.predict(channels, past, run.steps)
         self.forecast_seconds += time.perf_counter() - t0
         self.model_calls += 1
         traj = out.trajectory_xz_m
@@ -254,16 +256,24 @@ class OnlineForecaster:
             raise BevappsError(f"sequence {self.sequence} frame {t}: the forecaster returned "
                                f"{traj.shape} (finite: {bool(np.isfinite(traj).all())}), expected "
                                f"({len(ids)}, {run.steps}, 2) finite")
+        if out.modes is None:  # one future
+            modes, probs = traj[:, None], np.ones((len(ids), 1))
+        else:
+            modes, probs = out.modes.trajectories_xz_m, out.modes.probabilities
         d = run.decimals
+
+        def points(xz: np.ndarray) -> list[list[float]]:
+            return [[round(float(a), d), round(float(b), d)] for a, b in xz]
+
         records = []
         for i, tid in enumerate(ids):
             self.last_trajectories[tid] = traj[i]
-            if out.heatmap is not None:
-                self.last_heatmaps[tid] = out.heatmap[i]
+            self.last_modes[tid] = (modes[i], probs[i])
             records.append({
                 "frame": int(t),
                 "track_id": int(tid),
                 "centre_xz_m": [round(float(v), d) for v in past[i, -1]],
-                "future_xz_m": [[round(float(a), d), round(float(b), d)] for a, b in traj[i]],
+                "future_xz_m": points(traj[i]),
+                "modes": [{"p": round(float(p), d), "future_xz_m": points(m)} for p, m in zip(probs[i], modes[i])],
             })
         return records

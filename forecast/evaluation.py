@@ -25,7 +25,6 @@ from forecast.infer_adapter import AdapterConfig
 from forecast.losses import check_batch_grid, future_targets, heatmap_kl_loss
 from forecast.metrics import (
     HorizonMetrics,
-    best_of_k_trajectories,
     displacement_errors,
     summarise_best_of_k,
     summarise_errors,
@@ -33,6 +32,7 @@ from forecast.metrics import (
 )
 from bevcore.errors import BevappsError
 from forecast.model import ConvLSTMENet
+from forecast.modes import trajectory_modes
 
 __all__ = ["WindowPredictions", "evaluate_methods", "format_validation", "predict_windows", "progress_bar",
            "validation_scores", "window_loader"]
@@ -44,7 +44,7 @@ class WindowPredictions:
     :data:`forecast.baselines.BASELINES` method's (W, F, 2) on the same observed centres;
     history_xz_m: (W, T_obs, 2) those centres; topk_errors_m: (W, F) best-of-top-k
     heatmap-peak errors; best_of_k_xz_m: (W, k, F, 2) the model's k candidate trajectories
-    (:func:`forecast.metrics.best_of_k_trajectories`); future_in_grid: (W, F); loss: mean
+    (its K modes, :func:`forecast.modes.trajectory_modes`, as the online forecaster gives them); future_in_grid: (W, F); loss: mean
     autoregressive KL over the windows."""
 
     model_xz_m: np.ndarray
@@ -106,7 +106,7 @@ def predict_windows(
         dataset: the windows (:class:`~forecast.dataset.ForecastSample` items).
         adapter: the adapter settings the windows were rendered with (heatmap sigma, context).
         batch_size: windows per batch.
-        top_k: number of heatmap peaks for the top-k errors and candidate trajectories.
+        top_k: number of heatmap peaks for INFER's top-k errors.
         progress: show a tqdm bar.
         conditioning: the model's history conditioning (:mod:`forecast.conditioning`), as the
             online forecaster applies it (``eval-forecast``: the packaged one); None: the network
@@ -114,7 +114,7 @@ def predict_windows(
 
     Returns:
         The :class:`WindowPredictions` of all windows: trajectories (W, F, 2) metres, top-k
-        errors (W, F) metres, candidates (W, top_k, F, 2) metres, mean KL loss.
+        errors (W, F) metres, the K modes (W, K, F, 2) metres, mean KL loss.
 
     Raises:
         BevappsError: an empty dataset, or windows on another grid than the model's
@@ -138,8 +138,8 @@ def predict_windows(
             run.update(logits=logits, heat=model.heatmap(logits), offsets=model.output_offsets(state, steps))
             return (model.positions(run["heat"]) + run["offsets"]).cpu().numpy().astype(np.float64)
 
-        traj = network(hist) if conditioning is None else \
-            conditioned_forecast(hist, steps, network, conditioning, model.config.frame_rate_hz)
+        rate = model.config.frame_rate_hz
+        traj = network(hist) if conditioning is None else conditioned_forecast(hist, steps, network, conditioning, rate)
         logits, heat, offsets = run["logits"], run["heat"], run["offsets"]
         b = heat.shape[0]
         target, valid = future_targets(model, adapter, batch, offsets)
@@ -151,7 +151,7 @@ def predict_windows(
         heat_np = heat.cpu().numpy()
         # a peak q of a map on its frame is the point q + offset: compare q with truth − offset
         parts["topk"].append(topk_peak_errors(heat_np, true - off, model.head_grid, top_k))
-        parts["bok"].append(best_of_k_trajectories(traj, heat_np[:, -1], off[:, -1], model.head_grid, top_k))
+        parts["bok"].append(trajectory_modes(traj, hist[:, -1], frame_rate_hz=rate).trajectories_xz_m)
         for name, fn in BASELINES.items():
             parts[name].append(fn(hist, steps))
         parts["true"].append(true)

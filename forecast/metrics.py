@@ -6,9 +6,9 @@ NaN in the truth = frame not scored):
 * **ADE@h** — mean over windows of the mean L2 error over future frames ``1 … h·rate``;
 * **FDE@h** — mean over windows of the L2 error at frame ``h·rate``;
 * **miss rate@h** — fraction of windows whose FDE@h exceeds ``miss_threshold_m`` (2 m);
-* **best-of-k ADE/FDE@h** (minADE / minFDE) — the smallest ADE (and, separately, FDE) over
-  ``k`` candidate trajectories per window (:func:`best_of_k_trajectories`: the top-1
-  trajectory and one per further peak of the last heatmap);
+* **best-of-k ADE/FDE@h** (minADE / minFDE, :func:`summarise_best_of_k`) — the ADE and FDE of
+  the one of ``k`` candidate trajectories per window with the lowest error at the horizon (the
+  Argoverse way; the candidates are the K modes of :func:`forecast.modes.trajectory_modes`);
 * **turning windows** (:func:`turning_windows`) — the target's heading at the end of the
   future differs from its heading at the last observed frame by at least 15°, both taken
   over 3 frames of motion faster than 1.7 m/s;
@@ -37,7 +37,6 @@ from layout.grid import BevGrid
 
 __all__ = [
     "HorizonMetrics",
-    "best_of_k_trajectories",
     "displacement_errors",
     "format_metric_table",
     "format_ratio_line",
@@ -292,44 +291,6 @@ def metrics_json(results: dict[str, list[HorizonMetrics]], **meta: Any) -> str:
                       indent=2) + "\n"
 
 
-def best_of_k_trajectories(
-    trajectory_xz_m: np.ndarray, last_heatmaps: np.ndarray, last_offsets_xz_m: np.ndarray, grid: BevGrid,
-    k: int = 5,
-) -> np.ndarray:
-    """k candidate trajectories per window from a multi-modal last heatmap.
-
-    Candidate 0 is the top-1 trajectory; candidate j ≥ 1 ends at the j-th highest peak of
-    the last map (:func:`heatmap_peaks`, the top-1's own end excluded when that peak is
-    within 1.5 cells of it) and deviates from the top-1 trajectory linearly in time (0 at
-    the last observed frame). Windows with fewer peaks repeat the top-1 trajectory.
-
-    Args:
-        trajectory_xz_m: (W, F, 2) float top-1 roll-out, metres.
-        last_heatmaps: (W, N, N) float its last map, on ``grid``.
-        last_offsets_xz_m: (W, 2) float offset of the last map's frame, metres.
-        grid: the maps' grid.
-        k: number of candidates.
-
-    Returns:
-        (W, k, F, 2) float64 candidate trajectories, metres.
-    """
-    traj = np.asarray(trajectory_xz_m, np.float64)
-    w, f, _ = traj.shape
-    out = np.repeat(traj[:, None], k, axis=1)
-    if k == 1 or w == 0:
-        return out
-    peaks, valid = heatmap_peaks(last_heatmaps, grid, k)  # (W, k, 2) on the frames
-    peaks = peaks + np.asarray(last_offsets_xz_m, np.float64)[:, None]
-    dev = peaks - traj[:, -1][:, None]  # (W, k, 2)
-    near = np.linalg.norm(dev, axis=-1) <= 1.5 * grid.res_m
-    ramp = (np.arange(1, f + 1) / f)[None, :, None]
-    for i in range(w):
-        cands = [j for j in range(k) if valid[i, j] and not near[i, j]][: k - 1]
-        for slot, j in enumerate(cands, start=1):
-            out[i, slot] = traj[i] + ramp[0] * dev[i, j]
-    return out
-
-
 def summarise_best_of_k(
     errors_m: np.ndarray,
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0),
@@ -338,7 +299,8 @@ def summarise_best_of_k(
 ) -> list[HorizonMetrics]:
     """Errors of k candidates → one row per horizon: minADE, minFDE and the miss rate of minFDE.
 
-    minADE and minFDE are each the minimum over the candidates, taken separately.
+    At each horizon the best candidate is the one with the lowest error there (the Argoverse
+    way); minADE is that candidate's ADE up to the horizon, minFDE its error at it.
 
     Args:
         errors_m: (W, k, F) float errors of each candidate, metres.
@@ -359,8 +321,11 @@ def summarise_best_of_k(
     for h, k in zip(horizons_s, horizon_steps(tuple(horizons_s), frame_rate_hz, e.shape[2])):
         with np.errstate(invalid="ignore"), __import__("warnings").catch_warnings():
             __import__("warnings").simplefilter("ignore", RuntimeWarning)
-            ade_w = np.nanmin(np.nanmean(e[:, :, :k], axis=2), axis=1) if e.size else np.zeros(0)
-            fde_w = np.nanmin(e[:, :, k - 1], axis=1) if e.size else np.zeros(0)
+            final = np.where(np.isnan(e[:, :, k - 1]), np.inf, e[:, :, k - 1])
+            best = np.argmin(final, axis=1) if e.size else np.zeros(0, np.int64)
+            rows_w = np.arange(len(e))
+            ade_w = np.nanmean(e[rows_w, best, :k], axis=1) if e.size else np.zeros(0)
+            fde_w = e[rows_w, best, k - 1] if e.size else np.zeros(0)
         counted = np.isfinite(fde_w)
         miss = float((fde_w[counted] > miss_threshold_m).mean()) if counted.any() else float("nan")
         rows.append(HorizonMetrics(float(h), int(counted.sum()), _mean_windows(ade_w), _mean_windows(fde_w), miss))

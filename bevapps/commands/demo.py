@@ -106,8 +106,8 @@ def _forecasting(args, dataset, grid, config, recorder) -> int:
         print(f"  {seq}: {len(result.forecasts)} forecasts of {result.targets} vehicles, "
               f"{1000 * result.forecast_seconds / max(result.model_calls, 1):.0f} ms per batched model call")
     from bevapps.commands.train_forecast import seen_sequences
-    from bevapps.forecast_online_eval import (ONLINE_BASELINES, OnlineEvalConfig, evaluate_online,
-                                              format_online_report)
+    from bevapps.forecast_online_eval import ONLINE_BASELINES, OnlineEvalConfig, evaluate_online
+    from bevapps.forecast_online_report import format_online_report
 
     # the headline: the forecasts just made (and the baselines on the same tracks), against the labels
     print("\nthese forecasts, as users get them (tracked detections → forecaster), against the labelled vehicles:")

@@ -364,7 +364,8 @@ def run_eval_forecast_online(args: argparse.Namespace) -> int:
     import torch
 
     from bevapps.commands.common import bundled_kitti_root, load_layout_model, unique_sequences
-    from bevapps.forecast_online_eval import evaluate_online, format_online_report, online_forecasters, online_json
+    from bevapps.forecast_online_eval import evaluate_online, online_forecasters
+    from bevapps.forecast_online_report import format_online_report, online_json
     from bevapps.kitti import KittiTracking
     from forecast.model import DEFAULT_WEIGHTS
 

@@ -126,7 +126,7 @@ class NullRecorder:
         return None
 
     def log_forecast(self, frame: int, time_s: float, target_id: int, trajectory_xz_m: np.ndarray,
-                     heatmap: np.ndarray | None = None, truth_xz_m: np.ndarray | None = None,
+                     modes: tuple[np.ndarray, np.ndarray] | None = None, truth_xz_m: np.ndarray | None = None,
                      *, grid: BevGrid | None = None) -> None:
         """Nothing is logged.
 
@@ -566,7 +566,7 @@ class Recorder(NullRecorder):
                                                   radii=0.15))
 
     def log_forecast(self, frame: int, time_s: float, target_id: int, trajectory_xz_m: np.ndarray,
-                     heatmap: np.ndarray | None = None, truth_xz_m: np.ndarray | None = None,
+                     modes: tuple[np.ndarray, np.ndarray] | None = None, truth_xz_m: np.ndarray | None = None,
                      *, grid: BevGrid | None = None) -> None:
         """A forecast of track ``target_id`` at ``world/forecast/<id>`` (line strip + points).
 
@@ -575,8 +575,9 @@ class Recorder(NullRecorder):
             time_s: the ``time`` timeline value, seconds (finite).
             target_id: the track id (the entity's last path part).
             trajectory_xz_m: (T, 2) predicted future centres ``(x, z)``, metres.
-            heatmap: optional (N, N) heat of one step (any range, min-max normalised, finite) →
-                ``world/forecast/<id>/heatmap``.
+            modes: optional ``((K, T, 2) trajectories, (K,) probabilities)`` →
+                ``world/forecast/<id>/modes``: one thin line each, its opacity its probability
+                relative to the most likely mode's.
             truth_xz_m: optional (T', 2) ground-truth future ``(x, z)``, metres →
                 ``world/truth/<id>``.
             grid: the BEV grid; default the recorder's.
@@ -592,18 +593,18 @@ class Recorder(NullRecorder):
         self._rec.log(f"{FORECAST}/{tid}", rr.LineStrips2D([traj], colors=FORECAST_RGB, radii=0.15),
                       rr.Points2D(traj, colors=FORECAST_RGB, radii=0.35))
         self._forecast_ids.add(tid)
-        if heatmap is not None:
-            h = np.asarray(check_grid_image("heatmap", heatmap, grid), np.float32)
-            if not np.isfinite(h).all():
-                raise BevappsError("heatmap contains non-finite values")
-            lo, hi = float(h.min()), float(h.max())
-            a = np.zeros(h.shape, np.uint8)
-            if hi > lo:
-                a = np.rint((h - lo) / (hi - lo) * 220).astype(np.uint8)
-            rgba = np.empty((*h.shape, 4), np.uint8)
-            rgba[..., :3] = FORECAST_RGB
-            rgba[..., 3] = a
-            self._rec.log(f"{FORECAST}/{tid}/heatmap", rr.Image(rgba, color_model="RGBA", draw_order=2.0))
+        if modes is not None:
+            paths, p = modes
+            p = np.asarray(p, np.float64)
+            paths = np.asarray(paths, np.float64)
+            if paths.ndim != 3 or p.shape != paths.shape[:1] or not np.isfinite(p).all() or (p < 0).any():
+                raise BevappsError(f"modes must be (K, T, 2) trajectories and (K,) probabilities >= 0, got "
+                                   f"{paths.shape} and {p.shape}")
+            alpha = np.rint(40 + 215 * p / max(float(p.max()), 1e-12)).astype(np.uint8)
+            colours = np.concatenate([np.tile(np.asarray(FORECAST_RGB, np.uint8), (len(p), 1)), alpha[:, None]], 1)
+            self._rec.log(f"{FORECAST}/{tid}/modes",
+                          rr.LineStrips2D([to_view(grid, check_xz(f"modes[{j}]", m)) for j, m in enumerate(paths)],
+                                          colors=colours, radii=0.08))
         if truth_xz_m is not None:
             truth = to_view(grid, check_xz("truth_xz_m", truth_xz_m))
             self._rec.log(f"{TRUTH}/{tid}", rr.LineStrips2D([truth], colors=TRUTH_RGB, radii=0.15),

@@ -19,10 +19,8 @@ from bevapps.forecast_online_eval import (
     ONLINE_BASELINES,
     OnlineEvalConfig,
     evaluate_online,
-    format_online_report,
-    model_ratios,
-    online_json,
 )
+from bevapps.forecast_online_report import format_online_report, model_ratios, online_json
 from bevapps.forecasters import make_forecaster
 from bevapps.kitti import KittiTracking
 from bevcore.errors import BevappsError

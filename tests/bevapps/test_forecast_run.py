@@ -31,7 +31,7 @@ from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 
-KEYS = {"frame", "track_id", "centre_xz_m", "future_xz_m"}
+KEYS = {"frame", "track_id", "centre_xz_m", "future_xz_m", "modes"}
 H = KITTI_CAMERA_HEIGHT_M  # camera height of the default tracker preset
 
 
@@ -70,6 +70,7 @@ def test_jsonl_format_and_ids_match_the_tracker(cv_run, reported, sample_root, c
         assert len(r["centre_xz_m"]) == 2
         assert len(r["future_xz_m"]) == 30 and all(len(p) == 2 for p in r["future_xz_m"])
         assert np.isfinite(np.asarray(r["future_xz_m"], float)).all()
+        assert r["modes"] == [{"p": 1.0, "future_xz_m": r["future_xz_m"]}]  # a baseline: one future
         key = (r["frame"], r["track_id"])
         assert key in reported, f"forecast for {key}, which the tracker did not report"
         x, z = reported[key]
@@ -173,10 +174,10 @@ def test_model_batches_all_targets_of_a_frame(sample_root):
     sizes = []
     predict = fc.predict
 
-    def counting(channels, past, steps, want_heatmap=False):
+    def counting(channels, past, steps):
         sizes.append(len(past))
         assert channels.shape == (len(past), 10, 5, grid.size, grid.size)
-        return predict(channels, past, steps, want_heatmap)
+        return predict(channels, past, steps)
 
     fc.predict = counting
     res = forecast_raster(raster.vehicle[:30], grid, fc, poses=poses[:30], run=ForecastRunConfig(every=10))
@@ -189,6 +190,11 @@ def test_model_batches_all_targets_of_a_frame(sample_root):
     assert res.ego_compensated
     for r in res.forecasts:
         assert len(r["future_xz_m"]) == 30 and np.isfinite(np.asarray(r["future_xz_m"])).all()
+        p = [m["p"] for m in r["modes"]]  # K = 6 futures, most likely first, the first is future_xz_m
+        assert len(p) == 6 and p == sorted(p, reverse=True) and sum(p) == pytest.approx(1.0, abs=1e-3)
+        assert r["modes"][0]["future_xz_m"] == r["future_xz_m"]
+        ends = np.array([m["future_xz_m"][-1] for m in r["modes"]])
+        assert len(np.unique(ends.round(2), axis=0)) == 6  # six distinct futures
 
 
 def test_rrd_holds_the_forecasts(sample_root, tmp_path):

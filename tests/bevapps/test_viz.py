@@ -43,7 +43,7 @@ EXPECTED_ENTITIES = {
     "/world/tracks",
     "/world/tracks/trails",
     "/world/forecast/7",
-    "/world/forecast/7/heatmap",
+    "/world/forecast/7/modes",
     "/world/truth/7",
     "/metrics/live_tracks",
     "/log",
@@ -85,7 +85,8 @@ def _write_run(path: Path, frames: int = FRAMES, seed: int = 0) -> list[Detectio
             rec.log_tracks(f, t, dets, {7: dets.centre_xz_m[:1].repeat(3, 0) + [[0, 0], [0, 1], [0, 2]],
                                         3: dets.centre_xz_m[1:2]})  # 1-point trail: skipped
             traj = dets.centre_xz_m[0] + np.stack([np.zeros(30), np.linspace(0.5, 15, 30)], axis=1)
-            rec.log_forecast(f, t, 7, traj, heatmap=rng.random(GRID.shape), truth_xz_m=traj + 0.3)
+            modes = (traj[None] + np.array([0.0, 1.0, -1.0])[:, None, None], np.array([0.6, 0.3, 0.1]))
+            rec.log_forecast(f, t, 7, traj, modes=modes, truth_xz_m=traj + 0.3)
             rec.log_scalar("live_tracks", f, t, len(dets))
             rec.log_text(f"frame {f}", "INFO")
             logged.append(dets)

@@ -127,24 +127,17 @@ def test_turning_windows_hand_worked():
     assert got.tolist() == [False, True, False, False]
 
 
-def test_best_of_k_candidates_and_min_ade():
-    from forecast.metrics import best_of_k_trajectories, summarise_best_of_k
+def test_best_of_k_takes_the_candidate_closest_at_each_horizon():
+    """Argoverse's minADE / minFDE: at each horizon the candidate with the lowest error there,
+    and that candidate's ADE (not the lowest ADE of any candidate)."""
+    from forecast.metrics import summarise_best_of_k
 
-    grid = BevGrid(32)  # 1.25 m cells
-    traj = np.stack([np.zeros(30), 10 + 0.2 * K], -1)[None]  # ends at (0, 16)
-    heat = np.zeros((1, 32, 32), np.float32)
-    rc_end = grid.metres_to_cells(traj[0, -1])
-    heat[0, rc_end[0], rc_end[1]] = 0.6  # the top-1 end itself (excluded as a candidate)
-    other = grid.cells_to_metres(grid.metres_to_cells(np.array([5.0, 16.0])))
-    rc = grid.metres_to_cells(other)
-    heat[0, rc[0], rc[1]] = 0.3
-    cand = best_of_k_trajectories(traj, heat, np.zeros((1, 2)), grid, k=3)
-    assert cand.shape == (1, 3, 30, 2)
-    np.testing.assert_allclose(cand[0, 0], traj[0])
-    np.testing.assert_allclose(cand[0, 1, -1], other)  # ends at the second peak ...
-    np.testing.assert_allclose(cand[0, 1, 0], traj[0, 0] + (other - traj[0, -1]) / 30)  # ... ramping linearly
-    np.testing.assert_allclose(cand[0, 2], traj[0])  # no third peak: the top-1 again
-    # the truth follows the second candidate: min-ADE and min-FDE are 0 there
-    err = np.linalg.norm(cand - cand[:, 1][:, None], axis=-1)
-    rows = summarise_best_of_k(err)
-    assert [r.ade_m for r in rows] == [0.0, 0.0, 0.0] and rows[-1].fde_m == 0.0
+    e = np.zeros((1, 2, 30))
+    e[0, 0] = 0.5  # 0.5 m off all the way
+    e[0, 1, :] = 4.0
+    e[0, 1, 25:] = 0.0  # far on the way, exact over the last 5 frames
+    rows = summarise_best_of_k(e)  # horizons 1, 2, 3 s = frames 10, 20, 30
+    assert [r.fde_m for r in rows] == [0.5, 0.5, 0.0]
+    assert rows[0].ade_m == 0.5 and rows[1].ade_m == 0.5
+    assert rows[2].ade_m == pytest.approx(4.0 * 25 / 30)  # the best-final candidate's ADE
+    assert [r.miss_rate for r in rows] == [0.0, 0.0, 0.0]

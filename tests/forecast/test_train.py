@@ -156,7 +156,7 @@ def test_tiny_overfit_on_one_straight_line():
     # the baselines ran on the same windows: constant velocity is exact on a straight line
     np.testing.assert_allclose(after.cv_xz_m, after.true_xz_m, atol=1e-9)
     rows = evaluate_methods(after)
-    assert list(rows) == ["convlstm-enet", "convlstm-enet best-of-5", "cv-least-squares", "constant-velocity",
+    assert list(rows) == ["convlstm-enet", "convlstm-enet best-of-6", "cv-least-squares", "constant-velocity",
                           "kalman-cv", "ctrv"]
     assert [r.horizon_s for r in rows["convlstm-enet"]] == [0.5]  # 5 future frames: no 1 s horizon, the whole 0.5 s
 
