@@ -34,6 +34,16 @@ from bevcore.errors import BevappsError
 __all__ = ["ModeSpread", "Modes", "fit_mode_spread", "mode_errors", "trajectory_modes"]
 
 _SAMPLES = 15  # sample points per axis of the error distribution (±3 σ)
+_GRID = np.linspace(-3.0, 3.0, _SAMPLES)
+#: (P, 2) the sample points in σ units (along, across) and (P,) their Gaussian weights
+_STD = np.stack([a.ravel() for a in np.meshgrid(_GRID, _GRID, indexing="ij")], -1)
+# whole numbers (< 2^32 each), so that every sum of them is exact in float64 whatever the order of
+# summation: equal gains of symmetric candidates tie exactly on every CPU, and the first one wins
+_WEIGHT = np.rint(np.exp(-0.5 * (_STD ** 2).sum(-1)) * 2.0 ** 32)
+# ties between equal gains go to the candidate nearest the origin (in σ units), then to the first
+_NEAREST_FIRST = 1024.0 - np.argsort(np.argsort(np.concatenate([[0.0], (_STD ** 2).sum(-1)]), kind="stable"))
+#: (1 + P, P, 2) squared differences, in σ units, of each candidate (the origin, then the samples) to each sample
+_DIFF2 = (np.concatenate([np.zeros((1, 2)), _STD])[:, None] - _STD[None]) ** 2
 _MIN_TRAVEL_M = 0.5  # below this travel the direction of travel is x (lateral)
 
 
@@ -113,27 +123,28 @@ def trajectory_modes(top_xz_m: np.ndarray, centre_xz_m: np.ndarray, spread: Mode
     b, f, _ = top.shape
     unit, speed = _travel_frames(top, centre, f / frame_rate_hz)
     sig = np.stack([s.along_m[0] + s.along_m[1] * speed, s.across_m[0] + s.across_m[1] * speed], -1)  # (B, 2)
-    g = np.linspace(-3.0, 3.0, _SAMPLES)
-    uu, ww = np.meshgrid(g, g, indexing="ij")
-    std = np.stack([uu.ravel(), ww.ravel()], -1)  # (P, 2) in σ units
-    weight = np.exp(-0.5 * (std ** 2).sum(-1))
-    weight = np.broadcast_to(weight / weight.sum(), (b, len(std)))
-    local = std[None] * sig[:, None]  # (B, P, 2) metres, along / across
     # candidate 0 is the top trajectory's end (offset 0), the others the sample points
-    cand = np.concatenate([np.zeros((b, 1, 2)), local], 1)  # (B, 1 + P, 2)
     disc = np.minimum(s.radius_m, sig.max(1))  # (B,) a disc no wider than the spread
-    covers = np.linalg.norm(cand[:, :, None] - local[:, None], axis=-1) <= disc[:, None, None]  # (B, 1 + P, P)
-    uncovered = np.ones((b, len(std)), bool)
+    d2 = _DIFF2[None, :, :, 0] * sig[:, 0, None, None] ** 2 + _DIFF2[None, :, :, 1] * sig[:, 1, None, None] ** 2
+    covers = (d2 <= (disc ** 2)[:, None, None]).astype(np.float64)  # (B, 1 + P, P)
+    uncovered = np.ones((b, len(_STD)))
     picks = np.zeros((b, s.k), np.int64)
     probs = np.zeros((b, s.k))
     rows = np.arange(b)
+    # never twice the same point: the origin is mode 0, and the centre sample is the origin too
+    allowed = np.ones((b, 1 + len(_STD)), bool)
+    allowed[:, 1 + len(_STD) // 2] = False
     for j in range(s.k):
-        gain = np.einsum("bcp,bp->bc", covers, weight * uncovered)
-        pick = np.zeros(b, np.int64) if j == 0 else np.argmax(gain[:, 1:], axis=1) + 1
+        gain = np.matmul(covers, (_WEIGHT * uncovered)[:, :, None])[:, :, 0]  # (B, 1 + P)
+        # gain · 1024 + a rank < 1024 stays a whole number below 2^53: exact, so a tie is a tie
+        score = np.where(allowed, gain * 1024.0 + _NEAREST_FIRST, -np.inf)
+        pick = np.zeros(b, np.int64) if j == 0 else np.argmax(score, axis=1)
         picks[:, j], probs[:, j] = pick, gain[rows, pick]
-        uncovered &= ~covers[rows, pick]
+        allowed[rows, pick] = False
+        uncovered *= 1.0 - covers[rows, pick]
     probs = probs / probs.sum(1, keepdims=True)
-    off_local = cand[rows[:, None], picks]  # (B, K, 2) along / across
+    cand = np.concatenate([np.zeros((1, 2)), _STD])[picks] * sig[:, None]  # (B, K, 2) metres, along / across
+    off_local = cand
     across = np.stack([-unit[:, 1], unit[:, 0]], -1)
     off = off_local[..., :1] * unit[:, None] + off_local[..., 1:] * across[:, None]  # (B, K, 2) x, z
     ramp = (np.arange(1, f + 1) / f)[None, None, :, None]
