@@ -81,10 +81,12 @@ def _log_camera_and_truth(recorder: NullRecorder, dataset: KittiTracking, grid: 
     from PIL import Image
 
     labels = dataset.labels(SEQUENCE).split_by_frame(num_frames)
-    for t, path in enumerate(dataset.image_paths(SEQUENCE)[:num_frames]):
+    images = dataset.image_frames(SEQUENCE)  # keyed by frame number: a missing image logs no camera view
+    for t in range(num_frames):
         f = frame_offset + t
-        with Image.open(path) as im:
-            recorder.log_image(f, f / rate_hz, np.asarray(im.convert("RGB")))
+        if t in images:
+            with Image.open(images[t]) as im:
+                recorder.log_image(f, f / rate_hz, np.asarray(im.convert("RGB")))
         objs = labels[t]
         keep = np.isin(objs.type, ("Car", "Van", "Truck"))
         xz = objs.location_xyz_m[keep][:, [0, 2]].reshape(-1, 2)

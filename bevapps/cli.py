@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Every failure ends in one line on stderr, never a traceback: bad input, bad paths and
     exhausted resources exit with status 2, an interrupt (also while starting up) with 130.
+    A closed stdout (``bevapps synth … | head -1``) ends the command quietly with status 1.
     ``BEVAPPS_TRACEBACK=1`` re-raises instead (for debugging).
 
     Args:
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Returns:
         The exit status: the command's (0 when it returns None), 2 for a user error, 130 for
-        an interrupt.
+        an interrupt, 1 when stdout's reader has gone.
 
     Raises:
         SystemExit: from ``--help``/``--version`` (0) or a bad argument (2).
@@ -82,7 +83,13 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)  # SystemExit: --help, --version (0), a bad argument (2, one line)
         name = f"bevapps {args.command}"
-        return int(args.handler(args) or 0)
+        status = int(args.handler(args) or 0)
+        sys.stdout.flush()  # a reader that went away (`| head -1`) shows here, not at interpreter exit
+        return status
+    except BrokenPipeError:
+        # the reader of stdout closed it: stop quietly, as the Python docs advise (signal.SIGPIPE note)
+        _silence_stdout()
+        return 1
     except KeyboardInterrupt:
         if os.environ.get("BEVAPPS_TRACEBACK"):
             raise
@@ -93,6 +100,16 @@ def main(argv: list[str] | None = None) -> int:
             raise  # a bug: the traceback is what its report needs
         print(f"{name}: error: {error_line(exc)}", file=sys.stderr)
         return 2
+
+
+def _silence_stdout() -> None:
+    """Point stdout at the null device, so that flushing it again at exit cannot fail."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # stdout replaced (tests) or already closed
+        pass
 
 
 def _user_error(exc: BaseException) -> bool:

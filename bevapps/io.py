@@ -9,7 +9,7 @@ import numpy as np
 
 from bevapps.sources import SequenceRaster
 from bevcore.errors import InputFormatError
-from bevcore.files import atomic_write
+from bevcore.files import atomic_write, read_npz
 from layout.grid import BevGrid
 
 __all__ = ["load_sequence_raster", "save_npz_atomic", "save_sequence_raster"]
@@ -99,13 +99,7 @@ def load_sequence_raster(path: str | os.PathLike) -> dict[str, np.ndarray]:
             ``label_image``, or has another format version.
     """
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-    except FileNotFoundError:
-        raise InputFormatError("file not found", path) from None
-    except (OSError, ValueError) as exc:
-        raise InputFormatError(f"not a readable .npz file ({exc})", path) from None
+    data = read_npz(path, "raster file")
     for key in ("format_version", "grid_size", "grid_range_m", "vehicle", "label_image"):
         if key not in data:
             raise InputFormatError(f"missing array {key!r}; found {', '.join(sorted(data))}", path)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.kitti import KittiObjects, KittiTracking, normalise_sequence
+from bevapps.kitti import KittiObjects, KittiTracking, describe_frames, normalise_sequence
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
 from bevapps.viz import NullRecorder
 from bevcore.errors import BevappsError, InputFormatError
@@ -34,6 +34,7 @@ __all__ = [
     "track_sequence",
     "track_trails",
     "tracks_to_kitti",
+    "warn_missing_frames",
 ]
 
 
@@ -355,8 +356,10 @@ def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int
                         progress: bool = False, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Run a :class:`layout.MonoLayout` over ``image_02`` of ``seq`` (:func:`bevapps.layout_workers.predict_layouts`).
 
-    A frame whose image cannot be read is empty, with a warning, so one bad file never stops a
-    run (a failing batch is retried image by image).
+    Frames are keyed by the images' file names (:meth:`~bevapps.kitti.KittiTracking.image_frames`):
+    a frame whose image is missing, or cannot be read, is empty (unobserved) at its own index,
+    with a warning naming it, so one bad file never stops a run nor shifts the later frames
+    off their poses (a failing batch is retried image by image).
 
     Args:
         dataset: the dataset holding the sequence's images.
@@ -368,19 +371,47 @@ def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int
 
     Returns:
         ``(road, vehicle)``, each (T, N, N) float32 occupancy in [0, 1] on the model's grid
-        (a kind the model lacks is all zeros); T = the number of images.
+        (a kind the model lacks is all zeros); T = the last image's frame number + 1.
 
     Raises:
-        InputFormatError: the sequence has no ``image_02`` frames.
+        InputFormatError: the sequence has no ``image_02`` frames, an image is misnamed, or an
+            image's frame is beyond the poses.
     """
     from bevapps.layout_workers import predict_layouts
 
-    paths = dataset.image_paths(seq)
-    if not paths:
+    frames = dataset.image_frames(seq)
+    if not frames:
         raise InputFormatError(f"sequence {seq}: no image_02 frames for --source monolayout", dataset.image_dir(seq))
-    with tqdm(total=len(paths), desc=f"layout {seq}", unit="image", leave=False,
+    num_frames = max(frames) + 1
+    warn_missing_frames(dataset, seq, frames)
+    with tqdm(total=len(frames), desc=f"layout {seq}", unit="image", leave=False,
               disable=None if progress else True) as bar:
-        return predict_layouts(model, paths, batch_size, workers, on_batch=bar.update)
+        road_seen, vehicle_seen = predict_layouts(model, list(frames.values()), batch_size, workers,
+                                                  on_batch=bar.update)
+    index = np.fromiter(frames, np.int64, len(frames))
+    road = np.zeros((num_frames, *road_seen.shape[1:]), np.float32)
+    vehicle = np.zeros_like(road)
+    road[index], vehicle[index] = road_seen, vehicle_seen
+    return road, vehicle
+
+
+def warn_missing_frames(dataset: KittiTracking, seq: str, frames: dict[int, Path]) -> list[int]:
+    """Warn (once, naming them) about the frames below the last image that have no image.
+
+    Args:
+        dataset: the dataset of the sequence.
+        seq: the sequence.
+        frames: its :meth:`~bevapps.kitti.KittiTracking.image_frames`.
+
+    Returns:
+        The missing frame numbers, ascending (empty: none, and no warning).
+    """
+    missing = sorted(set(range(max(frames) + 1)) - set(frames)) if frames else []
+    if missing:
+        warnings.warn(f"{dataset.image_dir(seq)}: no image for frame(s) {describe_frames(missing)} "
+                      f"(FFFFFF.png); skipped as unobserved frames, the later frames keep their numbers",
+                      stacklevel=3)
+    return missing
 
 
 def track_sequence(

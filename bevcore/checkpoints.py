@@ -295,12 +295,13 @@ def check_state_dict(
         keys that were dropped.
 
     Raises:
-        InputFormatError: naming ``path`` and listing every missing, mis-shaped or non-tensor key.
+        InputFormatError: naming ``path`` and listing every missing, mis-shaped or non-tensor key,
+            or every key holding a non-finite (NaN, ±inf) value.
     """
     name = file_key or (lambda k: k)
     expected = module.state_dict()
     filtered: dict[str, Tensor] = {}
-    missing, misshaped, not_tensor = [], [], []
+    missing, misshaped, not_tensor, non_finite = [], [], [], []
     for key, ref in expected.items():
         if key not in state:
             if key.endswith(_OPTIONAL_SUFFIXES):
@@ -315,6 +316,8 @@ def check_state_dict(
             misshaped.append(f"{name(key)}: file {tuple(value.shape)}, expected {tuple(ref.shape)}")
         else:
             filtered[key] = value
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                non_finite.append(name(key))
     problems = []
     if missing:
         problems.append(f"{len(missing)} missing key(s): {_listing(missing)}")
@@ -324,6 +327,9 @@ def check_state_dict(
         problems.append(f"{len(not_tensor)} non-tensor value(s): {_listing(not_tensor)}")
     if problems:
         raise InputFormatError(f"{what} does not match the model: " + "; ".join(problems), path)
+    if non_finite:
+        raise InputFormatError(f"{what} holds non-finite weights (NaN or inf; a diverged or damaged file) in "
+                               f"{len(non_finite)} key(s): {_listing(non_finite, 4)}", path)
     unused = sorted(name(k) for k in state if k not in expected)
     return filtered, unused
 

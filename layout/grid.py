@@ -122,6 +122,11 @@ class BevGrid:
         """
         rc = self.metres_to_continuous(xz_m)
         if not (np.abs(rc) <= MAX_METRES / self.res_m).all():
+            if not np.isfinite(rc).all():
+                bad = np.asarray(xz_m, dtype=np.float64).reshape(-1, 2)
+                row = int(np.flatnonzero(~np.isfinite(bad).all(axis=1))[0])
+                raise BevappsError(f"xz_m must be finite, got non-finite values (first at point {row}: "
+                                   f"{bad[row].tolist()})")
             raise BevappsError(f"xz_m must be finite and within {MAX_METRES:g} m, got values up to "
                                f"{float(np.nanmax(np.abs(np.asarray(xz_m, dtype=np.float64)))):g}")
         return np.floor(rc).astype(np.int64)

@@ -10,6 +10,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from bevcore.errors import BevappsError, InputFormatError
+from bevcore.files import check_input_file
 
 __all__ = ["ImageSource", "load_image", "to_8bit"]
 
@@ -80,8 +81,7 @@ def load_image(source: ImageSource, width_px: int, height_px: int) -> np.ndarray
         img = Image.fromarray(np.ascontiguousarray(a)).convert("RGB")
     elif isinstance(source, (str, PathLike)):
         path = Path(source)
-        if not path.is_file():
-            raise InputFormatError("image file not found", path)
+        check_input_file(path, "image file", max_bytes=None)  # missing, a folder, FIFO or device: named
         try:
             with Image.open(path) as opened:
                 opened.load()

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,14 @@ from bevapps.commands.common import (
 from bevapps.viz import Recorder, add_viz_args
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
-from bevcore.files import atomic_write, atomic_write_text, check_output_dir, check_output_names
+from bevcore.files import (
+    atomic_write,
+    atomic_write_text,
+    check_input_file,
+    check_output_dir,
+    check_output_names,
+    read_npz,
+)
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm")
 DEFAULT_CONFIG = Path("configs/layout.toml")
@@ -142,14 +150,54 @@ def register_bench_target(targets: argparse._SubParsersAction) -> None:
 
 
 def _image_paths(source: Path) -> list[Path]:
-    if source.is_file():
-        return [source]
     if source.is_dir():
         paths = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
         if not paths:
             raise InputFormatError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) in the folder", source)
         return paths
-    raise InputFormatError("no such image file or folder", source)
+    if not os.path.lexists(source):
+        raise InputFormatError("no such image file or folder", source)
+    check_input_file(source, "image file", max_bytes=None)  # a FIFO, device or dangling link: named
+    return [source]
+
+
+def image_frames(paths: list[Path]) -> list[int]:
+    """The frame number of each image: the number its name is (``000012.png`` → 12), never its position.
+
+    A folder of numbered images is a sequence: a name that is not a number there is refused,
+    and gaps are warned about (those frames are skipped; the others keep their numbers). Where
+    no name is a number (``a.png``, ``0000_000012.png``) the frames are the sorted positions.
+
+    Args:
+        paths: the images, sorted by name.
+
+    Returns:
+        One frame number per path.
+
+    Raises:
+        InputFormatError: some names are numbers and this one (named) is not, or two images
+            have one number (``7.png``, ``000007.png``).
+    """
+    numbered = [p for p in paths if p.stem.isascii() and p.stem.isdigit()]
+    if not numbered:
+        return list(range(len(paths)))
+    seen: dict[int, Path] = {}
+    for p in paths:
+        if p not in numbered:
+            raise InputFormatError("not a frame number: in a folder of numbered images (FFFFFF.png) every name is "
+                                   "the image's frame number", p)
+        if int(p.stem) in seen:
+            raise InputFormatError(f"frame {int(p.stem)} twice (also {seen[int(p.stem)].name})", p)
+        seen[int(p.stem)] = p
+    frames = [int(p.stem) for p in paths]
+    order = sorted(frames)
+    missing = sorted(set(range(order[0], order[-1] + 1)) - set(frames))
+    if missing:
+        from bevapps.kitti import describe_frames
+
+        warnings.warn(f"{paths[0].parent}: no image for frame(s) {describe_frames(missing)}; skipped, the other "
+                      "frames keep their numbers", stacklevel=2)
+    return frames
 
 
 def preview_rgb(road: np.ndarray, vehicle: np.ndarray) -> np.ndarray:
@@ -166,6 +214,7 @@ def run_layout(args: argparse.Namespace) -> int:
     from bevapps.io import save_npz_atomic
 
     paths = _image_paths(args.images)
+    frames = image_frames(paths)
     check_outputs(args, out="dir")
     # one .npz and one .png per image: two images with one stem (a.png, a.jpg) would overwrite each other
     check_output_names(args.out, [(f"{p.stem}{ext}", p) for p in paths for ext in (".npz", ".png")], "--out")
@@ -178,7 +227,7 @@ def run_layout(args: argparse.Namespace) -> int:
     with Recorder.from_args(args, "bevapps_layout", grid=model.grid) as recorder:
         for start in range(0, len(paths), args.batch_size):
             chunk = paths[start:start + args.batch_size]
-            layouts = model.predict(chunk, batch_size=args.batch_size, frames=range(start, start + len(chunk)),
+            layouts = model.predict(chunk, batch_size=args.batch_size, frames=frames[start:start + len(chunk)],
                                     frame_rate_hz=args.frame_rate_hz)
             for path, lay in zip(chunk, layouts):
                 save_npz_atomic(args.out / f"{path.stem}.npz", road=lay.road, vehicle=lay.vehicle,
@@ -314,11 +363,8 @@ def _score_predictions(folder: Path, data: Any, ids: list[str], kinds: tuple[str
 def _check_predicted_kinds(path: Path, kinds: tuple[str, ...]) -> None:
     """`bevapps layout` writes all-zero grids for kinds its model does not predict, and says which it
     predicted in a ``kinds`` entry: refuse to score those zeros."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            predicted = [str(k) for k in z["kinds"]] if "kinds" in z.files else None
-    except (OSError, ValueError) as exc:
-        raise InputFormatError(f"cannot read predictions: {exc}", path) from None
+    z = read_npz(path, "prediction file")
+    predicted = [str(k) for k in z["kinds"]] if "kinds" in z else None
     if predicted is not None:
         absent = [k for k in kinds if k not in predicted]
         if absent:

@@ -69,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
         raise BevappsError(f"--seed must be a non-negative integer, got {args.seed}")
     summary = write_dataset(args.out, args.scenes, args.frames, seed=args.seed, config=config,
                             progress=not args.no_progress)
+    if ".." in args.out.parts:  # "NEW/../ds": the folder written, as write_dataset resolved it
+        args.out = summary.out
     stats = dataset_statistics(KittiTracking(args.out), classes=("Car",))
     print(f"wrote {summary.scenes} scene(s) × {args.frames} frames = {summary.frames} frames, "
           f"{summary.label_lines} label lines, {summary.images} images → {args.out}")
@@ -103,10 +105,10 @@ def _replay_written(args: argparse.Namespace, config) -> None:
             n = dataset.num_frames(seq)
             counts = np.bincount(dataset.labels(seq).frame, minlength=n)[:n]
             recorder.log_text(f"scene {seq}: frames {offset}…{offset + n - 1}", frame=offset, time_s=offset / 10)
-            images = dataset.image_paths(seq)
+            images = dataset.image_frames(seq)  # keyed by frame number
             for t in range(n):
                 f, ts = offset + t, (offset + t) / 10
-                if t < len(images):
+                if t in images:
                     with Image.open(images[t]) as im:
                         recorder.log_image(f, ts, np.asarray(im.convert("RGB")))
                 bev = [args.out / "bev" / kind / f"{seq}_{t:06d}.png" for kind in ("road", "vehicle")]

@@ -11,7 +11,7 @@ Modules: :mod:`~bevapps.kitti.objects` (labels, detections, results), :mod:`~bev
 """
 
 from bevapps.kitti.calib import Calibration, read_calibration
-from bevapps.kitti.dataset import SOURCES, KittiTracking, iter_frames, normalise_sequence
+from bevapps.kitti.dataset import SOURCES, KittiTracking, describe_frames, iter_frames, normalise_sequence
 from bevapps.kitti.objects import (
     KittiObjects,
     format_results,
@@ -51,6 +51,7 @@ __all__ = [
     "camera_poses_from_imu",
     "check_rigid",
     "format_results",
+    "describe_frames",
     "iter_frames",
     "normalise_sequence",
     "oxts_to_imu_poses",

@@ -4,6 +4,7 @@ and the rectified camera (:class:`Calibration`)."""
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,8 +122,24 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
     missing = [k for k in _CALIB_KEYS if k not in found]
     if missing:
         spellings = ", ".join("/".join(_CALIB_KEYS[k][0]) for k in missing)
-        raise InputFormatError(f"missing calibration keys {spellings}; keys found: {', '.join(keys_seen) or 'none'}", path)
+        raise InputFormatError(f"missing calibration keys {spellings}; {_describe_keys(keys_seen)}", path)
     return Calibration(**found)
+
+
+_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,31}")
+
+
+def _describe_keys(keys: list[str], limit: int = 8) -> str:
+    """``"keys found: P0, P1, Tr"`` for the message: distinct key-like names only, at most ``limit``,
+    so that a file of junk gives a short line rather than its contents."""
+    names = list(dict.fromkeys(k for k in keys if _KEY.fullmatch(k)))
+    junk = len(keys) - sum(1 for k in keys if _KEY.fullmatch(k))
+    text = "keys found: " + (", ".join(names[:limit]) or "none")
+    if len(names) > limit:
+        text += f" … ({len(names) - limit} more)"
+    if junk:
+        text += f"; {junk} line(s) do not start with a KEY: name (not a calibration file?)"
+    return text
 
 
 def _is_float(s: str) -> bool:

@@ -4,6 +4,7 @@ layouts (docs/kitti.md), and sequence names are normalised to four digits."""
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -17,9 +18,10 @@ from bevapps.kitti.poses import camera_poses_from_imu, oxts_to_imu_poses, read_o
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import read_bytes
 
-__all__ = ["SOURCES", "KittiTracking", "iter_frames", "normalise_sequence"]
+__all__ = ["SOURCES", "KittiTracking", "describe_frames", "iter_frames", "normalise_sequence"]
 
 SOURCES = ("labels", "detections")
+_IMAGE_NAME = re.compile(r"[0-9]{6}\.png")  # image_02/NNNN/FFFFFF.png, FFFFFF = the frame
 
 
 @dataclass(frozen=True)
@@ -153,8 +155,45 @@ class KittiTracking:
         """
         return self.base / "image_02" / normalise_sequence(seq)
 
+    def image_frames(self, seq: str) -> dict[int, Path]:
+        """The sequence's camera images keyed by frame: ``image_02/NNNN/FFFFFF.png`` is frame ``FFFFFF``.
+
+        Frames are numbered by their file names, never by their position: a missing image is a
+        gap in the keys (its frame is unobserved, docs/kitti.md), and every later image keeps its
+        number and so its pose. Hidden entries (``.DS_Store`` …) are ignored.
+
+        Args:
+            seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
+
+        Returns:
+            ``{frame: path}`` in frame order; empty when :meth:`image_dir` is not a folder.
+
+        Raises:
+            InputFormatError: an entry of the folder is not named ``FFFFFF.png`` (six digits), or an
+                image's frame is beyond the sequence's OXTS or pose lines (naming the image).
+            BevappsError: ``seq`` is not a sequence number.
+        """
+        d = self.image_dir(seq)
+        if not d.is_dir():
+            return {}
+        frames: dict[int, Path] = {}
+        for name in sorted(os.listdir(d)):
+            if name.startswith("."):
+                continue
+            if not _IMAGE_NAME.fullmatch(name):
+                raise InputFormatError("not a camera frame: image_02 files are named FFFFFF.png (six digits, "
+                                       "the frame number)", d / name)
+            frames[int(name[:6])] = d / name
+        if frames:
+            n, source = self._pose_length(seq)
+            last = max(frames)
+            if n is not None and last >= n:
+                raise InputFormatError(f"frame {last} is beyond the sequence's {n} poses (frames 0…{n - 1} of "
+                                       f"{source})", frames[last])
+        return frames
+
     def image_paths(self, seq: str) -> list[Path]:
-        """The sequence's ``*.png`` camera images, sorted by name (frame order).
+        """The sequence's camera images in frame order (:meth:`image_frames`, without the numbers).
 
         Args:
             seq: the sequence (``7``, ``"0007"`` …; normalised to four digits).
@@ -163,10 +202,16 @@ class KittiTracking:
             The image paths; empty when :meth:`image_dir` is not a folder.
 
         Raises:
-            BevappsError: ``seq`` is not a sequence number.
+            InputFormatError, BevappsError: as :meth:`image_frames`.
         """
-        d = self.image_dir(seq)
-        return sorted(d.glob("*.png")) if d.is_dir() else []
+        return list(self.image_frames(seq).values())
+
+    def _pose_length(self, seq: str) -> tuple[int | None, str | None]:
+        """``(non-empty lines, path)`` of the OXTS file, else of the pose file; ``(None, None)`` without."""
+        for path in (self.oxts_path(seq), self.pose_path(seq)):
+            if os.path.lexists(path):
+                return sum(1 for line in read_bytes(path, "file").split(b"\n") if line.strip()), str(path)
+        return None, None
 
     def labels(self, seq: str) -> KittiObjects:
         """The sequence's ground truth; frames outside its length (when known) are errors.
@@ -264,7 +309,8 @@ class KittiTracking:
         """``(frames, where that number comes from)`` from the images, OXTS or poses.
 
         Every command takes a sequence's length from here (through :meth:`num_frames`). The
-        images count first, then the non-empty lines of the OXTS file, then of the pose file.
+        images count first (the last image's frame number + 1, :meth:`image_frames`), then the
+        non-empty lines of the OXTS file, then of the pose file.
 
         Args:
             seq: the sequence (``7``, ``"0007"`` …).
@@ -274,19 +320,17 @@ class KittiTracking:
             ``seq``.
 
         Raises:
-            InputFormatError: the sequence has no calibration file, or the OXTS/pose file there
-                cannot be read.
+            InputFormatError: the sequence has no calibration file, the OXTS/pose file there
+                cannot be read, or an image is misnamed or beyond the poses (:meth:`image_frames`).
             BevappsError: ``seq`` is not a sequence number.
         """
         seq = self._require(seq)
-        images = self.image_paths(seq)
+        images = self.image_frames(seq)
         if images:
-            return len(images), f"the {len(images)} images in {self.image_dir(seq)}"
-        for path in (self.oxts_path(seq), self.pose_path(seq)):
-            if os.path.lexists(path):
-                n = sum(1 for line in read_bytes(path, "file").split(b"\n") if line.strip())
-                return n, f"{path} ({n} lines)"
-        return None, None
+            last = max(images)
+            return last + 1, f"the images in {self.image_dir(seq)} (last frame {last})"
+        n, path = self._pose_length(seq)
+        return (n, f"{path} ({n} lines)") if n is not None else (None, None)
 
     def num_frames(self, seq: str) -> int:
         """Sequence length from images, OXTS or poses (label files skip empty frames).
@@ -366,3 +410,23 @@ def iter_frames(objects: KittiObjects, num_frames: int) -> Iterator[tuple[int, K
         An iterator over ``(frame, objects of that frame)`` for ``frame`` = 0 … num_frames−1.
     """
     yield from enumerate(objects.split_by_frame(num_frames))
+
+
+def describe_frames(frames: list[int], limit: int = 8) -> str:
+    """Frame numbers as ranges for a message: ``[4, 7, 8, 9]`` → ``"4, 7–9"`` (at most ``limit`` ranges).
+
+    Args:
+        frames: frame numbers, sorted ascending.
+        limit: ranges written before ``"…"`` (and how many more).
+
+    Returns:
+        The ranges, comma-separated.
+    """
+    runs: list[tuple[int, int]] = []
+    for f in frames:
+        if runs and f == runs[-1][1] + 1:
+            runs[-1] = (runs[-1][0], f)
+        else:
+            runs.append((f, f))
+    text = ", ".join(str(a) if a == b else f"{a}–{b}" for a, b in runs[:limit])
+    return text + (f", … ({len(runs) - limit} more)" if len(runs) > limit else "")

@@ -11,6 +11,7 @@ temporary file and a rename; the same seed and configuration give byte-identical
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import shutil
@@ -277,12 +278,16 @@ def _swap_in(build: Path, out: Path, state: str) -> None:
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(build, 0o777 & ~umask)  # mkdtemp made it 0700
-    if state == "new":
-        os.rename(build, out)
-        return
-    if state == "empty":
-        os.rmdir(out)
-        os.rename(build, out)
+    if state in ("new", "empty"):
+        try:
+            if state == "empty":
+                os.rmdir(out)
+            os.rename(build, out)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                raise
+            raise BevappsError(f"out {out}: a folder appeared there while the dataset was written (another "
+                               "run?); it is left as it is and the new dataset was not moved in") from None
         return
     old = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-old-", dir=out.parent))
     os.rmdir(old)
@@ -339,7 +344,9 @@ def write_dataset(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise BevappsError(f"seed must be a non-negative integer, got {seed!r}")
     out = Path(out)
-    if out.is_symlink():  # replace what the link points at, keep the link
+    # a link: replace what it points at, keep the link; "NEW/../ds": the folder the kernel would
+    # reach (".." resolved now, before NEW exists, so an earlier dataset there is seen as one)
+    if out.is_symlink() or ".." in out.parts:
         out = Path(os.path.realpath(out))
     state = _check_out(out, tuple(also_replace))
     make_dirs(out.parent, what="out")

@@ -58,10 +58,33 @@ def _open_reader(path: str | Path):
         reader = rrc.RrdReader(p)
         recordings = reader.recordings()
     except Exception as exc:  # the bindings raise ValueError/OSError/RuntimeError variants
-        raise InputFormatError(f"not a readable Rerun .rrd file ({exc})", p) from exc
+        raise InputFormatError(f"not a readable Rerun .rrd file ({_reason(exc, p)})", p) from None
     if not recordings:
         raise InputFormatError("holds no recording", p)
     return reader, recordings, reader.blueprints()
+
+
+def _reason(exc: BaseException, path: Path) -> str:
+    """The bindings' message without its "Failed to read RRD file at PATH: " prefix, on one line."""
+    text = " ".join(str(exc).split())
+    for prefix in (f"Failed to read RRD file at {path}: ", "Failed to read RRD file: "):
+        text = text.removeprefix(prefix)
+    return text or type(exc).__name__
+
+
+def _stream(reader: Any, recording: Any, path: str | Path):
+    """The chunks of ``recording``; a chunk the reader cannot decode (a damaged file: a bad CRC, an
+    lz4 error) is an :class:`InputFormatError` naming the file, not the bindings' RuntimeError."""
+    chunks = iter(reader.stream(store=recording))
+    while True:
+        try:
+            chunk = next(chunks)
+        except StopIteration:
+            return
+        except Exception as exc:  # RuntimeError / ValueError / OSError of the Rust bindings
+            raise InputFormatError(f"damaged Rerun .rrd file, a chunk cannot be read ({_reason(exc, Path(path))})",
+                                   path) from None
+        yield chunk
 
 
 def _index_values(batch, name: str) -> np.ndarray:
@@ -94,7 +117,7 @@ def summarise_rrd(path: str | Path) -> RrdSummary:
     entities: dict[str, EntitySummary] = {}
     ranges: dict[str, tuple[float, float]] = {}
     frames: set[int] = set()
-    for chunk in reader.stream(store=recordings[0]):
+    for chunk in _stream(reader, recordings[0], path):
         ent = chunk.entity_path
         if ent.startswith("/__"):  # recording properties
             continue
@@ -177,7 +200,7 @@ def read_component(path: str | Path, entity: str, component: str) -> dict[int, A
     reader, recordings, _ = _open_reader(path)
     want = "/" + entity.strip("/")
     out: dict[int, Any] = {}
-    for chunk in reader.stream(store=recordings[0]):
+    for chunk in _stream(reader, recordings[0], path):
         if chunk.entity_path != want:
             continue
         batch = chunk.to_record_batch()

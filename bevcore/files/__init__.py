@@ -1,13 +1,13 @@
 """Files in and out, safely: the one place where inputs are opened and outputs are written.
 
-:mod:`~bevcore.files.inputs` (:func:`check_input_file`, :func:`read_bytes`, :func:`read_text`,
+:mod:`~bevcore.files.inputs` (:func:`check_input_file`, :func:`read_bytes`, :func:`read_npz`, :func:`read_text`,
 :func:`text_lines`) and :mod:`~bevcore.files.outputs` (:func:`check_output_file`,
 :func:`check_output_dir`, :func:`check_output_names`, :func:`atomic_write`, :func:`publish`,
 :func:`atomic_link`, :func:`temp_file_beside`); the rules are in docs/conventions.md ("Errors,
 inputs and outputs"). :mod:`bevapps.fsutil` and :mod:`layout.fsutil` re-export this package.
 """
 
-from bevcore.files.inputs import MAX_TEXT_BYTES, check_input_file, read_bytes, read_text, text_lines
+from bevcore.files.inputs import MAX_TEXT_BYTES, check_input_file, read_bytes, read_npz, read_text, text_lines
 from bevcore.files.outputs import (
     atomic_link,
     atomic_write,
@@ -34,6 +34,7 @@ __all__ = [
     "make_dirs",
     "publish",
     "read_bytes",
+    "read_npz",
     "read_text",
     "temp_file_beside",
     "text_lines",

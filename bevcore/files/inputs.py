@@ -201,3 +201,43 @@ def text_lines(text: str, path: str | os.PathLike | None = None) -> Iterator[tup
                                "are allowed", path, text.count("\n", 0, m.start()) + 1)
     for i, line in enumerate(text.split("\n"), start=1):
         yield i, line[:-1] if line.endswith("\r") else line
+
+
+def read_npz(path: str | os.PathLike, what: str = ".npz file") -> dict:
+    """Every array of a ``.npz`` file (``numpy.savez``), read whole, pickled objects refused.
+
+    Args:
+        path: the file.
+        what: how messages name it.
+
+    Returns:
+        ``{name: numpy array}``.
+
+    Raises:
+        InputFormatError: naming the file, as :func:`check_input_file` (no size limit), or when it
+            is not a valid ``.npz`` (not a zip of ``.npy`` arrays, truncated, a bad checksum) or
+            holds object arrays, which need pickle and are never loaded.
+    """
+    import zipfile
+    import zlib
+
+    import numpy as np
+
+    check_input_file(path, what, max_bytes=None)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            return {k: z[k] for k in z.files}
+    except ValueError as exc:
+        text = str(exc)
+        if "Object arrays" in text:
+            reason = "it holds object arrays (pickled Python objects), which are never loaded"
+        elif "pickle" in text:  # numpy's guess for a file that is neither a zip nor .npy
+            reason = "neither a zip archive of .npy arrays nor an .npy array"
+        else:
+            reason = text
+        raise InputFormatError(f"not a valid .npz file: {reason}", path) from None
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError) as exc:
+        raise InputFormatError(f"not a valid .npz file: {' '.join(str(exc).split()) or type(exc).__name__} "
+                               "(damaged or truncated?)", path) from None

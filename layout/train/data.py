@@ -19,7 +19,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from bevcore.errors import BevappsError, InputFormatError
-from bevcore.files import read_text, text_lines
+from bevcore.files import read_npz, read_text, text_lines
 from layout.monolayout import MonoLayoutConfig, load_image, to_8bit
 from layout.train.config import DataSection, TrainSection
 
@@ -89,14 +89,14 @@ def read_layout_file(path: str | PathLike, size: int | None = None, key: str | N
     path = Path(path)
     try:
         if path.suffix.lower() == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                names = [n for n in (key, "occupancy") if n is not None and n in z.files]
-                if not names and len(z.files) == 1:
-                    names = z.files
-                if not names:
-                    raise InputFormatError(f"no layout array: expected key {key or 'occupancy'!r}, "
-                                           f"found {z.files}", path)
-                a = np.asarray(z[names[0]])
+            z = read_npz(path, "layout file")
+            names = [n for n in (key, "occupancy") if n is not None and n in z]
+            if not names and len(z) == 1:
+                names = list(z)
+            if not names:
+                raise InputFormatError(f"no layout array: expected key {key or 'occupancy'!r}, "
+                                       f"found {list(z)}", path)
+            a = np.asarray(z[names[0]])
             if a.ndim == 3 and a.shape[0] == 1:  # one frame of a (T, N, N) sequence file
                 a = a[0]
             if a.ndim != 2 or a.shape[0] != a.shape[1] or not np.issubdtype(a.dtype, np.number) and a.dtype != bool:

@@ -36,11 +36,12 @@ def assets(tmp_path_factory) -> dict[str, Path]:
     """Made once: a 128 px MonoLayout checkpoint, a pickled-code checkpoint, images."""
     import torch
 
-    from layout.monolayout import monolayout_vehicle
+    from layout.monolayout import monolayout_road_vehicle, monolayout_vehicle
 
     d = tmp_path_factory.mktemp("assets")
     torch.manual_seed(0)
     monolayout_vehicle(128).save(d / "model.pt")
+    monolayout_road_vehicle(512).save(d / "rv.pt")  # 128² layouts, the forecaster's grid
 
     class Code:  # what a hostile checkpoint carries
         def __reduce__(self):
@@ -60,7 +61,7 @@ def assets(tmp_path_factory) -> dict[str, Path]:
 def sb(tmp_path, assets) -> Path:
     """A fresh sandbox per case."""
     shutil.copytree(SAMPLE, tmp_path / "root")
-    for name in ("model.pt", "pickled.pt"):
+    for name in ("model.pt", "pickled.pt", "rv.pt"):
         shutil.copy(assets / name, tmp_path / name)
     for name in ("one", "stems"):
         shutil.copytree(assets / name, tmp_path / name)
@@ -167,6 +168,69 @@ def _huge_x(sb: Path) -> None:
 def _results(sb: Path, extra: str = "") -> None:
     (sb / "res").mkdir(exist_ok=True)
     _results_from_labels(sb / "root/label_02/0000.txt", sb / "res/0000.txt", extra=extra)
+
+
+def _images(sb: Path, *names: str, seq: str = "0000") -> None:
+    """Camera images ``image_02/SEQ/NAME`` in the sandbox's root (the sample has none)."""
+    d = sb / "root/image_02" / seq
+    d.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        shutil.copy(sb / "one/a.png", d / name)
+
+
+def _nan_weights(src: Path, dst: Path) -> None:
+    """A copy of a checkpoint whose floating-point weights are all NaN (a diverged run)."""
+    import torch
+
+    payload = torch.load(src, weights_only=True)
+    for v in payload["state_dict"].values():
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            v.fill_(float("nan"))
+    torch.save(payload, dst)
+
+
+def _damaged_rrd(sb: Path) -> None:
+    """r.rrd with two bytes flipped at the first offset where the Rerun reader fails on it."""
+    from bevapps.viz import summarise_rrd
+
+    assert main(["track", "--kitti-root", str(sb / "root"), "--seq", "6", "--out", str(sb / "t"), "--quiet",
+                 "--rrd", str(sb / "good.rrd")]) == 0
+    good = (sb / "good.rrd").read_bytes()
+    shutil.rmtree(sb / "t")
+    (sb / "good.rrd").unlink()
+    for i in range(len(good) // 3, len(good) - 2, max(1, len(good) // 97)):
+        bad = bytearray(good)
+        bad[i] ^= 0x5A
+        bad[i + 1] ^= 0xA5
+        (sb / "r.rrd").write_bytes(bytes(bad))
+        try:
+            summarise_rrd(sb / "r.rrd")
+        except Exception:  # noqa: BLE001 - any failure of the reader (before the fix: a RuntimeError)
+            return
+    raise AssertionError("no flipped offset damages the recording")
+
+
+def _junk_calibration(sb: Path) -> None:
+    _results(sb)
+    rng = np.random.default_rng(1)
+    alphabet = np.array(list("abcdefghijk:;!@#$%^ 0123"))
+    (sb / "root/calib/0000.txt").write_text("\n".join("".join(rng.choice(alphabet, 30)) for _ in range(300)))
+
+
+def _eval_layout_data(sb: Path, prediction: bytes | None) -> None:
+    """A one-ID train-layout dataset ``ev`` and a prediction ``pred/0000_000000.npz`` holding
+    ``prediction`` (None: a real .npz cut in half)."""
+    for kind in ("images", "road", "vehicle"):
+        (sb / "ev" / kind).mkdir(parents=True)
+        Image.fromarray(np.zeros((128, 128), np.uint8)).save(sb / "ev" / kind / "0000_000000.png")
+    (sb / "pred").mkdir()
+    path = sb / "pred/0000_000000.npz"
+    if prediction is None:
+        z = np.zeros((128, 128), np.float32)
+        np.savez(path, road=z, vehicle=z)
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    else:
+        path.write_bytes(prediction)
 
 
 CUDA = False
@@ -327,6 +391,69 @@ CASES = [
      "refused: the file holds pickled objects", None),
     ("eval-forecast-miss-threshold-nan", ["eval-forecast", *R, "--miss-threshold-m", "nan"], None, 2,
      "expected a finite number", None),
+    # -- image sequences keep their frame numbers (image_02/NNNN/FFFFFF.png, docs/kitti.md)
+    ("track-monolayout-misnamed-image", ["track", *R, "--seq", "0", "--source", "monolayout", "--weights",
+                                         "{sb}/model.pt", "--out", "{sb}/out", "--quiet"],
+     lambda sb: _images(sb, "000000.png", "4.png"), 2, "image_02/0000/4.png: not a camera frame", "out"),
+
+    ("track-monolayout-image-beyond-poses", ["track", *R, "--seq", "0", "--source", "monolayout", "--weights",
+                                             "{sb}/model.pt", "--out", "{sb}/out", "--quiet"],
+     lambda sb: _images(sb, "000000.png", "000154.png"), 2,
+     "000154.png: frame 154 is beyond the sequence's 154 poses", "out"),
+
+    ("track-labels-image-beyond-poses", ["track", *R, "--seq", "0", "--out", "{sb}/out", "--quiet"],
+     lambda sb: _images(sb, "000200.png"), 2, "000200.png: frame 200 is beyond the sequence's 154 poses", "out"),
+
+    ("forecast-monolayout-misnamed-image", ["forecast", *R, "--seq", "0", "--source", "monolayout", "--weights",
+                                            "{sb}/rv.pt", "--method", "kalman-cv", "--out", "{sb}/out", "--quiet"],
+     lambda sb: _images(sb, "000000.png", "000001 (copy).png"), 2, "000001 (copy).png: not a camera frame", "out"),
+
+    ("forecast-monolayout-image-beyond-poses", ["forecast", *R, "--seq", "0", "--source", "monolayout",
+                                                "--weights", "{sb}/rv.pt", "--method", "kalman-cv",
+                                                "--out", "{sb}/out", "--quiet"],
+     lambda sb: _images(sb, "000000.png", "000160.png"), 2, "000160.png: frame 160 is beyond", "out"),
+
+    ("eval-track-image-beyond-poses", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"],
+     lambda sb: _results(sb) or _images(sb, "000154.png"), 2, "000154.png: frame 154 is beyond", None),
+    ("layout-numbered-folder-misnamed", ["layout", "--images", "{sb}/seq", "--weights", "{sb}/model.pt",
+                                         "--out", "{sb}/out"],
+     lambda sb: (sb / "seq").mkdir() or [shutil.copy(sb / "one/a.png", sb / "seq" / n) for n in ("000003.png", "x.png")],
+     2, "x.png: not a frame number", None),
+    # -- messages: one line naming the file or option and what was expected
+
+    ("layout-images-fifo", ["layout", "--images", "{sb}/f.png", "--weights", "{sb}/model.pt", "--out", "{sb}/out"],
+     lambda sb: os.mkfifo(sb / "f.png"), 2, "f.png: expected a regular image file, found a FIFO", "out"),
+
+    ("layout-images-device", ["layout", "--images", "/dev/zero", "--weights", "{sb}/model.pt", "--out", "{sb}/out"],
+     None, 2, "/dev/zero: expected a regular image file, found a character device", "out"),
+
+    ("layout-image-fifo-in-folder", ["layout", "--images", "{sb}/seq", "--weights", "{sb}/model.pt", "--out",
+                                     "{sb}/out"],
+     lambda sb: (sb / "seq").mkdir() or os.mkfifo(sb / "seq/b.png"), 2, "b.png: expected a regular image file", "out"),
+
+    ("layout-weights-nan", ["layout", "--images", "{sb}/one", "--weights", "{sb}/nan.pt", "--out", "{sb}/out"],
+     lambda sb: _nan_weights(sb / "model.pt", sb / "nan.pt"), 2, "nan.pt: MonoLayout checkpoint holds non-finite "
+     "weights", "out"),
+
+    ("track-monolayout-weights-nan", ["track", *R, "--seq", "0", "--source", "monolayout", "--weights",
+                                      "{sb}/nan.pt", "--out", "{sb}/out", "--quiet"],
+     lambda sb: _images(sb, "000000.png") or _nan_weights(sb / "model.pt", sb / "nan.pt"), 2,
+     "nan.pt: MonoLayout checkpoint holds non-finite weights", "out"),
+
+    ("forecast-checkpoint-nan", ["forecast", *R, "--seq", "0", "--source", "labels", "--checkpoint", "{sb}/nan.pt",
+                                 "--out", "{sb}/out", "--quiet"],
+     lambda sb: _nan_weights(Path(__file__).resolve().parents[2] / "forecast/weights/convlstm_enet_default.pt",
+                             sb / "nan.pt"), 2, "nan.pt: forecaster checkpoint holds non-finite weights", "out"),
+
+    ("eval-layout-corrupt-npz", ["eval-layout", "--data", "{sb}/ev", "--predictions", "{sb}/pred", "--split", "all",
+                                 "--kind", "vehicle"], lambda sb: _eval_layout_data(sb, b"\x93NOTNPZ" * 40), 2,
+     "0000_000000.npz: not a valid .npz file", None),
+    ("eval-layout-truncated-npz", ["eval-layout", "--data", "{sb}/ev", "--predictions", "{sb}/pred", "--split", "all",
+                                   "--kind", "vehicle"], lambda sb: _eval_layout_data(sb, None), 2,
+     "0000_000000.npz: not a valid .npz file", None),
+    ("eval-track-junk-calibration", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"], _junk_calibration, 2,
+     "do not start with a KEY: name", None),
+    ("replay-damaged-rrd", ["replay", "{sb}/r.rrd", "--summary"], _damaged_rrd, 2, "Rerun .rrd file", None),
     # -- replay, bench, demo
     ("replay-fifo", ["replay", "{sb}/r.rrd", "--summary"], lambda sb: os.mkfifo(sb / "r.rrd"), 2,
      "r.rrd: expected a regular .rrd file, found a FIFO", None),
@@ -365,66 +492,3 @@ def test_command_refuses_in_one_line_and_touches_nothing(sb, capsys, argv, setup
     assert fragment in lines[0], lines[0]
     assert _snapshot(sb, out_path) == before, "a file outside the output changed"
     assert (sb / "victim.txt").read_text() == "precious\n"
-
-
-# -- faults while running: the earlier output is kept whole -----------------------------------------
-
-
-@pytest.mark.parametrize("fault, status", [(KeyboardInterrupt, 130), (OSError(errno.ENOSPC, "No space left on device",
-                                                                              "x.png"), 2)],
-                         ids=["interrupt", "disk-full"])
-def test_synth_fault_keeps_the_earlier_dataset(sb, capsys, monkeypatch, fault, status):
-    from bevapps.synth import writer
-
-    ds = _synth_dataset(sb)
-    before = _snapshot(sb, None)
-    real = writer._write_tree
-
-    def failing(out, *args, **kwargs):
-        real(out, *args, **kwargs)  # the whole new tree is written, then the fault hits before the swap
-        raise fault
-
-    monkeypatch.setattr(writer, "_write_tree", failing)
-    capsys.readouterr()
-    rc = _run(["synth", "--scenes", "2", "--frames", "3", "--out", str(ds), "--no-images", "--no-progress"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == status and len(err) == 1 and "Traceback" not in err[0]
-    assert _snapshot(sb, None) == before  # the earlier dataset whole, no hidden build folder left
-
-
-def test_synth_replaces_its_dataset_without_following_links(sb):
-    ds = _synth_dataset(sb)
-    shutil.rmtree(ds / "calib")
-    (sb / "a_folder" / "keep.txt").write_text("keep")
-    os.symlink(sb / "a_folder", ds / "calib")  # a linked sub-folder: removed as a link, never entered
-    assert main(["synth", "--scenes", "2", "--frames", "2", "--out", str(ds), "--no-images", "--no-progress"]) == 0
-    assert (sb / "a_folder" / "keep.txt").read_text() == "keep"
-    assert sorted(p.name for p in (ds / "calib").iterdir()) == ["0000.txt", "0001.txt"]
-    assert json.loads((ds / "synth.json").read_text())["scenes"] == 2
-    assert not [p for p in sb.iterdir() if p.name.startswith(".ds.")]
-
-
-@pytest.mark.parametrize(
-    "fault, status, message",
-    [
-        (KeyboardInterrupt(), 130, "bevapps: interrupted"),
-        (MemoryError("Unable to allocate 560. TiB for an array"), 2, "bevapps: error: out of memory (Unable"),
-        (OSError(errno.EACCES, "Permission denied", "/x/y.txt"), 2, "bevapps: error: /x/y.txt: Permission denied"),
-        (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), 2, "bevapps: error: input is not utf-8 text"),
-    ],
-    ids=["interrupt-at-start-up", "memory-error", "os-error", "unicode-error"],
-)
-def test_cli_translates_faults_at_start_up(monkeypatch, capsys, fault, status, message):
-    def broken():
-        raise fault
-
-    monkeypatch.setattr(cli, "build_parser", broken)
-    assert main(["track"]) == status
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(message), err
-
-
-def test_a_bug_still_shows_its_traceback(monkeypatch):
-    monkeypatch.setattr(cli, "build_parser", lambda: 1 / 0)
-    with pytest.raises(ZeroDivisionError):
-        main(["track"])

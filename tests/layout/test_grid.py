@@ -62,3 +62,10 @@ def test_invalid_grid(size, range_m):
 def test_bad_shape():
     with pytest.raises(BevappsError, match=r"\(\.\.\., 2\)"):
         BevGrid().metres_to_cells(np.zeros((3, 3)))
+
+
+@pytest.mark.parametrize("bad", [[[float("nan"), 10.0]], [[0.0, float("inf")]], [[1.0, 2.0], [float("-inf"), 5.0]]],
+                         ids=["nan", "inf", "second-point"])
+def test_metres_to_cells_names_non_finite_values(bad):
+    with pytest.raises(BevappsError, match=r"xz_m must be finite, got non-finite values \(first at point"):
+        BevGrid().metres_to_cells(bad)
