@@ -9,6 +9,11 @@ in this process; the scores come from :func:`bevapps.evaluation.accumulate_seque
 ``eval-track`` path, HOTA included) for the ``Car`` class **the devkit's way**: only
 predictions typed ``Car`` are scored (a car typed ``Van`` is a miss). The sensitivity table is
 the same grid read one constant at a time (the others at the base value), over all sequences.
+
+A second grid, :data:`RULE_CONSTANTS` (:func:`rules_grid`), runs the same protocol over the
+detections rules of the last tuning round — birth (``sigma_high``), confirmation (``min_hits``)
+and the final confirmation of offline tracks — each at its values before that round
+(:data:`BEFORE_LAST_ROUND`) as well as at the base value (±25 % where it is a number).
 """
 
 from __future__ import annotations
@@ -29,15 +34,20 @@ from layout.grid import BevGrid
 from tracking.hota import HotaCounts, combine_counts
 
 __all__ = [
+    "BEFORE_LAST_ROUND",
     "CV_CONSTANTS",
+    "GRIDS",
+    "RULE_CONSTANTS",
     "SCALES",
     "FoldRow",
     "SeqScore",
     "apply_setting",
     "format_folds",
     "format_sensitivity",
+    "format_summary",
     "leave_one_out",
     "pooled",
+    "rules_grid",
     "score_results",
     "score_settings",
     "sensitivity",
@@ -50,6 +60,14 @@ __all__ = [
 CV_CONSTANTS: tuple[str, ...] = ("sigma_h", "min_hits", "max_age")
 #: Each constant's values, as multiples of the base preset's value (±25 %).
 SCALES: tuple[float, ...] = (0.75, 1.0, 1.25)
+#: The detections rules of the last tuning round (commit "default preset: low-score blobs only
+#: extend tracks …"): ``sigma_high`` (birth: only blobs scoring this start tracks, the others
+#: only extend them in a second pass; 0 = one pass, every blob may start a track), ``min_hits``
+#: (confirmation) and ``final_confirmation`` (a :class:`~bevapps.tracking_run.TrackRunConfig`
+#: field: a written track's mean score over its whole life must still reach ``sigma_h``).
+RULE_CONSTANTS: tuple[str, ...] = ("sigma_high", "min_hits", "final_confirmation")
+#: Their values before that round.
+BEFORE_LAST_ROUND: dict[str, object] = {"sigma_high": 0.0, "min_hits": 2, "final_confirmation": False}
 _MM_METRICS = ["num_false_positives", "num_misses", "num_switches", "num_objects", "idtp", "idfp", "idfn"]
 
 
@@ -121,21 +139,53 @@ def setting_grid(base: TrackRunConfig, constants: tuple[str, ...] = CV_CONSTANTS
     return list(itertools.product(*values)), tuple(getattr(base.tracker, n) for n in constants)
 
 
+def rules_grid(base: TrackRunConfig) -> tuple[list[tuple], tuple]:
+    """The grid of :data:`RULE_CONSTANTS`: each at its :data:`BEFORE_LAST_ROUND` value and at its
+    base value, a number also at ±25 % (``sigma_high`` as the raw detector score, like
+    ``sigma_h`` in :func:`setting_grid`), a flag at both values.
+
+    Args:
+        base: the run configuration whose tracker (and ``final_confirmation``) hold the base values.
+
+    Returns:
+        ``(settings, base_setting)`` in :data:`RULE_CONSTANTS`' order (values ascending).
+    """
+    values = []
+    for name in RULE_CONSTANTS:
+        v = getattr(base, name) if name == "final_confirmation" else getattr(base.tracker, name)
+        if isinstance(v, bool):
+            vals = [False, True]
+        else:
+            vals = [_scaled("sigma_h" if name == "sigma_high" else name, v, s, base) for s in SCALES]
+        values.append(sorted(set(vals) | {BEFORE_LAST_ROUND[name]}))
+    base_setting = tuple(getattr(base, n) if n == "final_confirmation" else getattr(base.tracker, n)
+                         for n in RULE_CONSTANTS)
+    return list(itertools.product(*values)), base_setting
+
+
+#: The grids ``bench tuning --constants`` runs: name → (constants, grid function).
+GRIDS = {"main": (CV_CONSTANTS, setting_grid), "rules": (RULE_CONSTANTS, rules_grid)}
+
+
 def apply_setting(base: TrackRunConfig, setting: tuple, constants: tuple[str, ...] = CV_CONSTANTS) -> TrackRunConfig:
-    """``base`` with the tracker's ``constants`` set to ``setting`` (``sigma_h`` sets ``sigma_high`` too).
+    """``base`` with ``constants`` set to ``setting``: fields of :class:`TrackRunConfig` (such as
+    ``final_confirmation``) on the run, the others on its tracker; ``sigma_h`` sets ``sigma_high``
+    too where the base ties them and ``sigma_high`` is not one of the constants.
 
     Args:
         base: the run configuration.
         setting: one value per constant.
-        constants: the tracker fields.
+        constants: the fields.
 
     Returns:
         The new (validated) :class:`TrackRunConfig`.
     """
-    changes = dict(zip(constants, setting))
-    if "sigma_h" in changes and base.tracker.sigma_high > 0:
+    run_fields = {f.name for f in dataclasses.fields(TrackRunConfig)}
+    changes = {k: v for k, v in zip(constants, setting) if k not in run_fields}
+    run_changes = {k: v for k, v in zip(constants, setting) if k in run_fields}
+    if "sigma_h" in changes and "sigma_high" not in changes and base.tracker.sigma_high > 0:
         changes["sigma_high"] = changes["sigma_h"]
-    return dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, **changes))
+    return dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, **changes), **run_changes)
 
 
 def score_results(labels: KittiObjects, results: KittiObjects, num_frames: int, calib, typed: bool = True,
@@ -276,21 +326,44 @@ def format_folds(rows: list[FoldRow], constants: tuple[str, ...] = CV_CONSTANTS)
         The table, no trailing newline.
     """
     head = "/".join(constants)
-    lines = [f"{'held out':>9s} {head:>22s} {'train MOTA':>10s} {'MOTA':>7s} {'IDF1':>7s} {'HOTA':>7s} "
+    w = max(22, len(head))
+    lines = [f"{'held out':>9s} {head:>{w}s} {'train MOTA':>10s} {'MOTA':>7s} {'IDF1':>7s} {'HOTA':>7s} "
              f"{'base MOTA':>9s} {'base IDF1':>9s}"]
     for r in rows:
         h, b = pooled([r.held]), pooled([r.held_base])
-        lines.append(f"{r.seq:>9s} {_fmt_setting(r.setting):>22s} {r.train_mota:10.4f} {h['MOTA']:7.4f} "
+        lines.append(f"{r.seq:>9s} {_fmt_setting(r.setting):>{w}s} {r.train_mota:10.4f} {h['MOTA']:7.4f} "
                      f"{h['IDF1']:7.4f} {h['HOTA']:7.4f} {b['MOTA']:9.4f} {b['IDF1']:9.4f}")
     per = [pooled([r.held]) for r in rows]
     per_base = [pooled([r.held_base]) for r in rows]
     mean = {k: float(np.mean([p[k] for p in per])) for k in ("MOTA", "IDF1", "HOTA")}
     mean_b = {k: float(np.mean([p[k] for p in per_base])) for k in ("MOTA", "IDF1")}
-    lines.append(f"{'mean':>9s} {'':>22s} {'':>10s} {mean['MOTA']:7.4f} {mean['IDF1']:7.4f} {mean['HOTA']:7.4f} "
-                 f"{mean_b['MOTA']:9.4f} {mean_b['IDF1']:9.4f}")
+    lines.append(f"{'mean':>9s} {'':>{w}s} {'':>10s} {mean['MOTA']:7.4f} {mean['IDF1']:7.4f} "
+                 f"{mean['HOTA']:7.4f} {mean_b['MOTA']:9.4f} {mean_b['IDF1']:9.4f}")
     p, pb = pooled([r.held for r in rows]), pooled([r.held_base for r in rows])
-    lines.append(f"{'pooled':>9s} {'':>22s} {'':>10s} {p['MOTA']:7.4f} {p['IDF1']:7.4f} {p['HOTA']:7.4f} "
+    lines.append(f"{'pooled':>9s} {'':>{w}s} {'':>10s} {p['MOTA']:7.4f} {p['IDF1']:7.4f} {p['HOTA']:7.4f} "
                  f"{pb['MOTA']:9.4f} {pb['IDF1']:9.4f}")
+    return "\n".join(lines)
+
+
+def format_summary(rows: list[FoldRow]) -> str:
+    """The held-out sequences' MOTA, IDF1, HOTA, FP and FN with the settings the folds chose
+    (``chosen``) and with the base setting (``base``): mean over folds and pooled.
+
+    Args:
+        rows: the :func:`leave_one_out` folds (at least one).
+
+    Returns:
+        The table, no trailing newline.
+    """
+    lines = [f"{'held out':>14s} {'MOTA':>7s} {'IDF1':>7s} {'HOTA':>7s} {'FP':>6s} {'FN':>6s} {'IDSW':>5s}"]
+    for label, pick in (("chosen", lambda r: r.held), ("base", lambda r: r.held_base)):
+        per = [pooled([pick(r)]) for r in rows]
+        mean = {k: float(np.mean([p[k] for p in per])) for k in ("MOTA", "IDF1", "HOTA", "FP", "FN", "IDSW")}
+        p = pooled([pick(r) for r in rows])
+        lines.append(f"{label + ' mean':>14s} {mean['MOTA']:7.4f} {mean['IDF1']:7.4f} {mean['HOTA']:7.4f} "
+                     f"{mean['FP']:6.1f} {mean['FN']:6.1f} {mean['IDSW']:5.1f}")
+        lines.append(f"{label + ' pooled':>14s} {p['MOTA']:7.4f} {p['IDF1']:7.4f} {p['HOTA']:7.4f} "
+                     f"{p['FP']:6d} {p['FN']:6d} {p['IDSW']:5d}")
     return "\n".join(lines)
 
 
@@ -307,10 +380,11 @@ def format_sensitivity(rows: list[tuple[str, object, dict[str, float]]], base_se
         The table, no trailing newline.
     """
     base = dict(zip(constants, base_setting))
-    lines = [f"{'constant':>10s} {'value':>8s} {'MOTA':>7s} {'IDF1':>7s} {'HOTA':>7s} {'FP':>6s} {'FN':>6s} "
+    n = max(10, *(len(c) for c in constants))
+    lines = [f"{'constant':>{n}s} {'value':>8s} {'MOTA':>7s} {'IDF1':>7s} {'HOTA':>7s} {'FP':>6s} {'FN':>6s} "
              f"{'IDSW':>5s}"]
     for name, value, p in rows:
         mark = "*" if value == base[name] else " "
-        lines.append(f"{name:>10s} {value:>7g}{mark} {p['MOTA']:7.4f} {p['IDF1']:7.4f} {p['HOTA']:7.4f} "
+        lines.append(f"{name:>{n}s} {value:>7g}{mark} {p['MOTA']:7.4f} {p['IDF1']:7.4f} {p['HOTA']:7.4f} "
                      f"{p['FP']:6d} {p['FN']:6d} {p['IDSW']:5d}")
     return "\n".join(lines)

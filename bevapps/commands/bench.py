@@ -71,10 +71,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                             "with the best pooled MOTA (then IDF1, then the default) on the others is scored on it. "
                             "Class Car the devkit's way: only Car-typed tracks are scored. Prints the folds, their "
                             "mean and pooled held-out MOTA/IDF1/HOTA, the sensitivity table (one constant at a time, "
-                            "all sequences) and the default's Car-typed against all-types MOTA.")
+                            "all sequences) and the default's Car-typed against all-types MOTA. --constants rules "
+                            "runs the same protocol over the last tuning round's detections rules instead: sigma_high (birth; "
+                            "0 = one pass), min_hits and final_confirmation, each at its value before that round and "
+                            "at the default (numbers also at +-25 %; 24 settings).")
     add_kitti_args(tu, source=False)
     tu.add_argument("--source", choices=("labels", "detections"), action="append", default=None,
                     help="source to cross-validate on; repeat for both (default labels and detections)")
+    tu.add_argument("--constants", choices=("main", "rules"), default="main",
+                    help="main: sigma_h, min_hits, max_age (default); rules: sigma_high, min_hits, "
+                    "final_confirmation")
     tu.add_argument("--json", type=Path, default=None, help="also write the folds and sensitivity rows as JSON")
     tu.set_defaults(handler=run_tuning)
 
@@ -89,22 +95,27 @@ def run_tuning(args: argparse.Namespace) -> int:
     dataset, seqs = open_dataset(args)
     check_outputs(args)
     base = RUN_PRESETS["default"]
-    settings, base_setting = tuning.setting_grid(base)
+    constants, grid = tuning.GRIDS[args.constants]
+    settings, base_setting = grid(base)
     out = {}
     for source in args.source or ["labels", "detections"]:
-        table = tuning.score_settings(dataset, seqs, source, settings, base)
+        table = tuning.score_settings(dataset, seqs, source, settings, base, constants)
         folds = tuning.leave_one_out(table, base_setting)
-        sens = tuning.sensitivity(table, base_setting)
-        every = tuning.score_settings(dataset, seqs, source, [base_setting], base, typed=False)[base_setting]
+        sens = tuning.sensitivity(table, base_setting, constants)
+        every = tuning.score_settings(dataset, seqs, source, [base_setting], base, constants,
+                                      typed=False)[base_setting]
         typed_p, all_p = tuning.pooled(list(table[base_setting].values())), tuning.pooled(list(every.values()))
         print(f"\n{source}: leave-one-sequence-out over {len(seqs)} sequences, {len(settings)} settings "
-              f"(default {'/'.join(f'{v:g}' for v in base_setting)})")
-        print(tuning.format_folds(folds))
+              f"of {'/'.join(constants)} (default {'/'.join(f'{v:g}' for v in base_setting)})")
+        print(tuning.format_folds(folds, constants))
+        print(f"{source}: held-out sequences with the folds' settings (chosen) and the default (base)")
+        print(tuning.format_summary(folds))
         print(f"{source}: sensitivity, all sequences, one constant at a time (* the default)")
-        print(tuning.format_sensitivity(sens, base_setting))
+        print(tuning.format_sensitivity(sens, base_setting, constants))
         print(f"{source}: default preset, class Car: Car-typed MOTA {typed_p['MOTA']:.4f} (IDF1 {typed_p['IDF1']:.4f}, "
               f"HOTA {typed_p['HOTA']:.4f}), all types MOTA {all_p['MOTA']:.4f} (IDF1 {all_p['IDF1']:.4f})")
-        out[source] = {"folds": [{"seq": f.seq, "setting": list(f.setting), "train_MOTA": f.train_mota,
+        out[source] = {"constants": list(constants),
+                       "folds": [{"seq": f.seq, "setting": list(f.setting), "train_MOTA": f.train_mota,
                                   "held": tuning.pooled([f.held]), "held_default": tuning.pooled([f.held_base])}
                                  for f in folds],
                        "sensitivity": [{"constant": n, "value": v, **p} for n, v, p in sens],

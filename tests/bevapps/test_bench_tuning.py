@@ -1,13 +1,16 @@
-"""The tuning protocol (bevapps.bench.tuning): pooled counts, the grid, leave-one-out on a made-up
-table with a known answer, the sensitivity rows; and the footprint thresholds' label statistics."""
+"""The tuning protocol (bevapps.bench.tuning): pooled counts, the grids (main constants and the last
+round's detections rules), leave-one-out on a made-up table with a known answer, the summary and the
+sensitivity rows; and the footprint thresholds' label statistics."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from bevapps.bench.tuning import (SeqScore, apply_setting, format_folds, format_sensitivity, leave_one_out, pooled,
-                                  sensitivity, setting_grid)
+from bevapps.bench.tuning import (BEFORE_LAST_ROUND, RULE_CONSTANTS, SeqScore, apply_setting, format_folds,
+                                  format_sensitivity, format_summary, leave_one_out, pooled, rules_grid,
+                                  score_settings, sensitivity, setting_grid)
+from bevapps.commands.common import bundled_kitti_root
 from bevapps.kitti import KittiTracking
 from bevapps.tracking_run import RUN_PRESETS
 from bevcore.errors import BevappsError
@@ -46,6 +49,11 @@ def test_leave_one_out_picks_on_the_other_sequences():
     assert [f.held_base for f in folds] == [_score(5)] * 3
     text = format_folds(folds, ("x",))
     assert "pooled" in text and "0.8733" in text  # the held-out sequences pooled: 1 - 38 / 300
+    summary = format_summary(folds).splitlines()
+    # chosen: 9 + 9 + 20 false positives (mean 12.7), pooled MOTA 0.8733; base: 5 each, 0.95
+    assert summary[1].split() == ["chosen", "mean", "0.8733", "0.8733", "nan", "12.7", "0.0", "0.0"]
+    assert summary[2].split()[:2] + summary[2].split()[-3:] == ["chosen", "pooled", "38", "0", "0"]
+    assert summary[4].split()[:3] == ["base", "pooled", "0.9500"]
 
 
 def test_ties_keep_the_base_setting():
@@ -68,6 +76,32 @@ def test_setting_grid_is_the_default_plus_minus_a_quarter():
     assert (cfg.tracker.sigma_h, cfg.tracker.sigma_high, cfg.tracker.min_hits, cfg.tracker.max_age) == (
         sig[0], sig[0], 2, 4)
     assert cfg.tracker.distance_gate_m == base.tracker.distance_gate_m
+
+
+def test_rules_grid_holds_the_values_before_the_last_round():
+    base = RUN_PRESETS["default"]
+    settings, base_setting = rules_grid(base)
+    assert base_setting == (0.797, 3, True) and base_setting in settings
+    assert tuple(BEFORE_LAST_ROUND[n] for n in RULE_CONSTANTS) == (0.0, 2, False)
+    assert tuple(BEFORE_LAST_ROUND[n] for n in RULE_CONSTANTS) in settings
+    # sigma_high: one pass (0) and the raw scores 3 / 4 / 5; min_hits 2 / 3 / 4; the flag both ways
+    sig = sorted({s[0] for s in settings})
+    assert len(sig) == 4 and sig[0] == 0.0 and sig[2] == 0.797 and sig[1] == setting_grid(base)[0][0][0]
+    assert sorted({s[1] for s in settings}) == [2, 3, 4] and {s[2] for s in settings} == {False, True}
+    assert len(settings) == 4 * 3 * 2
+    # final_confirmation is the run's field; sigma_high is set alone (sigma_h stays)
+    cfg = apply_setting(base, (0.0, 2, False), RULE_CONSTANTS)
+    assert (cfg.final_confirmation, cfg.tracker.sigma_high, cfg.tracker.min_hits) == (False, 0.0, 2)
+    assert cfg.tracker.sigma_h == 0.797 and cfg.tracker.max_age == base.tracker.max_age
+
+
+def test_rule_settings_reach_the_written_tracks():
+    # the bundled 0006 detections: without the final confirmation the same tracker writes a superset of
+    # boxes, which here recovers misses and adds no false positive
+    ds = KittiTracking(bundled_kitti_root())
+    on, off = (0.797, 3, True), (0.797, 3, False)
+    table = score_settings(ds, ["0006"], "detections", [on, off], RUN_PRESETS["default"], RULE_CONSTANTS)
+    assert table[off]["0006"].fn < table[on]["0006"].fn and table[off]["0006"].fp == table[on]["0006"].fp
 
 
 def test_sensitivity_moves_one_constant_at_a_time():
