@@ -11,6 +11,7 @@ import argparse
 import errno
 import importlib
 import os
+import signal
 import sys
 
 # Sub-command modules, in the order `bevapps --help` lists them.
@@ -62,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command.
 
     Every failure ends in one line on stderr, never a traceback: bad input, bad paths and
-    exhausted resources exit with status 2, an interrupt (also while starting up) with 130.
+    exhausted resources exit with status 2, an interrupt (also while starting up) with 130,
+    SIGTERM with 143 (raised as :class:`Terminated`, so that every ``with`` block and ``finally``
+    removes its temporary files and earlier outputs stay as they were; docs/conventions.md).
     A closed stdout (``bevapps synth … | head -1``) ends the command quietly with status 1.
     ``BEVAPPS_TRACEBACK=1`` re-raises instead (for debugging).
 
@@ -71,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Returns:
         The exit status: the command's (0 when it returns None), 2 for a user error, 130 for
-        an interrupt, 1 when stdout's reader has gone.
+        an interrupt, 143 for SIGTERM, 1 when stdout's reader has gone.
 
     Raises:
         SystemExit: from ``--help``/``--version`` (0) or a bad argument (2).
@@ -79,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             ``BEVAPPS_TRACEBACK`` set.
     """
     name = "bevapps"
+    previous = _on_sigterm()
     try:
         parser = build_parser()
         args = parser.parse_args(argv)  # SystemExit: --help, --version (0), a bad argument (2, one line)
@@ -90,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         # the reader of stdout closed it: stop quietly, as the Python docs advise (signal.SIGPIPE note)
         _silence_stdout()
         return 1
+    except Terminated:
+        print(f"{name}: terminated (SIGTERM)", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         if os.environ.get("BEVAPPS_TRACEBACK"):
             raise
@@ -100,6 +107,34 @@ def main(argv: list[str] | None = None) -> int:
             raise  # a bug: the traceback is what its report needs
         print(f"{name}: error: {error_line(exc)}", file=sys.stderr)
         return 2
+    finally:
+        if previous is not _NOT_SET:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(SystemExit):
+    """SIGTERM, raised where the main thread runs (exit status 143): a ``SystemExit``, so that
+    ``except Exception`` does not catch it while context managers and ``finally`` blocks run."""
+
+    def __init__(self) -> None:
+        super().__init__(143)
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+_NOT_SET = object()
+
+
+def _on_sigterm():
+    """Make SIGTERM raise :class:`Terminated`; returns the handler it replaces (``_NOT_SET``
+    where signals cannot be set: not the main thread)."""
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:  # not the main thread
+        return _NOT_SET
+    return signal.SIG_DFL if previous is None else previous
 
 
 def _silence_stdout() -> None:

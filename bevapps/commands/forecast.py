@@ -11,7 +11,7 @@ from pathlib import Path
 
 from bevapps.commands.common import FLIP_AVERAGE_HELP, THREADS, WEIGHTS_HELP, add_kitti_args, check_outputs, count, load_layout_model, \
     open_dataset, torch_device
-from bevcore.files import check_output_names
+from bevcore.files import check_output_names, staged_outputs
 from bevapps.viz import Recorder, add_viz_args
 from bevcore.errors import BevappsError
 
@@ -82,14 +82,15 @@ def run(args: argparse.Namespace) -> int:
         model = load_layout_model(args.weights, "road+vehicle", device, args.flip_average)
     run_cfg = ForecastRunConfig(history_frames=forecaster.history_frames, every=args.every)
     total_frames, total_s, t0 = 0, 0.0, time.perf_counter()
-    with Recorder.from_args(args, "bevapps_forecast") as recorder:
+    # the JSONL files are staged and renamed together at the end (docs/conventions.md)
+    with staged_outputs(args.out, "--out") as outs, Recorder.from_args(args, "bevapps_forecast") as recorder:
         for seq in seqs:
-            result = forecast_sequence(dataset, seq, args.source, forecaster, out_dir=args.out, run=run_cfg,
+            result = forecast_sequence(dataset, seq, args.source, forecaster, out_dir=outs.stage, run=run_cfg,
                                        recorder=recorder, frame_offset=total_frames, progress=not args.quiet,
                                        model=model)
             total_frames += result.num_frames
             total_s += result.seconds
-            _report(seq, result, args.method)
+            _report(seq, result, args.method, outs.final(f"{seq}.jsonl"))
     elapsed = time.perf_counter() - t0
     print(f"forecast ({args.method}, every {args.every} frame(s)): {total_frames} frames of {len(seqs)} "
           f"sequence(s), {total_frames / max(total_s, 1e-9):.1f} frames/s online (tracking + adapter + "
@@ -99,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _report(seq: str, result, method: str) -> None:
+def _report(seq: str, result, method: str, path) -> None:
     if not result.ego_compensated:
         print(f"{seq}: note: no ego poses in the root: history not ego-compensated (each frame in its own "
               "camera frame), so the forecasts extrapolate motion relative to the ego")
@@ -109,4 +110,4 @@ def _report(seq: str, result, method: str) -> None:
     print(f"{seq}: {result.num_frames} frames, {len(result.forecasts)} forecasts of {result.targets} targets "
           f"in {calls} batched calls{per_call}; skipped {result.skipped_short} target-frame(s) with < 1 s of "
           f"history ({len(result.skipped_targets)} targets); {result.frames_per_s:.1f} frames/s{skipped} "
-          f"→ {result.path}")
+          f"→ {path}")

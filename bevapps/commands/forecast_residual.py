@@ -25,7 +25,7 @@ from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, count, number
 from bevapps.commands.train_forecast import (DEFAULT_CONFIG, checked_sequences, config_toml, load_forecast_configs,
                                             native_windows)
 from bevcore.errors import BevappsError, InputFormatError
-from bevcore.files import atomic_write_text, check_output_dir, check_output_file, read_text
+from bevcore.files import atomic_write_text, check_output_dir, check_output_file, read_text, staged_outputs
 
 #: The real KITTI test split of the model card (0000 and 0006 are the bundled demo sample):
 #: cached for evaluation only, never used for training or selection.
@@ -145,16 +145,25 @@ def run_cache_forecast(args: argparse.Namespace) -> int:
     import torch
 
     from forecast.model import ConvLSTMENet
-    from forecast.train_cached import build_cache, save_cache
 
     out = check_output_dir(args.out, "--out")
     config_path = args.config if args.config is not None else DEFAULT_CONFIG
     adapter, windows, model_config, train = load_forecast_configs(config_path)
     jobs = _splits(args, train, windows)
-    (out / MANIFEST).unlink(missing_ok=True)  # an interrupted run leaves no manifest over mixed caches
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     model = ConvLSTMENet(model_config)  # only its grid and input pooling are used
+    # the caches, config and manifest are staged and renamed together at the end: an interrupt or an
+    # error leaves an earlier cache folder whole, manifest included (docs/conventions.md)
+    with staged_outputs(out, "--out") as outs:
+        _write_caches(jobs, adapter, windows, model_config, train, config_path, model, outs)
+    return 0
+
+
+def _write_caches(jobs, adapter, windows, model_config, train, config_path, model, outs) -> None:
+    """Each split's cache, then the config and the manifest, into the staged ``outs``."""
+    from forecast.train_cached import build_cache, save_cache
+
     manifest: dict[str, Any] = {"format": MANIFEST_FORMAT, "config": str(config_path), "splits": {}}
     for name, ds, seqs, stride in jobs:
         t0 = time.monotonic()
@@ -162,17 +171,16 @@ def run_cache_forecast(args: argparse.Namespace) -> int:
         if len(data) == 0:
             raise BevappsError(f"{name}: no forecasting windows in {ds.base} sequence(s) {', '.join(seqs)}")
         cache = build_cache(model, data, log=lambda msg: print(f"{name}: {msg}", flush=True))
-        save_cache(cache, out / f"{name}.pt")
+        save_cache(cache, outs.path(f"{name}.pt"))
         manifest["splits"][name] = {"root": str(ds.base), "sequences": list(seqs), "stride_frames": stride,
                                     "windows": len(cache), "file": f"{name}.pt"}
         print(f"{name}: {len(cache)} windows of {len(seqs)} sequence(s), stride {stride}, "
-              f"{time.monotonic() - t0:.0f} s → {out / f'{name}.pt'}", flush=True)
+              f"{time.monotonic() - t0:.0f} s → {outs.final(f'{name}.pt')}", flush=True)
     sections = {"adapter": dataclasses.asdict(adapter), "windows": dataclasses.asdict(windows),
                 "model": model_config.to_dict(), "train": train.to_dict()}
-    atomic_write_text(out / CACHE_CONFIG, f"# config of the windows cached here (bevapps cache-forecast, from "
-                                          f"{config_path})\n" + config_toml(sections))
-    atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")  # last: marks a complete folder
-    return 0
+    atomic_write_text(outs.path(CACHE_CONFIG), f"# config of the windows cached here (bevapps cache-forecast, "
+                                               f"from {config_path})\n" + config_toml(sections))
+    atomic_write_text(outs.path(MANIFEST), json.dumps(manifest, indent=2) + "\n")
 
 
 # -- bevapps train-forecast-residual ---------------------------------------------------------------

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 
 from bevapps.commands.common import GRID_SIZE, add_kitti_args, check_outputs, number, open_dataset
 from bevapps.io import save_sequence_raster
 from bevapps.sources import RasterConfig, rasterise_sequence
-from bevcore.files import check_output_names, make_dirs
+from bevcore.files import check_only_ours, check_output_names, staged_outputs
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import RASTER_MODES
 
@@ -44,26 +46,47 @@ def run(args: argparse.Namespace) -> int:
     )
     dataset, seqs = open_dataset(args)
     check_outputs(args, out="dir")
-    if args.per_frame:
+    t0 = time.perf_counter()
+    if args.per_frame:  # each sequence folder is replaced as a whole: it may hold only our frames
         for seq in seqs:
-            make_dirs(args.out / seq, within=args.out, what="--out")
+            folder = args.out / seq
+            if folder.is_symlink():
+                raise BevappsError(f"--out {folder}: is a symbolic link inside the output {args.out}; outputs are "
+                                   "never written through one")
+            if folder.exists() and not folder.is_dir():
+                raise BevappsError(f"--out {folder}: exists and is not a folder")
+            check_only_ours(args.out / seq, _FRAME_NAME.fullmatch, "--out")
     else:
         check_output_names(args.out, [(f"{seq}.npz", f"sequence {seq}") for seq in seqs], "--out")
-    total_frames, t0 = 0, time.perf_counter()
+    # staged and renamed together at the end: an interrupt leaves the earlier grids whole (docs/conventions.md)
+    with staged_outputs(args.out, "--out") as outs:
+        total_frames = _rasterise_all(args, dataset, seqs, grid, config, outs)
+    elapsed = time.perf_counter() - t0
+    print(f"rasterised {total_frames} frames of {len(seqs)} sequence(s) in {elapsed:.2f} s "
+          f"({total_frames / max(elapsed, 1e-9):.0f} frames/s, writing included) → {args.out}")
+    return 0
+
+
+#: the files of a ``--per-frame`` sequence folder
+_FRAME_NAME = re.compile(r"[0-9]{6}\.npz")
+
+
+def _rasterise_all(args, dataset, seqs, grid, config, outs) -> int:
+    """Rasterise and write (into ``outs``) every sequence; print a line each; return the frames."""
+    total_frames = 0
     for seq in seqs:
         raster = rasterise_sequence(dataset, seq, args.source, grid, config, progress=True)
         if args.per_frame:
+            folder = outs.path(seq)
+            folder.mkdir(exist_ok=True)
             for t in range(raster.num_frames):
-                save_sequence_raster(args.out / seq / f"{t:06d}.npz", raster, frames=slice(t, t + 1), within=args.out)
+                save_sequence_raster(folder / f"{t:06d}.npz", raster, frames=slice(t, t + 1), within=outs.stage)
         else:
-            save_sequence_raster(args.out / f"{seq}.npz", raster, within=args.out)
+            save_sequence_raster(outs.path(f"{seq}.npz"), raster, within=outs.stage)
         occupied = (raster.vehicle > 0.5).sum(axis=(1, 2)).mean() * grid.cell_area_m2
         print(
             f"{seq}: {raster.num_frames} frames, {len(raster.objects)} {args.source} boxes, "
             f"mean occupied area {occupied:.1f} m² per frame"
         )
         total_frames += raster.num_frames
-    elapsed = time.perf_counter() - t0
-    print(f"rasterised {total_frames} frames of {len(seqs)} sequence(s) in {elapsed:.2f} s "
-          f"({total_frames / max(elapsed, 1e-9):.0f} frames/s, writing included) → {args.out}")
-    return 0
+    return total_frames

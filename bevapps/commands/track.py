@@ -8,7 +8,7 @@ from pathlib import Path
 
 from bevapps.commands.common import FLIP_AVERAGE_HELP, SEED, WEIGHTS_HELP, add_kitti_args, check_outputs, load_layout_model, \
     open_dataset, torch_device
-from bevcore.files import check_output_names
+from bevcore.files import check_output_names, staged_outputs
 from bevapps.kitti import write_results
 from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, default_preset, load_track_config, track_sequence
 from bevcore.errors import BevappsError
@@ -60,10 +60,12 @@ def run(args: argparse.Namespace) -> int:
     elif args.weights is not None or args.flip_average is not None:
         raise BevappsError("--weights and --flip-average are only used with --source monolayout")
     total_frames, track_s, t0 = 0, 0.0, time.perf_counter()
-    with Recorder.from_args(args, "bevapps_track") as recorder:
+    # the result files are staged and renamed together at the end: an interrupt or an error leaves
+    # the earlier ones whole (docs/conventions.md)
+    with staged_outputs(args.out, "--out") as outs, Recorder.from_args(args, "bevapps_track") as recorder:
         for seq in seqs:
             # sequences follow each other on the replay's timelines
-            result = _track_one(args, dataset, seq, config, recorder, total_frames)
+            result = _track_one(args, dataset, seq, config, recorder, total_frames, outs)
             total_frames += result.num_frames
             track_s += result.track_seconds
     elapsed = time.perf_counter() - t0
@@ -75,13 +77,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _track_one(args, dataset, seq, config, recorder, frame_offset):
-    """Track and write one sequence; print its line."""
+def _track_one(args, dataset, seq, config, recorder, frame_offset, outs):
+    """Track and write one sequence (staged in ``outs``); print its line."""
     noise = None if args.noise == "none" else noise_level(args.noise)
     result = track_sequence(dataset, seq, args.source, config, progress=not args.quiet, noise=noise,
                             noise_seed=args.noise_seed, recorder=recorder, frame_offset=frame_offset,
                             model=args.model)
-    path = write_results(args.out / f"{seq}.txt", result.results)
+    write_results(outs.path(f"{seq}.txt"), result.results)
+    path = outs.final(f"{seq}.txt")
     ids = len(set(result.results.track_id.tolist()))
     skipped = f", {len(result.skipped_frames)} frame(s) skipped" if result.skipped_frames else ""
     print(f"{seq}: {result.num_frames} frames, {ids} tracks, {len(result.results)} boxes "

@@ -4,8 +4,10 @@
 ``bevapps train-layout``. The folder tree is in docs/synthetic.md ("What is written"). An
 existing ``OUT`` must be empty or an earlier synthetic dataset (its ``synth.json`` says so),
 which is replaced only at the end: the new one is built in a hidden folder beside it and
-swapped in, so an error leaves the earlier dataset whole. Every file is written through a
-temporary file and a rename; the same seed and configuration give byte-identical files.
+swapped in, so an error or an interrupt leaves the earlier dataset whole; an earlier dataset
+holding a file synth does not write (a user's notes in ``label_02/``) is refused, naming it,
+rather than deleted with it; a second run writing the same folder meanwhile is refused (its
+lock). Every file is written through a temporary file and a rename; the same seed and configuration give byte-identical files.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import dataclasses
 import errno
 import json
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -31,7 +34,7 @@ from bevapps.synth.config import SynthConfig
 from bevapps.synth.render import FrameRender, SceneRenderer, calibration_text
 from bevapps.synth.world import TYPE_NAMES, SceneTrajectory, simulate_scene
 from bevcore.errors import BevappsError
-from bevcore.files import atomic_link, atomic_write_bytes, make_dirs, read_text
+from bevcore.files import atomic_link, atomic_write_bytes, make_dirs, output_lock, read_text
 from layout.grid import BevGrid
 
 __all__ = ["SYNTH_FORMAT_VERSION", "SynthSummary", "format_labels", "frame_labels", "generate_scene",
@@ -268,7 +271,35 @@ def _check_out(out: Path, also_replace: tuple[str, ...] = ()) -> str:
     if extra:
         raise BevappsError(f"out {out} holds entries bevapps synth does not write ({', '.join(extra[:5])}"
                            f"{' …' if len(extra) > 5 else ''}); refusing to replace the folder")
+    foreign = _foreign_file(out)
+    if foreign is not None:  # the swap deletes the earlier dataset as a whole: never a user's file in it
+        raise BevappsError(f"out {out}: {foreign} is not a file bevapps synth writes; refusing to replace the "
+                           "folder (move it away first)")
     return "dataset"
+
+
+#: the files of an earlier dataset, as paths relative to its folder
+_OWN_FILE = re.compile(r"(calib|label_02|ego_pose_orbslam3)/[0-9]{4}\.txt|image_02/[0-9]{4}/[0-9]{6}\.png"
+                       r"|bev/(train|val)\.txt|bev/(images|road|vehicle|visible|lane|obstacles)/[0-9]{4}_[0-9]{6}\.png")
+
+
+def _foreign_file(out: Path) -> Path | None:
+    """The first entry inside an earlier dataset's folders at ``out`` that :func:`write_dataset`
+    does not write (a file of another name, a special file), or None; links are removed as links."""
+    for name in _OUTPUTS:
+        top = out / name
+        if name == "synth.json" or not os.path.lexists(top) or top.is_symlink():
+            continue  # a link is removed as a link, what it points at is never entered
+        if not top.is_dir():
+            return top
+        for folder, dirs, files in os.walk(top):
+            dirs.sort()
+            for entry in sorted(files) + [d for d in dirs if os.path.islink(os.path.join(folder, d))]:
+                path = Path(folder) / entry
+                rel = path.relative_to(out).as_posix()
+                if not _OWN_FILE.fullmatch(rel) or not (path.is_symlink() or path.is_file()):
+                    return path
+    return None
 
 
 def _swap_in(build: Path, out: Path, state: str) -> None:
@@ -332,8 +363,9 @@ def write_dataset(
 
     Raises:
         BevappsError: a bad ``num_scenes``, ``num_frames`` or ``seed``; ``out`` is not a folder,
-            or holds anything but an earlier ``bevapps synth`` dataset (and ``also_replace``);
-            or its parent folder cannot be written in.
+            or holds anything but an earlier ``bevapps synth`` dataset (and ``also_replace``), a
+            file inside its folders included; another run is writing ``out`` (its lock
+            ``.<name>.lock`` beside it); or its parent folder cannot be written in.
     """
     config = config or SynthConfig()
     for name, value, lo in (("num_scenes", num_scenes, 1), ("num_frames", num_frames, 1)):
@@ -348,18 +380,21 @@ def write_dataset(
     # reach (".." resolved now, before NEW exists, so an earlier dataset there is seen as one)
     if out.is_symlink() or ".." in out.parts:
         out = Path(os.path.realpath(out))
-    state = _check_out(out, tuple(also_replace))
-    make_dirs(out.parent, what="out")
-    try:
-        build = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
-    except OSError as exc:
-        raise BevappsError(f"out {out}: cannot write in {out.parent} ({exc.strerror or exc})") from None
-    try:
-        summary = _write_tree(build, num_scenes, num_frames, seed, config, progress, on_scene)
-        _swap_in(build, out, state)
-    except BaseException:
-        shutil.rmtree(build, ignore_errors=True)
-        raise
+    if not out.parent.exists():
+        _check_out(out, tuple(also_replace))
+        make_dirs(out.parent, what="out")
+    with output_lock(out, "out"):  # a second run writing `out` meanwhile is refused
+        state = _check_out(out, tuple(also_replace))
+        try:
+            build = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
+        except OSError as exc:
+            raise BevappsError(f"out {out}: cannot write in {out.parent} ({exc.strerror or exc})") from None
+        try:
+            summary = _write_tree(build, num_scenes, num_frames, seed, config, progress, on_scene)
+            _swap_in(build, out, state)
+        except BaseException:
+            shutil.rmtree(build, ignore_errors=True)
+            raise
     return dataclasses.replace(summary, out=out)
 
 

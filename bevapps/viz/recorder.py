@@ -51,7 +51,7 @@ from bevapps.viz.entities import (
 )
 from bevapps.viz.viewer import LOCALHOST, RERUN_PIN, ServePlan, import_rerun, plan_serve, rerun_binary
 from bevcore.errors import BevappsError
-from bevcore.files import check_output_file, publish, temp_file_beside
+from bevcore.files import check_output_file, output_lock, publish, temp_file_beside
 from layout.grid import BevGrid
 
 if TYPE_CHECKING:  # no runtime import: tracking pulls in OpenCV, rerun is lazy
@@ -176,15 +176,17 @@ class Recorder(NullRecorder):
     Build it with :meth:`open` or :meth:`from_args`; use it as a context manager, or call
     :meth:`close`. The ``.rrd`` is recorded to a temporary file in the same folder and
     renamed onto ``rrd`` when the recording closes, so ``rrd`` is either the complete
-    previous file or the complete new one, never half of one:
+    previous file or the complete new one, never half of one (docs/conventions.md):
 
-    * normal end, Ctrl-C (``KeyboardInterrupt``) or ``SystemExit`` inside the ``with``
-      block: what was logged is finalised and renamed onto ``rrd`` (a readable replay of
-      the interrupted run);
-    * an exception (``Exception``) inside the block, or ``close(discard=True)``: the
-      temporary file is deleted and a previous ``rrd`` stays as it was.
+    * normal end of the ``with`` block, or :meth:`close`: what was logged is finalised and
+      renamed onto ``rrd``;
+    * any exception inside the block (an error, Ctrl-C's ``KeyboardInterrupt``, SIGTERM's
+      ``SystemExit`` from the CLI), or ``close(discard=True)``: the temporary file is deleted
+      and a previous ``rrd`` stays as it was (a partial recording never replaces it).
 
-    A process killed outright (SIGKILL) leaves only ``.<name>.*.partial`` next to it.
+    While it records, the lock ``.<name>.lock`` beside ``rrd`` (:func:`bevcore.files.output_lock`)
+    refuses a second run recording to the same file. A process killed outright (SIGKILL) leaves
+    only ``.<name>.*.partial`` next to it (and a lock the next run takes over).
 
     Grid positions: every method taking metres converts them with the grid of the data
     (``Detections.grid``, the ``grid`` argument, else the recorder's ``grid``).
@@ -203,8 +205,8 @@ class Recorder(NullRecorder):
         blueprint: send the default viewer layout (:func:`default_blueprint`).
 
     Raises:
-        BevappsError: an empty ``app_id``, an unwritable ``rrd``, no Rerun SDK, ``serve``
-            without the ``rerun`` binary, or bad ports.
+        BevappsError: an empty ``app_id``, an unwritable ``rrd`` or one another run records to,
+            no Rerun SDK, ``serve`` without the ``rerun`` binary, or bad ports.
     """
 
     enabled = True
@@ -222,6 +224,7 @@ class Recorder(NullRecorder):
         self.spawned = False
         self.keep_serving = keep_serving
         self._tmp: Path | None = None
+        self._locks = contextlib.ExitStack()
         self._web_proc: subprocess.Popen | None = None
         self._closed = False
         self._interrupted = False
@@ -230,7 +233,13 @@ class Recorder(NullRecorder):
         self._forecast_ids: set[int] = set()  # targets whose forecast is shown (logged, not cleared)
 
         if rrd is not None:  # fail before any work starts
-            self.rrd_path, self._tmp = prepare_rrd(Path(rrd))
+            check_rrd_path(Path(rrd))
+            self._locks.enter_context(output_lock(Path(rrd), "--rrd"))
+            try:
+                self.rrd_path, self._tmp = prepare_rrd(Path(rrd))
+            except BaseException:
+                self._locks.close()
+                raise
         try:
             rr = import_rerun("--rrd/--spawn/--serve")
             self._rr = rr
@@ -341,7 +350,7 @@ class Recorder(NullRecorder):
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
         self._interrupted = exc is not None
-        self.close(discard=isinstance(exc, Exception))
+        self.close(discard=exc is not None)  # a partial recording never replaces an earlier one
 
     def close(self, *, discard: bool = False) -> None:
         """Flush everything and finish the sinks; idempotent.
@@ -402,6 +411,7 @@ class Recorder(NullRecorder):
         if self._tmp is not None:
             self._tmp.unlink(missing_ok=True)
             self._tmp = None
+        self._locks.close()
         self._closed = True
 
     # -- logging -----------------------------------------------------------------------

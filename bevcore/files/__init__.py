@@ -3,7 +3,8 @@
 :mod:`~bevcore.files.inputs` (:func:`check_input_file`, :func:`read_bytes`, :func:`read_npz`, :func:`read_text`,
 :func:`text_lines`) and :mod:`~bevcore.files.outputs` (:func:`check_output_file`,
 :func:`check_output_dir`, :func:`check_output_names`, :func:`atomic_write`, :func:`publish`,
-:func:`atomic_link`, :func:`temp_file_beside`); the rules are in docs/conventions.md ("Errors,
+:func:`atomic_link`, :func:`temp_file_beside`) and :mod:`~bevcore.files.staging` (:func:`output_lock`,
+:func:`staged_outputs`, :class:`OutputSet`, :func:`check_only_ours`, :func:`deferred_signals`); the rules are in docs/conventions.md ("Errors,
 inputs and outputs"). :mod:`bevapps.fsutil` and :mod:`layout.fsutil` re-export this package.
 """
 
@@ -20,22 +21,36 @@ from bevcore.files.outputs import (
     publish,
     temp_file_beside,
 )
+from bevcore.files.staging import (
+    OutputSet,
+    check_only_ours,
+    deferred_signals,
+    lock_path,
+    output_lock,
+    staged_outputs,
+)
 
 __all__ = [
     "MAX_TEXT_BYTES",
+    "OutputSet",
     "atomic_link",
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_text",
     "check_input_file",
+    "check_only_ours",
     "check_output_dir",
     "check_output_file",
     "check_output_names",
+    "deferred_signals",
+    "lock_path",
     "make_dirs",
+    "output_lock",
     "publish",
     "read_bytes",
     "read_npz",
     "read_text",
+    "staged_outputs",
     "temp_file_beside",
     "text_lines",
 ]

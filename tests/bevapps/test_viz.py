@@ -214,15 +214,21 @@ def test_error_keeps_previous_file_intact(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["run.rrd"]
 
 
-def test_ctrl_c_leaves_a_readable_replay_of_what_was_logged(tmp_path):
-    path = tmp_path / "interrupted.rrd"
-    with pytest.raises(KeyboardInterrupt):
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, SystemExit, ValueError], ids=["ctrl-c", "sigterm", "error"])
+def test_an_interrupt_keeps_the_earlier_replay_and_no_partial(tmp_path, exc):
+    path = tmp_path / "run.rrd"
+    with Recorder.open(rrd=path, app_id="t") as rec:
+        for f in range(3):
+            rec.log_scalar("x", f, 0.1 * f, f)
+    before = path.read_bytes()
+    with pytest.raises(exc):
         with Recorder.open(rrd=path, app_id="t") as rec:
+            assert (tmp_path / ".run.rrd.lock").is_file()  # a second run on run.rrd is refused meanwhile
             for f in range(5):
                 rec.log_scalar("x", f, 0.1 * f, f)
-            raise KeyboardInterrupt
-    assert summarise_rrd(path).frames == 5
-    assert [p.name for p in tmp_path.iterdir()] == ["interrupted.rrd"]
+            raise exc
+    assert path.read_bytes() == before and summarise_rrd(path).frames == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["run.rrd"]
 
 
 @pytest.mark.parametrize(
