@@ -47,9 +47,16 @@ def tree(root: Path) -> dict[str, str]:
     return out
 
 
+def _default_signals() -> None:
+    """In the child before it starts: SIGINT as a terminal gives it. A shell that runs the suite in
+    the background (``pytest &`` in a script, as CI may) hands its children SIGINT ignored, and
+    Python then keeps it ignored: the runs would never see the interrupt under test."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def bevapps(*args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "bevapps", *args], env=ENV, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_signals)
 
 
 def run_ok(*args: str) -> None:
