@@ -61,8 +61,11 @@ def assets(tmp_path_factory) -> dict[str, Path]:
 def sb(tmp_path, assets) -> Path:
     """A fresh sandbox per case."""
     shutil.copytree(SAMPLE, tmp_path / "root")
-    for name in ("model.pt", "pickled.pt", "rv.pt"):
-        shutil.copy(assets / name, tmp_path / name)
+    for name in ("model.pt", "pickled.pt", "rv.pt"):  # hard links: 109 MB of weights per case, ~90 cases
+        try:
+            os.link(assets / name, tmp_path / name)
+        except OSError:  # another file system
+            shutil.copy(assets / name, tmp_path / name)
     for name in ("one", "stems"):
         shutil.copytree(assets / name, tmp_path / name)
     (tmp_path / "victim.txt").write_text("precious\n")
