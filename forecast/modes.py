@@ -43,7 +43,8 @@ _WEIGHT = np.rint(np.exp(-0.5 * (_STD ** 2).sum(-1)) * 2.0 ** 32)
 # ties between equal gains go to the candidate nearest the origin (in σ units), then to the first
 _NEAREST_FIRST = 1024.0 - np.argsort(np.argsort(np.concatenate([[0.0], (_STD ** 2).sum(-1)]), kind="stable"))
 #: (1 + P, P, 2) squared differences, in σ units, of each candidate (the origin, then the samples) to each sample
-_DIFF2 = (np.concatenate([np.zeros((1, 2)), _STD])[:, None] - _STD[None]) ** 2
+_CANDIDATES = np.concatenate([np.zeros((1, 2)), _STD])  # (1 + P, 2): the origin (mode 0), then the samples
+_DIFF2 = (_CANDIDATES[:, None] - _STD[None]) ** 2
 _MIN_TRAVEL_M = 0.5  # below this travel the direction of travel is x (lateral)
 
 
@@ -143,8 +144,7 @@ def trajectory_modes(top_xz_m: np.ndarray, centre_xz_m: np.ndarray, spread: Mode
         allowed[rows, pick] = False
         uncovered *= 1.0 - covers[rows, pick]
     probs = probs / probs.sum(1, keepdims=True)
-    cand = np.concatenate([np.zeros((1, 2)), _STD])[picks] * sig[:, None]  # (B, K, 2) metres, along / across
-    off_local = cand
+    off_local = _CANDIDATES[picks] * sig[:, None]  # (B, K, 2) metres, along / across
     across = np.stack([-unit[:, 1], unit[:, 0]], -1)
     off = off_local[..., :1] * unit[:, None] + off_local[..., 1:] * across[:, None]  # (B, K, 2) x, z
     ramp = (np.arange(1, f + 1) / f)[None, None, :, None]
