@@ -10,8 +10,9 @@ assigned to an ignored object is neither a true nor a false positive, and so is 
 unassigned one that is typed as another class, that lies on an ignored object (within
 the gate of its centre, or on its footprint grown by 0.3 m), or whose ground point
 projects into a ``DontCare`` image region (those have no 3D position). A prediction
-assigned to an object of the class counts whatever its type or region (a true positive,
-or an identity switch); see :func:`tracking.metrics.ignored_predictions`. HOTA, DetA,
+assigned to an object of the class counts whatever its vehicle type or region (a true
+positive, or an identity switch); a prediction typed as no vehicle (``Pedestrian`` …) is
+dropped first; see :func:`tracking.metrics.ignored_predictions`. HOTA, DetA,
 AssA and LocA score the same kept predictions in BEV, similarity ``1 − d / Z`` with
 ``Z`` = twice the gate (:mod:`tracking.hota`).
 """
@@ -136,7 +137,9 @@ def accumulate_sequence(
         gt, pred = gt_frames[t], pred_frames[t]
         objects = gt[(gt.type == vehicle_class) & in_roi(gt.centre_xz_m)]
         ignored = gt[np.isin(gt.type, others)]
-        pred = pred[in_roi(pred.centre_xz_m)]
+        # a prediction typed as no vehicle (Pedestrian, Cyclist, …) is no candidate for a vehicle class,
+        # as the devkit loads only the scored class's results
+        pred = pred[in_roi(pred.centre_xz_m) & np.isin(pred.type, VEHICLE_TYPES)]
         truth = FrameTruth(objects.track_id, objects.centre_xz_m, ignored.centre_xz_m, ignored.size_lw_m,
                            ignored.rotation_y_rad)
         dontcare = gt[gt.type == "DontCare"]

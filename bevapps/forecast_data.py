@@ -47,6 +47,7 @@ from layout.grid import BevGrid
 from layout.monolayout import to_8bit
 
 __all__ = [
+    "FORECAST_TABLES",
     "INFER_FOLDERS",
     "ExportSummary",
     "export_infer",
@@ -66,6 +67,10 @@ INFER_FOLDERS = {
 }
 
 
+#: The tables of a forecast TOML (configs/forecast.toml); another one is refused.
+FORECAST_TABLES = ("adapter", "windows", "model", "train")
+
+
 def load_forecast_data_config(path: str | os.PathLike | None) -> tuple[AdapterConfig, WindowConfig]:
     """``[adapter]`` and ``[windows]`` of a forecast config file.
 
@@ -78,13 +83,18 @@ def load_forecast_data_config(path: str | os.PathLike | None) -> tuple[AdapterCo
         ``(adapter, windows)``: the :class:`AdapterConfig` and :class:`WindowConfig`.
 
     Raises:
-        InputFormatError: the file cannot be read or is not TOML, or a key in these two tables
+        InputFormatError: the file cannot be read or is not TOML, has a table besides
+            :data:`FORECAST_TABLES`, or a key in these two tables
             is unknown or has the wrong type (naming the file and ``adapter.KEY`` / ``windows.KEY``).
     """
     if path is None:
         return AdapterConfig(), WindowConfig()
     data = load_toml(path)
     path = Path(path)
+    unknown = sorted(set(data) - set(FORECAST_TABLES))
+    if unknown:
+        raise InputFormatError(f"unknown table(s) {', '.join(unknown)}; a forecast config has "
+                               f"{', '.join(FORECAST_TABLES)}", path)
     adapter = dataclass_from_dict(AdapterConfig, data.get("adapter", {}), path, prefix="adapter.")
     windows = dataclass_from_dict(WindowConfig, data.get("windows", {}), path, prefix="windows.")
     return adapter, windows

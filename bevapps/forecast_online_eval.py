@@ -46,7 +46,10 @@ __all__ = [
     "OnlineEvalConfig",
     "OnlineEvalResult",
     "evaluate_online",
+    "ground_truth_centres",
     "online_forecasters",
+    "tie_records",
+    "window_truth",
 ]
 
 #: The baselines ``eval-forecast --online`` runs beside the model (:data:`bevapps.forecasters.FORECAST_METHODS`).
@@ -62,7 +65,9 @@ class OnlineEvalConfig:
     at frame t, metres; stationary_mps: below this speed over the observed second a window is
     stationary, m/s; frame_rate_hz: the sequences' frame rate; horizons_s: the metric
     horizons, seconds; vehicle_types: the KITTI types a forecast can be tied to; every: forecast
-    at frames 0, K, 2K, … (1: every frame, the default; the demo forecasts once a second)."""
+    at frames 0, K, 2K, … (1: every frame, the default; the demo forecasts once a second);
+    observed_only: a window needs its vehicle on the grid over the observed frames only, not
+    over the future too (``eval-forecast --online --leaving-grid``; :func:`window_truth`)."""
 
     history_frames: int = 10
     future_frames: int = 30
@@ -72,6 +77,7 @@ class OnlineEvalConfig:
     horizons_s: tuple[float, ...] = (1.0, 2.0, 3.0)
     vehicle_types: tuple[str, ...] = VEHICLE_CLASSES
     every: int = 1
+    observed_only: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.every, bool) or not isinstance(self.every, (int, np.integer)) or self.every < 1:
@@ -204,9 +210,19 @@ def online_forecasters(checkpoint: Any = None, device: str = "cpu") -> dict[str,
 # -- ground truth and ties ------------------------------------------------------------------------
 
 
-def _ground_truth(dataset: KittiTracking, seq: str, num_frames: int,
+def ground_truth_centres(dataset: KittiTracking, seq: str, num_frames: int,
                   types: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """(G,) int64 ids and (G, T, 2) float64 labelled centres of the vehicles (NaN = unlabelled)."""
+    """The labelled vehicles' centres of a sequence, frame by frame.
+
+    Args:
+        dataset: the root with the sequence's labels.
+        seq: the sequence.
+        num_frames: frames of the sequence (T).
+        types: the KITTI types kept.
+
+    Returns:
+        ``(ids, xz)``: (G,) int64 ids and (G, T, 2) float64 centres, metres (NaN = unlabelled).
+    """
     labels = dataset.labels(seq).of_types(types)
     labels = labels[labels.frame < num_frames]
     ids = np.unique(labels.track_id)
@@ -215,8 +231,17 @@ def _ground_truth(dataset: KittiTracking, seq: str, num_frames: int,
     return ids, xz
 
 
-def _tie(records: list[dict], gt_xz: np.ndarray, gate_m: float) -> tuple[dict[tuple[int, int], dict], int]:
-    """``{(frame, gt row): record}`` by an optimal assignment per frame, and the untied count."""
+def tie_records(records: list[dict], gt_xz: np.ndarray, gate_m: float) -> tuple[dict[tuple[int, int], dict], int]:
+    """Each forecast record tied to a labelled vehicle by an optimal assignment per frame.
+
+    Args:
+        records: the online path's records (``"frame"``, ``"centre_xz_m"``).
+        gt_xz: (G, T, 2) labelled centres (:func:`ground_truth_centres`).
+        gate_m: the farthest a tie may be, metres.
+
+    Returns:
+        ``({(frame, gt row): record}, untied count)``.
+    """
     by_frame: dict[int, list[dict]] = {}
     for r in records:
         by_frame.setdefault(int(r["frame"]), []).append(r)
@@ -235,16 +260,32 @@ def _tie(records: list[dict], gt_xz: np.ndarray, gate_m: float) -> tuple[dict[tu
     return tied, unmatched
 
 
-def _window_truth(gt_xz: np.ndarray, row: int, t: int, poses: np.ndarray | None, cfg: OnlineEvalConfig,
-                  grid: BevGrid, camera_height_m: float) -> tuple[str, np.ndarray | None]:
-    """``("ok", (H + F, 2) centres in the camera frame of t)``, or ``("missing" | "off-grid", None)``."""
+def window_truth(gt_xz: np.ndarray, row: int, t: int, poses: np.ndarray | None, cfg: OnlineEvalConfig,
+                  grid: BevGrid, camera_height_m: float, observed_only: bool = False) -> tuple[str, np.ndarray | None]:
+    """A window's labelled centres in the camera frame of ``t``, if the window counts.
+
+    Args:
+        gt_xz: (G, T, 2) labelled centres (:func:`ground_truth_centres`).
+        row: the vehicle's row.
+        t: the forecast frame.
+        poses: (T, 4, 4) ego poses, or None (no compensation).
+        cfg: the window lengths.
+        grid: the BEV grid every centre must lie on.
+        camera_height_m: the ground plane below the camera, metres.
+        observed_only: the grid rule over the observed frames only (the training windows of
+            the online path: a car that drives off the grid within 3 s is forecast for users
+            too) instead of over all of them (the scored windows).
+
+    Returns:
+        ``("ok", (H + F, 2) centres in the camera frame of t)``, or ``("missing" | "off-grid", None)``.
+    """
     frames = np.arange(t - cfg.history_frames + 1, t + cfg.future_frames + 1)
     if frames[0] < 0 or frames[-1] >= gt_xz.shape[1] or np.isnan(gt_xz[row, frames]).any():
         return "missing", None
     xz = gt_xz[row, frames]
     if poses is not None:
         xz = transform_points_xz(ground_transforms(poses, frames, t), xz[:, None, :], camera_height_m)[:, 0]
-    if not grid.contains(xz).all():
+    if not grid.contains(xz[:cfg.history_frames] if observed_only else xz).all():
         return "off-grid", None
     return "ok", xz
 
@@ -297,11 +338,11 @@ class _Windows:
         """Tie one sequence's forecasts (``runs``: ``{method: ForecastRunResult}``) and keep its windows."""
         ties = {}
         for m, r in runs.items():
-            ties[m], unmatched = _tie(r.forecasts, gt_xz, cfg.gate_m)
+            ties[m], unmatched = tie_records(r.forecasts, gt_xz, cfg.gate_m)
             self.forecasts[m] = self.forecasts.get(m, 0) + len(r.forecasts)
             self.unmatched[m] = self.unmatched.get(m, 0) + unmatched
         for t, row in sorted(set().union(*(set(v) for v in ties.values()))):
-            status, xz = _window_truth(gt_xz, row, t, poses, cfg, grid, camera_height_m)
+            status, xz = window_truth(gt_xz, row, t, poses, cfg, grid, camera_height_m, cfg.observed_only)
             if status == "ok" and not all((t, row) in ties[m] for m in self.methods):
                 status = "not-common"
             if status != "ok":
@@ -421,7 +462,7 @@ def evaluate_online(
         runs = _run_methods(dataset, seq, source, forecasters, track_config, run, layouts, progress, seconds,
                             given.get(seq, {}))
         ego[seq] = _common(f"ego compensation on {seq}", {m: r.ego_compensated for m, r in runs.items()})
-        gt_ids, gt_xz = _ground_truth(dataset, seq, next(iter(runs.values())).num_frames, cfg.vehicle_types)
+        gt_ids, gt_xz = ground_truth_centres(dataset, seq, next(iter(runs.values())).num_frames, cfg.vehicle_types)
         acc.add_sequence(seq, runs, gt_ids, gt_xz, dataset.poses(seq) if ego[seq] else None, cfg, grid, cam_h)
     h, f = cfg.history_frames, cfg.future_frames
     truth = np.stack(acc.truth) if acc.truth else np.zeros((0, h + f, 2))

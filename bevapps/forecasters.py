@@ -117,14 +117,15 @@ class ModelForecaster:
         if channels is None:
             raise BevappsError("the model forecaster needs the adapter's channels")
 
-        def network(history: np.ndarray) -> np.ndarray:
-            out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(channels)), steps, adapter=self.adapter,
+        def network(history: np.ndarray, rows: np.ndarray) -> np.ndarray:  # the targets above the gate only
+            frames = channels if len(rows) == len(channels) else channels[rows]
+            out = self.model.forecast(torch.from_numpy(np.ascontiguousarray(frames)), steps, adapter=self.adapter,
                                       history_xz_m=torch.from_numpy(np.ascontiguousarray(history)))
             return out.trajectory_xz_m.cpu().numpy().astype(np.float64)
 
         rate = self.model.config.frame_rate_hz
         with torch.inference_mode():
-            traj = conditioned_forecast(past_xz_m, steps, network, self.conditioning, rate)
+            traj = conditioned_forecast(past_xz_m, steps, network, self.conditioning, rate, skip_standing=True)
         return ForecastBatch(traj, trajectory_modes(traj, np.asarray(past_xz_m, np.float64)[:, -1], self.modes, rate))
 
 

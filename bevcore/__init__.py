@@ -7,6 +7,7 @@ It imports no other package of the project (the import order is ``bevcore`` ← 
 * :mod:`bevcore.files` — checked inputs and atomic outputs (temporary file + rename).
 * :mod:`bevcore.checkpoints` — safe ``torch.load``, state-dict checks, checkpoint writes (torch).
 * :mod:`bevcore.tomlconfig` — TOML files → frozen dataclasses, table merging.
+* :mod:`bevcore.ranges` — the physical ranges of configuration values.
 * :mod:`bevcore.checks` — array shape and dtype validation (numpy).
 * :mod:`bevcore.constants` — dataset constants (KITTI camera height, frame rate).
 * :mod:`bevcore.lazy` — lazy package attributes (``import layout`` does not import torch).

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from bevcore.errors import InputFormatError
+from bevcore.ranges import MAX_MAGNITUDE
 from bevcore.files import read_text
 
 T = TypeVar("T")
@@ -44,6 +45,8 @@ def load_toml(path: str | Path, what: str = "configuration file") -> dict[str, A
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputFormatError(f"invalid TOML: {exc}", path) from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise InputFormatError("invalid TOML: arrays or tables nested too deeply", path) from None
 
 
 def merge_tables(base: Mapping[str, Any], override: Mapping[str, Any], *, skip_none: bool = False
@@ -144,7 +147,8 @@ def dataclass_from_dict(cls: type[T], data: dict[str, Any], path: Path | None = 
 
     Raises:
         InputFormatError: for an unknown key (the message lists the valid ones), a value of the
-            wrong type, a non-finite float, or a value ``cls`` refuses.
+            wrong type, a non-finite float, a number beyond ±:data:`bevcore.ranges.MAX_MAGNITUDE`,
+            or a value ``cls`` refuses (its physical ranges included).
     """
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls) if f.init]
@@ -159,6 +163,11 @@ def dataclass_from_dict(cls: type[T], data: dict[str, Any], path: Path | None = 
         # NaN never means anything; -inf is how TOML writes "no threshold" for min_score
         if isinstance(v, float) and not math.isfinite(v) and not (name == "min_score" and v == -math.inf):
             raise InputFormatError(f"{prefix}{name} must be finite, got {value!r}", path)
+        big = [x for x in (v if isinstance(v, tuple) else (v,))
+               if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and abs(x) > MAX_MAGNITUDE]
+        if big:  # the backstop for a key without its own range (bevcore.ranges)
+            raise InputFormatError(f"{prefix}{name} must be within ±{MAX_MAGNITUDE:g} (no quantity here is larger), "
+                                   f"got {value!r}", path)
         kwargs[name] = v
     try:
         return cls(**kwargs)

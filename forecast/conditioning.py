@@ -110,15 +110,21 @@ def conditioned_forecast(
     network: Callable[[np.ndarray], np.ndarray],
     conditioning: HistoryConditioning,
     frame_rate_hz: float = KITTI_FRAME_RATE_HZ,
+    *,
+    skip_standing: bool = False,
 ) -> np.ndarray:
     """The forecast of every target with the history fitted and the stationary gate (module doc).
 
     Args:
         past_xz_m: (B, H, 2) finite observed centres in the reference frame, metres, oldest first.
         steps: future frames.
-        network: ``network(history)`` → (B, steps, 2) metres, given the (B, H, 2) history to use.
+        network: ``network(history)`` → (B, steps, 2) metres, given the (B, H, 2) history to use;
+            with ``skip_standing``, ``network(history, rows)`` → (M, steps, 2) for the M targets
+            ``rows`` ((M,) int indices) above the gate only, given their (M, H, 2) history.
         conditioning: the settings.
         frame_rate_hz: the frames' rate, Hz.
+        skip_standing: do not run the network on the targets the gate hands to the line (the
+            online forecaster: most targets of a real KITTI frame stand); the result is the same.
 
     Returns:
         (B, steps, 2) float64 future centres, metres.
@@ -128,12 +134,21 @@ def conditioned_forecast(
     """
     p = _check(past_xz_m)
     history = p if conditioning.fit_order is None else fitted_history(p, conditioning.fit_order)
-    out = np.asarray(network(history), np.float64)
-    if out.shape != (len(p), steps, 2):
-        raise BevappsError(f"the network returned {out.shape}, expected ({len(p)}, {steps}, 2)")
-    if conditioning.stationary_mps > 0:
-        standing = least_squares_speed_mps(p, frame_rate_hz) < conditioning.stationary_mps
-        if standing.any():
-            out = out.copy()
-            out[standing] = least_squares_velocity(p[standing], steps)
+    standing = least_squares_speed_mps(p, frame_rate_hz) < conditioning.stationary_mps \
+        if conditioning.stationary_mps > 0 else np.zeros(len(p), bool)
+    if skip_standing:
+        rows = np.flatnonzero(~standing)
+        out = np.zeros((len(p), steps, 2))
+        if len(rows):
+            moving = np.asarray(network(history[rows], rows), np.float64)
+            if moving.shape != (len(rows), steps, 2):
+                raise BevappsError(f"the network returned {moving.shape}, expected ({len(rows)}, {steps}, 2)")
+            out[rows] = moving
+    else:
+        out = np.asarray(network(history), np.float64)
+        if out.shape != (len(p), steps, 2):
+            raise BevappsError(f"the network returned {out.shape}, expected ({len(p)}, {steps}, 2)")
+    if standing.any():
+        out = out.copy()
+        out[standing] = least_squares_velocity(p[standing], steps)
     return out

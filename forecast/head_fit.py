@@ -169,15 +169,14 @@ def _approx_score(head: OffsetHead, val: Mapping[str, HeadRecord], rate: float) 
 
 def fit_offset_head(model: ConvLSTMENet, train: Mapping[str, tuple[HeadRecord, float]], val: Mapping[str, HeadRecord],
                     *, epochs: int, lr: float = 1e-3, batch_size: int = 64, huber_delta_m: float = 1.0, seed: int = 0,
-                    log: Callable[[str], None] = print) -> list[dict]:
+                    parts: str = "road", log: Callable[[str], None] = print) -> list[dict]:
     """Fit ``model.offset_head`` on recorded roll-outs; keep the epoch best on the validation records.
 
     The criterion is :func:`forecast.train_cached.selection_score`'s on the recorded states
     (an approximation: see the module docstring); the head before the fit counts as epoch 0.
 
     Args:
-        model: the forecaster (its offset head is replaced by the best fitted one, in place;
-            with a road head, only the road head is fitted).
+        model: the forecaster (its offset head is replaced by the best fitted one, in place).
         train: name → (record, draw weight per epoch).
         val: name → validation record.
         epochs: passes over the drawn windows (≥ 1).
@@ -185,22 +184,27 @@ def fit_offset_head(model: ConvLSTMENet, train: Mapping[str, tuple[HeadRecord, f
         batch_size: windows per step.
         huber_delta_m: the position loss's switch from quadratic to linear, metres.
         seed: drawing order.
+        parts: ``"road"``: with a road head only it is fitted (the first head, and so the
+            forecasts of a source without a layout, stay as they are), else the one head;
+            ``"all"``: both heads.
         log: message sink.
 
     Returns:
         Per epoch: ``{"epoch", "seconds", "train_loss", "score", "val"}``.
 
     Raises:
-        BevappsError: no head, no records or ``epochs < 1``.
+        BevappsError: no head, no records, ``epochs < 1`` or an unknown ``parts``.
     """
     head = model.offset_head
+    if parts not in ("road", "all"):
+        raise BevappsError(f"fit_offset_head: parts must be 'road' or 'all', got {parts!r}")
     if head is None or not train or not val or epochs < 1:
         raise BevappsError("fit_offset_head needs a model with an offset head, training and validation records and "
                            f"epochs >= 1 (got {epochs})")
     rate = model.config.frame_rate_hz
     gen = torch.Generator().manual_seed(seed)
-    # with a road head only it is fitted: the first head (and real KITTI's forecasts) stay as they are
-    params = head.road_layers if head.road_layers is not None else head
+    # parts "road" with a road head: only it is fitted, the first head (and real KITTI's forecasts) stay as they are
+    params = head.road_layers if head.road_layers is not None and parts == "road" else head
     opt = torch.optim.Adam(params.parameters(), lr=lr)
     score, per = _approx_score(head, val, rate)
     history = [{"epoch": 0, "seconds": 0.0, "train_loss": math.nan, "score": score, "val": per}]
@@ -214,8 +218,8 @@ def fit_offset_head(model: ConvLSTMENet, train: Mapping[str, tuple[HeadRecord, f
         recs = [r for r, _ in train.values()]
         for i in range(0, len(order), batch_size):
             rows = order[i:i + batch_size]
-            parts = [_subset(recs[p], rows[rows[:, 0] == p, 1]) for p in range(len(recs)) if (rows[:, 0] == p).any()]
-            states, hi, centres, fut = (torch.cat([q[j] for q in parts]) if j != 1 else _cat_inputs([q[1] for q in parts])
+            chunks = [_subset(recs[p], rows[rows[:, 0] == p, 1]) for p in range(len(recs)) if (rows[:, 0] == p).any()]
+            states, hi, centres, fut = (torch.cat([q[j] for q in chunks]) if j != 1 else _cat_inputs([q[1] for q in chunks])
                                         for j in range(4))
             dev = head_deviations(head, states, hi, recs[0].frame_index, rate)
             err = torch.sqrt(((centres + dev - fut) ** 2).sum(-1) + 1e-6)

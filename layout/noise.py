@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 
@@ -71,6 +72,10 @@ class NoiseConfig:
         for name in ("shape_corr_m", "vehicle_length_m", "vehicle_width_m"):
             if not getattr(self, name) > 0.0:
                 raise BevappsError(f"NoiseConfig.{name} must be positive, got {getattr(self, name)}")
+        check_ranges("NoiseConfig", self, {
+            "shift_sigma_m": (0.0, 40.0, "m"), "false_blobs_per_frame": (0.0, 1000.0, "blobs"),
+            "shape_noise": (0.0, 100.0, "(occupancy units)"), "shape_corr_m": (0.01, 100.0, "m"),
+            "blur_sigma_m": (0.0, 40.0, "m"), "vehicle_length_m": (0.5, 30.0, "m"), "vehicle_width_m": (0.3, 10.0, "m")})
 
 
 #: Calibrated levels (see the module docstring); ``"none"`` leaves layouts untouched.

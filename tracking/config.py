@@ -10,12 +10,24 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 from tracking.associate import ASSOCIATIONS
 from tracking.blobs import BlobConfig
 
 __all__ = ["MOTION_MODELS", "PRESETS", "TrackerConfig", "preset"]
 
 MOTION_MODELS = ("none", "kalman")
+
+#: The physical range of each numeric setting (bevcore.ranges): beyond it a value is a typo, not a choice.
+TRACKER_RANGES = {
+    "min_hits": (1, 1000, "frames"),
+    "max_age": (0, 1000, "frames"),
+    "frame_rate_hz": (0.1, 1000.0, "Hz"),
+    "process_noise": (1e-6, 1e4, "m²/s³"),
+    "measurement_noise_m": (1e-4, 100.0, "m"),
+    "camera_height_m": (0.2, 10.0, "m"),
+    "distance_gate_m": (0.0, 100.0, "m"),
+}
 
 
 @dataclass(frozen=True)
@@ -82,6 +94,7 @@ class TrackerConfig:
             raise BevappsError(f"distance_gate_m must be >= 0, got {self.distance_gate_m}")
         if self.frame_rate_hz <= 0 or self.process_noise <= 0 or self.measurement_noise_m <= 0:
             raise BevappsError("frame_rate_hz, process_noise and measurement_noise_m must be positive")
+        check_ranges("TrackerConfig", self, TRACKER_RANGES)
 
 
 #: Named configurations. ``paper``: MonoLayout's method and nothing else — connected

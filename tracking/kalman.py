@@ -21,7 +21,33 @@ import numpy as np
 
 from bevcore.errors import BevappsError
 
-__all__ = ["ConstantVelocityModel", "ground_rotation", "ground_to_world", "world_to_ground"]
+__all__ = ["RIGID_TOL", "ConstantVelocityModel", "check_rigid_motion", "ground_rotation", "ground_to_world",
+           "world_to_ground"]
+
+#: Tolerance of an ego motion's rigidity (as the KITTI pose reader's, bevapps.kitti.poses).
+RIGID_TOL = 1e-3
+
+
+def check_rigid_motion(cur_T_prev: np.ndarray, name: str = "cur_T_prev") -> None:
+    """Refuse a (4, 4) transform that is not a rigid motion.
+
+    Args:
+        cur_T_prev: (4, 4) finite float transform.
+        name: how the message names it.
+
+    Raises:
+        BevappsError: non-finite values, a rotation part with ``|RᵀR − I|`` or ``|det R − 1|`` beyond
+            :data:`RIGID_TOL`, or a last row other than ``0 0 0 1``.
+    """
+    m = np.asarray(cur_T_prev, np.float64)
+    if not np.isfinite(m).all():
+        raise BevappsError(f"{name} must be a finite (4, 4) transform, got non-finite values")
+    rot = m[:3, :3]
+    err, det = float(np.abs(rot.T @ rot - np.eye(3)).max()), float(np.linalg.det(rot))
+    if err > RIGID_TOL or abs(det - 1.0) > RIGID_TOL or float(np.abs(m[3] - (0.0, 0.0, 0.0, 1.0)).max()) > RIGID_TOL:
+        raise BevappsError(f"{name} must be a rigid transform (rotation with |RᵀR − I| and |det R − 1| within "
+                           f"{RIGID_TOL:g}, last row 0 0 0 1); got |RᵀR − I| {err:.3g}, det {det:.6g}, last row "
+                           f"{m[3].tolist()}")
 
 
 def ground_rotation(cur_T_prev: np.ndarray, camera_height_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,6 @@ where one of them is predicted takes its id (and its class votes).
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -30,7 +29,7 @@ from tracking.associate import distance_assign, get_association
 from tracking.classes import VEHICLE_CLASSES
 from tracking.config import MOTION_MODELS, PRESETS, TrackerConfig, preset
 from tracking.history import Track, TrackHistory, TrackLog, TrackState
-from tracking.kalman import ConstantVelocityModel
+from tracking.kalman import ConstantVelocityModel, check_rigid_motion
 from tracking.reid import LostTracks
 from tracking.types import Detections
 
@@ -147,14 +146,14 @@ class BlobTracker:
 
         Raises:
             BevappsError: not :class:`Detections`, another grid, a frame not after the
-                previous one, or a ``cur_T_prev`` that is not a finite (4, 4) matrix.
+                previous one, or a ``cur_T_prev`` that is no finite rigid (4, 4) transform.
         """
+        cfg = self.config  # the ego motion first: a refused call changes nothing (the frame is not seen)
+        warp = self._warp(cur_T_prev) if cfg.ego_motion and cur_T_prev is not None else None
         self._check_input(detections)
-        cfg = self.config
         dets = detections
         if cfg.sigma_l > 0 and (detections.score < cfg.sigma_l).any():
             dets = detections[detections.score >= cfg.sigma_l]
-        warp = self._warp(cur_T_prev) if cfg.ego_motion and cur_T_prev is not None else None
         if self._lost is not None:
             self._lost.advance(warp)
         num_tracks, num_dets = len(self._kf), len(dets)
@@ -265,9 +264,8 @@ class BlobTracker:
         m = np.asarray(cur_T_prev, dtype=np.float64)
         if m.shape != (4, 4):
             raise BevappsError(f"cur_T_prev must be a finite (4, 4) transform, got shape {m.shape}")
+        check_rigid_motion(m)
         rows = m.tolist()
-        if not math.isfinite(sum(rows[0]) + sum(rows[1]) + sum(rows[2]) + sum(rows[3])):  # NaN and inf spread
-            raise BevappsError("cur_T_prev must be a finite (4, 4) transform, got non-finite values")
         (r00, r01, r02, t0), _, (r20, r21, r22, t2), _ = rows
         h = self.config.camera_height_m
         # a ground point (x, h, z) maps to R (x, h, z) + t; keep the x and z rows

@@ -36,6 +36,11 @@ MANIFEST_FORMAT = "bevapps-forecast-cache-folder"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    _register_cache(subparsers)
+    _register_train(subparsers)
+
+
+def _register_cache(subparsers: argparse._SubParsersAction) -> None:
     c = subparsers.add_parser(
         "cache-forecast", help="render each split's forecasting windows once (for train-forecast-residual)",
         description="Render the windows of every split once, as the forecaster's encoder reads them (pooled "
@@ -46,9 +51,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     f"the test split {' '.join(REAL_TEST_SEQUENCES)}; validation and test at [windows] "
                     "stride_frames. Every file is written atomically.")
     c.add_argument("--kitti-root", type=Path, required=True, metavar="DIR", help="KITTI tracking root holding the real splits")
-    c.add_argument("--synth-train", type=Path, default=None, metavar="DIR", help="bevapps synth root: training scenes")
-    c.add_argument("--synth-val", type=Path, default=None, metavar="DIR", help="bevapps synth root: validation scenes")
-    c.add_argument("--synth-test", type=Path, default=None, metavar="DIR", help="bevapps synth root: test scenes (evaluation only)")
+    c.add_argument("--synth-train", type=Path, action="append", default=None, metavar="DIR",
+                   help="bevapps synth root: training scenes; repeat for more roots (synth_train.pt, synth_train_2.pt, …)")
+    c.add_argument("--synth-val", type=Path, action="append", default=None, metavar="DIR",
+                   help="bevapps synth root: validation scenes; repeat (each root is scored on its own)")
+    c.add_argument("--synth-test", type=Path, action="append", default=None, metavar="DIR",
+                   help="bevapps synth root: test scenes (evaluation only); repeat")
+    c.add_argument("--online", action="append", choices=("labels", "detections"), default=None, metavar="SOURCE",
+                   help="cache the windows the online path delivers instead of ground-truth tracks: SOURCE (labels "
+                        "or detections; repeat for both) → the default tracker preset → the model's inputs at every "
+                        "--online-every-th frame, each target tied to its labelled vehicle, whose labelled future is "
+                        "the target (bevapps.online_windows; tied as eval-forecast --online ties them, the vehicle on "
+                        "the grid over the observed second; its future may leave the grid). Synthetic "
+                        "roots use the sources they have. train-forecast-residual then trains on them as the "
+                        "forecaster runs: fitted histories, moving targets only (forecast.conditioning)")
+    c.add_argument("--online-every", type=count(1, 10_000, "frames"), default=1,
+                   help="with --online: a window at every K-th frame of every sequence (default 1)")
     c.add_argument("--config", type=Path, default=None, metavar="TOML", help=f"forecast TOML (default {DEFAULT_CONFIG})")
     c.add_argument("--test-seq", action="append", default=None, metavar="NNNN",
                    help=f"real test sequence; repeat (default {' '.join(REAL_TEST_SEQUENCES)}, the model card's)")
@@ -56,6 +74,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--threads", type=THREADS, default=1, help="torch CPU threads (default 1)")
     c.set_defaults(handler=run_cache_forecast)
 
+
+def _register_train(subparsers: argparse._SubParsersAction) -> None:
     t = subparsers.add_parser(
         "train-forecast-residual", help="train the forecaster's residual read-out on a cache-forecast folder",
         description="Train the forecaster from the CTRV prior (or --init) with a residual read-out (offset head) "
@@ -99,6 +119,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--head-fit-turn-weight", type=number(1, 1000, why="draws per turning window and epoch"),
                    default=1.0, help="with --head-fit-epochs: draw the turning windows (forecast.metrics."
                                      "turning_windows) this many times per epoch (default 1)")
+    t.add_argument("--head-fit-parts", choices=("road", "all"), default="road",
+                   help="with --head-fit-epochs: road: with a road head only it is fitted (the forecasts of a "
+                        "source without a layout, real KITTI here, stay as they were); all: both heads "
+                        "(default road)")
     t.add_argument("--freeze-scores", action="store_true",
                    help="keep the decoder (its zero output layer) fixed: only the offset head moves the forecast")
     t.set_defaults(handler=run_train_forecast_residual)
@@ -110,6 +134,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _splits(args: argparse.Namespace, train: Any, windows: Any) -> list[tuple[str, Any, list[str], int]]:
     """(name, dataset, sequences, stride) of every split to cache; sequences checked, splits disjoint."""
     from bevapps.kitti import KittiTracking
+    from bevapps.synth.writer import is_synth_root
 
     kitti = KittiTracking(args.kitti_root)
     real = {"real_train": (checked_sequences(kitti, train.train_sequences, "[train] train_sequences"),
@@ -124,20 +149,25 @@ def _splits(args: argparse.Namespace, train: Any, windows: Any) -> list[tuple[st
                 raise BevappsError(f"sequence {s} is in both {seen[s]} and {name}: the splits must be disjoint")
             seen[s] = name
     jobs = [(name, kitti, seqs, stride) for name, (seqs, stride) in real.items()]
-    roots = {"synth_train": (args.synth_train, "--synth-train", train.synth_train_stride_frames),
-             "synth_val": (args.synth_val, "--synth-val", windows.stride_frames),
-             "synth_test": (args.synth_test, "--synth-test", windows.stride_frames)}
-    given = [(r.resolve(), flag) for r, flag, _ in roots.values() if r is not None]
+    roots = [(f"{split}{'' if i == 0 else f'_{i + 1}'}", root, flag, stride)
+             for split, given_roots, flag, stride in (
+                 ("synth_train", args.synth_train, "--synth-train", train.synth_train_stride_frames),
+                 ("synth_val", args.synth_val, "--synth-val", windows.stride_frames),
+                 ("synth_test", args.synth_test, "--synth-test", windows.stride_frames))
+             for i, root in enumerate(given_roots or [])]
+    given = [(root.resolve(), flag) for _, root, flag, _ in roots]
     if len({r for r, _ in given}) < len(given):
         raise BevappsError(f"{', '.join(f for _, f in given)}: the synthetic splits must be different roots")
-    for name, (root, flag, stride) in roots.items():
-        if root is not None:
-            if not root.is_dir():
-                raise BevappsError(f"{flag} {root}: not a folder (a bevapps synth root)")
-            ds = KittiTracking(root)
-            if not ds.sequences():
-                raise BevappsError(f"{flag} {root}: no sequences")
-            jobs.append((name, ds, ds.sequences(), stride))
+    for name, root, flag, stride in roots:
+        if not root.is_dir():
+            raise BevappsError(f"{flag} {root}: not a folder (a bevapps synth root)")
+        if not is_synth_root(root):
+            raise BevappsError(f"{flag} {root}: not a bevapps synth root (no synth.json written by bevapps synth); "
+                               "real KITTI sequences come from --kitti-root and the config's [train] sequences")
+        ds = KittiTracking(root)
+        if not ds.sequences():
+            raise BevappsError(f"{flag} {root}: no sequences")
+        jobs.append((name, ds, ds.sequences(), stride))
     return jobs
 
 
@@ -153,24 +183,42 @@ def run_cache_forecast(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     model = ConvLSTMENet(model_config)  # only its grid and input pooling are used
+    online = None
+    if args.online:
+        from bevapps.forecasters import ModelForecaster
+
+        if len(set(args.online)) < len(args.online):
+            raise BevappsError(f"--online: a source is given twice ({', '.join(args.online)})")
+        # the online path's inputs: the adapter of the cache's config, the model's pooling
+        online = {"sources": tuple(args.online), "every": args.online_every,
+                  "forecaster": ModelForecaster(model, adapter, windows.history_frames)}
     # the caches, config and manifest are staged and renamed together at the end: an interrupt or an
     # error leaves an earlier cache folder whole, manifest included (docs/conventions.md)
     with staged_outputs(out, "--out") as outs:
-        _write_caches(jobs, adapter, windows, model_config, train, config_path, model, outs)
+        _write_caches(jobs, adapter, windows, model_config, train, config_path, model, outs, online)
     return 0
 
 
-def _write_caches(jobs, adapter, windows, model_config, train, config_path, model, outs) -> None:
-    """Each split's cache, then the config and the manifest, into the staged ``outs``."""
+def _write_caches(jobs, adapter, windows, model_config, train, config_path, model, outs, online=None) -> None:
+    """Each split's cache, then the config and the manifest, into the staged ``outs``; ``online``:
+    ``{"sources", "every", "forecaster"}`` for the online path's windows."""
     from forecast.train_cached import build_cache, save_cache
 
     manifest: dict[str, Any] = {"format": MANIFEST_FORMAT, "config": str(config_path), "splits": {}}
+    if online:
+        manifest["online"] = {"sources": list(online["sources"]), "every": online["every"]}
     for name, ds, seqs, stride in jobs:
         t0 = time.monotonic()
-        data = native_windows(ds, seqs, adapter, dataclasses.replace(windows, stride_frames=stride), model_config)
-        if len(data) == 0:
+        if online:
+            from bevapps.online_windows import online_split_cache
+
+            cache, stride = online_split_cache(ds, seqs, online["sources"], online["forecaster"], online["every"]), \
+                online["every"]
+        else:
+            data = native_windows(ds, seqs, adapter, dataclasses.replace(windows, stride_frames=stride), model_config)
+            cache = build_cache(model, data, log=lambda msg: print(f"{name}: {msg}", flush=True)) if len(data) else None
+        if cache is None or len(cache) == 0:
             raise BevappsError(f"{name}: no forecasting windows in {ds.base} sequence(s) {', '.join(seqs)}")
-        cache = build_cache(model, data, log=lambda msg: print(f"{name}: {msg}", flush=True))
         save_cache(cache, outs.path(f"{name}.pt"))
         manifest["splits"][name] = {"root": str(ds.base), "sequences": list(seqs), "stride_frames": stride,
                                     "windows": len(cache), "file": f"{name}.pt"}
@@ -210,8 +258,38 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     return manifest
 
 
+def _synth_splits(splits: dict[str, Any], kind: str) -> list[str]:
+    """The manifest's synthetic ``kind`` ("train", "val") splits: ``synth_KIND``, ``synth_KIND_2``, …"""
+    return sorted((n for n in splits if n == f"synth_{kind}" or n.startswith(f"synth_{kind}_")),
+                  key=lambda n: (len(n), n))
+
+
+def _split_loader(cache: Path, manifest: dict[str, Any], frame_rate_hz: float):
+    """``load(split name)`` → its cache; the windows of an ``--online`` cache as the forecaster runs the
+    network on them (:func:`bevapps.online_windows.conditioned_windows` under the default conditioning)."""
+    from forecast.train_cached import load_cache
+
+    def load(name: str):
+        split = manifest["splits"][name]
+        path = cache / str(split.get("file", ""))
+        c = load_cache(path)
+        expected = {str(q) for q in split.get("sequences", [])}
+        if len(c) != split.get("windows") or not set(c.sequence) <= expected:
+            raise InputFormatError(f"holds {len(c)} windows of sequence(s) {', '.join(sorted(set(c.sequence)))}; "
+                                   f"the manifest's split {name} has {split.get('windows')} of "
+                                   f"{', '.join(sorted(expected))}: not the file the cache wrote", path)
+        if manifest.get("online"):
+            from bevapps.online_windows import conditioned_windows
+            from forecast.conditioning import HistoryConditioning
+
+            c = conditioned_windows(c, HistoryConditioning(), frame_rate_hz)
+        return c
+
+    return load
+
+
 def run_train_forecast_residual(args: argparse.Namespace) -> int:
-    from forecast.train_cached import CachedTrainConfig, load_cache, residual_start_model, train_cached
+    from forecast.train_cached import CachedTrainConfig, residual_start_model, train_cached
 
     out = Path(args.out)
     if out.suffix != ".pt":
@@ -231,12 +309,12 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
                                        offset_scale_m=args.offset_scale_m, offset_road_view=args.road_view)
     model = residual_start_model(model_config, init=args.init, seed=args.seed, freeze_scores=args.freeze_scores)
     cache = Path(args.cache)
-    parts = {"real": (load_cache(cache / splits["real_train"]["file"]), args.real_weight)}
+    load = _split_loader(cache, manifest, model_config.frame_rate_hz)
+    parts = {"real": (load("real_train"), args.real_weight)}
     if args.synth_weight > 0:
-        parts["synth"] = (load_cache(cache / splits["synth_train"]["file"]), args.synth_weight)
-    val = {"real": load_cache(cache / splits["real_val"]["file"])}
-    if "synth_val" in splits:
-        val["synth"] = load_cache(cache / splits["synth_val"]["file"])
+        parts.update({name.replace("_train", ""): (load(name), args.synth_weight) for name in _synth_splits(splits, "train")})
+    val = {"real": load("real_val")}
+    val.update({name.replace("_val", ""): load(name) for name in _synth_splits(splits, "val")})
     try:
         config = CachedTrainConfig(
             iterations=args.iterations, time_limit_min=args.time_limit_min, batch_size=args.batch_size, lr=args.lr,
@@ -297,4 +375,4 @@ def _fit_head(model, parts: dict, val: dict, adapter, args: argparse.Namespace, 
         f"{sum(len(r) for r in records.values())} validation roll-outs in {time.monotonic() - t0:.0f} s "
         f"({', '.join(f'{k} {len(r)} × {w:g}' for k, (r, w) in train.items())})")
     return fit_offset_head(model, train, records, epochs=args.head_fit_epochs, lr=args.lr, batch_size=64,
-                           huber_delta_m=args.huber_delta_m, seed=args.seed, log=log)
+                           huber_delta_m=args.huber_delta_m, seed=args.seed, parts=args.head_fit_parts, log=log)

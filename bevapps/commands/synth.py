@@ -67,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
             raise BevappsError(f"--{name} must be at least 1, got {getattr(args, name)}")
     if args.seed < 0:
         raise BevappsError(f"--seed must be a non-negative integer, got {args.seed}")
+    if args.val_scenes and args.val_scenes >= args.scenes:  # the default (1) quietly gives 0 for one scene
+        raise BevappsError(f"--val-scenes {args.val_scenes} must be below --scenes {args.scenes}: the last "
+                           "--val-scenes scenes are the validation list, and at least one scene must be left to train on")
     summary = write_dataset(args.out, args.scenes, args.frames, seed=args.seed, config=config,
                             progress=not args.no_progress)
     if ".." in args.out.parts:  # "NEW/../ds": the folder written, as write_dataset resolved it

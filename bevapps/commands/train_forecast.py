@@ -89,6 +89,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "every sequence of the root; monolayout runs the packaged layout network on image_02)")
     e.add_argument("--preset", choices=list(RUN_PRESETS), default=None,
                    help="tracking preset of --online (default: 'monolayout' for monolayout, else 'default')")
+    e.add_argument("--leaving-grid", action="store_true",
+                   help="with --online: also count the windows whose vehicle leaves the grid within the 3 s (on "
+                        "the grid over the observed second only; the truth is the label beyond the grid)")
     e.add_argument("--raw-history", action="store_true",
                    help="the network on the centres as observed: no fitted history, no stationary gate "
                    "(forecast.conditioning; on by default, as bevapps forecast runs the model)")
@@ -364,7 +367,7 @@ def run_eval_forecast_online(args: argparse.Namespace) -> int:
     import torch
 
     from bevapps.commands.common import bundled_kitti_root, load_layout_model, unique_sequences
-    from bevapps.forecast_online_eval import evaluate_online, online_forecasters
+    from bevapps.forecast_online_eval import OnlineEvalConfig, evaluate_online, online_forecasters
     from bevapps.forecast_online_report import format_online_report, online_json
     from bevapps.kitti import KittiTracking
     from forecast.model import DEFAULT_WEIGHTS
@@ -383,7 +386,8 @@ def run_eval_forecast_online(args: argparse.Namespace) -> int:
     forecasters["model"].conditioning = conditioning(args)
     layout_model = load_layout_model(None, "road+vehicle") if args.online == "monolayout" else None
     result = evaluate_online(dataset, seqs, args.online, forecasters, track_config=RUN_PRESETS[preset],
-                             layout_model=layout_model, progress=not args.no_progress)
+                             layout_model=layout_model, progress=not args.no_progress,
+                             config=OnlineEvalConfig(observed_only=args.leaving_grid))
     if result.num_windows == 0:
         raise BevappsError(f"no window in sequence(s) {', '.join(seqs)} that every method forecast with its vehicle "
                            f"labelled and on the grid over the 40 frames ({result.dropped_missing} unlabelled in "

@@ -92,7 +92,8 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
 
     Raises:
         InputFormatError: naming the file and line of a missing key, a wrong number of values or
-            a value that is not a finite number.
+            a value that is not a finite number; naming the file, a projection matrix without
+            positive focal lengths or a rotation part that is not a rotation.
     """
     path = Path(path)
     text = read_text(path, "calibration file", encoding="ascii")
@@ -123,7 +124,24 @@ def read_calibration(path: str | os.PathLike) -> Calibration:
     if missing:
         spellings = ", ".join("/".join(_CALIB_KEYS[k][0]) for k in missing)
         raise InputFormatError(f"missing calibration keys {spellings}; {_describe_keys(keys_seen)}", path)
+    _check_physical(found, path)
     return Calibration(**found)
+
+
+def _check_physical(found: dict[str, np.ndarray], path: Path) -> None:
+    """Refuse matrices that no camera rig has: a projection with a focal length or a depth row that
+    is not positive (an all-zero P2 projects every point to NaN), a rotation that is not one."""
+    for key in ("P0", "P1", "P2", "P3"):
+        p = found[key]
+        if not (p[0, 0] > 0 and p[1, 1] > 0 and p[2, 2] > 0):
+            raise InputFormatError(f"{key} is no camera projection: expected positive focal lengths "
+                                   f"(P[0,0] {p[0, 0]:g}, P[1,1] {p[1, 1]:g}) and P[2,2] > 0 ({p[2, 2]:g})", path)
+    for key in ("R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo"):
+        r = found[key][:, :3]
+        err = float(np.abs(r @ r.T - np.eye(3)).max())
+        if err > 1e-2 or np.linalg.det(r) <= 0:
+            raise InputFormatError(f"{key}: its 3 × 3 part is not a rotation (|R Rᵀ − I| up to {err:.3g}, "
+                                   f"det {np.linalg.det(r):.3g}); expected a rigid transform", path)
 
 
 _KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,31}")

@@ -16,6 +16,7 @@ from typing import Any
 
 from bevcore.constants import KITTI_CAMERA_HEIGHT_M
 from bevcore.errors import BevappsError, InputFormatError
+from bevcore.ranges import check_ranges
 from bevcore.tomlconfig import dataclass_from_dict, load_toml
 
 __all__ = ["OutputConfig", "RenderConfig", "SynthConfig", "WorldConfig", "load_synth_config"]
@@ -112,6 +113,18 @@ class WorldConfig:
                 raise BevappsError(f"{o}.{name} must be a non-negative number, got {getattr(self, name)!r}")
         if self.car_share + self.van_share + self.truck_share <= 0:
             raise BevappsError("WorldConfig.car_share + van_share + truck_share must be positive")
+        check_ranges(o, self, {
+            "warmup_s": (0.0, 600.0, "s"), "camera_height_m": (0.2, 10.0, "m"),
+            "camera_forward_offset_m": (0.0, 10.0, "m"), "parking_width_m": (1.0, 10.0, "m"),
+            "cross_arm_length_m": (10.0, 1000.0, "m"), "turn_radius_m": (1.0, 200.0, "m"),
+            "lane_change_duration_s": (0.1, 60.0, "s"), "lane_change_rate_per_s": (0.0, 10.0, "per s"),
+            "speed_change_rate_per_s": (0.0, 10.0, "per s"), "desired_speed_sigma": (0.0, 1.0, "(a fraction)"),
+            "junction_angle_jitter_rad": (0.0, math.pi / 4, "rad")})
+        for name, hi in (("straight_length_m", 10_000.0), ("curve_radius_m", 10_000.0), ("parked_empty_m", 10_000.0),
+                         ("parked_gap_m", 1000.0), ("speed_limit_mps", 70.0), ("cross_speed_limit_mps", 70.0),
+                         ("flow_per_lane_vps", 10.0), ("cross_flow_vps", 10.0), ("signal_cycle_s", 3600.0),
+                         ("lane_width_m", 10.0), ("sidewalk_width_m", 50.0), ("cross_lane_width_m", 10.0)):
+            _check_range(o, name, getattr(self, name), lo=0.0, hi=hi)
 
 
 @dataclass(frozen=True)
@@ -162,6 +175,8 @@ class OutputConfig:
         _check_positive("OutputConfig", "range_m", self.range_m)
         if self.val_scenes < 0:
             raise BevappsError(f"OutputConfig.val_scenes must be >= 0, got {self.val_scenes!r}")
+        check_ranges("OutputConfig", self, {"grid_size": (8, 4096, "cells"), "range_m": (1.0, 1000.0, "m"),
+                                            "val_scenes": (0, 100_000, "scenes")})
 
 
 @dataclass(frozen=True)

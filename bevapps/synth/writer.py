@@ -38,9 +38,29 @@ from bevcore.files import atomic_link, atomic_write_bytes, make_dirs, output_loc
 from layout.grid import BevGrid
 
 __all__ = ["SYNTH_FORMAT_VERSION", "SynthSummary", "format_labels", "frame_labels", "generate_scene",
-           "write_dataset"]
+           "is_synth_root", "write_dataset"]
 
 SYNTH_FORMAT_VERSION = 1
+
+
+def is_synth_root(root: str | os.PathLike) -> bool:
+    """Whether ``root`` holds a dataset written by ``bevapps synth`` (its ``synth.json`` says so).
+
+    Args:
+        root: a folder.
+
+    Returns:
+        True where ``root/synth.json`` is a regular file naming this generator and format.
+    """
+    marker = Path(root) / "synth.json"
+    if not marker.is_file() or marker.is_symlink():
+        return False
+    try:
+        meta = json.loads(read_text(marker, "synth.json"))
+    except (ValueError, BevappsError):
+        return False
+    return isinstance(meta, dict) and meta.get("generator") == GENERATOR \
+        and meta.get("format_version") == SYNTH_FORMAT_VERSION
 
 
 @dataclass(frozen=True)

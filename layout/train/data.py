@@ -84,7 +84,8 @@ def read_layout_file(path: str | PathLike, size: int | None = None, key: str | N
 
     Raises:
         InputFormatError: naming the file if it cannot be read, an NPZ has no such array, or the grid
-            is not square (and, for NPZ, not 2-D numeric or boolean).
+            is not square (and, for NPZ, not 2-D numeric or boolean, or floats that are not
+            probabilities: non-finite or outside [0, 1]).
     """
     path = Path(path)
     try:
@@ -102,6 +103,12 @@ def read_layout_file(path: str | PathLike, size: int | None = None, key: str | N
             if a.ndim != 2 or a.shape[0] != a.shape[1] or not np.issubdtype(a.dtype, np.number) and a.dtype != bool:
                 raise InputFormatError(f"layout array must be a square 2-D numeric grid, got {a.shape} {a.dtype}",
                                        path)
+            if np.issubdtype(a.dtype, np.floating) and (not np.isfinite(a).all() or a.min() < 0 or a.max() > 1):
+                finite = a[np.isfinite(a)]
+                raise InputFormatError(
+                    f"layout array {names[0]!r} holds {int(a.size - finite.size)} non-finite cell(s) and values in "
+                    f"[{finite.min() if finite.size else float('nan'):g}, "
+                    f"{finite.max() if finite.size else float('nan'):g}]; expected probabilities in [0, 1]", path)
             occ = a if a.dtype == np.bool_ else a > 0.5
         else:
             with Image.open(path) as img:
@@ -117,15 +124,17 @@ def read_layout_file(path: str | PathLike, size: int | None = None, key: str | N
 
 
 def _read_ids(path: Path) -> list[str]:
-    ids = []
+    ids: dict[str, int] = {}
     for n, line in text_lines(read_text(path, "ID list"), path):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
         if any(c in s for c in "/\\") or s.startswith("."):
             raise InputFormatError(f"expected an image ID (file stem), got {s!r}", path, n)
-        ids.append(s)
-    return ids
+        if s in ids:  # a frame listed twice would be trained on or scored twice
+            raise InputFormatError(f"ID {s!r} is listed twice (first on line {ids[s]})", path, n)
+        ids[s] = n
+    return list(ids)
 
 
 def dataset_split_ids(data: DataSection, split: str) -> list[str]:

@@ -197,6 +197,13 @@ class LayoutTrainer:
             self.best_score = float(training["best_score"])
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise InputFormatError(f"incomplete training state: {type(exc).__name__}: {exc}", path) from None
+        epochs = self.config.train.epochs
+        if not 0 <= self.start_epoch < epochs or not 0 <= self.skip_batches:
+            # a finished run, or a damaged counter: nothing would be trained and nothing written
+            what = "the run is finished" if self.start_epoch == epochs and self.skip_batches == 0 else \
+                "not a state of this run"
+            raise InputFormatError(f"the checkpoint is at epoch {self.start_epoch} (batch {self.skip_batches}) of "
+                                   f"[train] epochs = {epochs}: {what}; to train on, raise [train] epochs", path)
         self.model.to(self.device)
         self.discriminators.to(self.device)
         where = f", batch {self.skip_batches}" if self.skip_batches else ""

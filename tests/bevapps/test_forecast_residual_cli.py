@@ -13,6 +13,7 @@ import torch
 
 from bevapps.cli import main
 from bevapps.commands.common import bundled_kitti_root
+from bevapps.synth.writer import GENERATOR, SYNTH_FORMAT_VERSION
 from forecast.model import ConvLSTMENet
 from forecast.train_cached import load_cache
 
@@ -29,8 +30,9 @@ def tiny_config(path: Path) -> Path:
     return path
 
 
-def tiny_root(root: Path, names: list[str]) -> Path:
-    """A KITTI root whose sequences ``names`` are all the bundled 0000, cut to its first frames."""
+def tiny_root(root: Path, names: list[str], synth: bool = False) -> Path:
+    """A KITTI root whose sequences ``names`` are all the bundled 0000, cut to its first frames;
+    ``synth``: marked as a bevapps synth root (its ``synth.json``), for the synthetic splits."""
     sample = bundled_kitti_root()
     lines = (sample / "label_02" / "0000.txt").read_text().splitlines()
     labels = "\n".join(ln for ln in lines if int(ln.split()[0]) < FRAMES) + "\n"
@@ -41,6 +43,8 @@ def tiny_root(root: Path, names: list[str]) -> Path:
         (root / "label_02" / f"{name}.txt").write_text(labels)
         (root / "ego_pose_orbslam3" / f"{name}.txt").write_text(poses)
         shutil.copy(sample / "calib" / "0000.txt", root / "calib" / f"{name}.txt")
+    if synth:
+        (root / "synth.json").write_text(json.dumps({"generator": GENERATOR, "format_version": SYNTH_FORMAT_VERSION}))
     return root
 
 
@@ -48,7 +52,7 @@ def tiny_root(root: Path, names: list[str]) -> Path:
 def cache_dir(tmp_path_factory) -> Path:
     base = tmp_path_factory.mktemp("residual")
     kitti = tiny_root(base / "kitti", ["0000", "0001", "0002", "0003"])
-    synth = tiny_root(base / "synth", ["0000"])
+    synth = tiny_root(base / "synth", ["0000"], synth=True)
     out = base / "cache"
     assert main(["cache-forecast", "--kitti-root", str(kitti), "--config", str(tiny_config(base / "tiny.toml")),
                  "--test-seq", "0003", "--synth-train", str(synth), "--out", str(out)]) == 0
@@ -145,3 +149,26 @@ def test_cache_forecast_errors(tmp_path, capsys):
     assert main([*base, "--test-seq", "0003", "--synth-val", str(tmp_path / "none")]) == 2
     assert f"--synth-val {tmp_path / 'none'}: not a folder" in capsys.readouterr().err
     assert not (tmp_path / "c" / "manifest.json").exists()
+
+
+def test_inputs_of_the_wrong_kind_are_refused(cache_dir, tmp_path, capsys):
+    """A real KITTI root as a synthetic split, a cache file swapped for another split's, and a
+    config table no forecast config has (issue 27, item 4)."""
+    kitti = tiny_root(tmp_path / "kitti", ["0000", "0001", "0002", "0003"])
+    config = tiny_config(tmp_path / "tiny.toml")
+    base = ["cache-forecast", "--kitti-root", str(kitti), "--config", str(config), "--test-seq", "0003",
+            "--out", str(tmp_path / "c")]
+    assert main([*base, "--synth-train", str(kitti)]) == 2
+    assert f"--synth-train {kitti}: not a bevapps synth root" in capsys.readouterr().err
+    config.write_text(config.read_text() + "\n[trian]\nlr = 1.0\n")
+    assert main(base) == 2
+    assert "unknown table(s) trian; a forecast config has adapter, windows, model, train" in capsys.readouterr().err
+    assert not (tmp_path / "c" / "manifest.json").exists()
+    swapped = tmp_path / "swapped"
+    shutil.copytree(cache_dir, swapped)
+    shutil.copy(swapped / "real_val.pt", swapped / "real_train.pt")
+    out = tmp_path / "m.pt"
+    assert main(["train-forecast-residual", "--cache", str(swapped), "--out", str(out), "--iterations", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "real_train.pt" in err and "of sequence(s) 0002; the manifest's split real_train has" in err
+    assert not out.exists()

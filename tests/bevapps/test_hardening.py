@@ -474,24 +474,27 @@ CASES = [
 ]
 
 
+def assert_refuses(sb: Path, capsys, argv, setup, status: int, fragment: str, output: str | None) -> None:
+    """One case: one ``bevapps CMD: error:`` line with ``fragment``, ``status``, nothing outside ``output`` changed."""
+    if setup is not None:
+        setup(sb)
+    capsys.readouterr()
+    out_path = sb / output if output else None
+    before = _snapshot(sb, out_path)
+    rc, err = _run([a.format(sb=sb) for a in argv]), capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == status, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"bevapps {argv[0]}") and ": error: " in lines[0], lines[0]
+    assert fragment in lines[0], lines[0]
+    assert _snapshot(sb, out_path) == before, "a file outside the output changed"
+    assert (sb / "victim.txt").read_text() == "precious\n"
+
+
 @pytest.mark.parametrize("argv, setup, status, fragment, output", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_command_refuses_in_one_line_and_touches_nothing(sb, capsys, argv, setup, status, fragment, output):
     if any("/proc/" in a for a in argv) and not LINUX:
         pytest.skip("needs /proc")
     if "cuda" in argv and CUDA:
         pytest.skip("this machine has CUDA")
-    if setup is not None:
-        setup(sb)
-    capsys.readouterr()
-    out_path = sb / output if output else None
-    before = _snapshot(sb, out_path)
-    rc = _run([a.format(sb=sb) for a in argv])
-    err = capsys.readouterr().err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == status, err
-    assert len(lines) == 1 and "Traceback" not in err, err
-    command = argv[0] if argv[0] != "bench" else "bench"
-    assert lines[0].startswith(f"bevapps {command}") and ": error: " in lines[0], lines[0]
-    assert fragment in lines[0], lines[0]
-    assert _snapshot(sb, out_path) == before, "a file outside the output changed"
-    assert (sb / "victim.txt").read_text() == "precious\n"
+    assert_refuses(sb, capsys, argv, setup, status, fragment, output)

@@ -57,6 +57,18 @@ def test_the_gate_forecasts_standing_targets_with_the_line_and_the_rest_with_the
     raw = conditioned_forecast(past, 30, network, RAW, 10.0)
     np.testing.assert_array_equal(seen[-1], past)  # RAW: the centres as observed, no gate
     assert (raw == 99.0).all()
+    # skip_standing: the network sees the moving target only, and the result is the same
+    calls = []
+
+    def moving_only(history, rows):
+        calls.append(rows.tolist())
+        return network(history)
+
+    np.testing.assert_array_equal(conditioned_forecast(past, 30, moving_only, c, 10.0, skip_standing=True), out)
+    np.testing.assert_allclose(seen[-1], fitted_history(past[1:], 2))
+    assert calls == [[1]]
+    assert conditioned_forecast(past[:1], 30, moving_only, c, 10.0, skip_standing=True).shape == (1, 30, 2)
+    assert calls == [[1]]  # all standing: no network call
 
 
 @pytest.mark.parametrize("kw, message", [

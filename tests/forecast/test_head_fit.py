@@ -68,6 +68,23 @@ def test_with_a_road_head_only_the_road_head_is_fitted():
     assert any(not torch.equal(v, road[k]) for k, v in model.offset_head.road_layers.state_dict().items())
 
 
+def test_parts_all_fits_both_heads():
+    rng = np.random.default_rng(2)
+    torch.manual_seed(0)
+    model = ConvLSTMENet(dataclasses.replace(MODEL, offset_road_view=True)).eval()
+    cache = cache_of(sample(rng, 6), model)
+    cache.prepared[:, :, 3, :, 16:] = 1.0
+    first = {k: v.clone() for k, v in model.offset_head.layers.state_dict().items()}
+    road = {k: v.clone() for k, v in model.offset_head.road_layers.state_dict().items()}
+    rec = record_head_inputs(model, cache, ADAPTER)
+    fit_offset_head(model, {"train": (rec, 1.0)}, {"val": rec}, epochs=5, lr=3e-3, batch_size=4, parts="all",
+                    log=lambda _: None)
+    assert any(not torch.equal(v, first[k]) for k, v in model.offset_head.layers.state_dict().items())
+    assert any(not torch.equal(v, road[k]) for k, v in model.offset_head.road_layers.state_dict().items())
+    with pytest.raises(BevappsError, match="parts must be"):
+        fit_offset_head(model, {"train": (rec, 1.0)}, {"val": rec}, epochs=1, parts="decoder", log=lambda _: None)
+
+
 def test_head_fit_refusals():
     model = ConvLSTMENet(dataclasses.replace(MODEL, offset_head=0))
     rng = np.random.default_rng(0)

@@ -38,19 +38,20 @@ def test_packaged_weights_load_and_forecast_a_straight_drive():
 
 
 def test_packaged_weights_record_their_selection():
-    """The checkpoint keeps the validation records of the run that selected it: the kept
-    weights score best by the criterion, below the CTRV prior's 1.0512 and the previous
-    packaged model's 0.9049 (the start of the head fit, its epoch 0)."""
+    """The checkpoint keeps the validation records of the run that selected it (run Q of the
+    model card: the road head refitted on the online path's windows): the kept weights score
+    best by the criterion, below the previous packaged model's 0.9859 on the same validation
+    windows (the start of the head fit, its epoch 0, on the recorded states)."""
     from bevcore.checkpoints import load_weights_file
 
     payload = load_weights_file(DEFAULT_WEIGHTS)
     history = payload["history"]
     best = [r for r in history if r["best"]]
     assert best and best[-1]["score"] == min(r["score"] for r in history)
-    assert best[-1]["score"] < 0.9049 < 1.0512
     fit = payload["head_fit"]
-    assert fit[0]["epoch"] == 0 and abs(fit[0]["score"] - 0.9049) < 1e-4
-    assert set(best[-1]["val"]) == {"real", "synth"}
+    assert fit[0]["epoch"] == 0 and abs(fit[0]["score"] - 0.9859) < 1e-4
+    assert best[-1]["score"] < fit[0]["score"]
+    assert set(best[-1]["val"]) == {"real", "synth", "synth_2"}
     cfg = payload["train_config"]
     assert set(cfg["val_sequences"]).isdisjoint(cfg["train_sequences"])
     assert not {"0000", "0005", "0006", "0009"} & {*cfg["train_sequences"], *cfg["val_sequences"]}  # the test split
