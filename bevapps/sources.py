@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from bevapps.kitti import KITTI_TYPES, KittiObjects, KittiTracking, normalise_sequence
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 from layout.grid import BevGrid
 from layout.raster import RASTER_MODES, rasterise_boxes
 
@@ -54,6 +55,8 @@ class RasterConfig:
                 raise BevappsError(f"{name} must be finite, got {getattr(self, name)!r}")
         if not (self.score_scale > 0):
             raise BevappsError(f"score_scale must be positive, got {self.score_scale}")
+        check_ranges("RasterConfig", self, {"score_centre": (-1000.0, 1000.0, "(detector score units)"),
+                                            "score_scale": (1e-3, 1000.0, "(detector score units)")})
 
 
 def score_to_occupancy(score: np.ndarray, config: RasterConfig) -> np.ndarray:

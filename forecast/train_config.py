@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 
 __all__ = ["ForecastTrainConfig", "teacher_forcing_probability"]
 
@@ -84,6 +85,15 @@ class ForecastTrainConfig:
             raise BevappsError(f"train.val_every_iterations must be >= 0, got {self.val_every_iterations}")
         if self.max_train_windows < 0:
             raise BevappsError(f"train.max_train_windows must be >= 0, got {self.max_train_windows}")
+        check_ranges("ForecastTrainConfig", self, {
+            "epochs": (1, 100_000, "epochs"), "batch_size": (1, 4096, "windows"), "lr": (1e-9, 10.0, ""),
+            "weight_decay": (0.0, 10.0, ""), "grad_clip_norm": (1e-6, 1e6, ""), "train_stride_frames": (1, 1000, "frames"),
+            "synth_train_stride_frames": (1, 1000, "frames"), "teacher_forcing_decay_epochs": (0.0, 100_000.0, "epochs"),
+            "time_limit_min": (0.0, 525_600.0, "minutes (a year)"), "threads": (1, 1024, "threads"),
+            "val_batch_size": (1, 4096, "windows"), "real_repeat": (1, 1000, "draws"),
+            "val_every_iterations": (0, 10_000_000, "iterations"), "max_train_windows": (0, 100_000_000, "windows"),
+            **{k: (0.0, 1000.0, "(a loss weight)") for k in ("history_loss_weight", "position_loss_weight",
+                                                              "heatmap_loss_weight")}})
         overlap = sorted(set(self.train_sequences) & set(self.val_sequences))
         if overlap:
             raise BevappsError(f"train.train_sequences and train.val_sequences share {', '.join(overlap)}: "

@@ -21,6 +21,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 from tracking.kalman import ConstantVelocityModel, ground_to_world, world_to_ground
 
 __all__ = ["SmoothingConfig", "smooth_centres"]
@@ -46,6 +47,8 @@ class SmoothingConfig:
         if not (self.process_noise > 0 and self.measurement_noise_m > 0):
             raise BevappsError(f"smoothing: process_noise ({self.process_noise}) and measurement_noise_m "
                                f"({self.measurement_noise_m}) must be positive")
+        check_ranges("SmoothingConfig", self, {"process_noise": (1e-6, 1e4, "m²/s³"),
+                                               "measurement_noise_m": (1e-4, 100.0, "m")})
 
     def model(self, frame_rate_hz: float) -> ConstantVelocityModel:
         """The constant-velocity model of these settings at one frame per ``1 / frame_rate_hz`` s.
