@@ -34,6 +34,7 @@ import torch
 from bevcore.checks import check_shape
 from bevcore.constants import KITTI_CAMERA_HEIGHT_M
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 from forecast.grids import GRID_MODES, InferGrid, output_grid, resample, transform_points_xz
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
@@ -91,10 +92,8 @@ class AdapterConfig:
             raise BevappsError(f"unknown adapter target {self.target!r}; valid: {', '.join(TARGET_MODES)}")
         if self.context not in CONTEXT_MODES:
             raise BevappsError(f"unknown adapter context {self.context!r}; valid: {', '.join(CONTEXT_MODES)}")
-        if not (np.isfinite(self.sigma_m) and self.sigma_m > 0):
-            raise BevappsError(f"adapter sigma_m must be a positive number of metres, got {self.sigma_m!r}")
-        if not np.isfinite(self.camera_height_m):
-            raise BevappsError(f"adapter camera_height_m must be finite, got {self.camera_height_m!r}")
+        check_ranges("AdapterConfig", self, {"sigma_m": (0.01, 20.0, "m"), "camera_height_m": (0.2, 10.0, "m"),
+                                             "infer_ego_row": (-1e4, 1e4, "px"), "infer_ego_col": (-1e4, 1e4, "px")})
 
     def output_grid(self, grid: BevGrid) -> BevGrid | InferGrid:
         """The grid channels are rendered on, for layouts on ``grid``.

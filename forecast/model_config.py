@@ -16,6 +16,7 @@ import numpy as np
 
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
+from bevcore.ranges import check_ranges
 from forecast.enet import ENetConfig, parse_block
 from forecast.infer_adapter import CHANNELS
 from layout.grid import BevGrid
@@ -155,6 +156,12 @@ class ForecastModelConfig:
                                f"got {self.offset_road_view!r} (offset_head {self.offset_head})")
         if not self.offset_scale_m > 0:
             raise BevappsError(f"model.offset_scale_m must be > 0, got {self.offset_scale_m}")
+        check_ranges("ForecastModelConfig", self, {
+            "grid_size": (8, 4096, "cells"), "grid_range_m": (1.0, 1000.0, "m"), "projection_ratio": (1, 64, ""),
+            "dropout": (0.0, 0.99, "(a probability)"), "lstm_kernel": (1, 15, "cells"), "input_pool": (1, 64, "cells"),
+            "soft_argmax_radius_cells": (0, 64, "cells"), "frame_rate_hz": (0.1, 1000.0, "Hz"),
+            "frame_velocity_frames": (1, 100, "frames"), "prior_sigma_m": (0.0, 100.0, "m"),
+            "offset_head": (0, 4096, "hidden units"), "offset_scale_m": (1e-4, 100.0, "m")})
         for b in (*self.stage1_blocks, *self.stage2_blocks):
             parse_block(b)
         self.enet_config()  # validates widths etc.

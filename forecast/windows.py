@@ -25,6 +25,7 @@ import numpy as np
 from bevcore.checks import check_shape
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 from layout.grid import BevGrid
 from layout.types import Layout
 from tracking.types import Detections
@@ -57,6 +58,8 @@ class WindowConfig:
             raise BevappsError(f"windows.max_gap_frames must be >= 0, got {self.max_gap_frames}")
         if not self.target_classes:
             raise BevappsError("windows.target_classes must name at least one object type")
+        check_ranges("WindowConfig", self, {"history_frames": (2, 1000, "frames"), "future_frames": (1, 1000, "frames"),
+                                            "stride_frames": (1, 10_000, "frames"), "max_gap_frames": (0, 100, "frames")})
 
     @property
     def length(self) -> int:

@@ -13,6 +13,7 @@ from os import PathLike
 from typing import Any
 
 from bevcore.errors import BevappsError, InputFormatError
+from bevcore.ranges import check_ranges
 from bevcore.tomlconfig import coerce_value, load_toml, merge_tables
 from layout.monolayout import MonoLayoutConfig
 
@@ -200,6 +201,15 @@ class LayoutTrainConfig:
         for name in ("time_limit_min", "weight_decay", "lr", "jaccard_weight"):
             if not (math.isfinite(getattr(t, name)) and getattr(t, name) >= 0):
                 raise BevappsError(f"train.{name} must be a finite number >= 0, got {getattr(t, name)}")
+        check_ranges("TrainSection", self.train, {
+            "epochs": (1, 100_000, "epochs"), "batch_size": (1, 4096, "images"), "lr": (0.0, 10.0, ""),
+            "lr_discriminator": (0.0, 10.0, ""), "road_weight": (0.0, 1e4, "(a loss weight)"),
+            "vehicle_weight": (0.0, 1e4, "(a loss weight)"), "adversarial_weight": (0.0, 1e4, "(a loss weight)"),
+            "jaccard_weight": (0.0, 1e4, "(a loss weight)"), "adversarial_start_epoch": (0, 100_000, "epochs"),
+            "brightness": (0.0, 1.0, ""), "contrast": (0.0, 1.0, ""), "saturation": (0.0, 1.0, ""),
+            "hue": (0.0, 0.5, ""), "num_workers": (0, 256, "processes"), "warmup_steps": (0, 10_000_000, "steps"),
+            "weight_decay": (0.0, 10.0, ""), "time_limit_min": (0.0, 525_600.0, "minutes (a year)"),
+            "threads": (0, 1024, "threads")})
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         out = {name: asdict(getattr(self, name)) for name in ("model", "data", "train")}
