@@ -66,52 +66,50 @@ def _finished_run(sb: Path) -> None:
 
 DEEP = "x = " + "[" * 20_000 + "1" + "]" * 20_000 + "\n"
 
+TRACK = ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"]
+SYNTH = ["synth", "--config", "{sb}/c.toml", "--out", "{sb}/ds", "--scenes", "1", "--frames", "5", "--no-images"]
+TRAIN_FORECAST = ["train-forecast", "--config", "{sb}/c.toml", "--out", "{sb}/run/m.pt"]
+
+
+def _config(case_id: str, argv: list[str], toml: str, fragment: str, output: str) -> tuple:
+    """A row whose command reads ``{sb}/c.toml`` holding ``toml`` and refuses it (exit 2)."""
+    return case_id, argv, lambda sb: _toml(sb, toml), 2, fragment, output
+
+
 # id, argv, setup(sb), exit status, fragment of the message, the output the case may touch
 CASES = [
     # -- item 5: physical ranges of config keys and options
-    ("track-frame-rate-absurd", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, "[tracker]\nframe_rate_hz = 1e308\n"), 2,
-     "tracker.frame_rate_hz must be within ±1e+09", "out"),
-    ("track-frame-rate-out-of-range", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, "[tracker]\nframe_rate_hz = 5000.0\n"), 2,
-     "TrackerConfig.frame_rate_hz must be in [0.1, 1000] Hz, got 5000.0", "out"),
-    ("track-max-age-huge", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, "[tracker]\nmax_age = 1000000000000000000\n"), 2, "tracker.max_age must be within", "out"),
-    ("track-max-age-out-of-range", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, "[tracker]\nmax_age = 5000\n"), 2, "TrackerConfig.max_age must be in [0, 1000] frames",
-     "out"),
-    ("track-config-nested-too-deep", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, DEEP), 2, "c.toml: invalid TOML: arrays or tables nested too deeply", "out"),
-    ("synth-camera-height-absurd", ["synth", "--config", "{sb}/c.toml", "--out", "{sb}/ds", "--scenes", "1",
-                                    "--frames", "5", "--no-images"],
-     lambda sb: _toml(sb, "[world]\ncamera_height_m = 50.0\n"), 2,
-     "WorldConfig.camera_height_m must be in [0.2, 10] m, got 50.0", "ds"),
-    ("synth-warmup-endless", ["synth", "--config", "{sb}/c.toml", "--out", "{sb}/ds", "--scenes", "1",
-                              "--frames", "5", "--no-images"],
-     lambda sb: _toml(sb, "[world]\nwarmup_s = 1e6\n"), 2, "WorldConfig.warmup_s must be in [0, 600] s", "ds"),
+    _config("track-frame-rate-absurd", TRACK, "[tracker]\nframe_rate_hz = 1e308\n",
+            "tracker.frame_rate_hz must be within ±1e+09", "out"),
+    _config("track-frame-rate-out-of-range", TRACK, "[tracker]\nframe_rate_hz = 5000.0\n",
+            "TrackerConfig.frame_rate_hz must be in [0.1, 1000] Hz, got 5000.0", "out"),
+    _config("track-max-age-huge", TRACK, "[tracker]\nmax_age = 1000000000000000000\n",
+            "tracker.max_age must be within", "out"),
+    _config("track-max-age-out-of-range", TRACK, "[tracker]\nmax_age = 5000\n",
+            "TrackerConfig.max_age must be in [0, 1000] frames", "out"),
+    _config("track-config-nested-too-deep", TRACK, DEEP, "c.toml: invalid TOML: arrays or tables nested too deeply",
+            "out"),
+    _config("synth-camera-height-absurd", SYNTH, "[world]\ncamera_height_m = 50.0\n",
+            "WorldConfig.camera_height_m must be in [0.2, 10] m, got 50.0", "ds"),
+    _config("synth-warmup-endless", SYNTH, "[world]\nwarmup_s = 1e6\n", "WorldConfig.warmup_s must be in [0, 600] s",
+            "ds"),
     ("synth-val-scenes-beyond-scenes", ["synth", "--out", "{sb}/ds", "--scenes", "1", "--val-scenes", "5",
                                         "--frames", "5", "--no-images"], None, 2,
      "--val-scenes 5 must be below --scenes 1", "ds"),
-    ("track-noise-absurd", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, "[smoothing]\nmeasurement_noise_m = 1e300\n"), 2,
-     "smoothing.measurement_noise_m must be within ±1e+09", "out"),
-    ("track-smoothing-out-of-range", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, "[smoothing]\nprocess_noise = 1e5\n"), 2,
-     "SmoothingConfig.process_noise must be in [1e-06, 10000] m²/s³", "out"),
-    ("track-raster-out-of-range", ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"],
-     lambda sb: _toml(sb, "[raster]\nscore_scale = 5000.0\n"), 2, "RasterConfig.score_scale must be in [0.001, 1000]",
-     "out"),
-    ("train-forecast-epochs-out-of-range", ["train-forecast", "--config", "{sb}/c.toml", "--out", "{sb}/run/m.pt"],
-     lambda sb: _toml(sb, "[train]\nepochs = 1000000\n"), 2,
-     "ForecastTrainConfig.epochs must be in [1, 100000] epochs", "run"),
-    ("train-forecast-model-out-of-range", ["train-forecast", "--config", "{sb}/c.toml", "--out", "{sb}/run/m.pt"],
-     lambda sb: _toml(sb, "[model]\nframe_rate_hz = 1e5\n"), 2,
-     "ForecastModelConfig.frame_rate_hz must be in [0.1, 1000] Hz", "run"),
-    ("train-forecast-windows-out-of-range", ["train-forecast", "--config", "{sb}/c.toml", "--out", "{sb}/run/m.pt"],
-     lambda sb: _toml(sb, "[windows]\nfuture_frames = 100000\n"), 2,
-     "WindowConfig.future_frames must be in [1, 1000] frames", "run"),
-    ("train-layout-hue-out-of-range", ["train-layout", "--config", "{sb}/c.toml", "--out", "{sb}/run"],
-     lambda sb: _toml(sb, "[train]\nhue = 2.0\n"), 2, "TrainSection.hue must be in [0, 0.5]", "run"),
+    _config("track-noise-absurd", TRACK, "[smoothing]\nmeasurement_noise_m = 1e300\n",
+            "smoothing.measurement_noise_m must be within ±1e+09", "out"),
+    _config("track-smoothing-out-of-range", TRACK, "[smoothing]\nprocess_noise = 1e5\n",
+            "SmoothingConfig.process_noise must be in [1e-06, 10000] m²/s³", "out"),
+    _config("track-raster-out-of-range", TRACK, "[raster]\nscore_scale = 5000.0\n",
+            "RasterConfig.score_scale must be in [0.001, 1000]", "out"),
+    _config("train-forecast-epochs-out-of-range", TRAIN_FORECAST, "[train]\nepochs = 1000000\n",
+            "ForecastTrainConfig.epochs must be in [1, 100000] epochs", "run"),
+    _config("train-forecast-model-out-of-range", TRAIN_FORECAST, "[model]\nframe_rate_hz = 1e5\n",
+            "ForecastModelConfig.frame_rate_hz must be in [0.1, 1000] Hz", "run"),
+    _config("train-forecast-windows-out-of-range", TRAIN_FORECAST, "[windows]\nfuture_frames = 100000\n",
+            "WindowConfig.future_frames must be in [1, 1000] frames", "run"),
+    _config("train-layout-hue-out-of-range", ["train-layout", "--config", "{sb}/c.toml", "--out", "{sb}/run"],
+            "[train]\nhue = 2.0\n", "TrainSection.hue must be in [0, 0.5]", "run"),
     # -- item 4: files checked against what they claim to be
     ("eval-track-zero-p2", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"], _zero_p2, 2,
      "0000.txt: P2 is no camera projection: expected positive focal lengths", None),
