@@ -1,9 +1,9 @@
-"""Fit the forecaster's error head (:class:`forecast.modes.ModeSpread`) on validation windows.
+"""Fit the forecaster's error head (:class:`forecast.evaluation.modes.ModeSpread`) on validation windows.
 
 Runs the online path (``bevapps eval-forecast --online labels``: the default tracker on
 rasterised labels, the packaged model at every frame) on validation roots only, pools the
 scored windows, fits the head's along- and cross-track spreads on the most likely future's
-errors at 3 s (:func:`forecast.modes.fit_mode_spread`) and prints them with the K-mode figures
+errors at 3 s (:func:`forecast.evaluation.modes.fit_mode_spread`) and prints them with the K-mode figures
 of the fitted head on the same windows (an in-sample check; the test figures come from
 ``eval-forecast --online`` on roots never used here).
 
@@ -25,7 +25,7 @@ import numpy as np
 from bevapps.forecast_online_eval import evaluate_online
 from bevapps.forecasters import make_forecaster
 from bevapps.kitti import KittiTracking
-from forecast.modes import ModeSpread, fit_mode_spread, mode_errors, trajectory_modes
+from forecast.evaluation.modes import ModeSpread, fit_mode_spread, mode_errors, trajectory_modes
 
 
 def main() -> None:

@@ -20,7 +20,7 @@ from bevapps.forecast_data import make_windows
 from bevapps.kitti import KittiTracking
 from forecast import AdapterConfig, WindowConfig
 from forecast.baselines import constant_turn_rate, constant_velocity, fit_constant_turn_rate
-from forecast.metrics import turning_windows
+from forecast.evaluation.metrics import turning_windows
 
 
 def positions(root: str, seqs: list[str] | None, stride: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Forecasting windows from KITTI, and INFER's on-disk training layout.
 
-* :func:`scene_from_kitti`: one KITTI tracking sequence → :class:`forecast.dataset.SceneSequence`
+* :func:`scene_from_kitti`: one KITTI tracking sequence → :class:`forecast.inputs.dataset.SceneSequence`
   (vehicle occupancy and instance labels rasterised from ground-truth tracks, ``label_02``,
   or from ``bevapps track`` output, a KITTI tracking results file; poses from the root).
   **Road, lane and obstacles are zeros** for the real KITTI data here: it has no images,
@@ -40,11 +40,11 @@ from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import atomic_write
 from bevcore.files import atomic_write_text as _atomic_write_text
 from bevcore.tomlconfig import dataclass_from_dict, load_toml
-from forecast.dataset import ForecastWindows
-from forecast.windows import SceneSequence, WindowConfig, WindowSpec, find_windows
-from forecast.infer_adapter import AdapterConfig, render_channels
+from forecast.inputs.dataset import ForecastWindows
+from forecast.inputs.windows import SceneSequence, WindowConfig, WindowSpec, find_windows
+from forecast.inputs.adapter import AdapterConfig, render_channels
 from layout.grid import BevGrid
-from layout.monolayout import to_8bit
+from layout.images import to_8bit
 
 __all__ = [
     "FORECAST_TABLES",

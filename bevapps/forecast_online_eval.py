@@ -7,8 +7,8 @@ Each forecast made at frame ``t`` is tied to a ground-truth vehicle (``Car``, ``
 ``Truck``) of frame ``t``: an optimal assignment (``scipy.optimize.linear_sum_assignment``)
 of the reported track centres to the labelled centres, gated at ``gate_m`` (2 m). The truth
 of a tie is that vehicle's labelled centres at ``t − 9 … t + 30``, moved into the camera frame
-of ``t`` with the ego poses (:func:`forecast.grids.ground_transforms`,
-:func:`forecast.grids.transform_points_xz`), as the forecasts are; a root without poses is not
+of ``t`` with the ego poses (:func:`forecast.inputs.grids.ground_transforms`,
+:func:`forecast.inputs.grids.transform_points_xz`), as the forecasts are; a root without poses is not
 compensated (each label stays in its own camera frame, as the forecasts' history does then).
 
 A window ``(sequence, t, gt id)`` counts only where the vehicle is labelled at every one of
@@ -16,7 +16,7 @@ the 40 frames and stays on the grid (:meth:`layout.grid.BevGrid.contains`) over 
 and only where every method made a forecast tied to it: the methods are scored on the same
 windows. Kinds come from the truth: ``stationary`` (speed over the observed second,
 ``|p_t − p_{t−9}| / 0.9 s``, below 0.5 m/s), ``turning``
-(:func:`forecast.metrics.turning_windows`: a heading change of 15° or more) and ``straight``
+(:func:`forecast.evaluation.metrics.turning_windows`: a heading change of 15° or more) and ``straight``
 (the rest).
 """
 
@@ -34,8 +34,8 @@ from bevapps.forecast_run import FORECAST_SOURCES, ForecastRunConfig, forecast_s
 from bevapps.kitti import KittiTracking, normalise_sequence
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError
-from forecast.grids import ground_transforms, transform_points_xz
-from forecast.metrics import (HorizonMetrics, displacement_errors, summarise_errors,
+from forecast.inputs.grids import ground_transforms, transform_points_xz
+from forecast.evaluation.metrics import (HorizonMetrics, displacement_errors, summarise_errors,
                               turning_windows)
 from layout.grid import BevGrid
 from tracking.classes import VEHICLE_CLASSES
@@ -150,7 +150,7 @@ class OnlineEvalResult:
             miss_threshold_m: a window whose FDE at a horizon exceeds this is a miss, metres.
 
         Returns:
-            ``{method: [HorizonMetrics per horizon]}`` (:func:`forecast.metrics.summarise_errors`).
+            ``{method: [HorizonMetrics per horizon]}`` (:func:`forecast.evaluation.metrics.summarise_errors`).
         """
         idx = np.arange(self.num_windows) if windows is None else np.asarray(windows, np.int64)
         truth = self.gt_future_xz_m[idx]
@@ -169,10 +169,10 @@ class OnlineEvalResult:
         Returns:
             ``{method: {"k", "windows", "ade_m", "fde_m", "miss_rate", "min_ade_m", "min_fde_m",
             "min_miss_rate", "brier_min_fde_m"}}``: the most likely future's ADE, FDE and miss
-            rate beside the best mode's (:func:`forecast.modes.mode_errors`, the Argoverse way),
+            rate beside the best mode's (:func:`forecast.evaluation.modes.mode_errors`, the Argoverse way),
             and brier-minFDE (minFDE + (1 − p)²).
         """
-        from forecast.modes import mode_errors
+        from forecast.evaluation.modes import mode_errors
 
         idx = np.arange(self.num_windows) if windows is None else np.asarray(windows, np.int64)
         truth = self.gt_future_xz_m[idx]

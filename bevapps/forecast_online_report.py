@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from bevapps.forecast_online_eval import KINDS, OnlineEvalResult
-from forecast.metrics import HorizonMetrics, format_metric_table
+from forecast.evaluation.metrics import HorizonMetrics, format_metric_table
 
 __all__ = ["format_online_report", "model_ratios", "online_json"]
 

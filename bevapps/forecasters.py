@@ -28,7 +28,7 @@ FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv
 @dataclass(frozen=True, eq=False)
 class ForecastBatch:
     """trajectory_xz_m: (B, steps, 2) the top forecast, metres in the reference camera frame;
-    modes: optional :class:`forecast.modes.Modes`, (B, K, steps, 2) trajectories (mode 0 the
+    modes: optional :class:`forecast.evaluation.modes.Modes`, (B, K, steps, 2) trajectories (mode 0 the
     top one) and (B, K) probabilities."""
 
     trajectory_xz_m: np.ndarray
@@ -47,7 +47,7 @@ class BaselineForecaster:
             raise BevappsError(f"unknown baseline {name!r}; valid: {', '.join(BASELINES)}")
         self.name = name
         self._fn = BASELINES[name]
-        from forecast.infer_adapter import AdapterConfig
+        from forecast.inputs.adapter import AdapterConfig
 
         self.adapter = AdapterConfig()
         self.history_frames = 10
@@ -75,15 +75,15 @@ class ModelForecaster:
 
     def __init__(self, model: Any, adapter: Any, history_frames: int = 10, conditioning: Any = None,
                  modes: Any = None) -> None:
-        from forecast.conditioning import HistoryConditioning
-        from forecast.modes import ModeSpread
+        from forecast.network.conditioning import HistoryConditioning
+        from forecast.evaluation.modes import ModeSpread
 
         self.model = model.eval()
         self.adapter = adapter
         self.history_frames = history_frames
-        #: what is done with a tracker's history around the network (forecast.conditioning)
+        #: what is done with a tracker's history around the network (forecast.network.conditioning)
         self.conditioning = HistoryConditioning() if conditioning is None else conditioning
-        #: the error head that gives the K modes around the top forecast (forecast.modes)
+        #: the error head that gives the K modes around the top forecast (forecast.evaluation.modes)
         self.modes = ModeSpread() if modes is None else modes
         if adapter.grid != "native":
             raise BevappsError(f"the forecaster runs on the adapter's native grid; adapter grid = {adapter.grid!r}")
@@ -94,8 +94,8 @@ class ModelForecaster:
 
     def predict(self, channels: np.ndarray | None, past_xz_m: np.ndarray, steps: int) -> ForecastBatch:
         """The model's forecast of every target of a frame, in one batched call, with the history
-        conditioning of :attr:`conditioning` (:func:`forecast.conditioning.conditioned_forecast`)
-        and the K modes of :attr:`modes` (:func:`forecast.modes.trajectory_modes`).
+        conditioning of :attr:`conditioning` (:func:`forecast.network.conditioning.conditioned_forecast`)
+        and the K modes of :attr:`modes` (:func:`forecast.evaluation.modes.trajectory_modes`).
 
         Args:
             channels: (B, H, 5, N, N) float32, the adapter's channels of each target's H frames.
@@ -111,8 +111,8 @@ class ModelForecaster:
         """
         import torch
 
-        from forecast.conditioning import conditioned_forecast
-        from forecast.modes import trajectory_modes
+        from forecast.network.conditioning import conditioned_forecast
+        from forecast.evaluation.modes import trajectory_modes
 
         if channels is None:
             raise BevappsError("the model forecaster needs the adapter's channels")
@@ -137,14 +137,14 @@ def checkpoint_tables(payload: dict, path: Path) -> tuple[Any, int]:
         path: the checkpoint file, for messages.
 
     Returns:
-        ``(adapter, history_frames)``: an :class:`~forecast.infer_adapter.AdapterConfig` and the
+        ``(adapter, history_frames)``: an :class:`~forecast.inputs.adapter.AdapterConfig` and the
         observed frames per window (default 10 when the checkpoint does not say).
 
     Raises:
         InputFormatError: a table is not a mapping, or an adapter key is unknown or mistyped.
     """
     from bevcore.tomlconfig import dataclass_from_dict
-    from forecast.infer_adapter import AdapterConfig
+    from forecast.inputs.adapter import AdapterConfig
 
     def table(name: str) -> dict[str, Any]:
         raw = payload.get(name, {})
@@ -181,7 +181,7 @@ def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None 
         if checkpoint is not None:
             raise BevappsError(f"--checkpoint is only used with --method model, not {method!r}")
         return BaselineForecaster(method)
-    from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
     from bevcore.checkpoints import load_weights_file
 
     path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS

@@ -4,7 +4,7 @@
 :func:`bevapps.forecast_run.forecast_raster` run at every frame: the blob tracker on the frame's
 vehicle occupancy (:meth:`OnlineForecaster.update`), the frame's layouts kept for the next
 second (:meth:`OnlineForecaster.observe`), and at every ``every``-th frame each confirmed
-track's 1 s history through :func:`forecast.infer_adapter.observed_inputs` (the same inputs that
+track's 1 s history through :func:`forecast.inputs.adapter.observed_inputs` (the same inputs that
 the forecasting windows of training and ``eval-forecast`` get) to the forecaster
 (:meth:`OnlineForecaster.forecast_targets`).
 """
@@ -205,7 +205,7 @@ class OnlineForecaster:
     def forecast_targets(self, t: int, histories: dict[int, TargetHistory]) -> list[dict]:
         """Forecast every target of ``histories`` from frame ``t``, in one forecaster call.
 
-        The model's inputs come from :func:`forecast.infer_adapter.observed_inputs` on the
+        The model's inputs come from :func:`forecast.inputs.adapter.observed_inputs` on the
         layouts :meth:`observe` kept, as the forecasting windows of training and
         ``eval-forecast`` make theirs.
 
@@ -220,8 +220,8 @@ class OnlineForecaster:
             BevappsError: a frame of the history was not observed, a history of another length,
                 or the forecaster returned another shape than (B, steps, 2) or non-finite positions.
         """
-        from forecast.grids import ground_transforms
-        from forecast.infer_adapter import observed_inputs
+        from forecast.inputs.grids import ground_transforms
+        from forecast.inputs.adapter import observed_inputs
 
         h, run = self.run.history_frames, self.run
         frames = np.arange(t - h + 1, t + 1)

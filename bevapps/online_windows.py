@@ -10,10 +10,10 @@ keeps the model's inputs of every tracked target, ties each target to its labell
 the observed ones, the training rule) and keeps a window of the
 tracker's channels and history with the **labelled** future (moved into the camera frame of
 the forecast frame with the ego poses). The result is a
-:class:`forecast.train_cached.WindowCache`, what ``train-forecast-residual`` trains on.
+:class:`forecast.train.cached.WindowCache`, what ``train-forecast-residual`` trains on.
 
 :func:`conditioned_windows` then gives the network's view of those windows under a
-:class:`forecast.conditioning.HistoryConditioning`: the fitted history, and only the windows the
+:class:`forecast.network.conditioning.HistoryConditioning`: the fitted history, and only the windows the
 network forecasts (the stationary gate hands the others to the least-squares line).
 """
 
@@ -66,7 +66,7 @@ class _InputRecorder:
 @dataclass(frozen=True, eq=False)
 class OnlineWindows:
     """The windows of :func:`online_window_cache`: ``cache`` (a
-    :class:`forecast.train_cached.WindowCache`: prepared channels, the tracker's observed centres,
+    :class:`forecast.train.cached.WindowCache`: prepared channels, the tracker's observed centres,
     the labelled future), ``keys`` ``(sequence, frame t, gt id)`` per window, ``forecasts`` the
     targets forecast and ``tied`` those tied to a labelled vehicle (before the window rules)."""
 
@@ -105,7 +105,7 @@ def online_window_cache(dataset: KittiTracking, seqs: list[str] | tuple[str, ...
     import torch
 
     from bevapps.tracking_run import layouts_from_images
-    from forecast.train_cached import WindowCache
+    from forecast.train.cached import WindowCache
 
     cfg = config or OnlineEvalConfig()
     if source not in FORECAST_SOURCES:
@@ -160,18 +160,18 @@ def conditioned_windows(cache: Any, conditioning: Any, frame_rate_hz: float) -> 
     """The windows the network forecasts under ``conditioning``, with the history it is given.
 
     Args:
-        cache: a :class:`forecast.train_cached.WindowCache` of observed (tracker) histories.
-        conditioning: a :class:`forecast.conditioning.HistoryConditioning`.
+        cache: a :class:`forecast.train.cached.WindowCache` of observed (tracker) histories.
+        conditioning: a :class:`forecast.network.conditioning.HistoryConditioning`.
         frame_rate_hz: the windows' frame rate, Hz.
 
     Returns:
-        A :class:`~forecast.train_cached.WindowCache` of the windows at or above the stationary
+        A :class:`~forecast.train.cached.WindowCache` of the windows at or above the stationary
         gate's speed, their history replaced by the fitted one (``fit_order``; None keeps it).
     """
     import torch
 
-    from forecast.conditioning import fitted_history, least_squares_speed_mps
-    from forecast.train_cached import WindowCache
+    from forecast.network.conditioning import fitted_history, least_squares_speed_mps
+    from forecast.train.cached import WindowCache
 
     hist = cache.history_xz_m.numpy().astype(np.float64)
     if not len(hist):
@@ -199,14 +199,14 @@ def online_split_cache(dataset: KittiTracking, seqs: list[str] | tuple[str, ...]
         progress: progress bars.
 
     Returns:
-        The :class:`forecast.train_cached.WindowCache` of the sources' windows, one after the other.
+        The :class:`forecast.train.cached.WindowCache` of the sources' windows, one after the other.
 
     Raises:
         BevappsError: the root has none of ``sources``.
     """
     import torch
 
-    from forecast.train_cached import WindowCache
+    from forecast.train.cached import WindowCache
 
     have = [s for s in sources if s != "detections" or all(dataset.detections_path(q).is_file() for q in seqs)]
     if not have:

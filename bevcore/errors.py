@@ -2,7 +2,7 @@
 
 They live in :mod:`bevcore`, the package every other one builds on, so that ``layout``,
 ``tracking``, ``forecast`` and ``bevapps`` raise the same types without importing each other.
-``bevapps`` and :mod:`layout.errors` re-export them.
+``bevapps`` and :mod:`bevcore.errors` re-export them.
 """
 
 from __future__ import annotations

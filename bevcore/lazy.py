@@ -17,7 +17,7 @@ def lazy_getattr(package: str, table: Mapping[str, str],
 
     Args:
         package: the package's name (``__name__``), for the error message.
-        table: public name → the module that defines it (e.g. ``{"MonoLayout": "layout.monolayout"}``).
+        table: public name → the module that defines it (e.g. ``{"MonoLayout": "layout.network.monolayout"}``).
         namespace: the package's ``globals()``; a name once imported is stored there, so the
             next access does not come back here.
 

@@ -8,7 +8,7 @@ from layout.types import Layout
 __all__ = ["BevGrid", "BevappsError", "InputFormatError", "Layout", "MonoLayout"]
 
 # Exported lazily so that `import layout` does not import torch.
-_LAZY = {"MonoLayout": "layout.monolayout"}
+_LAZY = {"MonoLayout": "layout.network.monolayout"}
 
 
 __getattr__ = lazy_getattr(__name__, _LAZY, globals())

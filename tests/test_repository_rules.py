@@ -41,7 +41,7 @@ MAX_FUNCTION_LINES = 80
 LONG_FILES = {
     "bevapps/viz/recorder.py": "one Recorder (and its no-op twin) whose log_* methods share the stream's "
                                "state: under 500 lines of code, the rest their Args/Returns docstrings",
-    "forecast/model.py": "the ConvLSTM-ENet module and its step functions: about 500 lines of code, the "
+    "forecast/network/model.py": "the ConvLSTM-ENet module and its step functions: about 500 lines of code, the "
                          "rest its Args/Returns docstrings; roll-out, frames, checkpoints and config "
                          "already live in their own modules",
 }
@@ -49,9 +49,9 @@ LONG_FILES = {
 LONG_FUNCTIONS = {
     "bevapps/forecast_run.py:forecast_raster": "the online loop (track, forecast, write, log each frame in "
                                                "order) reads best in one piece; 80 lines of code and its docstring",
-    "forecast/train_cached.py:train_cached": "one training loop: set-up, iterations, validation and "
+    "forecast/train/cached.py:train_cached": "one training loop: set-up, iterations, validation and "
                                              "best-checkpoint bookkeeping read best in one place",
-    "forecast/infer_adapter.py:render_channels": "temporary: forecast/ is being split by other work",
+    "forecast/inputs/adapter.py:render_channels": "temporary: forecast/ is being split by other work",
     "bevapps/commands/train_forecast.py:run_train_forecast": "temporary: the forecast commands are being "
                                                             "changed with forecast/ by other work",
 }

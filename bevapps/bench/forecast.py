@@ -38,7 +38,7 @@ class ForecastBenchRow:
 def _forecast_inputs(targets: int, history_frames: int, grid: BevGrid, seed: int = 0) -> np.ndarray:
     """(B, H, 5, N, N) adapter channels of a plausible scene: each target's Gaussian heatmap
     moving forward, four other cars in the vehicles channel, the rest empty."""
-    from forecast.infer_adapter import gaussian_heatmaps
+    from forecast.inputs.adapter import gaussian_heatmaps
     from layout.raster import rasterise_boxes
 
     rng = np.random.default_rng(seed)
@@ -86,7 +86,7 @@ def bench_forecast(
     """
     import torch
 
-    from forecast.model import ConvLSTMENet
+    from forecast.network.model import ConvLSTMENet
 
     if repeat < 1:
         raise ValueError(f"repeat must be >= 1, got {repeat}")

@@ -17,14 +17,9 @@ import torch
 from torch import Tensor
 
 from bevcore.errors import BevappsError
-from layout.monolayout import (
-    INPUT_MEAN,
-    INPUT_STD,
-    MonoLayout,
-    MonoLayoutConfig,
-    check_input_size,
-    parse_kinds,
-)
+from layout.model_config import MonoLayoutConfig, check_input_size, parse_kinds
+from layout.network.blocks import INPUT_MEAN, INPUT_STD
+from layout.network.monolayout import MonoLayout
 
 __all__ = ["BenchResult", "bench_layout", "format_bench"]
 

@@ -183,7 +183,7 @@ WEIGHTS_HELP = ("official MonoLayout weights folder or bevapps checkpoint (.pt);
 
 
 FLIP_AVERAGE_HELP = ("average each layout with that of the mirrored image (test-time flip, twice the layout "
-                     "network's time; layout.flip_average); default: on for the packaged model, which was "
+                     "network's time; layout.network.flip_average); default: on for the packaged model, which was "
                      "trained on mirrored images too, off for --weights")
 
 
@@ -194,7 +194,7 @@ def load_layout_model(weights: Path | None, kind: str | None = None, device: str
     averaging with the mirror image's layouts if ``flip_average`` (``--flip-average``; None: for the
     packaged model only, which was trained on mirrored images)."""
     from layout import MonoLayout
-    from layout.monolayout import parse_kinds
+    from layout.model_config import parse_kinds
 
     if weights is None:
         model = MonoLayout.pretrained(device=device)

@@ -1,5 +1,5 @@
 """``bevapps cache-forecast`` and ``bevapps train-forecast-residual``: the forecaster's residual
-read-out trained on cached windows (:mod:`forecast.train_cached`), what the packaged model was
+read-out trained on cached windows (:mod:`forecast.train.cached`), what the packaged model was
 trained with (forecast/weights/MODEL_CARD.md).
 
 ``cache-forecast`` renders every split's windows once into a folder (one ``NAME.pt`` per split,
@@ -64,7 +64,7 @@ def _register_cache(subparsers: argparse._SubParsersAction) -> None:
                         "the target (bevapps.online_windows; tied as eval-forecast --online ties them, the vehicle on "
                         "the grid over the observed second; its future may leave the grid). Synthetic "
                         "roots use the sources they have. train-forecast-residual then trains on them as the "
-                        "forecaster runs: fitted histories, moving targets only (forecast.conditioning)")
+                        "forecaster runs: fitted histories, moving targets only (forecast.network.conditioning)")
     c.add_argument("--online-every", type=count(1, 10_000, "frames"), default=1,
                    help="with --online: a window at every K-th frame of every sequence (default 1)")
     c.add_argument("--config", type=Path, default=None, metavar="TOML", help=f"forecast TOML (default {DEFAULT_CONFIG})")
@@ -114,10 +114,10 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
                         "([model] offset_road_view; an --init head without it starts with zero road columns)")
     t.add_argument("--head-fit-epochs", type=count(0, 100_000, "epochs"), default=0,
                    help="first fit the offset head alone for this many epochs on one recorded roll-out of every "
-                        "window (forecast.head_fit; the epoch kept by the validation criterion on the recorded "
+                        "window (forecast.train.head_fit; the epoch kept by the validation criterion on the recorded "
                         "states), then train end to end from it (default 0: no head fit)")
     t.add_argument("--head-fit-turn-weight", type=number(1, 1000, why="draws per turning window and epoch"),
-                   default=1.0, help="with --head-fit-epochs: draw the turning windows (forecast.metrics."
+                   default=1.0, help="with --head-fit-epochs: draw the turning windows (forecast.evaluation.metrics."
                                      "turning_windows) this many times per epoch (default 1)")
     t.add_argument("--head-fit-parts", choices=("road", "all"), default="road",
                    help="with --head-fit-epochs: road: with a road head only it is fitted (the forecasts of a "
@@ -174,7 +174,7 @@ def _splits(args: argparse.Namespace, train: Any, windows: Any) -> list[tuple[st
 def run_cache_forecast(args: argparse.Namespace) -> int:
     import torch
 
-    from forecast.model import ConvLSTMENet
+    from forecast.network.model import ConvLSTMENet
 
     out = check_output_dir(args.out, "--out")
     config_path = args.config if args.config is not None else DEFAULT_CONFIG
@@ -202,7 +202,7 @@ def run_cache_forecast(args: argparse.Namespace) -> int:
 def _write_caches(jobs, adapter, windows, model_config, train, config_path, model, outs, online=None) -> None:
     """Each split's cache, then the config and the manifest, into the staged ``outs``; ``online``:
     ``{"sources", "every", "forecaster"}`` for the online path's windows."""
-    from forecast.train_cached import build_cache, save_cache
+    from forecast.train.cached import build_cache, save_cache
 
     manifest: dict[str, Any] = {"format": MANIFEST_FORMAT, "config": str(config_path), "splits": {}}
     if online:
@@ -267,7 +267,7 @@ def _synth_splits(splits: dict[str, Any], kind: str) -> list[str]:
 def _split_loader(cache: Path, manifest: dict[str, Any], frame_rate_hz: float):
     """``load(split name)`` → its cache; the windows of an ``--online`` cache as the forecaster runs the
     network on them (:func:`bevapps.online_windows.conditioned_windows` under the default conditioning)."""
-    from forecast.train_cached import load_cache
+    from forecast.train.cached import load_cache
 
     def load(name: str):
         split = manifest["splits"][name]
@@ -280,7 +280,7 @@ def _split_loader(cache: Path, manifest: dict[str, Any], frame_rate_hz: float):
                                    f"{', '.join(sorted(expected))}: not the file the cache wrote", path)
         if manifest.get("online"):
             from bevapps.online_windows import conditioned_windows
-            from forecast.conditioning import HistoryConditioning
+            from forecast.network.conditioning import HistoryConditioning
 
             c = conditioned_windows(c, HistoryConditioning(), frame_rate_hz)
         return c
@@ -289,7 +289,7 @@ def _split_loader(cache: Path, manifest: dict[str, Any], frame_rate_hz: float):
 
 
 def run_train_forecast_residual(args: argparse.Namespace) -> int:
-    from forecast.train_cached import CachedTrainConfig, residual_start_model, train_cached
+    from forecast.train.cached import CachedTrainConfig, residual_start_model, train_cached
 
     out = Path(args.out)
     if out.suffix != ".pt":
@@ -351,12 +351,12 @@ def run_train_forecast_residual(args: argparse.Namespace) -> int:
 
 def _fit_head(model, parts: dict, val: dict, adapter, args: argparse.Namespace, log) -> list[dict]:
     """--head-fit-epochs: record every window's roll-out once (and its lateral mirror's), fit the
-    offset head on them (forecast.head_fit); turning windows drawn --head-fit-turn-weight times."""
+    offset head on them (forecast.train.head_fit); turning windows drawn --head-fit-turn-weight times."""
     import torch
 
-    from forecast.head_fit import fit_offset_head, record_head_inputs, select_records
-    from forecast.metrics import turning_windows
-    from forecast.train_cached import WindowCache, mirror_cache_batch
+    from forecast.train.head_fit import fit_offset_head, record_head_inputs, select_records
+    from forecast.evaluation.metrics import turning_windows
+    from forecast.train.cached import WindowCache, mirror_cache_batch
 
     t0 = time.monotonic()
     train = {}

@@ -281,7 +281,7 @@ def run_train_layout(args: argparse.Namespace) -> int:
 
 
 def run_export_layout(args: argparse.Namespace) -> int:
-    from layout.averaging import average_checkpoints
+    from layout.network.averaging import average_checkpoints
 
     model = average_checkpoints(args.weights)
     path = model.save_compact(args.out) if args.int8 else model.save(args.out)
@@ -299,7 +299,7 @@ def _num(v: float | None) -> str:
 
 def run_eval_layout(args: argparse.Namespace) -> int:
     from layout.metrics import LayoutScorer
-    from layout.monolayout import parse_kinds
+    from layout.model_config import parse_kinds
     from layout.train import (
         DataSection,
         LayoutDataset,

@@ -2,7 +2,7 @@
 
 The handlers read ``configs/forecast.toml`` (``[adapter]``, ``[windows]``, ``[model]``,
 ``[train]``; unknown keys are errors), build the adapter's windows from KITTI sequences
-and call :mod:`forecast.train`; torch is only imported when a handler runs.
+and call :mod:`forecast.train.heatmap`; torch is only imported when a handler runs.
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the grid over the observed second only; the truth is the label beyond the grid)")
     e.add_argument("--raw-history", action="store_true",
                    help="the network on the centres as observed: no fitted history, no stationary gate "
-                   "(forecast.conditioning; on by default, as bevapps forecast runs the model)")
+                   "(forecast.network.conditioning; on by default, as bevapps forecast runs the model)")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(handler=run_eval_forecast)
 
@@ -106,8 +106,8 @@ def load_forecast_configs(path: Path | None) -> tuple[Any, Any, Any, Any]:
     """``[adapter]``, ``[windows]``, ``[model]``, ``[train]`` of a forecast TOML (defaults without one)."""
     from bevcore.tomlconfig import dataclass_from_dict, load_toml
     from bevapps.forecast_data import load_forecast_data_config
-    from forecast.model_config import ForecastModelConfig
-    from forecast.train_config import ForecastTrainConfig
+    from forecast.network.config import ForecastModelConfig
+    from forecast.train.config import ForecastTrainConfig
 
     adapter, windows = load_forecast_data_config(path)
     data = load_toml(path) if path is not None else {}
@@ -173,7 +173,7 @@ def native_windows(dataset: Any, seqs: list[str], adapter: Any, windows: Any, mo
 def run_train_forecast(args: argparse.Namespace) -> int:
     from bevapps.commands.common import bundled_kitti_root
     from bevapps.kitti import KittiTracking
-    from forecast.train import last_path, train_forecaster
+    from forecast.train.heatmap import last_path, train_forecaster
 
     out = Path(args.out)
     outputs = {out: "--out", out.with_suffix(".toml"): "its config", out.with_suffix(".log"): "its log",
@@ -261,7 +261,7 @@ def run_train_forecast(args: argparse.Namespace) -> int:
 def seen_sequences(checkpoint: Path | None = None) -> set[str]:
     """The sequences a forecaster checkpoint (default: the packaged one) was trained or
     selected on (its ``[train]`` train and validation sequences)."""
-    from forecast.model import DEFAULT_WEIGHTS
+    from forecast.network.model import DEFAULT_WEIGHTS
     from bevcore.checkpoints import load_weights_file
 
     cfg = load_weights_file(checkpoint or DEFAULT_WEIGHTS).get("train_config", {})
@@ -271,13 +271,13 @@ def seen_sequences(checkpoint: Path | None = None) -> set[str]:
 
 def conditioning(args: argparse.Namespace) -> Any:
     """The model's history conditioning for ``--raw-history`` (off) or by default (the packaged one)."""
-    from forecast.conditioning import RAW, HistoryConditioning
+    from forecast.network.conditioning import RAW, HistoryConditioning
 
     return RAW if getattr(args, "raw_history", False) else HistoryConditioning()
 
 
 def describe(c: Any) -> str:
-    """One phrase for a :class:`forecast.conditioning.HistoryConditioning`."""
+    """One phrase for a :class:`forecast.network.conditioning.HistoryConditioning`."""
     fit = "as observed" if c.fit_order is None else f"fitted (order-{c.fit_order} least squares)"
     gate = f", stationary below {c.stationary_mps:g} m/s" if c.stationary_mps > 0 else ""
     return fit + gate
@@ -291,11 +291,11 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     from bevcore.tomlconfig import dataclass_from_dict
     from bevapps.forecast_data import load_forecast_data_config
     from bevapps.kitti import KittiTracking
-    from forecast.windows import WindowConfig
-    from forecast.infer_adapter import AdapterConfig
-    from forecast.metrics import format_metric_table, format_ratio_line, metrics_json, turning_windows
-    from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
-    from forecast.evaluation import evaluate_methods, predict_windows
+    from forecast.inputs.windows import WindowConfig
+    from forecast.inputs.adapter import AdapterConfig
+    from forecast.evaluation.metrics import format_metric_table, format_ratio_line, metrics_json, turning_windows
+    from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from forecast.evaluation.evaluate import evaluate_methods, predict_windows
     from bevcore.checkpoints import load_weights_file
 
     if args.online is not None:
@@ -370,7 +370,7 @@ def run_eval_forecast_online(args: argparse.Namespace) -> int:
     from bevapps.forecast_online_eval import OnlineEvalConfig, evaluate_online, online_forecasters
     from bevapps.forecast_online_report import format_online_report, online_json
     from bevapps.kitti import KittiTracking
-    from forecast.model import DEFAULT_WEIGHTS
+    from forecast.network.model import DEFAULT_WEIGHTS
 
     if args.config is not None:
         raise BevappsError("--config is not used with --online: the model runs with its checkpoint's adapter config")

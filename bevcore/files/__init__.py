@@ -5,7 +5,7 @@
 :func:`check_output_dir`, :func:`check_output_names`, :func:`atomic_write`, :func:`publish`,
 :func:`atomic_link`, :func:`temp_file_beside`) and :mod:`~bevcore.files.staging` (:func:`output_lock`,
 :func:`staged_outputs`, :class:`OutputSet`, :func:`check_only_ours`, :func:`deferred_signals`); the rules are in docs/conventions.md ("Errors,
-inputs and outputs"). :mod:`bevapps.fsutil` and :mod:`layout.fsutil` re-export this package.
+inputs and outputs"). :mod:`bevcore.files` and :mod:`bevcore.files` re-export this package.
 """
 
 from bevcore.files.inputs import MAX_TEXT_BYTES, check_input_file, read_bytes, read_npz, read_text, text_lines

@@ -15,7 +15,7 @@ from typing import Any
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.ranges import check_ranges
 from bevcore.tomlconfig import coerce_value, load_toml, merge_tables
-from layout.monolayout import MonoLayoutConfig
+from layout.model_config import MonoLayoutConfig
 
 __all__ = [
     "BEST_METRICS",

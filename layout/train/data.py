@@ -20,7 +20,8 @@ from torch.utils.data import Dataset
 
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import read_npz, read_text, text_lines
-from layout.monolayout import MonoLayoutConfig, load_image, to_8bit
+from layout.images import load_image, to_8bit
+from layout.model_config import MonoLayoutConfig
 from layout.train.config import DataSection, TrainSection
 
 __all__ = [

@@ -9,9 +9,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from bevcore.errors import BevappsError
-from layout.flip_average import occupancy_probabilities
+from layout.network.flip_average import occupancy_probabilities
 from layout.metrics import ClassScores, LayoutScorer
-from layout.monolayout import MonoLayout
+from layout.network.monolayout import MonoLayout
 from layout.train.data import LayoutDataset, collate_items
 
 __all__ = ["evaluate_on_dataset", "progress_bar"]
@@ -51,7 +51,7 @@ def evaluate_on_dataset(
     Cells count as occupied where the softmax's channel 1 > 0.5 (the official argmax). Visibility
     masks, where the dataset has them, give the occluded-region IoU. Runs in eval mode; the
     model's previous mode is restored. With ``model.flip_average`` set, the probabilities are the
-    mean with the mirror image's (:mod:`layout.flip_average`).
+    mean with the mirror image's (:mod:`layout.network.flip_average`).
 
     Args:
         model: the network (already on ``device``).

@@ -47,7 +47,7 @@ def generator_adversarial_loss(discriminator: nn.Module, fake_probs: Tensor) -> 
     """The decoder's adversarial term: make D call its (B, 2, S, S) softmax layouts real.
 
     Args:
-        discriminator: D, returning real-vs-fake logits (:class:`~layout.blocks.PatchDiscriminator`).
+        discriminator: D, returning real-vs-fake logits (:class:`~layout.network.blocks.PatchDiscriminator`).
         fake_probs: (B, 2, S, S) float softmax layouts of the decoder (not detached).
 
     Returns:

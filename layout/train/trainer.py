@@ -24,7 +24,9 @@ from bevcore.checkpoints import load_weights_file
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import atomic_link
 from layout.metrics import ClassScores
-from layout.monolayout import CHECKPOINT_FORMAT, MonoLayout, PatchDiscriminator, load_official_discriminator
+from layout.network.blocks import PatchDiscriminator
+from layout.network.monolayout import CHECKPOINT_FORMAT, MonoLayout
+from layout.network.official import load_official_discriminator
 from layout.train.config import LayoutTrainConfig
 from layout.train.data import LayoutDataset, RealLayoutBank, collate_items, dataset_split_ids, one_hot_layout
 from layout.train.distributed import init_distributed

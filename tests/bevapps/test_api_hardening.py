@@ -138,7 +138,7 @@ def test_tracker_reset_starts_a_new_sequence():
 
 
 def test_sixteen_bit_images_are_scaled_not_clipped(tmp_path):
-    from layout.monolayout import load_image
+    from layout.images import load_image
 
     grey = np.full((8, 8), 32768, np.uint16)  # half of the 16-bit range
     Image.fromarray(grey).save(tmp_path / "g16.png")
@@ -197,7 +197,7 @@ def _write_garbage(path: Path) -> None:
 )
 def test_pickled_checkpoints_are_called_refused(tmp_path, write, message):
     from bevcore.errors import InputFormatError
-    from layout.monolayout import load_weights_file
+    from bevcore.checkpoints import load_weights_file
 
     path = tmp_path / "w.pt"
     write(path)

@@ -24,7 +24,7 @@ from bevapps.forecast_online_report import format_online_report, model_ratios, o
 from bevapps.forecasters import make_forecaster
 from bevapps.kitti import KittiTracking
 from bevcore.errors import BevappsError
-from forecast.metrics import displacement_errors
+from forecast.evaluation.metrics import displacement_errors
 
 CELL_M = 0.3125  # one cell of the default BevGrid
 FRAMES = 60

@@ -32,10 +32,10 @@ def scene_root(tmp_path_factory):
 
 
 def test_ground_truth_tracks_through_the_online_path_give_the_eval_forecast_forecasts(scene_root):
-    from forecast.evaluation import predict_windows
-    from forecast.infer_adapter import AdapterConfig
-    from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
-    from forecast.windows import WindowConfig
+    from forecast.evaluation.evaluate import predict_windows
+    from forecast.inputs.adapter import AdapterConfig
+    from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from forecast.inputs.windows import WindowConfig
 
     torch.manual_seed(0)
     dataset = KittiTracking(scene_root)

@@ -14,8 +14,8 @@ import torch
 from bevapps.cli import main
 from bevapps.commands.common import bundled_kitti_root
 from bevapps.synth.writer import GENERATOR, SYNTH_FORMAT_VERSION
-from forecast.model import ConvLSTMENet
-from forecast.train_cached import load_cache
+from forecast.network.model import ConvLSTMENet
+from forecast.train.cached import load_cache
 
 FRAMES = 60
 REPO = Path(__file__).resolve().parents[2]

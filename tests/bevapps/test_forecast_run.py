@@ -304,7 +304,7 @@ def test_monolayout_source_tracks_the_given_layouts(synth_root, tmp_path):
 def test_monolayout_source_runs_the_network_on_the_images(synth_root, tmp_path):
     import torch
 
-    from layout.monolayout import monolayout_road_vehicle
+    from layout.network.monolayout import monolayout_road_vehicle
 
     torch.manual_seed(0)
     model = monolayout_road_vehicle(512).optimise_for_inference()

@@ -36,7 +36,7 @@ def assets(tmp_path_factory) -> dict[str, Path]:
     """Made once: a 128 px MonoLayout checkpoint, a pickled-code checkpoint, images."""
     import torch
 
-    from layout.monolayout import monolayout_road_vehicle, monolayout_vehicle
+    from layout.network.monolayout import monolayout_road_vehicle, monolayout_vehicle
 
     d = tmp_path_factory.mktemp("assets")
     torch.manual_seed(0)

@@ -26,7 +26,7 @@ SAMPLE = Path(__file__).resolve().parents[2] / "bevapps" / "data" / "kitti_sampl
 def model_file(tmp_path_factory) -> Path:
     import torch
 
-    from layout.monolayout import monolayout_vehicle
+    from layout.network.monolayout import monolayout_vehicle
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("model") / "model.pt"

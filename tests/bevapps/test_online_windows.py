@@ -17,8 +17,8 @@ from bevapps.forecasters import make_forecaster
 from bevapps.kitti import KittiTracking
 from bevapps.online_windows import conditioned_windows, online_split_cache, online_window_cache
 from bevcore.errors import BevappsError
-from forecast.conditioning import HistoryConditioning
-from forecast.train_cached import WindowCache, load_cache
+from forecast.network.conditioning import HistoryConditioning
+from forecast.train.cached import WindowCache, load_cache
 from tests.bevapps.test_forecast_online_eval import made_root  # noqa: F401  (a fixture)
 from tests.bevapps.test_forecast_residual_cli import tiny_config, tiny_root
 

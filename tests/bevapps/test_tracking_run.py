@@ -303,7 +303,7 @@ def test_track_source_monolayout_runs_the_network_on_image_02(tmp_path, sample_r
     import torch
     from PIL import Image
 
-    from layout.monolayout import monolayout_vehicle
+    from layout.network.monolayout import monolayout_vehicle
 
     root = tmp_path / "kitti"
     for sub in ("calib", "label_02", "ego_pose_orbslam3"):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from forecast.infer_adapter import (
+from forecast.inputs.adapter import (
     CHANNELS,
     AdapterConfig,
     InferAdapter,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from bevcore.errors import BevappsError
-from forecast.grids import InferGrid, ground_transforms, output_grid, resample, transform_points_xz
+from forecast.inputs.grids import InferGrid, ground_transforms, output_grid, resample, transform_points_xz
 from layout import BevGrid
 
 

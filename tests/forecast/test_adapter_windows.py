@@ -8,7 +8,7 @@ import pytest
 
 from bevapps.forecast_data import load_forecast_data_config, make_windows, scene_from_kitti
 from bevapps.kitti import KittiTracking
-from forecast.dataset import (
+from forecast.inputs.dataset import (
     ForecastSample,
     ForecastWindows,
     SceneSequence,
@@ -20,7 +20,7 @@ from forecast.dataset import (
     window_for,
 )
 from bevcore.errors import BevappsError
-from forecast.infer_adapter import AdapterConfig
+from forecast.inputs.adapter import AdapterConfig
 from layout import BevGrid, Layout
 from layout.raster import rasterise_boxes
 from tracking.types import Detections

@@ -1,4 +1,4 @@
-"""forecast.conditioning: the fitted history and the stationary gate, by hand-worked cases."""
+"""forecast.network.conditioning: the fitted history and the stationary gate, by hand-worked cases."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from bevcore.errors import BevappsError
 from forecast.baselines import least_squares_velocity
-from forecast.conditioning import (
+from forecast.network.conditioning import (
     RAW,
     HistoryConditioning,
     conditioned_forecast,

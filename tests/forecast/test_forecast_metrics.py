@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forecast.metrics import (
+from forecast.evaluation.metrics import (
     displacement_errors,
     format_metric_table,
     heatmap_peaks,
@@ -108,7 +108,7 @@ def test_shape_errors_and_table():
 
 
 def test_turning_windows_hand_worked():
-    from forecast.metrics import turning_windows
+    from forecast.evaluation.metrics import turning_windows
 
     k = np.arange(10.0)
     hist = np.stack([np.zeros(10), 1.0 * k], -1)  # 10 m/s straight ahead
@@ -130,7 +130,7 @@ def test_turning_windows_hand_worked():
 def test_best_of_k_takes_the_candidate_closest_at_each_horizon():
     """Argoverse's minADE / minFDE: at each horizon the candidate with the lowest error there,
     and that candidate's ADE (not the lowest ADE of any candidate)."""
-    from forecast.metrics import summarise_best_of_k
+    from forecast.evaluation.metrics import summarise_best_of_k
 
     e = np.zeros((1, 2, 30))
     e[0, 0] = 0.5  # 0.5 m off all the way

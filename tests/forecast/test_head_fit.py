@@ -1,4 +1,4 @@
-"""The offset head's fit on recorded roll-outs (forecast.head_fit), on 32² grids."""
+"""The offset head's fit on recorded roll-outs (forecast.train.head_fit), on 32² grids."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from forecast.head_fit import fit_offset_head, head_deviations, record_head_inputs
-from forecast.model import ConvLSTMENet
-from forecast.train_cached import rollout_positions, selection_score
+from forecast.train.head_fit import fit_offset_head, head_deviations, record_head_inputs
+from forecast.network.model import ConvLSTMENet
+from forecast.train.cached import rollout_positions, selection_score
 from bevcore.errors import BevappsError
 from tests.forecast.test_train_cached import ADAPTER, MODEL, cache_of, track
 

@@ -8,8 +8,8 @@ from torch import nn
 
 from bevcore.errors import BevappsError
 from forecast import InferNet
-from forecast.infer_adapter import AdapterConfig, rollout_input
-from forecast.infer_net import load_official_checkpoint, save_official_checkpoint
+from forecast.inputs.adapter import AdapterConfig, rollout_input
+from forecast.network.infer_net import load_official_checkpoint, save_official_checkpoint
 
 
 

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from bevcore.errors import BevappsError, InputFormatError
-from forecast.convlstm import ConvLSTMCell
-from forecast.enet import ENet, ENetConfig, parse_block
-from forecast.infer_adapter import AdapterConfig, minmax_normalise
-from forecast.model import ConvLSTMENet, ForecastModelConfig, RolloutState, heatmap_positions
+from forecast.network.convlstm import ConvLSTMCell
+from forecast.network.enet import ENet, ENetConfig, parse_block
+from forecast.inputs.adapter import AdapterConfig, minmax_normalise
+from forecast.network.model import ConvLSTMENet, ForecastModelConfig, RolloutState, heatmap_positions
 from layout.grid import BevGrid
 
 
@@ -291,7 +291,7 @@ def test_rollout_state_is_reusable():
 def line_frames(n: int = 32, t: int = 4, start=(-3.0, 10.0), step=(0.5, 1.5), sigma_m: float = 1.5):
     """Observed frames of a target on a straight line (Gaussian target channel, empty context)
     and its positions over the next 30 frames."""
-    from forecast.infer_adapter import gaussian_heatmaps
+    from forecast.inputs.adapter import gaussian_heatmaps
 
     grid = BevGrid(n)
     xz = np.asarray(start) + np.arange(t + 30)[:, None] * np.asarray(step)
@@ -301,7 +301,7 @@ def line_frames(n: int = 32, t: int = 4, start=(-3.0, 10.0), step=(0.5, 1.5), si
 
 
 def test_shift_maps_hand_worked():
-    from forecast.model import shift_maps
+    from forecast.network.model import shift_maps
 
     grid = BevGrid(32)  # 1.25 m cells
     m = torch.zeros(1, 1, 32, 32)

@@ -1,4 +1,4 @@
-"""The K modes around the top forecast (forecast.modes): hand-worked cases and a fit."""
+"""The K modes around the top forecast (forecast.evaluation.modes): hand-worked cases and a fit."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bevcore.errors import BevappsError
-from forecast.modes import ModeSpread, fit_mode_spread, mode_errors, trajectory_modes
+from forecast.evaluation.modes import ModeSpread, fit_mode_spread, mode_errors, trajectory_modes
 
 F = 30
 

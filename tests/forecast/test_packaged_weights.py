@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from forecast.infer_adapter import gaussian_heatmaps
-from forecast.model import DEFAULT_WEIGHTS, ConvLSTMENet
+from forecast.inputs.adapter import gaussian_heatmaps
+from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
 from layout.grid import BevGrid
 
 

@@ -1,4 +1,4 @@
-"""The road view of the offset head (forecast.road_view): hand-worked samples on small grids, its
+"""The road view of the offset head (forecast.inputs.road_view): hand-worked samples on small grids, its
 symmetries, and the model with it (a widened head starts as the head it came from)."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps
-from forecast.model import ConvLSTMENet, ForecastModelConfig
-from forecast.road_view import ROAD_VIEW_ACROSS_M, ROAD_VIEW_AHEAD_M, road_view, road_view_points, road_view_size
-from forecast.train_cached import residual_start_model, rollout_positions
+from forecast.inputs.adapter import AdapterConfig, gaussian_heatmaps
+from forecast.network.model import ConvLSTMENet, ForecastModelConfig
+from forecast.inputs.road_view import ROAD_VIEW_ACROSS_M, ROAD_VIEW_AHEAD_M, road_view, road_view_points, road_view_size
+from forecast.train.cached import residual_start_model, rollout_positions
 from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 

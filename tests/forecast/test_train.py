@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from forecast.dataset import ForecastSample, collate_samples
-from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps
-from forecast.model import ConvLSTMENet, ForecastModelConfig
-from forecast.train import (
+from forecast.inputs.dataset import ForecastSample, collate_samples
+from forecast.inputs.adapter import AdapterConfig, gaussian_heatmaps
+from forecast.network.model import ConvLSTMENet, ForecastModelConfig
+from forecast.train.heatmap import (
     ForecastTrainConfig,
     ForecastTrainer,
     evaluate_methods,

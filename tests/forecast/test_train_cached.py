@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from forecast.baselines import constant_turn_rate
-from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps
-from forecast.model import ConvLSTMENet, ForecastModelConfig
-from forecast.moving_frame import fit_frame_motion
-from forecast.offset_head import OffsetHead, kinematic_features
-from forecast.train_cached import (
+from forecast.inputs.adapter import AdapterConfig, gaussian_heatmaps
+from forecast.network.model import ConvLSTMENet, ForecastModelConfig
+from forecast.network.moving_frame import fit_frame_motion
+from forecast.network.offset_head import OffsetHead, kinematic_features
+from forecast.train.cached import (
     CachedTrainConfig,
     WindowCache,
     load_cache,

@@ -1,4 +1,4 @@
-"""Weight averaging of MonoLayout checkpoints (layout/averaging.py) and `bevapps export-layout`."""
+"""Weight averaging of MonoLayout checkpoints (layout/network/averaging.py) and `bevapps export-layout`."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import torch
 
 from bevapps.cli import main
 from bevcore.errors import BevappsError, InputFormatError
-from layout.averaging import average_checkpoints, average_state_dicts
+from layout.network.averaging import average_checkpoints, average_state_dicts
 from layout.model_config import MonoLayoutConfig
-from layout.monolayout import MonoLayout
+from layout.network.monolayout import MonoLayout
 
 
 def test_state_dicts_average_entry_by_entry_and_counters_come_from_the_last():

@@ -1,4 +1,4 @@
-"""Test-time flip averaging (layout.flip_average) on a small seeded network."""
+"""Test-time flip averaging (layout.network.flip_average) on a small seeded network."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from layout.flip_average import occupancy_probabilities
+from layout.network.flip_average import occupancy_probabilities
 from layout.images import load_image
-from layout.monolayout import monolayout_road_vehicle
+from layout.network.monolayout import monolayout_road_vehicle
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,9 @@ import torch.nn.functional as F
 from PIL import Image
 
 from bevcore.errors import BevappsError, InputFormatError
-from layout.monolayout import MonoLayout, MonoLayoutConfig, PatchDiscriminator
+from layout.model_config import MonoLayoutConfig
+from layout.network.blocks import PatchDiscriminator
+from layout.network.monolayout import MonoLayout
 from layout.train import (
     DataSection,
     LayoutDataset,

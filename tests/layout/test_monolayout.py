@@ -23,14 +23,10 @@ from PIL import Image
 
 from bevcore.errors import BevappsError
 from layout import BevGrid, InputFormatError, Layout, MonoLayout
-from layout.monolayout import (
-    MonoLayoutConfig,
-    load_image,
-    load_official_discriminator,
-    monolayout_road,
-    monolayout_road_vehicle,
-    monolayout_vehicle,
-)
+from layout.images import load_image
+from layout.model_config import MonoLayoutConfig
+from layout.network.monolayout import monolayout_road, monolayout_road_vehicle, monolayout_vehicle
+from layout.network.official import load_official_discriminator
 
 from .test_resnet import torchvision_resnet18_keys
 

@@ -15,13 +15,9 @@ from PIL import Image
 
 from bevcore.errors import BevappsError
 from layout import InputFormatError, MonoLayout
-from layout.monolayout import (
-    load_image,
-    load_weights_file,
-    monolayout_road,
-    monolayout_road_vehicle,
-    monolayout_vehicle,
-)
+from bevcore.checkpoints import load_weights_file
+from layout.images import load_image
+from layout.network.monolayout import monolayout_road, monolayout_road_vehicle, monolayout_vehicle
 
 from .test_monolayout import make_image_file, make_official_folders, official_preprocess
 

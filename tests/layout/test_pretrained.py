@@ -11,7 +11,7 @@ import torch
 
 from layout import MonoLayout
 from layout.metrics import frame_iou
-from layout.monolayout import default_weights_path
+from layout.network.monolayout import default_weights_path
 from layout.train import read_layout_file
 
 FRAME = Path(__file__).resolve().parents[1] / "data" / "synth_frame"

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from bevcore.errors import InputFormatError
-from layout.resnet import check_state_dict, load_resnet_state_dict, resnet18
+from layout.network.resnet import check_state_dict, load_resnet_state_dict, resnet18
 
 BN = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 

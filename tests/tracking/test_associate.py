@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from tracking.associate import get_association, greedy_iou, hungarian_iou, mask_iou, no_association
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from tracking.hota import ALPHAS, HotaAccumulator, HotaCounts, combine_counts, similarity
 from tracking.metrics import FrameTruth, MotAccumulator, summarise
 

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from layout.errors import BevappsError
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 from tracking.blobs import BlobConfig, extract_blobs

@@ -1,6 +1,6 @@
 """Cheap training of the forecaster's residual: cached window tensors and a position loss.
 
-Why this exists beside :class:`forecast.train.ForecastTrainer`: on one shared CPU core the
+Why this exists beside :class:`forecast.train.heatmap.ForecastTrainer`: on one shared CPU core the
 earlier trainer spent ~1.8 s per iteration of 8 windows, much of it re-rendering every
 window's 10 × 5 × 128 × 128 input planes and 30 target heatmaps at every visit, and its
 loss was mostly a heatmap KL whose gradient towards a sub-cell move of the target is
@@ -12,12 +12,12 @@ faint. Here:
   true future centres. :func:`save_cache` / :func:`load_cache` keep them between runs.
 * **Every iteration is the test-time computation**: :meth:`ConvLSTMENet.precondition_prepared`
   on the 10 observed frames, then the frozen-context roll-out of 30 steps feeding back the
-  model's own heatmaps (no teacher forcing), exactly what :func:`forecast.evaluation.predict_windows`
+  model's own heatmaps (no teacher forcing), exactly what :func:`forecast.evaluation.evaluate.predict_windows`
   and ``bevapps forecast`` run.
 * **The loss is on positions, in metres**: the Huber loss (``huber_delta_m``) of each of the
   30 read-out positions (soft-argmax + frame offset) to the true centre: ADE itself, robust
   to the few windows no model can predict. With ``[model] offset_head`` the read-out moves
-  one-to-one with the learned increment of the prior's centre (:mod:`forecast.offset_head`).
+  one-to-one with the learned increment of the prior's centre (:mod:`forecast.network.offset_head`).
 * Lateral mirroring (x → −x, columns flipped, the pooled grid being symmetric), seeded
   shuffling, Adam with gradient clipping, validation every ``val_every_iterations`` by the
   same criterion as the trainer (:func:`selection_score`: the mean over the validation sets
@@ -44,10 +44,10 @@ from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.checkpoints import load_weights_file, save_torch_atomic
 from bevcore.errors import BevappsError, InputFormatError
 from forecast.baselines import BASELINES
-from forecast.infer_adapter import AdapterConfig
-from forecast.metrics import displacement_errors, summarise_errors
-from forecast.model import ConvLSTMENet
-from forecast.model_config import ForecastModelConfig
+from forecast.inputs.adapter import AdapterConfig
+from forecast.evaluation.metrics import displacement_errors, summarise_errors
+from forecast.network.model import ConvLSTMENet
+from forecast.network.config import ForecastModelConfig
 
 __all__ = [
     "CACHE_FORMAT",
@@ -95,7 +95,7 @@ class WindowCache:
 @torch.no_grad()
 def build_cache(model: ConvLSTMENet, dataset: Any, batch: int = 16,
                 log: Callable[[str], None] | None = None) -> WindowCache:
-    """Render every window of ``dataset`` (a :class:`forecast.dataset.ForecastWindows` or a
+    """Render every window of ``dataset`` (a :class:`forecast.inputs.dataset.ForecastWindows` or a
     concatenation of them) once and keep what the encoder reads.
 
     Args:

@@ -1,13 +1,13 @@
 """The forecaster's roll-out: feeding its own heatmaps back for the future frames.
 
 :func:`continue_rollout` continues a :class:`RolloutState` (what
-:meth:`forecast.model.ConvLSTMENet.precondition` returns) for ``steps`` frames: each step's
-input is :func:`forecast.infer_adapter.rollout_input` of the previous heatmap (min–max
+:meth:`forecast.network.model.ConvLSTMENet.precondition` returns) for ``steps`` frames: each step's
+input is :func:`forecast.inputs.adapter.rollout_input` of the previous heatmap (min–max
 normalised) with the context frozen at the last observed frame or taken from given future
 frames; training may replace the fed-back map by the true one under a teacher-forcing mask.
 :func:`frozen_rollout` is the same computation for the test-time case (frozen context, no
 teacher forcing) without recomputing what does not change. :class:`Forecast` is the result
-of :meth:`forecast.model.ConvLSTMENet.rollout`.
+of :meth:`forecast.network.model.ConvLSTMENet.rollout`.
 """
 
 from __future__ import annotations
@@ -21,15 +21,15 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from bevcore.errors import BevappsError
-from forecast.convlstm import LSTMState
-from forecast.infer_adapter import AdapterConfig, minmax_normalise, rollout_input
-from forecast.model_config import FLOAT32_TINY, TINY_BELOW
-from forecast.moving_frame import shift_maps
-from forecast.offset_head import HeadInput
+from forecast.network.convlstm import LSTMState
+from forecast.inputs.adapter import AdapterConfig, minmax_normalise, rollout_input
+from forecast.network.config import FLOAT32_TINY, TINY_BELOW
+from forecast.network.moving_frame import shift_maps
+from forecast.network.offset_head import HeadInput
 from layout.grid import BevGrid
 
 if TYPE_CHECKING:
-    from forecast.model import ConvLSTMENet
+    from forecast.network.model import ConvLSTMENet
 
 __all__ = ["Forecast", "RolloutState", "continue_rollout", "frozen_rollout"]
 

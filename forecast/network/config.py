@@ -1,7 +1,7 @@
 """The ``[model]`` configuration of the ConvLSTM-ENet forecaster and its numeric constants.
 
 :class:`ForecastModelConfig` is what a checkpoint stores as its ``config`` and what
-``configs/forecast.toml``'s ``[model]`` table fills; the network is :mod:`forecast.model`.
+``configs/forecast.toml``'s ``[model]`` table fills; the network is :mod:`forecast.network.model`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import numpy as np
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.ranges import check_ranges
-from forecast.enet import ENetConfig, parse_block
-from forecast.infer_adapter import CHANNELS
+from forecast.network.enet import ENetConfig, parse_block
+from forecast.inputs.adapter import CHANNELS
 from layout.grid import BevGrid
 
 __all__ = [
@@ -48,7 +48,7 @@ class ForecastModelConfig:
 
     grid_size / grid_range_m: the BEV grid the model runs on (:class:`BevGrid`; side a
     multiple of 8; the adapter's native grid). The input is the adapter's five channels
-    (:data:`forecast.infer_adapter.CHANNELS`, target first). widths … dropout: the ENet
+    (:data:`forecast.inputs.adapter.CHANNELS`, target first). widths … dropout: the ENet
     (:class:`ENetConfig`).
     lstm_kernel: ConvLSTM gate kernel. input_pool: the network runs on the inputs
     average-pooled by this factor and its scores are bilinearly upsampled back to the grid
@@ -79,7 +79,7 @@ class ForecastModelConfig:
     prior_sigma_m: ``"cv"`` only: a Gaussian log-prior of this sigma at the frame centre is
     added to the scores, and the output layer starts at zero, so an untrained network *is*
     the constant-velocity forecast and training learns the correction (0 = no prior).
-    offset_head: hidden width of the residual read-out (:class:`forecast.offset_head.OffsetHead`;
+    offset_head: hidden width of the residual read-out (:class:`forecast.network.offset_head.OffsetHead`;
     0 = none, the checkpoints before it). With it, every step moves the prior's centre from
     the frame centre by a learned sub-cell deviation (a polynomial in time whose
     coefficients the head reads from the recurrent states and the observed track),
@@ -87,7 +87,7 @@ class ForecastModelConfig:
     at zero, so the untrained model is still exactly its prior.
     offset_road_view: the offset head also reads the context channels of the last observed
     frame sampled on a heading-aligned pattern ahead of the target
-    (:func:`forecast.road_view.road_view`; False: the checkpoints before it, channel means only).
+    (:func:`forecast.inputs.road_view.road_view`; False: the checkpoints before it, channel means only).
     """
 
     grid_size: int = 128

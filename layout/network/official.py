@@ -15,23 +15,25 @@ import re
 from collections.abc import Callable, Mapping, Sequence
 from os import PathLike
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor
 
 from bevcore.checkpoints import load_checked, load_weights_file
 from bevcore.errors import BevappsError, InputFormatError
-from layout.blocks import PatchDiscriminator
+from layout.network.blocks import PatchDiscriminator
 from layout.model_config import KINDS, MonoLayoutConfig, parse_kinds
 
-if TYPE_CHECKING:
-    from layout.monolayout import MonoLayout
 
 __all__ = ["OFFICIAL_KIND_NAMES", "load_official_discriminator", "load_official_folder",
            "official_state_dicts", "save_official"]
 
 OFFICIAL_KIND_NAMES = {"road": "static", "vehicle": "dynamic"}
+
+#: A :class:`~layout.network.monolayout.MonoLayout` (typed by its base so that this module, which
+#: MonoLayout's checkpoint methods call, does not import it back).
+Model = TypeVar("Model", bound=torch.nn.Module)
 
 _DECODER_PARTS = {"conv1": 0, "bn1": 1, "conv2": 3, "bn2": 4}  # official index within a stage of 5
 _DECODER_STAGE_RE = re.compile(r"stages\.(\d+)\.(conv1|bn1|conv2|bn2)\.(.+)")
@@ -105,10 +107,10 @@ def load_official_discriminator(path: str | PathLike) -> PatchDiscriminator:
     return disc
 
 
-def load_official_folder(build: Callable[[MonoLayoutConfig], MonoLayout], folder: str | PathLike,
-                         kind: str | Sequence[str] | None = None, *, range_m: float = 40.0) -> MonoLayout:
+def load_official_folder(build: Callable[[MonoLayoutConfig], Model], folder: str | PathLike,
+                         kind: str | Sequence[str] | None = None, *, range_m: float = 40.0) -> Model:
     """Read an official MonoLayout weights folder into a new model (see
-    :meth:`layout.monolayout.MonoLayout.from_official`, which calls this with ``build=MonoLayout``).
+    :meth:`layout.network.monolayout.MonoLayout.from_official`, which calls this with ``build=MonoLayout``).
 
     Args:
         build: makes the (untrained) model of a config.
@@ -175,11 +177,11 @@ def load_official_folder(build: Callable[[MonoLayoutConfig], MonoLayout], folder
 
 
 
-def official_state_dicts(model: MonoLayout) -> dict[str, dict[str, Any]]:
+def official_state_dicts(model: torch.nn.Module) -> dict[str, dict[str, Any]]:
     """{file name: state dict} of ``model`` in the official layout (``encoder.pth`` with height/width …).
 
     Args:
-        model: the network to convert.
+        model: the MonoLayout to convert.
 
     Returns:
         ``{"encoder.pth": …, "decoder.pth": …}`` for a one-kind model, or ``encoder.pth`` with
@@ -196,11 +198,11 @@ def official_state_dicts(model: MonoLayout) -> dict[str, dict[str, Any]]:
     return files
 
 
-def save_official(model: MonoLayout, folder: str | PathLike) -> list[Path]:
+def save_official(model: torch.nn.Module, folder: str | PathLike) -> list[Path]:
     """Write ``model`` in the official folder layout (readable by the official test.py); returns the files.
 
     Args:
-        model: the network to write.
+        model: the MonoLayout to write.
         folder: the output folder (created with its parents if missing); files of the same names
             in it are overwritten.
 

@@ -35,7 +35,7 @@ from bevcore.checks import check_shape
 from bevcore.constants import KITTI_CAMERA_HEIGHT_M
 from bevcore.errors import BevappsError
 from bevcore.ranges import check_ranges
-from forecast.grids import GRID_MODES, InferGrid, output_grid, resample, transform_points_xz
+from forecast.inputs.grids import GRID_MODES, InferGrid, output_grid, resample, transform_points_xz
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 from layout.types import Layout
@@ -65,7 +65,7 @@ class AdapterConfig:
     """How channels are made (``[adapter]`` of ``configs/forecast.toml``).
 
     grid: ``"native"`` (our grid, 128² at 0.3125 m by default) or ``"infer"`` (INFER's 256²
-    at 0.5 m, see :mod:`forecast.grids` for where our square is placed). target:
+    at 0.5 m, see :mod:`forecast.inputs.grids` for where our square is placed). target:
     ``"heatmap"`` (Gaussian, peak 1 at the blob centre, σ = ``sigma_m`` metres) or
     ``"mask"`` (the target's blob). context: ``"frozen"`` or ``"per-frame"`` during the
     roll-out. ego_compensation: express every frame of a window in the camera frame of
@@ -261,7 +261,7 @@ def observed_inputs(
     """The forecaster's inputs for B targets observed over the same T frames.
 
     The one place where they are made: the forecasting windows of training and
-    ``eval-forecast`` (:func:`forecast.dataset.build_sample`) and the online forecaster of
+    ``eval-forecast`` (:func:`forecast.inputs.dataset.build_sample`) and the online forecaster of
     ``bevapps forecast`` and the demo (:class:`bevapps.forecast_run.OnlineForecaster`) both
     call it, so that the same layouts and target histories give the same model inputs.
 
@@ -400,7 +400,7 @@ class InferAdapter:
 
     The per-frame entry point for online use (``bevapps forecast``): ``frame_channels``
     renders one frame for a batch of track ids. Windows for training and evaluation are
-    made by :mod:`forecast.dataset` with the same :func:`render_channels`.
+    made by :mod:`forecast.inputs.dataset` with the same :func:`render_channels`.
     """
 
     config: AdapterConfig = field(default_factory=AdapterConfig)

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from bevcore.errors import BevappsError, InputFormatError
-from layout.monolayout import MonoLayout
+from layout.network.monolayout import MonoLayout
 
 __all__ = ["average_checkpoints", "average_state_dicts"]
 

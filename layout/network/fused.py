@@ -1,4 +1,4 @@
-"""The inference form of MonoLayout's decoder (:meth:`layout.blocks.LayoutDecoder.fused`).
+"""The inference form of MonoLayout's decoder (:class:`FusedDecoder`).
 
 Batch norms are folded into the convolutions (torch's ``fuse_conv_bn_weights``) and each
 "nearest 2x up-sample, then 3x3 convolution" pair runs as one sub-pixel convolution at the lower
@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 if TYPE_CHECKING:
-    from layout.blocks import LayoutDecoder
+    from layout.network.blocks import LayoutDecoder
 
 __all__ = ["FusedDecoder"]
 
@@ -52,8 +52,7 @@ class FusedDecoder:
 
     Batch norms are folded into the convolutions and each "up-sample, convolve" pair is done as
     one sub-pixel convolution at the lower resolution (the same function, to float rounding;
-    fewer and larger kernels), in channels-last memory format. Built by
-    :meth:`LayoutDecoder.fused`; a snapshot of the weights at that moment. Calling it maps
+    fewer and larger kernels), in channels-last memory format. A snapshot of the weights at that moment. Calling it maps
     (B, 128, h, w) features to (B, 2, 32h, 32w) logits, as the decoder does.
 
     Args:

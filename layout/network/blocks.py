@@ -1,21 +1,18 @@
 """MonoLayout's building blocks: the encoder (ResNet-18 trunk + two reflection-padded convolutions),
 the decoder stages and head, and the patch discriminator. Architecture: docs/layout.md; the
-module names keep the official checkpoints' parameter names (see :mod:`layout.official`)."""
+module names keep the official checkpoints' parameter names (see :mod:`layout.network.official`)."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from os import PathLike
-from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from layout.resnet import ResNet, load_resnet_state_dict, resnet18
+from layout.network.resnet import ResNet, load_resnet_state_dict, resnet18
 
-if TYPE_CHECKING:
-    from layout.fused import FusedDecoder
 
 __all__ = ["INPUT_MEAN", "INPUT_STD", "DecoderStage", "LayoutDecoder", "MonoLayoutEncoder", "PatchDiscriminator",
            "ReflectConv3x3"]
@@ -156,19 +153,6 @@ class LayoutDecoder(nn.Module):
         for stage in self.stages:
             x = stage(x)
         return self.head(x)
-
-    def fused(self, dtype: torch.dtype | None = None) -> "FusedDecoder":
-        """The inference form of this decoder (eval-mode batch norm): see :class:`layout.fused.FusedDecoder`.
-
-        Args:
-            dtype: the floating type of the fused weights (None: that of this decoder's).
-
-        Returns:
-            A new :class:`~layout.fused.FusedDecoder` built from this decoder's current weights.
-        """
-        from layout.fused import FusedDecoder
-
-        return FusedDecoder(self, dtype)
 
 
 class PatchDiscriminator(nn.Module):

@@ -1,8 +1,8 @@
 """MonoLayout (Mani et al., WACV 2020) in plain PyTorch: the network, its checkpoints, named factories.
 
-Architecture and usage: docs/layout.md. The building blocks are in :mod:`layout.blocks`, the
+Architecture and usage: docs/layout.md. The building blocks are in :mod:`layout.network.blocks`, the
 config in :mod:`layout.model_config`, image pre-processing in :mod:`layout.images` and the
-official weight files in :mod:`layout.official`; this module re-exports their public names.
+official weight files in :mod:`layout.network.official`; this module re-exports their public names.
 H and W must be multiples of 128 (ResNet stride 32 × two 2× max-pools) for the layout side to
 be exactly a quarter of the input side: 512 → 128, 1024 → 256. Every weight file is read with
 ``torch.load(..., map_location="cpu", weights_only=True)`` (:mod:`bevcore.checkpoints`).
@@ -27,14 +27,14 @@ from bevcore.checkpoints import (
     load_checked,
     load_weights_file,
     quantise_state_dict,
-    refused_pickle,  # noqa: F401 - re-exported (see below)
     save_torch_atomic,
     unpickler_reason,
 )
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
-from layout.flip_average import occupancy_probabilities
-from layout.blocks import (
+from layout.network.flip_average import occupancy_probabilities
+from layout.network.fused import FusedDecoder
+from layout.network.blocks import (
     INPUT_MEAN,
     INPUT_STD,
     DecoderStage,
@@ -46,7 +46,7 @@ from layout.blocks import (
 from layout.grid import BevGrid
 from layout.images import ImageSource, load_image, to_8bit
 from layout.model_config import INPUT_MULTIPLE_PX, KINDS, MonoLayoutConfig, check_input_size, parse_kinds
-from layout.official import (
+from layout.network.official import (
     OFFICIAL_KIND_NAMES,
     load_official_discriminator,
     load_official_folder,
@@ -58,35 +58,13 @@ from layout.types import Layout
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
-    "INPUT_MEAN",
-    "INPUT_MULTIPLE_PX",
-    "INPUT_STD",
-    "KINDS",
-    "OFFICIAL_KIND_NAMES",
-    "DecoderStage",
-    "ImageSource",
-    "LayoutDecoder",
+    "DEFAULT_WEIGHTS_NAME",
     "MonoLayout",
-    "MonoLayoutConfig",
-    "MonoLayoutEncoder",
-    "PatchDiscriminator",
-    "ReflectConv3x3",
-    "check_input_size",
     "default_weights_path",
-    "load_image",
-    "load_official_discriminator",
-    "load_weights_file",
     "monolayout_road",
     "monolayout_road_vehicle",
     "monolayout_vehicle",
-    "parse_kinds",
-    "to_8bit",
 ]
-
-# ``load_weights_file``, ``refused_pickle`` and ``_unpickler_reason`` are re-exported for
-# forecast/infer_net.py, forecast/model.py and forecast/train.py, which import them from here;
-# their home is bevcore.checkpoints (convert those imports, then drop these names).
-_unpickler_reason = unpickler_reason
 
 CHECKPOINT_FORMAT = "bevapps.monolayout"
 CHECKPOINT_VERSION = 1
@@ -182,7 +160,7 @@ class MonoLayout(nn.Module):
             device: where to move the model (None: where it is).
             dtype: ``torch.float32``, ``float16`` (CUDA only) or ``bfloat16`` (None: keep the current one).
             compile: run :meth:`logits` through ``torch.compile``.
-            fuse: run the decoders as :class:`layout.fused.FusedDecoder` (batch norm folded, sub-pixel
+            fuse: run the decoders as :class:`layout.network.fused.FusedDecoder` (batch norm folded, sub-pixel
                 up-sampling) and the whole network in channels-last memory format: the same layouts,
                 to float rounding, faster. It snapshots the weights: call this again after changing
                 them; :meth:`train` drops it.
@@ -199,7 +177,7 @@ class MonoLayout(nn.Module):
         self.to(device=device, dtype=dtype).eval()
         if fuse:
             self.to(memory_format=torch.channels_last)
-        self._fused = {kind: decoder.fused() for kind, decoder in self.decoders.items()} if fuse else None
+        self._fused = {kind: FusedDecoder(decoder) for kind, decoder in self.decoders.items()} if fuse else None
         forward = self._forward_fused if fuse else self.forward
         self._logits_fn = torch.compile(forward) if compile else forward
         return self
@@ -233,7 +211,7 @@ class MonoLayout(nn.Module):
 
         A single image gives one :class:`Layout`, a list gives a list. Frame ``i`` of the
         list gets ``frame = frames[i]`` (default ``i``) and ``time_s = frame / frame_rate_hz``.
-        Eval mode, on the model's device and dtype; softmax in float32 (``flip_average``: layout.flip_average).
+        Eval mode, on the model's device and dtype; softmax in float32 (``flip_average``: layout.network.flip_average).
 
         Args:
             images: one image or a sequence: paths or uint8 arrays (see :func:`~layout.images.load_image`).
@@ -309,7 +287,7 @@ class MonoLayout(nn.Module):
         Raises:
             BevappsError: for an unknown ``kind``.
             InputFormatError: naming the file and the official key names, for a missing folder or file, a
-                missing ``height`` / ``width``, or bad keys (see :func:`~layout.official.load_official_folder`).
+                missing ``height`` / ``width``, or bad keys (see :func:`~layout.network.official.load_official_folder`).
         """
         return load_official_folder(cls, folder, kind, range_m=range_m).to(device).eval()
 
@@ -453,7 +431,7 @@ DEFAULT_WEIGHTS_NAME = "monolayout_synth_road_vehicle_512.pt"
 
 def default_weights_path() -> Path:
     """Where the packaged layout weights lie (``layout/weights/``)."""
-    return Path(__file__).resolve().parent / "weights" / DEFAULT_WEIGHTS_NAME
+    return Path(__file__).resolve().parent.parent / "weights" / DEFAULT_WEIGHTS_NAME
 
 
 def _monolayout(kinds: tuple[str, ...], input_size_px: int | tuple[int, int], range_m: float) -> MonoLayout:

@@ -1,6 +1,6 @@
 """ConvLSTM-ENet forecaster: pre-condition on 1 s of adapter frames, roll out 3 s.
 
-An ENet encoder (:mod:`forecast.enet`), ConvLSTMs on the bottleneck and on the ``N/2`` and
+An ENet encoder (:mod:`forecast.network.enet`), ConvLSTMs on the bottleneck and on the ``N/2`` and
 ``N/4`` skip connections, and ENet's max-unpooling decoder; one step maps the adapter's
 channels of frame ``t`` ``(B, C, N, N)`` to scores of the target's position at ``t + 1``
 ``(B, N, N)``, and the roll-out feeds its own heatmaps back. The network, the moving frame,
@@ -13,9 +13,9 @@ Usage::
     out = model.rollout(steps=30)       # out.heatmaps (T, N, N) / (B, T, N, N)
     out.trajectory_xz_m                 # (T, 2) / (B, T, 2), metres, camera frame
 
-Where the parts live: config :mod:`forecast.model_config`, moving frame and read-outs
-:mod:`forecast.moving_frame`, roll-out :mod:`forecast.rollout`, residual read-out
-:mod:`forecast.offset_head`, checkpoints and the fused copy :mod:`forecast.model_io`.
+Where the parts live: config :mod:`forecast.network.config`, moving frame and read-outs
+:mod:`forecast.network.moving_frame`, roll-out :mod:`forecast.network.rollout`, residual read-out
+:mod:`forecast.network.offset_head`, checkpoints and the fused copy :mod:`forecast.network.checkpoint`.
 """
 
 from __future__ import annotations
@@ -31,11 +31,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from forecast.convlstm import ConvLSTMCell, LSTMState
-from forecast.enet import ENetDecoder, ENetEncoder
-from forecast.infer_adapter import CHANNELS, CONTEXT_MODES, AdapterConfig, gaussian_heatmaps
-from forecast.model_config import FRAMES, POSITION_ESTIMATORS, TINY, TINY_BELOW, ForecastModelConfig
-from forecast.model_io import (
+from forecast.network.convlstm import ConvLSTMCell, LSTMState
+from forecast.network.enet import ENetDecoder, ENetEncoder
+from forecast.inputs.adapter import CHANNELS, CONTEXT_MODES, AdapterConfig, gaussian_heatmaps
+from forecast.network.config import FRAMES, POSITION_ESTIMATORS, TINY, TINY_BELOW, ForecastModelConfig
+from forecast.network.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     DEFAULT_WEIGHTS,
@@ -43,7 +43,7 @@ from forecast.model_io import (
     model_checkpoint,
     model_from_checkpoint,
 )
-from forecast.moving_frame import (
+from forecast.network.moving_frame import (
     fit_frame_motion,
     frame_offsets,
     heatmap_positions,
@@ -52,9 +52,9 @@ from forecast.moving_frame import (
 )
 from bevcore.checkpoints import load_weights_file, save_torch_atomic
 from bevcore.errors import BevappsError
-from forecast.offset_head import ROAD_VIEW_SCALE, HeadInput, OffsetHead, gaussian_log_prior, kinematic_features
-from forecast.road_view import road_view, road_view_size
-from forecast.rollout import Forecast, RolloutState, continue_rollout, frozen_rollout
+from forecast.network.offset_head import ROAD_VIEW_SCALE, HeadInput, OffsetHead, gaussian_log_prior, kinematic_features
+from forecast.inputs.road_view import road_view, road_view_size
+from forecast.network.rollout import Forecast, RolloutState, continue_rollout, frozen_rollout
 from layout.grid import BevGrid
 
 __all__ = [
@@ -201,7 +201,7 @@ class ConvLSTMENet(nn.Module):
     # -- the constant-velocity frame ----------------------------------------------------------------
 
     def shift(self, prepared: Tensor, offset_xz_m: Tensor) -> Tensor:
-        """Translate prepared maps onto a moving frame (:func:`forecast.moving_frame.shift_maps`).
+        """Translate prepared maps onto a moving frame (:func:`forecast.network.moving_frame.shift_maps`).
 
         Args:
             prepared: (B, C, n, n) float maps on the input grid's square (any resolution).
@@ -229,7 +229,7 @@ class ConvLSTMENet(nn.Module):
 
         From the target's observed centres ``history_xz_m`` when given (the tracker's, in the
         frames' camera frame), else from the target channel's centroids (biased where a heatmap
-        is cut by the grid's edge); :func:`forecast.moving_frame.fit_frame_motion`. Zero velocity
+        is cut by the grid's edge); :func:`forecast.network.moving_frame.fit_frame_motion`. Zero velocity
         with one frame.
 
         Args:
@@ -256,7 +256,7 @@ class ConvLSTMENet(nn.Module):
     def frame_offsets(self, anchor_xz_m: Tensor, velocity_xz_m: Tensor, index: Tensor | list[int]) -> Tensor:
         """Offsets of the frames ``index`` frames after the last observed one.
 
-        :func:`forecast.moving_frame.frame_offsets`; the frame centre is the centre of cell
+        :func:`forecast.network.moving_frame.frame_offsets`; the frame centre is the centre of cell
         (N/2, N/2) of the head grid.
 
         Args:
@@ -288,7 +288,7 @@ class ConvLSTMENet(nn.Module):
     def target_heatmaps(self, xz_m: Tensor, offsets_xz_m: Tensor, sigma_m: float) -> tuple[Tensor, Tensor]:
         """The adapter's Gaussian maps of points on their frames, on the head grid.
 
-        :func:`~forecast.infer_adapter.gaussian_heatmaps` (peak 1) of ``xz_m − offsets_xz_m``:
+        :func:`~forecast.inputs.adapter.gaussian_heatmaps` (peak 1) of ``xz_m − offsets_xz_m``:
         training targets and teacher-forcing inputs on the frames the network predicts on.
 
         Args:
@@ -392,7 +392,7 @@ class ConvLSTMENet(nn.Module):
         return torch.softmax(logits.flatten(-2), dim=-1).view_as(logits)
 
     def positions(self, heatmaps: Tensor) -> Tensor:
-        """Heatmaps → positions, by ``config.position`` (:func:`~forecast.moving_frame.heatmap_positions`).
+        """Heatmaps → positions, by ``config.position`` (:func:`~forecast.network.moving_frame.heatmap_positions`).
 
         Args:
             heatmaps: (..., n, n) float probabilities on :attr:`head_grid`.
@@ -457,7 +457,7 @@ class ConvLSTMENet(nn.Module):
     ) -> tuple[Tensor, RolloutState]:
         """Scores of the next ``steps`` frames and the state after them.
 
-        :func:`forecast.rollout.continue_rollout` of this model; see there for the arguments'
+        :func:`forecast.network.rollout.continue_rollout` of this model; see there for the arguments'
         meaning.
 
         Args:
@@ -474,7 +474,7 @@ class ConvLSTMENet(nn.Module):
             ``(scores (B, steps, N, N), state)``.
 
         Raises:
-            BevappsError: see :func:`forecast.rollout.continue_rollout`.
+            BevappsError: see :func:`forecast.network.rollout.continue_rollout`.
         """
         return continue_rollout(self, state, steps, adapter=adapter, future_context=future_context,
                                 teacher_heatmaps=teacher_heatmaps, teacher_mask=teacher_mask,
@@ -517,7 +517,7 @@ class ConvLSTMENet(nn.Module):
         Args:
             prepared: (B, T, 5, n, n) observed frames through :meth:`prepare` (pooled by
                 ``input_pool``, subnormals zeroed): what a training cache stores
-                (:mod:`forecast.train_cached`), so that no window is rendered twice.
+                (:mod:`forecast.train.cached`), so that no window is rendered twice.
             history_xz_m: (B, T, 2) the target's observed centres, metres (needed for
                 ``frame = "cv"``).
             last_observed: (B, 5, N, N) the last observed frame on the input grid, kept in the
@@ -652,11 +652,11 @@ class ConvLSTMENet(nn.Module):
     # -- inference and checkpoints -------------------------------------------------------------------
 
     def fused(self) -> "ConvLSTMENet":
-        """:func:`forecast.model_io.fused_copy`: an eval-mode copy with batch norms folded."""
+        """:func:`forecast.network.checkpoint.fused_copy`: an eval-mode copy with batch norms folded."""
         return fused_copy(self)
 
     def checkpoint(self) -> dict[str, Any]:
-        """The one-file checkpoint payload (:func:`forecast.model_io.model_checkpoint`)."""
+        """The one-file checkpoint payload (:func:`forecast.network.checkpoint.model_checkpoint`)."""
         return model_checkpoint(self)
 
     def save(self, path: str | PathLike, extra: Mapping[str, Any] | None = None) -> Path:
@@ -679,7 +679,7 @@ class ConvLSTMENet(nn.Module):
     def from_checkpoint(
         cls, payload: Mapping[str, Any], path: str | PathLike | None = None, *, grid: BevGrid | None = None
     ) -> "ConvLSTMENet":
-        """:func:`forecast.model_io.model_from_checkpoint` for this class.
+        """:func:`forecast.network.checkpoint.model_from_checkpoint` for this class.
 
         Args:
             payload: the checkpoint dict (:meth:`checkpoint`).
@@ -690,7 +690,7 @@ class ConvLSTMENet(nn.Module):
             The model (training mode, on the CPU).
 
         Raises:
-            InputFormatError: see :func:`forecast.model_io.model_from_checkpoint`.
+            InputFormatError: see :func:`forecast.network.checkpoint.model_from_checkpoint`.
         """
         return model_from_checkpoint(cls, payload, path, grid=grid)
 

@@ -9,8 +9,8 @@ import torch
 from torch import Tensor
 
 from bevcore.errors import BevappsError
-from forecast.infer_adapter import AdapterConfig
-from forecast.model import ConvLSTMENet, heatmap_positions
+from forecast.inputs.adapter import AdapterConfig
+from forecast.network.model import ConvLSTMENet, heatmap_positions
 
 __all__ = ["check_batch_grid", "future_targets", "heatmap_kl_loss", "in_grid", "soft_position_loss"]
 
@@ -75,7 +75,7 @@ def future_targets(model: ConvLSTMENet, adapter: AdapterConfig, batch: Mapping[s
     Args:
         model: the forecaster.
         adapter: the adapter settings (``sigma_m``, metres).
-        batch: a batch of :func:`forecast.dataset.collate_samples` (``future_heatmaps``,
+        batch: a batch of :func:`forecast.inputs.dataset.collate_samples` (``future_heatmaps``,
             ``future_in_grid``, ``future_xz_m``).
         offsets: (B, F, 2) float offsets of the predicted frames, metres
             (:meth:`ConvLSTMENet.output_offsets`).
@@ -110,7 +110,7 @@ def check_batch_grid(model: ConvLSTMENet, batch: Mapping[str, Any]) -> None:
 
     Args:
         model: the forecaster.
-        batch: a batch of :func:`forecast.dataset.collate_samples` (``inputs (B, H, 5, N, N)``).
+        batch: a batch of :func:`forecast.inputs.dataset.collate_samples` (``inputs (B, H, 5, N, N)``).
 
     Returns:
         ``None``.

@@ -19,11 +19,11 @@ from torch.utils.data import DataLoader, Dataset
 
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from forecast.baselines import BASELINES
-from forecast.conditioning import HistoryConditioning, conditioned_forecast
-from forecast.dataset import collate_samples
-from forecast.infer_adapter import AdapterConfig
-from forecast.losses import check_batch_grid, future_targets, heatmap_kl_loss
-from forecast.metrics import (
+from forecast.network.conditioning import HistoryConditioning, conditioned_forecast
+from forecast.inputs.dataset import collate_samples
+from forecast.inputs.adapter import AdapterConfig
+from forecast.network.losses import check_batch_grid, future_targets, heatmap_kl_loss
+from forecast.evaluation.metrics import (
     HorizonMetrics,
     displacement_errors,
     summarise_best_of_k,
@@ -31,8 +31,8 @@ from forecast.metrics import (
     topk_peak_errors,
 )
 from bevcore.errors import BevappsError
-from forecast.model import ConvLSTMENet
-from forecast.modes import trajectory_modes
+from forecast.network.model import ConvLSTMENet
+from forecast.evaluation.modes import trajectory_modes
 
 __all__ = ["WindowPredictions", "evaluate_methods", "format_validation", "predict_windows", "progress_bar",
            "validation_scores", "window_loader"]
@@ -44,7 +44,7 @@ class WindowPredictions:
     :data:`forecast.baselines.BASELINES` method's (W, F, 2) on the same observed centres;
     history_xz_m: (W, T_obs, 2) those centres; topk_errors_m: (W, F) best-of-top-k
     heatmap-peak errors; best_of_k_xz_m: (W, k, F, 2) the model's k candidate trajectories
-    (its K modes, :func:`forecast.modes.trajectory_modes`, as the online forecaster gives them); future_in_grid: (W, F); loss: mean
+    (its K modes, :func:`forecast.evaluation.modes.trajectory_modes`, as the online forecaster gives them); future_in_grid: (W, F); loss: mean
     autoregressive KL over the windows."""
 
     model_xz_m: np.ndarray
@@ -67,11 +67,11 @@ class WindowPredictions:
 
 
 def window_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int = 0) -> DataLoader:
-    """A single-process loader of ``dataset`` batched by :func:`forecast.dataset.collate_samples`.
+    """A single-process loader of ``dataset`` batched by :func:`forecast.inputs.dataset.collate_samples`.
 
     Args:
-        dataset: a dataset of :class:`~forecast.dataset.ForecastSample` (e.g.
-            :class:`~forecast.dataset.ForecastWindows`).
+        dataset: a dataset of :class:`~forecast.inputs.dataset.ForecastSample` (e.g.
+            :class:`~forecast.inputs.dataset.ForecastWindows`).
         batch_size: windows per batch.
         shuffle: whether to shuffle the windows each epoch.
         seed: seed of the loader's own ``torch.Generator`` (the shuffle order).
@@ -103,12 +103,12 @@ def predict_windows(
 
     Args:
         model: the forecaster, on the windows' grid.
-        dataset: the windows (:class:`~forecast.dataset.ForecastSample` items).
+        dataset: the windows (:class:`~forecast.inputs.dataset.ForecastSample` items).
         adapter: the adapter settings the windows were rendered with (heatmap sigma, context).
         batch_size: windows per batch.
         top_k: number of heatmap peaks for INFER's top-k errors.
         progress: show a tqdm bar.
-        conditioning: the model's history conditioning (:mod:`forecast.conditioning`), as the
+        conditioning: the model's history conditioning (:mod:`forecast.network.conditioning`), as the
             online forecaster applies it (``eval-forecast``: the packaged one); None: the network
             on the centres as observed (training's validation).
 
@@ -118,7 +118,7 @@ def predict_windows(
 
     Raises:
         BevappsError: an empty dataset, or windows on another grid than the model's
-            (:func:`forecast.losses.check_batch_grid`).
+            (:func:`forecast.network.losses.check_batch_grid`).
     """
     was_training = model.training
     model.eval()

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from bevcore.errors import BevappsError
 from forecast.baselines import fit_constant_turn_rate
-from forecast.model_config import POSITION_ESTIMATORS, ForecastModelConfig
+from forecast.network.config import POSITION_ESTIMATORS, ForecastModelConfig
 from layout.grid import BevGrid
 
 __all__ = ["fit_frame_motion", "frame_offsets", "heatmap_positions", "least_squares_line_torch", "shift_maps"]

@@ -2,7 +2,7 @@
 
 One file per checkpoint (``torch.save`` of a dict: format tag, version, model config, CPU
 state dict, optional extras), written atomically and read with ``weights_only=True``
-(:meth:`forecast.model.ConvLSTMENet.save` / ``load`` / ``pretrained`` call these).
+(:meth:`forecast.network.model.ConvLSTMENet.save` / ``load`` / ``pretrained`` call these).
 :func:`fused_copy` folds batch norms into the convolutions for inference.
 """
 
@@ -17,17 +17,17 @@ from torch import nn
 
 from bevcore.checkpoints import check_state_dict, checkpoint_payload
 from bevcore.errors import BevappsError, InputFormatError
-from forecast.enet import ZeroScoresDecoder
-from forecast.model_config import ForecastModelConfig
+from forecast.network.enet import ZeroScoresDecoder
+from forecast.network.config import ForecastModelConfig
 from layout.grid import BevGrid
 
 if TYPE_CHECKING:
-    from forecast.model import ConvLSTMENet
+    from forecast.network.model import ConvLSTMENet
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "DEFAULT_WEIGHTS", "fused_copy", "model_checkpoint",
            "model_from_checkpoint"]
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "convlstm_enet_default.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "convlstm_enet_default.pt"
 CHECKPOINT_FORMAT = "bevapps-forecast-convlstm-enet"
 CHECKPOINT_VERSION = 1
 
@@ -38,7 +38,7 @@ def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
     Every batch norm that follows a convolution is folded into it (the same function up to
     float rounding, about 18 fewer kernels per step of the default model), and a decoder whose
     output layer is all zeros (a residual model trained with ``--freeze-scores``) is replaced by
-    :class:`~forecast.enet.ZeroScoresDecoder`, the exact zeros it computes, without its work. The
+    :class:`~forecast.network.enet.ZeroScoresDecoder`, the exact zeros it computes, without its work. The
     copy has no gradients and cannot be trained or saved (``is_fused`` is True).
 
     Args:
@@ -98,7 +98,7 @@ def model_from_checkpoint(cls: type[ConvLSTMENet], payload: Mapping[str, Any], p
     """A model of class ``cls`` from a checkpoint payload (what :func:`model_checkpoint` makes).
 
     Args:
-        cls: the model class (:class:`~forecast.model.ConvLSTMENet`).
+        cls: the model class (:class:`~forecast.network.model.ConvLSTMENet`).
         payload: the checkpoint dict.
         path: the file it came from, for error messages.
         grid: the data's grid; the checkpoint's must equal it (``None``: not checked).

@@ -1,10 +1,10 @@
 """Training of the ConvLSTM-ENet forecaster on adapter windows (``bevapps train-forecast``).
 
-Inputs are :class:`forecast.dataset.ForecastWindows`, one per split, split by sequence. The
+Inputs are :class:`forecast.inputs.dataset.ForecastWindows`, one per split, split by sequence. The
 loss (spatial-softmax KL plus a soft-argmax position term), scheduled teacher forcing, the
 optimiser, mirroring, checkpoint selection and resuming are described in
-docs/forecasting.md ("Training"). Its config: :mod:`forecast.train_config`; its losses:
-:mod:`forecast.losses`; its evaluation: :mod:`forecast.evaluation`.
+docs/forecasting.md ("Training"). Its config: :mod:`forecast.train.config`; its losses:
+:mod:`forecast.network.losses`; its evaluation: :mod:`forecast.evaluation.evaluate`.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from forecast.evaluation import (
+from forecast.evaluation.evaluate import (
     WindowPredictions,
     evaluate_methods,
     format_validation,
@@ -34,10 +34,10 @@ from forecast.evaluation import (
 )
 from bevcore.checkpoints import load_weights_file
 from bevcore.errors import BevappsError, InputFormatError
-from forecast.infer_adapter import AdapterConfig
-from forecast.losses import check_batch_grid, future_targets, heatmap_kl_loss, in_grid, soft_position_loss
-from forecast.model import CHECKPOINT_FORMAT, ConvLSTMENet, ForecastModelConfig, RolloutState
-from forecast.train_config import ForecastTrainConfig, teacher_forcing_probability
+from forecast.inputs.adapter import AdapterConfig
+from forecast.network.losses import check_batch_grid, future_targets, heatmap_kl_loss, in_grid, soft_position_loss
+from forecast.network.model import CHECKPOINT_FORMAT, ConvLSTMENet, ForecastModelConfig, RolloutState
+from forecast.train.config import ForecastTrainConfig, teacher_forcing_probability
 
 __all__ = [
     "EpochRecord",
@@ -61,7 +61,7 @@ def mirror_batch(batch: Mapping[str, Any], flip: Tensor) -> dict[str, Any]:
     every centre (``history_xz_m``, ``future_xz_m``) negated.
 
     Args:
-        batch: a batch of :func:`forecast.dataset.collate_samples`.
+        batch: a batch of :func:`forecast.inputs.dataset.collate_samples`.
         flip: (B,) bool which windows to mirror.
 
     Returns:
@@ -217,7 +217,7 @@ class ForecastTrainer:
         their weights are positive; gradients are clipped to ``grad_clip_norm``.
 
         Args:
-            batch: a batch of :func:`forecast.dataset.collate_samples` (inputs (B, H, 5, N, N),
+            batch: a batch of :func:`forecast.inputs.dataset.collate_samples` (inputs (B, H, 5, N, N),
                 future heatmaps (B, F, N, N), centres metres).
             p_teacher: probability that a step's target channel is the true heatmap, in [0, 1].
 
@@ -358,7 +358,7 @@ def train_forecaster(
         adapter: the adapter settings the windows were rendered with.
         train_set: the training windows.
         val_set: one validation dataset, or several by name (the selection score is their mean
-            ratio to the strongest baseline, :func:`forecast.evaluation.validation_scores`).
+            ratio to the strongest baseline, :func:`forecast.evaluation.evaluate.validation_scores`).
         out: the best checkpoint's path (the resumable state goes to :func:`last_path`).
         resume: a ``.last.pt`` file to continue from.
         extra: more entries stored in every checkpoint.

@@ -1,7 +1,7 @@
 """Forecasting windows as tensors: a target observed for 1 s, then 3 s of ground truth.
 
 Which frames make a window (:class:`SceneSequence`, :class:`WindowConfig`, :class:`WindowSpec`,
-:func:`find_windows`, :func:`window_for`) lives in :mod:`forecast.windows` (re-exported here);
+:func:`find_windows`, :func:`window_for`) lives in :mod:`forecast.inputs.windows` (re-exported here);
 this module renders them.
 
 The same code serves training and evaluation:
@@ -36,9 +36,9 @@ from torch.utils.data import Dataset
 from bevcore.checks import check_shape
 from bevcore.constants import KITTI_FRAME_DT_S
 from bevcore.errors import BevappsError
-from forecast.grids import InferGrid, ground_transforms, transform_points_xz
-from forecast.infer_adapter import AdapterConfig, gaussian_heatmaps, observed_inputs
-from forecast.windows import SceneSequence, WindowConfig, WindowSpec, find_windows, window_for
+from forecast.inputs.grids import InferGrid, ground_transforms, transform_points_xz
+from forecast.inputs.adapter import AdapterConfig, gaussian_heatmaps, observed_inputs
+from forecast.inputs.windows import SceneSequence, WindowConfig, WindowSpec, find_windows, window_for
 from layout.grid import BevGrid
 
 __all__ = [

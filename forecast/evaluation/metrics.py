@@ -8,7 +8,7 @@ NaN in the truth = frame not scored):
 * **miss rate@h** — fraction of windows whose FDE@h exceeds ``miss_threshold_m`` (2 m);
 * **best-of-k ADE/FDE@h** (minADE / minFDE, :func:`summarise_best_of_k`) — the ADE and FDE of
   the one of ``k`` candidate trajectories per window with the lowest error at the horizon (the
-  Argoverse way; the candidates are the K modes of :func:`forecast.modes.trajectory_modes`);
+  Argoverse way; the candidates are the K modes of :func:`forecast.evaluation.modes.trajectory_modes`);
 * **turning windows** (:func:`turning_windows`) — the target's heading at the end of the
   future differs from its heading at the last observed frame by at least 15°, both taken
   over 3 frames of motion faster than 1.7 m/s;

@@ -1,4 +1,4 @@
-"""The ``[train]`` configuration of the forecaster's trainer (:mod:`forecast.train`)."""
+"""The ``[train]`` configuration of the forecaster's trainer (:mod:`forecast.train.heatmap`)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The road ahead of a target, in its own heading frame: what the offset head reads of the layout.
 
-The offset head (:mod:`forecast.offset_head`) otherwise sees the context channels only as
+The offset head (:mod:`forecast.network.offset_head`) otherwise sees the context channels only as
 spatial means and the recurrent states only spatially averaged: it cannot tell where the
 road goes. :func:`road_view` samples the context channels (lane, obstacles, road,
 vehicles) of the last observed frame at a small fixed pattern of points laid out in the
@@ -12,7 +12,7 @@ grid read zero, and a sixth plane says which points lie on the grid (so that "no
 "off the grid" differ).
 
 Geometry: the grids of :class:`layout.grid.BevGrid` (the camera at the bottom centre, x to
-the right, z ahead, rows from far to near), as :func:`forecast.moving_frame.shift_maps`.
+the right, z ahead, rows from far to near), as :func:`forecast.network.moving_frame.shift_maps`.
 Across is the direction ``(sin θ, −cos θ)`` for the heading ``(cos θ, sin θ)``, the same
 as the offset head's.
 """

@@ -5,7 +5,7 @@ vehicle occupancy, the instance label image, every track's per-frame observation
 optionally, the ego poses); :func:`find_windows` lists the windows (:class:`WindowSpec`) of
 a sequence under a :class:`WindowConfig`; :func:`window_for` the window of one track ending
 its observation at a given frame. Rendering a window into tensors is
-:func:`forecast.dataset.build_sample`.
+:func:`forecast.inputs.dataset.build_sample`.
 
 Window rule (``WindowConfig``): a window is ``history_frames + future_frames`` consecutive
 frames (default 10 + 30 = 1 s + 3 s at 10 Hz) of one target track of ``target_classes``

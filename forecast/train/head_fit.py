@@ -1,12 +1,12 @@
 """A fast first fit of the offset head on recorded roll-outs, before end-to-end training.
 
-Why: :func:`forecast.train_cached.train_cached` runs the whole ConvLSTM-ENet roll-out for
+Why: :func:`forecast.train.cached.train_cached` runs the whole ConvLSTM-ENet roll-out for
 every window at every step (1.5–4 s per 32 windows on the shared CPU), so within a
 half-hour budget it sees each of ~9 000 cached windows about twice; a head that reads the
-road view (:mod:`forecast.road_view`, 360 more inputs) learns little in that. Here the
+road view (:mod:`forecast.inputs.road_view`, 360 more inputs) learns little in that. Here the
 model's roll-out is run **once** per window (no gradients) and what the offset head reads
 at every step is kept: the spatial means of the two recurrent states it reads, its
-:class:`~forecast.offset_head.HeadInput` and the frame centres (the constant-turn-rate
+:class:`~forecast.network.offset_head.HeadInput` and the frame centres (the constant-turn-rate
 points). The head alone is then fitted for many epochs on those, the read-out taken as
 the frame centre plus the head's deviation (exact for a decoder whose scores are zero,
 ``--freeze-scores`` from the prior: the soft-argmax of the prior's Gaussian is its centre
@@ -31,10 +31,10 @@ from torch import Tensor
 
 from bevcore.errors import BevappsError
 from forecast.baselines import BASELINES
-from forecast.infer_adapter import AdapterConfig
-from forecast.model import ConvLSTMENet
-from forecast.offset_head import HeadInput, OffsetHead
-from forecast.train_cached import WindowCache
+from forecast.inputs.adapter import AdapterConfig
+from forecast.network.model import ConvLSTMENet
+from forecast.network.offset_head import HeadInput, OffsetHead
+from forecast.train.cached import WindowCache
 
 __all__ = ["HeadRecord", "fit_offset_head", "head_deviations", "record_head_inputs", "select_records"]
 
@@ -172,7 +172,7 @@ def fit_offset_head(model: ConvLSTMENet, train: Mapping[str, tuple[HeadRecord, f
                     parts: str = "road", log: Callable[[str], None] = print) -> list[dict]:
     """Fit ``model.offset_head`` on recorded roll-outs; keep the epoch best on the validation records.
 
-    The criterion is :func:`forecast.train_cached.selection_score`'s on the recorded states
+    The criterion is :func:`forecast.train.cached.selection_score`'s on the recorded states
     (an approximation: see the module docstring); the head before the fit counts as epoch 0.
 
     Args:

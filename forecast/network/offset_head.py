@@ -9,7 +9,7 @@ across the heading, the coefficients of ``t``, ``t²`` and ``t³`` (``t`` the ti
 frame after the last observed one, seconds); the deviation is that polynomial, turned into
 (x, z) by the constant-turn-rate heading at that frame. The head's last layer starts at
 zero, so an untrained model forecasts exactly its prior baseline; training learns the
-deviation, in metres, with a position loss (:mod:`forecast.train_cached`).
+deviation, in metres, with a position loss (:mod:`forecast.train.cached`).
 
 Why an explicit move of the prior and not only the decoder's scores: a shift of the
 target by a fraction of a 1.25 m cell is a tiny, badly conditioned change of 32 × 32
@@ -52,7 +52,7 @@ class HeadInput:
     context: (B, 4) the mean of each context channel of the last observed frame (which
     layout channels a source fills: real KITTI here has no road, lane or obstacles, the
     synthetic scenes do; their traffic moves differently); road: (B, R) the context channels
-    sampled ahead of the target in its heading frame (:func:`forecast.road_view.road_view`,
+    sampled ahead of the target in its heading frame (:func:`forecast.inputs.road_view.road_view`,
     flattened, times :data:`ROAD_VIEW_SCALE`), for a head built with ``road_dim = R``."""
 
     kinematics: Tensor
@@ -75,7 +75,7 @@ def kinematic_features(history_xz_m: Tensor, velocity_xz_m: Tensor, frame_rate_h
     Args:
         history_xz_m: (B, 10, 2) observed centres, metres.
         velocity_xz_m: (B, 2) metres per frame, or (B, 3) with the yaw rate (rad per frame),
-            the frame's motion (:func:`forecast.moving_frame.fit_frame_motion`).
+            the frame's motion (:func:`forecast.network.moving_frame.fit_frame_motion`).
         frame_rate_hz: frames per second.
         anchor_xz_m: (B, 2) where the frame's path starts (default: the last centre).
         context: (B, 4) per context channel min(1, 10 × its mean) (:attr:`HeadInput.context`; default zeros).

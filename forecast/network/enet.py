@@ -21,7 +21,7 @@ convolution. Block names in configs: ``"regular"``, ``"dilatedD"`` (e.g. ``"dila
 ``"asymmetricK"`` (e.g. ``"asymmetric5"``).
 
 :class:`ENetEncoder` returns the bottleneck features plus the two skip features
-(``N/2``, ``N/4``) and the pooling indices, so that :mod:`forecast.model` can put a
+(``N/2``, ``N/4``) and the pooling indices, so that :mod:`forecast.network.model` can put a
 ConvLSTM on the bottleneck and on each skip; :class:`ENetDecoder` adds the (recurrent)
 skip features after each unpooling stage. :class:`ENet` chains the two for plain
 single-frame use.
@@ -335,7 +335,7 @@ class ZeroScoresDecoder(nn.Module):
 
     A residual forecaster trained with ``--freeze-scores`` keeps its decoder's output layer at
     zero (weights and bias), so its scores are exactly zero whatever the features; the inference
-    copy (:func:`forecast.model_io.fused_copy`) swaps such a decoder for this.
+    copy (:func:`forecast.network.checkpoint.fused_copy`) swaps such a decoder for this.
 
     Args:
         out_channels: the replaced decoder's output channels.
