@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bevapps.forecast_online_eval import evaluate_online
-from bevapps.forecasters import make_forecaster
+from bevapps.forecasting.online_eval import evaluate_online
+from bevapps.forecasting.forecasters import make_forecaster
 from bevapps.kitti import KittiTracking
 from forecast.evaluation.modes import ModeSpread, fit_mode_spread, mode_errors, trajectory_modes
 

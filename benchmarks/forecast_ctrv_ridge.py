@@ -16,7 +16,7 @@ import argparse
 
 import numpy as np
 
-from bevapps.forecast_data import make_windows
+from bevapps.forecasting.data import make_windows
 from bevapps.kitti import KittiTracking
 from forecast import AdapterConfig, WindowConfig
 from forecast.baselines import constant_turn_rate, constant_velocity, fit_constant_turn_rate

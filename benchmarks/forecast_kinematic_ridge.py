@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from bevapps.forecast_data import load_forecast_data_config, make_windows
+from bevapps.forecasting.data import load_forecast_data_config, make_windows
 from bevapps.kitti import KittiTracking
 from forecast.baselines import constant_velocity
 

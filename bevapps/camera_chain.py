@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 
 from bevapps.evaluation import evaluate_sequences
-from bevapps.forecast_run import ForecastRunConfig, ForecastRunResult, forecast_sequence
+from bevapps.forecasting.run import ForecastRunConfig, ForecastRunResult, forecast_sequence
 from bevapps.kitti import KittiTracking
+from bevapps.sequence_source import SequenceSource
 from bevapps.tracking_run import (
     RUN_PRESETS,
     TrackRunConfig,
@@ -76,7 +77,7 @@ def _score_layouts(root: Path, road: np.ndarray, vehicle: np.ndarray) -> dict[st
     return scores
 
 
-def _log_camera_and_truth(recorder: NullRecorder, dataset: KittiTracking, grid: Any, num_frames: int,
+def _log_camera_and_truth(recorder: NullRecorder, dataset: SequenceSource, grid: Any, num_frames: int,
                           frame_offset: int, rate_hz: float) -> None:
     from PIL import Image
 
@@ -118,7 +119,7 @@ def run_camera_chain(
     Args:
         out: the folder of the synthetic scene (replaced, with its ``forecasts/``).
         model: a road+vehicle :class:`layout.MonoLayout` whose grid is the forecaster's.
-        forecaster: the forecaster for :func:`~bevapps.forecast_run.forecast_sequence`.
+        forecaster: the forecaster for :func:`~bevapps.forecasting.run.forecast_sequence`.
         seed: seed of the synthetic scene.
         frames: frames to render (0.1 s apart).
         track_config: tracks (and forecasts) the network's layouts (default preset ``monolayout``).

@@ -19,7 +19,6 @@ COMMAND_MODULES = [
     "bevapps.commands.demo",
     "bevapps.commands.rasterise",
     "bevapps.commands.track",
-    "bevapps.commands.eval_track",
     "bevapps.commands.bench",
     "bevapps.commands.layout_cmds",
     "bevapps.commands.export_infer",

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from bevapps.kitti import Calibration, KittiObjects, KittiTracking, read_labels
+from bevapps.kitti import Calibration, KittiObjects, read_labels
+from bevapps.sequence_source import SequenceSource
 from bevcore.errors import BevappsError, InputFormatError
 from tracking.classes import VEHICLE_CLASSES
 from tracking.metrics import FrameTruth, MotAccumulator, summarise
@@ -148,7 +149,7 @@ def accumulate_sequence(
     return acc
 
 
-def class_confusion(dataset: KittiTracking, results: dict[str, KittiObjects],
+def class_confusion(dataset: SequenceSource, results: dict[str, KittiObjects],
                     gate_m: float = 2.0) -> dict[str, dict[str, int]]:
     """Boxes by labelled class × predicted type, over the sequences of ``results``.
 
@@ -212,7 +213,7 @@ def format_confusion(confusion: dict[str, dict[str, int]]) -> str:
 
 
 def evaluate_sequences(
-    dataset: KittiTracking,
+    dataset: SequenceSource,
     results: dict[str, KittiObjects],
     gate_m: float = 2.0,
     accumulators: dict[str, MotAccumulator] | None = None,
@@ -249,7 +250,7 @@ def evaluate_sequences(
 
 
 def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None,
-                     dataset: KittiTracking | None = None) -> dict[str, KittiObjects]:
+                     dataset: SequenceSource | None = None) -> dict[str, KittiObjects]:
     """Read ``DIR/NNNN.txt`` KITTI tracking results into ``{seq: objects}``.
 
     Every requested sequence must have a file (an empty file means no predictions).
@@ -258,7 +259,7 @@ def read_results_dir(results_dir: str | Path, seqs: list[str] | None = None,
         results_dir: the folder of ``NNNN.txt`` files.
         seqs: the sequence ids to read; None for every ``NNNN.txt`` found.
         dataset: when given, every frame must lie inside the sequence's length as ``track``
-            takes it (:meth:`KittiTracking.length`), else the error names the line.
+            takes it (its ``length``), else the error names the line.
 
     Returns:
         ``{seq: objects}`` in the order of ``seqs`` (sorted when found).

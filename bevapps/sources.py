@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.kitti import KITTI_TYPES, KittiObjects, KittiTracking, normalise_sequence
+from bevapps.kitti import KITTI_TYPES, KittiObjects, normalise_sequence
+from bevapps.sequence_source import SequenceSource
 from bevcore.errors import BevappsError
 from bevcore.ranges import check_ranges
 from layout.grid import BevGrid
@@ -159,7 +160,7 @@ def check_raster_memory(num_frames: int, grid: BevGrid, what: str) -> None:
 
 
 def rasterise_sequence(
-    dataset: KittiTracking,
+    dataset: SequenceSource,
     seq: str,
     source: str,
     grid: BevGrid | None = None,
@@ -169,7 +170,8 @@ def rasterise_sequence(
     """Rasterise every frame ``0 … T−1`` of a sequence (frames without objects are empty).
 
     Args:
-        dataset: the KITTI-format tracking dataset; T is its :meth:`~KittiTracking.num_frames`.
+        dataset: the dataset (a KITTI root, or any :class:`~bevapps.sequence_source.SequenceSource`); T is
+            its ``num_frames``.
         seq: the sequence (``7``, ``"0007"`` …).
         source: ``"labels"`` or ``"detections"``.
         grid: the BEV grid; default ``BevGrid()``.

@@ -1,4 +1,4 @@
-"""Pipeline glue for tracking: KITTI sequence → occupancy → blobs → tracks → KITTI results."""
+"""Pipeline glue for tracking: a SequenceSource's sequence → occupancy → blobs → tracks → KITTI results."""
 
 from __future__ import annotations
 
@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bevapps.choices import TRACK_SOURCES
 from bevapps.kitti import KittiObjects, KittiTracking, describe_frames, normalise_sequence
+from bevapps.sequence_source import SequenceSource
 from bevapps.sources import RasterConfig, SequenceRaster, rasterise_sequence
 from bevapps.viz import NullRecorder
 from bevcore.errors import BevappsError, InputFormatError
@@ -67,26 +69,25 @@ class TrackRunConfig:
         refuse_nan(self)  # tracker, blob and raster thresholds included
 
 
-#: Named run configurations: the tracker preset of the same name, and the detection score
-#: below which detections are not rasterised. ``paper`` keeps AB3DMOT's PointRCNN threshold
-#: (3.24; the best single threshold for it, see docs/tracking.md); ``default`` rasterises every
-#: detection with a non-negative score and lets the tracker's track-level confidence
-#: (``sigma_h``) decide.
+#: Named run configurations: the tracker preset of the same name (:data:`tracking.PRESETS`), and
+#: the detection score below which detections are not rasterised. ``paper`` keeps AB3DMOT's
+#: PointRCNN threshold (3.24; the best single threshold for it, see docs/tracking.md); ``default``
+#: rasterises every detection with a non-negative score and lets the tracker's track-level
+#: confidence (``sigma_h``) decide.
 RUN_PRESETS: dict[str, TrackRunConfig] = {
     "paper": TrackRunConfig(tracker=PRESETS["paper"], raster=RasterConfig(min_score=3.24)),
     "default": TrackRunConfig(tracker=PRESETS["default"], raster=RasterConfig(min_score=0.0), final_confirmation=True),
 }
 #: ``monolayout``: the default preset for the packaged layout network's vehicle layouts, which are
-#: softer than rasterised boxes: cells count as occupied above 0.8 and a track is confirmed when its
-#: blobs' peak occupancy averages 0.9. Chosen on the network's validation scenes (bevapps synth seed
-#: 2000, layout/weights/MODEL_CARD.md), never on its test scenes. Without the default preset's
-#: re-identification of lost tracks: on the validation scenes it changed nothing (MOTA 0.683 with the
-#: stage-8 weights either way). The written tracks are smoothed (:mod:`tracking.smoothing`): on the
-#: validation scenes the mean L2 went 0.449 → 0.407 m with the shipped (stage-12) weights.
+#: softer than rasterised boxes. Its tracker is the tracker preset ``monolayout``: cells count as
+#: occupied above 0.8 and a track is confirmed when its blobs' peak occupancy averages 0.9. Chosen
+#: on the network's validation scenes (bevapps synth seed 2000, layout/weights/MODEL_CARD.md),
+#: never on its test scenes. Without the default preset's re-identification of lost tracks, which
+#: changed nothing on those scenes; the written tracks are smoothed (:mod:`tracking.smoothing`).
+#: The figures are in docs/tracking.md and the model card.
 RUN_PRESETS["monolayout"] = dataclasses.replace(
     RUN_PRESETS["default"],
-    tracker=dataclasses.replace(PRESETS["default"], sigma_h=0.9, reidentify=False,
-                                blobs=dataclasses.replace(PRESETS["default"].blobs, threshold=0.8)),
+    tracker=PRESETS["monolayout"],
     smoothing=SmoothingConfig(enabled=True, process_noise=2.0, measurement_noise_m=0.4))
 
 
@@ -349,14 +350,11 @@ def tracks_to_kitti(tracker: BlobTracker, config: TrackRunConfig, poses: np.ndar
     )
 
 
-TRACK_SOURCES = ("labels", "detections", "monolayout")
-
-
-def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int = 8,
+def layouts_from_images(dataset: SequenceSource, seq: str, model, batch_size: int = 8,
                         progress: bool = False, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Run a :class:`layout.MonoLayout` over ``image_02`` of ``seq`` (:func:`bevapps.layout_workers.predict_layouts`).
 
-    Frames are keyed by the images' file names (:meth:`~bevapps.kitti.KittiTracking.image_frames`):
+    Frames are keyed as the dataset's ``image_frames`` gives them (a KITTI root: by the file names):
     a frame whose image is missing, or cannot be read, is empty (unobserved) at its own index,
     with a warning naming it, so one bad file never stops a run nor shifts the later frames
     off their poses (a failing batch is retried image by image).
@@ -381,7 +379,8 @@ def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int
 
     frames = dataset.image_frames(seq)
     if not frames:
-        raise InputFormatError(f"sequence {seq}: no image_02 frames for --source monolayout", dataset.image_dir(seq))
+        raise InputFormatError(f"sequence {seq}: no image_02 frames for --source monolayout",
+                               _image_folder(dataset, seq, frames))
     num_frames = max(frames) + 1
     warn_missing_frames(dataset, seq, frames)
     with tqdm(total=len(frames), desc=f"layout {seq}", unit="image", leave=False,
@@ -395,27 +394,33 @@ def layouts_from_images(dataset: KittiTracking, seq: str, model, batch_size: int
     return road, vehicle
 
 
-def warn_missing_frames(dataset: KittiTracking, seq: str, frames: dict[int, Path]) -> list[int]:
+def _image_folder(dataset: SequenceSource, seq: str, frames: dict[int, Path]) -> Path | None:
+    """For messages: a KITTI root's ``image_02/NNNN``, else the first image's folder (None: no images)."""
+    if isinstance(dataset, KittiTracking):
+        return dataset.image_dir(seq)
+    return next(iter(frames.values())).parent if frames else None
+
+
+def warn_missing_frames(dataset: SequenceSource, seq: str, frames: dict[int, Path]) -> list[int]:
     """Warn (once, naming them) about the frames below the last image that have no image.
 
     Args:
         dataset: the dataset of the sequence.
         seq: the sequence.
-        frames: its :meth:`~bevapps.kitti.KittiTracking.image_frames`.
+        frames: its ``image_frames``.
 
     Returns:
         The missing frame numbers, ascending (empty: none, and no warning).
     """
     missing = sorted(set(range(max(frames) + 1)) - set(frames)) if frames else []
     if missing:
-        warnings.warn(f"{dataset.image_dir(seq)}: no image for frame(s) {describe_frames(missing)} "
-                      f"(FFFFFF.png); skipped as unobserved frames, the later frames keep their numbers",
-                      stacklevel=3)
+        warnings.warn(f"{_image_folder(dataset, seq, frames)}: no image for frame(s) {describe_frames(missing)} "
+                      "(FFFFFF.png); skipped as unobserved frames, the later frames keep their numbers", stacklevel=3)
     return missing
 
 
 def track_sequence(
-    dataset: KittiTracking,
+    dataset: SequenceSource,
     seq: str,
     source: str,
     config: TrackRunConfig | None = None,
@@ -431,7 +436,7 @@ def track_sequence(
     """Rasterise ``source`` of sequence ``seq`` and track it; returns KITTI results.
 
     Args:
-        dataset: the KITTI-format tracking dataset.
+        dataset: the dataset: a KITTI root, or any :class:`~bevapps.sequence_source.SequenceSource`.
         seq: the sequence (``7``, ``"0007"`` …).
         source: ``"labels"``, ``"detections"`` or ``"monolayout"`` (runs ``model`` on the
             sequence's images instead of rasterising boxes; the grid is then the model's).

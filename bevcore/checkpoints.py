@@ -278,6 +278,7 @@ def check_state_dict(
     *,
     what: str = "checkpoint",
     file_key: Callable[[str], str] | None = None,
+    refuse_unused: bool = False,
 ) -> tuple[dict[str, Tensor], list[str]]:
     """Match a state dict against a module's, strictly but tolerant of unused extras.
 
@@ -288,15 +289,18 @@ def check_state_dict(
         what: how messages name it.
         file_key: maps a module key to the name it has in the file (for messages about renamed,
             e.g. official, checkpoints).
+        refuse_unused: keys the module does not have are a mismatch too, listed with the other
+            problems, instead of extras that are dropped.
 
     Returns:
         ``(filtered, unused)``: the entries the module expects (plus zero-filled optional
         ``num_batches_tracked`` buffers where the file has none) and the sorted names of the extra
-        keys that were dropped.
+        keys that were dropped (none with ``refuse_unused``).
 
     Raises:
-        InputFormatError: naming ``path`` and listing every missing, mis-shaped or non-tensor key,
-            or every key holding a non-finite (NaN, ±inf) value.
+        InputFormatError: naming ``path`` and listing every missing, mis-shaped or non-tensor key
+            (and every unknown key with ``refuse_unused``), or every key holding a non-finite
+            (NaN, ±inf) value.
     """
     name = file_key or (lambda k: k)
     expected = module.state_dict()
@@ -325,12 +329,14 @@ def check_state_dict(
         problems.append(f"{len(misshaped)} mis-shaped key(s): {_listing(misshaped)}")
     if not_tensor:
         problems.append(f"{len(not_tensor)} non-tensor value(s): {_listing(not_tensor)}")
+    unused = sorted(name(k) for k in state if k not in expected)
+    if refuse_unused and unused:
+        problems.append(f"{len(unused)} unknown key(s): {_listing(unused)}")
     if problems:
         raise InputFormatError(f"{what} does not match the model: " + "; ".join(problems), path)
     if non_finite:
         raise InputFormatError(f"{what} holds non-finite weights (NaN or inf; a diverged or damaged file) in "
                                f"{len(non_finite)} key(s): {_listing(non_finite, 4)}", path)
-    unused = sorted(name(k) for k in state if k not in expected)
     return filtered, unused
 
 

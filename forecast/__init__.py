@@ -27,7 +27,7 @@ _LAZY = {
     "CHANNELS": "forecast.inputs.adapter",
     "InferAdapter": "forecast.inputs.adapter",
     "render_channels": "forecast.inputs.adapter",
-    "rollout_input": "forecast.inputs.adapter",
+    "rollout_input": "forecast.inputs.feedback",
     "InferGrid": "forecast.inputs.grids",
     "SceneSequence": "forecast.inputs.windows",
     "WindowConfig": "forecast.inputs.windows",

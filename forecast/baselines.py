@@ -274,9 +274,8 @@ def constant_turn_rate(
     Targets slower than ``min_speed_mps`` or with fewer than three such displacements keep
     the least-squares constant velocity (:func:`least_squares_velocity`); the yaw rate is
     clipped to ``± max_yaw_rate_rad_s``. A circle sampled exactly is continued exactly.
-    (Speed and start point chosen on the training and validation windows only: with the
-    least-squares chord speed, ADE@3s was 1.121 / 0.984 / 1.425 m on real training, real
-    validation and synthetic validation windows, with the end speed 0.912 / 1.020 / 1.068 m.)
+    (Speed and start point were chosen on the training and validation windows only;
+    docs/forecasting.md has the figures.)
 
     Args:
         past_xz_m: (B, T_obs, 2) or (T_obs, 2) float observed centres ``(x, z)``, metres,

@@ -19,7 +19,7 @@ import numpy as np
 
 from bevcore.errors import BevappsError
 
-__all__ = ["BevGrid", "MAX_GRID_SIZE", "MAX_METRES"]
+__all__ = ["BevGrid", "MAX_GRID_SIZE", "MAX_METRES", "SquareGrid"]
 
 #: Cells per side at most: 4096 cells over 40 m are 1 cm cells, finer than any layout network
 #: predicts (MonoLayout: 128 or 256), and one float32 grid is already 64 MiB.
@@ -29,9 +29,132 @@ MAX_GRID_SIZE = 4096
 MAX_METRES = 1e6
 
 
+class SquareGrid:
+    """The cell arithmetic of a square BEV grid, written once for every grid class.
+
+    A grid class (:class:`BevGrid`, :class:`forecast.inputs.grids.InferGrid`) has ``size``, its
+    cells per side, and ``res_m``, the cell side in metres, and defines its own map between
+    metres and continuous cell coordinates (``metres_to_continuous`` and its inverse
+    ``continuous_to_metres``); the cells, their centres and the bounds follow from them here.
+    Continuous cell coordinates: cell ``(r, c)`` spans ``[r, r+1) × [c, c+1)``.
+    """
+
+    size: int
+    res_m: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.size, self.size)
+
+    def metres_to_continuous(self, xz_m: np.ndarray) -> np.ndarray:
+        """Continuous cell coordinates of points (each grid class has its own).
+
+        Args:
+            xz_m: (..., 2) lateral x and forward z, metres (array-like).
+
+        Returns:
+            (..., 2) float64 ``(row, col)`` in cells.
+
+        Raises:
+            NotImplementedError: always; a grid class defines it.
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not define metres_to_continuous")
+
+    def continuous_to_metres(self, rc: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`metres_to_continuous` (each grid class has its own).
+
+        Args:
+            rc: (..., 2) float ``(row, col)`` continuous cell coordinates, cells (array-like).
+
+        Returns:
+            (..., 2) float64 ``(x, z)``, metres.
+
+        Raises:
+            NotImplementedError: always; a grid class defines it.
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not define continuous_to_metres")
+
+    def metres_to_cells(self, xz_m: np.ndarray) -> np.ndarray:
+        """Integer cell indices of points.
+
+        Points outside the grid give indices outside ``[0, N)``; see :meth:`contains`.
+        Coordinates must be finite and within :data:`MAX_METRES` (the int64 cast would
+        silently wrap otherwise).
+
+        Args:
+            xz_m: (..., 2) lateral x and forward z, metres (array-like).
+
+        Returns:
+            (..., 2) int64 ``(row, col)`` cell indices (the floor of :meth:`metres_to_continuous`).
+
+        Raises:
+            BevappsError: if the last dimension is not 2, or a coordinate is not finite or lies
+                beyond :data:`MAX_METRES`.
+        """
+        rc = self.metres_to_continuous(xz_m)
+        if not (np.abs(rc) <= MAX_METRES / self.res_m).all():
+            if not np.isfinite(rc).all():
+                bad = np.asarray(xz_m, dtype=np.float64).reshape(-1, 2)
+                row = int(np.flatnonzero(~np.isfinite(bad).all(axis=1))[0])
+                raise BevappsError(f"xz_m must be finite, got non-finite values (first at point {row}: "
+                                   f"{bad[row].tolist()})")
+            raise BevappsError(f"xz_m must be finite and within {MAX_METRES:g} m, got values up to "
+                               f"{float(np.nanmax(np.abs(np.asarray(xz_m, dtype=np.float64)))):g}")
+        return np.floor(rc).astype(np.int64)
+
+    def cells_to_metres(self, rc: np.ndarray) -> np.ndarray:
+        """Centres of cells.
+
+        Args:
+            rc: (..., 2) integer ``(row, col)`` cell indices (array-like).
+
+        Returns:
+            (..., 2) float64 ``(x, z)`` of the cell centres, metres.
+
+        Raises:
+            BevappsError: if the last dimension of ``rc`` is not 2.
+        """
+        return self.continuous_to_metres(np.asarray(rc, dtype=np.float64) + 0.5)
+
+    def contains(self, xz_m: np.ndarray) -> np.ndarray:
+        """Which points fall on the grid.
+
+        Args:
+            xz_m: (..., 2) lateral x and forward z, metres (array-like).
+
+        Returns:
+            (...,) bool, true where the point's cell is on the grid.
+
+        Raises:
+            BevappsError: as :meth:`metres_to_cells` (last dimension not 2, non-finite or too
+                large coordinates).
+        """
+        return self.cells_in_bounds(self.metres_to_cells(xz_m))
+
+    def cells_in_bounds(self, rc: np.ndarray) -> np.ndarray:
+        """Which integer ``(row, col)`` indices lie on the grid.
+
+        Args:
+            rc: (..., 2) integer ``(row, col)`` cell indices (array-like).
+
+        Returns:
+            (...,) bool, true where both indices are in ``[0, N)``.
+        """
+        rc = np.asarray(rc)
+        return np.all((rc >= 0) & (rc < self.size), axis=-1)
+
+    def cell_centres_m(self) -> np.ndarray:
+        """(N, N, 2) ``(x, z)`` of every cell centre, metres."""
+        r, c = np.meshgrid(np.arange(self.size), np.arange(self.size), indexing="ij")
+        return self.cells_to_metres(np.stack([r, c], axis=-1))
+
+
 @dataclass(frozen=True)
-class BevGrid:
+class BevGrid(SquareGrid):
     """A square BEV grid in front of the camera.
+
+    A point is on it (:meth:`~SquareGrid.contains`) for ``x ∈ [−R/2, R/2)`` and ``z ∈ (0, R]``
+    (the row convention): a point at z = 0 (the camera's depth) lies just below the last row.
 
     Args:
         size: cells per side, ``N`` (128 for MonoLayout's 512² models, 256 for 1024²).
@@ -55,10 +178,6 @@ class BevGrid:
     def res_m(self) -> float:
         """Cell side, metres."""
         return self.range_m / self.size
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return (self.size, self.size)
 
     @property
     def x_min_m(self) -> float:
@@ -103,34 +222,6 @@ class BevGrid:
         rc[..., 1] = (xz[..., 0] + self.range_m / 2) / self.res_m
         return rc
 
-    def metres_to_cells(self, xz_m: np.ndarray) -> np.ndarray:
-        """Integer cell indices of points.
-
-        Points outside the grid give indices outside ``[0, N)``; see :meth:`contains`.
-        Coordinates must be finite and within :data:`MAX_METRES` (the int64 cast would
-        silently wrap otherwise).
-
-        Args:
-            xz_m: (..., 2) lateral x and forward z, metres (array-like).
-
-        Returns:
-            (..., 2) int64 ``(row, col)`` cell indices (the floor of :meth:`metres_to_continuous`).
-
-        Raises:
-            BevappsError: if the last dimension is not 2, or a coordinate is not finite or lies
-                beyond :data:`MAX_METRES`.
-        """
-        rc = self.metres_to_continuous(xz_m)
-        if not (np.abs(rc) <= MAX_METRES / self.res_m).all():
-            if not np.isfinite(rc).all():
-                bad = np.asarray(xz_m, dtype=np.float64).reshape(-1, 2)
-                row = int(np.flatnonzero(~np.isfinite(bad).all(axis=1))[0])
-                raise BevappsError(f"xz_m must be finite, got non-finite values (first at point {row}: "
-                                   f"{bad[row].tolist()})")
-            raise BevappsError(f"xz_m must be finite and within {MAX_METRES:g} m, got values up to "
-                               f"{float(np.nanmax(np.abs(np.asarray(xz_m, dtype=np.float64)))):g}")
-        return np.floor(rc).astype(np.int64)
-
     def continuous_to_metres(self, rc: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`metres_to_continuous`.
 
@@ -150,52 +241,3 @@ class BevGrid:
         xz[..., 0] = rc[..., 1] * self.res_m - self.range_m / 2
         xz[..., 1] = self.range_m - rc[..., 0] * self.res_m
         return xz
-
-    def cells_to_metres(self, rc: np.ndarray) -> np.ndarray:
-        """Centres of cells.
-
-        Args:
-            rc: (..., 2) integer ``(row, col)`` cell indices (array-like).
-
-        Returns:
-            (..., 2) float64 ``(x, z)`` of the cell centres, metres.
-
-        Raises:
-            BevappsError: if the last dimension of ``rc`` is not 2.
-        """
-        return self.continuous_to_metres(np.asarray(rc, dtype=np.float64) + 0.5)
-
-    def contains(self, xz_m: np.ndarray) -> np.ndarray:
-        """Which points fall on the grid.
-
-        With the row convention this is ``x ∈ [−R/2, R/2)`` and ``z ∈ (0, R]``: a point at
-        z = 0 (the camera's depth) lies just below the last row.
-
-        Args:
-            xz_m: (..., 2) lateral x and forward z, metres (array-like).
-
-        Returns:
-            (...,) bool, true where the point's cell is on the grid.
-
-        Raises:
-            BevappsError: as :meth:`metres_to_cells` (last dimension not 2, non-finite or too
-                large coordinates).
-        """
-        return self.cells_in_bounds(self.metres_to_cells(xz_m))
-
-    def cells_in_bounds(self, rc: np.ndarray) -> np.ndarray:
-        """Which integer ``(row, col)`` indices lie on the grid.
-
-        Args:
-            rc: (..., 2) integer ``(row, col)`` cell indices (array-like).
-
-        Returns:
-            (...,) bool, true where both indices are in ``[0, N)``.
-        """
-        rc = np.asarray(rc)
-        return np.all((rc >= 0) & (rc < self.size), axis=-1)
-
-    def cell_centres_m(self) -> np.ndarray:
-        """(N, N, 2) ``(x, z)`` of every cell centre, metres."""
-        r, c = np.meshgrid(np.arange(self.size), np.arange(self.size), indexing="ij")
-        return self.cells_to_metres(np.stack([r, c], axis=-1))

@@ -10,11 +10,16 @@ from typing import Any
 import numpy as np
 
 from bevcore.errors import BevappsError, InputFormatError
+from bevcore.ranges import check_ranges
 
-__all__ = ["INPUT_MULTIPLE_PX", "KINDS", "MonoLayoutConfig", "check_input_size", "parse_kinds"]
+__all__ = ["INPUT_MULTIPLE_PX", "KINDS", "MODEL_RANGES", "MonoLayoutConfig", "check_input_size", "parse_kinds"]
 
 KINDS = ("road", "vehicle")
 INPUT_MULTIPLE_PX = 128
+#: The physical range of each numeric setting (bevcore.ranges): a layout of up to 1024² cells over
+#: up to a kilometre.
+MODEL_RANGES = {"input_height_px": (128, 4096, "px"), "input_width_px": (128, 4096, "px"),
+                "range_m": (1.0, 1000.0, "m")}
 
 
 def parse_kinds(kind: str | Sequence[str] | None) -> tuple[str, ...] | None:
@@ -74,7 +79,7 @@ class MonoLayoutConfig:
 
     Raises:
         BevappsError: for an unknown kind, a side that is not a positive multiple of 128 px, or a
-            ``range_m`` that is not positive and finite.
+            value outside its range of :data:`MODEL_RANGES`.
     """
 
     kinds: tuple[str, ...] = ("vehicle",)
@@ -87,6 +92,7 @@ class MonoLayoutConfig:
         check_input_size(self.input_height_px, self.input_width_px, "MonoLayoutConfig")
         if not np.isfinite(self.range_m) or self.range_m <= 0:
             raise BevappsError(f"MonoLayoutConfig.range_m must be positive, got {self.range_m!r}")
+        check_ranges("MonoLayoutConfig", self, MODEL_RANGES)
 
     @property
     def layout_hw(self) -> tuple[int, int]:

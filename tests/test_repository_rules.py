@@ -9,7 +9,10 @@
 * A file named in a comment or docstring of the source (``docs/layout.md``, ``MODEL_CARD.md``)
   exists in the repository.
 * Every public function and method with parameters (outside ``bevapps/commands/``, whose
-  ``--help`` documents them) has a Google-style docstring with an ``Args:`` section.
+  ``--help`` documents them) has a Google-style docstring with an ``Args:`` section, or is the
+  twin of one that has: a one-line docstring ``As :meth:`Class.method`.`` (or ``:func:`name```,
+  ``:meth:`method``` of the same class), naming a documented function of the module's namespace
+  (defined in it, or a class or function it imports from the project).
 
 Remove an exception entry when its file complies; a stale entry fails too.
 """
@@ -20,6 +23,7 @@ import ast
 import importlib
 import re
 import subprocess
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -38,20 +42,13 @@ MAX_FILE_LINES = 500
 MAX_FUNCTION_LINES = 80
 
 #: Files over MAX_FILE_LINES, and why.
-LONG_FILES = {
-    "bevapps/viz/recorder.py": "one Recorder (and its no-op twin) whose log_* methods share the stream's "
-                               "state: under 500 lines of code, the rest their Args/Returns docstrings",
-    "forecast/network/model.py": "the ConvLSTM-ENet module and its step functions: about 500 lines of code, the "
-                         "rest its Args/Returns docstrings; roll-out, frames, checkpoints and config "
-                         "already live in their own modules",
-}
+LONG_FILES: dict[str, str] = {}
 #: Functions over MAX_FUNCTION_LINES ("file:name"), and why.
 LONG_FUNCTIONS = {
-    "bevapps/forecast_run.py:forecast_raster": "the online loop (track, forecast, write, log each frame in "
+    "bevapps/forecasting/run.py:forecast_raster": "the online loop (track, forecast, write, log each frame in "
                                                "order) reads best in one piece; 80 lines of code and its docstring",
     "forecast/train/cached.py:train_cached": "one training loop: set-up, iterations, validation and "
                                              "best-checkpoint bookkeeping read best in one place",
-    "forecast/inputs/adapter.py:render_channels": "temporary: forecast/ is being split by other work",
     "bevapps/commands/train_forecast.py:run_train_forecast": "temporary: the forecast commands are being "
                                                             "changed with forecast/ by other work",
 }
@@ -202,21 +199,80 @@ def test_comments_cite_only_files_that_exist():
     assert not missing, "comments name files that are not in the repository:\n" + "\n".join(missing)
 
 
+#: A twin's whole docstring: ``As :meth:`Recorder.close`.`` (text may follow on the same line).
+_TWIN_DOC = re.compile(r"As :(?:meth|func):`~?([A-Za-z_][\w.]*)`(?:[.;:,] .*|\.)?")
+_FUNCTIONS = (ast.FunctionDef, ast.AsyncFunctionDef)
+
+
+def _defined_functions(module: ast.Module) -> dict[str, ast.AST]:
+    """``name`` and ``Class.name`` of a module's functions and methods (classes nested in classes too)."""
+    found: dict[str, ast.AST] = {}
+
+    def visit(nodes, prefix: str) -> None:
+        for node in nodes:
+            if isinstance(node, ast.ClassDef):
+                visit(node.body, f"{prefix}{node.name}.")
+            elif isinstance(node, _FUNCTIONS):
+                found[f"{prefix}{node.name}"] = node
+
+    visit(module.body, "")
+    return found
+
+
+def _functions_by_name(path: str, module: ast.Module) -> dict[str, ast.AST]:
+    """:func:`_defined_functions` of ``path``, and those of the classes and functions it imports
+    from the project at its top level (``from bevapps.viz.x import Cls`` gives ``Cls.method``)."""
+    found = _defined_functions(module)
+    for node in module.body:
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        source = _absolute(path, node).replace(".", "/")
+        file = next((f for f in (f"{source}.py", f"{source}/__init__.py") if (REPO / f).is_file()), None)
+        if file is None or source.split("/", 1)[0] not in PACKAGES:
+            continue
+        theirs = _defined_functions(_tree(file))
+        for alias in node.names:
+            local = alias.asname or alias.name
+            for key, fn in theirs.items():
+                if key == alias.name or key.startswith(alias.name + "."):
+                    found.setdefault(local + key[len(alias.name):], fn)
+    return found
+
+
+def _twin_of(node: ast.AST, prefix: str, functions: dict[str, ast.AST]) -> ast.AST | None:
+    """The documented function a one-line ``As :meth:`X`.`` docstring names, resolved in the
+    module (``X`` or ``Class.X``) or, for a method, in its own class first; None if there is none."""
+    doc = ast.get_docstring(node) or ""
+    match = _TWIN_DOC.fullmatch(doc)
+    if match is None:
+        return None
+    name = match.group(1)
+    for candidate in ([f"{prefix}{name}"] if prefix else []) + [name]:
+        target = functions.get(candidate)
+        if target is not None and target is not node and "Args:" in (ast.get_docstring(target) or ""):
+            return target
+    return None
+
+
 def _undocumented(path: str) -> list[str]:
-    """Public functions and methods of ``path`` with parameters whose docstring has no ``Args:``."""
+    """Public functions and methods of ``path`` with parameters whose docstring has no ``Args:``
+    and that are no twin (``As :meth:`X`.``) of a documented function of the same module."""
     missing: list[str] = []
+    module = _tree(path)
+    functions = _functions_by_name(path, module)
 
     def visit(nodes, prefix: str) -> None:
         for node in nodes:
             if isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
                 visit(node.body, f"{prefix}{node.name}.")
-            elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and not node.name.startswith("_"):
+            elif isinstance(node, _FUNCTIONS) and not node.name.startswith("_"):
                 params = [a.arg for a in node.args.posonlyargs + node.args.args + node.args.kwonlyargs
                           if a.arg not in ("self", "cls")]
-                if params and "Args:" not in (ast.get_docstring(node) or ""):
+                if (params and "Args:" not in (ast.get_docstring(node) or "")
+                        and _twin_of(node, prefix, functions) is None):
                     missing.append(f"{path}:{prefix}{node.name}")
 
-    visit(_tree(path).body, "")
+    visit(module.body, "")
     return missing
 
 
@@ -224,6 +280,69 @@ def test_public_functions_document_their_arguments():
     files = [f for f in _source_files() if not f.startswith("bevapps/commands/")]
     missing = [name for f in files for name in _undocumented(f)]
     assert not missing, f"public functions without an Args: section in their docstring: {missing}"
+
+
+def test_a_twin_docstring_must_name_a_documented_function(tmp_path, monkeypatch):
+    """``As :meth:`X`.`` passes only when ``X`` is another documented function of the module's namespace."""
+    real = textwrap.dedent('''
+        class Real:
+            def log(self, x):
+                """Log.
+
+                Args:
+                    x: a value.
+                """
+
+            def bare(self, x):
+                """No arguments documented."""
+        ''')
+    twin = textwrap.dedent('''
+        from bevapps.real import Real
+
+
+        class Twin:
+            def log(self, x):
+                """As :meth:`Real.log`; nothing is logged."""
+
+            def missing(self, x):
+                """As :meth:`Real.nothing`."""
+
+            def undocumented(self, x):
+                """As :meth:`Real.bare`."""
+
+            def itself(self, x):
+                """As :meth:`itself`."""
+
+            def sibling(self, x):
+                """As :meth:`full`."""
+
+            def full(self, x):
+                """Full.
+
+                Args:
+                    x: a value.
+                """
+
+            def chained(self, x):
+                """As :meth:`log`."""
+
+            def longer(self, x):
+                """As :meth:`Real.log`.
+
+                More.
+                """
+
+
+        def helper(y):
+            """As :func:`Real.log`."""
+        ''')
+    (tmp_path / "bevapps").mkdir()
+    (tmp_path / "bevapps" / "real.py").write_text(real)
+    (tmp_path / "bevapps" / "twin.py").write_text(twin)
+    monkeypatch.setattr(f"{__name__}.REPO", tmp_path)
+    assert _undocumented("bevapps/real.py") == ["bevapps/real.py:Real.bare"]
+    assert _undocumented("bevapps/twin.py") == [f"bevapps/twin.py:Twin.{name}" for name in
+                                                ("missing", "undocumented", "itself", "chained", "longer")]
 
 
 def test_the_rules_see_the_repository():

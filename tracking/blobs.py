@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 from layout.grid import BevGrid
 from layout.types import check_occupancy
 from tracking.classes import CLASS_METHODS, FootprintClasses, classify_footprints, truck_shaped
@@ -24,6 +25,11 @@ _any = np.logical_or.reduce
 _FEW_BLOBS = 16  # up to this many blobs, per-blob arithmetic in plain floats beats array calls
 
 SPLIT_METHODS = ("none", "size-prior")
+#: The physical range of each numeric setting (bevcore.ranges): areas up to a square kilometre (a
+#: grid's whole extent), a vehicle size prior between a bicycle's and a road train's.
+BLOB_RANGES = {"min_area_m2": (0.0, 1e6, "m²"), "max_area_m2": (0.0, 1e6, "m²"),
+               "vehicle_length_m": (0.5, 50.0, "m"), "vehicle_width_m": (0.3, 10.0, "m"),
+               "split_min_area_m2": (0.0, 1e6, "m²")}
 SCORE_METHODS = ("mean", "peak")
 FOOTPRINT_METHODS = ("min-area-rect", "moments")
 
@@ -90,6 +96,7 @@ class BlobConfig:
             raise BevappsError(f"need 0 <= min_area_m2 <= max_area_m2, got {self.min_area_m2}, {self.max_area_m2}")
         if self.vehicle_length_m <= 0 or self.vehicle_width_m <= 0:
             raise BevappsError("vehicle_length_m and vehicle_width_m must be positive")
+        check_ranges("BlobConfig", self, BLOB_RANGES)
 
 
 def extract_blobs(occupancy: np.ndarray, grid: BevGrid, config: BlobConfig | None = None, frame: int = 0) -> Detections:

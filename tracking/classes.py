@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bevcore.errors import BevappsError
+from bevcore.ranges import check_ranges
 
 __all__ = [
     "CLASS_METHODS",
@@ -70,6 +71,9 @@ class FootprintClasses:
                   self.truck_max_width_m)
         if not all(np.isfinite(v) and v > 0 for v in values):
             raise BevappsError(f"footprint class thresholds must be positive and finite, got {values}")
+        # no vehicle is 100 m long or wide
+        check_ranges("FootprintClasses", self, {name: (0.1, 100.0, "m") for name in (
+            "van_min_length_m", "van_min_width_m", "truck_min_length_m", "truck_min_width_m", "truck_max_width_m")})
         if self.truck_min_length_m < self.van_min_length_m:
             raise BevappsError(f"truck_min_length_m ({self.truck_min_length_m}) must be >= van_min_length_m "
                                f"({self.van_min_length_m})")

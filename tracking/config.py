@@ -1,4 +1,4 @@
-"""The tracker's settings and its named presets (``paper``, ``default``).
+"""The tracker's settings and its named presets (``paper``, ``default``, ``monolayout``).
 
 Knob names follow the IoU tracker (Bochinski et al. 2017: ``sigma_l``, ``sigma_h``,
 ``sigma_iou``), SORT (``max_age``, ``min_hits``) and ByteTrack (a second association pass
@@ -7,8 +7,9 @@ for low-score blobs) where they mean the same.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
+from bevcore.constants import KITTI_CAMERA_HEIGHT_M
 from bevcore.errors import BevappsError
 from bevcore.ranges import check_ranges
 from tracking.associate import ASSOCIATIONS
@@ -71,7 +72,7 @@ class TrackerConfig:
     frame_rate_hz: float = 10.0
     process_noise: float = 4.0
     measurement_noise_m: float = 0.15
-    camera_height_m: float = 1.65
+    camera_height_m: float = KITTI_CAMERA_HEIGHT_M
     distance_gate_m: float = 0.0
     reidentify: bool = False
     blobs: BlobConfig = field(default_factory=BlobConfig)
@@ -117,13 +118,20 @@ PRESETS: dict[str, TrackerConfig] = {
                          footprint="moments"),
     ),
 }
+#: ``monolayout``: the default preset for the packaged layout network's vehicle layouts
+#: (``bevapps track --source monolayout``), which are softer than rasterised boxes: cells count as
+#: occupied above 0.8 and a track is confirmed when its blobs' peak occupancy averages 0.9, without
+#: the default preset's re-identification of lost tracks. Everything else is the default preset.
+#: Chosen on the network's validation scenes (layout/weights/MODEL_CARD.md).
+PRESETS["monolayout"] = replace(PRESETS["default"], sigma_h=0.9, reidentify=False,
+                                blobs=replace(PRESETS["default"].blobs, threshold=0.8))
 
 
 def preset(name: str) -> TrackerConfig:
     """The named configuration of :data:`PRESETS`.
 
     Args:
-        name: ``"paper"`` or ``"default"``.
+        name: ``"paper"``, ``"default"`` or ``"monolayout"``.
 
     Returns:
         The preset's :class:`TrackerConfig` (frozen; lay changes over it with

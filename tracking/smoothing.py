@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from bevcore.constants import KITTI_CAMERA_HEIGHT_M
 from bevcore.errors import BevappsError
 from bevcore.ranges import check_ranges
 from tracking.kalman import ConstantVelocityModel, ground_to_world, world_to_ground
@@ -84,7 +85,7 @@ def smooth_centres(
     config: SmoothingConfig,
     frame_rate_hz: float = 10.0,
     poses: np.ndarray | None = None,
-    camera_height_m: float = 1.65,
+    camera_height_m: float = KITTI_CAMERA_HEIGHT_M,
 ) -> np.ndarray:
     """Each track's centres, smoothed over its whole life (see the module docstring).
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from bevapps.kitti import KittiTracking
+from bevapps.sequence_source import SequenceSource
 from layout.grid import BevGrid
 
 __all__ = ["ForecastBenchRow", "OnlineForecastRow", "bench_forecast", "bench_forecast_online",
@@ -165,9 +165,9 @@ class OnlineForecastRow:
         return asdict(self)
 
 
-def bench_forecast_online(dataset: KittiTracking, seq: str, source: str = "labels", method: str = "model",
+def bench_forecast_online(dataset: SequenceSource, seq: str, source: str = "labels", method: str = "model",
                           every: int = 1, threads: int = 1, checkpoint=None, repeat: int = 1) -> OnlineForecastRow:
-    """Time :func:`bevapps.forecast_run.forecast_sequence` on ``seq`` (nothing written).
+    """Time :func:`bevapps.forecasting.run.forecast_sequence` on ``seq`` (nothing written).
 
     Best of ``repeat`` runs by wall time; see :class:`OnlineForecastRow` for the figures. The
     torch thread count is restored afterwards.
@@ -176,7 +176,7 @@ def bench_forecast_online(dataset: KittiTracking, seq: str, source: str = "label
         dataset: the KITTI-format tracking dataset holding ``seq``.
         seq: sequence id (``"0003"``).
         source: where the layouts come from (``"labels"`` …, as ``bevapps forecast --source``).
-        method: forecaster name for :func:`~bevapps.forecast_run.make_forecaster` (``"model"`` …).
+        method: forecaster name for :func:`~bevapps.forecasting.run.make_forecaster` (``"model"`` …).
         every: forecast every ``every``-th frame (>= 1).
         threads: torch CPU threads during the runs.
         checkpoint: forecaster checkpoint path; None for the packaged weights.
@@ -188,7 +188,7 @@ def bench_forecast_online(dataset: KittiTracking, seq: str, source: str = "label
     """
     import torch
 
-    from bevapps.forecast_run import ForecastRunConfig, forecast_sequence, make_forecaster
+    from bevapps.forecasting.run import ForecastRunConfig, forecast_sequence, make_forecaster
 
     old = torch.get_num_threads()
     torch.set_num_threads(threads)

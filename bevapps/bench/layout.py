@@ -161,8 +161,7 @@ def bench_layout(
     if threads is not None:
         torch.set_num_threads(threads)
     # Random weights can push activations into subnormal floats, which CPUs compute up to 10x
-    # slower (measured: 1.0 against 10.8 images/s for the same model): seed the weights and flush
-    # subnormals to zero, as inference on the CPU should.
+    # slower: seed the weights and flush subnormals to zero, as inference on the CPU should.
     flush = torch.set_flush_denormal(True)
     results: list[BenchResult] = []
     try:

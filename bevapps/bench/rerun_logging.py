@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bevapps.kitti import KittiTracking
+from bevapps.sequence_source import SequenceSource
 from bevapps.viz import Recorder
 from bevcore.constants import KITTI_FRAME_DT_S
 from bevcore.errors import BevappsError
@@ -112,7 +112,7 @@ def bench_logging(frames: int = 300, grid: BevGrid | None = None, *, vehicles: i
     }
 
 
-def bench_logging_overhead(dataset: KittiTracking, seqs: list[str], source: str = "detections",
+def bench_logging_overhead(dataset: SequenceSource, seqs: list[str], source: str = "detections",
                            repeat: int = 2) -> dict[str, float]:
     """Wall time of the tracking pipeline on ``seqs`` with and without logging to an ``.rrd``.
 

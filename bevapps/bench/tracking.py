@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, replace
 import cv2
 import numpy as np
 
-from bevapps.kitti import KittiTracking
+from bevapps.sequence_source import SequenceSource
 from bevapps.sources import RasterConfig, rasterise_sequence
 from bevapps.tracking_run import RUN_PRESETS, ego_motions
 from layout.grid import BevGrid
@@ -76,7 +76,7 @@ def _timed(fn) -> tuple[float, float]:
 
 
 def bench_tracking(
-    dataset: KittiTracking,
+    dataset: SequenceSource,
     seqs: list[str],
     source: str = "labels",
     repeat: int = 3,

@@ -26,7 +26,8 @@ import motmetrics as mm
 import numpy as np
 
 from bevapps.evaluation import accumulate_sequence
-from bevapps.kitti import KittiObjects, KittiTracking
+from bevapps.kitti import KittiObjects
+from bevapps.sequence_source import SequenceSource
 from bevapps.sources import rasterise_sequence, score_to_occupancy
 from bevapps.tracking_run import RUN_PRESETS, TrackRunConfig, track_raster, tracks_to_kitti
 from bevcore.errors import BevappsError
@@ -213,7 +214,7 @@ def score_results(labels: KittiObjects, results: KittiObjects, num_frames: int, 
     return SeqScore(*(int(row[m]) for m in _MM_METRICS), hota=acc.hota.counts())
 
 
-def score_settings(dataset: KittiTracking, seqs: list[str], source: str, settings: list[tuple],
+def score_settings(dataset: SequenceSource, seqs: list[str], source: str, settings: list[tuple],
                    base: TrackRunConfig | None = None, constants: tuple[str, ...] = CV_CONSTANTS,
                    typed: bool = True) -> dict[tuple, dict[str, SeqScore]]:
     """Track every sequence with every setting (each sequence rasterised once) and score it.

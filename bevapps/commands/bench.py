@@ -8,7 +8,7 @@ from pathlib import Path
 
 from bevapps.commands.common import REPEATS, THREADS, add_kitti_args, check_outputs, count, open_dataset
 from bevapps.commands.layout_cmds import register_bench_target as register_layout_target
-from bevapps.kitti import atomic_write_text
+from bevcore.files import atomic_write_text
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                             description="Time the packaged ConvLSTM-ENet forecaster: 10 pre-conditioning frames "
                             "(1 s) and a 30-step roll-out (3 s) in one batched call, for each --targets batch size, "
                             "on CPU with --threads torch threads and on CUDA when available. Best of --repeat "
-                            "calls; the issue's target is <= 100 ms for 1 target and <= 400 ms for 8 on 2 cores.")
+                            "calls (docs/forecasting.md has the figures).")
     fc.add_argument("--targets", type=count(1, 1024, "targets per batched call"), action="append", default=None,
                     metavar="B",
                     help="batch size (targets per call); repeat for several (default 1 and 8)")
@@ -209,10 +209,9 @@ def run_forecast(args: argparse.Namespace) -> int:
     out = [r.to_dict() for r in rows]
     if not args.no_online:
         from bevapps.bench import bench_forecast_online, format_online_row
-        from bevapps.commands.common import bundled_kitti_root
-        from bevapps.kitti import KittiTracking, normalise_sequence
+        from bevapps.kitti import KittiTracking, normalise_sequence, sample_root
 
-        dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+        dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else sample_root())
         seq = normalise_sequence(args.seq)
         if seq not in dataset.sequences():
             raise BevappsError(f"--seq {seq} not in {dataset.base}; available: {', '.join(dataset.sequences())}")

@@ -1,4 +1,4 @@
-"""Arguments shared by several sub-commands, and the data bundled with the package."""
+"""Arguments shared by several sub-commands, and their checks."""
 
 from __future__ import annotations
 
@@ -8,14 +8,9 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from bevapps.kitti import SOURCES, KittiTracking, normalise_sequence
+from bevapps.kitti import SOURCES, KittiTracking, normalise_sequence, sample_root
 from bevcore.errors import BevappsError
 from bevcore.files import check_output_dir, check_output_file
-
-
-def bundled_kitti_root() -> Path:
-    """The small vendored KITTI sample shipped with the package (sequences 0000, 0006)."""
-    return Path(__file__).resolve().parent.parent / "data" / "kitti_sample"
 
 
 def add_kitti_args(p: argparse.ArgumentParser, source: bool = True) -> None:
@@ -37,7 +32,7 @@ def add_kitti_args(p: argparse.ArgumentParser, source: bool = True) -> None:
 
 
 def open_dataset(args: argparse.Namespace) -> tuple[KittiTracking, list[str]]:
-    root = args.kitti_root if args.kitti_root is not None else bundled_kitti_root()
+    root = args.kitti_root if args.kitti_root is not None else sample_root()
     dataset = KittiTracking(root)
     available = dataset.sequences()
     if args.seq:

@@ -5,10 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from bevapps.choices import TRACK_ORIGINS
 from bevapps.commands.common import add_kitti_args, check_outputs, count, open_dataset
-
-# bevapps.forecast_data.TRACK_SOURCES; repeated here so that `bevapps --help` does not import torch
-TRACK_SOURCES = ("labels", "results")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--tracks",
-        choices=TRACK_SOURCES,
+        choices=TRACK_ORIGINS,
         default="labels",
         help="target tracks: ground truth (labels, default) or tracker results (results)",
     )
@@ -52,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from bevapps.forecast_data import export_infer, load_forecast_data_config
+    from bevapps.forecasting.data import export_infer, load_forecast_data_config
 
     dataset, seqs = open_dataset(args)
     adapter, windows = load_forecast_data_config(args.config)

@@ -9,14 +9,13 @@ import argparse
 import time
 from pathlib import Path
 
+from bevapps.choices import FORECAST_SOURCES
 from bevapps.commands.common import FLIP_AVERAGE_HELP, THREADS, WEIGHTS_HELP, add_kitti_args, check_outputs, count, load_layout_model, \
     open_dataset, torch_device
 from bevcore.files import check_output_names, staged_outputs
 from bevapps.viz import Recorder, add_viz_args
+from bevapps.forecasting.forecasters import FORECAST_METHODS
 from bevcore.errors import BevappsError
-
-FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")  # forecast_run's
-FORECAST_SOURCES = ("labels", "detections", "monolayout")  # bevapps.forecast_run.FORECAST_SOURCES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     check_output_names(args.out, [(f"{seq}.jsonl", f"sequence {seq}") for seq in seqs], "--out")
     import torch
 
-    from bevapps.forecast_run import ForecastRunConfig, forecast_sequence, make_forecaster
+    from bevapps.forecasting.run import ForecastRunConfig, forecast_sequence, make_forecaster
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)

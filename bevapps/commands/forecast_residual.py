@@ -61,7 +61,7 @@ def _register_cache(subparsers: argparse._SubParsersAction) -> None:
                    help="cache the windows the online path delivers instead of ground-truth tracks: SOURCE (labels "
                         "or detections; repeat for both) → the default tracker preset → the model's inputs at every "
                         "--online-every-th frame, each target tied to its labelled vehicle, whose labelled future is "
-                        "the target (bevapps.online_windows; tied as eval-forecast --online ties them, the vehicle on "
+                        "the target (bevapps.forecasting.windows; tied as eval-forecast --online ties them, the vehicle on "
                         "the grid over the observed second; its future may leave the grid). Synthetic "
                         "roots use the sources they have. train-forecast-residual then trains on them as the "
                         "forecaster runs: fitted histories, moving targets only (forecast.network.conditioning)")
@@ -185,7 +185,7 @@ def run_cache_forecast(args: argparse.Namespace) -> int:
     model = ConvLSTMENet(model_config)  # only its grid and input pooling are used
     online = None
     if args.online:
-        from bevapps.forecasters import ModelForecaster
+        from bevapps.forecasting.forecasters import ModelForecaster
 
         if len(set(args.online)) < len(args.online):
             raise BevappsError(f"--online: a source is given twice ({', '.join(args.online)})")
@@ -210,7 +210,7 @@ def _write_caches(jobs, adapter, windows, model_config, train, config_path, mode
     for name, ds, seqs, stride in jobs:
         t0 = time.monotonic()
         if online:
-            from bevapps.online_windows import online_split_cache
+            from bevapps.forecasting.windows import online_split_cache
 
             cache, stride = online_split_cache(ds, seqs, online["sources"], online["forecaster"], online["every"]), \
                 online["every"]
@@ -266,7 +266,7 @@ def _synth_splits(splits: dict[str, Any], kind: str) -> list[str]:
 
 def _split_loader(cache: Path, manifest: dict[str, Any], frame_rate_hz: float):
     """``load(split name)`` → its cache; the windows of an ``--online`` cache as the forecaster runs the
-    network on them (:func:`bevapps.online_windows.conditioned_windows` under the default conditioning)."""
+    network on them (:func:`bevapps.forecasting.windows.conditioned_windows` under the default conditioning)."""
     from forecast.train.cached import load_cache
 
     def load(name: str):
@@ -279,7 +279,7 @@ def _split_loader(cache: Path, manifest: dict[str, Any], frame_rate_hz: float):
                                    f"the manifest's split {name} has {split.get('windows')} of "
                                    f"{', '.join(sorted(expected))}: not the file the cache wrote", path)
         if manifest.get("online"):
-            from bevapps.online_windows import conditioned_windows
+            from bevapps.forecasting.windows import conditioned_windows
             from forecast.network.conditioning import HistoryConditioning
 
             c = conditioned_windows(c, HistoryConditioning(), frame_rate_hz)

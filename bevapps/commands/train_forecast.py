@@ -14,8 +14,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bevapps.choices import FORECAST_SOURCES
 from bevapps.commands.common import BATCH_SIZE, SEED, THREADS, check_outputs, count, number
-from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES as ONLINE_SOURCES, default_preset
+from bevapps.tracking_run import RUN_PRESETS, default_preset
 from bevcore.errors import BevappsError
 from bevcore.files import atomic_write_text, check_output_file
 
@@ -80,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--miss-threshold-m", type=number(0, 1000, lo_open=True, why="metres"), default=2.0)
     e.add_argument("--threads", type=THREADS, default=1)
     e.add_argument("--json", type=Path, default=None, help="also write the tables as JSON")
-    e.add_argument("--online", choices=ONLINE_SOURCES, default=None,
+    e.add_argument("--online", choices=FORECAST_SOURCES, default=None,
                    help="score the online path instead (bevapps forecast --source SOURCE, a forecast at every "
                    "frame): the model and the ctrv, cv-least-squares and constant-velocity baselines on the same "
                    "tracks, each forecast tied to a labelled Car/Van/Truck within 2 m at its frame, on the windows "
@@ -105,7 +106,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def load_forecast_configs(path: Path | None) -> tuple[Any, Any, Any, Any]:
     """``[adapter]``, ``[windows]``, ``[model]``, ``[train]`` of a forecast TOML (defaults without one)."""
     from bevcore.tomlconfig import dataclass_from_dict, load_toml
-    from bevapps.forecast_data import load_forecast_data_config
+    from bevapps.forecasting.data import load_forecast_data_config
     from forecast.network.config import ForecastModelConfig
     from forecast.train.config import ForecastTrainConfig
 
@@ -155,12 +156,12 @@ def checked_sequences(dataset: Any, seqs: list[str] | tuple[str, ...], what: str
 
 
 def native_windows(dataset: Any, seqs: list[str], adapter: Any, windows: Any, model_config: Any) -> Any:
-    """The forecasting windows of ``seqs`` on the model's grid (:func:`bevapps.forecast_data.make_windows`).
+    """The forecasting windows of ``seqs`` on the model's grid (:func:`bevapps.forecasting.data.make_windows`).
 
     Raises:
         BevappsError: if the adapter's grid is not the native one the forecaster runs on.
     """
-    from bevapps.forecast_data import make_windows
+    from bevapps.forecasting.data import make_windows
 
     if adapter.grid != "native":
         raise BevappsError(f"the forecaster runs on the adapter's native grid; [adapter] grid = {adapter.grid!r}")
@@ -171,8 +172,7 @@ def native_windows(dataset: Any, seqs: list[str], adapter: Any, windows: Any, mo
 
 
 def run_train_forecast(args: argparse.Namespace) -> int:
-    from bevapps.commands.common import bundled_kitti_root
-    from bevapps.kitti import KittiTracking
+    from bevapps.kitti import KittiTracking, sample_root
     from forecast.train.heatmap import last_path, train_forecaster
 
     out = Path(args.out)
@@ -198,7 +198,7 @@ def run_train_forecast(args: argparse.Namespace) -> int:
         train = dataclasses.replace(train, **{k: v for k, v in overrides.items() if v is not None})
     except (TypeError, ValueError) as exc:
         raise BevappsError(str(exc)) from None
-    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else sample_root())
     train_seqs = checked_sequences(dataset, train.train_sequences, "training sequence(s)")
     val_seqs = checked_sequences(dataset, train.val_sequences, "validation sequence(s)")
     train = dataclasses.replace(train, train_sequences=tuple(train_seqs), val_sequences=tuple(val_seqs))
@@ -261,7 +261,7 @@ def run_train_forecast(args: argparse.Namespace) -> int:
 def seen_sequences(checkpoint: Path | None = None) -> set[str]:
     """The sequences a forecaster checkpoint (default: the packaged one) was trained or
     selected on (its ``[train]`` train and validation sequences)."""
-    from forecast.network.model import DEFAULT_WEIGHTS
+    from forecast.network.checkpoint import DEFAULT_WEIGHTS
     from bevcore.checkpoints import load_weights_file
 
     cfg = load_weights_file(checkpoint or DEFAULT_WEIGHTS).get("train_config", {})
@@ -287,14 +287,14 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from bevapps.commands.common import bundled_kitti_root
     from bevcore.tomlconfig import dataclass_from_dict
-    from bevapps.forecast_data import load_forecast_data_config
-    from bevapps.kitti import KittiTracking
+    from bevapps.forecasting.data import load_forecast_data_config
+    from bevapps.kitti import KittiTracking, sample_root
     from forecast.inputs.windows import WindowConfig
     from forecast.inputs.adapter import AdapterConfig
     from forecast.evaluation.metrics import format_metric_table, format_ratio_line, metrics_json, turning_windows
-    from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from forecast.network.checkpoint import DEFAULT_WEIGHTS
+    from forecast.network.model import ConvLSTMENet
     from forecast.evaluation.evaluate import evaluate_methods, predict_windows
     from bevcore.checkpoints import load_weights_file
 
@@ -316,7 +316,7 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
 
         adapter = dataclass_from_dict(AdapterConfig, table("adapter"), ckpt, prefix="adapter.")
         windows = dataclass_from_dict(WindowConfig, table("windows"), ckpt, prefix="windows.")
-    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else sample_root())
     val = [str(v) for v in payload.get("train_config", {}).get("val_sequences", [])]
     # default: the checkpoint's validation sequences, or every sequence of a root that lacks them (synthetic)
     if getattr(args, "all_sequences", False):
@@ -363,14 +363,14 @@ def run_eval_forecast(args: argparse.Namespace) -> int:
 
 
 def run_eval_forecast_online(args: argparse.Namespace) -> int:
-    """``eval-forecast --online SOURCE``: :func:`bevapps.forecast_online_eval.evaluate_online`."""
+    """``eval-forecast --online SOURCE``: :func:`bevapps.forecasting.online_eval.evaluate_online`."""
     import torch
 
-    from bevapps.commands.common import bundled_kitti_root, load_layout_model, unique_sequences
-    from bevapps.forecast_online_eval import OnlineEvalConfig, evaluate_online, online_forecasters
-    from bevapps.forecast_online_report import format_online_report, online_json
-    from bevapps.kitti import KittiTracking
-    from forecast.network.model import DEFAULT_WEIGHTS
+    from bevapps.commands.common import load_layout_model, unique_sequences
+    from bevapps.forecasting.online_eval import OnlineEvalConfig, evaluate_online, online_forecasters
+    from bevapps.forecasting.online_report import format_online_report, online_json
+    from bevapps.kitti import KittiTracking, sample_root
+    from forecast.network.checkpoint import DEFAULT_WEIGHTS
 
     if args.config is not None:
         raise BevappsError("--config is not used with --online: the model runs with its checkpoint's adapter config")
@@ -379,7 +379,7 @@ def run_eval_forecast_online(args: argparse.Namespace) -> int:
     check_outputs(args)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
-    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else bundled_kitti_root())
+    dataset = KittiTracking(args.kitti_root if args.kitti_root is not None else sample_root())
     seqs = checked_sequences(dataset, unique_sequences(args.seq) if args.seq else dataset.sequences(), "sequence(s)")
     preset = args.preset or default_preset(args.online)
     forecasters = online_forecasters(args.checkpoint)

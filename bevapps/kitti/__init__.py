@@ -11,7 +11,14 @@ Modules: :mod:`~bevapps.kitti.objects` (labels, detections, results), :mod:`~bev
 """
 
 from bevapps.kitti.calib import Calibration, read_calibration
-from bevapps.kitti.dataset import SOURCES, KittiTracking, describe_frames, iter_frames, normalise_sequence
+from bevapps.kitti.dataset import (
+    SOURCES,
+    KittiTracking,
+    describe_frames,
+    iter_frames,
+    normalise_sequence,
+    sample_root,
+)
 from bevapps.kitti.objects import (
     KittiObjects,
     format_results,
@@ -26,7 +33,6 @@ from bevapps.kitti.parsing import (
     MAX_BOX_SIZE_M,
     MAX_COORDINATE_M,
     MAX_FRAMES,
-    atomic_write_text,
 )
 from bevapps.kitti.poses import (
     camera_poses_from_imu,
@@ -47,7 +53,6 @@ __all__ = [
     "Calibration",
     "KittiObjects",
     "KittiTracking",
-    "atomic_write_text",
     "camera_poses_from_imu",
     "check_rigid",
     "format_results",
@@ -60,5 +65,6 @@ __all__ = [
     "read_labels",
     "read_orbslam_poses",
     "read_oxts",
+    "sample_root",
     "write_results",
 ]

@@ -18,7 +18,7 @@ from bevapps.kitti.poses import camera_poses_from_imu, oxts_to_imu_poses, read_o
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import read_bytes
 
-__all__ = ["SOURCES", "KittiTracking", "describe_frames", "iter_frames", "normalise_sequence"]
+__all__ = ["SOURCES", "KittiTracking", "describe_frames", "iter_frames", "normalise_sequence", "sample_root"]
 
 SOURCES = ("labels", "detections")
 _IMAGE_NAME = re.compile(r"[0-9]{6}\.png")  # image_02/NNNN/FFFFFF.png, FFFFFF = the frame
@@ -27,6 +27,9 @@ _IMAGE_NAME = re.compile(r"[0-9]{6}\.png")  # image_02/NNNN/FFFFFF.png, FFFFFF =
 @dataclass(frozen=True)
 class KittiTracking:
     """A KITTI tracking dataset root, in the shared layout or the official one.
+
+    A :class:`~bevapps.sequence_source.SequenceSource`: what the pipeline reads of a dataset
+    (docs/datasets.md); the ``*_path`` and ``image_dir`` methods are its KITTI-specific extras.
 
     Args:
         root: the folder holding ``label_02/``, ``calib/`` … or ``training/``.
@@ -379,6 +382,16 @@ class KittiTracking:
             )
             return (int(labels.frame.max()) + 1 if len(labels) else 0), f"the last labelled frame in {path}"
         raise InputFormatError(f"sequence {seq}: cannot tell its length (no images, OXTS, poses or labels)", self.base)
+
+
+def sample_root() -> Path:
+    """The small KITTI sample bundled with the package (sequences 0000 and 0006; docs/kitti.md).
+
+    Returns:
+        The folder ``bevapps/data/kitti_sample`` of the installed package, a root for
+        :class:`KittiTracking`.
+    """
+    return Path(__file__).resolve().parent.parent / "data" / "kitti_sample"
 
 
 def normalise_sequence(seq: str | int) -> str:

@@ -16,13 +16,13 @@ from bevapps.kitti.parsing import (
     MAX_BOX_SIZE_M,
     MAX_COORDINATE_M,
     MAX_FRAMES,
-    atomic_write_text,
     format_values,
     numeric_columns,
     read_rows,
 )
 from bevcore.checks import check_dtype_kind, check_shape
 from bevcore.errors import InputFormatError
+from bevcore.files import atomic_write_text
 
 __all__ = ["KittiObjects", "format_results", "read_detections_ab3dmot", "read_labels", "write_results"]
 
@@ -327,7 +327,7 @@ def write_results(path: str | os.PathLike, objects: KittiObjects) -> Path:
     Raises:
         BevappsError: if ``path`` is a folder, a link or a special file, or cannot be written.
     """
-    return atomic_write_text(path, format_results(objects))
+    return atomic_write_text(path, format_results(objects), encoding="ascii")
 
 
 def read_detections_ab3dmot(path: str | os.PathLike, num_frames: int | None = None,

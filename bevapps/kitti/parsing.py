@@ -3,15 +3,13 @@ applies (frame indices, coordinates, box sizes, pose rigidity). Formats: docs/ki
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import InputFormatError
-from bevcore.files import atomic_write_text as _atomic_write_text
-from bevcore.files import read_text, text_lines
+from bevcore.files import deferred_signals, read_text, text_lines
 
 __all__ = [
     "AB3DMOT_TYPES",
@@ -21,7 +19,6 @@ __all__ = [
     "MAX_COORDINATE_M",
     "MAX_FRAMES",
     "POSE_ORTHONORMAL_TOL",
-    "atomic_write_text",
     "format_values",
     "numeric_columns",
     "read_rows",
@@ -47,27 +44,6 @@ MAX_COORDINATE_M = 100_000.0
 MAX_BOX_SIZE_M = 1_000.0
 #: Rotation part of a pose: ``RᵀR = I`` and ``det R = 1`` within this (ORB-SLAM3 writes 9 decimals).
 POSE_ORTHONORMAL_TOL = 1e-3
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ASCII ``text`` to ``path`` through a temporary file in the same folder and a rename.
-
-    See :func:`bevcore.files.atomic_write_text`: ``path`` is the complete old file or the
-    complete new one, never half of one.
-
-    Args:
-        path: the output file.
-        text: the content; ASCII only.
-
-    Returns:
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Raises:
-        BevappsError: as :func:`bevcore.files.atomic_write` (the output is a folder, link or
-            special file, or its folder cannot be written in).
-        UnicodeEncodeError: ``text`` is not ASCII (the old file is kept).
-    """
-    return _atomic_write_text(path, text, encoding="ascii")
 
 
 def read_rows(path: Path, sep: str | None, expected: tuple[int, ...]) -> tuple[list[list[str]], np.ndarray]:
@@ -125,7 +101,10 @@ def numeric_columns(
         return np.zeros((0, len(cols)), dtype=np.float64)
     strings = np.array([[r[c] for c in cols] for r in rows])
     try:
-        values = strings.astype(np.float64)
+        # numpy's cast of strings drops an exception that a signal handler raises meanwhile (a
+        # Ctrl-C or SIGTERM would be lost): the signals are delivered after it
+        with deferred_signals():
+            values = strings.astype(np.float64)
     except ValueError:
         for k, row in enumerate(strings):
             for j, s in enumerate(row):

@@ -127,6 +127,10 @@ class WorldConfig:
             _check_range(o, name, getattr(self, name), lo=0.0, hi=hi)
 
 
+#: The ground raster of :class:`RenderConfig` is held in memory a few times over: at most this many cells.
+MAX_GROUND_CELLS = 5e7
+
+
 @dataclass(frozen=True)
 class RenderConfig:
     """Camera image. ``image_scale`` scales KITTI's 1242×375 image and P2 (tests use small ones)."""
@@ -147,7 +151,7 @@ class RenderConfig:
             raise BevappsError(f"RenderConfig.image_scale must lie in [0.05, 2], got {self.image_scale!r}")
         for name in ("ground_res_m", "ground_half_width_m", "ground_far_m", "max_label_distance_m"):
             _check_positive(o, name, getattr(self, name))
-        _check_range(o, "fog_distance_m", self.fog_distance_m, lo=1.0)
+        _check_range(o, "fog_distance_m", self.fog_distance_m, lo=1.0, hi=1e6)
         _check_range(o, "exposure", self.exposure, lo=0.1, hi=3.0)
         if not (self.min_visible_px >= 1):
             raise BevappsError(f"RenderConfig.min_visible_px must be >= 1, got {self.min_visible_px!r}")
@@ -157,6 +161,14 @@ class RenderConfig:
             raise BevappsError("RenderConfig.ground_far_m must be >= 45 m and ground_half_width_m >= 21 m "
                                f"(the ground raster must cover the BEV grid), got {self.ground_far_m!r}, "
                                f"{self.ground_half_width_m!r}")
+        check_ranges(o, self, {"ground_res_m": (0.01, 2.0, "m"), "ground_half_width_m": (21.0, 1000.0, "m"),
+                               "ground_far_m": (45.0, 2000.0, "m"), "min_visible_px": (1.0, 1e7, "px"),
+                               "max_label_distance_m": (1.0, 1000.0, "m")})
+        cells = 2 * self.ground_half_width_m * self.ground_far_m / self.ground_res_m ** 2
+        if cells > MAX_GROUND_CELLS:
+            raise BevappsError(f"RenderConfig: the ground raster (2 ground_half_width_m × ground_far_m at "
+                               f"ground_res_m) would be {cells:.3g} cells; at most {MAX_GROUND_CELLS:g} (a coarser "
+                               "ground_res_m or a smaller extent)")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from bevapps.kitti import FRAME_RATE_HZ, KittiObjects, KittiTracking
+from bevapps.kitti import FRAME_RATE_HZ, KittiObjects
+from bevapps.sequence_source import SequenceSource
 
 __all__ = ["TrafficStatistics", "dataset_statistics", "sequence_track_speeds"]
 
@@ -91,7 +92,7 @@ def sequence_track_speeds(objects: KittiObjects, frame0_T_cam: np.ndarray | None
 
 
 def dataset_statistics(
-    dataset: KittiTracking,
+    dataset: SequenceSource,
     sequences: list[str] | None = None,
     classes: tuple[str, ...] = ("Car",),
     moving_threshold_mps: float = 1.5,
@@ -102,7 +103,7 @@ def dataset_statistics(
 
     Args:
         dataset: a KITTI-format tracking dataset (real or synthetic).
-        sequences: the sequence ids; None for all of :meth:`KittiTracking.sequences`.
+        sequences: the sequence ids; None for all of the dataset's ``sequences()``.
         classes: the KITTI types counted (``("Car",)``).
         moving_threshold_mps: a track whose median speed exceeds this is moving, m/s.
 

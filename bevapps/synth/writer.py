@@ -28,17 +28,18 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.kitti import KittiObjects, atomic_write_text
+from bevapps.kitti import KittiObjects
 from bevapps.sources import RasterConfig, rasterise_frame
 from bevapps.synth.config import SynthConfig
 from bevapps.synth.render import FrameRender, SceneRenderer, calibration_text
 from bevapps.synth.world import TYPE_NAMES, SceneTrajectory, simulate_scene
 from bevcore.errors import BevappsError
-from bevcore.files import atomic_link, atomic_write_bytes, make_dirs, output_lock, read_text
+from bevcore.files import (atomic_link, atomic_write_bytes, atomic_write_text, make_dirs, output_lock,
+                           read_text)
 from layout.grid import BevGrid
 
-__all__ = ["SYNTH_FORMAT_VERSION", "SynthSummary", "format_labels", "frame_labels", "generate_scene",
-           "is_synth_root", "write_dataset"]
+__all__ = ["SYNTH_FILE", "SYNTH_FORMAT_VERSION", "SynthSummary", "format_labels", "frame_labels",
+           "generate_scene", "is_synth_root", "write_dataset"]
 
 SYNTH_FORMAT_VERSION = 1
 
@@ -298,9 +299,10 @@ def _check_out(out: Path, also_replace: tuple[str, ...] = ()) -> str:
     return "dataset"
 
 
-#: the files of an earlier dataset, as paths relative to its folder
-_OWN_FILE = re.compile(r"(calib|label_02|ego_pose_orbslam3)/[0-9]{4}\.txt|image_02/[0-9]{4}/[0-9]{6}\.png"
-                       r"|bev/(train|val)\.txt|bev/(images|road|vehicle|visible|lane|obstacles)/[0-9]{4}_[0-9]{6}\.png")
+#: the files of an earlier dataset (``synth.json`` aside), as paths relative to its folder
+SYNTH_FILE = re.compile(r"(calib|label_02|ego_pose_orbslam3)/[0-9]{4}\.txt|image_02/[0-9]{4}/[0-9]{6}\.png"
+                        r"|bev/(train|val)\.txt"
+                        r"|bev/(images|road|vehicle|visible|lane|obstacles)/[0-9]{4}_[0-9]{6}\.png")
 
 
 def _foreign_file(out: Path) -> Path | None:
@@ -317,7 +319,7 @@ def _foreign_file(out: Path) -> Path | None:
             for entry in sorted(files) + [d for d in dirs if os.path.islink(os.path.join(folder, d))]:
                 path = Path(folder) / entry
                 rel = path.relative_to(out).as_posix()
-                if not _OWN_FILE.fullmatch(rel) or not (path.is_symlink() or path.is_file()):
+                if not SYNTH_FILE.fullmatch(rel) or not (path.is_symlink() or path.is_file()):
                     return path
     return None
 
@@ -459,10 +461,12 @@ def _write_tree(out: Path, num_scenes: int, num_frames: int, seed: int, config: 
                     _atomic_write_bytes(out / "bev" / kind / f"{id_}.png", _png(a.astype(np.uint8) * 255, 9))
             bar.update(1)
         objects = KittiObjects.concatenate(labels)
-        atomic_write_text(out / "label_02" / f"{seq}.txt", format_labels(objects))
-        atomic_write_text(out / "calib" / f"{seq}.txt", calibration_text(config.render.image_scale))
+        atomic_write_text(out / "label_02" / f"{seq}.txt", format_labels(objects), encoding="ascii")
+        atomic_write_text(out / "calib" / f"{seq}.txt", calibration_text(config.render.image_scale),
+                          encoding="ascii")
         frame0_T_cam = np.linalg.inv(traj.world_T_cam[0]) @ traj.world_T_cam
-        atomic_write_text(out / "ego_pose_orbslam3" / f"{seq}.txt", format_poses(frame0_T_cam))
+        atomic_write_text(out / "ego_pose_orbslam3" / f"{seq}.txt", format_poses(frame0_T_cam),
+                          encoding="ascii")
         n_lines += len(objects)
         ids_by_scene.append(ids)
         net = traj.network
@@ -481,8 +485,8 @@ def _write_tree(out: Path, num_scenes: int, num_frames: int, seed: int, config: 
         n_val = min(oc.val_scenes, num_scenes - 1) if num_scenes > 1 else 0
         train = [i for ids in ids_by_scene[: num_scenes - n_val] for i in ids]
         val = [i for ids in ids_by_scene[num_scenes - n_val:] for i in ids]
-        atomic_write_text(out / "bev" / "train.txt", "".join(i + "\n" for i in train))
-        atomic_write_text(out / "bev" / "val.txt", "".join(i + "\n" for i in val))
+        atomic_write_text(out / "bev" / "train.txt", "".join(i + "\n" for i in train), encoding="ascii")
+        atomic_write_text(out / "bev" / "val.txt", "".join(i + "\n" for i in val), encoding="ascii")
     meta = {"format_version": SYNTH_FORMAT_VERSION, "generator": GENERATOR, "seed": int(seed),
             "scenes": num_scenes, "frames_per_scene": num_frames, "grid_size": grid.size, "range_m": grid.range_m,
             "config": config.to_dict(), "scene_summary": scene_info}

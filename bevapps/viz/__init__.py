@@ -5,8 +5,9 @@ imports nothing of Rerun, and with no logging option (:meth:`Recorder.open` with
 ``rrd``, ``spawn`` nor ``serve``) the caller gets a :class:`NullRecorder` whose methods do
 nothing. Usage, the entity tree and the timelines are described in docs/rerun.md.
 
-Modules: :mod:`~bevapps.viz.recorder` (the recorders), :mod:`~bevapps.viz.entities` (entity
-paths, colours, view coordinates), :mod:`~bevapps.viz.viewer` (viewer processes and ports),
+Modules: :mod:`~bevapps.viz.recorder` (the recorders), :mod:`~bevapps.viz.log_methods` (what
+:class:`Recorder` logs), :mod:`~bevapps.viz.entities` (entity paths, colours, view
+coordinates), :mod:`~bevapps.viz.viewer` (viewer processes and ports),
 :mod:`~bevapps.viz.blueprint`, :mod:`~bevapps.viz.options` (the commands' flags) and
 :mod:`~bevapps.viz.rrd` (reading recordings back). The logging benchmark is
 :func:`bevapps.bench.bench_logging`.

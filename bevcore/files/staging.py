@@ -147,7 +147,8 @@ def deferred_signals() -> Iterator[None]:
             signal.raise_signal(s)
 
 
-def check_only_ours(folder: str | os.PathLike, ours: Callable[[str], bool], what: str | None = None) -> None:
+def check_only_ours(folder: str | os.PathLike, ours: Callable[[str], bool], what: str | None = None, *,
+                    recursive: bool = False) -> None:
     """An existing output folder that a run replaces as a whole must hold only files the command
     writes (a user's file there would be deleted with it).
 
@@ -155,6 +156,9 @@ def check_only_ours(folder: str | os.PathLike, ours: Callable[[str], bool], what
         folder: the folder (missing is fine).
         ours: whether an entry name is one the command writes.
         what: how messages name it.
+        recursive: check every file below ``folder`` instead, ``ours`` then given its path
+            relative to ``folder`` (``"labels/0000.txt"``); a special file is never ours, a link
+            (removed as a link) is judged by its name.
 
     Raises:
         BevappsError: naming the first entry that is not ours.
@@ -162,10 +166,22 @@ def check_only_ours(folder: str | os.PathLike, ours: Callable[[str], bool], what
     folder = Path(folder)
     if not folder.is_dir() or folder.is_symlink():
         return
-    foreign = sorted(e for e in os.listdir(folder) if not ours(e))
+    foreign = _foreign_below(folder, ours) if recursive else sorted(e for e in os.listdir(folder) if not ours(e))
     if foreign:
         raise BevappsError(f"{_name(what, folder / foreign[0])}: not a file this command writes; refusing to "
                            f"replace {folder} (move it away first)")
+
+
+def _foreign_below(folder: Path, ours: Callable[[str], bool]) -> list[str]:
+    """The first file below ``folder`` (as a relative path) that is not ours, in a list; or []."""
+    for top, dirs, files in os.walk(folder):
+        dirs.sort()
+        for entry in sorted(files) + [d for d in dirs if os.path.islink(os.path.join(top, d))]:
+            path = Path(top) / entry
+            rel = path.relative_to(folder).as_posix()
+            if not ours(rel) or not (path.is_symlink() or path.is_file()):
+                return [rel]
+    return []
 
 
 class OutputSet:

@@ -11,8 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bevapps.commands.common import bundled_kitti_root
-from bevapps.kitti import KittiTracking
+from bevapps.kitti import KittiTracking, sample_root
 from bevapps.sources import rasterise_sequence
 from bevapps.tracking_run import RUN_PRESETS, track_sequence
 from bevapps.viz import track_colours
@@ -22,7 +21,7 @@ from layout.raster import box_corners_xz_m
 
 SEQ, FRAME, SCALE = "0000", 137, 4
 grid, config = BevGrid(), RUN_PRESETS["default"]
-dataset = KittiTracking(bundled_kitti_root())
+dataset = KittiTracking(sample_root())
 raster = rasterise_sequence(dataset, SEQ, "detections", grid, config.raster)
 res = track_sequence(dataset, SEQ, "detections", config, grid, raster=raster).results
 

@@ -33,6 +33,8 @@ from forecast.evaluation.metrics import (
 from bevcore.errors import BevappsError
 from forecast.network.model import ConvLSTMENet
 from forecast.evaluation.modes import trajectory_modes
+from forecast.network.steps import heatmap, positions
+from forecast.network.rollout import continue_rollout, output_offsets
 
 __all__ = ["WindowPredictions", "evaluate_methods", "format_validation", "predict_windows", "progress_bar",
            "validation_scores", "window_loader"]
@@ -134,9 +136,9 @@ def predict_windows(
 
         def network(history: np.ndarray) -> np.ndarray:
             state = model.precondition(batch["inputs"], torch.as_tensor(history, dtype=batch["history_xz_m"].dtype))
-            logits, _ = model.continue_rollout(state, steps, adapter=adapter, future_context=batch.get("future_context"))
-            run.update(logits=logits, heat=model.heatmap(logits), offsets=model.output_offsets(state, steps))
-            return (model.positions(run["heat"]) + run["offsets"]).cpu().numpy().astype(np.float64)
+            logits, _ = continue_rollout(model, state, steps, adapter=adapter, future_context=batch.get("future_context"))
+            run.update(logits=logits, heat=heatmap(logits), offsets=output_offsets(model, state, steps))
+            return (positions(model, run["heat"]) + run["offsets"]).cpu().numpy().astype(np.float64)
 
         rate = model.config.frame_rate_hz
         traj = network(hist) if conditioning is None else conditioned_forecast(hist, steps, network, conditioning, rate)

@@ -17,9 +17,10 @@ MonoLayout's forecasting application replaces INFER's target, road and vehicle c
 (which INFER computed from instance segmentation, semantics and depth) with MonoLayout's
 layouts; this module is that substitution.
 
-Roll-out (:func:`rollout_input`): pre-conditioning frames use observed channels; during the
-roll-out the previous output heatmap, min–max normalised, replaces the target channel and
-the context channels (1–4) are either frozen at the last observed frame
+Roll-out (:func:`forecast.inputs.feedback.rollout_input`): pre-conditioning frames use
+observed channels; during the roll-out the previous output heatmap, min–max normalised,
+replaces the target channel and the context channels (1–4) are either frozen at the last
+observed frame
 (``context = "frozen"``, the default and the only honest choice in real time) or taken per
 frame (``"per-frame"``, INFER's evaluation setting).
 """
@@ -29,7 +30,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 from bevcore.checks import check_shape
 from bevcore.constants import KITTI_CAMERA_HEIGHT_M
@@ -49,10 +49,8 @@ __all__ = [
     "FrameChannels",
     "InferAdapter",
     "gaussian_heatmaps",
-    "minmax_normalise",
     "observed_inputs",
     "render_channels",
-    "rollout_input",
 ]
 
 CHANNELS = ("target", "lane", "obstacles", "road", "vehicles")
@@ -139,6 +137,40 @@ def gaussian_heatmaps(centre_xz_m: np.ndarray, grid: BevGrid | InferGrid, sigma_
     return (gz[..., :, None] * gx[..., None, :]).astype(np.float32)
 
 
+def _checked_targets(road: np.ndarray, vehicle: np.ndarray, label_image: np.ndarray, target_label: np.ndarray,
+                     target_xz_m: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`render_channels`' shape checks; the targets' labels and centres as arrays."""
+    t, n = road.shape[0], grid.size
+    for name, a in (("road", road), ("vehicle", vehicle), ("label_image", label_image)):
+        if a.shape != (t, n, n):
+            raise BevappsError(f"{name} must have shape ({t}, {n}, {n}) for {grid}, got {a.shape}")
+    target_label = np.asarray(target_label)
+    target_xz_m = np.asarray(target_xz_m, dtype=np.float64)
+    b = target_label.shape[0]
+    if target_label.shape != (b, t) or target_xz_m.shape != (b, t, 2):
+        raise BevappsError(
+            f"target_label must be (B, T) = (B, {t}) and target_xz_m (B, T, 2); got {target_label.shape}, "
+            f"{target_xz_m.shape}"
+        )
+    return target_label, target_xz_m
+
+
+def _target_masks(own: np.ndarray, target_label: np.ndarray, target_xz_m: np.ndarray,
+                  target_box: tuple[np.ndarray, np.ndarray] | None, grid: BevGrid) -> np.ndarray:
+    """The targets' own blobs (B, T, N, N), a frame whose blob is missing drawn from its box."""
+    mask = own.astype(np.float32)
+    missing = target_label <= 0
+    if missing.any():
+        if target_box is None:
+            raise BevappsError("target = 'mask' needs target_box for frames whose blob is missing")
+        size, yaw = (np.asarray(a, dtype=np.float64) for a in target_box)
+        for bi, ti in zip(*np.nonzero(missing)):  # rare: occluded frames only
+            mask[bi, ti] = rasterise_boxes(
+                target_xz_m[bi, ti][None], size[bi, ti][None], yaw[bi, ti][None], grid
+            ).occupancy
+    return mask
+
+
 def render_channels(
     road: np.ndarray,
     vehicle: np.ndarray,
@@ -181,17 +213,8 @@ def render_channels(
             blob and no ``target_box``.
     """
     t, n = road.shape[0], grid.size
-    for name, a in (("road", road), ("vehicle", vehicle), ("label_image", label_image)):
-        if a.shape != (t, n, n):
-            raise BevappsError(f"{name} must have shape ({t}, {n}, {n}) for {grid}, got {a.shape}")
-    target_label = np.asarray(target_label)
-    target_xz_m = np.asarray(target_xz_m, dtype=np.float64)
+    target_label, target_xz_m = _checked_targets(road, vehicle, label_image, target_label, target_xz_m, grid)
     b = target_label.shape[0]
-    if target_label.shape != (b, t) or target_xz_m.shape != (b, t, 2):
-        raise BevappsError(
-            f"target_label must be (B, T) = (B, {t}) and target_xz_m (B, T, 2); got {target_label.shape}, "
-            f"{target_xz_m.shape}"
-        )
     out_grid = config.output_grid(grid)
     m = out_grid.size
     # other vehicles: occupancy without the target's own blob, on the source grid
@@ -202,24 +225,13 @@ def render_channels(
     shared = np.stack(
         [lane if lane is not None else zeros, obstacles if obstacles is not None else zeros, road], 1
     )
-    if config.target == "mask":
-        mask = own.astype(np.float32)
-        missing = target_label <= 0
-        if missing.any():
-            if target_box is None:
-                raise BevappsError("target = 'mask' needs target_box for frames whose blob is missing")
-            size, yaw = (np.asarray(a, dtype=np.float64) for a in target_box)
-            for bi, ti in zip(*np.nonzero(missing)):  # rare: occluded frames only
-                mask[bi, ti] = rasterise_boxes(
-                    target_xz_m[bi, ti][None], size[bi, ti][None], yaw[bi, ti][None], grid
-                ).occupancy
+    mask = _target_masks(own, target_label, target_xz_m, target_box, grid) if config.target == "mask" else None
     T = None if ref_T_frame is None else np.asarray(ref_T_frame, dtype=np.float64)
     if T is not None and T.shape != (t, 4, 4):
         raise BevappsError(f"ref_T_frame must have shape ({t}, 4, 4), got {T.shape}")
-    if shared.any():  # (T, 3, M, M); all-zero context (real KITTI here: no road, lane, obstacles) stays zero
-        ctx = resample(shared, grid, out_grid, T, camera_height_m=config.camera_height_m)
-    else:
-        ctx = np.zeros((t, 3, m, m), np.float32)
+    # (T, 3, M, M); all-zero context (real KITTI here: no road, lane, obstacles) stays zero
+    ctx = resample(shared, grid, out_grid, T, camera_height_m=config.camera_height_m) if shared.any() \
+        else np.zeros((t, 3, m, m), np.float32)
     per_target = others[:, :, None] if config.target == "heatmap" else np.stack([others, mask], 2)
     flat = per_target.reshape(b * t, per_target.shape[2], n, n)
     Tb = None if T is None else np.broadcast_to(T, (b, t, 4, 4)).reshape(b * t, 4, 4)
@@ -229,13 +241,8 @@ def render_channels(
     out[:, :, 1:4] = ctx[None]
     out[:, :, 4] = moved[:, :, 0]
     if config.target == "heatmap":
-        xz = (
-            target_xz_m
-            if T is None
-            else transform_points_xz(T, target_xz_m.transpose(1, 0, 2), config.camera_height_m).transpose(
-                1, 0, 2
-            )
-        )
+        xz = target_xz_m if T is None else \
+            transform_points_xz(T, target_xz_m.transpose(1, 0, 2), config.camera_height_m).transpose(1, 0, 2)
         out[:, :, 0] = gaussian_heatmaps(xz, out_grid, config.sigma_m)
     else:
         out[:, :, 0] = moved[:, :, 1]
@@ -262,7 +269,7 @@ def observed_inputs(
 
     The one place where they are made: the forecasting windows of training and
     ``eval-forecast`` (:func:`forecast.inputs.dataset.build_sample`) and the online forecaster of
-    ``bevapps forecast`` and the demo (:class:`bevapps.forecast_run.OnlineForecaster`) both
+    ``bevapps forecast`` and the demo (:class:`bevapps.forecasting.run.OnlineForecaster`) both
     call it, so that the same layouts and target histories give the same model inputs.
 
     Args:
@@ -289,79 +296,6 @@ def observed_inputs(
         return channels, xz
     past = transform_points_xz(ref_T_frame, xz.transpose(1, 0, 2), config.camera_height_m).transpose(1, 0, 2)
     return channels, past
-
-
-def minmax_normalise(x: torch.Tensor, where: str = "") -> torch.Tensor:
-    """Per-sample min–max normalisation of score maps to [0, 1].
-
-    A constant map becomes all zeros (INFER's code would divide by zero).
-
-    Args:
-        x: (B, 1, M, M) or (B, M, M) float score maps.
-        where: words naming the map in errors (e.g. the sequence, frame and id).
-
-    Returns:
-        A tensor of ``x``'s shape with values in [0, 1].
-
-    Raises:
-        BevappsError: a map with NaN or infinite values (naming ``where``).
-    """
-    flat = x.reshape(x.shape[0], -1)
-    lo = flat.min(dim=1).values
-    hi = flat.max(dim=1).values
-    # min and max propagate NaN and reach ±inf when present: finite extremes ⇔ all finite
-    # (one pass over the map fewer than an isfinite check of every value)
-    if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
-        raise BevappsError(f"non-finite values in the fed-back heatmap{' (' + where + ')' if where else ''}")
-    span = (hi - lo).clamp_min(torch.finfo(x.dtype).tiny)
-    shape = (-1,) + (1,) * (x.ndim - 1)
-    out = (x - lo.reshape(shape)) / span.reshape(shape)
-    return torch.where((hi > lo).reshape(shape), out, torch.zeros_like(out))
-
-
-def rollout_input(
-    prev_out: torch.Tensor,
-    last_observed: torch.Tensor,
-    config: AdapterConfig,
-    context_now: torch.Tensor | None = None,
-    where: str = "",
-) -> torch.Tensor:
-    """The network input of one roll-out step.
-
-    Channel 0 is the fed-back output (min–max normalised when ``config.minmax_feedback``),
-    channels 1–4 the context: the last observed frame's (``context = "frozen"``) or
-    ``context_now`` (``"per-frame"``).
-
-    Args:
-        prev_out: (B, 1, M, M) float previous output score map (raw).
-        last_observed: (B, 5, M, M) float channels of the last observed frame.
-        config: the adapter settings (``context``, ``minmax_feedback``).
-        context_now: (B, 4, M, M) float context channels (lane, obstacles, road, vehicles) of
-            the frame being predicted; required for ``"per-frame"``, ignored for ``"frozen"``.
-        where: words naming the window in errors (sequence, frame, id).
-
-    Returns:
-        (B, 5, M, M) tensor in the context's dtype.
-
-    Raises:
-        BevappsError: inputs of other shapes, a non-finite fed-back map, or ``"per-frame"``
-            without ``context_now``.
-    """
-    if prev_out.ndim != 4 or prev_out.shape[1] != 1 or last_observed.shape[1:2] != (5,):
-        raise BevappsError(
-            f"prev_out must be (B, 1, M, M) and last_observed (B, 5, M, M); got {tuple(prev_out.shape)}, "
-            f"{tuple(last_observed.shape)}"
-        )
-    target = minmax_normalise(prev_out, where) if config.minmax_feedback else prev_out
-    if not torch.isfinite(target).all():
-        raise BevappsError(f"non-finite values in the fed-back heatmap{' (' + where + ')' if where else ''}")
-    if config.context == "frozen":
-        context = last_observed[:, 1:]
-    else:
-        if context_now is None:
-            raise BevappsError("context = 'per-frame' needs the context channels of the predicted frame")
-        context = context_now
-    return torch.cat([target.to(context.dtype), context], dim=1)
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,7 +10,7 @@ The same code serves training and evaluation:
    and vehicle occupancy, the instance label image, the per-frame observations of every
    track (centre, size, yaw, blob label) and, optionally, the ego poses. It is built from
    layouts and tracker output (:meth:`SceneSequence.from_layouts`) or, for KITTI, by
-   :func:`bevapps.forecast_data.scene_from_kitti`;
+   :func:`bevapps.forecasting.data.scene_from_kitti`;
 2. :func:`find_windows` lists the windows (:class:`WindowSpec`) of a sequence;
 3. :func:`build_sample` renders one window into a :class:`ForecastSample`;
 4. :class:`ForecastWindows` is a ``torch.utils.data.Dataset`` over windows of many
@@ -145,7 +145,7 @@ def build_sample(
         T = ground_transforms(scene.frame0_T_cam, frames, ref)
     render = frames if config.context == "per-frame" else frames[:h]
     r = len(render)
-    # the inputs exactly as the online forecaster makes them (bevapps.forecast_run)
+    # the inputs exactly as the online forecaster makes them (bevapps.forecasting.run)
     channels, past = observed_inputs(
         scene.road[render],
         scene.vehicle[render],

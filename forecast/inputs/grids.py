@@ -11,9 +11,10 @@ Two grids are in use:
   the INFER grid lies outside what a MonoLayout layout observes and is zero.
 
 Both grids share the camera-frame convention of docs/conventions.md (x right, z forward, row 0
-farthest ahead) and expose the same methods (``metres_to_continuous``,
-``continuous_to_metres``, ``metres_to_cells``, ``cells_to_metres``, ``contains``,
-``cell_centres_m``, ``shape``, ``size``, ``res_m``), so code written for one takes either.
+farthest ahead) and both are :class:`~layout.grid.SquareGrid` subclasses: each has its own
+``metres_to_continuous`` and ``continuous_to_metres``, and the rest (``metres_to_cells``,
+``cells_to_metres``, ``contains``, ``cells_in_bounds``, ``cell_centres_m``, ``shape``) is the
+base class's, so code written for one takes either.
 
 Continuous cell coordinates: cell ``(r, c)`` spans ``[r, r+1) × [c, c+1)``; its centre is
 ``(r + 0.5, c + 0.5)``.
@@ -29,7 +30,7 @@ import torch.nn.functional as F
 
 from bevcore.constants import KITTI_CAMERA_HEIGHT_M
 from bevcore.errors import BevappsError
-from layout.grid import BevGrid
+from layout.grid import BevGrid, SquareGrid
 
 __all__ = [
     "GRID_MODES",
@@ -45,12 +46,13 @@ GRID_MODES = ("native", "infer")
 
 
 @dataclass(frozen=True)
-class InferGrid:
+class InferGrid(SquareGrid):
     """A square BEV grid with the ego at an arbitrary (continuous) cell position.
 
     size: cells per side; res_m: cell side, metres; ego_row / ego_col: continuous cell
     coordinates of the camera's ground point ``x = z = 0``. Row ``r`` of a point is
-    ``ego_row − z / res_m``, its column ``ego_col + x / res_m``.
+    ``ego_row − z / res_m``, its column ``ego_col + x / res_m``. The cells, their centres
+    and the bounds are :class:`~layout.grid.SquareGrid`'s, as for :class:`~layout.grid.BevGrid`.
     """
 
     size: int = 256
@@ -67,10 +69,6 @@ class InferGrid:
             raise BevappsError(
                 f"InferGrid.ego_row/ego_col must be finite, got {self.ego_row!r}, {self.ego_col!r}"
             )
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return (self.size, self.size)
 
     @property
     def range_m(self) -> float:
@@ -113,59 +111,6 @@ class InferGrid:
         return np.stack(
             [(rc[..., 1] - self.ego_col) * self.res_m, (self.ego_row - rc[..., 0]) * self.res_m], axis=-1
         )
-
-    def metres_to_cells(self, xz_m: np.ndarray) -> np.ndarray:
-        """Ground points → the integer cells they fall in (may lie off the grid; see :meth:`contains`).
-
-        Args:
-            xz_m: (..., 2) float points ``(x, z)``, metres.
-
-        Returns:
-            (..., 2) int64 ``(row, col)``.
-
-        Raises:
-            BevappsError: the last axis is not of size 2.
-        """
-        return np.floor(self.metres_to_continuous(xz_m)).astype(np.int64)
-
-    def cells_to_metres(self, rc: np.ndarray) -> np.ndarray:
-        """Centres of integer cells → ground points.
-
-        Args:
-            rc: (..., 2) int ``(row, col)`` cells.
-
-        Returns:
-            (..., 2) float64 ``(x, z)`` of the cell centres, metres.
-        """
-        return self.continuous_to_metres(np.asarray(rc, dtype=np.float64) + 0.5)
-
-    def cells_in_bounds(self, rc: np.ndarray) -> np.ndarray:
-        """Whether integer cells lie on the grid.
-
-        Args:
-            rc: (..., 2) int ``(row, col)`` cells.
-
-        Returns:
-            (...) bool: ``0 ≤ row, col < size``.
-        """
-        rc = np.asarray(rc)
-        return np.all((rc >= 0) & (rc < self.size), axis=-1)
-
-    def contains(self, xz_m: np.ndarray) -> np.ndarray:
-        """Whether ground points fall on a cell of this grid.
-
-        Args:
-            xz_m: (..., 2) float points ``(x, z)``, metres.
-
-        Returns:
-            (...) bool.
-        """
-        return self.cells_in_bounds(self.metres_to_cells(xz_m))
-
-    def cell_centres_m(self) -> np.ndarray:
-        """(N, N, 2) ``(x, z)`` of every cell centre, metres."""
-        r, c = np.meshgrid(np.arange(self.size), np.arange(self.size), indexing="ij")
-        return self.cells_to_metres(np.stack([r, c], axis=-1))
 
     @classmethod
     def like(cls, grid: BevGrid) -> "InferGrid":

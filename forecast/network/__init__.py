@@ -6,7 +6,8 @@
   recurrent cells;
 * :mod:`forecast.network.offset_head` — the residual read-out;
 * :mod:`forecast.network.moving_frame` — the constant-turn-rate frames and position read-outs;
-* :mod:`forecast.network.rollout` — the roll-out loop and its state;
+* :mod:`forecast.network.steps` — one step of the network, its frames and read-outs;
+* :mod:`forecast.network.rollout` — pre-conditioning, the roll-out loop and its state;
 * :mod:`forecast.network.conditioning` — the model on a tracker's fitted history;
 * :mod:`forecast.network.losses` — the heatmap and position losses;
 * :mod:`forecast.network.checkpoint` — checkpoints and the fused inference copy;

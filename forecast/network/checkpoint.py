@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from os import PathLike
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, TypeVar
 
 from torch import nn
 
@@ -21,8 +21,9 @@ from forecast.network.enet import ZeroScoresDecoder
 from forecast.network.config import ForecastModelConfig
 from layout.grid import BevGrid
 
-if TYPE_CHECKING:
-    from forecast.network.model import ConvLSTMENet
+#: A :class:`~forecast.network.model.ConvLSTMENet` (typed by its base, so that this module, which
+#: the model's checkpoint methods call, does not import the model back).
+Model = TypeVar("Model", bound=nn.Module)
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "DEFAULT_WEIGHTS", "fused_copy", "model_checkpoint",
            "model_from_checkpoint"]
@@ -32,7 +33,7 @@ CHECKPOINT_FORMAT = "bevapps-forecast-convlstm-enet"
 CHECKPOINT_VERSION = 1
 
 
-def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
+def fused_copy(model: Model) -> Model:
     """An eval-mode copy of ``model`` for inference, batch norms folded into their convolutions.
 
     Every batch norm that follows a convolution is folded into it (the same function up to
@@ -76,7 +77,7 @@ def fused_copy(model: ConvLSTMENet) -> ConvLSTMENet:
     return copy
 
 
-def model_checkpoint(model: ConvLSTMENet) -> dict[str, Any]:
+def model_checkpoint(model: nn.Module) -> dict[str, Any]:
     """The one-file checkpoint payload of ``model``: format tag, config and CPU state dict.
 
     Args:
@@ -93,8 +94,8 @@ def model_checkpoint(model: ConvLSTMENet) -> dict[str, Any]:
     return checkpoint_payload(CHECKPOINT_FORMAT, CHECKPOINT_VERSION, model.config.to_dict(), model)
 
 
-def model_from_checkpoint(cls: type[ConvLSTMENet], payload: Mapping[str, Any], path: str | PathLike | None = None,
-                          *, grid: BevGrid | None = None) -> ConvLSTMENet:
+def model_from_checkpoint(cls: type[Model], payload: Mapping[str, Any], path: str | PathLike | None = None,
+                          *, grid: BevGrid | None = None) -> Model:
     """A model of class ``cls`` from a checkpoint payload (what :func:`model_checkpoint` makes).
 
     Args:

@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bevcore.checkpoints import check_state_dict
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import atomic_write, check_input_file
 
@@ -192,8 +193,9 @@ class InferNet(nn.Module):
 
         Raises:
             InputFormatError: the file is unreadable or not INFER's format (see
-                :func:`load_official_checkpoint`), or its state dict has missing, unknown or
-                mis-shaped keys (the message lists them).
+                :func:`load_official_checkpoint`), or its state dict has missing, unknown,
+                mis-shaped or non-tensor keys, or non-finite weights (the message lists them;
+                :func:`bevcore.checkpoints.check_state_dict`).
         """
         net = cls(rectify_skip_state=rectify_skip_state)
         ckpt = load_official_checkpoint(path)
@@ -247,29 +249,12 @@ def load_official_checkpoint(path: str | os.PathLike) -> dict:
 
 
 def _checked_state(net: nn.Module, state: Mapping, path) -> dict[str, Tensor]:
-    expected = net.state_dict()
     state = dict(state)
     if any(k.startswith("module.") for k in state):  # saved from nn.DataParallel
         state = {k.removeprefix("module."): v for k, v in state.items()}
-    missing = sorted(set(expected) - set(state))
-    unknown = sorted(set(state) - set(expected))
-    shapes = [
-        f"{k} {tuple(state[k].shape)} (expected {tuple(v.shape)})"
-        for k, v in expected.items()
-        if k in state and (not isinstance(state[k], Tensor) or tuple(state[k].shape) != tuple(v.shape))
-    ]
-    problems = []
-    if missing:
-        problems.append(f"missing keys: {', '.join(missing)}")
-    if unknown:
-        problems.append(f"unknown keys: {', '.join(unknown)}")
-    if shapes:
-        problems.append(f"wrong shapes: {', '.join(shapes)}")
-    if problems:
-        raise InputFormatError(
-            "not an INFER SkipLSTMEnDe state dict (5 channels, no batch-norm): " + "; ".join(problems), path
-        )
-    return {k: state[k].to(torch.float32) for k in expected}
+    what = "INFER checkpoint (SkipLSTMEnDe: 5 channels, no batch-norm)"
+    filtered, _ = check_state_dict(net, state, path, what=what, refuse_unused=True)
+    return {k: v.to(torch.float32) for k, v in filtered.items()}
 
 
 def save_official_checkpoint(

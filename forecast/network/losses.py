@@ -10,7 +10,9 @@ from torch import Tensor
 
 from bevcore.errors import BevappsError
 from forecast.inputs.adapter import AdapterConfig
-from forecast.network.model import ConvLSTMENet, heatmap_positions
+from forecast.network.model import ConvLSTMENet
+from forecast.network.moving_frame import heatmap_positions
+from forecast.network.steps import heatmap, is_moving_frame, target_heatmaps
 
 __all__ = ["check_batch_grid", "future_targets", "heatmap_kl_loss", "in_grid", "soft_position_loss"]
 
@@ -60,7 +62,7 @@ def soft_position_loss(model: ConvLSTMENet, logits: Tensor, offsets_xz_m: Tensor
     """
     if not bool(valid.any()):
         return logits.sum() * 0.0
-    pos = heatmap_positions(model.heatmap(logits), model.head_grid, "soft-argmax") + offsets_xz_m
+    pos = heatmap_positions(heatmap(logits), model.head_grid, "soft-argmax") + offsets_xz_m
     err = torch.linalg.vector_norm(pos - torch.nan_to_num(true_xz_m.to(pos.dtype)), dim=-1)
     return err[valid].mean()
 
@@ -78,17 +80,17 @@ def future_targets(model: ConvLSTMENet, adapter: AdapterConfig, batch: Mapping[s
         batch: a batch of :func:`forecast.inputs.dataset.collate_samples` (``future_heatmaps``,
             ``future_in_grid``, ``future_xz_m``).
         offsets: (B, F, 2) float offsets of the predicted frames, metres
-            (:meth:`ConvLSTMENet.output_offsets`).
+            (:func:`forecast.network.rollout.output_offsets`).
 
     Returns:
         ``(maps, valid)``: target maps (B, F, N, N) float and (B, F) bool (on the grid and
         finite).
     """
-    if not model.moving_frame:
+    if not is_moving_frame(model):
         return batch["future_heatmaps"], batch["future_in_grid"]
     xz = batch["future_xz_m"].to(offsets.dtype)
     finite = torch.isfinite(xz).all(-1)
-    maps, inside = model.target_heatmaps(torch.nan_to_num(xz), offsets, adapter.sigma_m)
+    maps, inside = target_heatmaps(model, torch.nan_to_num(xz), offsets, adapter.sigma_m)
     return maps, inside & finite
 
 

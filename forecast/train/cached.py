@@ -1,16 +1,16 @@
 """Cheap training of the forecaster's residual: cached window tensors and a position loss.
 
-Why this exists beside :class:`forecast.train.heatmap.ForecastTrainer`: on one shared CPU core the
-earlier trainer spent ~1.8 s per iteration of 8 windows, much of it re-rendering every
+Why this exists beside :class:`forecast.train.heatmap.ForecastTrainer`: on a CPU that trainer
+spends most of an iteration re-rendering every
 window's 10 × 5 × 128 × 128 input planes and 30 target heatmaps at every visit, and its
 loss was mostly a heatmap KL whose gradient towards a sub-cell move of the target is
 faint. Here:
 
 * **Windows are rendered once** (:func:`build_cache`) and kept as what the encoder reads:
-  the observed frames through :meth:`ConvLSTMENet.prepare` (4 × 4-pooled, 32 × 32 cells;
+  the observed frames through :func:`forecast.network.steps.prepare` (4 × 4-pooled, 32 × 32 cells;
   float16 on disk and in memory, 16 × less than the input planes), the observed and the
   true future centres. :func:`save_cache` / :func:`load_cache` keep them between runs.
-* **Every iteration is the test-time computation**: :meth:`ConvLSTMENet.precondition_prepared`
+* **Every iteration is the test-time computation**: :func:`forecast.network.rollout.precondition_prepared`
   on the 10 observed frames, then the frozen-context roll-out of 30 steps feeding back the
   model's own heatmaps (no teacher forcing), exactly what :func:`forecast.evaluation.evaluate.predict_windows`
   and ``bevapps forecast`` run.
@@ -48,6 +48,8 @@ from forecast.inputs.adapter import AdapterConfig
 from forecast.evaluation.metrics import displacement_errors, summarise_errors
 from forecast.network.model import ConvLSTMENet
 from forecast.network.config import ForecastModelConfig
+from forecast.network.steps import heatmap, positions, prepare
+from forecast.network.rollout import continue_rollout, output_offsets, precondition_prepared
 
 __all__ = [
     "CACHE_FORMAT",
@@ -70,7 +72,7 @@ CACHE_FORMAT = "bevapps-forecast-window-cache"
 class WindowCache:
     """Windows as the encoder reads them.
 
-    prepared: (W, T, 5, n, n) float16, the observed frames through :meth:`ConvLSTMENet.prepare`;
+    prepared: (W, T, 5, n, n) float16, the observed frames through :func:`forecast.network.steps.prepare`;
     history_xz_m: (W, T, 2) float32 observed centres, future_xz_m: (W, F, 2) float32 true
     future centres, metres, in the last observed camera frame; sequence: (W,) names."""
 
@@ -121,7 +123,7 @@ def build_cache(model: ConvLSTMENet, dataset: Any, batch: int = 16,
         if x.shape[-1] != model.config.grid_size:
             raise BevappsError(f"windows on a {x.shape[-1]}² grid, the model on {model.config.grid_size}²")
         b, t = x.shape[:2]
-        prepared.append(model.prepare(x.flatten(0, 1)).unflatten(0, (b, t)).to(torch.float16))
+        prepared.append(prepare(model, x.flatten(0, 1)).unflatten(0, (b, t)).to(torch.float16))
         hist.append(torch.from_numpy(np.stack([s.history_xz_m for s in samples])).float())
         fut.append(torch.from_numpy(np.stack([s.future_xz_m for s in samples])).float())
         seqs.extend(s.sequence for s in samples)
@@ -212,9 +214,9 @@ def rollout_positions(model: ConvLSTMENet, prepared: Tensor, history_xz_m: Tenso
     Raises:
         BevappsError: ``frame = "cv"`` model without centres, or a non-finite roll-out.
     """
-    state = model.precondition_prepared(prepared.float(), history_xz_m)
-    logits, _ = model.continue_rollout(state, steps, adapter=adapter, detach_feedback=True)
-    return model.positions(model.heatmap(logits)) + model.output_offsets(state, steps)
+    state = precondition_prepared(model, prepared.float(), history_xz_m)
+    logits, _ = continue_rollout(model, state, steps, adapter=adapter, detach_feedback=True)
+    return positions(model, heatmap(logits)) + output_offsets(model, state, steps)
 
 
 @dataclass(frozen=True)
@@ -306,7 +308,7 @@ def residual_start_model(config: ForecastModelConfig, *, init: str | PathLike | 
 
     The CTRV prior is ``config`` without the offset head built under torch seed 0: with
     ``frame_velocity = "ctrv"`` and ``prior_sigma_m > 0`` its output layer is zero and it forecasts
-    exactly the ctrv baseline (the previous packaged model, bit for bit). The offset head's own
+    exactly the ctrv baseline, bit for bit. The offset head's own
     weights are drawn under ``seed`` (its output layer is zero too: the start forecasts as its
     prior); a head in ``init`` is kept.
 

@@ -35,6 +35,7 @@ from forecast.inputs.adapter import AdapterConfig
 from forecast.network.model import ConvLSTMENet
 from forecast.network.offset_head import HeadInput, OffsetHead
 from forecast.train.cached import WindowCache
+from forecast.network.rollout import continue_rollout, output_offsets, precondition_prepared
 
 __all__ = ["HeadRecord", "fit_offset_head", "head_deviations", "record_head_inputs", "select_records"]
 
@@ -100,12 +101,12 @@ def record_head_inputs(model: ConvLSTMENet, cache: WindowCache, adapter: Adapter
     try:
         for i in range(0, len(cache), batch):
             seen.clear()
-            state = model.precondition_prepared(cache.prepared[i:i + batch].float(), cache.history_xz_m[i:i + batch])
-            model.continue_rollout(state, steps, adapter=adapter)
+            state = precondition_prepared(model, cache.prepared[i:i + batch].float(), cache.history_xz_m[i:i + batch])
+            continue_rollout(model, state, steps, adapter=adapter)
             index = sorted(seen)
             states.append(torch.stack([seen[k] for k in index], 1))
             inputs.append(state.head_input)
-            centres.append(model.output_offsets(state, steps) + model._grid_centre)
+            centres.append(output_offsets(model, state, steps) + model.frame_centre_xz_m)
     finally:
         handle.remove()
         model.train(was)

@@ -36,8 +36,13 @@ from bevcore.checkpoints import load_weights_file
 from bevcore.errors import BevappsError, InputFormatError
 from forecast.inputs.adapter import AdapterConfig
 from forecast.network.losses import check_batch_grid, future_targets, heatmap_kl_loss, in_grid, soft_position_loss
-from forecast.network.model import CHECKPOINT_FORMAT, ConvLSTMENet, ForecastModelConfig, RolloutState
+from forecast.network.checkpoint import CHECKPOINT_FORMAT
+from forecast.network.config import ForecastModelConfig
+from forecast.network.model import ConvLSTMENet
+from forecast.network.rollout import RolloutState
 from forecast.train.config import ForecastTrainConfig, teacher_forcing_probability
+from forecast.network.steps import frame_motion, is_moving_frame, observe, offsets_of_frames, target_heatmaps
+from forecast.network.rollout import continue_rollout, output_offsets
 
 __all__ = [
     "EpochRecord",
@@ -234,13 +239,13 @@ class ForecastTrainer:
         batch = mirror_batch(batch, flip)
         inputs, fut = batch["inputs"], batch["future_heatmaps"]
         steps = fut.shape[1]
-        logits_h, lstm = model.observe(inputs, history_xz_m=batch["history_xz_m"])
-        anchor, velocity = model.frame_motion(inputs, batch["history_xz_m"]) if model.moving_frame else (None, None)
+        logits_h, lstm = observe(model, inputs, history_xz_m=batch["history_xz_m"])
+        anchor, velocity = frame_motion(model, inputs, batch["history_xz_m"]) if is_moving_frame(model) else (None, None)
         state = RolloutState(lstm, logits_h[:, -1], inputs[:, -1], True, anchor, velocity, 1)
-        offsets = model.output_offsets(state, steps)
+        offsets = output_offsets(model, state, steps)
         fut, valid_f = future_targets(model, self.adapter, batch, offsets)
         mask = torch.rand(b, max(steps - 1, 0), generator=self.gen) < p_teacher
-        logits_f, _ = model.continue_rollout(state, steps, adapter=self.adapter,
+        logits_f, _ = continue_rollout(model, state, steps, adapter=self.adapter,
                                              future_context=batch.get("future_context"), teacher_heatmaps=fut,
                                              teacher_mask=mask, detach_feedback=c.detach_feedback)
         loss = c.heatmap_loss_weight * heatmap_kl_loss(logits_f, fut, valid_f)
@@ -249,10 +254,10 @@ class ForecastTrainer:
                 model, logits_f, offsets, batch["future_xz_m"], valid_f)
         if c.history_loss_weight > 0 and inputs.shape[1] > 1:
             hist_xz = batch["history_xz_m"][:, 1:]
-            if model.moving_frame:  # step j predicts observed frame j + 1, index j + 2 − T
+            if is_moving_frame(model):  # step j predicts observed frame j + 1, index j + 2 − T
                 t_all = inputs.shape[1]
-                offs_h = model.frame_offsets(anchor, velocity, list(range(2 - t_all, 1)))
-                target_h, valid_h = model.target_heatmaps(hist_xz.to(offs_h.dtype), offs_h, self.adapter.sigma_m)
+                offs_h = offsets_of_frames(model, anchor, velocity, list(range(2 - t_all, 1)))
+                target_h, valid_h = target_heatmaps(model, hist_xz.to(offs_h.dtype), offs_h, self.adapter.sigma_m)
             else:
                 target_h, valid_h = inputs[:, 1:, 0], in_grid(model, hist_xz)
             loss = loss + c.history_loss_weight * heatmap_kl_loss(logits_h[:, :-1], target_h, valid_h)

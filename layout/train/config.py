@@ -15,7 +15,7 @@ from typing import Any
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.ranges import check_ranges
 from bevcore.tomlconfig import coerce_value, load_toml, merge_tables
-from layout.model_config import MonoLayoutConfig
+from layout.model_config import MODEL_RANGES, MonoLayoutConfig
 
 __all__ = [
     "BEST_METRICS",
@@ -179,6 +179,7 @@ class LayoutTrainConfig:
     train: TrainSection = field(default_factory=TrainSection)
 
     def __post_init__(self) -> None:
+        check_ranges("ModelSection", self.model, MODEL_RANGES)
         self.model.to_model_config()  # validates kinds and sizes
         t = self.train
         for name in ("epochs", "batch_size"):

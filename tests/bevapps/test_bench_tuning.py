@@ -10,8 +10,7 @@ import pytest
 from bevapps.bench.tuning import (BEFORE_LAST_ROUND, RULE_CONSTANTS, SeqScore, apply_setting, format_folds,
                                   format_sensitivity, format_summary, leave_one_out, pooled, rules_grid,
                                   score_settings, sensitivity, setting_grid)
-from bevapps.commands.common import bundled_kitti_root
-from bevapps.kitti import KittiTracking
+from bevapps.kitti import KittiTracking, sample_root
 from bevapps.tracking_run import RUN_PRESETS
 from bevcore.errors import BevappsError
 from tracking.classes import VEHICLE_CLASSES, FootprintClasses, thresholds_from_labels
@@ -98,7 +97,7 @@ def test_rules_grid_holds_the_values_before_the_last_round():
 def test_rule_settings_reach_the_written_tracks():
     # the bundled 0006 detections: without the final confirmation the same tracker writes a superset of
     # boxes, which here recovers misses and adds no false positive
-    ds = KittiTracking(bundled_kitti_root())
+    ds = KittiTracking(sample_root())
     on, off = (0.797, 3, True), (0.797, 3, False)
     table = score_settings(ds, ["0006"], "detections", [on, off], RUN_PRESETS["default"], RULE_CONSTANTS)
     assert table[off]["0006"].fn < table[on]["0006"].fn and table[off]["0006"].fp == table[on]["0006"].fp

@@ -22,8 +22,32 @@ def test_parsing_imports_neither_torch_nor_rerun():
     assert out.strip() == "[]", f"importing the commands pulled in {out.strip()} ({COMMAND_MODULES})"
 
 
-def test_export_infer_sources_match_the_library():
-    from bevapps.commands import export_infer
-    from bevapps.forecast_data import TRACK_SOURCES
+def _choices(parser, command: str, option: str):
+    sub = parser._subparsers._group_actions[0].choices[command]
+    return next(a.choices for a in sub._actions if option in a.option_strings)
 
-    assert export_infer.TRACK_SOURCES == TRACK_SOURCES
+
+def test_choices_are_the_library_names():
+    from bevapps.choices import FORECAST_SOURCES, TRACK_ORIGINS, TRACK_SOURCES
+    from bevapps.forecasting.forecasters import FORECAST_METHODS
+    from bevapps.kitti import SOURCES
+    from forecast.baselines import BASELINES
+
+    parser = build_parser()
+    assert _choices(parser, "track", "--source") == TRACK_SOURCES == (*SOURCES, "monolayout")
+    assert _choices(parser, "forecast", "--source") == FORECAST_SOURCES == TRACK_SOURCES
+    assert _choices(parser, "eval-forecast", "--online") == FORECAST_SOURCES
+    assert _choices(parser, "export-infer", "--tracks") == TRACK_ORIGINS == ("labels", "results")
+    assert _choices(parser, "forecast", "--method") == FORECAST_METHODS == ("model", *BASELINES)
+    assert FORECAST_METHODS == ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")
+
+
+def test_every_preset_the_command_line_offers_is_a_tracker_preset():
+    from bevapps.tracking_run import RUN_PRESETS
+    from tracking import preset
+
+    parser = build_parser()
+    names = {*_choices(parser, "track", "--preset"), *_choices(parser, "eval-forecast", "--preset")}
+    assert names == set(RUN_PRESETS) == {"paper", "default", "monolayout"}
+    for name in names:
+        assert preset(name) == RUN_PRESETS[name].tracker

@@ -1,4 +1,4 @@
-"""``bevapps eval-forecast --online`` and :mod:`bevapps.forecast_online_eval`: a hand-made scene
+"""``bevapps eval-forecast --online`` and :mod:`bevapps.forecasting.online_eval`: a hand-made scene
 where the constant-velocity baselines are exact (ego motion, a parked and a driving car), ties
 and windows on the bundled sample, the command's tables and JSON, and bad arguments.
 
@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 
 from bevapps.cli import main
-from bevapps.forecast_online_eval import (
+from bevapps.forecasting.online_eval import (
     KINDS,
     ONLINE_BASELINES,
     OnlineEvalConfig,
     evaluate_online,
 )
-from bevapps.forecast_online_report import format_online_report, model_ratios, online_json
-from bevapps.forecasters import make_forecaster
+from bevapps.forecasting.online_report import format_online_report, model_ratios, online_json
+from bevapps.forecasting.forecasters import make_forecaster
 from bevapps.kitti import KittiTracking
 from bevcore.errors import BevappsError
 from forecast.evaluation.metrics import displacement_errors

@@ -3,7 +3,7 @@ forecast`` give exactly the forecasts that ``eval-forecast`` scores for the same
 
 A seeded synthetic scene (road, lane and obstacle layouts, ego poses, several vehicles) and the
 packaged model: the windows of ``eval-forecast`` (the checkpoint's adapter and window rules,
-``predict_windows``) against :class:`bevapps.forecast_run.OnlineForecaster` observing the scene's
+``predict_windows``) against :class:`bevapps.forecasting.run.OnlineForecaster` observing the scene's
 frames one by one and forecasting each window's target from its ground-truth history at the
 window's last observed frame. CPU, seeded, a few seconds."""
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bevapps.commands.train_forecast import native_windows
-from bevapps.forecast_run import OnlineForecaster, TargetHistory, make_forecaster
+from bevapps.forecasting.run import OnlineForecaster, TargetHistory, make_forecaster
 from bevapps.kitti import KittiTracking
 from bevcore.checkpoints import load_weights_file
 from bevcore.tomlconfig import dataclass_from_dict
@@ -34,7 +34,8 @@ def scene_root(tmp_path_factory):
 def test_ground_truth_tracks_through_the_online_path_give_the_eval_forecast_forecasts(scene_root):
     from forecast.evaluation.evaluate import predict_windows
     from forecast.inputs.adapter import AdapterConfig
-    from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from forecast.network.checkpoint import DEFAULT_WEIGHTS
+    from forecast.network.model import ConvLSTMENet
     from forecast.inputs.windows import WindowConfig
 
     torch.manual_seed(0)

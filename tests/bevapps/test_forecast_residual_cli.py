@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from bevapps.cli import main
-from bevapps.commands.common import bundled_kitti_root
+from bevapps.kitti import sample_root
 from bevapps.synth.writer import GENERATOR, SYNTH_FORMAT_VERSION
 from forecast.network.model import ConvLSTMENet
 from forecast.train.cached import load_cache
@@ -33,7 +33,7 @@ def tiny_config(path: Path) -> Path:
 def tiny_root(root: Path, names: list[str], synth: bool = False) -> Path:
     """A KITTI root whose sequences ``names`` are all the bundled 0000, cut to its first frames;
     ``synth``: marked as a bevapps synth root (its ``synth.json``), for the synthetic splits."""
-    sample = bundled_kitti_root()
+    sample = sample_root()
     lines = (sample / "label_02" / "0000.txt").read_text().splitlines()
     labels = "\n".join(ln for ln in lines if int(ln.split()[0]) < FRAMES) + "\n"
     poses = "\n".join((sample / "ego_pose_orbslam3" / "0000.txt").read_text().splitlines()[:FRAMES]) + "\n"

@@ -1,4 +1,4 @@
-"""``bevapps forecast`` and :mod:`bevapps.forecast_run`: the JSONL format, the camera frame of
+"""``bevapps forecast`` and :mod:`bevapps.forecasting.run`: the JSONL format, the camera frame of
 the positions (hand-checked against the ego poses), the straight-line constant-velocity
 future, skipped short histories, batching, ``--rrd`` replays and bad arguments.
 
@@ -14,7 +14,7 @@ import pytest
 
 from bevapps.cli import main
 from bevapps.commands import forecast as forecast_cmd
-from bevapps.forecast_run import (
+from bevapps.forecasting.run import (
     FORECAST_METHODS,
     FORECAST_SOURCES,
     BaselineForecaster,

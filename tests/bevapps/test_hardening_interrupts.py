@@ -16,6 +16,7 @@ import glob
 import hashlib
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -26,6 +27,7 @@ import pytest
 
 from bevapps.cli import main
 from bevcore.files import lock_path, output_lock
+from bevapps.kitti import sample_root
 from bevcore.errors import BevappsError
 from tests.bevapps.test_forecast_residual_cli import tiny_config, tiny_root
 
@@ -160,21 +162,96 @@ def test_an_interrupted_cache_forecast_keeps_the_earlier_cache_and_its_manifest(
     run_ok(*args)
     before = tree(cache)
     assert "manifest.json" in before
-    # The same arguments, so a run that was not interrupted leaves the same cache. Two ways a try can
-    # miss its interrupt: the run got past the point before it stopped (stopped_while_writing), or,
-    # now and then on this machine, the SIGINT sent while torch builds the next split went unseen
-    # and the run completed (cause not found; the cache is whole either way). Both try again.
+    # The same arguments, so a run that got past the point before it stopped (stopped_while_writing)
+    # leaves the same cache, and tries again. The SIGINT reaches a run that is reading the next
+    # split's label files: it was lost now and then while numpy cast their text to numbers (numpy
+    # drops an exception raised by a signal handler during that cast; bevapps.kitti.parsing now
+    # holds signals back over it), so every try that is stopped must end interrupted.
     for _ in range(ATTEMPTS):
         proc = bevapps(*args)
         if stopped_while_writing(proc, str(cache / ".bevapps-staging-*" / "real_train.pt")):
-            status, err = interrupt(proc, signal.SIGINT)
-            if status != 0:
-                break
+            break
         assert tree(cache) == before
     else:
-        pytest.fail(f"cache-forecast was not interrupted while writing, {ATTEMPTS} times")
+        pytest.fail(f"cache-forecast got past real_train.pt before it could be stopped, {ATTEMPTS} times")
+    status, err = interrupt(proc, signal.SIGINT)
     assert status == 130, err
+    assert err.strip().splitlines()[-1] == "bevapps cache-forecast: interrupted", err
     assert tree(cache) == before
+
+
+# -- demo: its whole output folder is staged ----------------------------------------------------------
+
+
+def demo_root(root: Path, frames: int) -> Path:
+    """A KITTI root whose one sequence 0000 is the bundled one's first ``frames`` frames, with its
+    detections (a demo run of a few seconds)."""
+    sample = sample_root()
+    for sub, sep in (("label_02", None), ("detections/pointrcnn_Car", ",")):
+        lines = (sample / sub / "0000.txt").read_text().splitlines()
+        (root / sub).mkdir(parents=True)
+        (root / sub / "0000.txt").write_text("".join(f"{ln}\n" for ln in lines if int(ln.split(sep)[0]) < frames))
+    (root / "ego_pose_orbslam3").mkdir()
+    poses = (sample / "ego_pose_orbslam3" / "0000.txt").read_text().splitlines()[:frames]
+    (root / "ego_pose_orbslam3" / "0000.txt").write_text("".join(f"{ln}\n" for ln in poses))
+    (root / "calib").mkdir()
+    shutil.copy(sample / "calib" / "0000.txt", root / "calib" / "0000.txt")
+    return root
+
+
+@pytest.fixture(scope="module")
+def earlier_demo(tmp_path_factory) -> Path:
+    """``base/d``: a complete demo run (replay included) on 60 frames; ``base/k45``: the root of
+    the runs over it, 45 frames (other outputs)."""
+    base = tmp_path_factory.mktemp("demo")
+    run_ok("demo", "--no-camera", "--kitti-root", str(demo_root(base / "k60", 60)), "--out", str(base / "d"))
+    demo_root(base / "k45", 45)
+    return base
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("writing", ["tracks/labels/0000.txt", "forecasts/0000.jsonl"], ids=["tracking", "forecasting"])
+def test_an_interrupted_demo_keeps_the_earlier_folder_whole(earlier_demo, tmp_path, writing, sig):
+    for attempt in range(ATTEMPTS):
+        out = tmp_path / f"d{attempt}"
+        shutil.copytree(earlier_demo / "d", out)
+        before = tree(out)
+        proc = bevapps("demo", "--no-camera", "--kitti-root", str(earlier_demo / "k45"), "--out", str(out))
+        if stopped_while_writing(proc, str(out / ".bevapps-staging-*" / writing)):
+            break
+    else:
+        pytest.fail(f"the demo got past {writing} before it could be stopped, {ATTEMPTS} times")
+    status, err = interrupt(proc, sig)
+    assert status == EXIT[sig], err
+    lines = err.strip().splitlines()
+    assert lines and lines[-1] == "bevapps demo: " + WORD[sig] + (" (SIGTERM)" if sig == signal.SIGTERM else ""), err
+    assert "Traceback" not in err
+    assert tree(out) == before and not lock_path(out).exists()  # byte-identical, no temporary, no lock
+
+
+def test_a_demo_rerun_replaces_its_folders_whole_and_keeps_other_files(earlier_demo, tmp_path, capsys):
+    out, root = tmp_path / "d", str(earlier_demo / "k45")
+    shutil.copytree(earlier_demo / "d", out)
+    (out / "tracks" / "labels" / "notes.txt").write_text("mine\n")  # inside a folder the demo replaces
+    (out / "notes.txt").write_text("mine too\n")  # beside its outputs
+    before = tree(out)
+    capsys.readouterr()
+    assert main(["demo", "--no-camera", "--kitti-root", root, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{out}/tracks/labels/notes.txt: not a file this command writes" in err[0], err
+    assert tree(out) == before
+    (out / "tracks" / "labels" / "notes.txt").unlink()
+    before = tree(out)
+    short = str(demo_root(tmp_path / "k30", 30))  # fails after tracking: too short for a forecasting window
+    assert main(["demo", "--no-camera", "--kitti-root", short, "--out", str(out)]) == 2
+    assert "no forecasting windows" in capsys.readouterr().err and tree(out) == before
+    (out / "tracks" / "labels" / "0006.txt").write_text("")  # an earlier run's sequence: replaced with the folder
+    assert main(["demo", "--no-camera", "--kitti-root", root, "--out", str(out)]) == 0
+    after = tree(out)
+    assert after["notes.txt"] == before["notes.txt"] and "tracks/labels/0006.txt" not in after
+    assert sorted(os.listdir(out)) == ["demo.rrd", "forecast_metrics.json", "forecasts", "notes.txt", "raster",
+                                       "tracks"]
+    assert all(after[k] != before[k] for k in ("demo.rrd", "raster/labels/0000.npz", "forecasts/0000.jsonl"))
 
 
 # -- two runs at once --------------------------------------------------------------------------------

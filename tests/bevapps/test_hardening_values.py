@@ -69,6 +69,7 @@ DEEP = "x = " + "[" * 20_000 + "1" + "]" * 20_000 + "\n"
 TRACK = ["track", *R, "--seq", "0", "--config", "{sb}/c.toml", "--out", "{sb}/out"]
 SYNTH = ["synth", "--config", "{sb}/c.toml", "--out", "{sb}/ds", "--scenes", "1", "--frames", "5", "--no-images"]
 TRAIN_FORECAST = ["train-forecast", "--config", "{sb}/c.toml", "--out", "{sb}/run/m.pt"]
+TRAIN_LAYOUT = ["train-layout", "--config", "{sb}/c.toml", "--out", "{sb}/run"]
 
 
 def _config(case_id: str, argv: list[str], toml: str, fragment: str, output: str) -> tuple:
@@ -110,6 +111,18 @@ CASES = [
             "WindowConfig.future_frames must be in [1, 1000] frames", "run"),
     _config("train-layout-hue-out-of-range", ["train-layout", "--config", "{sb}/c.toml", "--out", "{sb}/run"],
             "[train]\nhue = 2.0\n", "TrainSection.hue must be in [0, 0.5]", "run"),
+    _config("train-layout-model-out-of-range", TRAIN_LAYOUT, "[model]\ninput_height_px = 8192\n",
+            "ModelSection.input_height_px must be in [128, 4096] px, got 8192", "run"),
+    _config("train-layout-data-out-of-range", TRAIN_LAYOUT, "[data]\nval_fraction = 1.5\n",
+            "data.val_fraction must lie in (0, 1), got 1.5", "run"),
+    _config("track-blobs-out-of-range", TRACK, "[tracker.blobs]\nvehicle_length_m = 500.0\n",
+            "BlobConfig.vehicle_length_m must be in [0.5, 50] m, got 500.0", "out"),
+    _config("track-footprint-classes-out-of-range", TRACK, "[tracker.blobs.class_thresholds]\n"
+            "truck_max_width_m = 1000.0\n", "FootprintClasses.truck_max_width_m must be in [0.1, 100] m", "out"),
+    _config("synth-render-out-of-range", SYNTH, "[render]\nground_far_m = 1e5\n",
+            "RenderConfig.ground_far_m must be in [45, 2000] m, got 100000.0", "ds"),
+    _config("synth-render-ground-raster-too-large", SYNTH, "[render]\nground_res_m = 0.01\n",
+            "RenderConfig: the ground raster", "ds"),
     # -- item 4: files checked against what they claim to be
     ("eval-track-zero-p2", ["eval-track", *R, "--seq", "0", "--results", "{sb}/res"], _zero_p2, 2,
      "0000.txt: P2 is no camera projection: expected positive focal lengths", None),

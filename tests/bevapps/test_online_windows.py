@@ -1,4 +1,4 @@
-"""Training windows from the online path (:mod:`bevapps.online_windows`, ``cache-forecast --online``):
+"""Training windows from the online path (:mod:`bevapps.forecasting.windows`, ``cache-forecast --online``):
 the windows are those ``eval-forecast --online`` scores, with the tracker's history and the labelled
 future; the conditioning keeps the moving targets with their fitted history; the command writes
 and trains from an online cache. CPU only, tiny data."""
@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from bevapps.cli import main
-from bevapps.forecast_online_eval import OnlineEvalConfig, evaluate_online
-from bevapps.forecasters import make_forecaster
+from bevapps.forecasting.online_eval import OnlineEvalConfig, evaluate_online
+from bevapps.forecasting.forecasters import make_forecaster
 from bevapps.kitti import KittiTracking
-from bevapps.online_windows import conditioned_windows, online_split_cache, online_window_cache
+from bevapps.forecasting.windows import conditioned_windows, online_split_cache, online_window_cache
 from bevcore.errors import BevappsError
 from forecast.network.conditioning import HistoryConditioning
 from forecast.train.cached import WindowCache, load_cache

@@ -372,7 +372,7 @@ def test_cli_synth_logs_a_replay(tmp_path, capsys):
 
 
 def test_forecast_adapter_reads_the_lane_and_obstacle_layouts(small_dataset):
-    from bevapps.forecast_data import scene_from_kitti
+    from bevapps.forecasting.data import scene_from_kitti
     from layout.train import read_layout_file
 
     scene = scene_from_kitti(KittiTracking(small_dataset), "0000")

@@ -9,10 +9,9 @@ from forecast.inputs.adapter import (
     AdapterConfig,
     InferAdapter,
     gaussian_heatmaps,
-    minmax_normalise,
     render_channels,
-    rollout_input,
 )
+from forecast.inputs.feedback import minmax_normalise, rollout_input
 from bevcore.errors import BevappsError
 from layout import BevGrid, Layout
 from layout.raster import rasterise_boxes

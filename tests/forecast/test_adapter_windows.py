@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevapps.forecast_data import load_forecast_data_config, make_windows, scene_from_kitti
+from bevapps.forecasting.data import load_forecast_data_config, make_windows, scene_from_kitti
 from bevapps.kitti import KittiTracking
 from forecast.inputs.dataset import (
     ForecastSample,

@@ -6,7 +6,7 @@ import numpy as np
 from PIL import Image
 
 from bevapps.cli import main
-from bevapps.forecast_data import INFER_FOLDERS, scene_from_kitti
+from bevapps.forecasting.data import INFER_FOLDERS, scene_from_kitti
 from bevapps.kitti import KittiTracking
 from forecast.inputs.dataset import WindowConfig, find_windows
 from forecast.inputs.adapter import AdapterConfig, render_channels

@@ -8,7 +8,8 @@ from torch import nn
 
 from bevcore.errors import BevappsError
 from forecast import InferNet
-from forecast.inputs.adapter import AdapterConfig, rollout_input
+from forecast.inputs.adapter import AdapterConfig
+from forecast.inputs.feedback import rollout_input
 from forecast.network.infer_net import load_official_checkpoint, save_official_checkpoint
 
 
@@ -144,12 +145,12 @@ def test_checkpoint_errors(tmp_path):
     bad.pop("skip1.conv.bias")
     bad["bn1.weight"] = torch.zeros(16)
     torch.save({"epoch": 0, "model_state_dict": bad}, tmp_path / "keys.tar")
-    with pytest.raises(BevappsError, match=r"missing keys: skip1.conv.bias; unknown keys: bn1.weight"):
+    with pytest.raises(BevappsError, match=r"1 missing key\(s\): skip1.conv.bias; 1 unknown key\(s\): bn1.weight"):
         InferNet.from_official(tmp_path / "keys.tar")
     wrong = dict(sd)
     wrong["conv1.weight"] = torch.zeros(16, 4, 3, 3)  # a 4-channel model
     torch.save({"model_state_dict": wrong}, tmp_path / "shape.tar")
-    with pytest.raises(BevappsError, match=r"conv1.weight \(16, 4, 3, 3\) \(expected \(16, 5, 3, 3\)\)"):
+    with pytest.raises(BevappsError, match=r"conv1.weight: file \(16, 4, 3, 3\), expected \(16, 5, 3, 3\)"):
         InferNet.from_official(tmp_path / "shape.tar")
     torch.save({"model_state_dict": sd, "rng": np.random.default_rng(0)}, tmp_path / "pickle.tar")
     with pytest.raises(BevappsError, match="refused"):

@@ -9,9 +9,15 @@ import torch
 from bevcore.errors import BevappsError, InputFormatError
 from forecast.network.convlstm import ConvLSTMCell
 from forecast.network.enet import ENet, ENetConfig, parse_block
-from forecast.inputs.adapter import AdapterConfig, minmax_normalise
-from forecast.network.model import ConvLSTMENet, ForecastModelConfig, RolloutState, heatmap_positions
+from forecast.inputs.adapter import AdapterConfig
+from forecast.inputs.feedback import minmax_normalise
+from forecast.network.config import ForecastModelConfig
+from forecast.network.model import ConvLSTMENet
+from forecast.network.moving_frame import heatmap_positions
+from forecast.network.rollout import RolloutState
 from layout.grid import BevGrid
+from forecast.network.steps import frame_motion, heatmap, step, step_on_frame
+from forecast.network.rollout import continue_rollout, output_offsets
 
 
 TINY = {"grid_size": 32, "widths": (6, 8, 12), "input_pool": 1}
@@ -149,25 +155,25 @@ def test_rollout_feeds_back_its_own_prediction(frame):
     steps = 5
     with torch.no_grad():
         state = m.precondition(x)
-        got, _ = m.continue_rollout(state, steps)
+        got, _ = continue_rollout(m, state, steps)
         logits, lstm = state.logits, state.lstm
-        offsets = m.output_offsets(state, steps)
+        offsets = output_offsets(m, state, steps)
         ref = [logits]
         for k in range(1, steps):
-            fb = minmax_normalise(m.heatmap(logits)[:, None])
+            fb = minmax_normalise(heatmap(logits)[:, None])
             if frame == "grid":
-                logits, lstm = m.step(torch.cat([fb, x[:, -1, 1:]], dim=1), lstm)
+                logits, lstm = step(m, torch.cat([fb, x[:, -1, 1:]], dim=1), lstm)
             else:  # the fed-back map is on its frame; the frozen context is moved onto it
-                logits, lstm = m.step_on_frame(fb, x[:, -1, 1:], offsets[:, k - 1], lstm)
+                logits, lstm = step_on_frame(m, fb, x[:, -1, 1:], offsets[:, k - 1], lstm)
             ref.append(logits)
         torch.testing.assert_close(got, torch.stack(ref, 1))
         # offered ground truth, never used: identical
         truth = torch.rand(2, steps - 1, 32, 32)
         never = torch.zeros(2, steps - 1, dtype=torch.bool)
-        masked, _ = m.continue_rollout(state, steps, teacher_heatmaps=truth, teacher_mask=never)
+        masked, _ = continue_rollout(m, state, steps, teacher_heatmaps=truth, teacher_mask=never)
         torch.testing.assert_close(masked, got)
         # … and the forcing path is live: always forcing changes the roll-out
-        forced, _ = m.continue_rollout(state, steps, teacher_heatmaps=truth, teacher_mask=~never)
+        forced, _ = continue_rollout(m, state, steps, teacher_heatmaps=truth, teacher_mask=~never)
     assert not torch.allclose(forced[:, 1:], got[:, 1:])
     torch.testing.assert_close(forced[:, 0], got[:, 0])  # the first prediction precedes any feedback
 
@@ -301,7 +307,7 @@ def line_frames(n: int = 32, t: int = 4, start=(-3.0, 10.0), step=(0.5, 1.5), si
 
 
 def test_shift_maps_hand_worked():
-    from forecast.network.model import shift_maps
+    from forecast.network.moving_frame import shift_maps
 
     grid = BevGrid(32)  # 1.25 m cells
     m = torch.zeros(1, 1, 32, 32)
@@ -339,13 +345,13 @@ def test_untrained_cv_model_is_constant_velocity_even_off_the_grid():
 def test_cv_step_needs_its_frame_offset():
     m = tiny_model(frame="cv")
     with pytest.raises(BevappsError, match="offset"):
-        m.step(frames(1, 1)[:, 0])
+        step(m, frames(1, 1)[:, 0])
 
 
 def test_cv_frame_motion_uses_the_last_frames():
     m = tiny_model(frame="cv", frame_velocity_frames=2)
     x, _ = line_frames(step=(0.5, 1.5))
-    anchor, velocity = m.frame_motion(x[None])
+    anchor, velocity = frame_motion(m, x[None])
     np.testing.assert_allclose(anchor.numpy()[0], [-3.0 + 3 * 0.5, 10.0 + 3 * 1.5], atol=0.02)
     np.testing.assert_allclose(velocity.numpy()[0], [0.5, 1.5], atol=0.02)
 

@@ -8,7 +8,8 @@ import numpy as np
 import torch
 
 from forecast.inputs.adapter import gaussian_heatmaps
-from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
+from forecast.network.checkpoint import DEFAULT_WEIGHTS
+from forecast.network.model import ConvLSTMENet
 from layout.grid import BevGrid
 
 

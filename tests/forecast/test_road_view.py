@@ -11,11 +11,13 @@ import pytest
 import torch
 
 from forecast.inputs.adapter import AdapterConfig, gaussian_heatmaps
-from forecast.network.model import ConvLSTMENet, ForecastModelConfig
+from forecast.network.config import ForecastModelConfig
+from forecast.network.model import ConvLSTMENet
 from forecast.inputs.road_view import ROAD_VIEW_ACROSS_M, ROAD_VIEW_AHEAD_M, road_view, road_view_points, road_view_size
 from forecast.train.cached import residual_start_model, rollout_positions
 from bevcore.errors import BevappsError
 from layout.grid import BevGrid
+from forecast.network.steps import prepare
 
 RANGE_M = 80.0  # 32 cells of 2.5 m: the whole pattern (35 m ahead, ±20 m) fits around the grid's centre
 GRID = BevGrid(32, RANGE_M)
@@ -118,7 +120,7 @@ def test_a_road_head_added_to_a_trained_head_starts_as_it_and_reads_the_road_onl
     wide = residual_start_model(dataclasses.replace(MODEL, offset_road_view=True), init=tmp_path / "plain.pt").eval()
     assert wide.offset_head.road_layers[0].in_features == plain.offset_head.layers[0].in_features + road_view_size()
     frames, hist = windows()
-    prepared = plain.prepare(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
+    prepared = prepare(plain, frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
     no_layout = prepared.clone()
     no_layout[:, :, 1:4] = 0  # no lane, obstacles or road: real KITTI here
     adapter = AdapterConfig(sigma_m=1.5, ego_compensation=False)

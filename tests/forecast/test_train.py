@@ -12,7 +12,8 @@ import torch
 
 from forecast.inputs.dataset import ForecastSample, collate_samples
 from forecast.inputs.adapter import AdapterConfig, gaussian_heatmaps
-from forecast.network.model import ConvLSTMENet, ForecastModelConfig
+from forecast.network.config import ForecastModelConfig
+from forecast.network.model import ConvLSTMENet
 from forecast.train.heatmap import (
     ForecastTrainConfig,
     ForecastTrainer,

@@ -11,7 +11,8 @@ import torch
 
 from forecast.baselines import constant_turn_rate
 from forecast.inputs.adapter import AdapterConfig, gaussian_heatmaps
-from forecast.network.model import ConvLSTMENet, ForecastModelConfig
+from forecast.network.config import ForecastModelConfig
+from forecast.network.model import ConvLSTMENet
 from forecast.network.moving_frame import fit_frame_motion
 from forecast.network.offset_head import OffsetHead, kinematic_features
 from forecast.train.cached import (
@@ -27,6 +28,8 @@ from forecast.train.cached import (
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
 from layout.grid import BevGrid
+from forecast.network.steps import channel_centres, prepare
+from forecast.network.rollout import precondition_prepared
 
 GRID = BevGrid(32)  # 1.25 m cells
 ADAPTER = AdapterConfig(sigma_m=1.5, ego_compensation=False)
@@ -53,7 +56,7 @@ def frames_of(xz: np.ndarray, history: int = 10) -> np.ndarray:
 def cache_of(tracks: list[np.ndarray], model: ConvLSTMENet, history: int = 10) -> WindowCache:
     x = torch.from_numpy(np.stack([frames_of(t, history) for t in tracks]))
     b, t = x.shape[:2]
-    prepared = model.prepare(x.flatten(0, 1)).unflatten(0, (b, t)).to(torch.float16)
+    prepared = prepare(model, x.flatten(0, 1)).unflatten(0, (b, t)).to(torch.float16)
     xz = torch.tensor(np.stack(tracks), dtype=torch.float32)
     return WindowCache(prepared, xz[:, :history], xz[:, history:], ["synthetic"] * len(tracks))
 
@@ -82,11 +85,11 @@ def test_precondition_prepared_is_precondition_on_prepared_frames():
     hist = torch.tensor(xz[None, :10], dtype=torch.float32)
     with torch.inference_mode():
         full = model.forecast(frames, 10, adapter=ADAPTER, history_xz_m=hist).trajectory_xz_m
-        cached = rollout_positions(model, model.prepare(frames[0])[None], hist, 10, ADAPTER)
+        cached = rollout_positions(model, prepare(model, frames[0])[None], hist, 10, ADAPTER)
     np.testing.assert_allclose(full.numpy(), cached.numpy(), atol=1e-5)
     assert float((full - torch.tensor(constant_turn_rate(xz[None, :10], 10))).abs().max()) > 1e-3  # it moved
     with pytest.raises(BevappsError, match="history_xz_m"):
-        model.precondition_prepared(model.prepare(frames[0])[None], None)
+        precondition_prepared(model, prepare(model, frames[0])[None], None)
 
 
 def test_kinematic_features_are_the_same_in_every_direction_and_the_head_turns_with_it():
@@ -119,7 +122,7 @@ def test_mirror_cache_batch_flips_columns_and_x_where_asked():
     torch.testing.assert_close(h[0], cache.history_xz_m[0] * torch.tensor([-1.0, 1.0]))
     torch.testing.assert_close(f[1], cache.future_xz_m[1])
     # the mirrored target channel's centroid is the mirrored centre
-    centroid = model.channel_centres(p[0, :, 0])
+    centroid = channel_centres(model, p[0, :, 0])
     torch.testing.assert_close(centroid, h[0], atol=0.05, rtol=0)
 
 

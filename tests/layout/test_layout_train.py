@@ -55,9 +55,14 @@ def test_shipped_config_holds_the_defaults():
     assert (t.lr, t.batch_size, t.road_weight, t.vehicle_weight, t.adversarial_weight) == (1e-5, 16, 5.0, 15.0, 0.01)
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "configs").glob("layout_synth*.toml")))
-def test_packaged_model_stage_configs_load(name):
-    cfg = load_train_config(REPO / "configs" / name)  # the recipe of layout/weights/MODEL_CARD.md
+#: The packaged model's recipe: stage 1, then the later stages under configs/recipes/.
+_STAGE_CONFIGS = [REPO / "configs" / "layout_synth.toml",
+                  *(REPO / "configs" / "recipes").glob("layout_synth_stage*.toml")]
+
+
+@pytest.mark.parametrize("path", sorted(_STAGE_CONFIGS), ids=lambda p: p.name)
+def test_packaged_model_stage_configs_load(path):
+    cfg = load_train_config(path)  # the recipe of layout/weights/MODEL_CARD.md
     assert cfg.model.kinds == ("road", "vehicle") and cfg.train.out_dir.startswith("out/layout_s")
 
 

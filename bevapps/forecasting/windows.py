@@ -2,10 +2,10 @@
 
 The packaged forecaster learned from windows of ground-truth tracks; users forecast from the
 tracker's (``bevapps forecast``, the demo). :func:`online_window_cache` makes training windows
-of what users get: it runs the online path (:func:`bevapps.forecast_run.forecast_sequence`:
+of what users get: it runs the online path (:func:`bevapps.forecasting.run.forecast_sequence`:
 source → tracker preset → forecaster inputs at every ``every``-th frame) with a forecaster that
 keeps the model's inputs of every tracked target, ties each target to its labelled vehicle as
-``eval-forecast --online`` does (:mod:`bevapps.forecast_online_eval`: an optimal assignment at
+``eval-forecast --online`` does (:mod:`bevapps.forecasting.online_eval`: an optimal assignment at
 2 m, the vehicle labelled over all 40 frames and on the grid over all of them as scored, or over
 the observed ones, the training rule) and keeps a window of the
 tracker's channels and history with the **labelled** future (moved into the camera frame of
@@ -24,11 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from bevapps.forecast_online_eval import OnlineEvalConfig, ground_truth_centres, tie_records, window_truth
-from bevapps.forecast_run import FORECAST_SOURCES, ForecastRunConfig, forecast_sequence
-from bevapps.forecasters import ForecastBatch, ModelForecaster
+from bevapps.choices import FORECAST_SOURCES
+from bevapps.forecasting.online_eval import OnlineEvalConfig, ground_truth_centres, tie_records, window_truth
+from bevapps.forecasting.run import ForecastRunConfig, forecast_sequence
+from bevapps.forecasting.forecasters import ForecastBatch, ModelForecaster
 from bevapps.kitti import KittiTracking, normalise_sequence
+from bevapps.sequence_source import SequenceSource
 from bevcore.errors import BevappsError
+from forecast.network.steps import prepare
 
 __all__ = ["OnlineWindows", "conditioned_windows", "online_split_cache", "online_window_cache"]
 
@@ -58,7 +61,7 @@ class _InputRecorder:
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(channels, np.float32))
             b, t = x.shape[:2]
-            self.prepared.append(self.model.prepare(x.flatten(0, 1)).unflatten(0, (b, t)).to(torch.float16))
+            self.prepared.append(prepare(self.model, x.flatten(0, 1)).unflatten(0, (b, t)).to(torch.float16))
         self.past.append(np.asarray(past_xz_m, np.float64))
         return ForecastBatch(np.asarray(least_squares_velocity(past_xz_m, steps), np.float64))
 
@@ -76,13 +79,14 @@ class OnlineWindows:
     tied: int
 
 
-def online_window_cache(dataset: KittiTracking, seqs: list[str] | tuple[str, ...], source: str,
+def online_window_cache(dataset: SequenceSource, seqs: list[str] | tuple[str, ...], source: str,
                         forecaster: ModelForecaster, *, track_config: Any = None, layout_model: Any = None,
                         config: OnlineEvalConfig | None = None, progress: bool = False) -> OnlineWindows:
     """The online path's windows of ``seqs``, tied to their labelled vehicles (module doc).
 
     Args:
-        dataset: a KITTI-format root with labels (and ego poses where it has them).
+        dataset: a KITTI root or any :class:`~bevapps.sequence_source.SequenceSource`, with labels (and
+            ego poses where it has them).
         seqs: the sequences.
         source: ``"labels"``, ``"detections"`` or ``"monolayout"``.
         forecaster: the model forecaster whose ``prepare`` makes the cached frames (its grid,

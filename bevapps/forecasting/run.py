@@ -21,7 +21,8 @@ from typing import Any, Callable
 import numpy as np
 from tqdm import tqdm
 
-from bevapps.forecasters import (
+from bevapps.choices import FORECAST_SOURCES
+from bevapps.forecasting.forecasters import (
     FORECAST_METHODS,
     BaselineForecaster,
     ForecastBatch,
@@ -29,9 +30,10 @@ from bevapps.forecasters import (
     make_forecaster,
 )
 from bevapps.kitti import KittiTracking, normalise_sequence
-from bevapps.online_forecaster import ForecastRunConfig, OnlineForecaster, TargetHistory
+from bevapps.forecasting.online import ForecastRunConfig, OnlineForecaster, TargetHistory
+from bevapps.sequence_source import SequenceSource
 from bevapps.sources import rasterise_sequence
-from bevapps.tracking_run import RUN_PRESETS, TRACK_SOURCES, TrackRunConfig, track_trails
+from bevapps.tracking_run import RUN_PRESETS, TrackRunConfig, track_trails
 from bevapps.viz import NullRecorder
 from bevcore.errors import BevappsError, InputFormatError
 from bevcore.files import check_output_file, publish, temp_file_beside
@@ -51,8 +53,6 @@ __all__ = [
     "forecast_sequence",
     "make_forecaster",
 ]
-
-FORECAST_SOURCES = TRACK_SOURCES  # labels, detections, monolayout
 
 
 @dataclass
@@ -209,8 +209,18 @@ def forecast_raster(
     return result
 
 
+def _bev_layers(dataset: SequenceSource, seq: str, num_frames: int, grid: BevGrid) -> tuple:
+    """``(road, lane, obstacles)`` of a KITTI-format root's ``bev/`` (:func:`bevapps.forecasting.data.read_bev_layers`,
+    each None where it has none); other sources have none."""
+    from bevapps.forecasting.data import read_bev_layers
+
+    if not isinstance(dataset, KittiTracking):
+        return None, None, None
+    return read_bev_layers(dataset.root, seq, num_frames, grid)
+
+
 def forecast_sequence(
-    dataset: KittiTracking,
+    dataset: SequenceSource,
     seq: str,
     source: str,
     forecaster: ModelForecaster | BaselineForecaster,
@@ -228,12 +238,12 @@ def forecast_sequence(
     """Track and forecast ``source`` of ``seq`` online (see the module doc).
 
     ``"labels"`` / ``"detections"``: rasterised boxes, with the road, lane and obstacle layouts of
-    the root's ``bev/`` where it has them (:func:`bevapps.forecast_data.read_bev_layers`). ``"monolayout"``: ``model`` (a
-    :class:`layout.MonoLayout`) on the sequence's images gives both the vehicle occupancy and
-    the road channel, as MonoLayout's forecasting application does.
+    a KITTI root's ``bev/`` where it has them (:func:`bevapps.forecasting.data.read_bev_layers`; other sources
+    have none). ``"monolayout"``: ``model`` (a :class:`layout.MonoLayout`) on the sequence's images
+    gives both the vehicle occupancy and the road channel, as MonoLayout's forecasting application does.
 
     Args:
-        dataset: the KITTI tracking root (ego poses from it where it has them).
+        dataset: a :class:`~bevapps.sequence_source.SequenceSource` (a KITTI root …); ego poses where known.
         seq: the sequence (``"0"`` or ``"0000"``).
         source: ``"labels"``, ``"detections"`` or ``"monolayout"`` (:data:`FORECAST_SOURCES`).
         forecaster: the model or a baseline (:func:`make_forecaster`).
@@ -254,7 +264,6 @@ def forecast_sequence(
         BevappsError: unknown ``source``, ``"monolayout"`` without a model, or its grid differs.
         InputFormatError: fewer poses than frames (naming the poses file), or unreadable inputs.
     """
-    from bevapps.forecast_data import read_bev_layers
     from bevapps.tracking_run import layouts_from_images
 
     if source not in FORECAST_SOURCES:
@@ -275,11 +284,11 @@ def forecast_sequence(
     else:
         raster = rasterise_sequence(dataset, seq, source, grid, track_config.raster)
         vehicle, num_frames = raster.vehicle, raster.num_frames
-        road, lane, obstacles = read_bev_layers(dataset.root, seq, num_frames, grid)
+        road, lane, obstacles = _bev_layers(dataset, seq, num_frames, grid)
     poses = dataset.poses(seq)
     if poses is not None and len(poses) < num_frames:
         raise InputFormatError(f"sequence {seq}: {len(poses)} poses for {num_frames} frames",
-                               dataset.pose_path(seq))
+                               dataset.pose_path(seq) if isinstance(dataset, KittiTracking) else None)
     if recorder is not None and recorder.enabled:
         recorder.log_text(f"sequence {seq} ({source}, forecast {getattr(forecaster, 'name', '?')}): frames "
                           f"{frame_offset}…{frame_offset + num_frames - 1}",

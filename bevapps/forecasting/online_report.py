@@ -1,9 +1,9 @@
-"""The tables of ``eval-forecast --online`` and of the demo (:mod:`bevapps.forecast_online_eval`'s results).
+"""The tables of ``eval-forecast --online`` and of the demo (:mod:`bevapps.forecasting.online_eval`'s results).
 
 :func:`format_online_report` prints the counts and one table per window subset (all,
 stationary, straight, turning): every method's ADE, FDE and miss rate per horizon, the model's
 ratios to the best and the named baselines (:func:`model_ratios`) and its K-mode figures
-(:meth:`bevapps.forecast_online_eval.OnlineEvalResult.mode_metrics`); :func:`online_json` the
+(:meth:`bevapps.forecasting.online_eval.OnlineEvalResult.mode_metrics`); :func:`online_json` the
 same as JSON.
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bevapps.forecast_online_eval import KINDS, OnlineEvalResult
+from bevapps.forecasting.online_eval import KINDS, OnlineEvalResult
 from forecast.evaluation.metrics import HorizonMetrics, format_metric_table
 
 __all__ = ["format_online_report", "model_ratios", "online_json"]

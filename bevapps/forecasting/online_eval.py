@@ -1,7 +1,7 @@
 """The online forecasts scored where users are (``bevapps eval-forecast --online SOURCE``).
 
 :func:`evaluate_online` runs the path of ``bevapps forecast``
-(:func:`bevapps.forecast_run.forecast_sequence`, a forecast at every frame) on each sequence,
+(:func:`bevapps.forecasting.run.forecast_sequence`, a forecast at every frame) on each sequence,
 once per forecaster: the tracker is deterministic, so every method forecasts the same tracks.
 Each forecast made at frame ``t`` is tied to a ground-truth vehicle (``Car``, ``Van``,
 ``Truck``) of frame ``t``: an optimal assignment (``scipy.optimize.linear_sum_assignment``)
@@ -30,8 +30,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
-from bevapps.forecast_run import FORECAST_SOURCES, ForecastRunConfig, forecast_sequence
-from bevapps.kitti import KittiTracking, normalise_sequence
+from bevapps.choices import FORECAST_SOURCES
+from bevapps.forecasting.run import ForecastRunConfig, forecast_sequence
+from bevapps.kitti import normalise_sequence
+from bevapps.sequence_source import SequenceSource
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError
 from forecast.inputs.grids import ground_transforms, transform_points_xz
@@ -52,7 +54,7 @@ __all__ = [
     "window_truth",
 ]
 
-#: The baselines ``eval-forecast --online`` runs beside the model (:data:`bevapps.forecasters.FORECAST_METHODS`).
+#: The baselines ``eval-forecast --online`` runs beside the model (:data:`bevapps.forecasting.forecasters.FORECAST_METHODS`).
 ONLINE_BASELINES = ("ctrv", "cv-least-squares", "constant-velocity")
 #: The kinds of window, from the ground truth; they partition the windows.
 KINDS = ("stationary", "straight", "turning")
@@ -192,7 +194,7 @@ class OnlineEvalResult:
 
 
 def online_forecasters(checkpoint: Any = None, device: str = "cpu") -> dict[str, Any]:
-    """The model and :data:`ONLINE_BASELINES`, by name (:func:`bevapps.forecasters.make_forecaster`).
+    """The model and :data:`ONLINE_BASELINES`, by name (:func:`bevapps.forecasting.forecasters.make_forecaster`).
 
     Args:
         checkpoint: the model's weights file; None = the packaged weights.
@@ -201,7 +203,7 @@ def online_forecasters(checkpoint: Any = None, device: str = "cpu") -> dict[str,
     Returns:
         ``{"model": ModelForecaster, "ctrv": …, "cv-least-squares": …, "constant-velocity": …}``.
     """
-    from bevapps.forecasters import make_forecaster
+    from bevapps.forecasting.forecasters import make_forecaster
 
     return {"model": make_forecaster("model", checkpoint, device),
             **{name: make_forecaster(name) for name in ONLINE_BASELINES}}
@@ -210,7 +212,7 @@ def online_forecasters(checkpoint: Any = None, device: str = "cpu") -> dict[str,
 # -- ground truth and ties ------------------------------------------------------------------------
 
 
-def ground_truth_centres(dataset: KittiTracking, seq: str, num_frames: int,
+def ground_truth_centres(dataset: SequenceSource, seq: str, num_frames: int,
                   types: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     """The labelled vehicles' centres of a sequence, frame by frame.
 
@@ -300,7 +302,7 @@ def _common(name: str, values: dict[str, Any]) -> Any:
 # -- the evaluation -------------------------------------------------------------------------------
 
 
-def _run_methods(dataset: KittiTracking, seq: str, source: str, forecasters: dict[str, Any], track_config: Any,
+def _run_methods(dataset: SequenceSource, seq: str, source: str, forecasters: dict[str, Any], track_config: Any,
                  run: ForecastRunConfig, layouts: Any, progress: bool, seconds: dict[str, float],
                  given: Mapping[str, Any]) -> dict[str, Any]:
     """``{method: ForecastRunResult}`` of one sequence (``given`` ones as they are); adds each
@@ -399,7 +401,7 @@ def _checked_forecasters(forecasters: dict[str, Any], cfg: OnlineEvalConfig) -> 
 
 
 def evaluate_online(
-    dataset: KittiTracking,
+    dataset: SequenceSource,
     seqs: list[str] | tuple[str, ...],
     source: str,
     forecasters: dict[str, Any],
@@ -413,13 +415,14 @@ def evaluate_online(
     """Run every forecaster online on ``seqs`` and score them on the same ground-truth windows.
 
     Args:
-        dataset: the KITTI tracking root (labels and, where it has them, ego poses).
+        dataset: a KITTI root or any :class:`~bevapps.sequence_source.SequenceSource` (labels and, where
+            it has them, ego poses).
         seqs: the sequences (``"0"`` or ``"0000"`` …), each at most once.
-        source: ``"labels"``, ``"detections"`` or ``"monolayout"`` (:data:`bevapps.forecast_run.FORECAST_SOURCES`).
+        source: ``"labels"``, ``"detections"`` or ``"monolayout"`` (:data:`bevapps.choices.FORECAST_SOURCES`).
         forecasters: ``{method name: forecaster}`` (:func:`online_forecasters`,
-            :func:`bevapps.forecasters.make_forecaster`); one run of each per sequence.
+            :func:`bevapps.forecasting.forecasters.make_forecaster`); one run of each per sequence.
         track_config: the tracking preset (a ``TrackRunConfig``); None = ``"monolayout"``'s for
-            that source, else ``"default"``'s (as :func:`bevapps.forecast_run.forecast_sequence`).
+            that source, else ``"default"``'s (as :func:`bevapps.forecasting.run.forecast_sequence`).
         layout_model: the layout network for ``"monolayout"``: its layouts are predicted once per
             sequence and given to every method.
         config: windows, gate and kinds (:class:`OnlineEvalConfig`); None = the defaults.

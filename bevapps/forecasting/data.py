@@ -34,6 +34,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from bevapps.choices import TRACK_ORIGINS
 from bevapps.kitti import KittiTracking, normalise_sequence, read_labels
 from bevapps.sources import RasterConfig, rasterise_sequence
 from bevcore.errors import BevappsError, InputFormatError
@@ -57,8 +58,6 @@ __all__ = [
     "read_bev_layers",
     "scene_from_kitti",
 ]
-
-TRACK_SOURCES = ("labels", "results")
 
 #: INFER's channel folders (``KittiDataset.py``): per-frame ones and per-(frame, vehicle) ones.
 INFER_FOLDERS = {
@@ -101,7 +100,7 @@ def load_forecast_data_config(path: str | os.PathLike | None) -> tuple[AdapterCo
 
 
 class _ObjectsSource:
-    """The two ``KittiTracking`` methods :func:`rasterise_sequence` uses, over given objects."""
+    """The two methods of a ``SequenceSource`` that :func:`rasterise_sequence` uses, over given objects."""
 
     def __init__(self, dataset: KittiTracking, objects):
         self._dataset, self._objects = dataset, objects
@@ -129,7 +128,7 @@ def scene_from_kitti(
         dataset: the KITTI tracking root.
         seq: the sequence (``"0"`` or ``"0000"``).
         source: ``"labels"`` (ground-truth tracks) or ``"results"`` (``results_dir/NNNN.txt``,
-            KITTI tracking results such as ``bevapps track`` writes).
+            KITTI tracking results such as ``bevapps track`` writes): :data:`bevapps.choices.TRACK_ORIGINS`.
         results_dir: the folder of results files, for ``source="results"``.
         grid: the BEV grid (N × N cells); None = ``BevGrid()``.
         raster: which classes are rasterised into the vehicles channel (default Car, Van, Truck).
@@ -161,7 +160,7 @@ def scene_from_kitti(
         objects = read_labels(path, *dataset.length(seq))  # frames inside the sequence, as for track
         r = rasterise_sequence(_ObjectsSource(dataset, objects), seq, "results", grid, raster)
     else:
-        raise BevappsError(f"unknown track source {source!r}; valid: {', '.join(TRACK_SOURCES)}")
+        raise BevappsError(f"unknown track source {source!r}; valid: {', '.join(TRACK_ORIGINS)}")
     o = r.objects
     # an object keeps its label only where its blob has cells (a nearer box can hide it)
     cells = np.bincount(r.label_image.ravel(), minlength=len(o) + 1)[1:]

@@ -1,7 +1,7 @@
 """The online forecaster: one sequence, frame by frame, tracked and forecast causally.
 
 :class:`OnlineForecaster` is what ``bevapps forecast``, the demo and
-:func:`bevapps.forecast_run.forecast_raster` run at every frame: the blob tracker on the frame's
+:func:`bevapps.forecasting.run.forecast_raster` run at every frame: the blob tracker on the frame's
 vehicle occupancy (:meth:`OnlineForecaster.update`), the frame's layouts kept for the next
 second (:meth:`OnlineForecaster.observe`), and at every ``every``-th frame each confirmed
 track's 1 s history through :func:`forecast.inputs.adapter.observed_inputs` (the same inputs that
@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from bevapps.forecasters import BaselineForecaster, ModelForecaster
+from bevapps.forecasting.forecasters import BaselineForecaster, ModelForecaster
 from bevapps.tracking_run import RUN_PRESETS, TrackRunConfig, ego_motion
 from bevcore.errors import BevappsError
 from layout.grid import BevGrid

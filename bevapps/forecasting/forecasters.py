@@ -1,4 +1,4 @@
-"""The forecasters ``bevapps forecast`` can run (strategies of :mod:`bevapps.forecast_run`).
+"""The forecasters ``bevapps forecast`` can run (strategies of :mod:`bevapps.forecasting.run`).
 
 :func:`make_forecaster` gives one by name (:data:`FORECAST_METHODS`): ``"model"``, the
 ConvLSTM-ENet (a checkpoint, default the packaged weights, with the adapter config it was
@@ -17,12 +17,15 @@ from typing import Any
 import numpy as np
 
 from bevcore.errors import BevappsError, InputFormatError
+from forecast.baselines import BASELINES
 from layout.grid import BevGrid
 
 __all__ = ["FORECAST_METHODS", "BaselineForecaster", "ForecastBatch", "ModelForecaster", "checkpoint_tables",
            "make_forecaster"]
 
-FORECAST_METHODS = ("model", "cv-least-squares", "constant-velocity", "kalman-cv", "ctrv")
+#: Every forecaster by its ``--method`` name, in this order: ``"model"`` (the ConvLSTM-ENet),
+#: then the baselines of :data:`forecast.baselines.BASELINES` in that table's order.
+FORECAST_METHODS = ("model", *BASELINES)
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,8 +44,6 @@ class BaselineForecaster:
     needs_channels = False
 
     def __init__(self, name: str) -> None:
-        from forecast.baselines import BASELINES
-
         if name not in BASELINES:
             raise BevappsError(f"unknown baseline {name!r}; valid: {', '.join(BASELINES)}")
         self.name = name
@@ -181,7 +182,8 @@ def make_forecaster(method: str = "model", checkpoint: str | os.PathLike | None 
         if checkpoint is not None:
             raise BevappsError(f"--checkpoint is only used with --method model, not {method!r}")
         return BaselineForecaster(method)
-    from forecast.network.model import DEFAULT_WEIGHTS, ConvLSTMENet
+    from forecast.network.checkpoint import DEFAULT_WEIGHTS
+    from forecast.network.model import ConvLSTMENet
     from bevcore.checkpoints import load_weights_file
 
     path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
