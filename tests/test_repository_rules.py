@@ -14,6 +14,9 @@
   ``:meth:`method``` of the same class), naming a documented function of the module's namespace
   (defined in it, or a class or function it imports from the project).
 
+The packages' shape (flat modules per directory, import cycles, shims, ``__all__`` against
+submodules, the README example's imports) is kept by tests/test_package_rules.py.
+
 Remove an exception entry when its file complies; a stale entry fails too.
 """
 
@@ -49,8 +52,6 @@ LONG_FUNCTIONS = {
                                                "order) reads best in one piece; 80 lines of code and its docstring",
     "forecast/train/cached.py:train_cached": "one training loop: set-up, iterations, validation and "
                                              "best-checkpoint bookkeeping read best in one place",
-    "bevapps/commands/train_forecast.py:run_train_forecast": "temporary: the forecast commands are being "
-                                                            "changed with forecast/ by other work",
 }
 #: Cross-module private imports ("file: module._name"), and why.
 PRIVATE_IMPORTS: dict[str, str] = {}

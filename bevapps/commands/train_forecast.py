@@ -171,6 +171,35 @@ def native_windows(dataset: Any, seqs: list[str], adapter: Any, windows: Any, mo
 # -- bevapps train-forecast ------------------------------------------------------------------------
 
 
+def _training_windows(dataset, train_seqs, val_seqs, adapter, windows, model_config, train):
+    """train-forecast's training set, validation sets and a description of them (real, then synthetic)."""
+    from torch.utils.data import ConcatDataset
+
+    from bevapps.kitti import KittiTracking
+
+    train_parts = []
+    real_train = native_windows(dataset, train_seqs, adapter,
+                                dataclasses.replace(windows, stride_frames=train.train_stride_frames), model_config)
+    train_parts += [real_train] * train.real_repeat
+    val_sets = {"real": native_windows(dataset, val_seqs, adapter, windows, model_config)}
+    msg = [f"{len(real_train)} real training (stride {train.train_stride_frames}, served "
+           f"×{train.real_repeat})", f"{len(val_sets['real'])} real validation (stride {windows.stride_frames})"]
+    if train.synth_train_root:
+        synth = KittiTracking(train.synth_train_root)
+        part = native_windows(synth, synth.sequences(), adapter,
+                              dataclasses.replace(windows, stride_frames=train.synth_train_stride_frames), model_config)
+        train_parts.append(part)
+        msg.append(f"{len(part)} synthetic training from {len(synth.sequences())} scenes of {synth.base} "
+                   f"(stride {train.synth_train_stride_frames})")
+    if train.synth_val_root:
+        synth_val = KittiTracking(train.synth_val_root)
+        val_sets["synth"] = native_windows(synth_val, synth_val.sequences(), adapter, windows, model_config)
+        msg.append(f"{len(val_sets['synth'])} synthetic validation from {len(synth_val.sequences())} scenes "
+                   f"of {synth_val.base}")
+    train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
+    return train_set, val_sets, msg
+
+
 def run_train_forecast(args: argparse.Namespace) -> int:
     from bevapps.kitti import KittiTracking, sample_root
     from forecast.train.heatmap import last_path, train_forecaster
@@ -219,30 +248,7 @@ def run_train_forecast(args: argparse.Namespace) -> int:
         log(f"bevapps train-forecast: train {', '.join(train_seqs)}; validate {', '.join(val_seqs)}; "
             f"root {dataset.base}; config {config_path or 'defaults'}")
         t0 = time.monotonic()
-        from torch.utils.data import ConcatDataset
-
-        from bevapps.kitti import KittiTracking as _Kitti
-
-        train_parts = []
-        real_train = native_windows(dataset, train_seqs, adapter,
-                              dataclasses.replace(windows, stride_frames=train.train_stride_frames), model_config)
-        train_parts += [real_train] * train.real_repeat
-        val_sets = {"real": native_windows(dataset, val_seqs, adapter, windows, model_config)}
-        msg = [f"{len(real_train)} real training (stride {train.train_stride_frames}, served "
-               f"×{train.real_repeat})", f"{len(val_sets['real'])} real validation (stride {windows.stride_frames})"]
-        if train.synth_train_root:
-            synth = _Kitti(train.synth_train_root)
-            part = native_windows(synth, synth.sequences(), adapter,
-                            dataclasses.replace(windows, stride_frames=train.synth_train_stride_frames), model_config)
-            train_parts.append(part)
-            msg.append(f"{len(part)} synthetic training from {len(synth.sequences())} scenes of {synth.base} "
-                       f"(stride {train.synth_train_stride_frames})")
-        if train.synth_val_root:
-            synth_val = _Kitti(train.synth_val_root)
-            val_sets["synth"] = native_windows(synth_val, synth_val.sequences(), adapter, windows, model_config)
-            msg.append(f"{len(val_sets['synth'])} synthetic validation from {len(synth_val.sequences())} scenes "
-                       f"of {synth_val.base}")
-        train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
+        train_set, val_sets, msg = _training_windows(dataset, train_seqs, val_seqs, adapter, windows, model_config, train)
         log(f"windows: {'; '.join(msg)}; built in {time.monotonic() - t0:.1f} s")
         history = train_forecaster(model_config, train, adapter, train_set, val_sets, out, resume=args.resume,
                                    extra={"windows": dataclasses.asdict(windows)}, log=log)
