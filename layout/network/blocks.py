@@ -7,7 +7,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 from os import PathLike
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 

@@ -28,31 +28,16 @@ from bevcore.checkpoints import (
     load_weights_file,
     quantise_state_dict,
     save_torch_atomic,
-    unpickler_reason,
 )
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from bevcore.errors import BevappsError, InputFormatError
 from layout.network.flip_average import occupancy_probabilities
 from layout.network.fused import FusedDecoder
-from layout.network.blocks import (
-    INPUT_MEAN,
-    INPUT_STD,
-    DecoderStage,
-    LayoutDecoder,
-    MonoLayoutEncoder,
-    PatchDiscriminator,
-    ReflectConv3x3,
-)
+from layout.network.blocks import LayoutDecoder, MonoLayoutEncoder
 from layout.grid import BevGrid
-from layout.images import ImageSource, load_image, to_8bit
-from layout.model_config import INPUT_MULTIPLE_PX, KINDS, MonoLayoutConfig, check_input_size, parse_kinds
-from layout.network.official import (
-    OFFICIAL_KIND_NAMES,
-    load_official_discriminator,
-    load_official_folder,
-    official_state_dicts,
-    save_official,
-)
+from layout.images import ImageSource, load_image
+from layout.model_config import MonoLayoutConfig, check_input_size, parse_kinds
+from layout.network.official import load_official_folder, official_state_dicts, save_official
 from layout.types import Layout
 
 __all__ = [
