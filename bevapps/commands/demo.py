@@ -94,13 +94,7 @@ def _check_earlier(args: argparse.Namespace, seqs: list[str]) -> str | None:
         return own.fullmatch(rel) is not None
 
     for name in FOLDERS:
-        folder = args.out / name
-        if folder.is_symlink():
-            raise BevappsError(f"--out {folder}: is a symbolic link inside the output {args.out}; outputs are "
-                               "never written through one")
-        if folder.exists() and not folder.is_dir():
-            raise BevappsError(f"--out {folder}: exists and is not a folder")
-        check_only_ours(folder, lambda rel, top=name: ours(f"{top}/{rel}"), "--out", recursive=True)
+        check_only_ours(args.out / name, lambda rel, top=name: ours(f"{top}/{rel}"), "--out", recursive=True)
     check_output_names(args.out, [("forecast_metrics.json", "the forecast metrics")], "--out")
     if not args.rrd:
         return None

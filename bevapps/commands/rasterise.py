@@ -11,7 +11,6 @@ from bevapps.commands.common import GRID_SIZE, add_kitti_args, check_outputs, nu
 from bevapps.io import save_sequence_raster
 from bevapps.sources import RasterConfig, rasterise_sequence
 from bevcore.files import check_only_ours, check_output_names, staged_outputs
-from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import RASTER_MODES
 
@@ -49,12 +48,6 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if args.per_frame:  # each sequence folder is replaced as a whole: it may hold only our frames
         for seq in seqs:
-            folder = args.out / seq
-            if folder.is_symlink():
-                raise BevappsError(f"--out {folder}: is a symbolic link inside the output {args.out}; outputs are "
-                                   "never written through one")
-            if folder.exists() and not folder.is_dir():
-                raise BevappsError(f"--out {folder}: exists and is not a folder")
             check_only_ours(args.out / seq, _FRAME_NAME.fullmatch, "--out")
     else:
         check_output_names(args.out, [(f"{seq}.npz", f"sequence {seq}") for seq in seqs], "--out")

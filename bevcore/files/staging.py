@@ -149,8 +149,8 @@ def deferred_signals() -> Iterator[None]:
 
 def check_only_ours(folder: str | os.PathLike, ours: Callable[[str], bool], what: str | None = None, *,
                     recursive: bool = False) -> None:
-    """An existing output folder that a run replaces as a whole must hold only files the command
-    writes (a user's file there would be deleted with it).
+    """An existing output folder that a run replaces as a whole must be a real folder (no link,
+    no file) and hold only files the command writes (a user's file there would be deleted with it).
 
     Args:
         folder: the folder (missing is fine).
@@ -161,11 +161,17 @@ def check_only_ours(folder: str | os.PathLike, ours: Callable[[str], bool], what
             (removed as a link) is judged by its name.
 
     Raises:
-        BevappsError: naming the first entry that is not ours.
+        BevappsError: ``folder`` is a symbolic link or not a folder, or naming the first entry
+            that is not ours.
     """
     folder = Path(folder)
-    if not folder.is_dir() or folder.is_symlink():
+    if folder.is_symlink():
+        raise BevappsError(f"{_name(what, folder)}: is a symbolic link inside the output {folder.parent}; outputs are "
+                           "never written through one")
+    if not folder.exists():
         return
+    if not folder.is_dir():
+        raise BevappsError(f"{_name(what, folder)}: exists and is not a folder")
     foreign = _foreign_below(folder, ours) if recursive else sorted(e for e in os.listdir(folder) if not ours(e))
     if foreign:
         raise BevappsError(f"{_name(what, folder / foreign[0])}: not a file this command writes; refusing to "

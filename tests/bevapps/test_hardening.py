@@ -9,9 +9,7 @@ file modified, created or removed, no temporary file left behind.
 
 from __future__ import annotations
 
-import errno
 import hashlib
-import json
 import os
 import shutil
 import stat
@@ -21,7 +19,6 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bevapps import cli
 from bevapps.cli import main
 
 SAMPLE = Path(__file__).resolve().parents[2] / "bevapps" / "data" / "kitti_sample"
