@@ -96,6 +96,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--raw-history", action="store_true",
                    help="the network on the centres as observed: no fitted history, no stationary gate "
                    "(forecast.network.conditioning; on by default, as bevapps forecast runs the model)")
+    e.add_argument("--pool-sigma-mps", type=number(0, 100, why="a speed in m/s"), default=None, metavar="SIGMA",
+                   help="the pull of a frame's standing targets towards their shared motion (m/s; 0: each target its "
+                   "own line; default: the packaged 0.2; forecast.network.conditioning)")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(handler=run_eval_forecast)
 
@@ -276,17 +279,21 @@ def seen_sequences(checkpoint: Path | None = None) -> set[str]:
 
 
 def conditioning(args: argparse.Namespace) -> Any:
-    """The model's history conditioning for ``--raw-history`` (off) or by default (the packaged one)."""
+    """The model's history conditioning for ``--raw-history`` (off) or by default (the packaged one),
+    with ``--pool-sigma-mps`` where given."""
     from forecast.network.conditioning import RAW, HistoryConditioning
 
-    return RAW if getattr(args, "raw_history", False) else HistoryConditioning()
+    c = RAW if getattr(args, "raw_history", False) else HistoryConditioning()
+    sigma = getattr(args, "pool_sigma_mps", None)
+    return c if sigma is None else dataclasses.replace(c, pool_sigma_mps=sigma)
 
 
 def describe(c: Any) -> str:
     """One phrase for a :class:`forecast.network.conditioning.HistoryConditioning`."""
     fit = "as observed" if c.fit_order is None else f"fitted (order-{c.fit_order} least squares)"
     gate = f", stationary below {c.stationary_mps:g} m/s" if c.stationary_mps > 0 else ""
-    return fit + gate
+    pool = f", standing motion shared (sigma {c.pool_sigma_mps:g} m/s)" if gate and c.pool_sigma_mps > 0 else ""
+    return fit + gate + pool
 
 
 def run_eval_forecast(args: argparse.Namespace) -> int:

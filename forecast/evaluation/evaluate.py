@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from bevcore.constants import KITTI_FRAME_RATE_HZ
 from forecast.baselines import BASELINES
-from forecast.network.conditioning import HistoryConditioning, conditioned_forecast
+from forecast.network.conditioning import HistoryConditioning, conditioned_forecast, pool_standing
 from forecast.inputs.dataset import collate_samples
 from forecast.inputs.adapter import AdapterConfig
 from forecast.network.losses import check_batch_grid, future_targets, heatmap_kl_loss
@@ -124,9 +124,9 @@ def predict_windows(
     """
     was_training = model.training
     model.eval()
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("model", "true", "topk", "in_grid", "hist", "bok",
-                                                          *BASELINES)}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("model", "true", "topk", "in_grid", "hist", *BASELINES)}
     seqs: list[str] = []
+    frames: list[tuple[str, int]] = []  # each window's sequence and first frame
     losses, n = 0.0, 0
     for batch in progress_bar(window_loader(dataset, batch_size, False), "eval", progress):
         check_batch_grid(model, batch)
@@ -140,33 +140,44 @@ def predict_windows(
             run.update(logits=logits, heat=heatmap(logits), offsets=output_offsets(model, state, steps))
             return (positions(model, run["heat"]) + run["offsets"]).cpu().numpy().astype(np.float64)
 
-        rate = model.config.frame_rate_hz
-        traj = network(hist) if conditioning is None else conditioned_forecast(hist, steps, network, conditioning, rate)
+        traj = network(hist) if conditioning is None else conditioned_forecast(  # frames pooled below, over batches
+            hist, steps, network, conditioning, model.config.frame_rate_hz, groups=np.arange(len(hist)))
         logits, heat, offsets = run["logits"], run["heat"], run["offsets"]
         b = heat.shape[0]
         target, valid = future_targets(model, adapter, batch, offsets)
         losses += float(heatmap_kl_loss(logits, target, valid)) * b
         n += b
         true = batch["future_xz_m"].numpy()
-        off = offsets.cpu().numpy().astype(np.float64)
         parts["model"].append(traj)
-        heat_np = heat.cpu().numpy()
         # a peak q of a map on its frame is the point q + offset: compare q with truth − offset
-        parts["topk"].append(topk_peak_errors(heat_np, true - off, model.head_grid, top_k))
-        parts["bok"].append(trajectory_modes(traj, hist[:, -1], frame_rate_hz=rate).trajectories_xz_m)
+        parts["topk"].append(topk_peak_errors(heat.cpu().numpy(), true - offsets.cpu().numpy().astype(np.float64),
+                                              model.head_grid, top_k))
         for name, fn in BASELINES.items():
             parts[name].append(fn(hist, steps))
         parts["true"].append(true)
         parts["hist"].append(hist.astype(np.float64))
         parts["in_grid"].append(batch["future_in_grid"].numpy())
         seqs.extend(batch["sequence"])
+        frames.extend(zip(batch["sequence"], batch["start_frame"]))
     if was_training:
         model.train()
     if not n:
         raise BevappsError("no windows to evaluate")
     cat = {k: np.concatenate(v) for k, v in parts.items()}
-    return WindowPredictions(cat["model"], {name: cat[name] for name in BASELINES}, cat["true"], cat["topk"],
-                             cat["in_grid"], losses / n, seqs, cat["hist"], cat["bok"])
+    model_xz, modes = _pooled_with_modes(cat["hist"], cat["model"], frames, conditioning, model.config.frame_rate_hz)
+    return WindowPredictions(model_xz, {name: cat[name] for name in BASELINES}, cat["true"], cat["topk"],
+                             cat["in_grid"], losses / n, seqs, cat["hist"], modes)
+
+
+def _pooled_with_modes(hist: np.ndarray, traj: np.ndarray, frames: list[tuple[str, int]],
+                       conditioning: HistoryConditioning | None, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """The windows' forecasts with each frame's standing motion shared, as the online forecaster
+    shares it (:func:`forecast.network.conditioning.pool_standing`; ``frames``: each window's
+    sequence and first frame), and their K modes."""
+    if conditioning is not None:
+        index = {key: i for i, key in enumerate(dict.fromkeys(frames))}
+        traj = pool_standing(hist, traj, np.array([index[k] for k in frames]), conditioning, rate)
+    return traj, trajectory_modes(traj, hist[:, -1], frame_rate_hz=rate).trajectories_xz_m
 
 
 def evaluate_methods(

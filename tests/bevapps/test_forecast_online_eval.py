@@ -133,12 +133,25 @@ def test_the_command_writes_the_tables(sample_root, tmp_path, capsys):
     assert data["all"]["meta"]["preset"] == "default" and data["all"]["ratios"]["best"] in ONLINE_BASELINES
 
 
+def test_pool_sigma_sets_the_models_conditioning():
+    import argparse
+
+    from bevapps.commands.train_forecast import conditioning, describe
+
+    assert conditioning(argparse.Namespace()).pool_sigma_mps == 0.2  # the packaged setting
+    off = conditioning(argparse.Namespace(pool_sigma_mps=0.0))
+    assert off.pool_sigma_mps == 0.0 and off.stationary_mps == 1.5 and "shared" not in describe(off)
+    assert "standing motion shared (sigma 0.5 m/s)" in describe(conditioning(argparse.Namespace(pool_sigma_mps=0.5)))
+    assert conditioning(argparse.Namespace(raw_history=True, pool_sigma_mps=None)).pool_sigma_mps == 0.0
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--online", "lidar"], "invalid choice: 'lidar'"),
     (["--online", "labels", "--config", "configs/forecast.toml"], "--config is not used with --online"),
     (["--online", "labels", "--all-sequences"], "--all-sequences and --seq exclude each other"),
     (["--preset", "paper"], "--preset is only used with --online"),
     (["--online", "labels", "--preset", "fast"], "invalid choice: 'fast'"),
+    (["--online", "labels", "--pool-sigma-mps", "-1"], "--pool-sigma-mps: must be >= 0, got -1 (a speed in m/s)"),
 ])
 def test_bad_arguments_give_one_line_and_status_2(sample_root, tmp_path, capsys, extra, message):
     try:

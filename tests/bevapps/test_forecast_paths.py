@@ -5,9 +5,12 @@ A seeded synthetic scene (road, lane and obstacle layouts, ego poses, several ve
 packaged model: the windows of ``eval-forecast`` (the checkpoint's adapter and window rules,
 ``predict_windows``) against :class:`bevapps.forecasting.run.OnlineForecaster` observing the scene's
 frames one by one and forecasting each window's target from its ground-truth history at the
-window's last observed frame. CPU, seeded, a few seconds."""
+window's last observed frame (the standing windows of one frame share its standing motion on
+both paths). CPU, seeded, a few seconds."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -79,6 +82,10 @@ def test_ground_truth_tracks_through_the_online_path_give_the_eval_forecast_fore
     # the same forecasts: 0.1 mm rounding of the JSONL records, float differences of the folded batch norms
     np.testing.assert_allclose(online_xz, offline, atol=2e-3)
     assert np.abs(np.diff(offline, axis=1)).max() > 0.05  # the vehicles move: nothing trivially equal
+    # two standing windows share a frame here, so the shared standing motion acts on both paths
+    alone = predict_windows(model, data, adapter, batch_size=8,
+                            conditioning=dataclasses.replace(forecaster.conditioning, pool_sigma_mps=0.0)).model_xz_m
+    assert np.abs(alone - offline).max() > 0.05
 
 
 def test_the_online_forecaster_refuses_a_history_it_did_not_observe():

@@ -1,4 +1,5 @@
-"""forecast.network.conditioning: the fitted history and the stationary gate, by hand-worked cases."""
+"""forecast.network.conditioning: the fitted history, the stationary gate and the shared standing
+motion, by hand-worked cases."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from forecast.network.conditioning import (
     conditioned_forecast,
     fitted_history,
     least_squares_speed_mps,
+    pool_standing,
 )
 
 T = np.arange(10, dtype=np.float64)
@@ -71,10 +73,56 @@ def test_the_gate_forecasts_standing_targets_with_the_line_and_the_rest_with_the
     assert calls == [[1]]  # all standing: no network call
 
 
+def _line(start_xz, velocity_mps):
+    return np.asarray(start_xz, np.float64) + T[:, None] * np.asarray(velocity_mps, np.float64) / 10.0
+
+
+def test_the_standing_targets_of_a_frame_share_their_median_motion():
+    # three standing targets of frame 0 (exact lines), one alone in frame 1, one moving in frame 0
+    a, b, c = _line([1, 10], [0.2, 0.0]), _line([-5, 20], [0.1, 0.1]), _line([6, 30], [0.3, -0.1])
+    alone, moving = _line([0, 15], [0.5, 0.5]), _line([-3, 10], [0.0, 10.0])
+    past = np.stack([a, b, c, alone, moving])
+    given = np.full((5, 30, 2), 7.0)  # the rows pool_standing must not touch keep this
+    c02 = HistoryConditioning(stationary_mps=1.5, pool_sigma_mps=0.2)
+    out = pool_standing(past, given, np.array([0, 0, 0, 1, 0]), c02, 10.0)
+    # the shared motion: the component-wise median (0.2, 0) m/s; b and c lie 0.1414 m/s from it, so
+    # their weight is 0.02 / (0.02 + 0.04) = 1/3; a lies on it
+    expected = {0: [0.2, 0.0], 1: [0.2 - 0.1 / 3, 0.1 / 3], 2: [0.2 + 0.1 / 3, -0.1 / 3]}
+    j = np.arange(1, 31)[:, None] + 4.5  # frames after the observed centres' mean time
+    for row, v in expected.items():
+        np.testing.assert_allclose(out[row], past[row].mean(0) + j * np.asarray(v) / 10.0, atol=1e-12)
+    assert (out[3:] == 7.0).all()  # alone in its frame; moving: untouched
+    # no pooling: sigma 0, or every target in its own frame
+    assert (pool_standing(past, given, np.arange(5), c02, 10.0) == 7.0).all()
+    assert (pool_standing(past, given, np.zeros(5), HistoryConditioning(pool_sigma_mps=0.0), 10.0) == 7.0).all()
+    # a car pulling away, 1 m/s from the median (under the gate's 1.5 m/s), keeps most of its own
+    # motion: weight 1 / 1.04
+    away = _line([2, 12], [1.2, 0.0])
+    far = pool_standing(np.stack([a, a + 1.0, away]), np.zeros((3, 30, 2)), np.zeros(3), c02, 10.0)
+    np.testing.assert_allclose(far[2], away.mean(0) + j * np.array([0.2 + 1.0 / 1.04, 0.0]) / 10.0, atol=1e-12)
+    with pytest.raises(BevappsError, match="3 groups differ"):
+        pool_standing(past, given, np.zeros(3), c02, 10.0)
+
+
+def test_the_forecast_of_one_frame_pools_its_standing_targets():
+    rng = np.random.default_rng(2)
+    drift = np.array([0.3, -0.2])  # m/s: the ego poses' error, shared by the parked cars
+    parked = np.stack([_line(x0, drift) + rng.normal(0.0, 0.03, (10, 2)) for x0 in ([3, 12], [-4, 25], [8, 33])])
+    out = conditioned_forecast(parked, 30, lambda h: np.zeros((len(h), 30, 2)), HistoryConditioning(), 10.0)
+    own = least_squares_velocity(parked, 30)
+    velocity = lambda f: (f[:, -1] - f[:, 0]) / 2.9  # noqa: E731  m/s along each forecast
+    # the pooled velocities lie nearer the shared drift than the targets' own
+    assert np.abs(velocity(out) - drift).max() < np.abs(velocity(own) - drift).max()
+    np.testing.assert_array_equal(  # groups: each target its own frame gives the lines
+        conditioned_forecast(parked, 30, lambda h: np.zeros((len(h), 30, 2)), HistoryConditioning(), 10.0,
+                             groups=np.arange(3)), own)
+
+
 @pytest.mark.parametrize("kw, message", [
     ({"fit_order": -1}, "fit_order"), ({"fit_order": 4}, "fit_order"), ({"fit_order": True}, "fit_order"),
     ({"stationary_mps": -0.1}, "stationary_mps"), ({"stationary_mps": float("nan")}, "stationary_mps"),
-], ids=["negative-order", "order-4", "bool-order", "negative-speed", "nan-speed"])
+    ({"pool_sigma_mps": -1.0}, "pool_sigma_mps"), ({"pool_sigma_mps": 1e9}, r"pool_sigma_mps must be in \[0, 100\] m/s"),
+], ids=["negative-order", "order-4", "bool-order", "negative-speed", "nan-speed", "negative-sigma", "huge-sigma"])
 def test_bad_settings_are_refused(kw, message):
     with pytest.raises(BevappsError, match=message):
         HistoryConditioning(**kw)
