@@ -15,6 +15,7 @@ covariance update ``P − K H P`` equals filterpy's Joseph form for the optimal 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,26 +29,40 @@ __all__ = ["RIGID_TOL", "ConstantVelocityModel", "check_rigid_motion", "ground_r
 RIGID_TOL = 1e-3
 
 
-def check_rigid_motion(cur_T_prev: np.ndarray, name: str = "cur_T_prev") -> None:
+def check_rigid_motion(cur_T_prev: np.ndarray | list, name: str = "cur_T_prev") -> list[list[float]]:
     """Refuse a (4, 4) transform that is not a rigid motion.
 
+    The tracker checks every frame's ego motion, so the check runs on Python floats (a dozen
+    products; numpy's small-array calls cost more than the tracking step they guard).
+
     Args:
-        cur_T_prev: (4, 4) finite float transform.
+        cur_T_prev: (4, 4) float transform (an array or nested lists).
         name: how the message names it.
 
+    Returns:
+        The transform's rows as Python floats.
+
     Raises:
-        BevappsError: non-finite values, a rotation part with ``|RᵀR − I|`` or ``|det R − 1|`` beyond
-            :data:`RIGID_TOL`, or a last row other than ``0 0 0 1``.
+        BevappsError: another shape, non-finite values, a rotation part with ``|RᵀR − I|`` or
+            ``|det R − 1|`` beyond :data:`RIGID_TOL`, or a last row other than ``0 0 0 1``.
     """
     m = np.asarray(cur_T_prev, np.float64)
-    if not np.isfinite(m).all():
+    if m.shape != (4, 4):
+        raise BevappsError(f"{name} must be a finite (4, 4) transform, got shape {m.shape}")
+    rows = m.tolist()
+    (a, b, c, _), (d, e, f, _), (g, h, i, _), last = rows
+    if not math.isfinite(sum(rows[0]) + sum(rows[1]) + sum(rows[2]) + sum(last)):  # NaN and inf spread
         raise BevappsError(f"{name} must be a finite (4, 4) transform, got non-finite values")
-    rot = m[:3, :3]
-    err, det = float(np.abs(rot.T @ rot - np.eye(3)).max()), float(np.linalg.det(rot))
-    if err > RIGID_TOL or abs(det - 1.0) > RIGID_TOL or float(np.abs(m[3] - (0.0, 0.0, 0.0, 1.0)).max()) > RIGID_TOL:
+    # RᵀR − I: the columns' norms minus one and their dot products
+    err = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0), abs(c * c + f * f + i * i - 1.0),
+              abs(a * b + d * e + g * h), abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    off = max(abs(last[0]), abs(last[1]), abs(last[2]), abs(last[3] - 1.0))
+    if err > RIGID_TOL or abs(det - 1.0) > RIGID_TOL or off > RIGID_TOL:
         raise BevappsError(f"{name} must be a rigid transform (rotation with |RᵀR − I| and |det R − 1| within "
                            f"{RIGID_TOL:g}, last row 0 0 0 1); got |RᵀR − I| {err:.3g}, det {det:.6g}, last row "
-                           f"{m[3].tolist()}")
+                           f"{last}")
+    return rows
 
 
 def ground_rotation(cur_T_prev: np.ndarray, camera_height_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -261,12 +261,7 @@ class BlobTracker:
     def _warp(self, cur_T_prev) -> tuple[float, ...]:
         """The ego motion on the ground plane as Python floats (r00, r01, r10, r11, ox, oz):
         a ground point (x, z) of the previous frame lands at R (x, z) + o in this one."""
-        m = np.asarray(cur_T_prev, dtype=np.float64)
-        if m.shape != (4, 4):
-            raise BevappsError(f"cur_T_prev must be a finite (4, 4) transform, got shape {m.shape}")
-        check_rigid_motion(m)
-        rows = m.tolist()
-        (r00, r01, r02, t0), _, (r20, r21, r22, t2), _ = rows
+        (r00, r01, r02, t0), _, (r20, r21, r22, t2), _ = check_rigid_motion(cur_T_prev)
         h = self.config.camera_height_m
         # a ground point (x, h, z) maps to R (x, h, z) + t; keep the x and z rows
         return r00, r02, r20, r22, r01 * h + t0, r21 * h + t2

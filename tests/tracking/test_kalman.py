@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from filterpy.kalman import predict as kalman_predict
 from filterpy.kalman import update as kalman_update
 
+from bevcore.errors import BevappsError
 from layout.grid import BevGrid
 from layout.raster import rasterise_boxes
 from tracking.blobs import extract_blobs
-from tracking.kalman import ConstantVelocityModel, ground_rotation
+from tracking.kalman import ConstantVelocityModel, check_rigid_motion, ground_rotation
 from tracking.tracker import PRESETS, BlobTracker
 
 
@@ -78,3 +80,27 @@ def test_the_tracker_runs_the_same_filter():
     (state, cov), = tracker.kalman_states().values()
     np.testing.assert_allclose(state, x, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(cov, P, rtol=1e-9, atol=1e-12)
+
+
+def test_the_rigid_motion_check_on_floats_agrees_with_the_matrix_definition():
+    rng = np.random.default_rng(3)
+    for _ in range(20):  # random rotations and translations pass, and come back as their rows
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        rot = q * np.sign(np.diag(r))
+        rot = rot if np.linalg.det(rot) > 0 else -rot
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = rot, rng.normal(0, 5, 3)
+        assert check_rigid_motion(m) == m.tolist()
+    bad = {"scale": np.diag([1.002, 1.0, 1.0, 1.0]), "reflection": np.diag([-1.0, 1.0, 1.0, 1.0]),
+           "last row": np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0.01, 1.0]])}
+    for m in bad.values():
+        with pytest.raises(BevappsError, match="must be a rigid transform"):
+            check_rigid_motion(m)
+    assert check_rigid_motion(np.diag([1.0004, 1.0, 1.0, 1.0])) is not None  # |RᵀR − I| 8e-4: within 1e-3
+    for value in (np.nan, np.inf):
+        m = np.eye(4)
+        m[1, 3] = value
+        with pytest.raises(BevappsError, match="got non-finite values"):
+            check_rigid_motion(m, "pose")
+    with pytest.raises(BevappsError, match=r"got shape \(3, 4\)"):
+        check_rigid_motion(np.eye(4)[:3])
