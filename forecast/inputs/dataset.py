@@ -16,13 +16,7 @@ The same code serves training and evaluation:
 4. :class:`ForecastWindows` is a ``torch.utils.data.Dataset`` over windows of many
    sequences, and :func:`collate_samples` stacks samples into a batch.
 
-Window rule (``WindowConfig``): a window is ``history_frames + future_frames`` consecutive
-frames (default 10 + 30 = 1 s + 3 s at 10 Hz) of one target track of ``target_classes``
-whose centre lies on the grid, in each frame's own camera frame, at every frame. Gaps in a
-track of at most ``max_gap_frames`` frames (default 0: none allowed) are bridged by
-linear interpolation between the neighbouring observations (the track's constant-velocity
-prediction) and flagged ``predicted``. Within a run of valid frames, windows start at the
-run's first frame and every ``stride_frames`` frames after it.
+The window rule (``WindowConfig``) is stated once, in :mod:`forecast.inputs.windows`.
 """
 
 from __future__ import annotations
